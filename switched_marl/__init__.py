@@ -1,0 +1,14 @@
+"""switched-marl: a benchmark suite for optimal control of state-dependent switched systems
+with multi-agent reinforcement learning.
+
+Environments (one simulator, three APIs)::
+
+    import switched_marl
+    system = switched_marl.load_system("FO-v0")      # the validated card
+    aec = switched_marl.envs.aec_env("FO-v0")        # PettingZoo AEC, agents = regions
+"""
+
+from switched_marl.catalogue import env_ids, load_system
+
+__version__ = "0.1.0"
+__all__ = ["__version__", "env_ids", "load_system"]

@@ -1,0 +1,291 @@
+"""Loading and validating environment cards (``envs/*.toml``).
+
+A card is the single description of a versioned switched system: its equations, regions,
+costs, horizon and documentation. :func:`load_card` parses one file into a validated
+:class:`~switched_marl.systems.system.SwitchedSystem`; every problem found raises
+:class:`CardError`, whose message names the file, the field and the offending value.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+import sys
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover - exercised on Python 3.10 only
+    import tomli as tomllib
+
+__all__ = ["CARD_KEYS", "CardError", "load_card", "parse_card"]
+
+#: Allowed top-level keys, with whether they are required.
+CARD_KEYS: dict[str, bool] = {
+    "id": True,
+    "name": True,
+    "summary": True,
+    "description": True,
+    "state_dim": True,
+    "control_dim": True,
+    "dt": True,
+    "tf": True,
+    "x0": True,
+    "control": True,
+    "domain": True,
+    "regions": True,
+    "source": True,
+    "history": True,
+    "reference": True,
+    "boundary_ownership": True,
+    "x0_distribution": False,
+    "terminal": False,
+    "generator": False,
+}
+_REGION_KEYS = {"name": True, "A": True, "B": True, "c": False, "Q": True, "R": True}
+_REGION_KEYS |= {"cells": True, "description": False}
+_ID_RE = re.compile(r"^[A-Za-z][A-Za-z0-9-]*-v(\d+)$")
+
+
+class CardError(ValueError):
+    """A malformed environment card. The message names the file, the field and the value."""
+
+    def __init__(self, path: str | Path, field: str, message: str) -> None:
+        self.path = str(path)
+        self.field = field
+        super().__init__(f"{self.path}: field '{field}': {message}")
+
+
+def _fmt(value: Any) -> str:
+    text = repr(value)
+    return text if len(text) <= 120 else text[:117] + "..."
+
+
+class _Reader:
+    """Field accessors that raise :class:`CardError` with the right field path."""
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = path
+
+    def error(self, field: str, message: str) -> CardError:
+        return CardError(self.path, field, message)
+
+    def check_keys(self, table: Any, allowed: Mapping[str, bool], field: str) -> None:
+        where = field or "top level"
+        if not isinstance(table, dict):
+            raise self.error(field, f"expected a table, got {_fmt(table)}")
+        for key in table:
+            if key not in allowed:
+                raise self.error(
+                    f"{field}.{key}" if field else key,
+                    f"unknown key in {where} (allowed: {', '.join(sorted(allowed))})",
+                )
+        for key, required in allowed.items():
+            if required and key not in table:
+                raise self.error(f"{field}.{key}" if field else key, f"missing in {where}")
+
+    def string(self, value: Any, field: str) -> str:
+        if not isinstance(value, str) or not value.strip():
+            raise self.error(field, f"expected a non-empty string, got {_fmt(value)}")
+        return value
+
+    def integer(self, value: Any, field: str, minimum: int = 1) -> int:
+        if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
+            raise self.error(field, f"expected an integer >= {minimum}, got {_fmt(value)}")
+        return value
+
+    def positive(self, value: Any, field: str) -> float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise self.error(field, f"expected a number, got {_fmt(value)}")
+        if not math.isfinite(value) or value <= 0:
+            raise self.error(field, f"expected a finite number > 0, got {_fmt(value)}")
+        return float(value)
+
+    def array(self, value: Any, field: str, shape: tuple[int, ...]) -> np.ndarray:
+        try:
+            arr = np.asarray(value, dtype=np.float64)
+        except (TypeError, ValueError):
+            msg = f"expected numbers of shape {shape}, got {_fmt(value)}"
+            raise self.error(field, msg) from None
+        if isinstance(value, bool) or arr.dtype == object:
+            raise self.error(field, f"expected numbers of shape {shape}, got {_fmt(value)}")
+        if arr.shape != shape:
+            raise self.error(field, f"expected shape {shape}, got shape {arr.shape}: {_fmt(value)}")
+        if not np.all(np.isfinite(arr)):
+            raise self.error(field, f"all entries must be finite, got {_fmt(value)}")
+        return arr
+
+    def matrix_rows(self, value: Any, field: str, cols: int) -> np.ndarray:
+        rows = len(value) if isinstance(value, list) else -1
+        if rows < 1:
+            raise self.error(field, f"expected a non-empty list of rows, got {_fmt(value)}")
+        return self.array(value, field, (rows, cols))
+
+    def box(self, table: Any, field: str, dim: int) -> tuple[np.ndarray, np.ndarray]:
+        self.check_keys(table, {"low": True, "high": True}, field)
+        low = self.array(table["low"], f"{field}.low", (dim,))
+        high = self.array(table["high"], f"{field}.high", (dim,))
+        if np.any(low >= high):
+            raise self.error(
+                field,
+                f"low must be < high in every entry, got low={low.tolist()}, high={high.tolist()}",
+            )
+        return low, high
+
+    def symmetric(self, value: Any, field: str, dim: int, definite: bool) -> np.ndarray:
+        mat = self.array(value, field, (dim, dim))
+        if not np.allclose(mat, mat.T, atol=1e-12):
+            raise self.error(field, f"must be symmetric, got {_fmt(value)}")
+        eig = np.linalg.eigvalsh(mat)
+        if definite and eig.min() <= 0:
+            raise self.error(field, f"must be positive definite (eigenvalues {eig.tolist()})")
+        if eig.min() < -1e-12:
+            raise self.error(field, f"must be positive semidefinite (eigenvalues {eig.tolist()})")
+        return mat
+
+
+def load_card(path: str | Path) -> Any:
+    """Read and validate the card at ``path``; return a ``SwitchedSystem``.
+
+    Raises:
+        CardError: on any malformed field (the message names file, field and value).
+        FileNotFoundError: if ``path`` does not exist.
+    """
+    path = Path(path)
+    text = path.read_text(encoding="utf-8")
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise CardError(path, "<toml>", f"not valid TOML: {exc}") from None
+    return parse_card(data, path)
+
+
+def parse_card(data: dict[str, Any], path: str | Path = "<card>") -> Any:
+    """Validate an already parsed card ``data`` (from ``path``, for messages)."""
+    from switched_marl.systems.geometry import check_partition
+    from switched_marl.systems.system import Cell, Region, SwitchedSystem
+
+    rd = _Reader(path)
+    rd.check_keys(data, CARD_KEYS, "")
+    env_id = rd.string(data["id"], "id")
+    match = _ID_RE.match(env_id)
+    if match is None:
+        raise rd.error("id", f"expected a versioned id like 'NAME-v0', got {_fmt(env_id)}")
+    for key in ("name", "summary", "description", "boundary_ownership"):
+        rd.string(data[key], key)
+    n = rd.integer(data["state_dim"], "state_dim")
+    m = rd.integer(data["control_dim"], "control_dim")
+    dt = rd.positive(data["dt"], "dt")
+    tf = rd.positive(data["tf"], "tf")
+    steps = round(tf / dt)
+    if steps < 1 or abs(steps * dt - tf) > 1e-9 * max(1.0, tf):
+        raise rd.error("tf", f"tf / dt must be a whole number of steps, got tf={tf}, dt={dt}")
+    u_low, u_high = rd.box(data["control"], "control", m)
+    d_low, d_high = rd.box(data["domain"], "domain", n)
+    x0 = rd.array(data["x0"], "x0", (n,))
+    if np.any(x0 < d_low) or np.any(x0 > d_high):
+        raise rd.error("x0", f"must lie in the domain box, got {x0.tolist()}")
+
+    x0_dist = None
+    if "x0_distribution" in data:
+        table = data["x0_distribution"]
+        rd.check_keys(table, {"kind": True, "low": True, "high": True}, "x0_distribution")
+        if table["kind"] != "uniform":
+            raise rd.error(
+                "x0_distribution.kind", f"only 'uniform' is supported, got {_fmt(table['kind'])}"
+            )
+        lo, hi = rd.box({"low": table["low"], "high": table["high"]}, "x0_distribution", n)
+        if np.any(lo < d_low) or np.any(hi > d_high):
+            raise rd.error("x0_distribution", "the box must lie inside the domain box")
+        x0_dist = (lo, hi)
+
+    terminal = None
+    if "terminal" in data:
+        rd.check_keys(data["terminal"], {"P": True}, "terminal")
+        terminal = rd.symmetric(data["terminal"]["P"], "terminal.P", n, definite=False)
+
+    regions_raw = data["regions"]
+    if not isinstance(regions_raw, list) or not regions_raw:
+        raise rd.error("regions", f"expected a non-empty array of tables, got {_fmt(regions_raw)}")
+    regions: list[Region] = []
+    names: set[str] = set()
+    for i, reg in enumerate(regions_raw):
+        f = f"regions[{i}]"
+        rd.check_keys(reg, _REGION_KEYS, f)
+        name = rd.string(reg["name"], f"{f}.name")
+        if name in names:
+            raise rd.error(f"{f}.name", f"duplicate region name {_fmt(name)}")
+        names.add(name)
+        a_mat = rd.array(reg["A"], f"{f}.A", (n, n))
+        b_mat = rd.array(reg["B"], f"{f}.B", (n, m))
+        c_vec = rd.array(reg.get("c", [0.0] * n), f"{f}.c", (n,))
+        q_mat = rd.symmetric(reg["Q"], f"{f}.Q", n, definite=False)
+        r_mat = rd.symmetric(reg["R"], f"{f}.R", m, definite=True)
+        cells_raw = reg["cells"]
+        if not isinstance(cells_raw, list) or not cells_raw:
+            raise rd.error(f"{f}.cells", f"expected a non-empty array, got {_fmt(cells_raw)}")
+        cells = []
+        for j, cell in enumerate(cells_raw):
+            cf = f"{f}.cells[{j}]"
+            rd.check_keys(cell, {"G": True, "h": True}, cf)
+            g_mat = rd.matrix_rows(cell["G"], f"{cf}.G", n)
+            h_vec = rd.array(cell["h"], f"{cf}.h", (g_mat.shape[0],))
+            if np.any(np.all(g_mat == 0.0, axis=1)):
+                raise rd.error(f"{cf}.G", f"a row is all zeros: {_fmt(cell['G'])}")
+            cells.append(Cell(G=g_mat, h=h_vec))
+        regions.append(
+            Region(
+                name=name,
+                A=a_mat,
+                B=b_mat,
+                c=c_vec,
+                Q=q_mat,
+                R=r_mat,
+                cells=tuple(cells),
+                description=str(reg.get("description", "")),
+            )
+        )
+
+    _check_docs(rd, data)
+    system = SwitchedSystem(
+        id=env_id,
+        version=int(match.group(1)),
+        name=data["name"],
+        summary=data["summary"],
+        state_dim=n,
+        control_dim=m,
+        dt=dt,
+        tf=tf,
+        horizon=steps,
+        x0=x0,
+        x0_distribution=x0_dist,
+        u_low=u_low,
+        u_high=u_high,
+        domain_low=d_low,
+        domain_high=d_high,
+        regions=tuple(regions),
+        terminal_P=terminal,
+        card=data,
+        card_path=Path(path),
+    )
+    check_partition(system, rd.error)
+    return system
+
+
+def _check_docs(rd: _Reader, data: dict[str, Any]) -> None:
+    src = data["source"]
+    rd.check_keys(src, {"citation": True, "url": False, "notes": False}, "source")
+    rd.string(src["citation"], "source.citation")
+    hist = data["history"]
+    if not isinstance(hist, list) or not hist:
+        raise rd.error("history", f"expected a non-empty array of tables, got {_fmt(hist)}")
+    for i, item in enumerate(hist):
+        rd.check_keys(item, {"version": True, "date": True, "change": True}, f"history[{i}]")
+    if not isinstance(data["reference"], dict):
+        raise rd.error("reference", f"expected a table, got {_fmt(data['reference'])}")
+    if "generator" in data and not isinstance(data["generator"], dict):
+        raise rd.error("generator", f"expected a table, got {_fmt(data['generator'])}")
