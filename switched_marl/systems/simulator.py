@@ -149,15 +149,18 @@ class Simulator:
         """Clip controls to the card's bounds (the documented treatment of out-of-range u)."""
         return self.xp.clip(u, self._u_low, self._u_high)
 
-    def step(self, x: Any, u: Any) -> tuple[Any, Any, Any]:
+    def step(self, x: Any, u: Any, q: Any = None) -> tuple[Any, Any, Any]:
         """One Euler step of the batch: returns ``(x_next, cost, region)``.
 
         ``cost`` is the stage cost times dt, ``L_q(x, u) * dt``, so a rollout's summed cost
-        plus :meth:`terminal_cost` is J. ``u`` must already be within bounds (see :meth:`clip`).
+        plus :meth:`terminal_cost` is J; ``region`` is q(x), the region that acted. ``u``
+        must already be within bounds (see :meth:`clip`). ``q`` may pass ``region(x)`` when
+        the caller already has it.
         """
         xp, n, batch = self.xp, self.n, x.shape[0]
         rows, ones = self._batch_constants(batch)
-        q = self.region(x)
+        if q is None:
+            q = self.region(x)
         z = xp.concat([x, u, ones])
         y = (z @ self._k).reshape(batch, self.n_regions, -1)[rows, q]
         x_next = x + self._dt * y[:, :n]
