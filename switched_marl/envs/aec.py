@@ -38,6 +38,7 @@ class SwitchedAECEnv(AECEnv):
         env: catalogue id (``"FO-v0"``) or a loaded ``SwitchedSystem``.
         render_mode: ``None`` or ``"rgb_array"`` (the partition and the trajectory so far).
         random_x0: draw the start state from the card's ``x0_distribution``.
+        x0: a fixed start state replacing the card's (for every reset without options).
     """
 
     metadata = {
@@ -52,13 +53,14 @@ class SwitchedAECEnv(AECEnv):
         env: str | SwitchedSystem = "FO-v0",
         render_mode: str | None = None,
         random_x0: bool = False,
+        x0: Any = None,
     ) -> None:
         super().__init__()
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
         self.system = as_system(env)
         self.render_mode = render_mode
-        self._episode = Episode(self.system, random_x0=random_x0)
+        self._episode = Episode(self.system, random_x0=random_x0, x0=x0)
         self.possible_agents = list(self.system.region_names)
         self.observation_spaces = dict.fromkeys(
             self.possible_agents, self._episode.observation_space

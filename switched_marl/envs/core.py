@@ -35,11 +35,14 @@ class Episode:
     the horizon also subtracts the terminal cost, so the undiscounted return is ``-J``.
     """
 
-    def __init__(self, system: SwitchedSystem, random_x0: bool = False) -> None:
+    def __init__(self, system: SwitchedSystem, random_x0: bool = False, x0: Any = None) -> None:
         if random_x0 and system.x0_distribution is None:
             raise ValueError(f"{system.id}: random_x0=True but the card has no x0_distribution")
+        if random_x0 and x0 is not None:
+            raise ValueError(f"{system.id}: give either x0 or random_x0=True, not both")
         self.system = system
         self.random_x0 = random_x0
+        self.x0 = system.x0 if x0 is None else self._check_x0(x0, "x0")
         self.sim = system.simulator("numpy")
         n, m = system.state_dim, system.control_dim
         inf = np.full(n, np.inf, dtype=np.float32)
@@ -60,24 +63,28 @@ class Episode:
         self.trajectory: list[np.ndarray] = [self.x[0].copy()]
 
     def reset(self, rng: np.random.Generator, options: dict[str, Any] | None = None) -> None:
-        """Start a new episode from ``options["x0"]``, a random draw, or the card's x0."""
+        """Start from ``options["x0"]``, else a random draw, else the fixed x0."""
         system = self.system
         if options and options.get("x0") is not None:
-            x0 = np.asarray(options["x0"], dtype=np.float64)
-            if x0.shape != (system.state_dim,) or not np.all(np.isfinite(x0)):
-                raise ValueError(
-                    f"{system.id}: options['x0'] must be {system.state_dim} finite numbers, "
-                    f"got {options['x0']!r}"
-                )
+            x0 = self._check_x0(options["x0"], "options['x0']")
         elif self.random_x0:
             low, high = system.x0_distribution
             x0 = rng.uniform(low, high)
         else:
-            x0 = system.x0
+            x0 = self.x0
         self.x = np.array(x0, dtype=np.float64).reshape(1, system.state_dim)
         self.k = 0
         self._set_region()
         self.trajectory = [self.x[0].copy()]
+
+    def _check_x0(self, value: Any, name: str) -> np.ndarray:
+        x0 = np.asarray(value, dtype=np.float64)
+        if x0.shape != (self.system.state_dim,) or not np.all(np.isfinite(x0)):
+            raise ValueError(
+                f"{self.system.id}: {name} must be {self.system.state_dim} finite numbers, "
+                f"got {value!r}"
+            )
+        return x0
 
     def _set_region(self) -> None:
         # The region of the current state is needed anyway (it names the acting agent);

@@ -36,6 +36,7 @@ class SwitchedControlEnv(gym.Env):
         env: catalogue id or loaded ``SwitchedSystem``.
         render_mode: ``None`` or ``"rgb_array"``.
         random_x0: draw the start state from the card's ``x0_distribution``.
+        x0: a fixed start state replacing the card's (for every reset without options).
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 20}
@@ -45,12 +46,13 @@ class SwitchedControlEnv(gym.Env):
         env: str | SwitchedSystem = "FO-v0",
         render_mode: str | None = None,
         random_x0: bool = False,
+        x0: Any = None,
     ) -> None:
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
         self.system = as_system(env)
         self.render_mode = render_mode
-        self._episode = Episode(self.system, random_x0=random_x0)
+        self._episode = Episode(self.system, random_x0=random_x0, x0=x0)
         self.observation_space = self._episode.observation_space
         self.action_space = self._episode.action_space
         self._renderer: Any = None
