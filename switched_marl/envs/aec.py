@@ -67,7 +67,6 @@ class SwitchedAECEnv(AECEnv):
         )
         self.action_spaces = dict.fromkeys(self.possible_agents, self._episode.action_space)
         self.np_random, self.np_random_seed = seeding.np_random(None)
-        self._renderer: Any = None
         self.agents: list[str] = []
 
     def observation_space(self, agent: str) -> Any:
@@ -129,17 +128,11 @@ class SwitchedAECEnv(AECEnv):
 
     def render(self) -> np.ndarray | None:
         """An RGB frame of the partition and the trajectory (``render_mode="rgb_array"``)."""
-        if self.render_mode is None:
-            return None
-        if self._renderer is None:
-            from switched_marl.envs.render import PartitionRenderer
-
-            self._renderer = PartitionRenderer(self.system)
-        return self._renderer.frame(self._episode.trajectory)
+        return None if self.render_mode is None else self._episode.render_frame()
 
     def close(self) -> None:
         """Release the renderer."""
-        self._renderer = None
+        self._episode.renderer = None
 
 
 def aec_env(env: str | SwitchedSystem = "FO-v0", **kwargs: Any) -> SwitchedAECEnv:

@@ -61,6 +61,7 @@ class Episode:
         self.k = 0
         self._set_region()
         self.trajectory: list[np.ndarray] = [self.x[0].copy()]
+        self.renderer: Any = None
 
     def reset(self, rng: np.random.Generator, options: dict[str, Any] | None = None) -> None:
         """Start from ``options["x0"]``, else a random draw, else the fixed x0."""
@@ -142,3 +143,11 @@ class Episode:
         self._set_region()
         self.trajectory.append(self.x[0].copy())
         return reward
+
+    def render_frame(self) -> np.ndarray:
+        """An RGB frame of the region partition and the trajectory so far."""
+        if self.renderer is None:
+            from switched_marl.envs.render import PartitionRenderer
+
+            self.renderer = PartitionRenderer(self.system)
+        return self.renderer.frame(self.trajectory)

@@ -55,7 +55,6 @@ class SwitchedControlEnv(gym.Env):
         self._episode = Episode(self.system, random_x0=random_x0, x0=x0)
         self.observation_space = self._episode.observation_space
         self.action_space = self._episode.action_space
-        self._renderer: Any = None
 
     def _info(self) -> dict[str, Any]:
         q = self._episode.region
@@ -84,13 +83,7 @@ class SwitchedControlEnv(gym.Env):
 
     def render(self) -> np.ndarray | None:
         """An RGB frame of the partition and the trajectory so far."""
-        if self.render_mode is None:
-            return None
-        if self._renderer is None:
-            from switched_marl.envs.render import PartitionRenderer
-
-            self._renderer = PartitionRenderer(self.system)
-        return self._renderer.frame(self._episode.trajectory)
+        return None if self.render_mode is None else self._episode.render_frame()
 
 
 def register_envs() -> list[str]:
