@@ -1,0 +1,25 @@
+"""Algorithms: the plug-in protocol, the registry, and one DDPG core behind DDPG, SMADDPG
+and IDDPG.
+
+- :mod:`~switched_marl.algorithms.base`: the :class:`Algorithm` protocol and configs.
+- :mod:`~switched_marl.algorithms.registry`: ``get_algorithm(name)`` (built-ins, the
+  ``switched_marl.algorithms`` entry-point group, ``module:Class``).
+- :mod:`~switched_marl.algorithms.ddpg`: the DDPG core and its three configurations.
+- :mod:`~switched_marl.algorithms.evaluation`: the evaluation protocol.
+- :mod:`~switched_marl.algorithms.runner`: ``train()`` (collector, evaluation, outputs).
+
+Importing this package is cheap; torchrl is imported by the submodules that need it.
+"""
+
+from switched_marl.algorithms.base import Algorithm, AlgorithmConfig, TrainConfig, TrainingStopped
+from switched_marl.algorithms.registry import ENTRY_POINT_GROUP, algorithm_names, get_algorithm
+
+__all__ = [
+    "ENTRY_POINT_GROUP",
+    "Algorithm",
+    "AlgorithmConfig",
+    "TrainConfig",
+    "TrainingStopped",
+    "algorithm_names",
+    "get_algorithm",
+]

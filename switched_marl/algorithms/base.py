@@ -1,0 +1,126 @@
+"""The plug-in interface: the :class:`Algorithm` protocol the runner drives.
+
+Built-in algorithms (DDPG, SMADDPG, IDDPG) implement this protocol exactly as a third-party
+algorithm would; nothing in the runner, the evaluation or the CLI knows more about them.
+
+How the runner drives an algorithm (``switched_marl.algorithms.runner``)::
+
+    config = Algo.config_class(**preset_overrides)        # a dataclass, defaults documented
+    algo = Algo(system, config, seed=seed)                # torch is seeded before this call
+    policy = algo.exploration_policy(env)                 # goes into torchrl's Collector
+    for batch in Collector(env, policy, frames_per_batch=config.frames_per_batch, ...):
+        metrics = algo.observe(batch)                     # store transitions and update
+        ...                                               # every N episodes:
+        u = algo.act(observation, region)                 #   deterministic evaluation
+    algo.agent_stats(); algo.state_dicts()                # reported and saved
+
+The env is any TorchRL env with the layout of ``PettingZooWrapper(aec_env(id),
+use_mask=True, categorical_actions=False)``: one group per region (named as the region),
+``(g, "observation")`` = float32 ``[x, t]``, ``(g, "mask")`` marking the acting region,
+``(g, "action")`` written by the policy for every group, ``("next", g, "reward")`` the team
+reward ``-L dt``, and root ``("next", "done")`` at the horizon.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, ClassVar, Protocol, runtime_checkable
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+
+__all__ = ["Algorithm", "AlgorithmConfig", "TrainConfig", "TrainingStopped"]
+
+
+@dataclass
+class AlgorithmConfig:
+    """Fields every algorithm config has (subclass it and add your own).
+
+    Attributes:
+        frames_per_batch: environment steps collected between two calls of
+            :meth:`Algorithm.observe`. 1 reproduces the paper's regime (update after every
+            environment step); the horizon N gives a per-episode regime.
+    """
+
+    frames_per_batch: int = 1
+
+
+@dataclass
+class TrainConfig:
+    """Settings of the training run itself (the ``[train]`` table of a preset).
+
+    Attributes:
+        episodes: training episodes (the paper: 1000).
+        eval_every: evaluate the deterministic policy every this many episodes (and at
+            the end); 0 evaluates only at the end.
+        random_x0: train from random start states drawn from the card's
+            ``x0_distribution`` (the paper trains from the fixed x0; evaluation always
+            starts at the card's x0).
+        max_abs_state: a collected state with a larger absolute entry (or a non-finite
+            one) ends the run with reason ``"diverged"``.
+    """
+
+    episodes: int = 1000
+    eval_every: int = 50
+    random_x0: bool = False
+    max_abs_state: float = 1e6
+
+
+class TrainingStopped(RuntimeError):
+    """Raised by an algorithm (or the runner) to end a run early with a recorded reason.
+
+    ``reason`` is a short machine-readable word (``"nan_loss"``, ``"diverged"``, ...);
+    the message says what happened.
+    """
+
+    def __init__(self, reason: str, message: str) -> None:
+        super().__init__(message)
+        self.reason = reason
+
+
+@runtime_checkable
+class Algorithm(Protocol):
+    """What the runner needs from an algorithm (see the module docstring for the loop).
+
+    Class attributes:
+        config_class: the config dataclass (a subclass of :class:`AlgorithmConfig`);
+            presets are validated against its fields.
+
+    The constructor is ``Algo(system, config, *, seed)``; the runner seeds torch's global
+    generator with ``seed`` just before calling it.
+    """
+
+    config_class: ClassVar[type[AlgorithmConfig]]
+
+    def exploration_policy(self, env: Any) -> TensorDictModuleBase:
+        """The behaviour policy for the collector: writes ``(g, "action")`` for every group.
+
+        Noise must be active under ``ExplorationType.RANDOM`` (the collector's default).
+        """
+        ...
+
+    def observe(self, batch: TensorDictBase) -> dict[str, float]:
+        """Consume a collected batch (shape ``[T]`` or ``[B, T]``): store, update.
+
+        Returns scalar training metrics (e.g. mean losses) for the logger. Raise
+        :class:`TrainingStopped` to end the run (e.g. a NaN loss).
+        """
+        ...
+
+    def act(self, observation: torch.Tensor, region: torch.Tensor) -> torch.Tensor:
+        """Deterministic controls ``(B, m)`` for float32 observations ``(B, n+1)``.
+
+        ``region`` ``(B,)`` is the index of the region each state lies in (the acting
+        agent), so per-region algorithms need not recompute it.
+        """
+        ...
+
+    def agent_stats(self) -> dict[str, dict[str, int]]:
+        """Per agent (region name, or ``"all"`` for a single agent): counts such as
+        ``turns``, ``transitions``, ``updates`` and ``skipped_updates``."""
+        ...
+
+    def state_dicts(self) -> dict[str, dict[str, torch.Tensor]]:
+        """Plain tensor state dicts of the policy (loadable with ``weights_only=True``)."""
+        ...

@@ -1,0 +1,384 @@
+"""One DDPG core; DDPG, SMADDPG and IDDPG are configurations of it.
+
+=========  ============  ===========  ===========
+algorithm  ``agents``    transitions  bootstrap
+=========  ============  ===========  ===========
+DDPG       single        step         own
+SMADDPG    per_region    step         own (paper; ``next_region`` optional)
+IDDPG      per_region    own_turn     own
+=========  ============  ===========  ===========
+
+Each learner is TorchRL's ``DDPGLoss`` (actor, critic, target copies of both), its own
+``TensorDictReplayBuffer`` over a ``LazyTensorStorage``, ``SoftUpdate`` target tracking and
+two Adam optimisers. Exploration is TorchRL's ``AdditiveGaussianModule`` with a standard
+deviation of ``noise`` times the control range.
+
+The paper's Algorithm 1 (SMADDPG): at each step only the agent of the active region acts,
+stores the transition in its own buffer and updates. Here, after each collected batch
+every agent performs ``updates_per_step`` updates per step it acted in the batch, so
+``frames_per_batch = 1, updates_per_step = 1`` (the defaults) is exactly the paper's
+regime and ``frames_per_batch = N`` a cheaper per-episode one. An agent whose buffer holds
+fewer than ``max(batch_size, warmup)`` transitions skips its updates (counted in
+``skipped_updates``); an agent that never acts simply never updates.
+
+Targets (:class:`FiniteHorizonTarget`, plugged into ``DDPGLoss`` as its value estimator):
+``y = r + discount * (1 - terminated) * Q'(x', mu'(x'))``, where the horizon step is
+terminal (no future after tf), ``discount`` is gamma per step (gamma^k for IDDPG's k-step
+turns), and ``Q', mu'`` are the learner's own targets (``bootstrap = "own"``, the paper) or
+those of the region ``x'`` lies in (``"next_region"``: the composite policy's Bellman
+backup, which ``DDPGLoss`` cannot do by itself).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any, ClassVar
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModule, TensorDictModuleBase, TensorDictSequential
+from torch import nn
+from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.modules import AdditiveGaussianModule
+from torchrl.objectives import DDPGLoss, LossModule, SoftUpdate
+
+from switched_marl.algorithms.base import AlgorithmConfig, TrainingStopped
+from switched_marl.algorithms.networks import make_actor, make_critic
+from switched_marl.algorithms.transitions import TransitionBuilder, read_steps
+from switched_marl.systems import SwitchedSystem
+
+__all__ = [
+    "DDPG",
+    "IDDPG",
+    "SMADDPG",
+    "DDPGConfig",
+    "DDPGCore",
+    "FiniteHorizonTarget",
+    "IDDPGConfig",
+    "SMADDPGConfig",
+]
+
+
+@dataclass
+class DDPGConfig(AlgorithmConfig):
+    """Configuration of the DDPG core (defaults: the paper's vanilla DDPG on FO, Table I).
+
+    Attributes:
+        agents: ``"single"`` (one learner over the whole state space) or ``"per_region"``
+            (one learner per region; only the active region's learner acts).
+        transitions: ``"step"`` (one transition per env step) or ``"own_turn"`` (from a
+            learner's turn to its next turn or the horizon; IDDPG).
+        bootstrap: ``"own"`` (the learner's own targets at x', the paper) or
+            ``"next_region"`` (the targets of the region x' lies in).
+        actor_hidden: actor hidden layer widths (ReLU; tanh output scaled to the bounds).
+        critic_hidden: critic hidden layer widths (ReLU; linear output, see networks.py).
+        actor_lr: actor Adam learning rate.
+        critic_lr: critic Adam learning rate.
+        batch_size: minibatch size of an update.
+        buffer_size: capacity of each learner's replay buffer.
+        gamma: discount factor; 1 = the undiscounted finite-horizon objective J.
+        tau: soft target update coefficient (the paper's tau << 1; not given there).
+        noise: exploration noise standard deviation, as a fraction of the control range.
+        updates_per_step: updates per env step a learner acted in (fractions accumulate).
+        warmup: a learner updates only once its buffer holds ``max(batch_size, warmup)``.
+        frames_per_batch: env steps per collected batch (1 = update after every step).
+    """
+
+    agents: str = "single"
+    transitions: str = "step"
+    bootstrap: str = "own"
+    actor_hidden: tuple[int, ...] = (256, 256)
+    critic_hidden: tuple[int, ...] = (256, 256)
+    actor_lr: float = 1e-4
+    critic_lr: float = 2e-4
+    batch_size: int = 64
+    buffer_size: int = 1_000_000
+    gamma: float = 1.0
+    tau: float = 0.005
+    noise: float = 0.05
+    updates_per_step: float = 1.0
+    warmup: int = 0
+    frames_per_batch: int = 1
+
+    def __post_init__(self) -> None:
+        choices = {
+            "agents": ("single", "per_region"),
+            "transitions": ("step", "own_turn"),
+            "bootstrap": ("own", "next_region"),
+        }
+        for name, allowed in choices.items():
+            if getattr(self, name) not in allowed:
+                raise ValueError(f"{name} must be one of {allowed}, got {getattr(self, name)!r}")
+        for name in ("batch_size", "buffer_size", "frames_per_batch"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)!r}")
+        if not 0.0 < self.gamma <= 1.0:
+            raise ValueError(f"gamma must be in (0, 1], got {self.gamma!r}")
+        if not 0.0 < self.tau <= 1.0:
+            raise ValueError(f"tau must be in (0, 1], got {self.tau!r}")
+        if self.noise < 0 or self.updates_per_step < 0 or self.warmup < 0:
+            raise ValueError("noise, updates_per_step and warmup must be >= 0")
+        if self.agents == "single" and self.bootstrap == "next_region":
+            raise ValueError("bootstrap='next_region' needs agents='per_region'")
+
+
+@dataclass
+class SMADDPGConfig(DDPGConfig):
+    """SMADDPG (paper Algorithm 1): :class:`DDPGConfig` with one learner per region."""
+
+    agents: str = "per_region"
+    actor_hidden: tuple[int, ...] = field(default=(32, 32, 32))
+    critic_hidden: tuple[int, ...] = field(default=(32, 32))
+
+
+@dataclass
+class IDDPGConfig(SMADDPGConfig):
+    """IDDPG: per-region learners learning from their own turns only."""
+
+    transitions: str = "own_turn"
+
+
+class FiniteHorizonTarget:
+    """TD(0) target with a terminal horizon, per-sample discount and a choice of bootstrap.
+
+    ``y = r + discount * (1 - terminated) * Q'_j(x', mu'_j(x'))`` with ``j`` the learner
+    itself (``bootstrap="own"``) or the region of ``x'`` (``"next_region"``). Plugged into
+    ``DDPGLoss`` through its ``value_estimator`` property; it only implements what
+    ``DDPGLoss`` calls (``set_keys`` and ``value_estimate``). Deliberately not an
+    ``nn.Module``: assigning a module to ``loss.value_estimator`` would register it as a
+    submodule and bypass the property (TorchRL's TD0 would silently be used instead), and
+    it holds no parameters of its own.
+    """
+
+    def __init__(self, core: DDPGCore, index: int, bootstrap: str) -> None:
+        self._core = core
+        self.index, self.bootstrap = index, bootstrap
+
+    def set_keys(self, **kwargs: Any) -> None:
+        """Accepted for ``DDPGLoss``'s key forwarding; the keys here are fixed."""
+
+    @torch.no_grad()
+    def value_estimate(self, tensordict: TensorDictBase, **kwargs: Any) -> torch.Tensor:
+        """The target ``y`` of each transition, shape ``(B, 1)``."""
+        nxt = tensordict["next"]
+        next_obs = nxt["observation"]
+        losses = self._core.losses
+        if self.bootstrap == "own":
+            value = _target_q(losses[self.index], next_obs)
+        else:
+            value = torch.zeros(next_obs.shape[0], 1)
+            region = nxt["region"]
+            for j in region.unique().tolist():
+                sel = region == j
+                value[sel] = _target_q(losses[j], next_obs[sel])
+        live = (~nxt["terminated"]).to(value.dtype)
+        return nxt["reward"] + nxt["discount"] * live * value
+
+
+def _target_q(loss: DDPGLoss, observation: torch.Tensor) -> torch.Tensor:
+    params = TensorDict(
+        {
+            "module": {
+                "0": loss.target_actor_network_params,
+                "1": loss.target_value_network_params,
+            }
+        },
+        batch_size=[],
+    )
+    td = TensorDict({"observation": observation}, batch_size=[observation.shape[0]])
+    with params.to_module(loss.actor_critic):
+        loss.actor_critic(td)
+    return td["state_action_value"]
+
+
+class DDPGCore:
+    """The one DDPG implementation behind DDPG, SMADDPG and IDDPG (module docstring).
+
+    Args:
+        system: the switched system (agents = its regions for ``per_region``).
+        config: a :class:`DDPGConfig`.
+        seed: recorded only; the runner seeds torch's generator before construction.
+
+    Subclasses may override :meth:`make_loss` (and :attr:`loss_terms`) to swap the
+    objective while keeping buffers, transitions, update regime and exploration, as the
+    TD3 plug-in in ``examples/td3_plugin`` does.
+    """
+
+    config_class: ClassVar[type[AlgorithmConfig]] = DDPGConfig
+    #: Loss entries summed into the optimised objective.
+    loss_terms: ClassVar[tuple[str, ...]] = ("loss_actor", "loss_value")
+
+    def __init__(self, system: SwitchedSystem, config: DDPGConfig, *, seed: int = 0) -> None:
+        if not isinstance(config, DDPGConfig):
+            raise TypeError(f"expected a DDPGConfig, got {type(config).__name__}")
+        self.system, self.config, self.seed = system, config, seed
+        self.groups = list(system.region_names)
+        per_region = config.agents == "per_region"
+        self.agent_names = self.groups if per_region else ["all"]
+        self.obs_dim = system.state_dim + 1
+        low, high = system.u_low.tolist(), system.u_high.tolist()
+        self.actors = nn.ModuleList(
+            make_actor(self.obs_dim, low, high, config.actor_hidden) for _ in self.agent_names
+        )
+        self.losses: list[LossModule] = []
+        self.optimizers: list[tuple[torch.optim.Optimizer, ...]] = []
+        self.updaters: list[SoftUpdate] = []
+        self.buffers: list[TensorDictReplayBuffer] = []
+        for i, actor in enumerate(self.actors):
+            critic = make_critic(self.obs_dim, system.control_dim, config.critic_hidden)
+            loss = self.make_loss(actor, critic, i)
+            self.losses.append(loss)
+            self.optimizers.append(self.make_optimizers(loss))
+            self.updaters.append(SoftUpdate(loss, tau=config.tau))
+            self.buffers.append(
+                TensorDictReplayBuffer(
+                    storage=LazyTensorStorage(config.buffer_size), batch_size=config.batch_size
+                )
+            )
+        self.builder = TransitionBuilder(len(self.agent_names), config.transitions, config.gamma)
+        n = len(self.agent_names)
+        self._counts = {k: [0] * n for k in ("turns", "transitions", "updates", "skipped_updates")}
+        self._carry = [0.0] * n
+
+    # ---- the objective (override in variants) -------------------------------------
+    def make_loss(self, actor: TensorDictModule, critic: TensorDictModule, index: int) -> Any:
+        """``DDPGLoss`` with target actor and critic and the finite-horizon target."""
+        loss = DDPGLoss(actor, critic, delay_actor=True, delay_value=True, loss_function="l2")
+        loss.value_estimator = FiniteHorizonTarget(self, index, self.config.bootstrap)
+        if not isinstance(loss.value_estimator, FiniteHorizonTarget):
+            raise RuntimeError("DDPGLoss did not accept the finite-horizon target")
+        return loss
+
+    def make_optimizers(self, loss: Any) -> tuple[torch.optim.Optimizer, ...]:
+        """Adam for the actor and for the critic, with the configured learning rates."""
+        return (
+            torch.optim.Adam(loss.actor_network_params.values(True, True), lr=self.config.actor_lr),
+            torch.optim.Adam(
+                loss.value_network_params.values(True, True), lr=self.config.critic_lr
+            ),
+        )
+
+    # ---- the protocol ---------------------------------------------------------------
+    def exploration_policy(self, env: Any) -> TensorDictModuleBase:
+        """Each group's action from its learner's actor, plus Gaussian noise per group."""
+        spec = env.full_action_spec
+        std = torch.as_tensor(
+            self.config.noise * (self.system.u_high - self.system.u_low), dtype=torch.float32
+        )
+        modules: list[TensorDictModuleBase] = []
+        for gi, group in enumerate(self.groups):
+            actor = self.actors[gi if len(self.actors) > 1 else 0]
+            modules.append(
+                TensorDictModule(
+                    actor.module, in_keys=[(group, "observation")], out_keys=[(group, "action")]
+                )
+            )
+            if self.config.noise > 0:
+                modules.append(
+                    AdditiveGaussianModule(
+                        spec=spec[group, "action"],
+                        sigma_init=1.0,
+                        sigma_end=1.0,
+                        annealing_num_steps=1,
+                        std=std.tolist(),
+                        action_key=(group, "action"),
+                    )
+                )
+        return TensorDictSequential(*modules)
+
+    @torch.no_grad()
+    def act(self, observation: torch.Tensor, region: torch.Tensor) -> torch.Tensor:
+        """Deterministic control of the actor owning each state's region."""
+        if len(self.actors) == 1:
+            return self.actors[0].module(observation)
+        out = torch.zeros(observation.shape[0], self.system.control_dim)
+        for j in region.unique().tolist():
+            sel = region == j
+            out[sel] = self.actors[j].module(observation[sel])
+        return out
+
+    def observe(self, batch: TensorDictBase) -> dict[str, float]:
+        """Store the batch's transitions, then run the configured updates."""
+        steps = read_steps(batch, self.groups)
+        owners = self.builder.agent_of(steps.active).reshape(-1)
+        turns = torch.bincount(owners, minlength=len(self.agent_names)).tolist()
+        for i, td in enumerate(self.builder(steps)):
+            self._counts["turns"][i] += turns[i]
+            if td is not None:
+                self.buffers[i].extend(td)
+                self._counts["transitions"][i] += td.shape[0]
+        sums: dict[str, float] = {}
+        n_updates = 0
+        for i, n_turns in enumerate(turns):
+            wanted = n_turns * self.config.updates_per_step + self._carry[i]
+            count = math.floor(wanted)
+            self._carry[i] = wanted - count
+            if count == 0:
+                continue
+            if len(self.buffers[i]) < max(self.config.batch_size, self.config.warmup):
+                self._counts["skipped_updates"][i] += count
+                continue
+            for _ in range(count):
+                for key, value in self.update(i).items():
+                    sums[key] = sums.get(key, 0.0) + value
+            n_updates += count
+        return {k: v / n_updates for k, v in sums.items()}
+
+    def update(self, i: int) -> dict[str, float]:
+        """One gradient step of learner ``i`` on a minibatch from its buffer."""
+        sample = self.buffers[i].sample()
+        out = self.losses[i](sample)
+        total = sum(out[k] for k in self.loss_terms)
+        self.check_finite(total, self.agent_names[i])
+        for opt in self.optimizers[i]:
+            opt.zero_grad(set_to_none=True)
+        total.backward()
+        for opt in self.optimizers[i]:
+            opt.step()
+        self.updaters[i].step()
+        self.record_update(i)
+        return {k: float(out[k].detach()) for k in self.loss_terms}
+
+    def record_update(self, i: int) -> None:
+        """Count one update of learner ``i`` (for variants overriding :meth:`update`)."""
+        self._counts["updates"][i] += 1
+
+    @staticmethod
+    def check_finite(total: torch.Tensor, agent: str) -> None:
+        """Raise :class:`TrainingStopped` (``"nan_loss"``) for a non-finite loss."""
+        if not bool(torch.isfinite(total)):
+            raise TrainingStopped("nan_loss", f"agent {agent}: non-finite loss {float(total)}")
+
+    def agent_stats(self) -> dict[str, dict[str, int]]:
+        """Per learner: ``turns``, ``transitions``, ``updates``, ``skipped_updates``."""
+        return {
+            name: {k: v[i] for k, v in self._counts.items()}
+            for i, name in enumerate(self.agent_names)
+        }
+
+    def state_dicts(self) -> dict[str, dict[str, torch.Tensor]]:
+        """Per learner: ``actor`` and ``loss`` (critic and targets) state dicts."""
+        out: dict[str, dict[str, torch.Tensor]] = {}
+        for name, actor, loss in zip(self.agent_names, self.actors, self.losses, strict=True):
+            out[f"{name}/actor"] = {k: v.detach().clone() for k, v in actor.state_dict().items()}
+            out[f"{name}/loss"] = {k: v.detach().clone() for k, v in loss.state_dict().items()}
+        return out
+
+
+class DDPG(DDPGCore):
+    """The paper's vanilla DDPG: one learner over the whole state space."""
+
+    config_class = DDPGConfig
+
+
+class SMADDPG(DDPGCore):
+    """The paper's SMADDPG (Algorithm 1): one DDPG learner per region."""
+
+    config_class = SMADDPGConfig
+
+
+class IDDPG(DDPGCore):
+    """Independent per-region DDPG learners with AEC (own-turn) transitions."""
+
+    config_class = IDDPGConfig

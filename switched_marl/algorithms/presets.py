@@ -1,0 +1,145 @@
+"""Hyperparameter presets: ``algorithms/<name>.toml`` overriding the config dataclass.
+
+Defaults and their documentation live in the config dataclass only; a preset holds
+overrides, in four optional tables::
+
+    [defaults]            # algorithm config fields, every env
+    [train]               # TrainConfig fields (episodes, eval_every, ...), every env
+    [envs."FO-v0"]        # algorithm config fields for one env (e.g. the paper's Table I)
+    [envs."FO-v0".train]  # TrainConfig fields for one env
+
+Precedence (later wins): dataclass defaults, ``[defaults]``, ``[envs.ID]``, explicit
+overrides (e.g. the command line). Unknown tables or fields, and values of the wrong type,
+raise :class:`PresetError` naming the file, the field and the value.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import sys
+from pathlib import Path
+from typing import Any
+
+from switched_marl.algorithms.base import AlgorithmConfig, TrainConfig
+from switched_marl.catalogue import data_dir
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover - Python 3.10
+    import tomli as tomllib
+
+__all__ = ["PresetError", "build_config", "default_preset_path", "load_preset", "resolve"]
+
+
+class PresetError(ValueError):
+    """A preset file (or override) that does not fit the config dataclass."""
+
+
+def default_preset_path(algo_name: str) -> Path | None:
+    """``algorithms/<algo_name>.toml`` if it exists (built-ins ship one each)."""
+    try:
+        path = data_dir("algorithms") / f"{algo_name.lower()}.toml"
+    except FileNotFoundError:
+        return None
+    return path if path.is_file() else None
+
+
+def load_preset(path: str | Path) -> dict[str, Any]:
+    """Parse a preset file and check its table layout (not yet its fields)."""
+    path = Path(path)
+    try:
+        data = tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise PresetError(f"preset file {path} does not exist") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise PresetError(f"{path}: invalid TOML: {exc}") from None
+    for key, value in data.items():
+        if key not in ("defaults", "train", "envs"):
+            raise PresetError(
+                f"{path}: unknown table or key {key!r} = {value!r} "
+                '(allowed: [defaults], [train], [envs."ID"])'
+            )
+        if not isinstance(value, dict):
+            raise PresetError(f"{path}: {key!r} must be a table, got {value!r}")
+    return data
+
+
+def _coerce(where: str, name: str, value: Any, default: Any) -> Any:
+    """Check ``value`` against the type of the field's default; lists become tuples."""
+    bad = PresetError(
+        f"{where}: field {name!r} = {value!r} has the wrong type "
+        f"(expected {type(default).__name__}, like the default {default!r})"
+    )
+    if isinstance(default, bool):
+        if not isinstance(value, bool):
+            raise bad
+    elif isinstance(default, int):
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise bad
+    elif isinstance(default, float):
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise bad
+        value = float(value)
+    elif isinstance(default, str):
+        if not isinstance(value, str):
+            raise bad
+    elif isinstance(default, tuple):
+        if not isinstance(value, list | tuple) or not all(
+            isinstance(v, int) and not isinstance(v, bool) for v in value
+        ):
+            raise bad
+        value = tuple(value)
+    return value
+
+
+def build_config(cls: type, values: dict[str, Any], where: str) -> Any:
+    """``cls(**values)`` after checking every name and type; errors name ``where``."""
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    kwargs = {}
+    for name, value in values.items():
+        if name not in fields:
+            raise PresetError(
+                f"{where}: unknown field {name!r} = {value!r} for {cls.__name__} "
+                f"(known fields: {', '.join(fields)})"
+            )
+        field = fields[name]
+        default = (
+            field.default if field.default is not dataclasses.MISSING else field.default_factory()  # type: ignore[misc]
+        )
+        kwargs[name] = _coerce(where, name, value, default)
+    try:
+        return cls(**kwargs)
+    except (TypeError, ValueError) as exc:
+        raise PresetError(f"{where}: {exc}") from None
+
+
+def resolve(
+    config_class: type[AlgorithmConfig],
+    env_id: str,
+    preset: str | Path | None,
+    overrides: dict[str, Any] | None = None,
+    train_overrides: dict[str, Any] | None = None,
+) -> tuple[AlgorithmConfig, TrainConfig]:
+    """The algorithm config and train config for ``env_id`` (see the module docstring)."""
+    algo_values: dict[str, Any] = {}
+    train_values: dict[str, Any] = {}
+    where = "overrides"
+    if preset is not None:
+        data = load_preset(preset)
+        where = str(preset)
+        algo_values.update(data.get("defaults", {}))
+        train_values.update(data.get("train", {}))
+        env_table = dict(data.get("envs", {}).get(env_id, {}))
+        train_values.update(env_table.pop("train", {}))
+        algo_values.update(env_table)
+        # Validate every env's table, not only the one used, so typos never hide.
+        for other, table in data.get("envs", {}).items():
+            table = dict(table)
+            build_config(TrainConfig, table.pop("train", {}), f"{preset} [envs.{other!r}.train]")
+            build_config(config_class, table, f"{preset} [envs.{other!r}]")
+    algo_values.update(overrides or {})
+    train_values.update(train_overrides or {})
+    return (
+        build_config(config_class, algo_values, where),
+        build_config(TrainConfig, train_values, where),
+    )

@@ -1,0 +1,92 @@
+"""Finding algorithms by name: built-ins, the ``switched_marl.algorithms`` entry-point group,
+or ``module:Class``.
+
+A third-party package registers an algorithm with, in its ``pyproject.toml``::
+
+    [project.entry-points."switched_marl.algorithms"]
+    td3 = "td3_plugin:TD3"
+
+and is then available as ``switched-marl train --algo td3`` with no edit to this library.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import importlib
+from importlib.metadata import entry_points
+from typing import Any
+
+from switched_marl.algorithms.base import Algorithm, AlgorithmConfig
+
+__all__ = ["ENTRY_POINT_GROUP", "algorithm_names", "get_algorithm"]
+
+ENTRY_POINT_GROUP = "switched_marl.algorithms"
+
+_BUILTINS = {
+    "ddpg": "switched_marl.algorithms.ddpg:DDPG",
+    "smaddpg": "switched_marl.algorithms.ddpg:SMADDPG",
+    "iddpg": "switched_marl.algorithms.ddpg:IDDPG",
+}
+
+
+def _entry_points() -> dict[str, Any]:
+    return {ep.name: ep for ep in entry_points(group=ENTRY_POINT_GROUP)}
+
+
+def algorithm_names() -> list[str]:
+    """Built-in names followed by every installed plug-in's entry-point name."""
+    return list(_BUILTINS) + sorted(set(_entry_points()) - set(_BUILTINS))
+
+
+def _load_target(target: str) -> Any:
+    module_name, _, attr = target.partition(":")
+    try:
+        module = importlib.import_module(module_name)
+    except ImportError as exc:
+        raise KeyError(f"cannot import algorithm module {module_name!r}: {exc}") from exc
+    obj: Any = module
+    for part in attr.split("."):
+        if not hasattr(obj, part):
+            raise KeyError(f"module {module_name!r} has no attribute {attr!r}")
+        obj = getattr(obj, part)
+    return obj
+
+
+def _check(cls: Any, name: str) -> type:
+    config_class = getattr(cls, "config_class", None)
+    if not isinstance(cls, type) or config_class is None:
+        raise TypeError(f"algorithm {name!r} is not a class with a config_class attribute")
+    if not (dataclasses.is_dataclass(config_class) and issubclass(config_class, AlgorithmConfig)):
+        raise TypeError(
+            f"algorithm {name!r}: config_class must be a dataclass subclassing AlgorithmConfig"
+        )
+    missing = [
+        m
+        for m in ("exploration_policy", "observe", "act", "agent_stats", "state_dicts")
+        if not callable(getattr(cls, m, None))
+    ]
+    if missing:
+        raise TypeError(f"algorithm {name!r} lacks the Algorithm methods {missing}")
+    return cls
+
+
+def get_algorithm(name: str) -> type[Algorithm]:
+    """The algorithm class called ``name`` (built-in, entry point, or ``module:Class``).
+
+    Raises ``KeyError`` with the known names (and close matches) when nothing matches.
+    """
+    if ":" in name:
+        return _check(_load_target(name), name)
+    key = name.lower()
+    if key in _BUILTINS:
+        return _check(_load_target(_BUILTINS[key]), name)
+    eps = _entry_points()
+    if key in eps or name in eps:
+        return _check(eps.get(key, eps.get(name)).load(), name)
+    known = algorithm_names()
+    close = difflib.get_close_matches(key, known, n=3)
+    hint = f"; did you mean {', '.join(close)}?" if close else ""
+    raise KeyError(
+        f"unknown algorithm {name!r}{hint} (known: {', '.join(known)}; or give module:Class)"
+    )

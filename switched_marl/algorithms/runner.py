@@ -1,0 +1,388 @@
+"""The training runner: env, collector, algorithm, evaluation, logging and outputs.
+
+:func:`train` is what ``switched-marl train`` calls and what benchmarks call; it drives any
+:class:`~switched_marl.algorithms.base.Algorithm` the same way. Outputs in ``out``:
+
+- ``curve.csv`` / ``curve.json``: one row per evaluation (episode, env steps, updates,
+  wall time, J, gap, normalised score, modes, switching times, mean training return);
+- ``policy.pt``: ``algorithm.state_dicts()`` (load with ``torch.load(..., weights_only=True)``);
+- ``summary.json``: configs, stop reason, final evaluation, per-agent counts, throughput;
+- ``logs/``: TorchRL logger output (CSV by default).
+
+A run ends early, with ``summary["status"]`` recording why, on a non-finite loss
+(``"nan_loss"``), a collected state beyond ``max_abs_state`` or non-finite
+(``"diverged"``), or an error raised by the env (``"env_error"``).
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import math
+import random
+import time
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from switched_marl.algorithms.base import Algorithm, TrainingStopped
+from switched_marl.algorithms.evaluation import Evaluation, evaluate
+from switched_marl.algorithms.presets import default_preset_path, resolve
+from switched_marl.algorithms.registry import get_algorithm
+from switched_marl.catalogue import load_system
+
+__all__ = ["LOGGERS", "TrainResult", "make_env", "make_logger", "train"]
+
+LOGGERS = {"csv": None, "tensorboard": "tensorboard", "wandb": "wandb", "mlflow": "mlflow"}
+
+
+def make_env(
+    env_id: str,
+    backend: str = "native",
+    *,
+    random_x0: bool = False,
+    batch_size: tuple[int, ...] = (),
+    seed: int | None = None,
+) -> Any:
+    """The TorchRL env of ``env_id``: the fast native env or the PettingZoo AEC env.
+
+    ``backend="pettingzoo"`` wraps the real AEC env in ``torchrl.envs.PettingZooWrapper``
+    (same key layout, ~400 steps/s, unbatched only). ``"native"`` falls back to it, with a
+    warning, while the native env module is not available.
+    """
+    if backend not in ("native", "pettingzoo"):
+        raise ValueError(f"backend must be 'native' or 'pettingzoo', got {backend!r}")
+    env: Any = None
+    if backend == "native":
+        try:
+            from switched_marl.envs.torchrl_env import SwitchedTorchEnv
+        except ImportError as exc:
+            warnings.warn(
+                f"native TorchRL env unavailable ({exc}); using the PettingZoo backend",
+                stacklevel=2,
+            )
+        else:
+            env = SwitchedTorchEnv(env_id, batch_size=batch_size, random_x0=random_x0)
+    if env is None:
+        if batch_size:
+            raise ValueError("the PettingZoo backend is unbatched; use batch_size=()")
+        from torchrl.envs import PettingZooWrapper
+
+        from switched_marl.envs import aec_env
+
+        env = PettingZooWrapper(
+            aec_env(env_id, random_x0=random_x0), use_mask=True, categorical_actions=False
+        )
+    if seed is not None:
+        env.set_seed(seed)
+    return env
+
+
+def make_logger(kind: str, log_dir: Path, name: str) -> Any:
+    """A TorchRL logger (``csv``, ``tensorboard``, ``wandb``, ``mlflow``).
+
+    Raises ``ImportError`` with an install hint when the logger's package is missing.
+    """
+    if kind not in LOGGERS:
+        raise ValueError(f"logger must be one of {', '.join(LOGGERS)}, got {kind!r}")
+    package = LOGGERS[kind]
+    if package is not None:
+        import importlib.util
+
+        if importlib.util.find_spec(package) is None:
+            raise ImportError(
+                f"--logger {kind} needs the {package!r} package: pip install {package}"
+            )
+    from torchrl.record.loggers import get_logger
+
+    return get_logger(kind, logger_name=str(log_dir), experiment_name=name)
+
+
+@dataclass
+class TrainResult:
+    """What :func:`train` returns: the summary dict, the evaluation curve, the algorithm."""
+
+    summary: dict[str, Any]
+    curve: list[dict[str, Any]]
+    algorithm: Any
+
+
+def _jsonable(obj: Any) -> Any:
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return str(obj)
+    if isinstance(obj, dict):
+        return {k: _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_jsonable(v) for v in obj]
+    return obj
+
+
+def train(
+    env_id: str,
+    algo: str | type = "smaddpg",
+    *,
+    seed: int = 0,
+    preset: str | Path | None = "auto",
+    overrides: dict[str, Any] | None = None,
+    train_overrides: dict[str, Any] | None = None,
+    backend: str = "native",
+    out: str | Path | None = None,
+    logger: str | None = "csv",
+    progress: bool = False,
+    threads: int | None = 1,
+    algorithm: Algorithm | None = None,
+) -> TrainResult:
+    """Train ``algo`` on ``env_id`` and evaluate it by the common protocol.
+
+    Args:
+        env_id: catalogue id, e.g. ``"FO-v0"``.
+        algo: registry name, ``module:Class``, or an algorithm class.
+        seed: seeds torch, Python and the env; the same seed gives the same run.
+        preset: a preset file, ``"auto"`` (``algorithms/<algo>.toml`` if present), or None.
+        overrides: algorithm config fields overriding the preset.
+        train_overrides: :class:`~switched_marl.algorithms.base.TrainConfig` overrides.
+        backend: ``"native"`` or ``"pettingzoo"`` (see :func:`make_env`).
+        out: output folder (nothing is written when None).
+        logger: TorchRL logger kind (used only with ``out``), or None.
+        progress: show a rich progress bar with the latest J and gap.
+        threads: torch intra-op threads during the run (1 is fastest for these small
+            networks, especially on a shared machine); None leaves torch's setting.
+        algorithm: an already built algorithm (its config is then taken as given).
+    """
+    system = load_system(env_id)
+    cls = get_algorithm(algo) if isinstance(algo, str) else algo
+    name = algo if isinstance(algo, str) else cls.__name__.lower()
+    if preset == "auto":
+        preset = default_preset_path(name) if isinstance(algo, str) and ":" not in algo else None
+    config, train_cfg = resolve(cls.config_class, env_id, preset, overrides, train_overrides)
+    old_threads = torch.get_num_threads()
+    if threads is not None:
+        torch.set_num_threads(threads)
+    try:
+        random.seed(seed)
+        torch.manual_seed(seed)
+        if algorithm is None:
+            algorithm = cls(system, config, seed=seed)
+        else:
+            config = algorithm.config  # type: ignore[attr-defined]
+        return _run(
+            system,
+            name,
+            cls,
+            algorithm,
+            config,
+            train_cfg,
+            seed,
+            backend,
+            out,
+            logger,
+            progress,
+            preset,
+        )
+    finally:
+        torch.set_num_threads(old_threads)
+
+
+def _run(
+    system,
+    name,
+    cls,
+    algorithm,
+    config,
+    train_cfg,
+    seed,
+    backend,
+    out,
+    logger_kind,
+    progress,
+    preset,
+) -> TrainResult:
+    from torchrl.collectors import Collector
+
+    out_dir = Path(out) if out is not None else None
+    log = None
+    if out_dir is not None:
+        out_dir.mkdir(parents=True, exist_ok=True)
+        if logger_kind:
+            log = make_logger(logger_kind, out_dir / "logs", f"{system.id}-{name}-s{seed}")
+    env = make_env(system.id, backend, random_x0=train_cfg.random_x0, seed=seed)
+    frames = int(config.frames_per_batch)
+    total = train_cfg.episodes * system.horizon
+    collector = Collector(
+        env,
+        algorithm.exploration_policy(env),
+        frames_per_batch=frames,
+        total_frames=-(-total // frames) * frames,
+        auto_register_policy_transforms=False,
+    )
+    curve: list[dict[str, Any]] = []
+    status, message = "completed", ""
+    episodes = steps = 0
+    returns: list[float] = []
+    running = 0.0
+    next_eval = train_cfg.eval_every or train_cfg.episodes
+    start = time.perf_counter()
+    eval_time = 0.0
+    bar = _Progress(train_cfg.episodes) if progress else None
+
+    def record(final: bool = False) -> Evaluation:
+        nonlocal eval_time
+        t0 = time.perf_counter()
+        ev = evaluate(system, algorithm, train_cfg.max_abs_state)
+        eval_time += time.perf_counter() - t0
+        stats = algorithm.agent_stats()
+        row = {
+            "episode": episodes,
+            "env_steps": steps,
+            "updates": sum(s.get("updates", 0) for s in stats.values()),
+            "wall_s": round(time.perf_counter() - start, 3),
+            "J": ev.J,
+            "gap": ev.gap,
+            "normalized_score": ev.normalized_score,
+            "modes": "-".join(ev.modes),
+            "switching_times": " ".join(f"{t:g}" for t in ev.switching_times),
+            "train_return": sum(returns) / len(returns) if returns else None,
+        }
+        if not final or not curve or curve[-1]["episode"] != episodes:
+            curve.append(row)
+        if log is not None:
+            for key in ("J", "gap", "normalized_score", "train_return"):
+                if isinstance(row[key], float) and math.isfinite(row[key]):
+                    log.log_scalar(f"eval/{key}", row[key], step=steps)
+            for agent, counts in stats.items():
+                log.log_scalar(f"agents/{agent}/updates", counts.get("updates", 0), step=steps)
+        if bar is not None:
+            bar.show(episodes, ev)
+        returns.clear()
+        return ev
+
+    record()  # the initial policy: the baseline every learning curve starts from
+    try:
+        for batch in collector:
+            next_obs = torch.stack([batch["next", g, "observation"] for g in system.region_names])
+            if not bool(torch.isfinite(next_obs).all()) or bool(
+                next_obs[..., :-1].abs().max() > train_cfg.max_abs_state
+            ):
+                raise TrainingStopped("diverged", f"state left |x| <= {train_cfg.max_abs_state}")
+            metrics = algorithm.observe(batch)
+            reward = batch["next", system.region_names[0], "reward"].reshape(-1)
+            done = batch["next", "done"].reshape(-1)
+            steps += reward.numel()
+            # Per-episode training returns (one env copy; a batched env would need per-copy
+            # sums, which the runner does not use).
+            for r, d in zip(reward.tolist(), done.tolist(), strict=True):
+                running += r
+                if d:
+                    returns.append(running)
+                    running = 0.0
+                    episodes += 1
+            if log is not None and metrics and bool(done.any()):
+                for key, value in metrics.items():
+                    log.log_scalar(f"train/{key}", value, step=steps)
+            if bar is not None:
+                bar.advance(episodes)
+            if episodes >= train_cfg.episodes:
+                break
+            if episodes >= next_eval:
+                record()
+                next_eval += train_cfg.eval_every or train_cfg.episodes
+    except TrainingStopped as exc:
+        status, message = exc.reason, str(exc)
+    except (ValueError, RuntimeError) as exc:
+        status, message = "env_error", f"{type(exc).__name__}: {exc}"
+    finally:
+        collector.shutdown()
+    wall = time.perf_counter() - start
+    final = record(final=True)
+    if bar is not None:
+        bar.close()
+    stats = algorithm.agent_stats()
+    updates = sum(s.get("updates", 0) for s in stats.values())
+    train_wall = max(wall - eval_time, 1e-9)
+    summary = {
+        "env": system.id,
+        "algorithm": name,
+        "algorithm_class": f"{cls.__module__}:{cls.__qualname__}",
+        "seed": seed,
+        "backend": backend,
+        "preset": str(preset) if preset else None,
+        "config": dataclasses.asdict(config),
+        "train": dataclasses.asdict(train_cfg),
+        "status": status,
+        "message": message,
+        "episodes": episodes,
+        "env_steps": steps,
+        "updates": updates,
+        "wall_time_s": round(wall, 3),
+        "updates_per_s": round(updates / train_wall, 2),
+        "env_steps_per_s": round(steps / train_wall, 2),
+        "final": final.to_dict(),
+        "agents": stats,
+        "versions": _versions(),
+    }
+    if out_dir is not None:
+        _write_outputs(out_dir, summary, curve, algorithm)
+    if log is not None and hasattr(log, "experiment") and hasattr(log.experiment, "flush"):
+        log.experiment.flush()
+    return TrainResult(summary=summary, curve=curve, algorithm=algorithm)
+
+
+def _versions() -> dict[str, str]:
+    import torchrl
+
+    import switched_marl
+
+    return {
+        "switched_marl": getattr(switched_marl, "__version__", "unknown"),
+        "torch": torch.__version__,
+        "torchrl": torchrl.__version__,
+    }
+
+
+def _write_outputs(out_dir: Path, summary: dict, curve: list[dict], algorithm: Any) -> None:
+    (out_dir / "summary.json").write_text(json.dumps(_jsonable(summary), indent=2) + "\n")
+    (out_dir / "curve.json").write_text(json.dumps(_jsonable(curve), indent=2) + "\n")
+    with open(out_dir / "curve.csv", "w", newline="") as fh:
+        writer = csv.DictWriter(fh, fieldnames=list(curve[0]) if curve else ["episode"])
+        writer.writeheader()
+        writer.writerows(curve)
+    torch.save(algorithm.state_dicts(), out_dir / "policy.pt")
+
+
+class _Progress:
+    """A rich progress bar over episodes that shows the latest evaluation's J and gap."""
+
+    def __init__(self, episodes: int) -> None:
+        from rich.progress import (
+            BarColumn,
+            MofNCompleteColumn,
+            Progress,
+            TextColumn,
+            TimeElapsedColumn,
+            TimeRemainingColumn,
+        )
+
+        self._bar = Progress(
+            TextColumn("[bold]train"),
+            BarColumn(),
+            MofNCompleteColumn(),
+            TextColumn("{task.fields[score]}"),
+            TimeElapsedColumn(),
+            TimeRemainingColumn(),
+        )
+        self._task = self._bar.add_task("train", total=episodes, score="J=?")
+        self._bar.start()
+
+    def advance(self, episodes: int) -> None:
+        self._bar.update(self._task, completed=episodes)
+
+    def show(self, episodes: int, ev: Evaluation) -> None:
+        gap = f" gap={100 * ev.gap:.2f}%" if ev.gap is not None else ""
+        self._bar.update(self._task, completed=episodes, score=f"J={ev.J:.4f}{gap}")
+
+    def close(self) -> None:
+        self._bar.stop()

@@ -1,0 +1,195 @@
+"""From collected multi-group batches to per-agent replay transitions.
+
+A collected batch has the PettingZoo-wrapper layout (one group per region, a mask marking
+the acting region). :func:`read_steps` turns it into plain per-step tensors and
+:class:`TransitionBuilder` turns those into each agent's transitions, in one of two ways:
+
+- ``"step"`` (DDPG, SMADDPG): every environment step is one transition
+  ``(x_k, u_k, r_k, x_{k+1})`` of the agent that acted at step k.
+- ``"own_turn"`` (IDDPG, AEC semantics): agent i's transition runs from one of its turns
+  to its next turn: ``(x_k, u_k, sum_j gamma^j r_{k+j}, x_{k'})`` with k' its next turn,
+  or the horizon if it gets none. The bootstrap discount is then ``gamma^(k'-k)``, so the
+  transition carries its own ``("next", "discount")``. Pending transitions survive from one
+  collected batch to the next.
+
+Finite horizon: the step reaching the horizon is stored with ``("next", "terminated")``
+True, whatever the env calls it (a time-limit truncation): at t = tf there is no future,
+so the target must not bootstrap there.
+
+Transition keys: ``observation``, ``action``, ``("next", "observation")``,
+``("next", "reward")`` (1), ``("next", "done")`` (1), ``("next", "terminated")`` (1),
+``("next", "discount")`` (1) and ``("next", "region")`` (the region of the next state).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+
+__all__ = ["Steps", "TransitionBuilder", "read_steps"]
+
+
+@dataclass
+class Steps:
+    """Per-step tensors of a collected batch, all with leading shape ``(B, T)``."""
+
+    observation: torch.Tensor  # (B, T, n+1)
+    action: torch.Tensor  # (B, T, m), the acting region's action
+    active: torch.Tensor  # (B, T) int64, index of the acting region
+    reward: torch.Tensor  # (B, T) team reward
+    next_observation: torch.Tensor  # (B, T, n+1)
+    next_region: torch.Tensor  # (B, T) int64, region of the next state
+    done: torch.Tensor  # (B, T) bool, the step reached the horizon
+
+
+def read_steps(batch: TensorDictBase, groups: list[str]) -> Steps:
+    """Extract :class:`Steps` from a collected batch (shape ``[T]`` or ``[B, T]``)."""
+    if batch.ndim == 1:
+        batch = batch.unsqueeze(0)
+    g0 = groups[0]
+    masks = torch.stack([batch[g, "mask"].reshape(*batch.shape) for g in groups], dim=-1)
+    active = masks.to(torch.int64).argmax(-1)
+    actions = torch.stack([batch[g, "action"][..., 0, :] for g in groups], dim=-2)
+    action = actions.gather(-2, active[..., None, None].expand(*active.shape, 1, actions.shape[-1]))
+    next_td = batch["next"]
+    next_masks = torch.stack([next_td[g, "mask"].reshape(*batch.shape) for g in groups], dim=-1)
+    return Steps(
+        observation=batch[g0, "observation"][..., 0, :],
+        action=action[..., 0, :],
+        active=active,
+        reward=next_td[g0, "reward"].reshape(*batch.shape),
+        next_observation=next_td[g0, "observation"][..., 0, :],
+        next_region=next_masks.to(torch.int64).argmax(-1),
+        done=next_td["done"].reshape(*batch.shape),
+    )
+
+
+def _transitions(
+    obs: torch.Tensor,
+    act: torch.Tensor,
+    reward: torch.Tensor,
+    next_obs: torch.Tensor,
+    done: torch.Tensor,
+    discount: torch.Tensor,
+    next_region: torch.Tensor,
+) -> TensorDict:
+    done = done.reshape(-1, 1).to(torch.bool)
+    return TensorDict(
+        {
+            "observation": obs,
+            "action": act,
+            "next": {
+                "observation": next_obs,
+                "reward": reward.reshape(-1, 1).to(torch.float32),
+                "done": done,
+                "terminated": done.clone(),
+                "discount": discount.reshape(-1, 1).to(torch.float32),
+                "region": next_region.reshape(-1),
+            },
+        },
+        batch_size=[obs.shape[0]],
+    )
+
+
+class TransitionBuilder:
+    """Build each agent's transitions from :class:`Steps` (see the module docstring).
+
+    Args:
+        n_agents: number of learners (1 for a single agent over the whole state space).
+        mode: ``"step"`` or ``"own_turn"``.
+        gamma: discount factor.
+    """
+
+    def __init__(self, n_agents: int, mode: str, gamma: float) -> None:
+        if mode not in ("step", "own_turn"):
+            raise ValueError(f"transitions must be 'step' or 'own_turn', got {mode!r}")
+        self.n_agents, self.mode, self.gamma = n_agents, mode, gamma
+        self._pending: dict[str, torch.Tensor] | None = None
+
+    def agent_of(self, active: torch.Tensor) -> torch.Tensor:
+        """The learner owning each step: the acting region, or 0 for a single agent."""
+        return active if self.n_agents > 1 else torch.zeros_like(active)
+
+    def __call__(self, steps: Steps) -> list[TensorDict | None]:
+        """Transitions completed by ``steps``, one entry per agent (``None``: none)."""
+        if self.mode == "step":
+            return self._by_step(steps)
+        return self._by_turn(steps)
+
+    def _by_step(self, s: Steps) -> list[TensorDict | None]:
+        agent = self.agent_of(s.active).reshape(-1)
+        flat = _transitions(
+            s.observation.reshape(agent.numel(), -1),
+            s.action.reshape(agent.numel(), -1),
+            s.reward.reshape(-1),
+            s.next_observation.reshape(agent.numel(), -1),
+            s.done.reshape(-1),
+            torch.full((agent.numel(),), self.gamma),
+            s.next_region.reshape(-1),
+        )
+        out: list[TensorDict | None] = []
+        for i in range(self.n_agents):
+            sel = agent == i
+            out.append(flat[sel] if bool(sel.any()) else None)
+        return out
+
+    def _by_turn(self, s: Steps) -> list[TensorDict | None]:
+        n_envs, horizon = s.active.shape
+        m = self.n_agents
+        if self._pending is None or self._pending["has"].shape[1] != n_envs:
+            self._pending = {
+                "obs": torch.zeros(m, n_envs, s.observation.shape[-1]),
+                "act": torch.zeros(m, n_envs, s.action.shape[-1]),
+                "ret": torch.zeros(m, n_envs),
+                "disc": torch.ones(m, n_envs),
+                "has": torch.zeros(m, n_envs, dtype=torch.bool),
+            }
+        p = self._pending
+        envs = torch.arange(n_envs)
+        emitted: list[list[TensorDict]] = [[] for _ in range(m)]
+
+        def emit(agents: torch.Tensor, env_idx: torch.Tensor, next_obs, done, next_region) -> None:
+            td = _transitions(
+                p["obs"][agents, env_idx],
+                p["act"][agents, env_idx],
+                p["ret"][agents, env_idx],
+                next_obs,
+                done,
+                p["disc"][agents, env_idx],
+                next_region,
+            )
+            for i in agents.unique().tolist():
+                emitted[i].append(td[agents == i])
+
+        for t in range(horizon):
+            agent = self.agent_of(s.active[:, t])
+            obs_t = s.observation[:, t]
+            # The acting agent's previous turn ends here: its next observation is this one.
+            closing = p["has"][agent, envs]
+            if bool(closing.any()):
+                b = envs[closing]
+                emit(agent[b], b, obs_t[b], torch.zeros(len(b), dtype=torch.bool), agent[b])
+            p["obs"][agent, envs] = obs_t
+            p["act"][agent, envs] = s.action[:, t]
+            p["ret"][agent, envs] = 0.0
+            p["disc"][agent, envs] = 1.0
+            p["has"][agent, envs] = True
+            # Every open turn accrues this step's team reward (discounted from its start).
+            p["ret"] += torch.where(p["has"], p["disc"] * s.reward[:, t], 0.0)
+            p["disc"] = torch.where(p["has"], p["disc"] * self.gamma, p["disc"])
+            done_t = s.done[:, t]
+            if bool(done_t.any()):
+                # The horizon ends every open turn, with no bootstrap beyond it.
+                ends = p["has"] & done_t[None, :]
+                agents_idx, env_idx = ends.nonzero(as_tuple=True)
+                emit(
+                    agents_idx,
+                    env_idx,
+                    s.next_observation[env_idx, t],
+                    torch.ones(len(env_idx), dtype=torch.bool),
+                    s.next_region[env_idx, t],
+                )
+                p["has"] &= ~done_t[None, :]
+        return [torch.cat(e) if e else None for e in emitted]

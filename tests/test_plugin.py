@@ -1,0 +1,102 @@
+"""The plug-in interface, proved with the separate package ``examples/td3_plugin``.
+
+The package is pip-installed (editable, no dependencies, no build isolation) into the
+running interpreter's environment, then found through its entry point and run through the
+same CLI and evaluation as the built-ins, with no edit to the library.
+"""
+
+from __future__ import annotations
+
+import importlib
+import importlib.metadata
+import json
+import site
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from switched_marl.algorithms.cli import main as cli_main
+from switched_marl.algorithms.registry import ENTRY_POINT_GROUP, algorithm_names, get_algorithm
+
+pytestmark = pytest.mark.filterwarnings("ignore::UserWarning")
+
+PLUGIN_DIR = Path(__file__).resolve().parents[1] / "examples" / "td3_plugin"
+
+
+def _installed() -> bool:
+    return any(ep.name == "td3" for ep in importlib.metadata.entry_points(group=ENTRY_POINT_GROUP))
+
+
+@pytest.fixture(scope="module")
+def td3_plugin():
+    """Install the example package (once); skip with the pip output if that is impossible."""
+    if not _installed():
+        proc = subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "pip",
+                "install",
+                "--no-deps",
+                "--no-build-isolation",
+                "-e",
+                str(PLUGIN_DIR),
+            ],
+            capture_output=True,
+            text=True,
+            check=False,
+        )
+        if proc.returncode != 0:
+            pytest.skip(f"cannot pip-install the example plug-in:\n{proc.stderr[-2000:]}")
+        # The editable install works through a new .pth file, which this already running
+        # interpreter has not read: process the site directories again.
+        for directory in site.getsitepackages():
+            site.addsitedir(directory)
+        importlib.invalidate_caches()
+    if not _installed():
+        pytest.skip("plug-in installed but its entry point is not visible to this process")
+    return get_algorithm("td3")
+
+
+def test_entry_point_registers_td3(td3_plugin):
+    assert td3_plugin.__module__ == "td3_plugin"
+    assert "td3" in algorithm_names()
+    assert get_algorithm("td3_plugin:TD3") is td3_plugin
+
+
+def test_td3_plugin_runs_through_the_cli_and_evaluation(td3_plugin, tmp_path, capsys):
+    out = tmp_path / "td3"
+    code = cli_main(
+        [
+            "train",
+            "--env",
+            "FO-v0",
+            "--algo",
+            "td3",
+            "--episodes",
+            "3",
+            "--eval-every",
+            "1",
+            "--out",
+            str(out),
+            "--no-progress",
+            "--set",
+            "batch_size=16",
+            "--set",
+            "policy_delay=2",
+        ]
+    )
+    assert code == 0, capsys.readouterr().err
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["algorithm_class"] == "td3_plugin:TD3"
+    assert summary["config"]["policy_delay"] == 2
+    assert summary["status"] == "completed"
+    # The same evaluation protocol as the built-ins: J from x0, modes, per-agent counts.
+    assert summary["final"]["J"] > 0 and summary["final"]["modes"]
+    assert summary["agents"]["R1"]["updates"] > 0
+    assert len(json.loads((out / "curve.json").read_text())) == 4
+    policy = torch.load(out / "policy.pt", weights_only=True)
+    assert "R1/actor" in policy
