@@ -1,0 +1,352 @@
+"""TorchRL native batched environment over the one simulator.
+
+:class:`SwitchedTorchEnv` steps a whole batch of independent copies of one switched system
+with the torch backend of :class:`~switched_marl.systems.simulator.Simulator` (float64
+state, so costs and evaluation are exact to double precision). Its key layout, dtypes and
+shapes are exactly those that ``torchrl.envs.PettingZooWrapper(aec_env(env_id),
+use_mask=True, categorical_actions=False)`` produces for the PettingZoo AEC env, plus the
+batch dimensions in front, so an algorithm written against the wrapped AEC env runs
+unchanged (and about four orders of magnitude faster) on this env.
+
+Layout (``*B`` = ``batch_size``; one group per region, named as the region, card order)::
+
+    (g, "observation")      float32 (*B, 1, n+1)  [x_1..x_n, t], t = k * dt, same for all g
+    (g, "action")           float32 (*B, 1, m)    only the acting group's action is used
+    (g, "mask")             bool    (*B, 1)       True for the group of the current region
+    (g, "info", "region")   float32 (*B, 1)       region index of the current state
+    (g, "info", "step")     float32 (*B, 1)       step counter k
+    ("next", g, "reward")   float32 (*B, 1, 1)    team reward -L*dt (- terminal cost at N)
+    (g, "done"|"terminated"|"truncated")  bool (*B, 1, 1)
+    "done"|"terminated"|"truncated"       bool (*B, 1)       (root = all groups)
+    "state"                 float64 (*B, n)       the exact state x (extra entry, see below)
+
+``"state"`` is this env's only addition to the wrapper's layout (it is what
+``PettingZooWrapper(..., return_state=True)`` would name the global state). It carries the
+float64 state from step to step: the env is stateless in TorchRL's sense (``_step`` reads
+``"state"`` and the step and region from ``(g, "info")``), so float32 observations never
+round the dynamics. Algorithms written for the wrapped AEC env never read it.
+
+Episodes: all groups are truncated together on step N = tf / dt (``terminated`` is always
+False, as in the AEC env); TorchRL's auto-reset (``rollout(break_when_any_done=False)``,
+collectors) resets the finished copies. Start state: the card's x0, or with
+``random_x0=True`` a uniform draw from the card's ``x0_distribution`` using this env's own
+generator (seeded by :meth:`set_seed`; without a seed, torch's global generator). A given
+start state is honoured by ``reset(td, set_state=True)`` with ``"state"`` in ``td``.
+
+Actions: the acting group's action is cast to float64 and clipped to the card's bounds
+(as in the AEC env); a NaN or infinite acting action raises ``ValueError`` naming the
+agent, the batch index and the value (``validate_actions=False`` skips the check, which
+saves a device synchronisation per step on GPU). Actions of non-acting groups are ignored,
+whatever their value.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import Bounded, Categorical, Composite, Unbounded
+from torchrl.envs import EnvBase
+
+from switched_marl.catalogue import load_system
+from switched_marl.systems import SwitchedSystem
+
+__all__ = ["SwitchedTorchEnv"]
+
+
+def _as_system(env: str | SwitchedSystem) -> SwitchedSystem:
+    if isinstance(env, SwitchedSystem):
+        return env
+    if isinstance(env, str):
+        return load_system(env)
+    raise TypeError(f"expected an environment id or a SwitchedSystem, got {type(env).__name__}")
+
+
+class SwitchedTorchEnv(EnvBase):
+    """Batched TorchRL env of a switched system, laid out like the wrapped AEC env.
+
+    See the module docstring for the key layout, the episode and the action treatment.
+
+    Args:
+        env: a catalogue id (``"MR-v0"``) or a loaded :class:`SwitchedSystem`.
+        batch_size: number of independent copies, e.g. ``()``, ``(1,)``, ``(4096,)``
+            (any shape; the copies are simulated as one flat batch).
+        device: torch device of the simulation and of every output.
+        random_x0: start each episode from a uniform draw in the card's
+            ``x0_distribution`` instead of the card's x0.
+        seed: optional seed of this env's generator (same as calling :meth:`set_seed`).
+        x0: a fixed start state replacing the card's x0 for every reset (as the AEC env's
+            ``x0`` argument); incompatible with ``random_x0``.
+        validate_actions: raise on a NaN or infinite acting action (default True).
+    """
+
+    _supports_set_state = True
+    # The outputs are built directly in their final shapes and dtypes.
+    _run_type_checks = False
+
+    def __init__(
+        self,
+        env: str | SwitchedSystem,
+        batch_size: tuple[int, ...] | torch.Size | int = (),
+        device: str | torch.device = "cpu",
+        random_x0: bool = False,
+        seed: int | None = None,
+        validate_actions: bool = True,
+        x0: Any = None,
+    ) -> None:
+        system = _as_system(env)
+        if isinstance(batch_size, int):
+            batch_size = (batch_size,)
+        batch_size = torch.Size(batch_size)
+        if random_x0 and system.x0_distribution is None:
+            raise ValueError(f"{system.id}: random_x0=True but the card has no x0_distribution")
+        if random_x0 and x0 is not None:
+            raise ValueError(f"{system.id}: give either random_x0=True or x0, not both")
+        start = system.x0 if x0 is None else x0
+        start = torch.as_tensor(start, dtype=torch.float64)
+        if start.shape != (system.state_dim,) or not bool(torch.isfinite(start).all()):
+            raise ValueError(
+                f"{system.id}: x0 must be {system.state_dim} finite numbers, got {x0!r}"
+            )
+        super().__init__(device=device, batch_size=batch_size)
+        self.system = system
+        self.random_x0 = random_x0
+        self.validate_actions = validate_actions
+        self.rng: torch.Generator | None = None
+        self.group_map = {name: [name] for name in system.region_names}
+        self._groups = list(system.region_names)
+        dev = self.device
+        self.sim = system.simulator("torch", device=dev, dtype=torch.float64)
+        self._n, self._m, self._r = system.state_dim, system.control_dim, system.n_regions
+        self._flat = math.prod(batch_size)
+        self._horizon = int(system.horizon)
+        self._dt = float(system.dt)
+        self._x0 = start.to(dev)
+        if system.x0_distribution is not None:
+            low, high = system.x0_distribution
+            self._x0_low = torch.as_tensor(low, dtype=torch.float64, device=dev)
+            self._x0_span = torch.as_tensor(high, dtype=torch.float64, device=dev) - self._x0_low
+        self._region_ids = torch.arange(self._r, device=dev)
+        self._rows = torch.arange(self._flat, device=dev)
+        self._group_size = torch.Size((*batch_size, 1))
+        self._td_device = torch.device(dev)
+        self._has_terminal = system.terminal_P is not None
+        # terminated is always False (the horizon truncates): one constant per shape.
+        false = torch.zeros((*batch_size, 1), dtype=torch.bool, device=dev)
+        self._false = (false, false.unsqueeze(-1))
+        u_low = torch.as_tensor(system.u_low, dtype=torch.float32, device=dev)
+        self._u_low32 = u_low
+        self._u_span32 = torch.as_tensor(system.u_high, dtype=torch.float32, device=dev) - u_low
+        self._make_specs()
+        if seed is not None:
+            self.set_seed(seed)
+
+    # ---------------------------------------------------------------- specs
+    def _make_specs(self) -> None:
+        bs, dev, n, m = self.batch_size, self.device, self._n, self._m
+        g1 = (*bs, 1)  # a group of one agent, as the wrapper's one-group-per-agent map
+        inf = torch.full((n,), math.inf)
+        obs_low = torch.cat([-inf, torch.zeros(1)]).float().expand(*g1, n + 1)
+        obs_high = torch.cat([inf, torch.tensor([self.system.tf])]).float().expand(*g1, n + 1)
+        u_low = torch.as_tensor(self.system.u_low, dtype=torch.float32).expand(*g1, m)
+        u_high = torch.as_tensor(self.system.u_high, dtype=torch.float32).expand(*g1, m)
+
+        def flag(shape: tuple[int, ...]) -> Categorical:
+            return Categorical(n=2, shape=shape, dtype=torch.bool, device=dev)
+
+        obs, act, rew = Composite(shape=bs), Composite(shape=bs), Composite(shape=bs)
+        done = Composite({k: flag((*bs, 1)) for k in ("done", "terminated", "truncated")}, shape=bs)
+        for g in self._groups:
+            obs[g] = Composite(
+                observation=Bounded(
+                    obs_low.to(dev), obs_high.to(dev), dtype=torch.float32, device=dev
+                ),
+                mask=flag(g1),
+                info=Composite(
+                    region=Unbounded(shape=g1, dtype=torch.float32, device=dev),
+                    step=Unbounded(shape=g1, dtype=torch.float32, device=dev),
+                    shape=g1,
+                ),
+                shape=g1,
+            )
+            act[g] = Composite(
+                action=Bounded(u_low.to(dev), u_high.to(dev), dtype=torch.float32, device=dev),
+                shape=g1,
+            )
+            rew[g] = Composite(
+                reward=Unbounded(shape=(*g1, 1), dtype=torch.float32, device=dev), shape=g1
+            )
+            done[g] = Composite(
+                {k: flag((*g1, 1)) for k in ("done", "terminated", "truncated")}, shape=g1
+            )
+        obs["state"] = Unbounded(shape=(*bs, n), dtype=torch.float64, device=dev)
+        # Composites keep device=None, leaves carry the device: the wrapper's convention,
+        # so the specs compare equal to its specs.
+        self.observation_spec = obs
+        self.action_spec = act
+        self.reward_spec = rew
+        self.done_spec = done
+
+    # ---------------------------------------------------------------- seeding
+    def _set_seed(self, seed: int | None) -> None:
+        # Each env owns its generator, so seeding one env never disturbs another's draws.
+        rng = torch.Generator(device=self.device)
+        if seed is None:
+            rng.seed()
+        else:
+            rng.manual_seed(int(seed))
+        self.rng = rng
+
+    # ---------------------------------------------------------------- outputs
+    def _build(
+        self,
+        x: torch.Tensor,
+        k: torch.Tensor,
+        q: torch.Tensor,
+        done: torch.Tensor,
+        reward: torch.Tensor | None,
+    ) -> TensorDictBase:
+        """The output TensorDict of flat state ``x``, step ``k``, region ``q``.
+
+        ``done`` has shape ``(*B, 1)``; ``reward`` (step outputs only) ``(*B, 1, 1)``.
+        The entries are built in their final shapes, dtypes and device, so the checks of
+        TensorDict's public constructor are skipped (``_new_unsafe``): they cost as much
+        as the simulation itself at batch 1024.
+        """
+        bs, g1, n, dev = self.batch_size, self._group_size, self._n, self._td_device
+        new = TensorDict._new_unsafe
+        obs = torch.empty((self._flat, 1, n + 1), dtype=torch.float32, device=self.device)
+        obs[:, 0, :n] = x
+        # t = k * dt in float64 first, then rounded once to float32, as the AEC env does.
+        obs[:, 0, n] = k.to(torch.float64) * self._dt
+        obs = obs.view(*g1, n + 1)
+        mask = (q.unsqueeze(-1) == self._region_ids).view(*bs, self._r)
+        region = q.to(torch.float32).view(g1)
+        step = k.to(torch.float32).view(g1)
+        done_g = done.unsqueeze(-1)
+        false, false_g = self._false
+        # Every group sees the same observation, info, reward and done flags, so one
+        # tensor serves all groups: TorchRL copies when it stacks or stores, and never
+        # writes into a step's outputs.
+        groups: dict[str, Any] = {}
+        for i, g in enumerate(self._groups):
+            info = new({"region": region, "step": step}, batch_size=g1, device=dev, nested=False)
+            entries = {
+                "observation": obs,
+                "mask": mask[..., i : i + 1],
+                "info": info,
+                "done": done_g,
+                "terminated": false_g,
+                "truncated": done_g,
+            }
+            if reward is not None:
+                entries["reward"] = reward
+            groups[g] = new(entries, batch_size=g1, device=dev, nested=False)
+        groups["state"] = x.view(*bs, n)
+        groups["done"] = done
+        groups["terminated"] = false
+        groups["truncated"] = done
+        return new(groups, batch_size=bs, device=dev, nested=False)
+
+    def rand_action(self, tensordict: TensorDictBase | None = None) -> TensorDictBase:
+        """Uniform random actions for every group, written into ``tensordict``.
+
+        Same distribution as TorchRL's default (uniform in each group's ``Bounded`` action
+        spec, from torch's global generator), drawn with one call instead of one spec
+        sample per group, so random-policy rollouts measure the env and not the sampler.
+        """
+        shape = (*self.batch_size, self._r, 1, self._m)
+        u = torch.rand(shape, device=self.device)
+        u = self._u_low32 + self._u_span32 * u
+        actions = {
+            g: TensorDict._new_unsafe(
+                {"action": u[..., i, :, :]},
+                batch_size=self._group_size,
+                device=self._td_device,
+                nested=False,
+            )
+            for i, g in enumerate(self._groups)
+        }
+        if tensordict is None:
+            return TensorDict._new_unsafe(
+                actions, batch_size=self.batch_size, device=self._td_device, nested=False
+            )
+        for g, td in actions.items():
+            tensordict.set((g, "action"), td.get("action"))
+        return tensordict
+
+    # ---------------------------------------------------------------- reset
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs: Any) -> TensorDictBase:
+        flat, dev = self._flat, self.device
+        x = None
+        if kwargs.get("set_state") and tensordict is not None:
+            given = tensordict.get("state", None)
+            if given is not None:
+                x = self._check_state(given)
+        if x is None:
+            if self.random_x0:
+                u = torch.rand((flat, self._n), generator=self.rng, dtype=torch.float64, device=dev)
+                x = self._x0_low + self._x0_span * u
+            else:
+                x = self._x0.expand(flat, self._n).clone()
+        k = torch.zeros(flat, dtype=torch.int64, device=dev)
+        q = self.sim.region(x)
+        done = torch.zeros((*self.batch_size, 1), dtype=torch.bool, device=dev)
+        # Partial resets (only some copies done) are merged by TorchRL itself
+        # (``_update_during_reset`` keeps the entries whose ``_reset`` is False), so fresh
+        # values for the whole batch are returned here.
+        return self._build(x, k, q, done, None)
+
+    def _check_state(self, given: torch.Tensor) -> torch.Tensor:
+        x = given.to(device=self.device, dtype=torch.float64)
+        if x.shape != (*self.batch_size, self._n):
+            raise ValueError(
+                f"{self.system.id}: 'state' must have shape "
+                f"{(*self.batch_size, self._n)}, got {tuple(x.shape)}"
+            )
+        if not bool(torch.isfinite(x).all()):
+            raise ValueError(f"{self.system.id}: 'state' is not finite: {x}")
+        return x.reshape(self._flat, self._n).clone()
+
+    # ---------------------------------------------------------------- step
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        flat, n, m, sim = self._flat, self._n, self._m, self.sim
+        x = tensordict.get("state").reshape(flat, n)
+        # k and q(x) travel in the info entries (float32 holds these small integers
+        # exactly); reading them back saves recomputing the region and carrying copies.
+        info = tensordict.get((self._groups[0], "info"))
+        k = info.get("step").reshape(flat).to(torch.int64)
+        q = info.get("region").reshape(flat).to(torch.int64)
+        actions = torch.cat(
+            [tensordict.get((g, "action")).reshape(flat, 1, m) for g in self._groups], dim=1
+        )
+        u = actions[self._rows, q].to(torch.float64)
+        if self.validate_actions and not bool(torch.isfinite(u).all()):
+            self._raise_bad_action(u, q)
+        u = sim.clip(u)
+        x_next, cost, _ = sim.step(x, u, q)
+        k_next = k + 1
+        truncated = k_next >= self._horizon
+        reward = -cost
+        if self._has_terminal:
+            # Only the step that reaches the horizon pays psi(x_N), as in the AEC env.
+            reward = torch.where(truncated, reward - sim.terminal_cost(x_next), reward)
+        q_next = sim.region(x_next)
+        reward = reward.to(torch.float32).view(*self._group_size, 1)
+        return self._build(x_next, k_next, q_next, truncated.view(*self.batch_size, 1), reward)
+
+    def _step_proc_data(self, next_tensordict_out: TensorDictBase) -> TensorDictBase:
+        # EnvBase reshapes rewards and fills in missing done keys here; ``_build`` already
+        # returns every reward and done entry in its spec's shape, so this pass (a third
+        # of the step time at batch 1024) is skipped.
+        return next_tensordict_out
+
+    def _raise_bad_action(self, u: torch.Tensor, q: torch.Tensor) -> None:
+        bad = (~torch.isfinite(u)).any(-1).nonzero()[0, 0]
+        agent = self._groups[int(q[bad])]
+        where = "" if not self.batch_size else f" at batch index {int(bad)}"
+        raise ValueError(
+            f"{self.system.id}: action of {agent}{where} is not finite: {u[bad].tolist()}"
+        )
