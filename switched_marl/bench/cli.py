@@ -1,0 +1,199 @@
+"""``switched-marl bench | leaderboard | export | plot``: the benchmark commands.
+
+Wired into the main CLI through :func:`add_bench_parsers` and :func:`run_bench_command`;
+also runnable alone as ``python -m switched_marl.bench.cli COMMAND ...``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+__all__ = ["DEFAULT_STORE", "add_bench_parsers", "main", "run_bench_command"]
+
+DEFAULT_STORE = Path("results") / "bench.sqlite"
+COMMANDS = ("bench", "leaderboard", "export", "plot")
+
+
+def _store_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--store",
+        type=Path,
+        default=DEFAULT_STORE,
+        help=f"SQLite results store (default: ./{DEFAULT_STORE})",
+    )
+
+
+def add_bench_parsers(subparsers: Any) -> None:
+    """Add ``bench``, ``leaderboard``, ``export`` and ``plot`` to ``subparsers``."""
+    from switched_marl.bench.render import FORMATS
+
+    b = subparsers.add_parser("bench", help="run a benchmark suite, then print its leaderboard")
+    b.add_argument("--suite", required=True, help="suite name (quick, paper, standard) or path")
+    _store_arg(b)
+    b.add_argument("--workers", type=int, default=None, help="processes (default: cores)")
+    b.add_argument("--retry-failed", action="store_true", help="redo runs stored as failed")
+    b.add_argument("--dry-run", action="store_true", help="list the runs to do and stop")
+    b.add_argument("--no-plots", action="store_true", help="skip the plots after the run")
+    b.add_argument(
+        "--plots",
+        type=Path,
+        default=None,
+        help="plot folder (default: next to the store, plots/<suite>)",
+    )
+    b.add_argument("--no-progress", action="store_true", help="no progress display")
+    b.add_argument(
+        "--reuse-workers",
+        action="store_true",
+        help="run several runs per worker process (faster start, less isolation)",
+    )
+    b.add_argument(
+        "--executor",
+        default=None,
+        metavar="MODULE:FUNCTION",
+        help="run each spec with this callable instead of the built-in training "
+        "(RunSpec -> RunOutcome); its algorithm names are not checked against "
+        "the registry",
+    )
+
+    lb = subparsers.add_parser("leaderboard", help="leaderboard from the results store")
+    lb.add_argument("--suite", default=None, help="suite name (default: every run)")
+    _store_arg(lb)
+    lb.add_argument("--format", choices=FORMATS, default="table")
+    lb.add_argument("--output", type=Path, default=None, help="write to a file, not stdout")
+
+    ex = subparsers.add_parser("export", help="export the results store (csv, marl-eval json)")
+    ex.add_argument("--suite", default=None)
+    _store_arg(ex)
+    ex.add_argument("--format", choices=("csv", "json"), default="csv")
+    ex.add_argument("--output", type=Path, default=None)
+
+    pl = subparsers.add_parser("plot", help="learning curves, u(t), trajectories, profiles")
+    pl.add_argument("--suite", default=None)
+    _store_arg(pl)
+    pl.add_argument("--out", type=Path, default=None, help="folder (default: plots/<suite>)")
+
+
+def _load_callable(target: str) -> Any:
+    module_name, _, attr = target.partition(":")
+    if not attr:
+        raise SystemExit(f"--executor must be MODULE:FUNCTION, got {target!r}")
+    try:
+        return getattr(importlib.import_module(module_name), attr)
+    except (ImportError, AttributeError) as exc:
+        raise SystemExit(f"--executor {target!r}: {exc}") from exc
+
+
+def _open_store(path: Path, must_exist: bool) -> Any:
+    from switched_marl.bench.store import ResultsStore
+
+    if must_exist and not path.is_file():
+        raise SystemExit(f"no results store at {path} (run `switched-marl bench` first)")
+    return ResultsStore(path)
+
+
+def _emit(text: str, output: Path | None) -> None:
+    if output is None:
+        sys.stdout.write(text)
+    else:
+        output.parent.mkdir(parents=True, exist_ok=True)
+        output.write_text(text, encoding="utf-8")
+        print(f"wrote {output}")
+
+
+def _plots_dir(store: Path, suite: str | None, given: Path | None) -> Path:
+    return given if given is not None else store.parent / "plots" / (suite or "all")
+
+
+def _run_bench(args: argparse.Namespace) -> int:
+    from switched_marl.bench.leaderboard import build_leaderboard
+    from switched_marl.bench.render import render
+    from switched_marl.bench.runner import run_specs
+    from switched_marl.bench.suite import SuiteError, load_suite
+
+    executor = _load_callable(args.executor) if args.executor else None
+    try:
+        suite = load_suite(args.suite, algorithms=(lambda name: None) if executor else None)
+    except (SuiteError, ImportError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    specs = suite.runs()
+    with _open_store(args.store, must_exist=False) as store:
+        done = store.finished_keys(include_failed=not args.retry_failed)
+        todo = [s for s in specs if s.key not in done]
+        print(
+            f"suite {suite.name}: {len(specs)} runs, {len(specs) - len(todo)} already in "
+            f"{args.store}, {len(todo)} to do"
+        )
+        if args.dry_run:
+            for s in todo:
+                print(f"  {s.label} ({s.episodes} episodes, eval every {s.eval_every})")
+            return 0
+        report = run_specs(
+            specs,
+            store,
+            executor=executor,
+            workers=args.workers,
+            retry_failed=args.retry_failed,
+            fresh_process_per_run=not args.reuse_workers,
+            progress=not args.no_progress,
+        )
+        for label, why in report.failures:
+            print(f"failed: {label}: {why}", file=sys.stderr)
+        print(
+            f"done: {report.ok} ok, {report.failed} failed, {report.skipped} skipped, "
+            f"{report.wall_time_s:.1f} s"
+        )
+        if report.interrupted:
+            print("interrupted: rerun the same command to finish the suite", file=sys.stderr)
+            return 130
+        print(render(build_leaderboard(store, suite.name), "table"), end="")
+        if not args.no_plots:
+            from switched_marl.bench.plots import plot_all
+
+            out = _plots_dir(args.store, suite.name, args.plots)
+            files = plot_all(store, out, suite.name)
+            print(f"plots: {len(files)} files in {out}")
+    return 0
+
+
+def run_bench_command(args: argparse.Namespace) -> int:
+    """Run the parsed ``bench``/``leaderboard``/``export``/``plot`` command."""
+    if args.command == "bench":
+        return _run_bench(args)
+    with _open_store(args.store, must_exist=True) as store:
+        if args.command == "leaderboard":
+            from switched_marl.bench.leaderboard import build_leaderboard
+            from switched_marl.bench.render import render
+
+            _emit(render(build_leaderboard(store, args.suite), args.format), args.output)
+        elif args.command == "export":
+            from switched_marl.bench.export import export_csv, export_json
+
+            fn = export_csv if args.format == "csv" else export_json
+            _emit(fn(store, args.suite), args.output)
+        elif args.command == "plot":
+            from switched_marl.bench.plots import plot_all
+
+            out = _plots_dir(args.store, args.suite, args.out)
+            files = plot_all(store, out, args.suite)
+            print(f"plots: {len(files)} files in {out}")
+        else:
+            raise SystemExit(f"not a bench command: {args.command!r}")
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``python -m switched_marl.bench.cli``: the four commands without the main CLI."""
+    parser = argparse.ArgumentParser(prog="switched-marl")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    add_bench_parsers(sub)
+    return run_bench_command(parser.parse_args(argv))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

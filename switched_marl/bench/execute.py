@@ -1,0 +1,150 @@
+"""The one module of the benchmarks that knows the algorithms package.
+
+:func:`execute_run` turns a :class:`~switched_marl.bench.spec.RunSpec` into a
+:class:`~switched_marl.bench.spec.RunOutcome` by calling
+:func:`switched_marl.algorithms.runner.train` (the same entry point as
+``switched-marl train``), so every algorithm, built-in or plug-in, is trained and evaluated
+by the same protocol. :func:`check_algorithm` and :func:`check_config` validate a suite's
+algorithm names and overrides against the registry and the presets before anything runs.
+
+Mapping of the spec onto ``train``::
+
+    train(spec.env_id, spec.algo, seed=spec.seed,
+          preset=spec.preset or "auto",                      # "auto": algorithms/<algo>.toml
+          overrides=spec.overrides,                          # algorithm config fields
+          train_overrides={"episodes": spec.episodes, "eval_every": spec.eval_every},
+          out=None, logger=None, progress=False, threads=1)
+
+and of its result onto the outcome: ``summary["status"] == "completed"`` with a finite
+final J is ``ok``, any other status is ``failed`` with that status as the reason; the curve
+is ``[(row["episode"], row["J"])]``; ``summary["agents"]`` are the per-agent counts; the
+final evaluation's modes, switching times, visits and controls u(t) go to ``extra``.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from pathlib import Path
+from typing import Any
+
+from switched_marl.bench.spec import RunOutcome, RunSpec
+
+__all__ = ["available_algorithms", "check_algorithm", "check_config", "execute_run"]
+
+_INSTALL_HINT = "the algorithms package (switched_marl.algorithms) is not importable"
+
+
+def available_algorithms() -> list[str]:
+    """Names the registry knows (built-ins and installed plug-ins)."""
+    try:
+        from switched_marl.algorithms.registry import algorithm_names
+    except ImportError as exc:
+        raise ImportError(f"{_INSTALL_HINT}: {exc}") from exc
+    return algorithm_names()
+
+
+def check_algorithm(name: str) -> None:
+    """Raise ``KeyError`` / ``ValueError`` / ``ImportError`` unless ``name`` resolves to an
+    algorithm class (registry name, entry point or ``module:Class``)."""
+    try:
+        from switched_marl.algorithms.registry import get_algorithm
+    except ImportError as exc:
+        raise ImportError(f"{_INSTALL_HINT}: {exc}") from exc
+    try:
+        get_algorithm(name)
+    except TypeError as exc:
+        raise ValueError(str(exc)) from exc
+
+
+def check_config(
+    algo: str, env_id: str, preset: str | None, overrides: dict[str, Any] | None
+) -> None:
+    """Raise ``ValueError`` (the presets' ``PresetError``) unless the preset and overrides
+    build a valid config of ``algo`` for ``env_id``."""
+    from switched_marl.algorithms.presets import default_preset_path, resolve
+    from switched_marl.algorithms.registry import get_algorithm
+
+    cls = get_algorithm(algo)
+    if preset is None and ":" not in algo:
+        path: str | Path | None = default_preset_path(algo)
+    else:
+        path = preset
+    resolve(cls.config_class, env_id, path, overrides or {}, None)
+
+
+def _finite_or_none(value: Any) -> float | None:
+    if value is None:
+        return None
+    value = float(value)
+    return value if math.isfinite(value) else None
+
+
+def execute_run(spec: RunSpec) -> RunOutcome:
+    """Train and evaluate one run (see the module docstring for the mapping).
+
+    Exceptions propagate: the runner records them as failed runs with a traceback.
+    """
+    from switched_marl.algorithms.evaluation import evaluate
+    from switched_marl.algorithms.runner import train
+    from switched_marl.catalogue import load_system
+
+    start = time.perf_counter()
+    result = train(
+        spec.env_id,
+        spec.algo,
+        seed=spec.seed,
+        preset=spec.preset if spec.preset is not None else "auto",
+        overrides=dict(spec.overrides),
+        train_overrides={"episodes": spec.episodes, "eval_every": spec.eval_every},
+        out=None,
+        logger=None,
+        progress=False,
+        threads=1,
+    )
+    summary = result.summary
+    final = summary.get("final", {})
+    final_J = _finite_or_none(final.get("J"))
+    # The controls u(t) of the final policy (closed loop, float64): with the card's x0
+    # they reproduce the trajectory exactly, for the u(t) and partition plots.
+    controls: list[list[float]] = []
+    try:
+        ev = evaluate(load_system(spec.env_id), result.algorithm)
+        controls = [[float(v) for v in row] for row in ev.controls]
+    except Exception:  # the plots lose one run's controls; the result stands
+        controls = []
+    extra = {
+        key: summary.get(key)
+        for key in (
+            "episodes",
+            "env_steps",
+            "updates",
+            "updates_per_s",
+            "env_steps_per_s",
+            "algorithm_class",
+            "preset",
+            "versions",
+        )
+    }
+    extra.update(
+        {
+            "modes": final.get("modes"),
+            "switching_times": final.get("switching_times"),
+            "visits": final.get("visits"),
+            "J_zero_at_run": final.get("J_zero"),
+            "J_star_at_run": final.get("J_star"),
+            "controls": controls,
+        }
+    )
+    status = summary.get("status", "completed")
+    ok = status == "completed" and final_J is not None and not final.get("diverged", False)
+    return RunOutcome(
+        status="ok" if ok else "failed",
+        final_J=final_J,
+        curve=[(int(row["episode"]), float(row["J"])) for row in result.curve],
+        wall_time_s=time.perf_counter() - start,
+        reason="" if ok else (status if status != "completed" else "diverged"),
+        message="" if ok else str(summary.get("message") or f"final J = {final.get('J')!r}"),
+        agent_stats={k: dict(v) for k, v in summary.get("agents", {}).items()},
+        extra=extra,
+    )

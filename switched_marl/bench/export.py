@@ -1,0 +1,138 @@
+"""Export the results store: ``csv`` (one row per run) or ``json`` (marl-eval layout).
+
+The JSON is the raw-data layout that marl-eval's ``data_process_pipeline`` reads (and from
+which rliable score arrays are built), one file for all runs::
+
+    {
+      "switched_marl": {                      # environment name (the suite's family)
+        "FO-v0": {                            # task name (the env id)
+          "smaddpg": {                        # algorithm name
+            "run_0": {                        # "run_<seed>"
+              "step_0":   {"step_count": 0,   "return": [-21.1], "cost_J": [21.1]},
+              "step_1":   {"step_count": 10,  "return": [-14.2], "cost_J": [14.2]},
+              ...                             # one per evaluation (step_count = episodes)
+              "absolute_metrics": {"return": [-3.02], "cost_J": [3.02],
+                                   "normalized_score": [0.97]}   # the final policy
+            }
+          }
+        }
+      }
+    }
+
+``return`` = -J (higher is better, as marl-eval assumes); ``cost_J`` = J;
+``normalized_score`` is present when the env has a reference J* and
+:mod:`switched_marl.optimal.scores` is available. Failed runs are left out of the JSON (they
+have no final policy) and are in the CSV with their reason. Every list holds one value:
+the evaluation protocol runs one deterministic episode from the card's x0.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+from typing import Any
+
+from switched_marl.bench.store import ResultsStore
+
+__all__ = ["CSV_COLUMNS", "export_csv", "export_json", "marl_eval_data"]
+
+CSV_COLUMNS = [
+    "suite",
+    "env_id",
+    "algo",
+    "seed",
+    "status",
+    "reason",
+    "final_J",
+    "episodes",
+    "wall_time_s",
+    "config_hash",
+    "env_version",
+    "env_card_hash",
+    "package_version",
+    "git_commit",
+    "finished_at",
+    "curve_episodes",
+    "curve_J",
+    "agent_stats",
+    "config",
+    "message",
+]
+
+
+def export_csv(store: ResultsStore, suite: str | None = None) -> str:
+    """One CSV row per stored run; the curve as space-separated episodes and Js."""
+    buf = io.StringIO()
+    writer = csv.DictWriter(buf, fieldnames=CSV_COLUMNS)
+    writer.writeheader()
+    for r in store.runs(suite):
+        writer.writerow(
+            {
+                "suite": r.suite,
+                "env_id": r.env_id,
+                "algo": r.algo,
+                "seed": r.seed,
+                "status": r.status,
+                "reason": r.reason,
+                "final_J": r.final_J,
+                "episodes": r.episodes,
+                "wall_time_s": r.wall_time_s,
+                "config_hash": r.config_hash,
+                "env_version": r.env_version,
+                "env_card_hash": r.env_card_hash,
+                "package_version": r.package_version,
+                "git_commit": r.git_commit,
+                "finished_at": r.finished_at,
+                "curve_episodes": " ".join(str(e) for e, _ in r.curve),
+                "curve_J": " ".join(repr(j) for _, j in r.curve),
+                "agent_stats": json.dumps(r.agent_stats, sort_keys=True),
+                "config": json.dumps(r.config, sort_keys=True),
+                "message": r.message,
+            }
+        )
+    return buf.getvalue()
+
+
+def _score(env_id: str, j: float, refs: dict[str, Any]) -> float | None:
+    from switched_marl.bench.leaderboard import reference_of, scores_module, usable_j_star
+
+    scores = scores_module()
+    if scores is None:
+        return None
+    if env_id not in refs:
+        refs[env_id] = reference_of(env_id)
+    j_star = usable_j_star(refs[env_id])
+    if j_star is None:
+        return None
+    return float(scores.normalized_score(j, float(refs[env_id]["J_zero"]), j_star))
+
+
+def marl_eval_data(
+    store: ResultsStore, suite: str | None = None, references: dict[str, Any] | None = None
+) -> dict[str, Any]:
+    """The ok runs in the marl-eval raw-data layout (see the module docstring)."""
+    refs: dict[str, Any] = dict(references or {})
+    tasks: dict[str, Any] = {}
+    for r in store.runs(suite):
+        if r.status != "ok" or r.final_J is None:
+            continue
+        run: dict[str, Any] = {}
+        points = [(e, j) for e, j in r.curve if j is not None and math.isfinite(j)]
+        for i, (episode, j) in enumerate(points):
+            run[f"step_{i}"] = {"step_count": int(episode), "return": [-j], "cost_J": [j]}
+        absolute: dict[str, list[float]] = {"return": [-r.final_J], "cost_J": [r.final_J]}
+        score = _score(r.env_id, r.final_J, refs)
+        if score is not None:
+            absolute["normalized_score"] = [score]
+        run["absolute_metrics"] = absolute
+        tasks.setdefault(r.env_id, {}).setdefault(r.algo, {})[f"run_{r.seed}"] = run
+    return {"switched_marl": tasks}
+
+
+def export_json(
+    store: ResultsStore, suite: str | None = None, references: dict[str, Any] | None = None
+) -> str:
+    """:func:`marl_eval_data` as indented JSON text."""
+    return json.dumps(marl_eval_data(store, suite, references), indent=2) + "\n"

@@ -1,0 +1,319 @@
+"""Leaderboard statistics from the results store (rendering: :mod:`~switched_marl.bench.render`).
+
+Per env: one row per algorithm plus the reference rows (zero control; the optimum J* with
+its status): final J mean +- std over seeds, IQM of final J with a 95% stratified-bootstrap
+CI (rliable), optimality gap and normalised score of that IQM (both are affine in J, so
+they equal the IQM of the per-run values), episodes until the evaluation curve first comes
+within 5% of J*, failed runs and mean wall time.
+
+Across envs: the IQM of the normalised score with its CI (envs with a reference J*), and
+the probability of improvement of each algorithm over DDPG (rliable), computed on -J per
+env: the statistic is rank-based per env, so it needs no J* and equals the one on
+normalised scores. Runs stored as failed are excluded from the statistics and counted.
+
+Scores come from :mod:`switched_marl.optimal.scores` (the suite's one definition); without
+that module the gap and score columns are empty and the leaderboard says why.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from switched_marl.bench.store import ResultsStore, RunRecord
+
+__all__ = [
+    "AggregateRow",
+    "EnvSection",
+    "Leaderboard",
+    "Row",
+    "build_leaderboard",
+    "reference_of",
+    "scores_module",
+    "usable_j_star",
+]
+
+BASELINE = "ddpg"
+WITHIN = 0.05  # "episodes to reach within 5% of J*"
+
+
+@dataclass
+class Row:
+    """One leaderboard row (an algorithm, or a reference row with ``kind`` != 'algo')."""
+
+    label: str
+    kind: str  # "algo" | "zero" | "optimum"
+    n_ok: int = 0
+    n_failed: int = 0
+    J_mean: float | None = None
+    J_std: float | None = None
+    J_iqm: float | None = None
+    J_ci: tuple[float, float] | None = None
+    gap: float | None = None
+    score: float | None = None
+    episodes_to_5pct: float | None = None
+    n_reached: int = 0
+    wall_time_s: float | None = None
+
+
+@dataclass
+class EnvSection:
+    """The rows of one env, with the reference and the card versions the runs used."""
+
+    env_id: str
+    env_versions: list[int]
+    card_hashes: list[str]
+    J_zero: float
+    J_star: float | None
+    reference_status: str
+    rows: list[Row]
+
+
+@dataclass
+class AggregateRow:
+    """Across-env statistics of one algorithm."""
+
+    algo: str
+    n_envs: int
+    n_runs: int
+    score_iqm: float | None = None
+    score_ci: tuple[float, float] | None = None
+    poi: float | None = None
+    poi_ci: tuple[float, float] | None = None
+
+
+@dataclass
+class Leaderboard:
+    """Everything a rendering needs; built by :func:`build_leaderboard`."""
+
+    suite: str | None
+    package_versions: list[str]
+    git_commits: list[str]
+    sections: list[EnvSection]
+    aggregate: list[AggregateRow]
+    notes: list[str] = field(default_factory=list)
+
+
+def scores_module() -> Any | None:
+    try:
+        from switched_marl.optimal import scores  # type: ignore[attr-defined]
+    except ImportError:
+        return None
+    if not all(hasattr(scores, f) for f in ("optimality_gap", "normalized_score")):
+        return None
+    return scores
+
+
+def reference_of(env_id: str) -> dict[str, Any]:
+    from switched_marl.catalogue import load_system
+
+    system = load_system(env_id)
+    ref = dict(system.reference)
+    ref.setdefault("status", "pending")
+    ref["J_zero"] = system.zero_control_cost()
+    return ref
+
+
+def usable_j_star(ref: Mapping[str, Any]) -> float | None:
+    if ref.get("status") in ("optimal", "upper_bound") and ref.get("J_star") is not None:
+        return float(ref["J_star"])
+    return None
+
+
+def _iqm_ci(values: np.ndarray, reps: int, seed: int) -> tuple[float, tuple[float, float]]:
+    from rliable import library, metrics
+
+    point, interval = library.get_interval_estimates(
+        {"x": values.reshape(-1, 1) if values.ndim == 1 else values},
+        lambda s: np.array([metrics.aggregate_iqm(s)]),
+        reps=reps,
+        random_state=np.random.RandomState(seed),
+    )
+    return float(point["x"][0]), (float(interval["x"][0][0]), float(interval["x"][1][0]))
+
+
+def _first_within(curve: list[tuple[int, float]], j_star: float, scores: Any) -> int | None:
+    for episode, j in curve:
+        if j is not None and math.isfinite(j) and scores.optimality_gap(j, j_star) <= WITHIN:
+            return episode
+    return None
+
+
+def _algo_row(
+    algo: str, runs: list[RunRecord], j_star: float | None, j_zero: float, scores: Any, reps: int
+) -> Row:
+    ok = [r for r in runs if r.status == "ok" and r.final_J is not None]
+    row = Row(label=algo, kind="algo", n_ok=len(ok), n_failed=len(runs) - len(ok))
+    walls = [r.wall_time_s for r in runs]
+    row.wall_time_s = float(np.mean(walls)) if walls else None
+    if not ok:
+        return row
+    js = np.array([r.final_J for r in ok], dtype=np.float64)
+    row.J_mean, row.J_std = float(js.mean()), float(js.std(ddof=1)) if len(js) > 1 else 0.0
+    row.J_iqm, row.J_ci = _iqm_ci(js, reps, seed=0)
+    if j_star is not None and scores is not None:
+        row.gap = float(scores.optimality_gap(row.J_iqm, j_star))
+        row.score = float(scores.normalized_score(row.J_iqm, j_zero, j_star))
+        reached = [e for e in (_first_within(r.curve, j_star, scores) for r in ok) if e is not None]
+        row.n_reached = len(reached)
+        row.episodes_to_5pct = float(np.median(reached)) if reached else None
+    return row
+
+
+def _matrix(
+    by_cell: dict[tuple[str, str], dict[int, float]], algo: str, envs: list[str], seeds: list[int]
+) -> np.ndarray:
+    return np.array([[by_cell[(env, algo)][s] for env in envs] for s in seeds], dtype=np.float64)
+
+
+def _common_seeds(
+    by_cell: dict[tuple[str, str], dict[int, float]], algos: list[str], envs: list[str]
+) -> list[int]:
+    sets = [set(by_cell.get((env, a), {})) for env in envs for a in algos]
+    return sorted(set.intersection(*sets)) if sets else []
+
+
+def build_leaderboard(
+    store: ResultsStore,
+    suite: str | None = None,
+    *,
+    references: Mapping[str, Mapping[str, Any]] | None = None,
+    reps: int = 2000,
+) -> Leaderboard:
+    """Compute the leaderboard of ``suite`` (or of every run in the store).
+
+    Args:
+        store: the results store.
+        suite: the suite's name; None takes every run.
+        references: per env id, ``J_zero``, ``J_star`` and ``status`` overriding the cards'
+            (the default reads each card's reference and computes J_zero).
+        reps: bootstrap replications (the CIs use a fixed random state, so a leaderboard
+            is reproducible from its store).
+    """
+    runs = store.runs(suite)
+    scores = scores_module()
+    notes: list[str] = []
+    if scores is None:
+        notes.append("switched_marl.optimal.scores is not available: no gaps or scores.")
+    env_order = list(dict.fromkeys(r.env_id for r in runs))
+    algo_order = list(dict.fromkeys(r.algo for r in runs))
+    sections = []
+    j_stars: dict[str, float | None] = {}
+    refs: dict[str, Mapping[str, Any]] = {}
+    for env_id in env_order:
+        ref = (
+            dict(references[env_id])
+            if references and env_id in references
+            else reference_of(env_id)
+        )
+        refs[env_id] = ref
+        env_runs = [r for r in runs if r.env_id == env_id]
+        j_star = usable_j_star(ref)
+        j_stars[env_id] = j_star
+        j_zero = float(ref["J_zero"])
+        rows = [
+            _algo_row(a, [r for r in env_runs if r.algo == a], j_star, j_zero, scores, reps)
+            for a in algo_order
+            if any(r.algo == a for r in env_runs)
+        ]
+        zero = Row(label="zero control", kind="zero", J_mean=j_zero, J_iqm=j_zero)
+        if j_star is not None and scores is not None:
+            zero.gap = float(scores.optimality_gap(j_zero, j_star))
+            zero.score = float(scores.normalized_score(j_zero, j_zero, j_star))
+        rows.append(zero)
+        if ref.get("J_star") is not None:
+            opt = Row(
+                label=f"optimum J* ({ref['status']})",
+                kind="optimum",
+                J_mean=float(ref["J_star"]),
+                J_iqm=float(ref["J_star"]),
+            )
+            if j_star is not None and scores is not None:
+                opt.gap = float(scores.optimality_gap(j_star, j_star))
+                opt.score = float(scores.normalized_score(j_star, j_zero, j_star))
+            rows.append(opt)
+        else:
+            rows.append(Row(label=f"optimum J* ({ref['status']})", kind="optimum"))
+        sections.append(
+            EnvSection(
+                env_id=env_id,
+                env_versions=sorted({r.env_version for r in env_runs if r.env_version is not None}),
+                card_hashes=sorted({r.env_card_hash for r in env_runs}),
+                J_zero=j_zero,
+                J_star=None if ref.get("J_star") is None else float(ref["J_star"]),
+                reference_status=str(ref["status"]),
+                rows=rows,
+            )
+        )
+        if len(sections[-1].card_hashes) > 1:
+            notes.append(
+                f"{env_id}: runs used {len(sections[-1].card_hashes)} different card files."
+            )
+    aggregate = _aggregate(runs, env_order, algo_order, j_stars, refs, scores, reps, notes)
+    return Leaderboard(
+        suite=suite,
+        package_versions=sorted({r.package_version for r in runs}),
+        git_commits=sorted({r.git_commit for r in runs if r.git_commit}),
+        sections=sections,
+        aggregate=aggregate,
+        notes=notes,
+    )
+
+
+def _aggregate(
+    runs: list[RunRecord],
+    envs: list[str],
+    algos: list[str],
+    j_stars: dict[str, float | None],
+    refs: dict[str, Mapping[str, Any]],
+    scores: Any,
+    reps: int,
+    notes: list[str],
+) -> list[AggregateRow]:
+    from rliable import library, metrics
+
+    neg_j: dict[tuple[str, str], dict[int, float]] = {}
+    for r in runs:
+        if r.status == "ok" and r.final_J is not None:
+            neg_j.setdefault((r.env_id, r.algo), {})[r.seed] = -float(r.final_J)
+    scored_envs = [e for e in envs if j_stars[e] is not None] if scores is not None else []
+    if scores is not None and len(scored_envs) < len(envs):
+        notes.append(
+            "Aggregate normalised score over envs with a reference J*: "
+            + (", ".join(scored_envs) if scored_envs else "none yet")
+            + "."
+        )
+    out = []
+    for algo in algos:
+        row = AggregateRow(algo=algo, n_envs=0, n_runs=0)
+        seeds = _common_seeds(neg_j, [algo], scored_envs) if scored_envs else []
+        if seeds:
+            m = _matrix(neg_j, algo, scored_envs, seeds)
+            sc = np.empty_like(m)
+            for j, env in enumerate(scored_envs):
+                j_zero, j_star = float(refs[env]["J_zero"]), j_stars[env]
+                sc[:, j] = [scores.normalized_score(-v, j_zero, j_star) for v in m[:, j]]
+            row.n_envs, row.n_runs = len(scored_envs), sc.size
+            row.score_iqm, row.score_ci = _iqm_ci(sc, reps, seed=1)
+        if algo != BASELINE and (BASELINE in algos):
+            pair_seeds = _common_seeds(neg_j, [algo, BASELINE], envs)
+            if pair_seeds:
+                x = _matrix(neg_j, algo, envs, pair_seeds)
+                y = _matrix(neg_j, BASELINE, envs, pair_seeds)
+                point, interval = library.get_interval_estimates(
+                    {"p": (x, y)},
+                    metrics.probability_of_improvement,
+                    reps=reps,
+                    random_state=np.random.RandomState(2),
+                )
+                row.poi = float(point["p"])
+                low, high = np.ravel(interval["p"])
+                row.poi_ci = (float(low), float(high))
+        out.append(row)
+    if BASELINE not in algos:
+        notes.append(f"No {BASELINE} runs: no probability of improvement over {BASELINE}.")
+    return out

@@ -1,0 +1,286 @@
+"""Leaderboard renderings: ``table`` (rich, for the terminal), ``md`` (committed),
+``csv`` and ``latex``. All of them show the same numbers from one
+:class:`~switched_marl.bench.leaderboard.Leaderboard`."""
+
+from __future__ import annotations
+
+import csv
+import io
+import math
+
+from switched_marl.bench.leaderboard import Leaderboard, Row
+
+__all__ = ["FORMATS", "render"]
+
+FORMATS = ("table", "md", "csv", "latex")
+_ENV_COLS = [
+    "",
+    "runs",
+    "failed",
+    "J mean ± std",
+    "J IQM [95% CI]",
+    "gap",
+    "score",
+    "episodes to 5%",
+    "wall s/run",
+]
+_AGG_COLS = ["algorithm", "envs", "runs", "score IQM [95% CI]", "P(improve over ddpg) [95% CI]"]
+
+
+def _g(x: float | None, digits: int = 5) -> str:
+    if x is None:
+        return "-"
+    if not math.isfinite(x):
+        return str(x)
+    return f"{x:.{digits}g}"
+
+
+def _pct(x: float | None) -> str:
+    return "-" if x is None else f"{100 * x:.2f}%"
+
+
+def _ci(point: float | None, ci: tuple[float, float] | None, digits: int = 5) -> str:
+    if point is None:
+        return "-"
+    if ci is None:
+        return _g(point, digits)
+    return f"{_g(point, digits)} [{_g(ci[0], digits)}, {_g(ci[1], digits)}]"
+
+
+def _env_cells(row: Row) -> list[str]:
+    if row.kind != "algo":
+        return [row.label, "", "", _g(row.J_mean), "", _pct(row.gap), _g(row.score, 4), "", ""]
+    mean = "-" if row.J_mean is None else f"{_g(row.J_mean)} ± {_g(row.J_std, 3)}"
+    total = row.n_ok + row.n_failed
+    reach = "-" if row.n_ok == 0 else f"{_g(row.episodes_to_5pct, 4)} ({row.n_reached}/{row.n_ok})"
+    return [
+        row.label,
+        str(total),
+        str(row.n_failed),
+        mean,
+        _ci(row.J_iqm, row.J_ci),
+        _pct(row.gap),
+        _g(row.score, 4),
+        reach,
+        _g(row.wall_time_s, 3),
+    ]
+
+
+def _agg_cells(board: Leaderboard) -> list[list[str]]:
+    return [
+        [
+            a.algo,
+            str(a.n_envs),
+            str(a.n_runs),
+            _ci(a.score_iqm, a.score_ci, 3),
+            "-" if a.poi is None else _ci(a.poi, a.poi_ci, 3),
+        ]
+        for a in board.aggregate
+    ]
+
+
+def _header(board: Leaderboard) -> list[str]:
+    lines = [
+        f"switched-marl {', '.join(board.package_versions) or '?'}"
+        + (f", git {', '.join(c[:12] for c in board.git_commits)}" if board.git_commits else ""),
+        "env cards: "
+        + ", ".join(
+            f"{s.env_id} v{'/'.join(map(str, s.env_versions)) or '?'} "
+            f"(sha256 {'/'.join(h[:12] for h in s.card_hashes)})"
+            for s in board.sections
+        ),
+    ]
+    return lines
+
+
+def _env_title(board: Leaderboard, i: int) -> str:
+    s = board.sections[i]
+    j_star = "-" if s.J_star is None else _g(s.J_star, 8)
+    return f"{s.env_id}: J(u=0) = {_g(s.J_zero, 8)}, J* = {j_star} ({s.reference_status})"
+
+
+def _md_table(cols: list[str], rows: list[list[str]]) -> list[str]:
+    out = ["| " + " | ".join(cols) + " |", "|" + "|".join("---" for _ in cols) + "|"]
+    out += ["| " + " | ".join(c.replace("|", "\\|") for c in r) + " |" for r in rows]
+    return out
+
+
+def _render_md(board: Leaderboard) -> str:
+    title = f"suite `{board.suite}`" if board.suite else "all runs"
+    lines = [
+        f"# switched-marl leaderboard: {title}",
+        "",
+        "Generated from the results store by `switched-marl leaderboard --format md`; "
+        "do not edit by hand.",
+        "",
+    ]
+    lines += [f"- {h}" for h in _header(board)] + [""]
+    for i, section in enumerate(board.sections):
+        lines += [f"## {_env_title(board, i)}", ""]
+        lines += [*_md_table(_ENV_COLS, [_env_cells(r) for r in section.rows]), ""]
+    lines += ["## Aggregate across envs (rliable)", ""]
+    lines += [*_md_table(_AGG_COLS, _agg_cells(board)), ""]
+    lines += [f"- {n}" for n in board.notes]
+    lines += [
+        "- J: cost of the final deterministic policy from x0 (lower is better); IQM and "
+        "CIs: 95% stratified bootstrap; gap = (J - J*) / |J*|; score = (J_zero - J) / "
+        "(J_zero - J*); episodes to 5%: median first evaluation within 5% of J* "
+        "(runs that got there / runs)."
+    ]
+    return "\n".join(lines) + "\n"
+
+
+def _render_csv(board: Leaderboard) -> str:
+    buf = io.StringIO()
+    w = csv.writer(buf)
+    w.writerow(
+        [
+            "section",
+            "env",
+            "row",
+            "kind",
+            "runs",
+            "failed",
+            "J_mean",
+            "J_std",
+            "J_iqm",
+            "J_ci_low",
+            "J_ci_high",
+            "gap",
+            "score",
+            "episodes_to_5pct",
+            "n_reached",
+            "wall_time_s",
+            "poi_vs_ddpg",
+            "poi_ci_low",
+            "poi_ci_high",
+        ]
+    )
+    for s in board.sections:
+        for r in s.rows:
+            ci = r.J_ci or (None, None)
+            w.writerow(
+                [
+                    "env",
+                    s.env_id,
+                    r.label,
+                    r.kind,
+                    r.n_ok + r.n_failed,
+                    r.n_failed,
+                    r.J_mean,
+                    r.J_std,
+                    r.J_iqm,
+                    ci[0],
+                    ci[1],
+                    r.gap,
+                    r.score,
+                    r.episodes_to_5pct,
+                    r.n_reached,
+                    r.wall_time_s,
+                    "",
+                    "",
+                    "",
+                ]
+            )
+    for a in board.aggregate:
+        ci = a.score_ci or (None, None)
+        pci = a.poi_ci or (None, None)
+        w.writerow(
+            [
+                "aggregate",
+                "",
+                a.algo,
+                "algo",
+                a.n_runs,
+                "",
+                "",
+                "",
+                a.score_iqm,
+                ci[0],
+                ci[1],
+                "",
+                a.score_iqm,
+                "",
+                "",
+                "",
+                a.poi,
+                pci[0],
+                pci[1],
+            ]
+        )
+    return buf.getvalue()
+
+
+def _tex(s: str) -> str:
+    for a, b in (
+        ("\\", "\\textbackslash{}"),
+        ("%", "\\%"),
+        ("_", "\\_"),
+        ("&", "\\&"),
+        ("#", "\\#"),
+        ("±", "$\\pm$"),
+    ):
+        s = s.replace(a, b)
+    return s
+
+
+def _latex_table(caption: str, cols: list[str], rows: list[list[str]]) -> list[str]:
+    out = [
+        "\\begin{table}[ht]",
+        "\\centering",
+        f"\\caption{{{_tex(caption)}}}",
+        "\\begin{tabular}{l" + "r" * (len(cols) - 1) + "}",
+        "\\toprule",
+        " & ".join(_tex(c) for c in cols) + " \\\\",
+        "\\midrule",
+    ]
+    out += [" & ".join(_tex(c) for c in r) + " \\\\" for r in rows]
+    return [*out, "\\bottomrule", "\\end{tabular}", "\\end{table}", ""]
+
+
+def _render_latex(board: Leaderboard) -> str:
+    lines = [f"% {h}" for h in _header(board)] + ["% requires \\usepackage{booktabs}", ""]
+    for i, section in enumerate(board.sections):
+        lines += _latex_table(
+            _env_title(board, i), _ENV_COLS, [_env_cells(r) for r in section.rows]
+        )
+    lines += _latex_table("Aggregate across envs (rliable)", _AGG_COLS, _agg_cells(board))
+    return "\n".join(lines)
+
+
+def _render_table(board: Leaderboard) -> str:
+    from rich.console import Console
+    from rich.table import Table
+
+    console = Console(record=True, width=160, file=io.StringIO())
+    for h in _header(board):
+        console.print(h, markup=False, highlight=False)
+    for i, section in enumerate(board.sections):
+        table = Table(title=_env_title(board, i))
+        for c in _ENV_COLS:
+            table.add_column(c, justify="left" if c == "" else "right")
+        for r in section.rows:
+            table.add_row(*_env_cells(r), style=None if r.kind == "algo" else "dim")
+        console.print(table)
+    agg = Table(title="Aggregate across envs (rliable)")
+    for c in _AGG_COLS:
+        agg.add_column(c, justify="left" if c == "algorithm" else "right")
+    for cells in _agg_cells(board):
+        agg.add_row(*cells)
+    console.print(agg)
+    for n in board.notes:
+        console.print(f"note: {n}", markup=False, highlight=False)
+    return console.export_text()
+
+
+def render(board: Leaderboard, fmt: str) -> str:
+    """The leaderboard as text in ``fmt`` (one of :data:`FORMATS`)."""
+    renderers = {
+        "table": _render_table,
+        "md": _render_md,
+        "csv": _render_csv,
+        "latex": _render_latex,
+    }
+    if fmt not in renderers:
+        raise ValueError(f"format must be one of {', '.join(FORMATS)}, got {fmt!r}")
+    return renderers[fmt](board)

@@ -1,0 +1,337 @@
+"""The local runner: a suite's runs in a pool of worker processes, results into the store.
+
+- Each run is a task for a process pool (``spawn`` context; by default a fresh process
+  per run, so no state leaks from one run into the next). At most ``workers`` runs are in
+  flight at once, so an interruption loses at most those.
+- A run that raises, diverges or returns a failed outcome is recorded as failed with its
+  reason; a worker that dies (segfault, out of memory) breaks the pool: its in-flight runs
+  are retried one at a time in their own pool, and the one that kills its process again is
+  recorded as failed with reason ``worker_died``. The suite always goes on.
+- Only this (parent) process writes the store, one transaction per finished run.
+- Resumable: runs whose key is in the store are skipped (failed ones too, unless
+  ``retry_failed``). Ctrl-C stops the workers and returns; SIGKILL loses only the in-flight
+  runs, whose orphaned workers notice the dead parent and exit.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import multiprocessing
+import os
+import platform
+import signal
+import subprocess
+import threading
+import time
+import traceback
+from collections.abc import Callable, Iterable
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
+from dataclasses import dataclass, field
+from importlib import metadata
+from pathlib import Path
+from typing import Any
+
+from switched_marl.bench.spec import RunOutcome, RunSpec
+from switched_marl.bench.store import ResultsStore, RunProvenance
+
+__all__ = ["Executor", "SuiteReport", "machine_summary", "provenance", "run_specs"]
+
+Executor = Callable[[RunSpec], RunOutcome]
+
+
+@dataclass
+class SuiteReport:
+    """What one invocation of the runner did."""
+
+    total: int
+    skipped: int
+    ok: int = 0
+    failed: int = 0
+    interrupted: bool = False
+    wall_time_s: float = 0.0
+    failures: list[tuple[str, str]] = field(default_factory=list)
+
+    @property
+    def done(self) -> int:
+        """Runs finished by this invocation (ok or failed)."""
+        return self.ok + self.failed
+
+
+def machine_summary() -> dict[str, Any]:
+    """A short, non-identifying description of the machine (stored with every run)."""
+
+    def version(dist: str) -> str | None:
+        try:
+            return metadata.version(dist)
+        except metadata.PackageNotFoundError:
+            return None
+
+    return {
+        "platform": platform.platform(),
+        "machine": platform.machine(),
+        "processor": platform.processor(),
+        "cpu_count": os.cpu_count(),
+        "python": platform.python_version(),
+        "torch": version("torch"),
+        "torchrl": version("torchrl"),
+        "numpy": version("numpy"),
+    }
+
+
+def _git_commit() -> str | None:
+    root = Path(__file__).resolve().parents[2]
+    if not (root / ".git").exists():
+        return None
+    try:
+        sha = subprocess.run(
+            ["git", "-C", str(root), "rev-parse", "HEAD"],
+            capture_output=True,
+            text=True,
+            timeout=10,
+            check=True,
+        ).stdout.strip()
+        dirty = subprocess.run(
+            ["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
+            capture_output=True,
+            text=True,
+            timeout=10,
+            check=True,
+        ).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return f"{sha}-dirty" if dirty else sha
+
+
+def provenance() -> RunProvenance:
+    """Package version, git commit (``-dirty`` when tracked files changed) and machine."""
+    from switched_marl import __version__
+
+    return RunProvenance(__version__, _git_commit(), machine_summary())
+
+
+# -- the worker side ----------------------------------------------------------------------
+def _watch_parent(parent: int) -> None:
+    while True:
+        if os.getppid() != parent:
+            os._exit(1)  # the runner is gone: nobody would store this run's result
+        time.sleep(0.5)
+
+
+def _worker_init(parent: int) -> None:
+    # One thread per run: the pool provides the parallelism, and oversubscribed BLAS
+    # threads slow every run down on a small machine.
+    for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
+        os.environ.setdefault(var, "1")
+    # Ctrl-C is the parent's to handle; it stops the workers itself.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    threading.Thread(target=_watch_parent, args=(parent,), daemon=True).start()
+
+
+def _run_one(executor: Executor, spec: RunSpec) -> RunOutcome:
+    """Run ``executor(spec)`` in a worker, turning any exception into a failed outcome."""
+    start = time.perf_counter()
+    try:
+        outcome = executor(spec)
+        if not isinstance(outcome, RunOutcome):
+            raise TypeError(f"executor returned {type(outcome).__name__}, not RunOutcome")
+    except Exception as exc:
+        tail = "".join(traceback.format_exception(exc)[-6:])
+        return RunOutcome.failed(
+            "exception", f"{type(exc).__name__}: {exc}\n{tail}"[-4000:], time.perf_counter() - start
+        )
+    if not outcome.wall_time_s:
+        outcome.wall_time_s = time.perf_counter() - start
+    return outcome
+
+
+# -- the parent side ----------------------------------------------------------------------
+def _card_info(env_ids: Iterable[str]) -> dict[str, tuple[str, int | None]]:
+    from switched_marl.catalogue import card_path, load_system
+
+    info = {}
+    for env_id in set(env_ids):
+        digest = hashlib.sha256(card_path(env_id).read_bytes()).hexdigest()
+        info[env_id] = (digest, load_system(env_id).version)
+    return info
+
+
+def _make_pool(workers: int, fresh: bool) -> ProcessPoolExecutor:
+    ctx = multiprocessing.get_context("spawn")
+    return ProcessPoolExecutor(
+        max_workers=workers,
+        mp_context=ctx,
+        initializer=_worker_init,
+        initargs=(os.getpid(),),
+        max_tasks_per_child=1 if fresh else None,
+    )
+
+
+def _stop_pool(pool: ProcessPoolExecutor) -> None:
+    # shutdown() alone waits for running tasks; terminate the workers so Ctrl-C is prompt.
+    processes = list(getattr(pool, "_processes", {}).values())
+    pool.shutdown(wait=False, cancel_futures=True)
+    for proc in processes:
+        with contextlib.suppress(Exception):
+            proc.terminate()
+
+
+class _Progress:
+    """A rich progress display: the suite bar (done/total, failures, ETA) and a line per
+    run in flight; silent when disabled."""
+
+    def __init__(self, enabled: bool, total: int, skipped: int) -> None:
+        self.enabled = enabled
+        self._runs: dict[str, Any] = {}
+        if not enabled:
+            return
+        from rich.progress import (
+            BarColumn,
+            MofNCompleteColumn,
+            Progress,
+            SpinnerColumn,
+            TextColumn,
+            TimeElapsedColumn,
+            TimeRemainingColumn,
+        )
+
+        self._progress = Progress(
+            SpinnerColumn(),
+            TextColumn("{task.description}"),
+            BarColumn(),
+            MofNCompleteColumn(),
+            TextColumn("[red]{task.fields[failed]} failed"),
+            TimeElapsedColumn(),
+            TextColumn("ETA"),
+            TimeRemainingColumn(),
+        )
+        self._progress.start()
+        self._suite = self._progress.add_task(
+            f"suite ({skipped} already stored)", total=total, completed=skipped, failed=0
+        )
+
+    def started(self, spec: RunSpec) -> None:
+        if self.enabled:
+            self._runs[spec.label] = self._progress.add_task(
+                f"  {spec.label}", total=None, failed=""
+            )
+
+    def finished(self, spec: RunSpec, failed: int) -> None:
+        if self.enabled:
+            task = self._runs.pop(spec.label, None)
+            if task is not None:
+                self._progress.remove_task(task)
+            self._progress.update(self._suite, advance=1, failed=failed)
+
+    def retracted(self, spec: RunSpec) -> None:
+        """A run that left the pool unfinished (it is retried)."""
+        if self.enabled:
+            task = self._runs.pop(spec.label, None)
+            if task is not None:
+                self._progress.remove_task(task)
+
+    def close(self) -> None:
+        if self.enabled:
+            self._progress.stop()
+
+
+def run_specs(
+    specs: list[RunSpec],
+    store: ResultsStore,
+    *,
+    executor: Executor | None = None,
+    workers: int | None = None,
+    retry_failed: bool = False,
+    fresh_process_per_run: bool = True,
+    progress: bool = True,
+) -> SuiteReport:
+    """Run every spec not yet in ``store``; returns what this invocation did.
+
+    Args:
+        specs: the runs (e.g. ``suite.runs()``).
+        store: the results store (this process is its only writer).
+        executor: a picklable module-level callable ``RunSpec -> RunOutcome``; default
+            :func:`switched_marl.bench.execute.execute_run`.
+        workers: processes in the pool (default: the number of cores).
+        retry_failed: redo runs stored as failed (their rows are replaced).
+        fresh_process_per_run: one process per run (isolation; costs an interpreter
+            start per run).
+        progress: show the rich progress display.
+    """
+    if executor is None:
+        from switched_marl.bench.execute import execute_run
+
+        executor = execute_run
+    workers = max(1, workers or os.cpu_count() or 1)
+    done_keys = store.finished_keys(include_failed=not retry_failed)
+    keys = [s.key for s in specs]
+    if len(set(keys)) != len(keys):
+        raise ValueError("the specs contain the same run key twice")
+    pending = [s for s in specs if s.key not in done_keys]
+    report = SuiteReport(total=len(specs), skipped=len(specs) - len(pending))
+    if not pending:
+        return report
+    prov = provenance()
+    cards = _card_info(s.env_id for s in pending)
+    shown = _Progress(progress, total=len(specs), skipped=report.skipped)
+    start = time.perf_counter()
+
+    def record(spec: RunSpec, outcome: RunOutcome) -> None:
+        card_hash, version = cards[spec.env_id]
+        store.record(spec, outcome, prov, env_card_hash=card_hash, env_version=version)
+        if outcome.status == "ok":
+            report.ok += 1
+        else:
+            report.failed += 1
+            report.failures.append((spec.label, f"{outcome.reason}: {outcome.message[:200]}"))
+        shown.finished(spec, report.failed)
+
+    try:
+        queue = list(reversed(pending))
+        suspects: list[RunSpec] = []
+        while queue or suspects:
+            if suspects:
+                # After a worker death: each suspect alone, so the culprit is identified.
+                spec = suspects.pop()
+                pool = _make_pool(1, fresh_process_per_run)
+                try:
+                    shown.started(spec)
+                    outcome = pool.submit(_run_one, executor, spec).result()
+                except BrokenProcessPool as exc:
+                    outcome = RunOutcome.failed("worker_died", f"the worker process died: {exc}")
+                finally:
+                    _stop_pool(pool)
+                record(spec, outcome)
+                continue
+            pool = _make_pool(workers, fresh_process_per_run)
+            in_flight: dict[Future[RunOutcome], RunSpec] = {}
+            try:
+                while queue or in_flight:
+                    while queue and len(in_flight) < workers:
+                        spec = queue.pop()
+                        in_flight[pool.submit(_run_one, executor, spec)] = spec
+                        shown.started(spec)
+                    finished, _ = wait(in_flight, return_when=FIRST_COMPLETED)
+                    for fut in finished:
+                        spec = in_flight[fut]
+                        try:
+                            outcome = fut.result()
+                        except BrokenProcessPool:
+                            raise  # spec stays in flight: it becomes a suspect below
+                        except Exception as exc:  # e.g. an outcome that would not pickle
+                            outcome = RunOutcome.failed("exception", f"{type(exc).__name__}: {exc}")
+                        del in_flight[fut]
+                        record(spec, outcome)
+            except BrokenProcessPool:
+                suspects = [*in_flight.values()]
+                for spec in suspects:
+                    shown.retracted(spec)
+            finally:
+                _stop_pool(pool)
+    except KeyboardInterrupt:
+        report.interrupted = True
+    finally:
+        shown.close()
+        report.wall_time_s = time.perf_counter() - start
+    return report

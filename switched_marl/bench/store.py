@@ -1,0 +1,381 @@
+"""The results store: one embedded SQLite file, written only by the runner's parent process.
+
+Schema (version :data:`SCHEMA_VERSION`, kept in the ``meta`` table; opening an older store
+applies :data:`MIGRATIONS` in order, a newer one is refused)::
+
+    meta(key PRIMARY KEY, value)                    schema_version, created_with
+    runs(id, suite, env_id, algo, seed, config_hash, UNIQUE(suite, env_id, algo, seed, config_hash),
+         config_json, status 'ok'|'failed', reason, message, final_J, wall_time_s,
+         episodes, agent_stats_json, extra_json, package_version, env_version,
+         env_card_hash (sha256 of the card file), git_commit, machine_json, finished_at)
+    curves(run_id -> runs.id ON DELETE CASCADE, episode, J (NULL: NaN), PRIMARY KEY(run_id, episode))
+
+A finished run and its evaluation curve are written in one transaction, so a killed runner
+leaves either the whole run or nothing. WAL mode lets readers (leaderboard, export) read
+while a suite is running. Workers never open the store: they return outcomes to the
+parent, which is the only writer, so concurrent workers cannot corrupt it.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import sqlite3
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from switched_marl.bench.spec import RunOutcome, RunSpec, canonical_json
+
+__all__ = [
+    "MIGRATIONS",
+    "SCHEMA_VERSION",
+    "DuplicateRunError",
+    "ResultsStore",
+    "RunProvenance",
+    "RunRecord",
+    "StoreError",
+]
+
+SCHEMA_VERSION = 1
+
+_SCHEMA_V1 = """
+CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
+CREATE TABLE IF NOT EXISTS runs (
+    id INTEGER PRIMARY KEY AUTOINCREMENT,
+    suite TEXT NOT NULL,
+    env_id TEXT NOT NULL,
+    algo TEXT NOT NULL,
+    seed INTEGER NOT NULL,
+    config_hash TEXT NOT NULL,
+    config_json TEXT NOT NULL,
+    status TEXT NOT NULL CHECK (status IN ('ok', 'failed')),
+    reason TEXT NOT NULL DEFAULT '',
+    message TEXT NOT NULL DEFAULT '',
+    final_J REAL,
+    wall_time_s REAL NOT NULL,
+    episodes INTEGER NOT NULL,
+    agent_stats_json TEXT NOT NULL DEFAULT '{}',
+    extra_json TEXT NOT NULL DEFAULT '{}',
+    package_version TEXT NOT NULL,
+    env_version INTEGER,
+    env_card_hash TEXT NOT NULL,
+    git_commit TEXT,
+    machine_json TEXT NOT NULL DEFAULT '{}',
+    finished_at REAL NOT NULL,
+    UNIQUE (suite, env_id, algo, seed, config_hash)
+);
+CREATE TABLE IF NOT EXISTS curves (
+    run_id INTEGER NOT NULL REFERENCES runs(id) ON DELETE CASCADE,
+    episode INTEGER NOT NULL,
+    J REAL,
+    PRIMARY KEY (run_id, episode)
+);
+CREATE INDEX IF NOT EXISTS runs_by_suite ON runs (suite, env_id, algo);
+"""
+
+# MIGRATIONS[v] upgrades a store from schema version v to v + 1 (inside one transaction).
+# Add an entry and bump SCHEMA_VERSION whenever the schema changes; never edit old entries.
+MIGRATIONS: dict[int, Callable[[sqlite3.Connection], None]] = {}
+
+
+class StoreError(RuntimeError):
+    """The store file cannot be used (newer schema, not a store, ...)."""
+
+
+class DuplicateRunError(StoreError):
+    """A finished (ok) run with the same key is already in the store."""
+
+
+@dataclass(frozen=True)
+class RunProvenance:
+    """Where a run's numbers come from (computed once per suite by the parent)."""
+
+    package_version: str
+    git_commit: str | None
+    machine: dict[str, Any]
+
+
+@dataclass
+class RunRecord:
+    """One row of ``runs`` with its curve, as read back from the store."""
+
+    id: int
+    suite: str
+    env_id: str
+    algo: str
+    seed: int
+    config_hash: str
+    config: dict[str, Any]
+    status: str
+    reason: str
+    message: str
+    final_J: float | None
+    wall_time_s: float
+    episodes: int
+    agent_stats: dict[str, Any]
+    extra: dict[str, Any]
+    package_version: str
+    env_version: int | None
+    env_card_hash: str
+    git_commit: str | None
+    machine: dict[str, Any]
+    finished_at: float
+    curve: list[tuple[int, float]] = field(default_factory=list)
+
+
+class ResultsStore:
+    """A results store at ``path`` (created with its folder if missing).
+
+    Use as a context manager or call :meth:`close`. Only one process should write (the
+    runner's parent); any number may read.
+    """
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        # isolation_level=None: transactions are explicit (BEGIN IMMEDIATE ... COMMIT).
+        self._conn = sqlite3.connect(self.path, timeout=60.0, isolation_level=None)
+        self._conn.execute("PRAGMA foreign_keys = ON")
+        try:
+            self._conn.execute("PRAGMA journal_mode = WAL")
+        except sqlite3.DatabaseError as exc:
+            self._conn.close()
+            raise StoreError(f"{self.path}: not an SQLite results store ({exc})") from exc
+        self._conn.execute("PRAGMA synchronous = NORMAL")
+        self._init_schema()
+
+    # -- lifecycle ------------------------------------------------------------------------
+    def close(self) -> None:
+        """Close the connection."""
+        self._conn.close()
+
+    def __enter__(self) -> ResultsStore:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def _transaction(self) -> _Transaction:
+        return _Transaction(self._conn)
+
+    def _init_schema(self) -> None:
+        with self._transaction() as conn:
+            has_meta = conn.execute(
+                "SELECT 1 FROM sqlite_master WHERE type='table' AND name='meta'"
+            ).fetchone()
+            if not has_meta:
+                conn.executescript_in_tx(_SCHEMA_V1)
+                conn.execute(
+                    "INSERT INTO meta VALUES ('schema_version', ?), ('created_with', ?)",
+                    (str(SCHEMA_VERSION), _package_version()),
+                )
+                return
+            row = conn.execute("SELECT value FROM meta WHERE key='schema_version'").fetchone()
+            if row is None:
+                raise StoreError(f"{self.path}: 'meta' table has no schema_version")
+            version = int(row[0])
+            if version > SCHEMA_VERSION:
+                raise StoreError(
+                    f"{self.path}: schema version {version} is newer than this package's "
+                    f"{SCHEMA_VERSION}; upgrade switched-marl to read it"
+                )
+            while version < SCHEMA_VERSION:
+                if version not in MIGRATIONS:
+                    raise StoreError(f"{self.path}: no migration from schema version {version}")
+                MIGRATIONS[version](conn.raw)
+                version += 1
+                conn.execute("UPDATE meta SET value=? WHERE key='schema_version'", (str(version),))
+
+    @property
+    def schema_version(self) -> int:
+        """The schema version recorded in the file."""
+        row = self._conn.execute("SELECT value FROM meta WHERE key='schema_version'").fetchone()
+        return int(row[0])
+
+    # -- writing --------------------------------------------------------------------------
+    def record(
+        self,
+        spec: RunSpec,
+        outcome: RunOutcome,
+        provenance: RunProvenance,
+        *,
+        env_card_hash: str,
+        env_version: int | None,
+    ) -> int:
+        """Write a finished run and its curve in one transaction; returns the run id.
+
+        A failed run with the same key is replaced (a retry); an ok one raises
+        :class:`DuplicateRunError`, so a result is never stored twice.
+        """
+        with self._transaction() as conn:
+            row = conn.execute(
+                "SELECT id, status FROM runs WHERE suite=? AND env_id=? AND algo=? AND seed=? "
+                "AND config_hash=?",
+                spec.key,
+            ).fetchone()
+            if row is not None:
+                if row[1] == "ok":
+                    raise DuplicateRunError(f"{self.path}: run {spec.label} is already stored")
+                conn.execute("DELETE FROM runs WHERE id=?", (row[0],))
+            cur = conn.execute(
+                "INSERT INTO runs (suite, env_id, algo, seed, config_hash, config_json, status, "
+                "reason, message, final_J, wall_time_s, episodes, agent_stats_json, extra_json, "
+                "package_version, env_version, env_card_hash, git_commit, machine_json, "
+                "finished_at) VALUES (?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?)",
+                (
+                    *spec.key,
+                    canonical_json(spec.config()),
+                    outcome.status,
+                    outcome.reason,
+                    outcome.message,
+                    _real(outcome.final_J),
+                    float(outcome.wall_time_s),
+                    spec.episodes,
+                    canonical_json(outcome.agent_stats),
+                    canonical_json(outcome.extra),
+                    provenance.package_version,
+                    env_version,
+                    env_card_hash,
+                    provenance.git_commit,
+                    canonical_json(provenance.machine),
+                    time.time(),
+                ),
+            )
+            run_id = int(cur.lastrowid or 0)
+            conn.executemany(
+                "INSERT INTO curves (run_id, episode, J) VALUES (?, ?, ?)",
+                [(run_id, int(ep), _real(j)) for ep, j in outcome.curve],
+            )
+        return run_id
+
+    def delete_failed(self, suite: str | None = None) -> int:
+        """Delete failed runs (of ``suite``, or all) so that a rerun redoes them."""
+        with self._transaction() as conn:
+            if suite is None:
+                cur = conn.execute("DELETE FROM runs WHERE status='failed'")
+            else:
+                cur = conn.execute("DELETE FROM runs WHERE status='failed' AND suite=?", (suite,))
+            return cur.rowcount
+
+    # -- reading --------------------------------------------------------------------------
+    def finished_keys(self, include_failed: bool = True) -> set[tuple[str, str, str, int, str]]:
+        """Keys of stored runs (ok, and failed unless ``include_failed`` is false)."""
+        sql = "SELECT suite, env_id, algo, seed, config_hash FROM runs"
+        if not include_failed:
+            sql += " WHERE status='ok'"
+        return {tuple(r) for r in self._conn.execute(sql)}  # type: ignore[misc]
+
+    def suites(self) -> list[str]:
+        """Names of the suites with runs in the store."""
+        return [r[0] for r in self._conn.execute("SELECT DISTINCT suite FROM runs ORDER BY suite")]
+
+    def runs(self, suite: str | None = None, with_curves: bool = True) -> list[RunRecord]:
+        """Every stored run (of ``suite``, or all), in insertion order."""
+        cols = (
+            "id, suite, env_id, algo, seed, config_hash, config_json, status, reason, message, "
+            "final_J, wall_time_s, episodes, agent_stats_json, extra_json, package_version, "
+            "env_version, env_card_hash, git_commit, machine_json, finished_at"
+        )
+        sql = f"SELECT {cols} FROM runs"
+        params: tuple[Any, ...] = ()
+        if suite is not None:
+            sql += " WHERE suite=?"
+            params = (suite,)
+        records = []
+        for r in self._conn.execute(sql + " ORDER BY id", params):
+            records.append(
+                RunRecord(
+                    id=r[0],
+                    suite=r[1],
+                    env_id=r[2],
+                    algo=r[3],
+                    seed=r[4],
+                    config_hash=r[5],
+                    config=json.loads(r[6]),
+                    status=r[7],
+                    reason=r[8],
+                    message=r[9],
+                    final_J=r[10],
+                    wall_time_s=r[11],
+                    episodes=r[12],
+                    agent_stats=json.loads(r[13]),
+                    extra=json.loads(r[14]),
+                    package_version=r[15],
+                    env_version=r[16],
+                    env_card_hash=r[17],
+                    git_commit=r[18],
+                    machine=json.loads(r[19]),
+                    finished_at=r[20],
+                )
+            )
+        if with_curves and records:
+            by_id = {rec.id: rec for rec in records}
+            for run_id, episode, j in self._conn.execute(
+                "SELECT run_id, episode, J FROM curves ORDER BY run_id, episode"
+            ):
+                if run_id in by_id:
+                    by_id[run_id].curve.append((episode, j))
+        return records
+
+    def count(self) -> int:
+        """Number of stored runs."""
+        return int(self._conn.execute("SELECT COUNT(*) FROM runs").fetchone()[0])
+
+
+class _TxConnection:
+    """The connection as seen inside a transaction (``executescript`` would commit)."""
+
+    def __init__(self, conn: sqlite3.Connection) -> None:
+        self.raw = conn
+
+    def execute(self, sql: str, params: Any = ()) -> sqlite3.Cursor:
+        return self.raw.execute(sql, params)
+
+    def executemany(self, sql: str, rows: Any) -> sqlite3.Cursor:
+        return self.raw.executemany(sql, rows)
+
+    def executescript_in_tx(self, script: str) -> None:
+        for statement in script.split(";"):
+            if statement.strip():
+                self.raw.execute(statement)
+
+
+class _Transaction:
+    """``BEGIN IMMEDIATE`` ... ``COMMIT`` (``ROLLBACK`` on any exception)."""
+
+    def __init__(self, conn: sqlite3.Connection) -> None:
+        self._conn = conn
+
+    def __enter__(self) -> _TxConnection:
+        self._conn.execute("BEGIN IMMEDIATE")
+        return _TxConnection(self._conn)
+
+    def __exit__(self, exc_type: object, *rest: object) -> None:
+        if exc_type is None:
+            self._conn.execute("COMMIT")
+        else:
+            self._conn.execute("ROLLBACK")
+
+
+def _real(value: float | None) -> float | None:
+    """A float for SQLite: NaN becomes NULL (SQLite would do so silently); inf is kept."""
+    if value is None:
+        return None
+    value = float(value)
+    return None if math.isnan(value) else value
+
+
+def _package_version() -> str:
+    from switched_marl import __version__
+
+    return __version__
+
+
+def iter_curve_rows(records: list[RunRecord]) -> Iterator[tuple[RunRecord, int, float]]:
+    """``(record, episode, J)`` for every curve point of ``records``."""
+    for rec in records:
+        for episode, j in rec.curve:
+            yield rec, episode, j

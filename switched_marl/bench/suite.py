@@ -1,0 +1,351 @@
+"""Benchmark suites: ``benchmarks/suites/<name>.toml`` files, validated like env cards.
+
+A suite is the cartesian product envs x algorithms x seeds, with a training budget and the
+evaluation interval. The format (every key but ``algorithm`` is required)::
+
+    name = "quick"                       # must equal the file's stem
+    description = "What the suite is for and what it costs."
+    envs = ["FO-v0", "MR-v0"]            # catalogue ids
+    algorithms = ["ddpg", "smaddpg"]     # registry names or module:Class plug-ins
+    seeds = 2                            # n (seeds 0..n-1) or an explicit list [0, 7]
+    episodes = 200                       # training budget per run
+    eval_every = 20                      # evaluation interval in episodes (0: only the end)
+
+    [algorithm.smaddpg]                  # optional, one table per listed algorithm
+    preset = "paper"                     # preset to start from
+    overrides = { frames_per_batch = 1 } # config fields on top of the preset
+    episodes = 300                       # this algorithm's own budget (optional)
+
+Every error (:class:`SuiteError`) names the file, the field and the value, and is raised by
+:func:`load_suite` before anything runs.
+"""
+
+from __future__ import annotations
+
+import difflib
+import sys
+from collections.abc import Callable, Collection
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from switched_marl.bench.spec import RunSpec, canonical_json, sha256_text
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover
+    import tomli as tomllib
+
+__all__ = [
+    "Suite",
+    "SuiteError",
+    "card_config_hash",
+    "config_hash",
+    "load_suite",
+    "suite_path",
+    "suites_dir",
+]
+
+_PACKAGE = Path(__file__).resolve().parents[1]
+_TOP_KEYS = {"name", "description", "envs", "algorithms", "seeds", "episodes", "eval_every"}
+_ALGO_KEYS = {"preset", "overrides", "episodes", "eval_every"}
+
+
+class SuiteError(ValueError):
+    """A suite file is invalid; the message names the file, the field and the value."""
+
+
+def suites_dir() -> Path:
+    """The folder of the built-in suites (``benchmarks/suites`` of a source checkout)."""
+    for candidate in (_PACKAGE / "_data" / "suites", _PACKAGE.parent / "benchmarks" / "suites"):
+        if candidate.is_dir():
+            return candidate
+    raise FileNotFoundError(f"no benchmarks/suites folder next to {_PACKAGE}")
+
+
+def suite_path(name_or_path: str | Path) -> Path:
+    """Resolve a suite name (``quick``) or a path to a ``.toml`` file."""
+    path = Path(name_or_path)
+    if path.suffix == ".toml" or path.is_file():
+        if not path.is_file():
+            raise SuiteError(f"{path}: suite file not found")
+        return path
+    folder = suites_dir()
+    candidate = folder / f"{name_or_path}.toml"
+    if not candidate.is_file():
+        known = sorted(p.stem for p in folder.glob("*.toml"))
+        close = difflib.get_close_matches(str(name_or_path), known, n=3)
+        hint = f"; did you mean {', '.join(close)}?" if close else ""
+        raise SuiteError(
+            f"unknown suite {str(name_or_path)!r}{hint} (known: {', '.join(known)}; "
+            "or pass a path to a .toml file)"
+        )
+    return candidate
+
+
+def card_config_hash(env_id: str) -> str:
+    """sha256 of the parts of an env card that determine a run.
+
+    The card's ``reference`` table is left out: filling in J* later must not invalidate
+    runs already done. (The store also keeps the sha256 of the whole card file.)
+    """
+    from switched_marl.catalogue import card_path
+
+    data = tomllib.loads(card_path(env_id).read_text(encoding="utf-8"))
+    data.pop("reference", None)
+    return sha256_text(canonical_json(data))
+
+
+def _preset_file_hash(spec: RunSpec) -> str | None:
+    """sha256 of the run's preset file: the suite's ``preset``, else the algorithm's default
+    ``algorithms/<algo>.toml`` (``None`` when there is none)."""
+    if spec.preset is not None:
+        path: Path | None = Path(spec.preset)
+    else:
+        from switched_marl.catalogue import data_dir
+
+        try:
+            path = data_dir("algorithms") / f"{spec.algo.lower()}.toml"
+        except FileNotFoundError:
+            path = None
+    if path is None or not path.is_file():
+        return None
+    return sha256_text(path.read_text(encoding="utf-8"))
+
+
+def config_hash(spec: RunSpec) -> str:
+    """sha256 over everything that determines a run except its seed and suite.
+
+    Inputs: the run config (env, algorithm, budget, evaluation interval, overrides), the
+    content of the preset file (not its path, so the hash does not depend on where the
+    checkout lives) and :func:`card_config_hash` of the env. A change to any of them makes
+    a new run key, so a rerun never mixes configurations.
+    """
+    config = spec.config()
+    config["preset"] = None if spec.preset is None else Path(spec.preset).name
+    payload = {
+        "config": config,
+        "card": card_config_hash(spec.env_id),
+        "preset_file": _preset_file_hash(spec),
+    }
+    return sha256_text(canonical_json(payload))
+
+
+def resolve_preset(suite_file: Path, value: str) -> Path:
+    """A suite's ``preset`` value as a file: a path relative to the suite file, or a bare
+    name looked up as ``algorithms/<name>.toml``."""
+    candidate = (suite_file.parent / value).resolve()
+    if candidate.is_file():
+        return candidate
+    from switched_marl.catalogue import data_dir
+
+    named = data_dir("algorithms") / (value if value.endswith(".toml") else f"{value}.toml")
+    if named.is_file():
+        return named
+    raise _err(
+        suite_file, "preset", value, f"no such preset file (looked at {candidate} and {named})"
+    )
+
+
+@dataclass(frozen=True)
+class Suite:
+    """A validated suite (see the module docstring for the file format)."""
+
+    name: str
+    description: str
+    envs: tuple[str, ...]
+    algorithms: tuple[str, ...]
+    seeds: tuple[int, ...]
+    episodes: int
+    eval_every: int
+    path: Path
+    per_algorithm: dict[str, dict[str, Any]] = field(default_factory=dict)
+
+    def runs(self) -> list[RunSpec]:
+        """Every run of the suite (env-major order), each with its config hash."""
+        specs = []
+        for env_id in self.envs:
+            for algo in self.algorithms:
+                extra = self.per_algorithm.get(algo, {})
+                for seed in self.seeds:
+                    spec = RunSpec(
+                        suite=self.name,
+                        env_id=env_id,
+                        algo=algo,
+                        seed=seed,
+                        episodes=int(extra.get("episodes", self.episodes)),
+                        eval_every=int(extra.get("eval_every", self.eval_every)),
+                        preset=extra.get("preset"),
+                        overrides=dict(extra.get("overrides", {})),
+                    )
+                    specs.append(_with_hash(spec))
+        return specs
+
+
+def _with_hash(spec: RunSpec) -> RunSpec:
+    from dataclasses import replace
+
+    return replace(spec, config_hash=config_hash(spec))
+
+
+def _err(path: Path, field_name: str, value: Any, problem: str) -> SuiteError:
+    return SuiteError(f"{path}: field {field_name!r} = {value!r}: {problem}")
+
+
+def _int(path: Path, name: str, value: Any, minimum: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
+        raise _err(path, name, value, f"must be an integer >= {minimum}")
+    return value
+
+
+def _names(path: Path, name: str, value: Any) -> list[str]:
+    if not isinstance(value, list) or not value or not all(isinstance(v, str) for v in value):
+        raise _err(path, name, value, "must be a non-empty list of strings")
+    for i, v in enumerate(value):
+        if value.index(v) != i:
+            raise _err(path, f"{name}[{i}]", v, "listed twice")
+    return value
+
+
+def _seeds(path: Path, value: Any) -> tuple[int, ...]:
+    if isinstance(value, int) and not isinstance(value, bool):
+        return tuple(range(_int(path, "seeds", value, 1)))
+    if not isinstance(value, list) or not value:
+        raise _err(path, "seeds", value, "must be a count n >= 1 or a non-empty list of integers")
+    seeds = tuple(_int(path, f"seeds[{i}]", s, 0) for i, s in enumerate(value))
+    if len(set(seeds)) != len(seeds):
+        raise _err(path, "seeds", value, "a seed is listed twice")
+    return seeds
+
+
+def _check_envs(path: Path, envs: list[str]) -> None:
+    from switched_marl.catalogue import env_ids
+
+    known = env_ids()
+    for i, env_id in enumerate(envs):
+        if env_id not in known:
+            close = difflib.get_close_matches(env_id, known, n=3)
+            hint = f"; did you mean {', '.join(close)}?" if close else ""
+            raise _err(
+                path,
+                f"envs[{i}]",
+                env_id,
+                f"unknown environment id{hint} (known: {', '.join(known)})",
+            )
+
+
+def _check_algorithms(
+    path: Path, algos: list[str], check: Callable[[str], None] | Collection[str] | None
+) -> None:
+    if check is None:
+        from switched_marl.bench.execute import check_algorithm
+
+        check = check_algorithm
+    for i, algo in enumerate(algos):
+        if callable(check):
+            try:
+                check(algo)
+            except (KeyError, ValueError, ImportError, AttributeError) as exc:
+                raise _err(path, f"algorithms[{i}]", algo, str(exc).strip("'\"")) from exc
+        elif algo not in check:
+            raise _err(
+                path, f"algorithms[{i}]", algo, f"unknown algorithm (known: {', '.join(check)})"
+            )
+
+
+def _check_configs(
+    path: Path, envs: list[str], algos: list[str], per_algorithm: dict[str, dict[str, Any]]
+) -> None:
+    """Build every (algorithm, env) config now, so a bad preset or override fails first."""
+    from switched_marl.bench.execute import check_config
+
+    for algo in algos:
+        extra = per_algorithm.get(algo, {})
+        for env_id in envs:
+            try:
+                check_config(algo, env_id, extra.get("preset"), extra.get("overrides"))
+            except (KeyError, ValueError, TypeError) as exc:
+                value = extra.get("overrides", extra.get("preset"))
+                raise _err(path, f"algorithm.{algo}", value, f"for {env_id}: {exc}") from exc
+
+
+def _per_algorithm(path: Path, table: Any, algos: list[str]) -> dict[str, dict[str, Any]]:
+    if not isinstance(table, dict):
+        raise _err(path, "algorithm", table, "must be a table of [algorithm.<name>] tables")
+    out: dict[str, dict[str, Any]] = {}
+    for algo, sub in table.items():
+        where = f"algorithm.{algo}"
+        if algo not in algos:
+            raise _err(path, where, algo, f"not in 'algorithms' ({', '.join(algos)})")
+        if not isinstance(sub, dict):
+            raise _err(path, where, sub, "must be a table")
+        for key in sub:
+            if key not in _ALGO_KEYS:
+                raise _err(
+                    path, f"{where}.{key}", sub[key], f"unknown key (allowed: {sorted(_ALGO_KEYS)})"
+                )
+        if "preset" in sub:
+            if not isinstance(sub["preset"], str):
+                raise _err(path, f"{where}.preset", sub["preset"], "must be a string")
+            sub = {**sub, "preset": str(resolve_preset(path, sub["preset"]))}
+        if "overrides" in sub and not isinstance(sub["overrides"], dict):
+            raise _err(path, f"{where}.overrides", sub["overrides"], "must be a table")
+        if "episodes" in sub:
+            _int(path, f"{where}.episodes", sub["episodes"], 1)
+        if "eval_every" in sub:
+            _int(path, f"{where}.eval_every", sub["eval_every"], 0)
+        out[algo] = dict(sub)
+    return out
+
+
+def load_suite(
+    name_or_path: str | Path,
+    algorithms: Callable[[str], None] | Collection[str] | None = None,
+) -> Suite:
+    """Load and validate a suite by name (``quick``) or path.
+
+    Args:
+        name_or_path: a built-in suite name or a path to a suite TOML file.
+        algorithms: how to validate algorithm names: a callable raising ``KeyError`` /
+            ``ValueError`` / ``ImportError`` for an unknown name, or a collection of known
+            names. ``None`` (the default) asks the algorithms registry
+            (:func:`switched_marl.bench.execute.check_algorithm`).
+
+    Raises:
+        SuiteError: naming the file, the field and the value, for any invalid entry.
+    """
+    path = suite_path(name_or_path)
+    try:
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
+    except tomllib.TOMLDecodeError as exc:
+        raise SuiteError(f"{path}: not valid TOML: {exc}") from exc
+    for key in data:
+        if key not in _TOP_KEYS | {"algorithm"}:
+            allowed = sorted(_TOP_KEYS | {"algorithm"})
+            raise _err(path, key, data[key], f"unknown key (allowed: {', '.join(allowed)})")
+    for key in sorted(_TOP_KEYS):
+        if key not in data:
+            raise SuiteError(f"{path}: missing required field {key!r}")
+    name = data["name"]
+    if not isinstance(name, str) or name != path.stem:
+        raise _err(path, "name", name, f"must be a string equal to the file's stem {path.stem!r}")
+    if not isinstance(data["description"], str) or not data["description"].strip():
+        raise _err(path, "description", data["description"], "must be a non-empty string")
+    envs = _names(path, "envs", data["envs"])
+    algos = _names(path, "algorithms", data["algorithms"])
+    _check_envs(path, envs)
+    _check_algorithms(path, algos, algorithms)
+    per_algorithm = _per_algorithm(path, data.get("algorithm", {}), algos)
+    if algorithms is None:
+        _check_configs(path, envs, algos, per_algorithm)
+    return Suite(
+        name=name,
+        description=data["description"].strip(),
+        envs=tuple(envs),
+        algorithms=tuple(algos),
+        seeds=_seeds(path, data["seeds"]),
+        episodes=_int(path, "episodes", data["episodes"], 1),
+        eval_every=_int(path, "eval_every", data["eval_every"], 0),
+        path=path,
+        per_algorithm=per_algorithm,
+    )

@@ -1,0 +1,365 @@
+"""Benchmarks: suite validation, the results store, the runner (resume, failures, a real
+SIGKILL mid-suite), the leaderboard, export and plots.
+
+The runs here are made by :func:`fixture_execute`, a test executor that does real work on
+the catalogue systems (open-loop rollouts with ``system.rollout``) instead of training, so
+the infrastructure is tested in seconds; ``execute_run`` itself is covered by one tiny run.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import sqlite3
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from switched_marl.bench.leaderboard import build_leaderboard, scores_module
+from switched_marl.bench.render import render
+from switched_marl.bench.runner import run_specs
+from switched_marl.bench.spec import RunOutcome, RunSpec
+from switched_marl.bench.store import SCHEMA_VERSION, DuplicateRunError, ResultsStore, StoreError
+from switched_marl.bench.suite import SuiteError, load_suite
+from switched_marl.catalogue import load_system
+
+REPO = Path(__file__).resolve().parents[1]
+FAKE_ALGOS = ("alpha", "beta", "ddpg")
+
+
+def fixture_execute(spec: RunSpec) -> RunOutcome:
+    """A test executor: the 'policy' after e episodes is the constant control that pulls
+    x0 toward 0 with a gain growing with e; J by ``system.rollout``. ``overrides``:
+    ``sleep`` (s), ``fail`` = ``raise`` | ``crash`` | ``diverge``, ``gain``."""
+    start = time.perf_counter()
+    fail = spec.overrides.get("fail")
+    if fail == "raise":
+        raise RuntimeError(f"fixture failure in {spec.label}")
+    if fail == "crash":
+        os._exit(3)
+    system = load_system(spec.env_id)
+    rng = np.random.default_rng(spec.seed)
+    gain = float(spec.overrides.get("gain", 1.0)) * (1 + 0.1 * rng.standard_normal())
+    curve = []
+    step = spec.eval_every or spec.episodes
+    for episode in [*range(0, spec.episodes, step), spec.episodes]:
+        u = -gain * (episode / spec.episodes) * system.x0[: system.control_dim]
+        controls = np.tile(u, (system.horizon, 1))
+        curve.append((episode, float(system.rollout(controls)["J"])))
+    time.sleep(float(spec.overrides.get("sleep", 0.0)))
+    final_J = float("inf") if fail == "diverge" else curve[-1][1]
+    return RunOutcome(
+        status="ok",
+        final_J=final_J,
+        curve=curve,
+        wall_time_s=time.perf_counter() - start,
+        agent_stats={"all": {"updates": spec.episodes}},
+        extra={"controls": controls.tolist()},
+    )
+
+
+def write_suite(tmp: Path, name: str, body: str) -> Path:
+    path = tmp / f"{name}.toml"
+    path.write_text(f'name = "{name}"\ndescription = "test suite"\n' + body)
+    return path
+
+
+BASE = 'envs = ["FO-v0", "MR-v0"]\nalgorithms = ["alpha", "ddpg"]\nseeds = 2\nepisodes = 20\neval_every = 5\n'
+
+
+# -- suites -------------------------------------------------------------------------------
+def test_builtin_suites_are_valid() -> None:
+    for name in ("quick", "paper", "standard"):
+        suite = load_suite(name)
+        runs = suite.runs()
+        assert len(runs) == len(suite.envs) * len(suite.algorithms) * len(suite.seeds)
+        assert len({r.key for r in runs}) == len(runs)
+    quick = load_suite("quick")
+    assert quick.envs == ("FO-v0", "MR-v0") and len(quick.seeds) == 2
+
+
+@pytest.mark.parametrize(
+    ("body", "words"),
+    [
+        (BASE + "episods = 3\n", ["'episods'", "unknown key"]),
+        (BASE.replace('"MR-v0"', '"MR-v9"'), ["envs[1]", "'MR-v9'", "MR-v0"]),
+        (BASE.replace('"ddpg"', '"dqn"'), ["algorithms[1]", "'dqn'"]),
+        (BASE.replace("seeds = 2", "seeds = 0"), ["'seeds'", ">= 1"]),
+        (BASE.replace("episodes = 20", "episodes = -1"), ["'episodes'", "-1"]),
+        (BASE.replace("eval_every = 5\n", ""), ["missing", "'eval_every'"]),
+        (BASE + '[algorithm.gamma]\npreset = "x"\n', ["algorithm.gamma", "not in 'algorithms'"]),
+        (BASE + "[algorithm.alpha]\nlr = 1\n", ["algorithm.alpha.lr", "unknown key"]),
+        (BASE + '[algorithm.alpha]\npreset = "nope"\n', ["'preset'", "'nope'", "no such preset"]),
+        ("envs = [", ["not valid TOML"]),
+    ],
+)
+def test_suite_errors_name_file_field_value(tmp_path: Path, body: str, words: list[str]) -> None:
+    path = write_suite(tmp_path, "bad", body)
+    with pytest.raises(SuiteError) as info:
+        load_suite(path, algorithms=FAKE_ALGOS)
+    message = str(info.value)
+    assert str(path) in message
+    for word in words:
+        assert word in message
+
+
+def test_suite_registry_validation(tmp_path: Path) -> None:
+    path = write_suite(tmp_path, "reg", BASE.replace('"alpha"', '"smadpg"'))
+    with pytest.raises(SuiteError, match=r"algorithms\[0\].*smadpg.*smaddpg"):
+        load_suite(path)
+    bad = BASE.replace('"alpha"', '"smaddpg"') + "[algorithm.smaddpg]\noverrides = { bogus = 1 }\n"
+    with pytest.raises(SuiteError, match=r"algorithm\.smaddpg.*bogus"):
+        load_suite(write_suite(tmp_path, "reg2", bad))
+    name_mismatch = tmp_path / "other.toml"
+    name_mismatch.write_text('name = "nope"\ndescription = "d"\n' + BASE)
+    with pytest.raises(SuiteError, match="stem"):
+        load_suite(name_mismatch, algorithms=FAKE_ALGOS)
+
+
+def test_config_hash_tracks_config_not_seed(tmp_path: Path) -> None:
+    a = load_suite(write_suite(tmp_path, "h", BASE), algorithms=FAKE_ALGOS).runs()
+    b = load_suite(
+        write_suite(tmp_path, "h", BASE.replace("episodes = 20", "episodes = 21")),
+        algorithms=FAKE_ALGOS,
+    ).runs()
+    assert a[0].config_hash == a[1].config_hash  # seeds 0 and 1
+    assert a[0].config_hash != b[0].config_hash
+
+
+# -- store --------------------------------------------------------------------------------
+def test_store_schema_transactions_uniqueness(tmp_path: Path) -> None:
+    path = tmp_path / "s.sqlite"
+    spec = RunSpec("t", "FO-v0", "alpha", 0, 10, 5, config_hash="h")
+    with ResultsStore(path) as store:
+        assert store.schema_version == SCHEMA_VERSION
+        from switched_marl.bench.runner import provenance
+
+        prov = provenance()
+        failed = RunOutcome.failed("exception", "boom")
+        store.record(spec, failed, prov, env_card_hash="c", env_version=0)
+        ok = fixture_execute(spec)
+        run_id = store.record(spec, ok, prov, env_card_hash="c", env_version=0)  # replaces
+        with pytest.raises(DuplicateRunError):
+            store.record(spec, ok, prov, env_card_hash="c", env_version=0)
+        # a failing write (bad curve point) leaves neither run nor curve behind
+        bad = RunOutcome(status="ok", final_J=1.0, curve=[(0, 1.0), (0, 2.0)])
+        other = RunSpec("t", "FO-v0", "alpha", 1, 10, 5, config_hash="h")
+        with pytest.raises(sqlite3.IntegrityError):
+            store.record(other, bad, prov, env_card_hash="c", env_version=0)
+        (rec,) = store.runs()
+        assert rec.id == run_id and rec.status == "ok" and rec.curve == ok.curve
+        assert rec.package_version and rec.machine["cpu_count"] and rec.env_card_hash == "c"
+    conn = sqlite3.connect(path)
+    assert conn.execute("PRAGMA journal_mode").fetchone()[0] == "wal"
+    assert conn.execute("SELECT COUNT(*) FROM curves").fetchone()[0] == len(ok.curve)
+    conn.execute("UPDATE meta SET value='99' WHERE key='schema_version'")
+    conn.commit()
+    conn.close()
+    with pytest.raises(StoreError, match="newer"):
+        ResultsStore(path)
+
+
+# -- runner -------------------------------------------------------------------------------
+def test_runner_records_failures_and_resumes(tmp_path: Path) -> None:
+    body = (
+        'envs = ["FO-v0"]\nalgorithms = ["alpha", "beta", "ddpg"]\nseeds = 2\n'
+        "episodes = 10\neval_every = 5\n"
+        '[algorithm.alpha]\noverrides = { fail = "raise" }\n'
+        '[algorithm.beta]\noverrides = { fail = "diverge" }\n'
+    )
+    suite = load_suite(write_suite(tmp_path, "f", body), algorithms=FAKE_ALGOS)
+    with ResultsStore(tmp_path / "s.sqlite") as store:
+        kw = dict(executor=fixture_execute, workers=2, progress=False, fresh_process_per_run=False)
+        report = run_specs(suite.runs(), store, **kw)
+        assert (report.ok, report.failed, report.skipped) == (2, 4, 0)
+        reasons = {(r.algo, r.reason) for r in store.runs() if r.status == "failed"}
+        assert reasons == {("alpha", "exception"), ("beta", "diverged")}
+        assert "fixture failure" in next(r.message for r in store.runs() if r.algo == "alpha")
+        again = run_specs(suite.runs(), store, **kw)
+        assert (again.ok, again.failed, again.skipped) == (0, 0, 6)
+        retry = run_specs(suite.runs(), store, retry_failed=True, **kw)
+        assert retry.skipped == 2 and retry.failed == 4 and store.count() == 6
+
+
+def test_worker_death_is_recorded_and_suite_goes_on(tmp_path: Path) -> None:
+    body = (
+        'envs = ["FO-v0"]\nalgorithms = ["alpha", "ddpg"]\nseeds = 1\nepisodes = 10\n'
+        'eval_every = 5\n[algorithm.alpha]\noverrides = { fail = "crash" }\n'
+    )
+    suite = load_suite(write_suite(tmp_path, "c", body), algorithms=FAKE_ALGOS)
+    with ResultsStore(tmp_path / "s.sqlite") as store:
+        report = run_specs(suite.runs(), store, executor=fixture_execute, workers=2, progress=False)
+        status = {r.algo: (r.status, r.reason) for r in store.runs()}
+    assert status == {"alpha": ("failed", "worker_died"), "ddpg": ("ok", "")}
+    assert report.ok == 1 and report.failed == 1
+
+
+def _bench_cmd(suite: Path, store: Path) -> list[str]:
+    return [
+        sys.executable,
+        "-m",
+        "switched_marl.bench.cli",
+        "bench",
+        "--suite",
+        str(suite),
+        "--store",
+        str(store),
+        "--executor",
+        "test_bench:fixture_execute",
+        "--workers",
+        "2",
+        "--no-plots",
+        "--no-progress",
+    ]
+
+
+def test_sigkill_mid_suite_then_resume(tmp_path: Path) -> None:
+    body = (
+        BASE
+        + "[algorithm.alpha]\noverrides = { sleep = 0.3 }\n[algorithm.ddpg]\noverrides = { sleep = 0.3 }\n"
+    )
+    suite_file = write_suite(tmp_path, "kill", body)
+    store_path = tmp_path / "kill.sqlite"
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(REPO / "tests"), str(REPO)])}
+    proc = subprocess.Popen(
+        _bench_cmd(suite_file, store_path),
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+    )
+    deadline = time.monotonic() + 60
+    stored = 0
+    while time.monotonic() < deadline and proc.poll() is None:
+        if store_path.exists():
+            with sqlite3.connect(store_path, timeout=5) as conn:
+                try:
+                    stored = conn.execute("SELECT COUNT(*) FROM runs").fetchone()[0]
+                except sqlite3.OperationalError:
+                    stored = 0
+            if stored >= 2:
+                break
+        time.sleep(0.05)
+    assert proc.poll() is None, proc.stdout.read().decode()  # killed while still running
+    proc.send_signal(signal.SIGKILL)
+    proc.wait(10)
+    proc.stdout.close()
+    with ResultsStore(store_path) as store:
+        before = {(r.env_id, r.algo, r.seed): r.curve for r in store.runs()}
+    assert 2 <= len(before) < 8
+    done = subprocess.run(
+        _bench_cmd(suite_file, store_path), env=env, capture_output=True, text=True, timeout=120
+    )
+    assert done.returncode == 0, done.stdout + done.stderr
+    assert f"{len(before)} already in" in done.stdout
+    with sqlite3.connect(store_path) as conn:
+        n, distinct = conn.execute(
+            "SELECT COUNT(*), COUNT(DISTINCT suite || env_id || algo || seed || config_hash) FROM runs"
+        ).fetchone()
+        assert n == distinct == 8
+        assert conn.execute("SELECT COUNT(*) FROM runs WHERE status != 'ok'").fetchone()[0] == 0
+    with ResultsStore(store_path) as store:
+        after = {(r.env_id, r.algo, r.seed): r.curve for r in store.runs()}
+    assert all(after[k] == v for k, v in before.items())  # nothing lost or rewritten
+    assert all(len(c) == 5 for c in after.values())  # 0, 5, 10, 15, 20
+
+
+# -- leaderboard, export, plots -------------------------------------------------------------
+@pytest.fixture(scope="module")
+def filled_store(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict]:
+    tmp = tmp_path_factory.mktemp("lb")
+    body = BASE.replace('"alpha", "ddpg"', '"alpha", "beta", "ddpg"').replace(
+        "seeds = 2", "seeds = 3"
+    )
+    body += "[algorithm.alpha]\noverrides = { gain = 1.0 }\n[algorithm.beta]\noverrides = { gain = 0.5 }\n"
+    body += "[algorithm.ddpg]\noverrides = { gain = 0.2 }\n"
+    suite = load_suite(write_suite(tmp, "lb", body), algorithms=FAKE_ALGOS)
+    path = tmp / "lb.sqlite"
+    with ResultsStore(path) as store:
+        run_specs(
+            suite.runs(),
+            store,
+            executor=fixture_execute,
+            workers=1,
+            progress=False,
+            fresh_process_per_run=False,
+        )
+        refs = {}
+        for env_id in suite.envs:
+            j_zero = load_system(env_id).zero_control_cost()
+            best = min(r.final_J for r in store.runs() if r.env_id == env_id)
+            refs[env_id] = {"J_zero": j_zero, "J_star": 0.9 * best, "status": "optimal"}
+    return path, refs
+
+
+def test_leaderboard_from_store(filled_store: tuple[Path, dict]) -> None:
+    path, refs = filled_store
+    with ResultsStore(path) as store:
+        board = build_leaderboard(store, "lb", references=refs, reps=200)
+    assert [s.env_id for s in board.sections] == ["FO-v0", "MR-v0"]
+    fo = board.sections[0]
+    labels = [r.label for r in fo.rows]
+    assert labels == ["alpha", "beta", "ddpg", "zero control", "optimum J* (optimal)"]
+    alpha = fo.rows[0]
+    assert alpha.n_ok == 3 and alpha.n_failed == 0
+    assert alpha.J_ci[0] <= alpha.J_iqm <= alpha.J_ci[1]
+    assert alpha.J_mean < fo.rows[2].J_mean  # the bigger gain is better on FO
+    assert board.package_versions and fo.env_versions == [0] and len(fo.card_hashes) == 1
+    agg = {a.algo: a for a in board.aggregate}
+    assert agg["alpha"].poi is not None and agg["ddpg"].poi is None
+    assert agg["alpha"].poi_ci[0] <= agg["alpha"].poi <= agg["alpha"].poi_ci[1] <= 1.0
+    if scores_module() is not None:
+        assert alpha.gap is not None and fo.rows[3].score == pytest.approx(0.0)
+        assert fo.rows[0].score > fo.rows[2].score and fo.rows[4].score == pytest.approx(1.0)
+        low, high = agg["alpha"].score_ci
+        assert low <= agg["alpha"].score_iqm <= high and agg["alpha"].n_runs == 6
+    else:
+        assert any("scores" in n for n in board.notes)
+    for fmt in ("table", "md", "csv", "latex"):
+        text = render(board, fmt)
+        assert "alpha" in text and "FO-v0" in text
+    md = render(board, "md")
+    assert "| alpha | 3 | 0 |" in md and "switched-marl 0." in md and "FO-v0 v0" in md
+
+
+def test_export_formats(filled_store: tuple[Path, dict]) -> None:
+    from switched_marl.bench.export import CSV_COLUMNS, export_csv, marl_eval_data
+
+    path, refs = filled_store
+    with ResultsStore(path) as store:
+        lines = export_csv(store, "lb").splitlines()
+        data = marl_eval_data(store, "lb", refs)
+    assert lines[0].split(",") == CSV_COLUMNS and len(lines) == 1 + 18
+    run = data["switched_marl"]["FO-v0"]["alpha"]["run_0"]
+    assert run["step_0"]["step_count"] == 0 and run["step_4"]["step_count"] == 20
+    assert run["absolute_metrics"]["return"][0] == -run["absolute_metrics"]["cost_J"][0]
+    json.dumps(data)
+
+
+def test_plots(filled_store: tuple[Path, dict], tmp_path: Path) -> None:
+    from switched_marl.bench.plots import plot_all
+
+    path, refs = filled_store
+    with ResultsStore(path) as store:
+        files = plot_all(store, tmp_path, "lb", references=refs)
+    names = {f.name for f in files}
+    assert {"curves_FO-v0.png", "curves_FO-v0.pdf", "controls_MR-v0.png"} <= names
+    if scores_module() is not None:
+        assert "performance_profile.png" in names
+    assert all(f.stat().st_size > 1000 for f in files)
+
+
+def test_execute_run_trains_a_tiny_run() -> None:
+    from switched_marl.bench.execute import execute_run
+
+    spec = RunSpec(
+        "t", "FO-v0", "smaddpg", 0, episodes=2, eval_every=1, overrides={"frames_per_batch": 100}
+    )
+    outcome = execute_run(spec)
+    assert outcome.status == "ok", outcome.message
+    assert [e for e, _ in outcome.curve] == [0, 1, 2]
+    assert outcome.agent_stats and len(outcome.extra["controls"]) == load_system("FO-v0").horizon
