@@ -1,0 +1,59 @@
+"""Reference optimum: recomputation of the fast cases, paper numbers, replay of every card."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from switched_marl.catalogue import env_ids, load_system
+from switched_marl.optimal.continuous import continuous_one_switch
+from switched_marl.optimal.scores import normalized_score, optimality_gap
+from switched_marl.optimal.search import solve_discrete
+from switched_marl.optimal.store import load_trajectory, replay_controls
+
+COMPUTED = [e for e in env_ids() if load_system(e).reference.get("status", "pending") != "pending"]
+
+
+@pytest.mark.parametrize(
+    ("env_id", "tau", "J"), [("EX1-v0", "0.4694", "1.0209"), ("FO-v0", "0.3132", "6.5274")]
+)
+def test_paper_numbers(env_id: str, tau: str, J: str) -> None:
+    cont = continuous_one_switch(load_system(env_id))
+    assert f"{cont.tau:.4f}" == tau
+    assert f"{cont.J:.4f}" == J
+
+
+@pytest.mark.parametrize("env_id", ["FO-v0", "EX1-v0"])
+def test_recompute_fast_cases(env_id: str) -> None:
+    system = load_system(env_id)
+    ref = system.reference
+    opt = solve_discrete(system, time_limit=120.0)
+    assert opt.status == "optimal"
+    assert opt.J_upper == pytest.approx(ref["J_infimum"], rel=1e-7)
+    assert opt.J_lower <= ref["J_star"] <= opt.J_upper * (1 + 1e-6)
+    assert ref["status"] == "optimal"
+
+
+@pytest.mark.parametrize("env_id", COMPUTED)
+def test_replay_matches_stored_optimum(env_id: str) -> None:
+    ref = load_system(env_id).reference
+    assert replay_controls(env_id) == pytest.approx(ref["J_star"], rel=1e-8)
+    traj = load_trajectory(env_id)
+    names = load_system(env_id).region_names
+    seq = [name for name, n in ref["mode_sequence"] for _ in range(n)]
+    assert [names[q] for q in traj["region"]] == seq
+    assert ref["lower_bound"] <= ref["J_star"] < ref["J_zero"]
+    if ref["status"] != "optimal":
+        assert "UPPER BOUND" in ref["note"]
+
+
+def test_scores() -> None:
+    assert optimality_gap(2.0, 1.0) == 1.0
+    assert normalized_score(1.0, 3.0, 1.0) == 1.0
+    assert normalized_score(3.0, 3.0, 1.0) == 0.0
+    with pytest.raises(ValueError, match="J_star > 0"):
+        optimality_gap(1.0, 0.0)
+    with pytest.raises(ValueError, match="J_zero > J_star"):
+        normalized_score(1.0, 1.0, 1.0)
+    with pytest.raises(ValueError, match="finite"):
+        optimality_gap(np.nan, 1.0)
