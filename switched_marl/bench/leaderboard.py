@@ -18,6 +18,7 @@ that module the gap and score columns are empty and the leaderboard says why.
 from __future__ import annotations
 
 import math
+import warnings
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
@@ -194,6 +195,19 @@ def build_leaderboard(
         reps: bootstrap replications (the CIs use a fixed random state, so a leaderboard
             is reproducible from its store).
     """
+    with warnings.catch_warnings():
+        # rliable passes random_state to arch, which calls it deprecated; the fixed
+        # RandomState is what makes a leaderboard reproducible from its store.
+        warnings.filterwarnings("ignore", "random_state is deprecated", FutureWarning)
+        return _build(store, suite, references, reps)
+
+
+def _build(
+    store: ResultsStore,
+    suite: str | None,
+    references: Mapping[str, Mapping[str, Any]] | None,
+    reps: int,
+) -> Leaderboard:
     runs = store.runs(suite)
     scores = scores_module()
     notes: list[str] = []
