@@ -59,6 +59,14 @@ def add_train_parser(subparsers: Any) -> argparse.ArgumentParser:
 
 def run_train(args: argparse.Namespace) -> int:
     """Run ``train`` from parsed arguments; prints the final evaluation; exit status."""
+    import logging
+    import warnings
+
+    # TorchRL logs every replay-buffer allocation at INFO, and its PettingZoo wrapper warns
+    # about a version it was not tested with (no functional problem): noise on a CLI.
+    logging.getLogger("torchrl").setLevel(logging.WARNING)
+    warnings.filterwarnings("ignore", message=".*tested using version.*")
+
     from switched_marl.algorithms.base import TrainConfig
     from switched_marl.algorithms.presets import PresetError
     from switched_marl.algorithms.runner import train

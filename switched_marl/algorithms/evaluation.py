@@ -3,8 +3,9 @@
 The deterministic policy (:meth:`Algorithm.act`) is run from the card's x0 over the float64
 numpy simulator, so J is exact in double precision: at each step the policy sees the
 float32 observation ``[x, t]`` that the envs give it, and the system advances in float64.
-Reported: J, the optimality gap ``(J - J*) / |J*|`` and the normalised score
-``(J_zero - J) / (J_zero - J*)`` when the card has a reference J*, the mode sequence with
+Reported: J, the optimality gap ``J / J* - 1`` and the normalised score
+``(J_zero - J) / (J_zero - J*)`` (``switched_marl.optimal.scores``) when the card has a
+reference J* (status ``optimal`` or ``upper_bound``), the mode sequence with
 switching times, and the visits per region.
 """
 
@@ -62,17 +63,21 @@ def reference_scores(system: SwitchedSystem, J: float) -> tuple[float, float | N
     if J_star is None or not math.isfinite(J):
         return J_zero, None, None
     try:
-        from switched_marl.optimal import scores  # type: ignore[attr-defined]
-
-        return (
-            J_zero,
-            float(scores.optimality_gap(J, J_star)),
-            float(scores.normalized_score(J, J_zero, J_star)),
-        )
-    except (ImportError, AttributeError, TypeError):
-        gap = (J - J_star) / abs(J_star) if J_star != 0 else J - J_star
+        from switched_marl.optimal import scores
+    except ImportError:
+        gap = (J - J_star) / abs(J_star) if J_star != 0 else None
         denom = J_zero - J_star
-        return J_zero, gap, ((J_zero - J) / denom if denom != 0 else None)
+        return J_zero, gap, ((J_zero - J) / denom if denom > 0 else None)
+    out: list[float | None] = []
+    for fn, args in (
+        (scores.optimality_gap, (J, J_star)),
+        (scores.normalized_score, (J, J_zero, J_star)),
+    ):
+        try:
+            out.append(float(fn(*args)))
+        except ValueError:  # undefined for this reference (e.g. J_star <= 0)
+            out.append(None)
+    return J_zero, out[0], out[1]
 
 
 def evaluate(system: SwitchedSystem, algorithm: Any, max_abs_state: float = 1e6) -> Evaluation:

@@ -249,6 +249,8 @@ def _run(
         }
         if not final or not curve or curve[-1]["episode"] != episodes:
             curve.append(row)
+        if out_dir is not None:  # rewritten at every evaluation, so long runs can be watched
+            _write_curve(out_dir, curve)
         if log is not None:
             for key in ("J", "gap", "normalized_score", "train_return"):
                 if isinstance(row[key], float) and math.isfinite(row[key]):
@@ -343,13 +345,17 @@ def _versions() -> dict[str, str]:
     }
 
 
-def _write_outputs(out_dir: Path, summary: dict, curve: list[dict], algorithm: Any) -> None:
-    (out_dir / "summary.json").write_text(json.dumps(_jsonable(summary), indent=2) + "\n")
+def _write_curve(out_dir: Path, curve: list[dict]) -> None:
     (out_dir / "curve.json").write_text(json.dumps(_jsonable(curve), indent=2) + "\n")
     with open(out_dir / "curve.csv", "w", newline="") as fh:
         writer = csv.DictWriter(fh, fieldnames=list(curve[0]) if curve else ["episode"])
         writer.writeheader()
         writer.writerows(curve)
+
+
+def _write_outputs(out_dir: Path, summary: dict, curve: list[dict], algorithm: Any) -> None:
+    (out_dir / "summary.json").write_text(json.dumps(_jsonable(summary), indent=2) + "\n")
+    _write_curve(out_dir, curve)
     torch.save(algorithm.state_dicts(), out_dir / "policy.pt")
 
 
