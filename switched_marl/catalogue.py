@@ -12,7 +12,7 @@ from pathlib import Path
 
 from switched_marl.systems import SwitchedSystem, load_card
 
-__all__ = ["card_path", "data_dir", "env_ids", "load_system"]
+__all__ = ["as_system", "card_path", "data_dir", "env_ids", "load_system"]
 
 _PACKAGE = Path(__file__).resolve().parent
 
@@ -58,3 +58,12 @@ def load_system(env_id: str) -> SwitchedSystem:
     """Load (and cache) the validated system of catalogue id ``env_id``."""
     path = card_path(env_id)
     return _load(str(path), path.stat().st_mtime_ns)
+
+
+def as_system(env: str | SwitchedSystem) -> SwitchedSystem:
+    """Accept a catalogue id or an already loaded system (what every adapter takes)."""
+    if isinstance(env, SwitchedSystem):
+        return env
+    if isinstance(env, str):
+        return load_system(env)
+    raise TypeError(f"expected an environment id or a SwitchedSystem, got {type(env).__name__}")

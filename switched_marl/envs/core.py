@@ -13,19 +13,10 @@ from typing import Any
 import numpy as np
 from gymnasium import spaces
 
-from switched_marl.catalogue import load_system
+from switched_marl.catalogue import as_system
 from switched_marl.systems import SwitchedSystem
 
 __all__ = ["Episode", "as_system"]
-
-
-def as_system(env: str | SwitchedSystem) -> SwitchedSystem:
-    """Accept a catalogue id or an already loaded system."""
-    if isinstance(env, SwitchedSystem):
-        return env
-    if isinstance(env, str):
-        return load_system(env)
-    raise TypeError(f"expected an environment id or a SwitchedSystem, got {type(env).__name__}")
 
 
 class Episode:

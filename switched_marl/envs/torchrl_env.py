@@ -50,18 +50,10 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-from switched_marl.catalogue import load_system
+from switched_marl.catalogue import as_system
 from switched_marl.systems import SwitchedSystem
 
 __all__ = ["SwitchedTorchEnv"]
-
-
-def _as_system(env: str | SwitchedSystem) -> SwitchedSystem:
-    if isinstance(env, SwitchedSystem):
-        return env
-    if isinstance(env, str):
-        return load_system(env)
-    raise TypeError(f"expected an environment id or a SwitchedSystem, got {type(env).__name__}")
 
 
 class SwitchedTorchEnv(EnvBase):
@@ -96,7 +88,7 @@ class SwitchedTorchEnv(EnvBase):
         validate_actions: bool = True,
         x0: Any = None,
     ) -> None:
-        system = _as_system(env)
+        system = as_system(env)
         if isinstance(batch_size, int):
             batch_size = (batch_size,)
         batch_size = torch.Size(batch_size)
