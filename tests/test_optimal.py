@@ -7,6 +7,7 @@ import pytest
 
 from switched_marl.catalogue import env_ids, load_system
 from switched_marl.optimal.continuous import continuous_one_switch
+from switched_marl.optimal.qp import box_exit_cost, search_box
 from switched_marl.optimal.scores import normalized_score, optimality_gap
 from switched_marl.optimal.search import solve_discrete
 from switched_marl.optimal.store import load_trajectory, replay_controls
@@ -27,11 +28,33 @@ def test_paper_numbers(env_id: str, tau: str, J: str) -> None:
 def test_recompute_fast_cases(env_id: str) -> None:
     system = load_system(env_id)
     ref = system.reference
-    opt = solve_discrete(system, time_limit=120.0)
+    opt = solve_discrete(system, time_limit=60.0)
     assert opt.status == "optimal"
-    assert opt.J_upper == pytest.approx(ref["J_infimum"], rel=1e-7)
+    assert opt.J_upper == pytest.approx(ref["J_infimum"], rel=1e-9)
     assert opt.J_lower <= ref["J_star"] <= opt.J_upper * (1 + 1e-6)
+    # the search box is justified: leaving it costs more than the optimum
+    assert opt.exit_cost == pytest.approx(ref["box_exit_bound"], rel=1e-12)
+    assert opt.exit_cost > opt.J_upper
     assert ref["status"] == "optimal"
+
+
+@pytest.mark.parametrize("env_id", ["FO-v0", "EX1-v0", "MR-v0", "YOYO-v0"])
+def test_box_exit_cost_bounds_trajectories_that_leave(env_id: str) -> None:
+    system = load_system(env_id)
+    bound = box_exit_cost(system)
+    lo, hi = search_box(system)
+    rng = np.random.default_rng(0)
+    N, m = system.horizon, system.control_dim
+    left = 0
+    for scale in (1.0, 1e3):  # random controls, and bang-bang ones (clipped)
+        for _ in range(20):
+            u = np.clip(scale * rng.standard_normal((N, m)), system.u_low, system.u_high)
+            roll = system.rollout(u)
+            if np.any((roll["x"][1:] < lo) | (roll["x"][1:] > hi)):
+                left += 1
+                assert roll["J"] >= bound
+    if bound == np.inf:
+        assert left == 0
 
 
 @pytest.mark.parametrize("env_id", COMPUTED)
@@ -43,6 +66,11 @@ def test_replay_matches_stored_optimum(env_id: str) -> None:
     seq = [name for name, n in ref["mode_sequence"] for _ in range(n)]
     assert [names[q] for q in traj["region"]] == seq
     assert ref["lower_bound"] <= ref["J_star"] < ref["J_zero"]
+    # the state-domain restriction is stated, and the bound is the unrestricted one
+    assert "searched in the box" in ref["method"]
+    assert ref["lower_bound"] <= min(ref["lower_bound_in_box"], ref["box_exit_bound"]) + 1e-12
+    if ref["status"] == "optimal":
+        assert ref["box_exit_bound"] > ref["J_infimum"]
     if ref["status"] != "optimal":
         assert "UPPER BOUND" in ref["note"]
 

@@ -9,12 +9,15 @@ Writes ``benchmarks/results/perf/optimum.md`` (J*, lower bound, J_zero, status, 
 from __future__ import annotations
 
 import argparse
+import os
 import platform
+import sys
 import time
 from pathlib import Path
 
 from switched_marl.catalogue import env_ids, load_system
 from switched_marl.optimal.dp import grid_dp_1d
+from switched_marl.optimal.qp import solver_version
 from switched_marl.optimal.store import compute_reference, write_reference
 
 OUT = Path(__file__).resolve().parents[1] / "results" / "perf" / "optimum.md"
@@ -23,13 +26,17 @@ OUT = Path(__file__).resolve().parents[1] / "results" / "perf" / "optimum.md"
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("env_ids", nargs="*")
-    parser.add_argument("--time-limit", type=float, default=120.0)
+    parser.add_argument("--time-limit", type=float, default=100.0)
+    parser.add_argument(
+        "--grid-time-limit", type=float, default=60.0, help="budget per GRID-k card (s)"
+    )
     parser.add_argument("--write", action="store_true")
     args = parser.parse_args()
     rows = []
     for env_id in args.env_ids or env_ids():
+        limit = args.grid_time_limit if env_id.startswith("GRID-") else args.time_limit
         t0 = time.perf_counter()
-        ref, arrays = compute_reference(env_id, time_limit=args.time_limit)
+        ref, arrays = compute_reference(env_id, time_limit=limit)
         seconds = time.perf_counter() - t0
         if args.write:
             write_reference(env_id, ref, arrays)
@@ -42,19 +49,30 @@ def main() -> None:
         cont = ref.get("J_star_continuous")
         rows.append(
             f"| {env_id} | {ref['J_star']:.10g} | {ref['lower_bound']:.10g} | "
+            f"{ref['lower_bound_in_box']:.10g} | {ref['box_exit_bound']:.6g} | "
             f"{'' if cont is None else f'{cont:.6f}'} | {ref['J_zero']:.8g} | "
-            f"{ref['status']} | {ref['nodes']} | {seconds:.1f} | {dp} |"
+            f"{ref['status']} | {ref['nodes']} | {limit:.0f} | {seconds:.1f} | {dp} |"
         )
         print(rows[-1], flush=True)
     head = [
         "# Reference optimum: time per system",
         "",
-        f"Machine: {platform.machine()}, {platform.processor() or 'cpu'}; "
-        f"budget {args.time_limit:.0f} s per system.",
+        f"Machine: {platform.machine()} {platform.processor() or 'cpu'}, "
+        f"{os.cpu_count()} cores (shared; load average at the end "
+        f"{', '.join(f'{v:.1f}' for v in os.getloadavg())}), Python "
+        f"{platform.python_version()}, {solver_version()}.",
         "",
-        "| env | J* (discrete) | certified lower bound | J* continuous | J_zero | status "
-        "| B&B nodes | seconds | grid DP cross-check (rel.) |",
-        "|---|---|---|---|---|---|---|---|---|",
+        f"Command: `python benchmarks/perf/optimum.py {' '.join(sys.argv[1:])}`",
+        "",
+        "Lower bound: certified for the unrestricted env problem, min(bound in the search "
+        "box, box exit bound); the box bound alone holds only inside the search box. "
+        "Status `optimal` only where the unrestricted bound closes the gap (rel. 1e-6); "
+        "`upper_bound` rows give the best trajectory found.",
+        "",
+        "| env | J* (discrete) | certified lower bound | lower bound in box | box exit bound "
+        "| J* continuous | J_zero | status | B&B nodes | budget s | seconds "
+        "| grid DP cross-check (rel.) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     OUT.parent.mkdir(parents=True, exist_ok=True)
     OUT.write_text("\n".join(head + rows) + "\n", encoding="utf-8")

@@ -407,12 +407,19 @@ class HullRelaxation:
             self._settings.iterative_refinement_enable = False
         res = clarabel.DefaultSolver(self.P, self.q, self.A, b, self._cones, self._settings).solve()
         status = str(res.status)
+        if status != "Solved":  # retry with iterative refinement (Clarabel's defaults)
+            res = clarabel.DefaultSolver(
+                self.P, self.q, self.A, b, self._cones, _settings()
+            ).solve()
+            status = str(res.status)
         if not status.endswith("Solved"):  # Solved or AlmostSolved
             return QPResult(False, np.inf, np.inf, status=status)
         z = np.asarray(res.x)
         J = float(res.obj_val)
         dual = float(getattr(res, "obj_val_dual", J))
-        lower = min(J, dual) - _gap_slack(J)
+        # AlmostSolved meets only Clarabel's reduced tolerances: a wider slack
+        slack = _gap_slack(J) if status == "Solved" else 1e-4 * (1.0 + abs(J))
+        lower = min(J, dual) - slack
         lam = z[self._lam]
         u = z[self._um[:, :, None] + np.arange(s.control_dim)].sum(axis=1)
         x = np.vstack([self.x0, z[self._xk[:, None] + np.arange(s.state_dim)]])
@@ -479,3 +486,55 @@ class _Triplets:
 
     def matrix(self, ncols: int) -> sp.csc_matrix:
         return sp.csc_matrix((self.v, (self.r, self.c)), shape=(self.rows, ncols))
+
+
+def box_exit_cost(system: SwitchedSystem) -> float:
+    """A lower bound on J of every trajectory (any controls in bounds) leaving :func:`search_box`.
+
+    The searches restrict ``x_1..x_N`` to the search box; this bound is what makes that
+    restriction harmless. A state outside the box has ``|x|_2 >= rho``, the distance from the
+    origin to the box's nearest face. Every Euler step satisfies
+    ``|x_{k+1}| <= f |x_k| + dt beta`` with ``f = max_i ||I + dt A_i||_2`` and
+    ``beta = max_i (||B_i||_2 |u|_max + |c_i|)`` over all modes, so the first step K at
+    which the state can reach ``rho`` from ``x0`` is bounded below, and the states before
+    it satisfy ``|x_{K-j}| >= s_j`` with ``s_0 = rho``, ``s_j = (s_{j-1} - dt beta) / f``.
+    Their stage costs give ``J >= dt/2 * lambda * sum_{j=1}^{K-1} s_j^2`` with ``lambda``
+    the smallest eigenvalue of every mode's Q. The global lower bound over the
+    unrestricted problem is ``min(bound in the box, this)``; when this exceeds the best J
+    found, the box cannot exclude a better solution. Returns ``inf`` when the box cannot be
+    left within the horizon and 0 when no bound holds (origin outside the box, unbounded
+    controls or a singular Q).
+    """
+    s = system
+    lo, hi = search_box(s)
+    if not (np.all(lo < 0.0) and np.all(hi > 0.0)):
+        return 0.0
+    u_abs = np.maximum(np.abs(np.asarray(s.u_low, float)), np.abs(np.asarray(s.u_high, float)))
+    if not np.all(np.isfinite(u_abs)):
+        return 0.0
+    rho = float(min((-lo).min(), hi.min()))
+    n, dt = s.state_dim, s.dt
+    f, beta, lam = 0.0, 0.0, np.inf
+    for reg in s.regions:
+        F = np.eye(n) + dt * np.asarray(reg.A, float)
+        f = max(f, float(np.linalg.norm(F, 2)))
+        bnorm = float(np.linalg.norm(np.atleast_2d(np.asarray(reg.B, float)), 2))
+        beta = max(beta, bnorm * float(np.linalg.norm(u_abs)) + float(np.linalg.norm(reg.c)))
+        Q = np.asarray(reg.Q, float)
+        lam = min(lam, float(np.linalg.eigvalsh(0.5 * (Q + Q.T)).min()))
+    if lam <= 0.0 or f <= 0.0:
+        return 0.0
+    r = float(np.linalg.norm(np.asarray(s.x0, float)))
+    K = None
+    for k in range(1, s.horizon + 1):
+        r = f * r + dt * beta
+        if r >= rho:
+            K = k
+            break
+    if K is None:
+        return np.inf
+    total, sj = 0.0, rho
+    for _ in range(1, K):
+        sj = max(0.0, (sj - dt * beta) / f)
+        total += sj * sj
+    return 0.5 * dt * lam * total

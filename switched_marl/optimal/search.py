@@ -7,8 +7,13 @@ every mode sequence compatible with the fixings. Nodes are explored best-bound f
 branched on the most fractional step. Upper bounds come from rounding relaxations into
 mode sequences, solving their QP (:class:`~switched_marl.optimal.qp.SequenceQP`), and a
 local search that moves each switch one step at a time. The search ends when the best
-bound is within ``rel_tol`` of the incumbent (status ``"optimal"``) or when the node or
-time budget is spent (status ``"upper_bound"``, with the certified lower bound).
+bound is within ``rel_tol`` of the incumbent or when the node or time budget is spent.
+
+States are searched in :func:`~switched_marl.optimal.qp.search_box`; the bound found there
+holds for the env's (unrestricted) problem only together with
+:func:`~switched_marl.optimal.qp.box_exit_cost`, the least cost of leaving the box. The
+certified lower bound is ``min(bound in the box, exit cost)``, and the status is
+``"optimal"`` only when that closes the gap (otherwise ``"upper_bound"``).
 
 Closed cells give the infimum; :func:`interior_solution` re-solves the incumbent's mode
 sequence with the cells shrunk by a margin so the stored controls, replayed through the
@@ -23,7 +28,13 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from switched_marl.optimal.qp import HullRelaxation, QPResult, SequenceQP, modes_of
+from switched_marl.optimal.qp import (
+    HullRelaxation,
+    QPResult,
+    SequenceQP,
+    box_exit_cost,
+    modes_of,
+)
 from switched_marl.systems import SwitchedSystem
 
 __all__ = ["DiscreteOptimum", "interior_solution", "runs", "solve_discrete"]
@@ -44,6 +55,10 @@ class DiscreteOptimum:
     seconds: float
     rel_tol: float
     log: list[str] = field(default_factory=list)
+    #: certified lower bound over trajectories inside the search box (conditional on it)
+    J_lower_box: float = np.nan
+    #: lower bound on J of every trajectory leaving the search box (:func:`box_exit_cost`)
+    exit_cost: float = np.nan
 
 
 def runs(labels: list[str]) -> list[list]:
@@ -220,10 +235,17 @@ def solve_discrete(
     global_lower = min(inc.J, pruned_min, open_min)
     if inc.best is None or inc.seq is None:
         raise RuntimeError(f"{s.id}: no feasible mode sequence found")
+    # the box bound and the exit bound together bound the unrestricted problem
+    box_lower = float(min(global_lower, inc.J))
+    exit_cost = box_exit_cost(s)
+    global_lower = min(box_lower, exit_cost)
     closed = gap_closed(global_lower) and uncertified == 0
     if uncertified:
         log.append(f"{uncertified} node relaxations failed numerically: not certified")
-    log.append(f"{nodes} nodes, lower {global_lower:.10g}, upper {inc.J:.10g}")
+    log.append(
+        f"{nodes} nodes, lower {global_lower:.10g} (in box {box_lower:.10g}, "
+        f"box exit {exit_cost:.6g}), upper {inc.J:.10g}"
+    )
     return DiscreteOptimum(
         env_id=s.id,
         status="optimal" if closed else "upper_bound",
@@ -236,6 +258,8 @@ def solve_discrete(
         seconds=time.perf_counter() - t0,
         rel_tol=rel_tol,
         log=log,
+        J_lower_box=box_lower,
+        exit_cost=float(exit_cost),
     )
 
 

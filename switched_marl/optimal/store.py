@@ -21,16 +21,45 @@ import numpy as np
 import tomli_w
 
 from switched_marl.catalogue import card_path, data_dir, load_system
-from switched_marl.optimal.qp import solver_version
+from switched_marl.optimal.qp import search_box, solver_version
 from switched_marl.optimal.search import interior_solution, runs, solve_discrete
 
-__all__ = ["compute_reference", "load_trajectory", "replay_controls", "write_reference"]
+__all__ = [
+    "compute_reference",
+    "domain_text",
+    "load_trajectory",
+    "replay_controls",
+    "write_reference",
+]
 
 METHOD = (
     "branch and bound over mode sequences: sharp (perspective convex-hull) relaxation "
     "bounds, fixed-sequence QP incumbents, switch local search; stored controls re-solved "
     "with cells shrunk by interior_margin so the env's region rule follows the sequence"
 )
+
+
+def domain_text(exit_cost: float, J_upper: float, lo: np.ndarray, hi: np.ndarray) -> str:
+    """The card's statement of the state-domain restriction and whether it is justified."""
+    box = ", ".join(f"[{a:g}, {b:g}]" for a, b in zip(lo, hi, strict=True))
+    text = (
+        f"states x_1..x_N searched in the box {box} (the card's domain widened by half its "
+        "size per side; the env itself does not bound the state); box_exit_bound is a "
+        "certified lower bound on J of every trajectory that leaves the box (Euler growth "
+        "bound |x_k+1| <= f|x_k| + dt*beta over all modes and the bounded controls, and the "
+        "least eigenvalue of the modes' Q; switched_marl.optimal.qp.box_exit_cost), so "
+        "lower_bound = min(lower_bound_in_box, box_exit_bound) holds for the unrestricted "
+        "env problem"
+    )
+    if exit_cost > J_upper:
+        return text + (
+            f"; box_exit_bound {exit_cost:.6g} > best J {J_upper:.6g}: the restriction "
+            "cannot exclude a better solution"
+        )
+    return text + (
+        f"; box_exit_bound {exit_cost:.6g} <= best J {J_upper:.6g}: the restriction is NOT "
+        "justified, lower_bound_in_box is conditional on the box"
+    )
 
 
 def load_trajectory(env_id: str) -> dict[str, np.ndarray]:
@@ -62,17 +91,21 @@ def compute_reference(
     seq_runs = runs(names)
     switch_steps = np.cumsum([n for _, n in seq_runs])[:-1]
     J_star = float(roll["J"])
+    box_lo, box_hi = search_box(system)
     ref: dict[str, Any] = {
         "status": opt.status,
         "J_star": J_star,
         "J_zero": float(system.zero_control_cost()),
         "J_infimum": opt.J_upper,
         "lower_bound": opt.J_lower,
+        "lower_bound_in_box": opt.J_lower_box,
+        "search_box": [[float(v) for v in box_lo], [float(v) for v in box_hi]],
+        "box_exit_bound": opt.exit_cost,
         "interior_margin": margin,
         "interior_gap": J_star - opt.J_upper,
         "mode_sequence": seq_runs,
         "switching_times": [round(float(k) * system.dt, 12) for k in switch_steps],
-        "method": METHOD,
+        "method": METHOD + "; " + domain_text(opt.exit_cost, opt.J_upper, box_lo, box_hi),
         "tolerance": rel_tol,
         "solver": solver_version(),
         "nodes": opt.nodes,
@@ -95,9 +128,16 @@ def compute_reference(
                 "by bounded Brent search (xatol 1e-12)"
             )
     if opt.status != "optimal":
+        if any("failed numerically" in line for line in opt.log):
+            why = "some node relaxations failed numerically, so the search is not certified"
+        elif opt.J_lower_box < opt.J_upper * (1 - rel_tol) or opt.exit_cost > opt.J_upper:
+            why = "the search budget ran out before the gap closed"
+        else:
+            why = "the gap closed only inside the search box, which is not justified"
         ref["note"] = (
-            "UPPER BOUND: the search budget ran out before the gap closed; J_star is the "
-            "best trajectory found, lower_bound the certified bound."
+            f"UPPER BOUND: {why}; J_star is the best trajectory found (feasible in the env), "
+            "lower_bound the certified bound of the unrestricted problem "
+            "(min of lower_bound_in_box and box_exit_bound)."
         )
     arrays = {"u": roll["u"], "x": roll["x"], "region": roll["region"]}
     return ref, arrays
