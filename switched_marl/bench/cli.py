@@ -17,6 +17,7 @@ __all__ = ["DEFAULT_STORE", "add_bench_parsers", "main", "run_bench_command"]
 
 DEFAULT_STORE = Path("results") / "bench.sqlite"
 COMMANDS = ("bench", "leaderboard", "export", "plot")
+BACKENDS = ("local", "ray")
 
 
 def _store_arg(p: argparse.ArgumentParser) -> None:
@@ -35,7 +36,13 @@ def add_bench_parsers(subparsers: Any) -> None:
     b = subparsers.add_parser("bench", help="run a benchmark suite, then print its leaderboard")
     b.add_argument("--suite", required=True, help="suite name (quick, paper, standard) or path")
     _store_arg(b)
-    b.add_argument("--workers", type=int, default=None, help="processes (default: cores)")
+    b.add_argument(
+        "--workers",
+        type=int,
+        default=None,
+        help="processes (default: cores); with Ray, the most runs in flight "
+        "(default: cluster CPUs / --ray-cpus-per-run)",
+    )
     b.add_argument("--retry-failed", action="store_true", help="redo runs stored as failed")
     b.add_argument("--dry-run", action="store_true", help="list the runs to do and stop")
     b.add_argument("--no-plots", action="store_true", help="skip the plots after the run")
@@ -57,7 +64,55 @@ def add_bench_parsers(subparsers: Any) -> None:
         metavar="MODULE:FUNCTION",
         help="run each spec with this callable instead of the built-in training "
         "(RunSpec -> RunOutcome); its algorithm names are not checked against "
-        "the registry",
+        "the registry. 'local' or 'ray' instead is shorthand for --backend",
+    )
+    b.add_argument(
+        "--backend",
+        choices=BACKENDS,
+        default=None,
+        help="where the runs execute: a local process pool (default) or Ray tasks",
+    )
+    r = b.add_argument_group("Ray backend (--backend ray / --executor ray)")
+    r.add_argument(
+        "--address",
+        default=None,
+        metavar="ADDR",
+        help="Ray cluster to join (auto, HOST:PORT, ray://HOST:10001); default: start a "
+        "private local instance",
+    )
+    r.add_argument(
+        "--ray-num-cpus",
+        type=int,
+        default=None,
+        metavar="N",
+        help="CPUs of the local instance (default: cores)",
+    )
+    r.add_argument(
+        "--ray-cpus-per-run",
+        type=float,
+        default=1.0,
+        metavar="X",
+        help="CPUs each run reserves (default 1)",
+    )
+    r.add_argument(
+        "--ray-gpus-per-run",
+        type=float,
+        default=0.0,
+        metavar="X",
+        help="GPUs each run reserves (default 0)",
+    )
+    r.add_argument(
+        "--ray-resources",
+        default=None,
+        metavar="JSON",
+        help="custom resources each run reserves, e.g. '{\"big_mem\": 1}'",
+    )
+    r.add_argument(
+        "--ray-max-retries",
+        type=int,
+        metavar="N",
+        default=2,
+        help="retries of a run whose worker died (default 2); exceptions are not retried",
     )
 
     lb = subparsers.add_parser("leaderboard", help="leaderboard from the results store")
@@ -88,6 +143,62 @@ def _load_callable(target: str) -> Any:
         raise SystemExit(f"--executor {target!r}: {exc}") from exc
 
 
+def _backend_and_executor(args: argparse.Namespace) -> tuple[str, Any]:
+    """``--backend`` and ``--executor`` (which may name a backend) -> (backend, run callable)."""
+    backend, target = args.backend, args.executor
+    if target in BACKENDS:
+        if backend is not None and backend != target:
+            raise SystemExit(f"--executor {target} contradicts --backend {backend}")
+        backend, target = target, None
+    backend = backend or "local"
+    if backend == "local":
+        given = [
+            flag
+            for flag, value, default in (
+                ("--address", args.address, None),
+                ("--ray-num-cpus", args.ray_num_cpus, None),
+                ("--ray-cpus-per-run", args.ray_cpus_per_run, 1.0),
+                ("--ray-gpus-per-run", args.ray_gpus_per_run, 0.0),
+                ("--ray-resources", args.ray_resources, None),
+                ("--ray-max-retries", args.ray_max_retries, 2),
+            )
+            if value != default
+        ]
+        if given:
+            raise SystemExit(f"{', '.join(given)}: only with --backend ray (or --executor ray)")
+    return backend, (_load_callable(target) if target else None)
+
+
+def _ray_options(args: argparse.Namespace) -> Any:
+    import json
+
+    from switched_marl.bench.ray_executor import RayOptions
+
+    resources: dict[str, float] = {}
+    if args.ray_resources:
+        try:
+            resources = json.loads(args.ray_resources)
+        except json.JSONDecodeError as exc:
+            raise SystemExit(f"--ray-resources is not JSON: {exc}") from exc
+        if not isinstance(resources, dict) or not all(
+            isinstance(v, (int, float)) for v in resources.values()
+        ):
+            raise SystemExit(f"--ray-resources must be an object of numbers, got {resources!r}")
+    try:
+        return RayOptions(
+            address=args.address,
+            num_cpus=args.ray_num_cpus,
+            cpus_per_run=args.ray_cpus_per_run,
+            gpus_per_run=args.ray_gpus_per_run,
+            resources=resources,
+            max_retries=args.ray_max_retries,
+            max_in_flight=args.workers,
+            fresh_process_per_run=not args.reuse_workers,
+        )
+    except ValueError as exc:
+        raise SystemExit(f"error: {exc}") from exc
+
+
 def _open_store(path: Path, must_exist: bool) -> Any:
     from switched_marl.bench.store import ResultsStore
 
@@ -115,7 +226,17 @@ def _run_bench(args: argparse.Namespace) -> int:
     from switched_marl.bench.runner import run_specs
     from switched_marl.bench.suite import SuiteError, load_suite
 
-    executor = _load_callable(args.executor) if args.executor else None
+    backend, executor = _backend_and_executor(args)
+    options = None
+    if backend == "ray":
+        from switched_marl.bench.ray_executor import RayUnavailableError, require_ray
+
+        try:
+            require_ray()
+        except RayUnavailableError as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return 2
+        options = _ray_options(args)
     try:
         suite = load_suite(args.suite, algorithms=(lambda name: None) if executor else None)
     except (SuiteError, ImportError) as exc:
@@ -133,15 +254,31 @@ def _run_bench(args: argparse.Namespace) -> int:
             for s in todo:
                 print(f"  {s.label} ({s.episodes} episodes, eval every {s.eval_every})")
             return 0
-        report = run_specs(
-            specs,
-            store,
-            executor=executor,
-            workers=args.workers,
-            retry_failed=args.retry_failed,
-            fresh_process_per_run=not args.reuse_workers,
-            progress=not args.no_progress,
-        )
+        if options is not None:
+            from switched_marl.bench.ray_executor import run_specs_ray
+
+            try:
+                report = run_specs_ray(
+                    specs,
+                    store,
+                    executor=executor,
+                    options=options,
+                    retry_failed=args.retry_failed,
+                    progress=not args.no_progress,
+                )
+            except ValueError as exc:  # e.g. resources the local instance lacks
+                print(f"error: {exc}", file=sys.stderr)
+                return 2
+        else:
+            report = run_specs(
+                specs,
+                store,
+                executor=executor,
+                workers=args.workers,
+                retry_failed=args.retry_failed,
+                fresh_process_per_run=not args.reuse_workers,
+                progress=not args.no_progress,
+            )
         for label, why in report.failures:
             print(f"failed: {label}: {why}", file=sys.stderr)
         print(

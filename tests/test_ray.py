@@ -1,0 +1,234 @@
+"""The Ray backend on a real local Ray instance (loopback address, no dashboard; started by
+the module fixture, shut down at its end): same results as the local executor, a worker
+killed mid-run is retried, one that always dies is recorded failed, exceptions are not
+retried, the CLI path with resume, and the install hint without Ray.
+
+The runs are made by ``test_bench.fixture_execute`` (real rollouts, no training) plus one
+2-episode training through ``execute_run``. Ray workers find this folder through
+``PYTHONPATH``, which the fixture sets before the instance starts.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import sys
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from switched_marl.bench.runner import run_specs
+from switched_marl.bench.spec import RunOutcome, RunSpec
+from switched_marl.bench.store import ResultsStore
+from switched_marl.bench.suite import load_suite
+
+TESTS = Path(__file__).resolve().parent
+REPO = TESTS.parent
+FAKE_ALGOS = ("alpha", "beta", "ddpg")
+SUITE = (
+    'name = "rq"\ndescription = "ray test suite"\nenvs = ["FO-v0", "MR-v0"]\n'
+    'algorithms = ["alpha", "ddpg"]\nseeds = 2\nepisodes = 10\neval_every = 5\n'
+    "[algorithm.ddpg]\noverrides = { gain = 0.5 }\n"
+)
+
+
+# -- run functions for the workers (module level: Ray imports them by name) ---------------
+def _attempt(spec: RunSpec) -> int:
+    """Count this attempt in the spec's marker folder; returns the attempt number (1, 2...)."""
+    folder = Path(spec.overrides["markers"])
+    n = len(list(folder.glob(f"{spec.label.replace('/', '_')}.*"))) + 1
+    (folder / f"{spec.label.replace('/', '_')}.{n}").touch()
+    return n
+
+
+def die_then_run(spec: RunSpec) -> RunOutcome:
+    """SIGKILL its own worker on the first attempt; a normal fixture run afterwards."""
+    from test_bench import fixture_execute
+
+    if _attempt(spec) == 1:
+        os.kill(os.getpid(), signal.SIGKILL)
+    return fixture_execute(spec)
+
+
+def always_die(spec: RunSpec) -> RunOutcome:
+    """SIGKILL its own worker on every attempt."""
+    _attempt(spec)
+    os.kill(os.getpid(), signal.SIGKILL)
+    raise AssertionError("unreachable")
+
+
+def raise_always(spec: RunSpec) -> RunOutcome:
+    """A genuine run failure (an exception): recorded, never retried."""
+    _attempt(spec)
+    raise RuntimeError(f"genuine failure in {spec.label}")
+
+
+# -- fixtures -----------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def ray_cluster() -> Iterator[Any]:
+    """A local 2-CPU Ray instance through the backend's own ``init_ray``."""
+    ray = pytest.importorskip(
+        "ray", reason="Ray is not installed (pip install 'switched-marl[ray]')"
+    )
+    from switched_marl.bench.ray_executor import RayOptions, init_ray
+
+    if ray.is_initialized():
+        pytest.skip("this process is already connected to Ray")
+    with pytest.MonkeyPatch.context() as mp:
+        path = os.environ.get("PYTHONPATH")
+        mp.setenv("PYTHONPATH", os.pathsep.join(p for p in (str(TESTS), str(REPO), path) if p))
+        mp.setenv("RAY_DEDUP_LOGS", "0")
+        if not init_ray(RayOptions(num_cpus=2)):
+            pytest.fail("init_ray did not start a local instance")
+        try:
+            node = ray.nodes()[0]
+            if ray.cluster_resources().get("CPU") != 2 or not node["Alive"]:
+                pytest.fail(f"unexpected local instance: {ray.cluster_resources()}")
+            yield ray
+        finally:
+            ray.shutdown()
+
+
+def _specs(tmp: Path) -> list[RunSpec]:
+    path = tmp / "rq.toml"
+    path.write_text(SUITE)
+    return load_suite(path, algorithms=FAKE_ALGOS).runs()
+
+
+def _results(store: ResultsStore) -> dict[tuple, tuple]:
+    return {
+        (r.env_id, r.algo, r.seed): (r.status, r.final_J, r.curve, r.extra) for r in store.runs()
+    }
+
+
+def _marked(tmp: Path, algo: str, n: int, **extra: Any) -> list[RunSpec]:
+    markers = tmp / "markers"
+    markers.mkdir(exist_ok=True)
+    return [
+        RunSpec("rk", "FO-v0", algo, seed, 10, 5, overrides={"markers": str(markers), **extra})
+        for seed in range(n)
+    ]
+
+
+# -- tests --------------------------------------------------------------------------------
+def test_same_results_as_local_executor(ray_cluster: Any, tmp_path: Path) -> None:
+    from test_bench import fixture_execute
+
+    from switched_marl.bench.execute import execute_run
+    from switched_marl.bench.ray_executor import RayOptions, run_specs_ray
+
+    specs = _specs(tmp_path)
+    with ResultsStore(tmp_path / "local.sqlite") as store:
+        run_specs(
+            specs,
+            store,
+            executor=fixture_execute,
+            workers=1,
+            progress=False,
+            fresh_process_per_run=False,
+        )
+        local = _results(store)
+    with ResultsStore(tmp_path / "ray.sqlite") as store:
+        opts = RayOptions(fresh_process_per_run=False)
+        report = run_specs_ray(specs, store, executor=fixture_execute, options=opts, progress=False)
+        assert (report.ok, report.failed, report.skipped) == (8, 0, 0)
+        remote = _results(store)
+        assert all(r.machine.get("executor") == "ray" for r in store.runs())
+        again = run_specs_ray(specs, store, executor=fixture_execute, options=opts, progress=False)
+        assert (again.ok, again.failed, again.skipped) == (0, 0, 8)  # resume: nothing redone
+    assert remote == local and len(local) == 8
+
+    # one real training run (2 episodes): the same numbers as execute_run in this process
+    spec = RunSpec("rt", "FO-v0", "smaddpg", 3, 2, 1, overrides={"frames_per_batch": 100})
+    with ResultsStore(tmp_path / "train.sqlite") as store:
+        report = run_specs_ray([spec], store, options=RayOptions(), progress=False)
+        assert report.ok == 1, report.failures
+        (rec,) = store.runs()
+    here = execute_run(spec)
+    assert rec.final_J == here.final_J and rec.curve == [tuple(p) for p in here.curve]
+
+
+def test_killed_worker_is_retried_and_dead_one_recorded(ray_cluster: Any, tmp_path: Path) -> None:
+    from switched_marl.bench.ray_executor import RayOptions, run_specs_ray
+
+    opts = RayOptions(max_retries=1)
+    with ResultsStore(tmp_path / "k.sqlite") as store:
+        report = run_specs_ray(
+            _marked(tmp_path, "alpha", 2),
+            store,
+            executor=die_then_run,
+            options=opts,
+            progress=False,
+        )
+        assert (report.ok, report.failed) == (2, 0), report.failures
+        report = run_specs_ray(
+            _marked(tmp_path, "beta", 1), store, executor=always_die, options=opts, progress=False
+        )
+        assert (report.ok, report.failed) == (0, 1)
+        report = run_specs_ray(
+            _marked(tmp_path, "ddpg", 1), store, executor=raise_always, options=opts, progress=False
+        )
+        assert (report.ok, report.failed) == (0, 1)
+        rows = {(r.algo, r.seed): r for r in store.runs()}
+    markers = sorted(p.name for p in (tmp_path / "markers").iterdir())
+    # killed once, then succeeded on the retry
+    assert {"FO-v0_alpha_s0.1", "FO-v0_alpha_s0.2", "FO-v0_alpha_s1.2"} <= set(markers)
+    assert rows["alpha", 0].status == rows["alpha", 1].status == "ok"
+    # always killed: 1 + max_retries attempts, then failed with the reason
+    assert [m for m in markers if "beta" in m] == ["FO-v0_beta_s0.1", "FO-v0_beta_s0.2"]
+    dead = rows["beta", 0]
+    assert dead.status == "failed" and dead.reason == "worker_died"
+    assert "2 attempts" in dead.message and "WorkerCrashedError" in dead.message
+    # an exception is a genuine failure: recorded once, not retried
+    assert [m for m in markers if "ddpg" in m] == ["FO-v0_ddpg_s0.1"]
+    failed = rows["ddpg", 0]
+    assert failed.reason == "exception" and "genuine failure" in failed.message
+
+
+def test_cli_ray_backend_and_resume(
+    ray_cluster: Any, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from switched_marl.bench.cli import main
+
+    (tmp_path / "rq.toml").write_text(SUITE)
+    store = tmp_path / "cli.sqlite"
+    argv = [
+        "bench",
+        "--suite",
+        str(tmp_path / "rq.toml"),
+        "--store",
+        str(store),
+        "--executor",
+        "test_bench:fixture_execute",
+        "--backend",
+        "ray",
+        "--reuse-workers",
+        "--no-plots",
+        "--no-progress",
+    ]
+    assert main(argv) == 0
+    out = capsys.readouterr().out
+    assert "0 already in" in out and "done: 8 ok, 0 failed" in out and "alpha" in out
+    assert main(argv) == 0
+    assert "8 already in" in capsys.readouterr().out
+    bad = [*argv[:7], "--executor", "ray", "--backend", "local"]
+    with pytest.raises(SystemExit, match="contradicts"):
+        main(bad)
+    with pytest.raises(SystemExit, match="--address.*only with --backend ray"):
+        main([*argv[:7], "--address", "auto"])
+
+
+def test_without_ray_the_hint_comes_at_once(
+    monkeypatch: pytest.MonkeyPatch, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from switched_marl.bench.cli import main
+
+    monkeypatch.setitem(sys.modules, "ray", None)  # makes `import ray` raise ImportError
+    code = main(
+        ["bench", "--suite", "nope", "--store", str(tmp_path / "s.sqlite"), "--executor", "ray"]
+    )
+    assert code == 2
+    assert 'pip install "switched-marl[ray]"' in capsys.readouterr().err
+    assert not (tmp_path / "s.sqlite").exists()
