@@ -1,7 +1,7 @@
 """The Ray backend on a real local Ray instance (loopback address, no dashboard; started by
 the module fixture, shut down at its end): same results as the local executor, a worker
 killed mid-run is retried, one that always dies is recorded failed, exceptions are not
-retried, the CLI path with resume, and the install hint without Ray.
+retried, the CLI killed mid-suite and resumed, and the install hint without Ray.
 
 The runs are made by ``test_bench.fixture_execute`` (real rollouts, no training) plus one
 2-episode training through ``execute_run``. Ray workers find this folder through
@@ -10,9 +10,13 @@ The runs are made by ``test_bench.fixture_execute`` (real rollouts, no training)
 
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
+import sqlite3
+import subprocess
 import sys
+import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -187,17 +191,30 @@ def test_killed_worker_is_retried_and_dead_one_recorded(ray_cluster: Any, tmp_pa
     assert failed.reason == "exception" and "genuine failure" in failed.message
 
 
-def test_cli_ray_backend_and_resume(
+def _stored(path: Path) -> int:
+    if not path.exists():
+        return 0
+    try:
+        with sqlite3.connect(path, timeout=5) as conn:
+            return conn.execute("SELECT COUNT(*) FROM runs").fetchone()[0]
+    except sqlite3.OperationalError:  # the schema is not there yet
+        return 0
+
+
+def test_cli_driver_killed_then_resumed(
     ray_cluster: Any, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
+    """The CLI in a subprocess (its own local Ray instance) is SIGKILLed mid-suite; the same
+    command, rerun, does only the missing runs and rewrites none."""
     from switched_marl.bench.cli import main
 
-    (tmp_path / "rq.toml").write_text(SUITE)
+    suite = tmp_path / "rq.toml"
+    suite.write_text(SUITE.replace("gain = 0.5 }", "gain = 0.5, sleep = 0.4 }"))
     store = tmp_path / "cli.sqlite"
     argv = [
         "bench",
         "--suite",
-        str(tmp_path / "rq.toml"),
+        str(suite),
         "--store",
         str(store),
         "--executor",
@@ -208,14 +225,42 @@ def test_cli_ray_backend_and_resume(
         "--no-plots",
         "--no-progress",
     ]
-    assert main(argv) == 0
+    path = os.pathsep.join([str(TESTS), str(REPO), os.environ.get("PYTHONPATH", "")])
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "switched_marl.bench.cli", *argv, "--ray-num-cpus", "1"],
+        env={**os.environ, "PYTHONPATH": path},
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        start_new_session=True,  # its Ray processes too: cleaned up below
+    )
+    try:
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and proc.poll() is None and _stored(store) < 2:
+            time.sleep(0.05)
+        assert proc.poll() is None, proc.stdout.read().decode()  # killed while still running
+        proc.send_signal(signal.SIGKILL)  # the driver alone
+        proc.wait(10)
+    finally:
+        # Ray's per-node agents outlive a SIGKILLed driver for a minute or two; don't leave
+        # them behind.
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(proc.pid, signal.SIGKILL)
+        proc.stdout.close()
+    with ResultsStore(store) as results:
+        before = _results(results)
+    assert 2 <= len(before) < 8
+
+    assert main(argv) == 0  # the rerun (on this module's Ray instance)
     out = capsys.readouterr().out
-    assert "0 already in" in out and "done: 8 ok, 0 failed" in out and "alpha" in out
-    assert main(argv) == 0
-    assert "8 already in" in capsys.readouterr().out
-    bad = [*argv[:7], "--executor", "ray", "--backend", "local"]
+    assert f"{len(before)} already in" in out and f"done: {8 - len(before)} ok, 0 failed" in out
+    with ResultsStore(store) as results:
+        after = _results(results)
+        assert results.count() == 8
+    assert len(after) == 8 and all(after[k] == v for k, v in before.items())
+    assert all(status == "ok" for status, *_ in after.values())
+
     with pytest.raises(SystemExit, match="contradicts"):
-        main(bad)
+        main([*argv[:7], "--executor", "ray", "--backend", "local"])
     with pytest.raises(SystemExit, match="--address.*only with --backend ray"):
         main([*argv[:7], "--address", "auto"])
 
