@@ -266,7 +266,7 @@ def _run_bench(args: argparse.Namespace) -> int:
                     retry_failed=args.retry_failed,
                     progress=not args.no_progress,
                 )
-            except ValueError as exc:  # e.g. resources the local instance lacks
+            except (ValueError, ConnectionError) as exc:  # bad resources, no cluster there
                 print(f"error: {exc}", file=sys.stderr)
                 return 2
         else:
