@@ -183,6 +183,7 @@ def solve_discrete(
     global_lower = root.lower
     pruned_min = np.inf  # smallest bound of a node discarded by the bound test
     uncertified = 0
+    failed_min = np.inf  # parent bound of children whose relaxation failed numerically
 
     def gap_closed(bound: float) -> bool:
         return bound >= inc.J - rel_tol * max(1.0, abs(inc.J))
@@ -221,7 +222,10 @@ def solve_discrete(
             child = hull.solve(l2, u2)
             if not child.ok:
                 if "Infeasible" not in child.status:
-                    uncertified += 1  # a solver failure is never counted as a pruned node
+                    # a solver failure is never counted as pruned: the child's subtree
+                    # keeps its parent's bound in the lower bound
+                    uncertified += 1
+                    failed_min = min(failed_min, bound)
                 continue
             if gap_closed(child.lower):
                 pruned_min = min(pruned_min, child.lower)
@@ -232,16 +236,19 @@ def solve_discrete(
             print(f"{s.id}: {nodes} nodes, bound {bound:.8g}, incumbent {inc.J:.8g}")
     inc.local_search(deadline + 5.0)
     open_min = heap[0][0] if heap else np.inf
-    global_lower = min(inc.J, pruned_min, open_min)
+    global_lower = min(inc.J, pruned_min, open_min, failed_min)
     if inc.best is None or inc.seq is None:
         raise RuntimeError(f"{s.id}: no feasible mode sequence found")
     # the box bound and the exit bound together bound the unrestricted problem
     box_lower = float(min(global_lower, inc.J))
     exit_cost = box_exit_cost(s)
     global_lower = min(box_lower, exit_cost)
-    closed = gap_closed(global_lower) and uncertified == 0
+    closed = gap_closed(global_lower)
     if uncertified:
-        log.append(f"{uncertified} node relaxations failed numerically: not certified")
+        log.append(
+            f"{uncertified} node relaxations failed numerically (their subtrees keep the "
+            f"parent bound, min {failed_min:.10g})"
+        )
     log.append(
         f"{nodes} nodes, lower {global_lower:.10g} (in box {box_lower:.10g}, "
         f"box exit {exit_cost:.6g}), upper {inc.J:.10g}"

@@ -128,9 +128,7 @@ def compute_reference(
                 "by bounded Brent search (xatol 1e-12)"
             )
     if opt.status != "optimal":
-        if any("failed numerically" in line for line in opt.log):
-            why = "some node relaxations failed numerically, so the search is not certified"
-        elif opt.J_lower_box < opt.J_upper * (1 - rel_tol) or opt.exit_cost > opt.J_upper:
+        if opt.J_lower_box < opt.J_upper * (1 - rel_tol) or opt.exit_cost > opt.J_upper:
             why = "the search budget ran out before the gap closed"
         else:
             why = "the gap closed only inside the search box, which is not justified"
