@@ -115,11 +115,12 @@ def test_step_transitions_go_to_the_acting_region():
     assert single.shape[0] == 3
 
 
+@pytest.mark.parametrize("value_max", [0.0, math.inf])
 @pytest.mark.parametrize("bootstrap", ["own", "next_region"])
-def test_finite_horizon_target(bootstrap):
+def test_finite_horizon_target(bootstrap, value_max):
     system = load_system("FO-v0")
     torch.manual_seed(0)
-    algo = SMADDPG(system, SMADDPGConfig(bootstrap=bootstrap))
+    algo = SMADDPG(system, SMADDPGConfig(bootstrap=bootstrap, value_max=value_max))
     n = 4
     next_obs = torch.tensor([[1.5, 0.3], [0.5, 0.4], [0.5, 0.99], [2.0, 1.0]])
     td = _transitions(
@@ -140,7 +141,8 @@ def test_finite_horizon_target(bootstrap):
 
     owners = [0, 0, 0, 0] if bootstrap == "own" else [0, 1, 1, 0]
     for k in range(3):
-        expected = td["next", "reward"][k, 0] + q(owners[k], next_obs[k : k + 1])[0]
+        value = q(owners[k], next_obs[k : k + 1])[0].clamp(max=value_max)
+        expected = td["next", "reward"][k, 0] + value
         assert y[k].item() == pytest.approx(expected.item(), rel=1e-5)
     assert y[3].item() == -4.0  # the horizon: no bootstrap
 
@@ -175,7 +177,7 @@ def test_agent_that_never_acts_is_reported_not_updated():
     system = load_system("FO-v0")
     torch.manual_seed(0)
     algo = SMADDPG(system, SMADDPGConfig(noise=0.0, actor_lr=0.0, batch_size=16))
-    last = algo.actors[0].module[0][-1]
+    last = algo.actors[0].module[1][-1]
     with torch.no_grad():
         last.weight.zero_()
         last.bias.fill_(10.0)

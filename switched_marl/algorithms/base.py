@@ -59,12 +59,22 @@ class TrainConfig:
             starts at the card's x0).
         max_abs_state: a collected state with a larger absolute entry (or a non-finite
             one) ends the run with reason ``"diverged"``.
+        num_envs: independent env copies collected side by side (native backend only).
+            Each collected batch then holds ``frames_per_batch`` steps of every copy and
+            the updates for all of them (``updates_per_step`` per step and copy). 1 (the
+            default) is the paper's single env; more copies cut the collection cost per
+            env step, which dominates on CPU, in a per-episode-like regime.
     """
 
     episodes: int = 1000
     eval_every: int = 50
     random_x0: bool = False
     max_abs_state: float = 1e6
+    num_envs: int = 1
+
+    def __post_init__(self) -> None:
+        if int(self.num_envs) < 1:
+            raise ValueError(f"num_envs must be >= 1, got {self.num_envs!r}")
 
 
 class TrainingStopped(RuntimeError):

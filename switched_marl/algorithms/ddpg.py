@@ -31,6 +31,7 @@ backup, which ``DDPGLoss`` cannot do by itself).
 
 from __future__ import annotations
 
+import copy
 import math
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
@@ -44,7 +45,7 @@ from torchrl.modules import AdditiveGaussianModule
 from torchrl.objectives import DDPGLoss, LossModule, SoftUpdate
 
 from switched_marl.algorithms.base import AlgorithmConfig, TrainingStopped
-from switched_marl.algorithms.networks import make_actor, make_critic
+from switched_marl.algorithms.networks import Affine, make_actor, make_critic
 from switched_marl.algorithms.transitions import TransitionBuilder, read_steps
 from switched_marl.systems import SwitchedSystem
 
@@ -57,6 +58,8 @@ __all__ = [
     "FiniteHorizonTarget",
     "IDDPGConfig",
     "SMADDPGConfig",
+    "input_maps",
+    "resolve_value_scale",
 ]
 
 
@@ -78,11 +81,38 @@ class DDPGConfig(AlgorithmConfig):
         batch_size: minibatch size of an update.
         buffer_size: capacity of each learner's replay buffer.
         gamma: discount factor; 1 = the undiscounted finite-horizon objective J.
-        tau: soft target update coefficient (the paper's tau << 1; not given there).
+        tau: soft target update coefficient (the paper: tau << 1, no value). 0.05 rather
+            than the common 0.005: with gamma = 1 a TD(0) backup carries the cost-to-go
+            one step per target refresh (~1/tau updates) over the N-step horizon; with
+            0.005, 3000 FO updates left Q(x0) at +4.2 against a true -14.6 (0.05: -7.54
+            against -7.55).
         noise: exploration noise standard deviation, as a fraction of the control range.
         updates_per_step: updates per env step a learner acted in (fractions accumulate).
         warmup: a learner updates only once its buffer holds ``max(batch_size, warmup)``.
         frames_per_batch: env steps per collected batch (1 = update after every step).
+        normalize_inputs: feed both networks the observation through a fixed affine map
+            from the card (``x`` centred on the training-start box and divided by its
+            half-width, ``t`` mapped to ``[-1, 1]``) and the critic the action mapped to
+            ``[-1, 1]``. Not in the paper (which gives no scaling); without it the
+            critic's action input spans ``[-10, 10]`` while ``t`` spans ``[0, 1]``.
+        value_scale: the critic's linear output is multiplied by this constant (return
+            normalisation inside the network, see ``networks.py``); ``0`` = automatic:
+            the card's zero-control cost ``J_zero``. Not in the paper. Reason: with Adam
+            a critic output must travel to ``-J`` by learning-rate-sized weight steps;
+            with ``value_scale = 1`` a freshly initialised critic needs thousands of
+            updates just to reach the magnitude of the returns (FO: ``-17`` at t = 0).
+        value_max: upper bound on the bootstrapped value ``Q'(x', mu'(x'))`` in the
+            target; ``inf`` disables it. Default 0: every cost of the catalogue is
+            nonnegative, so every true value is <= 0. Not in the paper. Reason: with the
+            paper's own-target bootstrap, a learner's critic is evaluated at next states
+            in other regions, where it is never trained; its extrapolation there feeds
+            back into its own targets and drifts upward without bound (measured on FO:
+            R1's critic reached Q(x0) = +83 for a true value of -7.95).
+        critic_advantage: 0 (default, Table I): the critic is one MLP on ``[o, u]``.
+            ``c > 0``: ``Q = V(o) + c * A(o, u)``, two MLPs of the critic widths
+            (a deviation from Table I, offered as an option). Reason: the effect of one
+            action on Q is O(dt) (FO: dQ/du ~ 0.02 against |Q| ~ 10), and in a single
+            MLP Adam's per-parameter steps are dominated by fitting the state value.
     """
 
     agents: str = "single"
@@ -95,11 +125,15 @@ class DDPGConfig(AlgorithmConfig):
     batch_size: int = 64
     buffer_size: int = 1_000_000
     gamma: float = 1.0
-    tau: float = 0.005
+    tau: float = 0.05
     noise: float = 0.05
     updates_per_step: float = 1.0
     warmup: int = 0
     frames_per_batch: int = 1
+    normalize_inputs: bool = True
+    value_scale: float = 0.0
+    value_max: float = 0.0
+    critic_advantage: float = 0.0
 
     def __post_init__(self) -> None:
         choices = {
@@ -117,6 +151,10 @@ class DDPGConfig(AlgorithmConfig):
             raise ValueError(f"gamma must be in (0, 1], got {self.gamma!r}")
         if not 0.0 < self.tau <= 1.0:
             raise ValueError(f"tau must be in (0, 1], got {self.tau!r}")
+        if self.critic_advantage < 0:
+            raise ValueError(f"critic_advantage must be >= 0, got {self.critic_advantage!r}")
+        if self.value_scale < 0:
+            raise ValueError(f"value_scale must be >= 0 (0 = automatic), got {self.value_scale!r}")
         if self.noise < 0 or self.updates_per_step < 0 or self.warmup < 0:
             raise ValueError("noise, updates_per_step and warmup must be >= 0")
         if self.agents == "single" and self.bootstrap == "next_region":
@@ -172,24 +210,60 @@ class FiniteHorizonTarget:
             for j in region.unique().tolist():
                 sel = region == j
                 value[sel] = _target_q(losses[j], next_obs[sel])
+        value = value.clamp(max=self._core.config.value_max)
         live = (~nxt["terminated"]).to(value.dtype)
         return nxt["reward"] + nxt["discount"] * live * value
 
 
 def _target_q(loss: DDPGLoss, observation: torch.Tensor) -> torch.Tensor:
-    params = TensorDict(
-        {
-            "module": {
-                "0": loss.target_actor_network_params,
-                "1": loss.target_value_network_params,
-            }
-        },
-        batch_size=[],
-    )
+    # DDPGLoss caches this TensorDict of target parameters (same tensors, updated in place
+    # by SoftUpdate); building it anew for every minibatch cost a tenth of an update.
+    params = getattr(loss, "_cached_target_params", None)
+    if params is None:  # pragma: no cover - a DDPGLoss without the cache
+        params = TensorDict(
+            {
+                "module": {
+                    "0": loss.target_actor_network_params,
+                    "1": loss.target_value_network_params,
+                }
+            },
+            batch_size=[],
+        )
     td = TensorDict({"observation": observation}, batch_size=[observation.shape[0]])
     with params.to_module(loss.actor_critic):
         loss.actor_critic(td)
     return td["state_action_value"]
+
+
+def input_maps(system: SwitchedSystem) -> tuple[Affine, Affine]:
+    """The fixed observation and action maps of ``normalize_inputs`` (see DDPGConfig).
+
+    ``x``: centre and half-width of the card's training-start box (the domain box when the
+    card has none); ``t``: ``(t - tf/2) / (tf/2)``; the action: the control box to
+    ``[-1, 1]``.
+    """
+    if system.x0_distribution is not None:
+        lo, hi = (torch.as_tensor(v, dtype=torch.float64) for v in system.x0_distribution)
+    else:
+        lo = torch.as_tensor(system.domain_low, dtype=torch.float64)
+        hi = torch.as_tensor(system.domain_high, dtype=torch.float64)
+    half = ((hi - lo) / 2).clamp_min(1e-3)
+    obs_loc = [*((hi + lo) / 2).tolist(), system.tf / 2]
+    obs_scale = [*half.tolist(), system.tf / 2]
+    u_lo = torch.as_tensor(system.u_low, dtype=torch.float64)
+    u_hi = torch.as_tensor(system.u_high, dtype=torch.float64)
+    return (
+        Affine(obs_loc, obs_scale),
+        Affine(((u_hi + u_lo) / 2).tolist(), ((u_hi - u_lo) / 2).clamp_min(1e-6).tolist()),
+    )
+
+
+def resolve_value_scale(system: SwitchedSystem, value_scale: float) -> float:
+    """``value_scale``, or for ``0`` the card's zero-control cost (at least 1e-3)."""
+    if value_scale > 0:
+        return float(value_scale)
+    j_zero = system.zero_control_cost()
+    return float(j_zero) if math.isfinite(j_zero) and j_zero > 1e-3 else 1.0
 
 
 class DDPGCore:
@@ -218,15 +292,26 @@ class DDPGCore:
         self.agent_names = self.groups if per_region else ["all"]
         self.obs_dim = system.state_dim + 1
         low, high = system.u_low.tolist(), system.u_high.tolist()
+        obs_norm, act_norm = input_maps(system) if config.normalize_inputs else (None, None)
+        self.value_scale = resolve_value_scale(system, config.value_scale)
         self.actors = nn.ModuleList(
-            make_actor(self.obs_dim, low, high, config.actor_hidden) for _ in self.agent_names
+            make_actor(self.obs_dim, low, high, config.actor_hidden, copy.deepcopy(obs_norm))
+            for _ in self.agent_names
         )
         self.losses: list[LossModule] = []
         self.optimizers: list[tuple[torch.optim.Optimizer, ...]] = []
         self.updaters: list[SoftUpdate] = []
         self.buffers: list[TensorDictReplayBuffer] = []
         for i, actor in enumerate(self.actors):
-            critic = make_critic(self.obs_dim, system.control_dim, config.critic_hidden)
+            critic = make_critic(
+                self.obs_dim,
+                system.control_dim,
+                config.critic_hidden,
+                copy.deepcopy(obs_norm),
+                copy.deepcopy(act_norm),
+                self.value_scale,
+                config.critic_advantage,
+            )
             loss = self.make_loss(actor, critic, i)
             self.losses.append(loss)
             self.optimizers.append(self.make_optimizers(loss))

@@ -4,6 +4,15 @@
 - Critic: ReLU hidden layers on ``[observation, action]`` and a **linear** output. The
   paper's Table I gives the critic a ReLU output, but every return here is negative
   (reward = -L dt), which a ReLU output cannot represent; this is a documented deviation.
+
+Scaling (not in the paper, which gives none; see :class:`~switched_marl.algorithms.ddpg.
+DDPGConfig` for the reasons): both networks may see the observation through a fixed affine
+map (:class:`Affine`, from the card: ``x`` centred on the training-start box, ``t`` mapped
+to ``[-1, 1]``), the critic sees the action mapped to ``[-1, 1]``, and the critic's linear
+output is multiplied by a fixed ``value_scale``. The last is return normalisation done in
+the network: ``Q = value_scale * f`` with Adam is the same learning problem as fitting
+``f`` to returns divided by ``value_scale`` (Adam is invariant to the loss's scale), yet
+``Q`` stays in the env's units, so every target, loss and printed value is a real cost.
 """
 
 from __future__ import annotations
@@ -15,7 +24,7 @@ from tensordict.nn import TensorDictModule
 from torch import nn
 from torchrl.modules import MLP
 
-__all__ = ["Critic", "ScaledTanh", "make_actor", "make_critic"]
+__all__ = ["Affine", "Critic", "ScaledTanh", "make_actor", "make_critic"]
 
 
 class ScaledTanh(nn.Module):
@@ -33,10 +42,45 @@ class ScaledTanh(nn.Module):
         return self.center + self.half_range * torch.tanh(z)
 
 
-class Critic(nn.Module):
-    """Q(observation, action): an MLP on the concatenation, linear scalar output."""
+class Affine(nn.Module):
+    """The fixed map ``(v - loc) / scale`` (buffers, not parameters: never trained)."""
 
-    def __init__(self, obs_dim: int, action_dim: int, hidden: Sequence[int]) -> None:
+    def __init__(self, loc: Sequence[float], scale: Sequence[float]) -> None:
+        super().__init__()
+        scale_t = torch.as_tensor(scale, dtype=torch.float32)
+        if not bool((scale_t > 0).all()):
+            raise ValueError(f"scales must be positive, got {list(scale)}")
+        self.register_buffer("loc", torch.as_tensor(loc, dtype=torch.float32))
+        self.register_buffer("scale", scale_t)
+
+    def forward(self, v: torch.Tensor) -> torch.Tensor:
+        """Normalise ``v``."""
+        return (v - self.loc) / self.scale
+
+
+class Critic(nn.Module):
+    """Q(observation, action): an MLP on the (normalised) concatenation, linear output.
+
+    Args:
+        obs_dim, action_dim: input sizes.
+        hidden: hidden layer widths (ReLU).
+        obs_norm, action_norm: fixed input maps (identity when None).
+        value_scale: the linear output is multiplied by this constant.
+        advantage_scale: 0 (default): one MLP on ``[o, u]`` (Table I). ``c > 0``:
+            ``Q = value_scale * (V(o) + c * A(o, u))`` with a second MLP ``V`` of the same
+            widths on the observation alone (an advantage decomposition; see DDPGConfig).
+    """
+
+    def __init__(
+        self,
+        obs_dim: int,
+        action_dim: int,
+        hidden: Sequence[int],
+        obs_norm: Affine | None = None,
+        action_norm: Affine | None = None,
+        value_scale: float = 1.0,
+        advantage_scale: float = 0.0,
+    ) -> None:
         super().__init__()
         self.net = MLP(
             in_features=obs_dim + action_dim,
@@ -44,10 +88,26 @@ class Critic(nn.Module):
             num_cells=list(hidden),
             activation_class=nn.ReLU,
         )
+        self.obs_norm = obs_norm if obs_norm is not None else nn.Identity()
+        self.action_norm = action_norm if action_norm is not None else nn.Identity()
+        self.value_scale = float(value_scale)
+        self.advantage_scale = float(advantage_scale)
+        self.value_net: nn.Module | None = None
+        if advantage_scale > 0:
+            self.value_net = MLP(
+                in_features=obs_dim,
+                out_features=1,
+                num_cells=list(hidden),
+                activation_class=nn.ReLU,
+            )
 
     def forward(self, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-        """The Q-value, shape ``(..., 1)``."""
-        return self.net(torch.cat([observation, action], dim=-1))
+        """The Q-value in the env's units, shape ``(..., 1)``."""
+        o = self.obs_norm(observation)
+        z = self.net(torch.cat([o, self.action_norm(action)], dim=-1))
+        if self.value_net is not None:
+            z = self.value_net(o) + self.advantage_scale * z
+        return self.value_scale * z
 
 
 def make_actor(
@@ -55,9 +115,14 @@ def make_actor(
     low: Sequence[float],
     high: Sequence[float],
     hidden: Sequence[int],
+    obs_norm: Affine | None = None,
 ) -> TensorDictModule:
-    """Actor ``"observation" -> "action"`` with a tanh output scaled to ``[low, high]``."""
+    """Actor ``"observation" -> "action"`` with a tanh output scaled to ``[low, high]``.
+
+    The module is ``Sequential(obs_norm or Identity, MLP, ScaledTanh)``.
+    """
     net = nn.Sequential(
+        obs_norm if obs_norm is not None else nn.Identity(),
         MLP(
             in_features=obs_dim,
             out_features=len(low),
@@ -69,10 +134,18 @@ def make_actor(
     return TensorDictModule(net, in_keys=["observation"], out_keys=["action"])
 
 
-def make_critic(obs_dim: int, action_dim: int, hidden: Sequence[int]) -> TensorDictModule:
+def make_critic(
+    obs_dim: int,
+    action_dim: int,
+    hidden: Sequence[int],
+    obs_norm: Affine | None = None,
+    action_norm: Affine | None = None,
+    value_scale: float = 1.0,
+    advantage_scale: float = 0.0,
+) -> TensorDictModule:
     """Critic ``("observation", "action") -> "state_action_value"`` (linear output)."""
     return TensorDictModule(
-        Critic(obs_dim, action_dim, hidden),
+        Critic(obs_dim, action_dim, hidden, obs_norm, action_norm, value_scale, advantage_scale),
         in_keys=["observation", "action"],
         out_keys=["state_action_value"],
     )

@@ -209,9 +209,16 @@ def _run(
         out_dir.mkdir(parents=True, exist_ok=True)
         if logger_kind:
             log = make_logger(logger_kind, out_dir / "logs", f"{system.id}-{name}-s{seed}")
-    env = make_env(system.id, backend, random_x0=train_cfg.random_x0, seed=seed)
-    frames = int(config.frames_per_batch)
-    total = train_cfg.episodes * system.horizon
+    n_envs = int(train_cfg.num_envs)
+    env = make_env(
+        system.id,
+        backend,
+        random_x0=train_cfg.random_x0,
+        batch_size=(n_envs,) if n_envs > 1 else (),
+        seed=seed,
+    )
+    frames = int(config.frames_per_batch) * n_envs
+    total = -(-train_cfg.episodes // n_envs) * n_envs * system.horizon
     collector = Collector(
         env,
         algorithm.exploration_policy(env),
@@ -223,7 +230,7 @@ def _run(
     status, message = "completed", ""
     episodes = steps = 0
     returns: list[float] = []
-    running = 0.0
+    running = torch.zeros(n_envs, dtype=torch.float64)
     next_eval = train_cfg.eval_every or train_cfg.episodes
     start = time.perf_counter()
     eval_time = 0.0
@@ -271,17 +278,17 @@ def _run(
             ):
                 raise TrainingStopped("diverged", f"state left |x| <= {train_cfg.max_abs_state}")
             metrics = algorithm.observe(batch)
-            reward = batch["next", system.region_names[0], "reward"].reshape(-1)
-            done = batch["next", "done"].reshape(-1)
+            # Per-episode training returns, one running sum per env copy: (copies, T).
+            reward = batch["next", system.region_names[0], "reward"].reshape(n_envs, -1)
+            done = batch["next", "done"].reshape(n_envs, -1)
             steps += reward.numel()
-            # Per-episode training returns (one env copy; a batched env would need per-copy
-            # sums, which the runner does not use).
-            for r, d in zip(reward.tolist(), done.tolist(), strict=True):
-                running += r
-                if d:
-                    returns.append(running)
-                    running = 0.0
-                    episodes += 1
+            for t in range(reward.shape[1]):
+                running += reward[:, t].double()
+                finished = done[:, t]
+                if bool(finished.any()):
+                    returns.extend(running[finished].tolist())
+                    running[finished] = 0.0
+                    episodes += int(finished.sum())
             if log is not None and metrics and bool(done.any()):
                 for key, value in metrics.items():
                     log.log_scalar(f"train/{key}", value, step=steps)
