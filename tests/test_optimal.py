@@ -85,3 +85,37 @@ def test_scores() -> None:
         normalized_score(1.0, 1.0, 1.0)
     with pytest.raises(ValueError, match="finite"):
         optimality_gap(np.nan, 1.0)
+
+
+@pytest.mark.parametrize("env_id", ["MR-v0", "YOYO-v0"])
+def test_reachable_polygons_contain_cheap_rollouts(env_id: str) -> None:
+    """Bound tightening is valid: rollouts with J <= J_max lie in their step's polygons."""
+    from switched_marl.optimal.qp import modes_of
+    from switched_marl.optimal.reach import reachable_polygons
+
+    system = load_system(env_id)
+    ref = system.reference
+    rng = np.random.default_rng(1)
+    N, m = system.horizon, system.control_dim
+    base = load_trajectory(env_id)["u"] if "trajectory" in ref else np.zeros((N, m))
+    rolls = []
+    for scale in (0.0, 0.3, 1.0, 3.0):
+        for _ in range(6):
+            u = np.clip(base + scale * rng.standard_normal((N, m)), system.u_low, system.u_high)
+            rolls.append(system.rollout(u))
+    J_max = float(np.median([r["J"] for r in rolls]))
+    reach = reachable_polygons(system, J_max=J_max)
+    modes = modes_of(system)
+    dirs = np.array([[np.cos(t), np.sin(t)] for t in np.linspace(0, 2 * np.pi, 24)])
+    checked = 0
+    for roll in rolls:
+        if roll["J"] > J_max:
+            continue
+        for k in range(N):
+            i = next(j for j, md in enumerate(modes) if md.region == roll["region"][k])
+            assert reach.active(k, i)
+            # x_k lies in the polygon: below its support in every direction
+            sup = (reach.polys[k][i] @ dirs.T).max(axis=0)
+            assert np.all(dirs @ roll["x"][k] <= sup + 1e-7)
+        checked += 1
+    assert checked > 0

@@ -261,12 +261,33 @@ class HullRelaxation:
     ``lambda`` entries through their bounds. Solved by Clarabel directly (conic program).
     """
 
-    def __init__(self, system: SwitchedSystem) -> None:
+    def __init__(
+        self,
+        system: SwitchedSystem,
+        reach: Any = None,
+        directions: int = 16,
+        reach_pad: float = 1e-6,
+    ) -> None:
+        """Build the relaxation; ``reach`` (a :class:`~switched_marl.optimal.reach.ReachPolygons`)
+        adds, per step and mode, the reachable polygon's support rows
+        ``d' x^i_k <= s_{k,i}(d) lambda_{k,i}`` in ``directions`` template directions and
+        takes the copies' boxes from the polygons; :attr:`active` marks the (step, mode)
+        pairs whose set is non-empty (the others must be fixed to 0 by the caller).
+        """
         s = self.system = system
         self.modes = modes_of(system)
         M = self.n_modes = len(self.modes)
         n, m, N, dt = s.state_dim, s.control_dim, s.horizon, s.dt
         self.boxes = reachable_boxes(system)
+        self.active = np.ones((N, M), dtype=bool)
+        dirs = None
+        if reach is not None:
+            from switched_marl.optimal.reach import template_directions
+
+            dirs = template_directions(directions)
+            for k in range(N):
+                for i in range(M):
+                    self.active[k, i] = reach.active(k, i)
         w = n + m + 2  # x^i, u^i, lambda, t
         nl = N * M * w
         self.nv = nl + N * n
@@ -330,8 +351,20 @@ class HullRelaxation:
                         ineq.add(r, base + e, gr[e])
                     ineq.add(r, lam(k, i), -hr)
                     h_in.append(0.0)
-                box_lo = np.concatenate([lo, s.u_low])
-                box_hi = np.concatenate([hi, s.u_high])
+                mlo, mhi = lo, hi
+                if dirs is not None and self.active[k, i]:
+                    poly = reach.polys[k][i]
+                    pad = reach_pad * (1.0 + np.abs(poly).max())
+                    mlo = np.maximum(lo, poly.min(axis=0) - pad)
+                    mhi = np.minimum(hi, poly.max(axis=0) + pad)
+                    for dvec, sval in zip(dirs, reach.supports(k, i, dirs) + pad, strict=True):
+                        r = ineq.new_row()
+                        for e in range(n):
+                            ineq.add(r, base + e, dvec[e])
+                        ineq.add(r, lam(k, i), -sval)
+                        h_in.append(0.0)
+                box_lo = np.concatenate([mlo, s.u_low])
+                box_hi = np.concatenate([mhi, s.u_high])
                 for e in range(n + m):
                     r = ineq.new_row()
                     ineq.add(r, base + e, 1.0)

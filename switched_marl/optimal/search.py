@@ -35,6 +35,7 @@ from switched_marl.optimal.qp import (
     box_exit_cost,
     modes_of,
 )
+from switched_marl.optimal.reach import reachable_polygons
 from switched_marl.systems import SwitchedSystem
 
 __all__ = ["DiscreteOptimum", "interior_solution", "runs", "solve_discrete"]
@@ -145,8 +146,14 @@ def solve_discrete(
     time_limit: float = 60.0,
     node_limit: int = 20000,
     verbose: bool = False,
+    tighten: bool = True,
 ) -> DiscreteOptimum:
-    """Branch and bound for the global discrete-time optimum of ``system`` (closed cells)."""
+    """Branch and bound for the global discrete-time optimum of ``system`` (closed cells).
+
+    With ``tighten`` (2-D states), the tree runs on the relaxation tightened by
+    :func:`~switched_marl.optimal.reach.reachable_polygons` for trajectories with J at most
+    the first incumbent's.
+    """
     t0 = time.perf_counter()
     deadline = t0 + time_limit
     s = system
@@ -178,6 +185,22 @@ def solve_discrete(
                     inc.evaluate(np.array([seq0] * ks + [j] * (N - ks)))
     inc.local_search(deadline)
     log.append(f"root bound {root.lower:.10g}, first incumbent {inc.J:.10g}")
+    if s.state_dim == 2 and tighten:
+        # bound tightening: per-step, per-mode reachable polygons of the trajectories with
+        # J <= incumbent (the others cannot improve on it; the final lower bound is
+        # min(tree bound, incumbent), so it stays valid for every trajectory)
+        reach = reachable_polygons(s, J_max=inc.J * (1.0 + 1e-9))
+        hull = HullRelaxation(s, reach)
+        ub = np.where(hull.active, ub, 0.0)
+        ub[0, :], ub[0, seq0] = 0.0, 1.0
+        tight = hull.solve(lb, ub)
+        if not tight.ok or tight.u is None:
+            raise RuntimeError(f"{s.id}: the tightened root relaxation failed ({tight.status})")
+        log.append(
+            f"tightened root bound {tight.lower:.10g} ({int(hull.active.sum())} of "
+            f"{hull.active.size} step-mode pairs reachable)"
+        )
+        root = tight
     heap: list = [(root.lower, 0, lb, ub, root)]
     counter, nodes = 1, 0
     global_lower = root.lower
