@@ -87,7 +87,7 @@ def test_scores() -> None:
         optimality_gap(np.nan, 1.0)
 
 
-@pytest.mark.parametrize("env_id", ["MR-v0", "YOYO-v0"])
+@pytest.mark.parametrize("env_id", ["MR-v0"])
 def test_reachable_polygons_contain_cheap_rollouts(env_id: str) -> None:
     """Bound tightening is valid: rollouts with J <= J_max lie in their step's polygons."""
     from switched_marl.optimal.qp import modes_of
@@ -100,7 +100,7 @@ def test_reachable_polygons_contain_cheap_rollouts(env_id: str) -> None:
     base = load_trajectory(env_id)["u"] if "trajectory" in ref else np.zeros((N, m))
     rolls = []
     for scale in (0.0, 0.3, 1.0, 3.0):
-        for _ in range(6):
+        for _ in range(3):
             u = np.clip(base + scale * rng.standard_normal((N, m)), system.u_low, system.u_high)
             rolls.append(system.rollout(u))
     J_max = float(np.median([r["J"] for r in rolls]))

@@ -35,7 +35,11 @@ __all__ = [
 METHOD = (
     "branch and bound over mode sequences: sharp (perspective convex-hull) relaxation "
     "bounds, fixed-sequence QP incumbents, switch local search; stored controls re-solved "
-    "with cells shrunk by interior_margin so the env's region rule follows the sequence"
+    "with cells shrunk by interior_margin so the env's region rule follows the sequence; "
+    "for 2-D states the relaxation is tightened by per-step, per-mode reachable polygons "
+    "of the trajectories with J <= the first incumbent (switched_marl.optimal.reach; "
+    "unreachable step-mode pairs excluded, polygon support rows on each mode's copy), so "
+    "lower_bound_in_box = min(tree bound, best J) bounds every trajectory in the box"
 )
 
 
