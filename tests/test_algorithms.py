@@ -149,12 +149,45 @@ def test_finite_horizon_target(bootstrap, value_max):
 
 # ---- training runs -----------------------------------------------------------------------
 def test_smaddpg_learns_on_fo():
-    """A few hundred paper-regime updates clearly improve J over the initial policy."""
-    result = train("FO-v0", "smaddpg", seed=0, train_overrides={"episodes": 6, "eval_every": 0})
+    """A few hundred paper-regime updates clearly improve J over the initial policy.
+
+    The control run (learning rates 0, same budget and seed) shows that the check can
+    fail: without learning J stays where it started.
+    """
+    budget = {"episodes": 6, "eval_every": 0}
+    result = train("FO-v0", "smaddpg", seed=0, train_overrides=budget)
     j0, j_final = result.curve[0]["J"], result.curve[-1]["J"]
     assert result.summary["status"] == "completed"
     assert result.summary["updates"] >= 400
     assert j_final < 0.8 * j0, (j0, j_final)
+    frozen = train(
+        "FO-v0",
+        "smaddpg",
+        seed=0,
+        train_overrides=budget,
+        overrides={"actor_lr": 0.0, "critic_lr": 0.0},
+    )
+    assert frozen.curve[-1]["J"] == pytest.approx(frozen.curve[0]["J"])
+    assert not frozen.curve[-1]["J"] < 0.8 * frozen.curve[0]["J"]
+
+
+def test_batched_env_copies_and_advantage_critic():
+    """num_envs copies: episodes and steps are counted per copy; the advantage critic runs."""
+    result = train(
+        "FO-v0",
+        "smaddpg",
+        seed=0,
+        train_overrides={"episodes": 4, "eval_every": 2, "num_envs": 4},
+        overrides={"frames_per_batch": 100, "updates_per_step": 0.5, "critic_advantage": 0.05},
+    )
+    s = result.summary
+    assert s["status"] == "completed"
+    assert (s["episodes"], s["env_steps"]) == (4, 400)
+    assert sum(a["turns"] for a in s["agents"].values()) == 400
+    assert s["updates"] == 200
+    assert [row["episode"] for row in result.curve] == [0, 4]
+    critic = result.algorithm.losses[0].value_network.module
+    assert critic.value_net is not None and critic.advantage_scale == 0.05
 
 
 def test_same_seed_same_run():

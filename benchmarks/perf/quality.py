@@ -214,7 +214,7 @@ def write_report(
     cfg_keys = (
         "actor_hidden", "critic_hidden", "batch_size", "actor_lr", "critic_lr", "noise",
         "tau", "gamma", "bootstrap", "transitions", "frames_per_batch", "updates_per_step",
-        "warmup", "normalize_inputs", "value_scale",
+        "warmup", "normalize_inputs", "value_scale", "value_max", "critic_advantage",
     )  # fmt: skip
     lines += ["", "Configs (from the presets plus the command's overrides):", ""]
     seen: set[tuple[str, str]] = set()
@@ -224,13 +224,15 @@ def write_report(
             continue
         seen.add(key)
         cfg = {k: s["config"].get(k) for k in cfg_keys if k in s["config"]}
+        cfg.update({k: s["train"].get(k) for k in ("num_envs", "random_x0") if k in s["train"]})
         lines.append(f"- {key[0]} {key[1]}: `{json.dumps(cfg)}`")
     lines += [
         "",
         "Machine: "
         + ", ".join(f"{k} {v}" for k, v in machine.items())
         + f". Runs in parallel: {args.workers}, 1 torch thread each.",
-        "Load average (1/5/15 min) at start and end: "
+        "Load average (1/5/15 min) at the start and end of this invocation (runs it "
+        "skipped as finished ran earlier, under their own load): "
         + "; ".join("/".join(f"{v:.1f}" for v in la) for la in loads)
         + ". The machine is shared with other jobs, so wall times and updates/s are",
         "lower than on an idle machine.",

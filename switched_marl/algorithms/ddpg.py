@@ -17,7 +17,8 @@ The paper's Algorithm 1 (SMADDPG): at each step only the agent of the active reg
 stores the transition in its own buffer and updates. Here, after each collected batch
 every agent performs ``updates_per_step`` updates per step it acted in the batch, so
 ``frames_per_batch = 1, updates_per_step = 1`` (the defaults) is exactly the paper's
-regime and ``frames_per_batch = N`` a cheaper per-episode one. An agent whose buffer holds
+regime and ``frames_per_batch = N`` a cheaper per-episode one (with the runner's
+``num_envs`` copies, each batch holds N steps of every copy). An agent whose buffer holds
 fewer than ``max(batch_size, warmup)`` transitions skips its updates (counted in
 ``skipped_updates``); an agent that never acts simply never updates.
 
@@ -113,6 +114,8 @@ class DDPGConfig(AlgorithmConfig):
             (a deviation from Table I, offered as an option). Reason: the effect of one
             action on Q is O(dt) (FO: dQ/du ~ 0.02 against |Q| ~ 10), and in a single
             MLP Adam's per-parameter steps are dominated by fitting the state value.
+            Measured (benchmarks/results/perf/quality.md, c = 0.05): no reliable gain on
+            FO and clearly worse on MR, hence off.
     """
 
     agents: str = "single"

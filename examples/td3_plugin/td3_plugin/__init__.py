@@ -7,6 +7,10 @@ every ``policy_delay`` critic updates.
 
 Finite horizon: the core stores the horizon step with ``terminated=True``, which
 ``TD3Loss``'s TD(0) estimator honours, so the last step never bootstraps.
+
+The networks come from the core, so the input normalisation and the critic's value scale
+(``normalize_inputs``, ``value_scale``) apply here too; ``value_max`` and ``bootstrap``
+belong to the core's own target and are not used by ``TD3Loss``'s estimator.
 """
 
 from __future__ import annotations
