@@ -95,6 +95,11 @@ def test_builtin_suites_are_valid() -> None:
         (BASE + '[algorithm.gamma]\npreset = "x"\n', ["algorithm.gamma", "not in 'algorithms'"]),
         (BASE + "[algorithm.alpha]\nlr = 1\n", ["algorithm.alpha.lr", "unknown key"]),
         (BASE + '[algorithm.alpha]\npreset = "nope"\n', ["'preset'", "'nope'", "no such preset"]),
+        (BASE + "[algorithm.alpha]\ntrain = 3\n", ["algorithm.alpha.train", "must be a table"]),
+        (
+            BASE + "[algorithm.alpha]\ntrain = { episodes = 3 }\n",
+            ["algorithm.alpha.train.episodes", "not in 'train'"],
+        ),
         ("envs = [", ["not valid TOML"]),
     ],
 )
@@ -115,6 +120,15 @@ def test_suite_registry_validation(tmp_path: Path) -> None:
     bad = BASE.replace('"alpha"', '"smaddpg"') + "[algorithm.smaddpg]\noverrides = { bogus = 1 }\n"
     with pytest.raises(SuiteError, match=r"algorithm\.smaddpg.*bogus"):
         load_suite(write_suite(tmp_path, "reg2", bad))
+    bad_train = (
+        BASE.replace('"alpha"', '"smaddpg"') + "[algorithm.smaddpg]\ntrain = { num_envs = 0 }\n"
+    )
+    with pytest.raises(SuiteError, match=r"algorithm\.smaddpg.*num_envs"):
+        load_suite(write_suite(tmp_path, "reg3", bad_train))
+    good = BASE.replace('"alpha"', '"smaddpg"') + "[algorithm.smaddpg]\ntrain = { num_envs = 4 }\n"
+    runs = load_suite(write_suite(tmp_path, "reg4", good)).runs()
+    assert {r.algo: r.train for r in runs}["smaddpg"] == {"num_envs": 4}
+    assert {r.algo: r.train for r in runs}["ddpg"] == {}
     name_mismatch = tmp_path / "other.toml"
     name_mismatch.write_text('name = "nope"\ndescription = "d"\n' + BASE)
     with pytest.raises(SuiteError, match="stem"):

@@ -12,7 +12,8 @@ Mapping of the spec onto ``train``::
     train(spec.env_id, spec.algo, seed=spec.seed,
           preset=spec.preset or "auto",                      # "auto": algorithms/<algo>.toml
           overrides=spec.overrides,                          # algorithm config fields
-          train_overrides={"episodes": spec.episodes, "eval_every": spec.eval_every},
+          train_overrides={**spec.train, "episodes": spec.episodes,
+                           "eval_every": spec.eval_every},  # run settings
           out=None, logger=None, progress=False, threads=1)
 
 and of its result onto the outcome: ``summary["status"] == "completed"`` with a finite
@@ -58,10 +59,14 @@ def check_algorithm(name: str) -> None:
 
 
 def check_config(
-    algo: str, env_id: str, preset: str | None, overrides: dict[str, Any] | None
+    algo: str,
+    env_id: str,
+    preset: str | None,
+    overrides: dict[str, Any] | None,
+    train: dict[str, Any] | None = None,
 ) -> None:
-    """Raise ``ValueError`` (the presets' ``PresetError``) unless the preset and overrides
-    build a valid config of ``algo`` for ``env_id``."""
+    """Raise ``ValueError`` (the presets' ``PresetError``) unless the preset, overrides and
+    run settings build a valid config of ``algo`` for ``env_id``."""
     from switched_marl.algorithms.presets import default_preset_path, resolve
     from switched_marl.algorithms.registry import get_algorithm
 
@@ -70,7 +75,7 @@ def check_config(
         path: str | Path | None = default_preset_path(algo)
     else:
         path = preset
-    resolve(cls.config_class, env_id, path, overrides or {}, None)
+    resolve(cls.config_class, env_id, path, overrides or {}, train or None)
 
 
 def _finite_or_none(value: Any) -> float | None:
@@ -96,7 +101,7 @@ def execute_run(spec: RunSpec) -> RunOutcome:
         seed=spec.seed,
         preset=spec.preset if spec.preset is not None else "auto",
         overrides=dict(spec.overrides),
-        train_overrides={"episodes": spec.episodes, "eval_every": spec.eval_every},
+        train_overrides={**spec.train, "episodes": spec.episodes, "eval_every": spec.eval_every},
         out=None,
         logger=None,
         progress=False,

@@ -41,6 +41,8 @@ class RunSpec:
         preset: name of the algorithm preset to start from (``None``: the algorithm's
             defaults plus its per-env overrides).
         overrides: config fields overriding the preset (plain TOML values).
+        train: run settings (``TrainConfig`` fields such as ``num_envs``) besides the
+            budget and the evaluation interval, which have their own attributes.
         config_hash: sha256 over everything that determines the run except the seed (set
             by the suite loader, see :func:`switched_marl.bench.suite.config_hash`).
     """
@@ -53,6 +55,7 @@ class RunSpec:
     eval_every: int
     preset: str | None = None
     overrides: dict[str, Any] = field(default_factory=dict)
+    train: dict[str, Any] = field(default_factory=dict)
     config_hash: str = ""
 
     @property

@@ -14,6 +14,7 @@ evaluation interval. The format (every key but ``algorithm`` is required)::
     [algorithm.smaddpg]                  # optional, one table per listed algorithm
     preset = "paper"                     # preset to start from
     overrides = { frames_per_batch = 1 } # config fields on top of the preset
+    train = { num_envs = 10 }            # run settings (TrainConfig fields)
     episodes = 300                       # this algorithm's own budget (optional)
 
 Every error (:class:`SuiteError`) names the file, the field and the value, and is raised by
@@ -48,7 +49,7 @@ __all__ = [
 
 _PACKAGE = Path(__file__).resolve().parents[1]
 _TOP_KEYS = {"name", "description", "envs", "algorithms", "seeds", "episodes", "eval_every"}
-_ALGO_KEYS = {"preset", "overrides", "episodes", "eval_every"}
+_ALGO_KEYS = {"preset", "overrides", "train", "episodes", "eval_every"}
 
 
 class SuiteError(ValueError):
@@ -177,6 +178,7 @@ class Suite:
                         eval_every=int(extra.get("eval_every", self.eval_every)),
                         preset=extra.get("preset"),
                         overrides=dict(extra.get("overrides", {})),
+                        train=dict(extra.get("train", {})),
                     )
                     specs.append(_with_hash(spec))
         return specs
@@ -263,7 +265,9 @@ def _check_configs(
         extra = per_algorithm.get(algo, {})
         for env_id in envs:
             try:
-                check_config(algo, env_id, extra.get("preset"), extra.get("overrides"))
+                check_config(
+                    algo, env_id, extra.get("preset"), extra.get("overrides"), extra.get("train")
+                )
             except (KeyError, ValueError, TypeError) as exc:
                 value = extra.get("overrides", extra.get("preset"))
                 raise _err(path, f"algorithm.{algo}", value, f"for {env_id}: {exc}") from exc
@@ -290,6 +294,17 @@ def _per_algorithm(path: Path, table: Any, algos: list[str]) -> dict[str, dict[s
             sub = {**sub, "preset": str(resolve_preset(path, sub["preset"]))}
         if "overrides" in sub and not isinstance(sub["overrides"], dict):
             raise _err(path, f"{where}.overrides", sub["overrides"], "must be a table")
+        if "train" in sub:
+            if not isinstance(sub["train"], dict):
+                raise _err(path, f"{where}.train", sub["train"], "must be a table")
+            for key in ("episodes", "eval_every"):
+                if key in sub["train"]:
+                    raise _err(
+                        path,
+                        f"{where}.train.{key}",
+                        sub["train"][key],
+                        f"set '{key}' in [{where}] or at the top, not in 'train'",
+                    )
         if "episodes" in sub:
             _int(path, f"{where}.episodes", sub["episodes"], 1)
         if "eval_every" in sub:
