@@ -24,10 +24,25 @@ import numpy as np
 from switched_marl.bench.leaderboard import reference_of, scores_module, usable_j_star
 from switched_marl.bench.store import ResultsStore, RunRecord
 
-__all__ = ["OptimalControls", "plot_all"]
+__all__ = ["OptimalControls", "plot_all", "stored_optimal_controls"]
 
 # env id -> the optimal control sequence (N, m), or None when unknown.
 OptimalControls = Callable[[str], "np.ndarray | None"]
+
+
+def stored_optimal_controls(env_id: str) -> np.ndarray | None:
+    """The reference controls saved beside the card (``envs/reference/``), if any."""
+    from switched_marl.optimal.store import load_trajectory
+
+    try:
+        return np.asarray(load_trajectory(env_id)["u"], dtype=np.float64)
+    except KeyError:
+        return None
+
+
+def _reference_label(ref: Mapping[str, Any]) -> str:
+    # An upper bound is never drawn as "the optimum".
+    return "optimal" if ref.get("status") == "optimal" else "best known (upper bound)"
 
 
 def _pyplot() -> Any:
@@ -85,7 +100,11 @@ def _median_runs(runs: list[RunRecord]) -> dict[str, RunRecord]:
 
 
 def _controls(
-    env_id: str, chosen: dict[str, RunRecord], u_star: np.ndarray | None, out: Path
+    env_id: str,
+    chosen: dict[str, RunRecord],
+    u_star: np.ndarray | None,
+    out: Path,
+    ref_label: str = "optimal",
 ) -> list[Path]:
     from switched_marl.catalogue import load_system
 
@@ -106,7 +125,7 @@ def _controls(
                 where="post",
                 color="black",
                 ls="--",
-                label="optimal u*",
+                label=f"{ref_label} u*",
             )
         ax.set(xlabel="t", ylabel=f"u{i + 1}(t)")
     axes[0, 0].set_title(f"{env_id}: final policy (median seed)")
@@ -115,7 +134,11 @@ def _controls(
 
 
 def _trajectories(
-    env_id: str, chosen: dict[str, RunRecord], u_star: np.ndarray | None, out: Path
+    env_id: str,
+    chosen: dict[str, RunRecord],
+    u_star: np.ndarray | None,
+    out: Path,
+    ref_label: str = "optimal",
 ) -> list[Path]:
     from switched_marl.catalogue import load_system
 
@@ -125,7 +148,7 @@ def _trajectories(
         algo: system.rollout(np.asarray(rec.extra["controls"]))["x"] for algo, rec in chosen.items()
     }
     if u_star is not None:
-        paths["optimal"] = system.rollout(np.asarray(u_star))["x"]
+        paths[ref_label] = system.rollout(np.asarray(u_star))["x"]
     pts = np.concatenate(list(paths.values()) or [system.x0[None]])
     lo, hi = pts.min(axis=0), pts.max(axis=0)
     pad = 0.15 * np.maximum(hi - lo, 1e-3)
@@ -148,7 +171,7 @@ def _trajectories(
         if mask.any():
             ax.annotate(name, (gx[mask].mean(), gy[mask].mean()), ha="center", color="dimgrey")
     for label, x in paths.items():
-        style = {"color": "black", "ls": "--"} if label == "optimal" else {}
+        style = {"color": "black", "ls": "--"} if label == ref_label else {}
         ax.plot(x[:, 0], x[:, 1], label=label, **style)
     ax.plot(*system.x0, "ko", ms=4)
     ax.set(xlabel="x1", ylabel="x2", title=f"{env_id}: trajectories over the partition")
@@ -193,7 +216,7 @@ def plot_all(
     suite: str | None = None,
     *,
     references: Mapping[str, Mapping[str, Any]] | None = None,
-    optimal_controls: OptimalControls | None = None,
+    optimal_controls: OptimalControls | None = stored_optimal_controls,
 ) -> list[Path]:
     """Write every plot of ``suite`` (or all runs) into ``out``; returns the files.
 
@@ -203,7 +226,8 @@ def plot_all(
         suite: the suite's name; None takes every run.
         references: per env, ``J_zero``/``J_star``/``status`` overriding the cards'.
         optimal_controls: env id -> optimal u*(t) (N, m) or None; the u(t) and trajectory
-            plots show the optimum when it returns one.
+            plots show the optimum when it returns one (default: the controls stored with
+            the card's reference; labelled "best known" when the card has only a bound).
     """
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -221,8 +245,9 @@ def plot_all(
         if chosen or u_star is not None:
             from switched_marl.catalogue import load_system
 
-            files += _controls(env_id, chosen, u_star, out)
+            label = _reference_label(refs[env_id])
+            files += _controls(env_id, chosen, u_star, out, label)
             if load_system(env_id).state_dim == 2:
-                files += _trajectories(env_id, chosen, u_star, out)
+                files += _trajectories(env_id, chosen, u_star, out, label)
     files += _profile(records, refs, out)
     return files
