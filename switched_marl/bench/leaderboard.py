@@ -99,6 +99,13 @@ class Leaderboard:
     notes: list[str] = field(default_factory=list)
 
 
+def _reference_row_label(ref: dict[str, Any]) -> str:
+    # A card with only an upper bound never shows it as "the optimum".
+    if ref.get("status") == "optimal":
+        return "optimum J* (optimal)"
+    return f"best known J ({ref.get('status')}: J* <= this)"
+
+
 def scores_module() -> Any | None:
     try:
         from switched_marl.optimal import scores  # type: ignore[attr-defined]
@@ -241,7 +248,7 @@ def _build(
         rows.append(zero)
         if ref.get("J_star") is not None:
             opt = Row(
-                label=f"optimum J* ({ref['status']})",
+                label=_reference_row_label(ref),
                 kind="optimum",
                 J_mean=float(ref["J_star"]),
                 J_iqm=float(ref["J_star"]),
@@ -251,7 +258,7 @@ def _build(
                 opt.score = float(scores.normalized_score(j_star, j_zero, j_star))
             rows.append(opt)
         else:
-            rows.append(Row(label=f"optimum J* ({ref['status']})", kind="optimum"))
+            rows.append(Row(label=_reference_row_label(ref), kind="optimum"))
         sections.append(
             EnvSection(
                 env_id=env_id,

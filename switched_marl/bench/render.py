@@ -96,7 +96,12 @@ def _header(board: Leaderboard) -> list[str]:
 def _env_title(board: Leaderboard, i: int) -> str:
     s = board.sections[i]
     j_star = "-" if s.J_star is None else _g(s.J_star, 8)
-    return f"{s.env_id}: J(u=0) = {_g(s.J_zero, 8)}, J* = {j_star} ({s.reference_status})"
+    if s.reference_status == "optimal":
+        return f"{s.env_id}: J(u=0) = {_g(s.J_zero, 8)}, J* = {j_star} (optimal)"
+    return (
+        f"{s.env_id}: J(u=0) = {_g(s.J_zero, 8)}, best known J = {j_star} "
+        f"({s.reference_status}; gaps are lower bounds of the true gaps)"
+    )
 
 
 def _md_table(cols: list[str], rows: list[list[str]]) -> list[str]:
