@@ -81,7 +81,15 @@ def _curves(env_id: str, runs: list[RunRecord], ref: Mapping[str, Any], out: Pat
     ax.axhline(float(ref["J_zero"]), color="grey", ls=":", lw=1, label="zero control")
     j_star = usable_j_star(ref)
     if j_star is not None:
-        ax.axhline(j_star, color="black", ls="--", lw=1, label=f"J* ({ref['status']})")
+        ax.axhline(
+            j_star,
+            color="black",
+            ls="--",
+            lw=1,
+            label="J* (optimal)"
+            if ref.get("status") == "optimal"
+            else "best known J (upper bound)",
+        )
     ax.set(xlabel="training episodes", ylabel="J (evaluation from x0)", title=env_id)
     ax.set_yscale("log" if all(v > 0 for v in ax.get_ylim()) else "linear")
     ax.legend(fontsize=8)
