@@ -51,6 +51,7 @@ from switched_marl.algorithms.transitions import TransitionBuilder, read_steps
 from switched_marl.systems import SwitchedSystem
 
 __all__ = [
+    "ADAM_IMPLS",
     "DDPG",
     "IDDPG",
     "SMADDPG",
@@ -58,10 +59,14 @@ __all__ = [
     "DDPGCore",
     "FiniteHorizonTarget",
     "IDDPGConfig",
+    "ListSoftUpdate",
     "SMADDPGConfig",
     "input_maps",
     "resolve_value_scale",
 ]
+
+#: Values of ``DDPGConfig.adam_impl``.
+ADAM_IMPLS = ("for_loop", "foreach", "fused")
 
 
 @dataclass
@@ -116,6 +121,13 @@ class DDPGConfig(AlgorithmConfig):
             MLP Adam's per-parameter steps are dominated by fitting the state value.
             Measured (benchmarks/results/perf/quality.md, c = 0.05): no reliable gain on
             FO and clearly worse on MR, hence off.
+        adam_impl: how torch runs the Adam steps: ``"foreach"`` (default; multi-tensor
+            kernels, bitwise the same results as torch's CPU default ``"for_loop"``, one
+            kernel per parameter, checked by ``tests/test_train_throughput.py``) or
+            ``"fused"`` (one fused kernel, fastest, opt-in: it rounds differently, by
+            ~1 ulp per step, and the closed training loop amplifies that; measured on
+            FO DDPG 256x256, parameters 8e-3 apart after 337 updates). Speed:
+            ``benchmarks/results/perf/train_throughput.md``.
     """
 
     agents: str = "single"
@@ -137,12 +149,14 @@ class DDPGConfig(AlgorithmConfig):
     value_scale: float = 0.0
     value_max: float = 0.0
     critic_advantage: float = 0.0
+    adam_impl: str = "foreach"
 
     def __post_init__(self) -> None:
         choices = {
             "agents": ("single", "per_region"),
             "transitions": ("step", "own_turn"),
             "bootstrap": ("own", "next_region"),
+            "adam_impl": ADAM_IMPLS,
         }
         for name, allowed in choices.items():
             if getattr(self, name) not in allowed:
@@ -216,6 +230,49 @@ class FiniteHorizonTarget:
         value = value.clamp(max=self._core.config.value_max)
         live = (~nxt["terminated"]).to(value.dtype)
         return nxt["reward"] + nxt["discount"] * live * value
+
+
+class ListSoftUpdate(SoftUpdate):
+    """TorchRL's ``SoftUpdate`` whose ``step`` is one ``torch._foreach_lerp_`` call.
+
+    ``SoftUpdate.step`` walks its TensorDicts of source and target parameters by key on
+    every call and then runs the same foreach lerp (``target += (1 - eps) (source -
+    target)``). Here the two lists of tensors are collected once, at the first step (the
+    parameters are updated in place by the optimisers and by ``load_state_dict``, so the
+    tensors stay the same objects), so the results are bitwise those of ``SoftUpdate``
+    (``tests/test_train_throughput.py``) at a fraction of the overhead. Call
+    :meth:`refresh` after replacing a parameter tensor of the loss module.
+    """
+
+    _lists: tuple[list[torch.Tensor], list[torch.Tensor]] | None = None
+
+    def refresh(self) -> None:
+        """Forget the cached tensor lists (rebuilt at the next :meth:`step`)."""
+        self._lists = None
+
+    def _collect(self) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
+        sources: list[torch.Tensor] = []
+        targets: list[torch.Tensor] = []
+        for key, source in self._sources.items():
+            target = self._targets.get(f"target_{key}")
+            leaves = source.keys(True, True) if isinstance(source, TensorDictBase) else [None]
+            for leaf in leaves:
+                src = source if leaf is None else source.get(leaf)
+                tgt = target if leaf is None else target.get(leaf)
+                if tgt.requires_grad:
+                    raise RuntimeError("the target parameter is part of a graph.")
+                sources.append(src.data)
+                targets.append(tgt.data)
+        return sources, targets
+
+    def step(self) -> None:
+        """``target <- lerp(target, source, 1 - eps)`` for every parameter pair."""
+        if not self.initialized:
+            raise RuntimeError("ListSoftUpdate must be initialized (init_()) before step()")
+        if self._lists is None:
+            self._lists = self._collect()
+        sources, targets = self._lists
+        torch._foreach_lerp_(targets, sources, 1 - self.eps)
 
 
 def _target_q(loss: DDPGLoss, observation: torch.Tensor) -> torch.Tensor:
@@ -318,7 +375,7 @@ class DDPGCore:
             loss = self.make_loss(actor, critic, i)
             self.losses.append(loss)
             self.optimizers.append(self.make_optimizers(loss))
-            self.updaters.append(SoftUpdate(loss, tau=config.tau))
+            self.updaters.append(ListSoftUpdate(loss, tau=config.tau))
             self.buffers.append(
                 TensorDictReplayBuffer(
                     storage=LazyTensorStorage(config.buffer_size), batch_size=config.batch_size
@@ -339,11 +396,18 @@ class DDPGCore:
         return loss
 
     def make_optimizers(self, loss: Any) -> tuple[torch.optim.Optimizer, ...]:
-        """Adam for the actor and for the critic, with the configured learning rates."""
+        """Adam for the actor and for the critic, with the configured learning rates.
+
+        ``config.adam_impl`` picks torch's implementation (``foreach`` / ``fused`` flags).
+        """
+        impl = getattr(self.config, "adam_impl", "foreach")
+        flags = {"foreach": impl == "foreach", "fused": True if impl == "fused" else None}
         return (
-            torch.optim.Adam(loss.actor_network_params.values(True, True), lr=self.config.actor_lr),
             torch.optim.Adam(
-                loss.value_network_params.values(True, True), lr=self.config.critic_lr
+                loss.actor_network_params.values(True, True), lr=self.config.actor_lr, **flags
+            ),
+            torch.optim.Adam(
+                loss.value_network_params.values(True, True), lr=self.config.critic_lr, **flags
             ),
         )
 
