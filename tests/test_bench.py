@@ -167,7 +167,7 @@ def test_store_schema_transactions_uniqueness(tmp_path: Path) -> None:
             store.record(other, bad, prov, env_card_hash="c", env_version=0)
         (rec,) = store.runs()
         assert rec.id == run_id and rec.status == "ok" and rec.curve == ok.curve
-        assert rec.package_version and rec.machine["cpu_count"] and rec.env_card_hash == "c"
+        assert rec.package_version and rec.machine["cores"] and rec.env_card_hash == "c"
     conn = sqlite3.connect(path)
     assert conn.execute("PRAGMA journal_mode").fetchone()[0] == "wal"
     assert conn.execute("SELECT COUNT(*) FROM curves").fetchone()[0] == len(ok.curve)

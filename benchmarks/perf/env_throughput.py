@@ -22,10 +22,7 @@ writes ``benchmarks/results/perf/env_throughput.md`` and ``.json``.
 from __future__ import annotations
 
 import argparse
-import datetime
 import json
-import os
-import platform
 import statistics
 import sys
 import time
@@ -174,28 +171,9 @@ def _cases(env_id: str, batches: list[int], quick: bool) -> list[tuple[str, Any]
 
 
 def _machine() -> dict[str, Any]:
-    import tensordict
-    import torchrl
+    from switched_marl.machine import machine_summary
 
-    cpu = platform.processor()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    load = os.getloadavg() if hasattr(os, "getloadavg") else None
-    return {
-        "cpu": cpu,
-        "cores": os.cpu_count(),
-        "python": platform.python_version(),
-        "torch": torch.__version__,
-        "torchrl": torchrl.__version__,
-        "tensordict": tensordict.__version__,
-        "date": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
-        "load_average_at_start": load,
-    }
+    return machine_summary()
 
 
 def _markdown(env_id: str, machine: dict[str, Any], rows: list[dict[str, Any]], cmd: str) -> str:
@@ -208,7 +186,7 @@ def _markdown(env_id: str, machine: dict[str, Any], rows: list[dict[str, Any]], 
         f"Machine: {machine['cpu']}, {machine['cores']} cores; Python {machine['python']}, "
         f"torch {machine['torch']}, torchrl {machine['torchrl']}, "
         f"tensordict {machine['tensordict']}; {machine['date']}; "
-        f"load average at start {machine['load_average_at_start']}.",
+        f"load average at start {machine['load_average']}.",
         "",
         "Env-steps per second (one step of one copy of the system), random actions, median "
         "of the repeats; *wall* is elapsed time, *cpu* the process CPU time (the machine is "

@@ -25,7 +25,6 @@ import concurrent.futures as cf
 import datetime
 import json
 import os
-import platform
 import statistics
 import sys
 import time
@@ -98,25 +97,9 @@ def _run_one(job: dict[str, Any]) -> dict[str, Any]:
 
 
 def _machine() -> dict[str, Any]:
-    import torch
-    import torchrl
+    from switched_marl.machine import machine_summary
 
-    cpu = platform.processor() or platform.machine()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    return {
-        "cpu": cpu,
-        "cores": os.cpu_count(),
-        "python": platform.python_version(),
-        "torch": torch.__version__,
-        "torchrl": torchrl.__version__,
-        "platform": platform.platform(),
-    }
+    return machine_summary()
 
 
 def _fmt(values: list[float], digits: int = 4, pct: bool = False) -> str:

@@ -30,10 +30,8 @@ over repeats. Usage::
 from __future__ import annotations
 
 import argparse
-import contextlib
 import itertools
 import json
-import platform
 import statistics
 import time
 from pathlib import Path
@@ -210,29 +208,10 @@ def run_once(algo: str, env_id: str, episodes: int, seed: int, path: str) -> dic
 
 
 def machine() -> dict[str, Any]:
-    """A short machine summary."""
-    cpu = platform.processor() or platform.machine()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    load = None
-    with contextlib.suppress(OSError):
-        load = Path("/proc/loadavg").read_text().split()[:3]
-    import torchrl
+    """A short machine summary (runs are single-threaded)."""
+    from switched_marl.machine import machine_summary
 
-    return {
-        "cpu": cpu,
-        "logical_cpus": __import__("os").cpu_count(),
-        "loadavg_at_start": load,
-        "python": platform.python_version(),
-        "torch": torch.__version__,
-        "torchrl": torchrl.__version__,
-        "threads": 1,
-    }
+    return {**machine_summary(), "threads": 1}
 
 
 def main() -> None:
@@ -328,8 +307,8 @@ def render(payload: dict[str, Any]) -> str:
     lines = [
         "# Training throughput (1 thread)",
         "",
-        f"Machine: {m['cpu']}, {m['logical_cpus']} logical CPUs (shared with another job; "
-        f"load average at start {m['loadavg_at_start']}), Python {m['python']}, "
+        f"Machine: {m['cpu']}, {m['cores']} logical CPUs (shared with another job; "
+        f"load average at start {m['load_average']}), Python {m['python']}, "
         f"torch {m['torch']}, torchrl {m['torchrl']}, torch threads = 1.",
         "",
         "Command: `" + payload["command"] + "`",

@@ -19,7 +19,6 @@ import contextlib
 import hashlib
 import multiprocessing
 import os
-import platform
 import signal
 import subprocess
 import threading
@@ -29,12 +28,12 @@ from collections.abc import Callable, Iterable
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
-from importlib import metadata
 from pathlib import Path
 from typing import Any
 
 from switched_marl.bench.spec import RunOutcome, RunSpec
 from switched_marl.bench.store import ResultsStore, RunProvenance
+from switched_marl.machine import machine_summary
 
 __all__ = ["Executor", "SuiteReport", "machine_summary", "provenance", "run_specs"]
 
@@ -57,27 +56,6 @@ class SuiteReport:
     def done(self) -> int:
         """Runs finished by this invocation (ok or failed)."""
         return self.ok + self.failed
-
-
-def machine_summary() -> dict[str, Any]:
-    """A short, non-identifying description of the machine (stored with every run)."""
-
-    def version(dist: str) -> str | None:
-        try:
-            return metadata.version(dist)
-        except metadata.PackageNotFoundError:
-            return None
-
-    return {
-        "platform": platform.platform(),
-        "machine": platform.machine(),
-        "processor": platform.processor(),
-        "cpu_count": os.cpu_count(),
-        "python": platform.python_version(),
-        "torch": version("torch"),
-        "torchrl": version("torchrl"),
-        "numpy": version("numpy"),
-    }
 
 
 def _git_commit() -> str | None:
