@@ -35,15 +35,15 @@ from typing import Any
 
 from switched_marl.bench.runner import (
     Executor,
+    Recorder,
     SuiteReport,
-    _card_info,
     _Progress,
     _run_one,
     machine_summary,
-    provenance,
+    plan_runs,
 )
 from switched_marl.bench.spec import RunOutcome, RunSpec
-from switched_marl.bench.store import ResultsStore, RunProvenance
+from switched_marl.bench.store import ResultsStore
 
 __all__ = [
     "RAY_INSTALL_HINT",
@@ -210,16 +210,9 @@ def run_specs_ray(
         from switched_marl.bench.execute import execute_run
 
         executor = execute_run
-    done_keys = store.finished_keys(include_failed=not retry_failed)
-    keys = [s.key for s in specs]
-    if len(set(keys)) != len(keys):
-        raise ValueError("the specs contain the same run key twice")
-    pending = [s for s in specs if s.key not in done_keys]
-    report = SuiteReport(total=len(specs), skipped=len(specs) - len(pending))
+    pending, report = plan_runs(store, specs, retry_failed)
     if not pending:
         return report
-    prov = provenance()
-    cards = _card_info(s.env_id for s in pending)
     started_ray = init_ray(options)
     task = ray.remote(
         num_cpus=options.cpus_per_run,
@@ -230,23 +223,9 @@ def run_specs_ray(
         max_calls=1 if options.fresh_process_per_run else 0,
     )(_ray_task)
     shown = _Progress(progress, total=len(specs), skipped=report.skipped)
+    record = Recorder(store, pending, report, shown)
     start = time.perf_counter()
     in_flight: dict[Any, RunSpec] = {}
-
-    def record(spec: RunSpec, outcome: RunOutcome, machine: dict[str, Any] | None) -> None:
-        card_hash, version = cards[spec.env_id]
-        run_prov = (
-            prov
-            if machine is None
-            else RunProvenance(prov.package_version, prov.git_commit, machine)
-        )
-        store.record(spec, outcome, run_prov, env_card_hash=card_hash, env_version=version)
-        if outcome.status == "ok":
-            report.ok += 1
-        else:
-            report.failed += 1
-            report.failures.append((spec.label, f"{outcome.reason}: {outcome.message[:200]}"))
-        shown.finished(spec, report.failed)
 
     try:
         _check_feasible(ray, options, local=started_ray and options.address is None)

@@ -35,7 +35,15 @@ from switched_marl.bench.spec import RunOutcome, RunSpec
 from switched_marl.bench.store import ResultsStore, RunProvenance
 from switched_marl.machine import machine_summary
 
-__all__ = ["Executor", "SuiteReport", "machine_summary", "provenance", "run_specs"]
+__all__ = [
+    "Executor",
+    "Recorder",
+    "SuiteReport",
+    "machine_summary",
+    "plan_runs",
+    "provenance",
+    "run_specs",
+]
 
 Executor = Callable[[RunSpec], RunOutcome]
 
@@ -214,6 +222,50 @@ class _Progress:
             self._progress.stop()
 
 
+def plan_runs(
+    store: ResultsStore, specs: list[RunSpec], retry_failed: bool
+) -> tuple[list[RunSpec], SuiteReport]:
+    """The specs still to run (not finished in ``store``) and a fresh report.
+
+    Raises ``ValueError`` if two specs share a run key. Shared by every executor.
+    """
+    done_keys = store.finished_keys(include_failed=not retry_failed)
+    keys = [s.key for s in specs]
+    if len(set(keys)) != len(keys):
+        raise ValueError("the specs contain the same run key twice")
+    pending = [s for s in specs if s.key not in done_keys]
+    return pending, SuiteReport(total=len(specs), skipped=len(specs) - len(pending))
+
+
+class Recorder:
+    """Writes each finished run to the store (the parent is its only writer) and keeps the
+    report and the progress display up to date. Shared by every executor."""
+
+    def __init__(
+        self, store: ResultsStore, pending: list[RunSpec], report: SuiteReport, shown: Any
+    ) -> None:
+        self.store, self.report, self.shown = store, report, shown
+        self.prov = provenance()
+        self.cards = _card_info(s.env_id for s in pending)
+
+    def __call__(
+        self, spec: RunSpec, outcome: RunOutcome, machine: dict[str, Any] | None = None
+    ) -> None:
+        """Record ``outcome``; ``machine`` replaces this machine's summary (remote runs)."""
+        card_hash, version = self.cards[spec.env_id]
+        prov = self.prov
+        if machine is not None:
+            prov = RunProvenance(prov.package_version, prov.git_commit, machine)
+        self.store.record(spec, outcome, prov, env_card_hash=card_hash, env_version=version)
+        report = self.report
+        if outcome.status == "ok":
+            report.ok += 1
+        else:
+            report.failed += 1
+            report.failures.append((spec.label, f"{outcome.reason}: {outcome.message[:200]}"))
+        self.shown.finished(spec, report.failed)
+
+
 def run_specs(
     specs: list[RunSpec],
     store: ResultsStore,
@@ -242,28 +294,12 @@ def run_specs(
 
         executor = execute_run
     workers = max(1, workers or os.cpu_count() or 1)
-    done_keys = store.finished_keys(include_failed=not retry_failed)
-    keys = [s.key for s in specs]
-    if len(set(keys)) != len(keys):
-        raise ValueError("the specs contain the same run key twice")
-    pending = [s for s in specs if s.key not in done_keys]
-    report = SuiteReport(total=len(specs), skipped=len(specs) - len(pending))
+    pending, report = plan_runs(store, specs, retry_failed)
     if not pending:
         return report
-    prov = provenance()
-    cards = _card_info(s.env_id for s in pending)
     shown = _Progress(progress, total=len(specs), skipped=report.skipped)
+    record = Recorder(store, pending, report, shown)
     start = time.perf_counter()
-
-    def record(spec: RunSpec, outcome: RunOutcome) -> None:
-        card_hash, version = cards[spec.env_id]
-        store.record(spec, outcome, prov, env_card_hash=card_hash, env_version=version)
-        if outcome.status == "ok":
-            report.ok += 1
-        else:
-            report.failed += 1
-            report.failures.append((spec.label, f"{outcome.reason}: {outcome.message[:200]}"))
-        shown.finished(spec, report.failed)
 
     try:
         queue = list(reversed(pending))
