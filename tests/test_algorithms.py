@@ -325,3 +325,47 @@ def test_missing_logger_package_gives_install_hint(tmp_path):
         pytest.skip("wandb is installed")
     with pytest.raises(ImportError, match="pip install wandb"):
         make_logger("wandb", tmp_path, "x")
+
+
+@pytest.mark.parametrize("algo", ["smaddpg", "ddpg"])
+def test_active_group_policy_is_the_same_algorithm(algo):
+    """policy_groups='active' skips inactive groups' forwards but trains identically.
+
+    Without exploration noise the two policies consume no random numbers, so every
+    parameter must come out bitwise equal; with noise they differ only in draw order.
+    """
+    over = {"batch_size": 16, "noise": 0.0, "actor_hidden": [16], "critic_hidden": [16]}
+    kw = {"seed": 2, "train_overrides": {**TINY, "random_x0": True}}
+    runs = [
+        train("MR-v0", algo, overrides={**over, "policy_groups": pg}, **kw)
+        for pg in ("all", "active")
+    ]
+    assert runs[0].summary["updates"] > 0
+    assert runs[0].summary["agents"] == runs[1].summary["agents"]
+    a, b = (r.algorithm.state_dicts() for r in runs)
+    for key in a:
+        for name in a[key]:
+            assert torch.equal(a[key][name], b[key][name]), (key, name)
+
+
+def test_active_group_policy_writes_zeros_for_inactive_groups():
+    from switched_marl.algorithms.runner import make_env
+
+    system = load_system("MR-v0")
+    torch.manual_seed(0)
+    algo = SMADDPG(system, SMADDPGConfig(policy_groups="active"))
+    env = make_env("MR-v0", "native", batch_size=(3,), seed=0, random_x0=True)
+    td = algo.exploration_policy(env)(env.reset())
+    acted = 0
+    for g in system.region_names:
+        mask = td[g, "mask"].reshape(-1)
+        action = td[g, "action"].reshape(3, -1)
+        if not bool(mask.any()):
+            assert torch.equal(action, torch.zeros_like(action))
+        else:
+            acted += 1
+            assert bool(action.abs().sum() > 0)
+    assert acted >= 1
+    env.step(td)  # the env accepts the layout
+    with pytest.raises(ValueError, match="policy_groups"):
+        SMADDPGConfig(policy_groups="some")

@@ -55,6 +55,7 @@ __all__ = [
     "DDPG",
     "IDDPG",
     "SMADDPG",
+    "ActiveGroupPolicy",
     "DDPGConfig",
     "DDPGCore",
     "FiniteHorizonTarget",
@@ -128,6 +129,16 @@ class DDPGConfig(AlgorithmConfig):
             ~1 ulp per step, and the closed training loop amplifies that; measured on
             FO DDPG 256x256, parameters 8e-3 apart after 337 updates). Speed:
             ``benchmarks/results/perf/train_throughput.md``.
+        policy_groups: which groups' actions the collection policy computes at each
+            step: ``"all"`` (default; every group's actor and TorchRL noise module, the
+            stock multi-group TorchRL policy) or ``"active"`` (only the groups that are
+            the active region in at least one env copy of the batch; the others' action
+            entries are zeros, which the env ignores: only the active group's action
+            moves the state). Same algorithm, fewer forwards: per-step policy cost no
+            longer grows with the number of regions
+            (``benchmarks/results/perf/agent_scaling.md``). The two draw exploration
+            noise in a different order, so the same seed gives different (equally
+            distributed) runs.
     """
 
     agents: str = "single"
@@ -150,6 +161,7 @@ class DDPGConfig(AlgorithmConfig):
     value_max: float = 0.0
     critic_advantage: float = 0.0
     adam_impl: str = "foreach"
+    policy_groups: str = "all"
 
     def __post_init__(self) -> None:
         choices = {
@@ -157,6 +169,7 @@ class DDPGConfig(AlgorithmConfig):
             "transitions": ("step", "own_turn"),
             "bootstrap": ("own", "next_region"),
             "adam_impl": ADAM_IMPLS,
+            "policy_groups": ("all", "active"),
         }
         for name, allowed in choices.items():
             if getattr(self, name) not in allowed:
@@ -273,6 +286,39 @@ class ListSoftUpdate(SoftUpdate):
             self._lists = self._collect()
         sources, targets = self._lists
         torch._foreach_lerp_(targets, sources, 1 - self.eps)
+
+
+class ActiveGroupPolicy(TensorDictModuleBase):
+    """Collection policy that runs only the groups active in some env copy.
+
+    ``per_group[g]`` computes group ``g``'s action (its actor, then TorchRL's
+    ``AdditiveGaussianModule``) for every env copy; it runs only when ``(g, "mask")`` is
+    set in at least one copy. Other groups get a zero action of the right shape: the env
+    moves the state with the active group's action alone, and the transition builders read
+    only the active group's action, so the algorithm is unchanged.
+    """
+
+    def __init__(
+        self, groups: list[str], per_group: list[TensorDictSequential], control_dim: int
+    ) -> None:
+        super().__init__()
+        self.groups = list(groups)
+        self.per_group = nn.ModuleList(per_group)
+        self.control_dim = int(control_dim)
+        self.in_keys = [(g, k) for g in self.groups for k in ("observation", "mask")]
+        self.out_keys = [(g, "action") for g in self.groups]
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """Write every group's ``(group, "action")`` into ``tensordict``."""
+        for group, module in zip(self.groups, self.per_group, strict=True):
+            if bool(tensordict.get((group, "mask")).any()):
+                module(tensordict)
+            else:
+                obs = tensordict.get((group, "observation"))
+                tensordict.set(
+                    (group, "action"), obs.new_zeros((*obs.shape[:-1], self.control_dim))
+                )
+        return tensordict
 
 
 def _target_q(loss: DDPGLoss, observation: torch.Tensor) -> torch.Tensor:
@@ -418,14 +464,14 @@ class DDPGCore:
         std = torch.as_tensor(
             self.config.noise * (self.system.u_high - self.system.u_low), dtype=torch.float32
         )
-        modules: list[TensorDictModuleBase] = []
+        per_group: list[TensorDictSequential] = []
         for gi, group in enumerate(self.groups):
             actor = self.actors[gi if len(self.actors) > 1 else 0]
-            modules.append(
+            modules: list[TensorDictModuleBase] = [
                 TensorDictModule(
                     actor.module, in_keys=[(group, "observation")], out_keys=[(group, "action")]
                 )
-            )
+            ]
             if self.config.noise > 0:
                 modules.append(
                     AdditiveGaussianModule(
@@ -437,7 +483,10 @@ class DDPGCore:
                         action_key=(group, "action"),
                     )
                 )
-        return TensorDictSequential(*modules)
+            per_group.append(TensorDictSequential(*modules))
+        if getattr(self.config, "policy_groups", "all") == "active":
+            return ActiveGroupPolicy(self.groups, per_group, self.system.control_dim)
+        return TensorDictSequential(*[m for seq in per_group for m in seq.module])
 
     @torch.no_grad()
     def act(self, observation: torch.Tensor, region: torch.Tensor) -> torch.Tensor:
