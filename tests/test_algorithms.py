@@ -331,10 +331,9 @@ def test_missing_logger_package_gives_install_hint(tmp_path):
 def test_active_group_policy_is_the_same_algorithm(algo):
     """policy_groups='active' skips inactive groups' forwards but trains identically.
 
-    Without exploration noise the two policies consume no random numbers, so every
-    parameter must come out bitwise equal; with noise they differ only in draw order.
+    Same seed, same random draws (noise included): every parameter bitwise equal.
     """
-    over = {"batch_size": 16, "noise": 0.0, "actor_hidden": [16], "critic_hidden": [16]}
+    over = {"batch_size": 16, "actor_hidden": [16], "critic_hidden": [16]}
     kw = {"seed": 2, "train_overrides": {**TINY, "random_x0": True}}
     runs = [
         train("MR-v0", algo, overrides={**over, "policy_groups": pg}, **kw)

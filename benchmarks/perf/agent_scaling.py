@@ -44,7 +44,7 @@ def _peak_rss_mib() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
-def worker(k: int, episodes: int, seed: int) -> dict[str, Any]:
+def worker(k: int, episodes: int, seed: int, policy_groups: str) -> dict[str, Any]:
     """Train SMADDPG on GRID-k-v0 in this process and measure it (see module docstring)."""
     import torch
 
@@ -58,7 +58,7 @@ def worker(k: int, episodes: int, seed: int) -> dict[str, Any]:
     env_id = f"GRID-{k}-v0"
     system = load_system(env_id)
     cls = get_algorithm("smaddpg")
-    overrides = {"frames_per_batch": 1, "updates_per_step": 1.0}
+    overrides = {"frames_per_batch": 1, "updates_per_step": 1.0, "policy_groups": policy_groups}
     train_over = {"episodes": episodes, "eval_every": 0, "random_x0": True}
     config, _ = resolve(
         cls.config_class, env_id, default_preset_path("smaddpg"), overrides, train_over
@@ -112,6 +112,7 @@ def worker(k: int, episodes: int, seed: int) -> dict[str, Any]:
     visited = sum(1 for a in s["agents"].values() if a["turns"] > 0)
     return {
         "k": k,
+        "policy_groups": policy_groups,
         "agents": len(algorithm.agent_names),
         "agents_visited": visited,
         "episodes": s["episodes"],
@@ -138,11 +139,14 @@ def main() -> None:
     ap.add_argument("--episodes", type=int, default=4)
     ap.add_argument("--repeats", type=int, default=1)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument(
+        "--policy-groups", nargs="+", default=["all", "active"], choices=["all", "active"]
+    )
     ap.add_argument("--out", type=Path, default=None, help="write OUT.md and OUT.json")
     ap.add_argument("--worker", type=int, default=None, help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.worker is not None:
-        print(json.dumps(worker(args.worker, args.episodes, args.seed)))
+        print(json.dumps(worker(args.worker, args.episodes, args.seed, args.policy_groups[0])))
         return
 
     from switched_marl.machine import machine_summary
@@ -150,39 +154,47 @@ def main() -> None:
     rows: list[dict[str, Any]] = []
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     for k in args.ks:
-        reps = []
+        reps: dict[str, list[dict[str, Any]]] = {pg: [] for pg in args.policy_groups}
         for _ in range(args.repeats):
-            cmd = [sys.executable, __file__, "--worker", str(k), "--episodes", str(args.episodes)]
-            cmd += ["--seed", str(args.seed)]
-            proc = subprocess.run(cmd, capture_output=True, text=True, env=env, check=False)
-            if proc.returncode != 0:
-                raise SystemExit(f"GRID-{k}-v0 worker failed:\n{proc.stderr[-3000:]}")
-            reps.append(json.loads(proc.stdout.strip().splitlines()[-1]))
-        row = dict(reps[0])
-        for key in (
-            "env_steps_per_s",
-            "updates_per_s",
-            "us_per_step",
-            "us_update_per_step",
-            "us_rest_per_step",
-            "us_per_update",
-            "rss_peak_mib",
-        ):
-            row[key] = statistics.median(r[key] for r in reps)
-        rows.append(row)
-        print(
-            f"GRID-{k}: {row['agents']} agents, {row['us_per_step']:.0f} us/step "
-            f"(update {row['us_update_per_step']:.0f}, rest {row['us_rest_per_step']:.0f}), "
-            f"peak RSS {row['rss_peak_mib']:.0f} MiB",
-            flush=True,
-        )
+            for pg in args.policy_groups:  # alternated, so load drift hits both alike
+                cmd = [sys.executable, __file__, "--worker", str(k)]
+                cmd += ["--episodes", str(args.episodes), "--seed", str(args.seed)]
+                cmd += ["--policy-groups", pg]
+                proc = subprocess.run(cmd, capture_output=True, text=True, env=env, check=False)
+                if proc.returncode != 0:
+                    raise SystemExit(f"GRID-{k}-v0 worker failed:\n{proc.stderr[-3000:]}")
+                reps[pg].append(json.loads(proc.stdout.strip().splitlines()[-1]))
+        for pg, runs in reps.items():
+            row = dict(runs[0])
+            for key in (
+                "env_steps_per_s",
+                "updates_per_s",
+                "us_per_step",
+                "us_update_per_step",
+                "us_rest_per_step",
+                "us_per_update",
+                "rss_peak_mib",
+            ):
+                row[key] = statistics.median(r[key] for r in runs)
+            rows.append(row)
+            print(
+                f"GRID-{k} ({pg}): {row['agents']} agents, {row['us_per_step']:.0f} us/step "
+                f"(update {row['us_update_per_step']:.0f}, rest {row['us_rest_per_step']:.0f}), "
+                f"peak RSS {row['rss_peak_mib']:.0f} MiB",
+                flush=True,
+            )
     if args.out is None:
         return
     cmd = (
         "python benchmarks/perf/agent_scaling.py "
         + " ".join(
             f"--{k} {' '.join(map(str, v)) if isinstance(v, list) else v}"
-            for k, v in (("ks", args.ks), ("episodes", args.episodes), ("repeats", args.repeats))
+            for k, v in (
+                ("ks", args.ks),
+                ("episodes", args.episodes),
+                ("repeats", args.repeats),
+                ("policy-groups", args.policy_groups),
+            )
         )
         + f" --out {args.out}"
     )
@@ -200,13 +212,13 @@ def main() -> None:
         "peak over training; model = parameters (actor, critic, targets) + Adam moments "
         "(float32); replay = allocated replay storage. Medians over repeats.",
         "",
-        "| env | agents | visited | env steps | env steps/s | µs/step | update µs/step | "
+        "| env | policy_groups | agents | visited | env steps | env steps/s | µs/step | update µs/step | "
         "rest µs/step | µs/update | RSS base | RSS built | RSS peak | model MiB | replay MiB |",
-        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+        "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for r in rows:
         lines.append(
-            f"| GRID-{r['k']}-v0 | {r['agents']} | {r['agents_visited']} | {r['env_steps']} | "
+            f"| GRID-{r['k']}-v0 | {r['policy_groups']} | {r['agents']} | {r['agents_visited']} | {r['env_steps']} | "
             f"{r['env_steps_per_s']:.0f} | {r['us_per_step']:.0f} | "
             f"{r['us_update_per_step']:.0f} | {r['us_rest_per_step']:.0f} | {r['us_per_update']:.0f} | "
             f"{r['rss_base_mib']:.0f} | {r['rss_built_mib']:.0f} | {r['rss_peak_mib']:.0f} | "

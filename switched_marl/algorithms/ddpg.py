@@ -42,6 +42,7 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModule, TensorDictModuleBase, TensorDictSequential
 from torch import nn
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.envs.utils import ExplorationType, exploration_type
 from torchrl.modules import AdditiveGaussianModule
 from torchrl.objectives import DDPGLoss, LossModule, SoftUpdate
 
@@ -130,15 +131,14 @@ class DDPGConfig(AlgorithmConfig):
             FO DDPG 256x256, parameters 8e-3 apart after 337 updates). Speed:
             ``benchmarks/results/perf/train_throughput.md``.
         policy_groups: which groups' actions the collection policy computes at each
-            step: ``"all"`` (default; every group's actor and TorchRL noise module, the
-            stock multi-group TorchRL policy) or ``"active"`` (only the groups that are
-            the active region in at least one env copy of the batch; the others' action
-            entries are zeros, which the env ignores: only the active group's action
-            moves the state). Same algorithm, fewer forwards: per-step policy cost no
-            longer grows with the number of regions
-            (``benchmarks/results/perf/agent_scaling.md``). The two draw exploration
-            noise in a different order, so the same seed gives different (equally
-            distributed) runs.
+            step: ``"active"`` (default; only the groups that are the active region in
+            at least one env copy of the batch; the others' action entries are zeros,
+            which the env ignores: only the active group's action moves the state) or
+            ``"all"`` (every group's actor and TorchRL noise module: the stock
+            multi-group TorchRL policy). Same algorithm and the same random draws, so
+            bitwise the same run for the same seed (tests/test_algorithms.py); "active"
+            saves the inactive groups' forwards
+            (``benchmarks/results/perf/agent_scaling.md``).
     """
 
     agents: str = "single"
@@ -161,7 +161,7 @@ class DDPGConfig(AlgorithmConfig):
     value_max: float = 0.0
     critic_advantage: float = 0.0
     adam_impl: str = "foreach"
-    policy_groups: str = "all"
+    policy_groups: str = "active"
 
     def __post_init__(self) -> None:
         choices = {
@@ -295,7 +295,11 @@ class ActiveGroupPolicy(TensorDictModuleBase):
     ``AdditiveGaussianModule``) for every env copy; it runs only when ``(g, "mask")`` is
     set in at least one copy. Other groups get a zero action of the right shape: the env
     moves the state with the active group's action alone, and the transition builders read
-    only the active group's action, so the algorithm is unchanged.
+    only the active group's action, so the algorithm is unchanged. To keep the random
+    stream of the all-groups policy (and so bitwise the same runs for the same seed), an
+    inactive group still draws its exploration noise, with the same ``torch.normal`` call
+    on the same shapes as ``AdditiveGaussianModule``; the draw is discarded.
+    ``tests/test_algorithms.py`` checks the equality against the stock policy.
     """
 
     def __init__(
@@ -304,20 +308,28 @@ class ActiveGroupPolicy(TensorDictModuleBase):
         super().__init__()
         self.groups = list(groups)
         self.per_group = nn.ModuleList(per_group)
+        self.noise = [
+            next((m for m in seq.module if isinstance(m, AdditiveGaussianModule)), None)
+            for seq in per_group
+        ]
         self.control_dim = int(control_dim)
         self.in_keys = [(g, k) for g in self.groups for k in ("observation", "mask")]
         self.out_keys = [(g, "action") for g in self.groups]
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         """Write every group's ``(group, "action")`` into ``tensordict``."""
-        for group, module in zip(self.groups, self.per_group, strict=True):
+        for group, module, noise in zip(self.groups, self.per_group, self.noise, strict=True):
             if bool(tensordict.get((group, "mask")).any()):
                 module(tensordict)
-            else:
-                obs = tensordict.get((group, "observation"))
-                tensordict.set(
-                    (group, "action"), obs.new_zeros((*obs.shape[:-1], self.control_dim))
+                continue
+            obs = tensordict.get((group, "observation"))
+            action = obs.new_zeros((*obs.shape[:-1], self.control_dim))
+            if noise is not None and exploration_type() in (ExplorationType.RANDOM, None):
+                torch.normal(
+                    mean=noise.mean.expand(action.shape).to(action.dtype),
+                    std=noise.std.expand(action.shape).to(action.dtype),
                 )
+            tensordict.set((group, "action"), action)
         return tensordict
 
 
@@ -484,7 +496,7 @@ class DDPGCore:
                     )
                 )
             per_group.append(TensorDictSequential(*modules))
-        if getattr(self.config, "policy_groups", "all") == "active":
+        if getattr(self.config, "policy_groups", "active") == "active":
             return ActiveGroupPolicy(self.groups, per_group, self.system.control_dim)
         return TensorDictSequential(*[m for seq in per_group for m in seq.module])
 
