@@ -101,6 +101,10 @@ def test_builtin_suites_are_valid() -> None:
             ["algorithm.alpha.train.episodes", "not in 'train'"],
         ),
         ("envs = [", ["not valid TOML"]),
+        (BASE + '[env."EX1-v0"]\nepisodes = 3\n', ['env."EX1-v0"', "not in 'envs'"]),
+        (BASE + '[env."FO-v0"]\npreset = "x"\n', ['env."FO-v0".preset', "unknown key"]),
+        (BASE + '[env."FO-v0"]\nepisodes = 0\n', ['env."FO-v0".episodes', ">= 1"]),
+        (BASE + '[env."FO-v0"]\noverrides = 2\n', ['env."FO-v0".overrides', "a table"]),
     ],
 )
 def test_suite_errors_name_file_field_value(tmp_path: Path, body: str, words: list[str]) -> None:
@@ -377,3 +381,23 @@ def test_execute_run_trains_a_tiny_run() -> None:
     assert outcome.status == "ok", outcome.message
     assert [e for e, _ in outcome.curve] == [0, 1, 2]
     assert outcome.agent_stats and len(outcome.extra["controls"]) == load_system("FO-v0").horizon
+
+
+def test_per_env_tables_go_on_top_of_the_algorithm_tables(tmp_path: Path) -> None:
+    body = (
+        BASE.replace('"alpha"', '"smaddpg"')
+        + "[algorithm.smaddpg]\noverrides = { frames_per_batch = 10, batch_size = 32 }\n"
+        + "train = { num_envs = 4 }\n"
+        + '[env."MR-v0"]\noverrides = { batch_size = 16 }\ntrain = { num_envs = 2 }\n'
+        + "episodes = 7\n"
+    )
+    runs = {(r.env_id, r.algo): r for r in load_suite(write_suite(tmp_path, "pe", body)).runs()}
+    fo, mr = runs["FO-v0", "smaddpg"], runs["MR-v0", "smaddpg"]
+    assert fo.overrides == {"frames_per_batch": 10, "batch_size": 32} and fo.episodes == 20
+    assert mr.overrides == {"frames_per_batch": 10, "batch_size": 16} and mr.episodes == 7
+    assert fo.train == {"num_envs": 4} and mr.train == {"num_envs": 2}
+    assert runs["MR-v0", "ddpg"].overrides == {"batch_size": 16}
+    assert fo.config_hash != mr.config_hash
+    bad = body.replace("batch_size = 16", "batch_sise = 16")
+    with pytest.raises(SuiteError, match=r'env\."MR-v0".*batch_sise'):
+        load_suite(write_suite(tmp_path, "pe2", bad))

@@ -17,6 +17,14 @@ evaluation interval. The format (every key but ``algorithm`` is required)::
     train = { num_envs = 10 }            # run settings (TrainConfig fields)
     episodes = 300                       # this algorithm's own budget (optional)
 
+    [env."MR-v0"]                        # optional, one table per listed env
+    overrides = { updates_per_step = 0.1 }  # on top of every algorithm's overrides
+    train = { num_envs = 5 }             # likewise for run settings
+    episodes = 100                       # this env's own budget (wins over the others)
+
+A run's settings are the top level, then its ``[algorithm.<name>]`` table, then its
+``[env."<id>"]`` table (``overrides`` and ``train`` merged key by key).
+
 Every error (:class:`SuiteError`) names the file, the field and the value, and is raised by
 :func:`load_suite` before anything runs.
 """
@@ -50,6 +58,7 @@ __all__ = [
 _PACKAGE = Path(__file__).resolve().parents[1]
 _TOP_KEYS = {"name", "description", "envs", "algorithms", "seeds", "episodes", "eval_every"}
 _ALGO_KEYS = {"preset", "overrides", "train", "episodes", "eval_every"}
+_ENV_KEYS = {"overrides", "train", "episodes", "eval_every"}
 
 
 class SuiteError(ValueError):
@@ -161,13 +170,18 @@ class Suite:
     eval_every: int
     path: Path
     per_algorithm: dict[str, dict[str, Any]] = field(default_factory=dict)
+    per_env: dict[str, dict[str, Any]] = field(default_factory=dict)
+
+    def settings(self, algo: str, env_id: str) -> dict[str, Any]:
+        """The ``[algorithm.<algo>]`` table with the ``[env."<env_id>"]`` table on top."""
+        return merge_settings(self.per_algorithm.get(algo, {}), self.per_env.get(env_id, {}))
 
     def runs(self) -> list[RunSpec]:
         """Every run of the suite (env-major order), each with its config hash."""
         specs = []
         for env_id in self.envs:
             for algo in self.algorithms:
-                extra = self.per_algorithm.get(algo, {})
+                extra = self.settings(algo, env_id)
                 for seed in self.seeds:
                     spec = RunSpec(
                         suite=self.name,
@@ -182,6 +196,17 @@ class Suite:
                     )
                     specs.append(_with_hash(spec))
         return specs
+
+
+def merge_settings(algo_table: dict[str, Any], env_table: dict[str, Any]) -> dict[str, Any]:
+    """An algorithm's suite table with an env's table on top (dicts merged key by key)."""
+    out = dict(algo_table)
+    for key, value in env_table.items():
+        if key in ("overrides", "train"):
+            out[key] = {**out.get(key, {}), **value}
+        else:
+            out[key] = value
+    return out
 
 
 def _with_hash(spec: RunSpec) -> RunSpec:
@@ -256,21 +281,67 @@ def _check_algorithms(
 
 
 def _check_configs(
-    path: Path, envs: list[str], algos: list[str], per_algorithm: dict[str, dict[str, Any]]
+    path: Path,
+    envs: list[str],
+    algos: list[str],
+    per_algorithm: dict[str, dict[str, Any]],
+    per_env: dict[str, dict[str, Any]],
 ) -> None:
     """Build every (algorithm, env) config now, so a bad preset or override fails first."""
     from switched_marl.bench.execute import check_config
 
     for algo in algos:
-        extra = per_algorithm.get(algo, {})
         for env_id in envs:
+            extra = merge_settings(per_algorithm.get(algo, {}), per_env.get(env_id, {}))
             try:
                 check_config(
                     algo, env_id, extra.get("preset"), extra.get("overrides"), extra.get("train")
                 )
             except (KeyError, ValueError, TypeError) as exc:
                 value = extra.get("overrides", extra.get("preset"))
-                raise _err(path, f"algorithm.{algo}", value, f"for {env_id}: {exc}") from exc
+                where = f"algorithm.{algo}" + (f' / env."{env_id}"' if env_id in per_env else "")
+                raise _err(path, where, value, f"for {env_id}: {exc}") from exc
+
+
+def _per_env(path: Path, table: Any, envs: list[str]) -> dict[str, dict[str, Any]]:
+    if not isinstance(table, dict):
+        raise _err(path, "env", table, 'must be a table of [env."<id>"] tables')
+    out: dict[str, dict[str, Any]] = {}
+    for env_id, sub in table.items():
+        where = f'env."{env_id}"'
+        if env_id not in envs:
+            raise _err(path, where, env_id, f"not in 'envs' ({', '.join(envs)})")
+        if not isinstance(sub, dict):
+            raise _err(path, where, sub, "must be a table")
+        for key in sub:
+            if key not in _ENV_KEYS:
+                raise _err(
+                    path, f"{where}.{key}", sub[key], f"unknown key (allowed: {sorted(_ENV_KEYS)})"
+                )
+        _check_table_values(path, where, sub)
+        out[env_id] = dict(sub)
+    return out
+
+
+def _check_table_values(path: Path, where: str, sub: dict[str, Any]) -> None:
+    """The ``overrides`` / ``train`` / ``episodes`` / ``eval_every`` entries of a table."""
+    if "overrides" in sub and not isinstance(sub["overrides"], dict):
+        raise _err(path, f"{where}.overrides", sub["overrides"], "must be a table")
+    if "train" in sub:
+        if not isinstance(sub["train"], dict):
+            raise _err(path, f"{where}.train", sub["train"], "must be a table")
+        for key in ("episodes", "eval_every"):
+            if key in sub["train"]:
+                raise _err(
+                    path,
+                    f"{where}.train.{key}",
+                    sub["train"][key],
+                    f"set '{key}' in [{where}] or at the top, not in 'train'",
+                )
+    if "episodes" in sub:
+        _int(path, f"{where}.episodes", sub["episodes"], 1)
+    if "eval_every" in sub:
+        _int(path, f"{where}.eval_every", sub["eval_every"], 0)
 
 
 def _per_algorithm(path: Path, table: Any, algos: list[str]) -> dict[str, dict[str, Any]]:
@@ -292,23 +363,7 @@ def _per_algorithm(path: Path, table: Any, algos: list[str]) -> dict[str, dict[s
             if not isinstance(sub["preset"], str):
                 raise _err(path, f"{where}.preset", sub["preset"], "must be a string")
             sub = {**sub, "preset": str(resolve_preset(path, sub["preset"]))}
-        if "overrides" in sub and not isinstance(sub["overrides"], dict):
-            raise _err(path, f"{where}.overrides", sub["overrides"], "must be a table")
-        if "train" in sub:
-            if not isinstance(sub["train"], dict):
-                raise _err(path, f"{where}.train", sub["train"], "must be a table")
-            for key in ("episodes", "eval_every"):
-                if key in sub["train"]:
-                    raise _err(
-                        path,
-                        f"{where}.train.{key}",
-                        sub["train"][key],
-                        f"set '{key}' in [{where}] or at the top, not in 'train'",
-                    )
-        if "episodes" in sub:
-            _int(path, f"{where}.episodes", sub["episodes"], 1)
-        if "eval_every" in sub:
-            _int(path, f"{where}.eval_every", sub["eval_every"], 0)
+        _check_table_values(path, where, sub)
         out[algo] = dict(sub)
     return out
 
@@ -335,8 +390,8 @@ def load_suite(
     except tomllib.TOMLDecodeError as exc:
         raise SuiteError(f"{path}: not valid TOML: {exc}") from exc
     for key in data:
-        if key not in _TOP_KEYS | {"algorithm"}:
-            allowed = sorted(_TOP_KEYS | {"algorithm"})
+        if key not in _TOP_KEYS | {"algorithm", "env"}:
+            allowed = sorted(_TOP_KEYS | {"algorithm", "env"})
             raise _err(path, key, data[key], f"unknown key (allowed: {', '.join(allowed)})")
     for key in sorted(_TOP_KEYS):
         if key not in data:
@@ -351,8 +406,9 @@ def load_suite(
     _check_envs(path, envs)
     _check_algorithms(path, algos, algorithms)
     per_algorithm = _per_algorithm(path, data.get("algorithm", {}), algos)
+    per_env = _per_env(path, data.get("env", {}), envs)
     if algorithms is None:
-        _check_configs(path, envs, algos, per_algorithm)
+        _check_configs(path, envs, algos, per_algorithm, per_env)
     return Suite(
         name=name,
         description=data["description"].strip(),
@@ -363,4 +419,5 @@ def load_suite(
         eval_every=_int(path, "eval_every", data["eval_every"], 0),
         path=path,
         per_algorithm=per_algorithm,
+        per_env=per_env,
     )
