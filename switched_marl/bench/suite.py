@@ -303,23 +303,30 @@ def _check_configs(
                 raise _err(path, where, value, f"for {env_id}: {exc}") from exc
 
 
-def _per_env(path: Path, table: Any, envs: list[str]) -> dict[str, dict[str, Any]]:
+def _tables(
+    path: Path, table: Any, section: str, names: list[str], listed_in: str, keys: set[str]
+) -> dict[str, dict[str, Any]]:
+    """The ``[<section>.<name>]`` tables: each name listed, known keys, valid values."""
     if not isinstance(table, dict):
-        raise _err(path, "env", table, 'must be a table of [env."<id>"] tables')
+        raise _err(path, section, table, f"must be a table of [{section}.<name>] tables")
     out: dict[str, dict[str, Any]] = {}
-    for env_id, sub in table.items():
-        where = f'env."{env_id}"'
-        if env_id not in envs:
-            raise _err(path, where, env_id, f"not in 'envs' ({', '.join(envs)})")
+    for name, sub in table.items():
+        where = f'{section}."{name}"' if section == "env" else f"{section}.{name}"
+        if name not in names:
+            raise _err(path, where, name, f"not in '{listed_in}' ({', '.join(names)})")
         if not isinstance(sub, dict):
             raise _err(path, where, sub, "must be a table")
         for key in sub:
-            if key not in _ENV_KEYS:
+            if key not in keys:
                 raise _err(
-                    path, f"{where}.{key}", sub[key], f"unknown key (allowed: {sorted(_ENV_KEYS)})"
+                    path, f"{where}.{key}", sub[key], f"unknown key (allowed: {sorted(keys)})"
                 )
+        if "preset" in sub:
+            if not isinstance(sub["preset"], str):
+                raise _err(path, f"{where}.preset", sub["preset"], "must be a string")
+            sub = {**sub, "preset": str(resolve_preset(path, sub["preset"]))}
         _check_table_values(path, where, sub)
-        out[env_id] = dict(sub)
+        out[name] = dict(sub)
     return out
 
 
@@ -342,30 +349,6 @@ def _check_table_values(path: Path, where: str, sub: dict[str, Any]) -> None:
         _int(path, f"{where}.episodes", sub["episodes"], 1)
     if "eval_every" in sub:
         _int(path, f"{where}.eval_every", sub["eval_every"], 0)
-
-
-def _per_algorithm(path: Path, table: Any, algos: list[str]) -> dict[str, dict[str, Any]]:
-    if not isinstance(table, dict):
-        raise _err(path, "algorithm", table, "must be a table of [algorithm.<name>] tables")
-    out: dict[str, dict[str, Any]] = {}
-    for algo, sub in table.items():
-        where = f"algorithm.{algo}"
-        if algo not in algos:
-            raise _err(path, where, algo, f"not in 'algorithms' ({', '.join(algos)})")
-        if not isinstance(sub, dict):
-            raise _err(path, where, sub, "must be a table")
-        for key in sub:
-            if key not in _ALGO_KEYS:
-                raise _err(
-                    path, f"{where}.{key}", sub[key], f"unknown key (allowed: {sorted(_ALGO_KEYS)})"
-                )
-        if "preset" in sub:
-            if not isinstance(sub["preset"], str):
-                raise _err(path, f"{where}.preset", sub["preset"], "must be a string")
-            sub = {**sub, "preset": str(resolve_preset(path, sub["preset"]))}
-        _check_table_values(path, where, sub)
-        out[algo] = dict(sub)
-    return out
 
 
 def load_suite(
@@ -405,8 +388,10 @@ def load_suite(
     algos = _names(path, "algorithms", data["algorithms"])
     _check_envs(path, envs)
     _check_algorithms(path, algos, algorithms)
-    per_algorithm = _per_algorithm(path, data.get("algorithm", {}), algos)
-    per_env = _per_env(path, data.get("env", {}), envs)
+    per_algorithm = _tables(
+        path, data.get("algorithm", {}), "algorithm", algos, "algorithms", _ALGO_KEYS
+    )
+    per_env = _tables(path, data.get("env", {}), "env", envs, "envs", _ENV_KEYS)
     if algorithms is None:
         _check_configs(path, envs, algos, per_algorithm, per_env)
     return Suite(
