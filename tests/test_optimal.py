@@ -24,11 +24,11 @@ def test_paper_numbers(env_id: str, tau: str, J: str) -> None:
     assert f"{cont.J:.4f}" == J
 
 
-@pytest.mark.parametrize("env_id", ["FO-v0", "EX1-v0"])
+@pytest.mark.parametrize("env_id", ["FO-v0", "EX1-v0", "MR-v0"])
 def test_recompute_fast_cases(env_id: str) -> None:
     system = load_system(env_id)
     ref = system.reference
-    opt = solve_discrete(system, time_limit=60.0)
+    opt = solve_discrete(system, time_limit=120.0)
     assert opt.status == "optimal"
     assert opt.J_upper == pytest.approx(ref["J_infimum"], rel=1e-9)
     assert opt.J_lower <= ref["J_star"] <= opt.J_upper * (1 + 1e-6)
@@ -119,3 +119,70 @@ def test_reachable_polygons_contain_cheap_rollouts(env_id: str) -> None:
             assert np.all(dirs @ roll["x"][k] <= sup + 1e-7)
         checked += 1
     assert checked > 0
+
+
+def _tiny_mr(x0: list[float]) -> object:
+    """MRSC-v0 cut to 6 steps of dt = 0.1 from ``x0`` (brute force: 4^5 sequences)."""
+    import tomllib
+
+    from switched_marl.catalogue import card_path
+    from switched_marl.systems.card import parse_card
+
+    data = tomllib.loads(card_path("MRSC-v0").read_text(encoding="utf-8"))
+    data.update(dt=0.1, tf=0.6, x0=x0)
+    return parse_card(data)
+
+
+def _brute_force(system) -> dict:
+    """Every feasible mode sequence of ``system`` (step 0's mode fixed) and its QP optimum."""
+    import itertools
+
+    from switched_marl.optimal.qp import SequenceQP
+
+    qp = SequenceQP(system)
+    q0 = int(system.region_of(np.asarray([system.x0]))[0])
+    out = {}
+    for tail in itertools.product(range(len(system.regions)), repeat=system.horizon - 1):
+        res = qp.solve(np.array((q0, *tail)))
+        if res.ok:
+            out[tail] = res
+    return out
+
+
+@pytest.mark.parametrize("x0", [[-2.1, -2.6], [-5.1, -4.6], [-2.3, -2.1]])
+def test_tiny_system_matches_brute_force(x0: list[float]) -> None:
+    """The certified optimum (cut sweeps included) equals the enumerated one, and the cuts
+    and tightened polygons keep every sequence's optimum with J <= J_max."""
+    from switched_marl.optimal.search import tightened_relaxation
+
+    system = _tiny_mr(x0)
+    every = _brute_force(system)
+    best = min(r.J for r in every.values())
+    opt = solve_discrete(system, time_limit=30.0)
+    assert opt.status == "optimal"
+    assert opt.J_upper == pytest.approx(best, rel=1e-7)
+    assert opt.J_lower <= best * (1 + 1e-9)
+    # bound tightening with a looser cap: every trajectory below the cap survives it
+    J_max = 1.3 * best
+    N, M = system.horizon, len(system.regions)
+    lb, ub = np.zeros((N, M)), np.ones((N, M))
+    q0 = int(system.region_of(np.asarray([system.x0]))[0])
+    lb[0, q0], ub[0], ub[0, q0] = 1.0, 0.0, 1.0
+    reach, hull, root, ub = tightened_relaxation(system, J_max, lb, ub, sweeps=2)
+    assert hull is not None and root is not None
+    assert root.lower <= best * (1 + 1e-9)
+    dirs = np.array([[np.cos(t), np.sin(t)] for t in np.linspace(0, 2 * np.pi, 24)])
+    kept = 0
+    for tail, res in every.items():
+        if res.J > J_max:
+            continue
+        seq = (q0, *tail)
+        for k in range(N):
+            assert reach.active(k, seq[k]) and hull.active[k, seq[k]] and ub[k, seq[k]] > 0
+            sup = (reach.polys[k][seq[k]] @ dirs.T).max(axis=0)
+            assert np.all(dirs @ res.x[k] <= sup + 1e-7)
+            for g, v in reach.cuts[k]:
+                assert g @ res.x[k] >= v - 1e-7
+        kept += 1
+    assert kept >= 1
+    assert sum(len(c) for c in reach.cuts) > 0  # the sweeps did cut

@@ -1,9 +1,10 @@
 """Time the reference-optimum computation per catalogue system.
 
-    python benchmarks/perf/optimum.py [--time-limit S] [--write] [ENV_ID ...]
+    python benchmarks/perf/optimum.py [--time-limit S] [--write] [--merge] [ENV_ID ...]
 
 Writes ``benchmarks/results/perf/optimum.md`` (J*, lower bound, J_zero, status, seconds);
-``--write`` also stores the results in the cards' ``[reference]`` tables.
+``--write`` also stores the results in the cards' ``[reference]`` tables. ``--merge`` keeps
+the rows of the systems not rerun from the existing file (marked as such).
 """
 
 from __future__ import annotations
@@ -31,9 +32,13 @@ def main() -> None:
         "--grid-time-limit", type=float, default=60.0, help="budget per GRID-k card (s)"
     )
     parser.add_argument("--write", action="store_true")
+    parser.add_argument(
+        "--merge", action="store_true", help="keep the existing rows of systems not rerun"
+    )
     args = parser.parse_args()
     rows = []
-    for env_id in args.env_ids or env_ids():
+    run_ids = args.env_ids or env_ids()
+    for env_id in run_ids:
         limit = args.grid_time_limit if env_id.startswith("GRID-") else args.time_limit
         t0 = time.perf_counter()
         ref, arrays = compute_reference(env_id, time_limit=limit)
@@ -74,6 +79,21 @@ def main() -> None:
         "| grid DP cross-check (rel.) |",
         "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
+    if args.merge and OUT.exists():
+        old = {}
+        for line in OUT.read_text(encoding="utf-8").splitlines():
+            cells = line.split("|")
+            if len(cells) > 2 and cells[1].strip() in env_ids():
+                old[cells[1].strip()] = line
+        new = dict(zip(run_ids, rows, strict=True))
+        kept = [e for e in env_ids() if e in old and e not in new]
+        rows = [new[e] if e in new else old[e] for e in env_ids() if e in new or e in old]
+        if kept:
+            head[-3:-3] = [
+                "",
+                "Rows kept from the previous file (earlier code and command, see its git "
+                f"history): {', '.join(kept)}.",
+            ]
     OUT.parent.mkdir(parents=True, exist_ok=True)
     OUT.write_text("\n".join(head + rows) + "\n", encoding="utf-8")
     print(f"wrote {OUT}")

@@ -259,6 +259,10 @@ class HullRelaxation:
     With ``lambda`` integral it is exactly the switched problem (over closed cells); with
     ``lambda in [0, 1]`` its optimum is a certified lower bound. Branch and bound fixes
     ``lambda`` entries through their bounds. Solved by Clarabel directly (conic program).
+
+    Only the *active* step-mode pairs get a copy (:attr:`active`; the others have
+    ``lambda = 0`` in every trajectory the caller still considers), which keeps the
+    program small once bound tightening has excluded most pairs.
     """
 
     def __init__(
@@ -268,11 +272,14 @@ class HullRelaxation:
         directions: int = 16,
         reach_pad: float = 1e-6,
     ) -> None:
-        """Build the relaxation; ``reach`` (a :class:`~switched_marl.optimal.reach.ReachPolygons`)
-        adds, per step and mode, the reachable polygon's support rows
-        ``d' x^i_k <= s_{k,i}(d) lambda_{k,i}`` in ``directions`` template directions and
-        takes the copies' boxes from the polygons; :attr:`active` marks the (step, mode)
-        pairs whose set is non-empty (the others must be fixed to 0 by the caller).
+        """Build the relaxation.
+
+        ``reach`` (a :class:`~switched_marl.optimal.reach.ReachPolygons`) adds, per step and
+        mode, the reachable polygon's support rows ``d' x^i_k <= s_{k,i}(d) lambda_{k,i}``
+        in ``directions`` template directions and takes the copies' boxes from the
+        polygons; pairs whose polygon is empty, or whose cell misses the step's reachable
+        box, are inactive. Inactive pairs get no variables: their ``lambda`` is 0 (a node
+        asking for ``lambda = 1`` there is infeasible).
         """
         s = self.system = system
         self.modes = modes_of(system)
@@ -288,23 +295,36 @@ class HullRelaxation:
             for k in range(N):
                 for i in range(M):
                     self.active[k, i] = reach.active(k, i)
+        for k in range(N):  # modes whose cell misses step k's reachable box
+            lo, hi = self.boxes[k]
+            for i, md in enumerate(self.modes):
+                if np.any(np.minimum(md.G * lo, md.G * hi).sum(axis=1) > md.h + 1e-12):
+                    self.active[k, i] = False
         w = n + m + 2  # x^i, u^i, lambda, t
-        nl = N * M * w
+        pairs = [(k, i) for k in range(N) for i in range(M) if self.active[k, i]]
+        self._pair = np.full((N, M), -1, dtype=np.int64)
+        for p, (k, i) in enumerate(pairs):
+            self._pair[k, i] = p
+        nl = len(pairs) * w
         self.nv = nl + N * n
         self.x0 = np.asarray(s.x0, float)
+        #: steps without any active mode: the relaxation is infeasible
+        self.empty = not bool(self.active.any(axis=1).all())
 
         def xm(k: int, i: int) -> int:
-            return (k * M + i) * w
+            return int(self._pair[k, i]) * w
 
         def lam(k: int, i: int) -> int:
-            return (k * M + i) * w + n + m
+            return int(self._pair[k, i]) * w + n + m
 
         def xk(k: int) -> int:  # k = 1..N
             return nl + (k - 1) * n
 
-        self._lam = np.array([[lam(k, i) for i in range(M)] for k in range(N)])
+        self._lam_cols = np.array([lam(k, i) for k, i in pairs], dtype=np.int64)
+        self._pairs = np.array(pairs, dtype=np.int64).reshape(-1, 2)
         self._xk = np.array([xk(k) for k in range(1, N + 1)])
-        self._um = np.array([[xm(k, i) + n for i in range(M)] for k in range(N)])
+        self._u_cols = np.array([xm(k, i) + n for k, i in pairs], dtype=np.int64)
+        self._t_cols = np.array([xm(k, i) + n + m + 1 for k, i in pairs], dtype=np.int64)
         factors = []
         for md in self.modes:
             reg = s.regions[md.region]
@@ -318,9 +338,10 @@ class HullRelaxation:
         h_in: list[float] = []
         for k in range(N):
             lo, hi = self.boxes[k]
+            act = [i for i in range(M) if self.active[k, i]]
             for d in range(n):
                 r = eq.new_row()
-                for i in range(M):
+                for i in act:
                     eq.add(r, xm(k, i) + d, 1.0)
                 if k == 0:
                     b_eq.append(self.x0[d])
@@ -328,14 +349,14 @@ class HullRelaxation:
                     eq.add(r, xk(k) + d, -1.0)
                     b_eq.append(0.0)
             r = eq.new_row()
-            for i in range(M):
+            for i in act:
                 eq.add(r, lam(k, i), 1.0)
             b_eq.append(1.0)
             for d in range(n):
                 r = eq.new_row()
                 eq.add(r, xk(k + 1) + d, 1.0)
-                for i, md in enumerate(self.modes):
-                    reg = s.regions[md.region]
+                for i in act:
+                    reg = s.regions[self.modes[i].region]
                     a_row = np.eye(n)[d] + dt * reg.A[d]
                     for e in range(n):
                         eq.add(r, xm(k, i) + e, -a_row[e])
@@ -343,7 +364,8 @@ class HullRelaxation:
                         eq.add(r, xm(k, i) + n + e, -dt * reg.B[d, e])
                     eq.add(r, lam(k, i), -dt * reg.c[d])
                 b_eq.append(0.0)
-            for i, md in enumerate(self.modes):
+            for i in act:
+                md = self.modes[i]
                 base = xm(k, i)
                 for gr, hr in zip(md.G, md.h, strict=True):
                     r = ineq.new_row()
@@ -352,7 +374,7 @@ class HullRelaxation:
                     ineq.add(r, lam(k, i), -hr)
                     h_in.append(0.0)
                 mlo, mhi = lo, hi
-                if dirs is not None and self.active[k, i]:
+                if dirs is not None:
                     poly = reach.polys[k][i]
                     pad = reach_pad * (1.0 + np.abs(poly).max())
                     mlo = np.maximum(lo, poly.min(axis=0) - pad)
@@ -390,16 +412,23 @@ class HullRelaxation:
                     r = soc.new_row()
                     for e in range(n + m):
                         soc.add(r, base + e, -L[a_, e])
+        n_pairs = len(pairs)
         self._ub_row0 = ineq.rows
-        for k in range(N):
-            for i in range(M):
-                ineq.add(ineq.new_row(), lam(k, i), 1.0)
-                h_in.append(1.0)
+        for p in range(n_pairs):
+            ineq.add(ineq.new_row(), self._lam_cols[p], 1.0)
+            h_in.append(1.0)
         self._lb_row0 = ineq.rows
-        for k in range(N):
-            for i in range(M):
-                ineq.add(ineq.new_row(), lam(k, i), -1.0)
-                h_in.append(0.0)
+        for p in range(n_pairs):
+            ineq.add(ineq.new_row(), self._lam_cols[p], -1.0)
+            h_in.append(0.0)
+        # the cost cap row (last inequality; used only by capped solves):
+        # dt * sum t <= cap, the stage costs only (a terminal cost is >= 0 and left out,
+        # so the row is implied by J <= cap)
+        self._cap_row = ineq.rows
+        r = ineq.new_row()
+        for col in self._t_cols:
+            ineq.add(r, int(col), dt)
+        h_in.append(0.0)
         P = sp.csc_matrix((self.nv, self.nv))
         if s.terminal_P is not None:
             Pt = sp.lil_matrix((self.nv, self.nv))
@@ -409,41 +438,103 @@ class HullRelaxation:
         self.q = q
         self.n_eq, self.n_in = eq.rows, ineq.rows
         self.soc_dim = n + m + 2
-        self.n_soc = N * M
-        self.A = sp.vstack(
-            [eq.matrix(self.nv), ineq.matrix(self.nv), soc.matrix(self.nv)], format="csc"
-        )
-        self.b0 = np.concatenate([np.asarray(b_eq), np.asarray(h_in), np.zeros(soc.rows)])
-        self._cones: list | None = None
+        self.n_soc = n_pairs
+        A_eq, A_in, A_soc = eq.matrix(self.nv), ineq.matrix(self.nv), soc.matrix(self.nv)
+        keep = np.ones(ineq.rows, dtype=bool)
+        keep[self._cap_row] = False
+        self.A = sp.vstack([A_eq, A_in[keep], A_soc], format="csc")
+        self.A_cap = sp.vstack([A_eq, A_in, A_soc], format="csc")
+        h_arr = np.asarray(h_in)
+        self._h_in = h_arr
+        self._soc_rows = soc.rows
+        self._b_eq = np.asarray(b_eq)
+        self.b0 = np.concatenate([self._b_eq, h_arr[keep], np.zeros(soc.rows)])
+        self._cones: dict[bool, list] = {}
         self._settings: Any = None
+        self._solvers: dict[tuple[bool, bool], Any] = {}
 
-    def solve(self, lam_lb: np.ndarray, lam_ub: np.ndarray) -> QPResult:
-        """Solve with ``lam_lb <= lambda <= lam_ub`` (arrays of shape ``(N, modes)``)."""
+    def _rhs(self, lam_lb: np.ndarray, lam_ub: np.ndarray, cap: float | None) -> np.ndarray:
+        h = self._h_in.copy()
+        k, i = self._pairs[:, 0], self._pairs[:, 1]
+        npairs = len(k)
+        h[self._ub_row0 : self._ub_row0 + npairs] = lam_ub[k, i]
+        h[self._lb_row0 : self._lb_row0 + npairs] = -lam_lb[k, i]
+        if cap is None:
+            h = np.delete(h, self._cap_row)
+        else:
+            h[self._cap_row] = cap
+        return np.concatenate([self._b_eq, h, np.zeros(self._soc_rows)])
+
+    def solve(
+        self,
+        lam_lb: np.ndarray,
+        lam_ub: np.ndarray,
+        state_objective: tuple[int, np.ndarray] | None = None,
+        cost_cap: float | None = None,
+    ) -> QPResult:
+        """Solve with ``lam_lb <= lambda <= lam_ub`` (arrays of shape ``(N, modes)``).
+
+        By default the objective is J (``lower`` its certified lower bound). With
+        ``state_objective = (k, g)`` it minimises ``g' x_k`` instead (``J`` and ``lower``
+        then refer to that value), and ``cost_cap`` adds the constraint that the stage
+        costs sum to at most the cap: bound tightening for the trajectories with J <= cap.
+        """
         import clarabel
 
         s = self.system
-        b = self.b0.copy()
-        NM = lam_lb.size
-        o = self.n_eq
-        b[o + self._ub_row0 : o + self._ub_row0 + NM] = lam_ub.reshape(-1)
-        b[o + self._lb_row0 : o + self._lb_row0 + NM] = -lam_lb.reshape(-1)
-        if self._cones is None:
-            self._cones = [
+        lam_lb = np.asarray(lam_lb, float)
+        lam_ub = np.asarray(lam_ub, float)
+        if self.empty or np.any((lam_lb > 0.0) & ~self.active):
+            return QPResult(False, np.inf, np.inf, status="Infeasible (inactive pair)")
+        capped = cost_cap is not None
+        b = self._rhs(lam_lb, lam_ub, cost_cap)
+        A = self.A_cap if capped else self.A
+        P, q = self.P, self.q
+        if state_objective is not None:
+            k_obj, g = state_objective
+            if not 1 <= k_obj <= s.horizon:
+                raise ValueError(f"state_objective step {k_obj} outside 1..{s.horizon}")
+            P = sp.csc_matrix((self.nv, self.nv))
+            q = np.zeros(self.nv)
+            q[self._xk[k_obj - 1] + np.arange(s.state_dim)] = np.asarray(g, float)
+        if capped not in self._cones:
+            self._cones[capped] = [
                 clarabel.ZeroConeT(self.n_eq),
-                clarabel.NonnegativeConeT(self.n_in),
+                clarabel.NonnegativeConeT(self.n_in - (0 if capped else 1)),
                 *[clarabel.SecondOrderConeT(self.soc_dim)] * self.n_soc,
             ]
-            # The node relaxations skip Clarabel's iterative refinement of the KKT solves
-            # (half the time; its termination tests on the residuals are unchanged, and a
-            # node that does not reach them is never counted as pruned).
+        if self._settings is None:
+            # Nodes first skip Clarabel's iterative refinement of the KKT solves (half
+            # the time; its termination tests on the residuals are unchanged); a solve
+            # that does not reach them is repeated with refinement. The fast attempt is
+            # dropped while it fails more often than it succeeds (after 3 tries).
             self._settings = _settings()
-            self._settings.iterative_refinement_enable = False
-        res = clarabel.DefaultSolver(self.P, self.q, self.A, b, self._cones, self._settings).solve()
-        status = str(res.status)
-        if status != "Solved":  # retry with iterative refinement (Clarabel's defaults)
-            res = clarabel.DefaultSolver(
-                self.P, self.q, self.A, b, self._cones, _settings()
-            ).solve()
+            self._fast = _settings()
+            self._fast.iterative_refinement_enable = False
+            self.fast_stats = [0, 0]  # successes, failures
+        cones = self._cones[capped]
+
+        def run(settings: Any, fast: bool) -> Any:
+            # J-objective solvers are kept and only their right-hand side is updated
+            # (same matrices and cones: Clarabel skips its setup; results are identical)
+            if state_objective is not None:
+                return clarabel.DefaultSolver(P, q, A, b, cones, settings).solve()
+            key = (capped, fast)
+            solver = self._solvers.get(key)
+            if solver is None or not solver.is_data_update_allowed():
+                solver = self._solvers[key] = clarabel.DefaultSolver(P, q, A, b, cones, settings)
+            else:
+                solver.update(b=b)
+            return solver.solve()
+
+        status = ""
+        ok, bad = self.fast_stats
+        if ok + bad < 3 or ok >= bad:
+            res = run(self._fast, True)
+            status = str(res.status)
+            self.fast_stats[0 if status == "Solved" else 1] += 1
+        if status != "Solved":
+            res = run(self._settings, False)
             status = str(res.status)
         if not status.endswith("Solved"):  # Solved or AlmostSolved
             return QPResult(False, np.inf, np.inf, status=status)
@@ -453,8 +544,11 @@ class HullRelaxation:
         # AlmostSolved meets only Clarabel's reduced tolerances: a wider slack
         slack = _gap_slack(J) if status == "Solved" else 1e-4 * (1.0 + abs(J))
         lower = min(J, dual) - slack
-        lam = z[self._lam]
-        u = z[self._um[:, :, None] + np.arange(s.control_dim)].sum(axis=1)
+        N, M, m = s.horizon, self.n_modes, s.control_dim
+        lam = np.zeros((N, M))
+        lam[self._pairs[:, 0], self._pairs[:, 1]] = z[self._lam_cols]
+        u = np.zeros((N, m))
+        np.add.at(u, self._pairs[:, 0], z[self._u_cols[:, None] + np.arange(m)])
         x = np.vstack([self.x0, z[self._xk[:, None] + np.arange(s.state_dim)]])
         return QPResult(True, J, lower, u=u, x=x, lam=lam, status=status)
 

@@ -22,11 +22,16 @@ therefore has ``|x_k| <= rho_k`` where ``dt/2 lam (sum_{j<k} m_j^2 + sum_{j>=k} 
 
 The relaxation uses these polygons as per-mode constraints (support values in fixed
 directions), and modes whose polygon is empty at a step are excluded there.
+
+Cuts (:meth:`ReachPolygons.add_cut`): a halfspace ``g' x_k >= v`` that every trajectory
+with J <= J_max satisfies (the caller's proof, e.g. optimisation-based bound tightening
+over the relaxation with the cost capped at J_max) clips every mode's set at step k (a
+mode whose set empties is excluded there), and :meth:`ReachPolygons.propagate` carries it
+to the later steps. Each set stays an over-approximation of the states of the trajectories
+with J <= J_max.
 """
 
 from __future__ import annotations
-
-from dataclasses import dataclass
 
 import numpy as np
 
@@ -50,6 +55,13 @@ def _hull(points: np.ndarray) -> np.ndarray:
     pts = np.unique(np.round(points, 15), axis=0)
     if len(pts) <= 2:
         return pts
+    if len(pts) >= 8:  # Qhull (2-D vertices come counter-clockwise); degenerate: below
+        from scipy.spatial import ConvexHull, QhullError
+
+        try:
+            return pts[ConvexHull(pts).vertices]
+        except QhullError:
+            pass
     order = np.lexsort((pts[:, 1], pts[:, 0]))
     pts = pts[order]
 
@@ -102,16 +114,54 @@ def _clip_all(poly: np.ndarray, G: np.ndarray, h: np.ndarray) -> np.ndarray:
     return poly
 
 
-@dataclass
 class ReachPolygons:
     """Reachable polygons: ``polys[k][i]`` the vertices of step k's set in mode i (k = 0..N).
 
-    ``radius[k]`` is the cost disc's radius at step k (``inf`` without ``J_max``).
+    ``radius[k]`` is the cost disc's radius at step k (``inf`` without ``J_max``). The sets
+    over-approximate the states of the trajectories with J <= ``J_max`` (the cuts of
+    :meth:`add_cut` must hold for every such trajectory: the caller's proof). :meth:`propagate`
+    recomputes a window of steps from the step before it; the steps after the window keep
+    their earlier (larger, hence still valid) sets until they are propagated again.
     """
 
-    polys: list[list[np.ndarray]]
-    radius: np.ndarray
-    J_max: float
+    def __init__(self, system: SwitchedSystem, J_max: float = np.inf, disc_sides: int = 64) -> None:
+        """Step 0's set (the point x0 in its mode) and empty later sets (run :meth:`propagate`)."""
+        s = self.system = system
+        if s.state_dim != 2:
+            raise ValueError(f"{s.id}: reachable polygons need a 2-D state, got {s.state_dim}")
+        self.modes = modes = modes_of(s)
+        M, N, dt = len(modes), s.horizon, s.dt
+        self.J_max = float(J_max)
+        slo, shi = self._slo, self._shi = search_box(s)
+        self._box_G = np.array([[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0], [0.0, -1.0]])
+        self._box_h = np.array([shi[0], shi[1], -slo[0], -slo[1]])
+        regs = [s.regions[md.region] for md in modes]
+        self._F = [np.eye(2) + dt * np.asarray(r.A, float) for r in regs]
+        self._c = [dt * np.asarray(r.c, float) for r in regs]
+        # control images: the vertices of Bd_i U (U a box in R^m)
+        ulo, uhi = np.asarray(s.u_low, float), np.asarray(s.u_high, float)
+        m = s.control_dim
+        corners = np.array(np.meshgrid(*[[ulo[e], uhi[e]] for e in range(m)])).reshape(m, -1).T
+        self._U = [corners @ (dt * np.atleast_2d(np.asarray(r.B, float))).T for r in regs]
+        self._floor = _cost_floor(s) if np.isfinite(J_max) else None
+        self._disc_sides = disc_sides
+        self._disc_dirs = template_directions(disc_sides)
+        self._disc_scale = 1.0 / np.cos(np.pi / disc_sides)  # circumscribed polygon
+        x0 = np.asarray(s.x0, float)
+        # step 0: the mode of x0 only (the region rule), the point itself
+        q0 = int(s.region_of(x0[None])[0])
+        cands = [j for j, md in enumerate(modes) if md.region == q0]
+        viol = [float(np.max(modes[j].G @ x0 - modes[j].h)) for j in cands]
+        i0 = cands[int(np.argmin(viol))]
+        empty = np.zeros((0, 2))
+        self.polys: list[list[np.ndarray]] = [
+            [x0[None].copy() if i == i0 else empty for i in range(M)]
+        ]
+        self.polys += [[empty for _ in range(M)] for _ in range(N)]
+        self.radius = np.full(N + 1, np.inf)
+        self.min_norm = np.zeros(N + 1)  # 0 is a valid (weakest) lower bound
+        self.min_norm[0] = float(np.linalg.norm(x0))
+        self.cuts: list[list[tuple[np.ndarray, float]]] = [[] for _ in range(N + 1)]
 
     def active(self, k: int, i: int) -> bool:
         """Whether mode i can be the mode of step k."""
@@ -122,6 +172,61 @@ class ReachPolygons:
         v = self.polys[k][i] @ dirs.T
         s = v.max(axis=0)
         return s + PAD * (1.0 + np.abs(s))
+
+    def add_cut(self, k: int, g: np.ndarray, value: float) -> None:
+        """Add ``g' x_k >= value`` for every trajectory with J <= J_max (caller's proof)."""
+        self.cuts[k].append((np.asarray(g, float), float(value)))
+        cut_G = -np.asarray(g, float)[None]
+        cut_h = np.array([-float(value)])
+        self.polys[k] = [_clip_all(p, cut_G, cut_h) if len(p) else p for p in self.polys[k]]
+
+    def propagate(self, start: int = 1, stop: int | None = None) -> None:
+        """Recompute the sets of steps ``start .. stop - 1`` from step ``start - 1``."""
+        s, dt = self.system, self.system.dt
+        N = s.horizon
+        stop = N + 1 if stop is None else min(stop, N + 1)
+        M = len(self.modes)
+        for k in range(max(start, 1), stop):
+            prev = self.polys[k - 1]
+            pts = [
+                (prev[i] @ self._F[i].T + self._c[i])[:, None, :] + self._U[i][None, :, :]
+                for i in range(M)
+                if len(prev[i])
+            ]
+            if not pts:
+                self.polys[k] = [np.zeros((0, 2)) for _ in range(M)]
+                self.min_norm[k] = np.inf
+                continue
+            images = [_clip_all(_hull(p.reshape(-1, 2)), self._box_G, self._box_h) for p in pts]
+            if self.cuts[k]:
+                cut_G = -np.array([g for g, _ in self.cuts[k]])
+                cut_h = -np.array([v for _, v in self.cuts[k]])
+                images = [_clip_all(im, cut_G, cut_h) for im in images]
+            if self._floor is not None:
+                lam, sigma, beta = self._floor
+                past = 0.5 * dt * lam * float(np.sum(self.min_norm[:k] ** 2))
+                budget = self.J_max - past
+                rad = _disc_radius(budget, N - k, lam, sigma, dt, beta, self._slo, self._shi)
+                self.radius[k] = rad
+                if k < N:  # the disc is stage cost; x_N carries only the terminal cost
+                    disc_h = np.full(self._disc_sides, rad * self._disc_scale)
+                    images = [
+                        _clip_all(im, self._disc_dirs, disc_h) if rad >= 0.0 else im[:0]
+                        for im in images
+                    ]
+            # clip every source's image by every cell first, then hull per cell
+            step = []
+            for md in self.modes:
+                parts = [_clip_all(im, md.G, md.h) for im in images if len(im)]
+                parts = [p for p in parts if len(p)]
+                if not parts:
+                    step.append(np.zeros((0, 2)))
+                else:
+                    step.append(_hull(np.concatenate(parts)))
+            union = [p for p in step if len(p)]
+            hull = _hull(np.concatenate(union)) if union else np.zeros((0, 2))
+            self.polys[k] = step
+            self.min_norm[k] = _min_norm(hull)
 
 
 def _cost_floor(system: SwitchedSystem) -> tuple[float, float, float] | None:
@@ -165,69 +270,9 @@ def reachable_polygons(
     system: SwitchedSystem, J_max: float = np.inf, disc_sides: int = 64
 ) -> ReachPolygons:
     """Per-step, per-mode reachable polygons (see the module docstring); 2-D states only."""
-    s = system
-    if s.state_dim != 2:
-        raise ValueError(f"{s.id}: reachable polygons need a 2-D state, got {s.state_dim}")
-    modes = modes_of(s)
-    M, N, dt = len(modes), s.horizon, s.dt
-    slo, shi = search_box(s)
-    box_G = np.array([[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0], [0.0, -1.0]])
-    box_h = np.array([shi[0], shi[1], -slo[0], -slo[1]])
-    regs = [s.regions[md.region] for md in modes]
-    F = [np.eye(2) + dt * np.asarray(r.A, float) for r in regs]
-    c = [dt * np.asarray(r.c, float) for r in regs]
-    # control images: the vertices of Bd_i U (U a box in R^m)
-    ulo, uhi = np.asarray(s.u_low, float), np.asarray(s.u_high, float)
-    m = s.control_dim
-    corners = np.array(np.meshgrid(*[[ulo[e], uhi[e]] for e in range(m)])).reshape(m, -1).T
-    Ui = [corners @ (dt * np.atleast_2d(np.asarray(r.B, float))).T for r in regs]
-    floor = _cost_floor(s) if np.isfinite(J_max) else None
-    disc_dirs = template_directions(disc_sides)
-    disc_scale = 1.0 / np.cos(np.pi / disc_sides)  # circumscribed polygon
-    x0 = np.asarray(s.x0, float)
-    # step 0: the mode of x0 only (the region rule), the point itself
-    q0 = int(s.region_of(x0[None])[0])
-    cands = [j for j, md in enumerate(modes) if md.region == q0]
-    viol = [float(np.max(modes[j].G @ x0 - modes[j].h)) for j in cands]
-    i0 = cands[int(np.argmin(viol))]
-    polys: list[list[np.ndarray]] = [
-        [x0[None].copy() if i == i0 else np.zeros((0, 2)) for i in range(M)]
-    ]
-    radius = np.full(N + 1, np.inf)
-    min_norm = [float(np.linalg.norm(x0))]
-    for k in range(1, N + 1):
-        pts = [
-            (polys[k - 1][i] @ F[i].T + c[i])[:, None, :] + Ui[i][None, :, :]
-            for i in range(M)
-            if len(polys[k - 1][i])
-        ]
-        if not pts:
-            polys.append([np.zeros((0, 2)) for _ in range(M)])
-            min_norm.append(np.inf)
-            continue
-        images = [_clip_all(_hull(p.reshape(-1, 2)), box_G, box_h) for p in pts]
-        if floor is not None:
-            lam, sigma, beta = floor
-            past = 0.5 * dt * lam * sum(v * v for v in min_norm[:k])
-            budget = J_max - past
-            rad = _disc_radius(budget, N - k, lam, sigma, dt, beta, slo, shi)
-            radius[k] = rad
-            if k < N:  # the disc is stage cost; x_N carries only the terminal cost
-                disc_h = np.full(disc_sides, rad * disc_scale)
-                images = [
-                    _clip_all(im, disc_dirs, disc_h) if rad >= 0.0 else im[:0] for im in images
-                ]
-        # clip every source's image by every cell first, then hull per cell
-        step = []
-        for md in modes:
-            parts = [_clip_all(im, md.G, md.h) for im in images if len(im)]
-            parts = [p for p in parts if len(p)]
-            step.append(_hull(np.concatenate(parts)) if parts else np.zeros((0, 2)))
-        union = [p for p in step if len(p)]
-        hull = _hull(np.concatenate(union)) if union else np.zeros((0, 2))
-        polys.append(step)
-        min_norm.append(_min_norm(hull))
-    return ReachPolygons(polys, radius, float(J_max))
+    reach = ReachPolygons(system, J_max, disc_sides)
+    reach.propagate()
+    return reach
 
 
 def _disc_radius(

@@ -6,8 +6,17 @@ at step k: forced on, or excluded); its bound is the sharp convex-hull relaxatio
 every mode sequence compatible with the fixings. Nodes are explored best-bound first and
 branched on the most fractional step. Upper bounds come from rounding relaxations into
 mode sequences, solving their QP (:class:`~switched_marl.optimal.qp.SequenceQP`), and a
-local search that moves each switch one step at a time. The search ends when the best
-bound is within ``rel_tol`` of the incumbent or when the node or time budget is spent.
+local search that moves each switch and changes single steps near switches. The search
+ends when the best bound is within ``rel_tol`` of the incumbent or when the node or time
+budget is spent.
+
+For 2-D states the tree runs on a tightened relaxation (:func:`tightened_relaxation`):
+reachable polygons of the trajectories with J <= the first incumbent, sharpened by
+optimisation-based cell-facet cuts (:func:`_sweep_cuts`: minimise ``g' x_k`` over the
+relaxation with the cost capped at the incumbent; the bound is a cut ``g' x_k >= v`` valid
+for every such trajectory, and it excludes mode i at step k when ``v`` exceeds the facet's
+offset). The trajectories it removes all cost more than the incumbent, so the final lower
+bound ``min(tree bound, incumbent)`` still holds for every trajectory in the box.
 
 States are searched in :func:`~switched_marl.optimal.qp.search_box`; the bound found there
 holds for the env's (unrestricted) problem only together with
@@ -24,6 +33,7 @@ from __future__ import annotations
 
 import heapq
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -35,10 +45,16 @@ from switched_marl.optimal.qp import (
     box_exit_cost,
     modes_of,
 )
-from switched_marl.optimal.reach import reachable_polygons
+from switched_marl.optimal.reach import ReachPolygons, reachable_polygons
 from switched_marl.systems import SwitchedSystem
 
-__all__ = ["DiscreteOptimum", "interior_solution", "runs", "solve_discrete"]
+__all__ = [
+    "DiscreteOptimum",
+    "interior_solution",
+    "runs",
+    "solve_discrete",
+    "tightened_relaxation",
+]
 
 
 @dataclass
@@ -138,6 +154,170 @@ class _Incumbent:
                             improved = True
                     if improved:
                         break
+        self.flip_search(deadline)
+
+    def flip_search(self, deadline: float, tail: int = 3, around: int = 2) -> None:
+        """Change single steps (the last ``tail`` ones and those within ``around`` of a
+        switch) to each mode the incumbent uses, while J improves."""
+        improved = True
+        while improved and self.seq is not None and time.perf_counter() < deadline:
+            improved = False
+            seq = self.seq
+            N = len(seq)
+            switches = np.nonzero(seq[1:] != seq[:-1])[0] + 1
+            steps = set(range(max(N - tail, 1), N))
+            for s_ in switches:
+                steps.update(range(max(s_ - around, 1), min(s_ + around, N)))
+            modes = np.unique(seq)
+            base = self.J
+            for k in sorted(steps):
+                for j in modes:
+                    if j == seq[k]:
+                        continue
+                    cand = seq.copy()
+                    cand[k] = j
+                    if self.evaluate(cand) < base - 1e-12:
+                        improved = True
+                if improved or time.perf_counter() > deadline:
+                    break
+
+
+def _sweep_cuts(
+    system: SwitchedSystem,
+    reach: ReachPolygons,
+    hull: HullRelaxation,
+    root: QPResult,
+    lb: np.ndarray,
+    ub: np.ndarray,
+    used: np.ndarray,
+    deadline: float,
+    window: int = 8,
+) -> tuple[int, int, int]:
+    """Optimisation-based bound tightening of ``reach`` by cell-facet cuts (2-D states).
+
+    For a step-mode pair (k, i) that the incumbent does not use and whose cell does not
+    contain the root relaxation's state ``x_k``, the facet ``g' x <= h`` of mode i's cell
+    most violated by that state gives the convex program: minimise ``g' x_k`` over the
+    relaxation with the stage costs capped at ``reach.J_max``. Every trajectory with
+    J <= J_max is feasible for it, so its certified lower bound ``v`` gives the valid cut
+    ``g' x_k >= v`` (:meth:`ReachPolygons.add_cut`), applied to every mode's set at step k;
+    when ``v > h`` no such trajectory is in mode i at step k (the pair is excluded). The
+    cut is then propagated ``window`` steps ahead (the later sets shrink, often emptying
+    further pairs). A mode whose attempt fails is tried again after a doubling stride.
+    Returns (solves, cuts, pairs excluded).
+    """
+    s = system
+    N, M = s.horizon, hull.n_modes
+    x_root = root.x
+    stride = np.ones(M, dtype=np.int64)
+    next_try = np.ones(M, dtype=np.int64)
+    solves = cuts = excluded = 0
+    cap = reach.J_max
+    for k in range(1, N):
+        if time.perf_counter() > deadline:
+            break
+        open_modes = [i for i in range(M) if reach.active(k, i) and ub[k, i] > 0.0]
+        if len(open_modes) <= 1:
+            continue
+        changed = False
+        for i in open_modes:
+            if used[k, i] or k < next_try[i] or not reach.active(k, i):
+                continue
+            md = hull.modes[i]
+            viol = md.G @ x_root[k] - md.h
+            j = int(np.argmax(viol))
+            if viol[j] <= 0.0:
+                continue
+            g = md.G[j]
+            res = hull.solve(lb, ub, state_objective=(k, g), cost_cap=cap)
+            solves += 1
+            if not res.ok:  # no cut (an infeasible verdict is not trusted either)
+                continue
+            reach.add_cut(k, g, res.lower)
+            cuts += 1
+            changed = True
+            if res.lower > md.h[j]:
+                stride[i] = 1
+            else:
+                next_try[i] = k + stride[i]
+                stride[i] *= 2
+        if changed:
+            reach.propagate(k + 1, k + 1 + window)
+            for kk in range(k, min(k + 1 + window, N)):
+                for i in range(M):
+                    if ub[kk, i] > 0.0 and not reach.active(kk, i):
+                        ub[kk, i] = 0.0
+                        excluded += 1
+    return solves, cuts, excluded
+
+
+def tightened_relaxation(
+    system: SwitchedSystem,
+    J_max: float,
+    lb: np.ndarray,
+    ub: np.ndarray,
+    used: np.ndarray | None = None,
+    sweeps: int = 2,
+    deadline: float = np.inf,
+    log: list[str] | None = None,
+    on_root: Callable[[QPResult], None] | None = None,
+) -> tuple[ReachPolygons, HullRelaxation | None, QPResult | None, np.ndarray]:
+    """Bound tightening for the trajectories with J <= ``J_max`` (2-D states).
+
+    Reachable polygons (:func:`~switched_marl.optimal.reach.reachable_polygons`), then
+    ``sweeps`` rounds of cell-facet cuts (:func:`_sweep_cuts`), each followed by a full
+    propagation and a rebuilt relaxation. Every cut and every excluded pair holds for each
+    trajectory with J <= J_max, so a lower bound over the tightened relaxation, taken
+    together with ``J_max`` (min of both), bounds every trajectory. ``used`` marks the
+    incumbent's pairs (never tried); ``ub`` comes back with the inactive pairs set to 0;
+    ``on_root`` sees every root solution (incumbent heuristics). Returns (polygons,
+    relaxation, its root solution, ub), with the last relaxation whose root solved (a
+    later one that fails numerically is dropped), or ``None, None`` if the first failed.
+    """
+    s = system
+    t0 = time.perf_counter()
+    N = s.horizon
+    reach = reachable_polygons(s, J_max=J_max)
+    M = len(reach.modes)
+    used = np.zeros((N, M), dtype=bool) if used is None else used
+    log = [] if log is None else log
+    fixed0 = lb[0] > 0.0
+    if s.terminal_P is not None:
+        P = np.asarray(s.terminal_P, float)
+        if float(np.linalg.eigvalsh(0.5 * (P + P.T)).min()) < 0.0:
+            # the cuts cap the stage costs at J_max, implied by J <= J_max only when the
+            # terminal cost is nonnegative
+            sweeps = 0
+    best: tuple[HullRelaxation, QPResult, np.ndarray] | None = None
+    for rnd in range(sweeps + 1):
+        hull = HullRelaxation(s, reach)
+        ub_r = np.where(hull.active, ub if best is None else best[2], 0.0)
+        if fixed0.any():
+            ub_r[0] = np.where(fixed0, 1.0, 0.0)
+        root = hull.solve(lb, ub_r)
+        if not root.ok or root.u is None:
+            # keep the previous round's relaxation: its root bound ignores the later cuts
+            # (a weaker, still valid bound), and the exclusions in ub stay valid
+            log.append(
+                f"tightened relaxation {rnd} failed numerically ({root.status}); "
+                "the previous one is kept"
+            )
+            break
+        best = (hull, root, ub_r)
+        log.append(
+            f"tightened root bound {root.lower:.10g} ({int(hull.active.sum())} of "
+            f"{hull.active.size} step-mode pairs reachable, {time.perf_counter() - t0:.1f} s)"
+        )
+        if on_root is not None:
+            on_root(root)
+        if rnd == sweeps or time.perf_counter() > deadline:
+            break
+        solves, n_cuts, n_excl = _sweep_cuts(s, reach, hull, root, lb, ub_r, used, deadline)
+        reach.propagate()
+        log.append(f"cut sweep {rnd + 1}: {solves} solves, {n_cuts} cuts, {n_excl} pairs out")
+    if best is None:
+        return reach, None, None, ub
+    return reach, *best
 
 
 def solve_discrete(
@@ -147,12 +327,15 @@ def solve_discrete(
     node_limit: int = 20000,
     verbose: bool = False,
     tighten: bool = True,
+    sweeps: int = 2,
+    sweep_share: float = 0.6,
 ) -> DiscreteOptimum:
     """Branch and bound for the global discrete-time optimum of ``system`` (closed cells).
 
     With ``tighten`` (2-D states), the tree runs on the relaxation tightened by
-    :func:`~switched_marl.optimal.reach.reachable_polygons` for trajectories with J at most
-    the first incumbent's.
+    :func:`tightened_relaxation` for trajectories with J at most the first incumbent's:
+    reachable polygons and ``sweeps`` rounds of cell-facet cuts, which stop at
+    ``sweep_share`` of ``time_limit`` (the rest is left to the tree).
     """
     t0 = time.perf_counter()
     deadline = t0 + time_limit
@@ -189,18 +372,29 @@ def solve_discrete(
         # bound tightening: per-step, per-mode reachable polygons of the trajectories with
         # J <= incumbent (the others cannot improve on it; the final lower bound is
         # min(tree bound, incumbent), so it stays valid for every trajectory)
-        reach = reachable_polygons(s, J_max=inc.J * (1.0 + 1e-9))
-        hull = HullRelaxation(s, reach)
-        ub = np.where(hull.active, ub, 0.0)
-        ub[0, :], ub[0, seq0] = 0.0, 1.0
-        tight = hull.solve(lb, ub)
-        if not tight.ok or tight.u is None:
-            raise RuntimeError(f"{s.id}: the tightened root relaxation failed ({tight.status})")
-        log.append(
-            f"tightened root bound {tight.lower:.10g} ({int(hull.active.sum())} of "
-            f"{hull.active.size} step-mode pairs reachable)"
+        used = np.zeros((N, M), dtype=bool)
+        if inc.seq is not None:
+            used[np.arange(N), inc.seq] = True
+
+        def on_root(res: QPResult) -> None:
+            if res.u is not None:
+                inc.from_controls(res.u, rounds=2)
+            if res.lam is not None:
+                inc.evaluate(res.lam.argmax(axis=1))
+
+        _reach, t_hull, t_root, t_ub = tightened_relaxation(
+            s,
+            inc.J * (1.0 + 1e-9),
+            lb,
+            ub.copy(),
+            used=used,
+            sweeps=sweeps,
+            deadline=min(deadline, t0 + sweep_share * time_limit),
+            log=log,
+            on_root=on_root,
         )
-        root = tight
+        if t_hull is not None and t_root is not None:
+            hull, root, ub = t_hull, t_root, t_ub
     heap: list = [(root.lower, 0, lb, ub, root)]
     counter, nodes = 1, 0
     global_lower = root.lower

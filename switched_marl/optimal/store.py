@@ -38,7 +38,11 @@ METHOD = (
     "with cells shrunk by interior_margin so the env's region rule follows the sequence; "
     "for 2-D states the relaxation is tightened by per-step, per-mode reachable polygons "
     "of the trajectories with J <= the first incumbent (switched_marl.optimal.reach; "
-    "unreachable step-mode pairs excluded, polygon support rows on each mode's copy), so "
+    "unreachable step-mode pairs excluded, polygon support rows on each mode's copy) and "
+    "by optimisation-based cell-facet cuts (minimise g'x_k over the relaxation with the "
+    "stage cost capped at that incumbent: g'x_k >= the certified minimum holds for every "
+    "such trajectory; pairs whose cell lies beyond a cut are excluded; "
+    "switched_marl.optimal.search.tightened_relaxation), so "
     "lower_bound_in_box = min(tree bound, best J) bounds every trajectory in the box"
 )
 
