@@ -53,6 +53,18 @@ def test_presets_hold_table_i():
     assert iddpg.transitions == "own_turn" and iddpg.agents == "per_region"
 
 
+def test_fo_presets_train_from_the_card_distribution():
+    """FO-v0: every preset trains from x0 ~ U[0, 3] at value_scale 5; only FO changes."""
+    for name, cls in (("ddpg", DDPGConfig), ("smaddpg", SMADDPGConfig), ("iddpg", IDDPGConfig)):
+        fo, fo_train = resolve(cls, "FO-v0", default_preset_path(name))
+        mr, mr_train = resolve(cls, "MR-v0", default_preset_path(name))
+        assert fo_train.random_x0 and fo.value_scale == 5.0, name
+        assert not mr_train.random_x0 and mr.value_scale == 0.0, name
+    smaddpg, _ = resolve(SMADDPGConfig, "MR-v0", default_preset_path("smaddpg"))
+    # the paper's own-target bootstrap stays the default (next_region is an option)
+    assert smaddpg.bootstrap == "own" and smaddpg.agents == "per_region"
+
+
 @pytest.mark.parametrize(
     ("text", "match"),
     [
@@ -224,7 +236,10 @@ def test_agent_that_never_acts_is_reported_not_updated():
 
 
 def test_pettingzoo_backend_gives_the_same_run():
-    kw = {"seed": 1, "train_overrides": TINY, "overrides": {"batch_size": 16}}
+    # From the card's x0: the FO preset trains from random starts, which the two backends
+    # draw from different generators.
+    train_cfg = {**TINY, "random_x0": False}
+    kw = {"seed": 1, "train_overrides": train_cfg, "overrides": {"batch_size": 16}}
     native = train("FO-v0", "smaddpg", backend="native", **kw)
     pz = train("FO-v0", "smaddpg", backend="pettingzoo", **kw)
     assert pz.summary["backend"] == "pettingzoo"

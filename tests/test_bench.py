@@ -401,3 +401,56 @@ def test_per_env_tables_go_on_top_of_the_algorithm_tables(tmp_path: Path) -> Non
     bad = body.replace("batch_size = 16", "batch_sise = 16")
     with pytest.raises(SuiteError, match=r'env\."MR-v0".*batch_sise'):
         load_suite(write_suite(tmp_path, "pe2", bad))
+
+
+def test_make_tasks_groups_lockstep_seeds() -> None:
+    from switched_marl.bench.execute import lockstep_group_key
+    from switched_marl.bench.runner import make_tasks
+
+    vec = {"num_envs": 2}  # a run setting the lockstep trainer does not support
+    specs = [
+        RunSpec("t", env, algo, seed, episodes=2, eval_every=1, train=train)
+        for env in ("FO-v0", "MR-v0")
+        for algo, train in (("ddpg", {}), ("smaddpg", vec))
+        for seed in range(3)
+    ]
+    tasks = make_tasks(specs, lockstep_group_key)
+    labels = [[s.label for s in t] for t in tasks]
+    # DDPG seeds grouped per env; the unsupported SMADDPG config alone, in spec order
+    assert [len(t) for t in tasks] == [3, 1, 1, 1, 3, 1, 1, 1]
+    assert {s.algo for s in tasks[0]} == {"ddpg"} and {s.env_id for s in tasks[0]} == {"FO-v0"}
+    # the default SMADDPG and IDDPG configs are grouped too
+    for algo in ("smaddpg", "iddpg"):
+        same = [RunSpec("t", "MR-v0", algo, seed, episodes=2, eval_every=1) for seed in range(3)]
+        assert [len(t) for t in make_tasks(same, lockstep_group_key)] == [3]
+    assert sorted(x for t in labels for x in t) == sorted(s.label for s in specs)
+    capped = make_tasks(specs, lockstep_group_key, max_group=2)
+    assert [len(t) for t in capped][:3] == [2, 1, 1] and len(capped) == 10
+    assert all(len(t) == 1 for t in make_tasks(specs, None))
+    # a num_envs > 1 config is not lockstep-trained
+    assert lockstep_group_key(RunSpec("t", "FO-v0", "ddpg", 0, 2, 1, train=vec)) is None
+
+
+def test_lockstep_group_runs_store_one_row_per_seed_and_resume(tmp_path: Path) -> None:
+    from switched_marl.bench.execute import execute_run
+
+    kw = {
+        "episodes": 1,
+        "eval_every": 1,
+        "overrides": {"actor_hidden": [16], "critic_hidden": [16]},
+    }
+    specs = [RunSpec("t", "FO-v0", "ddpg", s, config_hash="h", **kw) for s in (0, 1, 2)]
+    with ResultsStore(tmp_path / "s.sqlite") as store:
+        report = run_specs(specs[:2], store, workers=1, progress=False)
+        assert (report.ok, report.failed) == (2, 0), report.failures
+        # resumable: finished seeds are skipped, the new seed runs (alone in its group)
+        again = run_specs(specs, store, workers=1, progress=False)
+        assert (again.skipped, again.ok) == (2, 1)
+        rows = {r.seed: r for r in store.runs()}
+    assert sorted(rows) == [0, 1, 2] and all(r.status == "ok" for r in rows.values())
+    assert rows[0].extra["lockstep"]["seeds"] == [0, 1]
+    assert rows[2].extra["lockstep"] is None  # a group of one runs on the plain path
+    # same run as the plain path (float32: to rounding, amplified a little by 37 updates)
+    plain = execute_run(specs[1])
+    assert rows[1].final_J == pytest.approx(plain.final_J, rel=1e-3)
+    assert rows[1].agent_stats == plain.agent_stats

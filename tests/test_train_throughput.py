@@ -103,3 +103,146 @@ def test_list_soft_update_is_soft_update() -> None:
                 assert torch.equal(result[k], v), k
     moved = [k for k in expected if k.startswith("target_")]
     assert moved and any(not torch.equal(expected[k], targets[k]) for k in moved)
+
+
+# ---- lockstep: the seeds of one (env, algorithm) side by side ----------------------------
+# Tolerance: in float64 the lockstep and plain paths differ only by the rounding of batched
+# (vmapped) against single matrix products, amplified by the closed loop. Measured: FO DDPG
+# 256x256, 3 seeds, 337 updates: every parameter within 5.4e-14, final J within 1e-11;
+# the early-stop run below (32-wide nets, batch 16, 9-235 updates): within 1.6e-9. A
+# mismatch of any random stream (init, noise, replay indices, x0) or of the update rule
+# moves parameters by about one Adam step (lr = 1e-4) or more within a few updates, so
+# 1e-7 separates the two by three orders of magnitude either way. In float32 the loop
+# amplifies the rounding like fused Adam's (1e-3 .. 2e-2 apart after 337 updates), hence
+# float64 here.
+_ATOL = 1e-7
+# The settings the tolerance was measured with, pinned against preset changes (the FO
+# presets now train from random x0 with value_scale 5; random x0 is covered below).
+_PINNED: dict[str, Any] = {"value_scale": 0.0}
+_PINNED_TRAIN: dict[str, Any] = {"episodes": 4, "eval_every": 2, "random_x0": False}
+
+
+@pytest.fixture
+def float64() -> Any:
+    old = torch.get_default_dtype()
+    torch.set_default_dtype(torch.float64)
+    try:
+        yield
+    finally:
+        torch.set_default_dtype(old)
+
+
+def _compare(lock: Any, plain: Any) -> None:
+    a, b = lock.summary, plain.summary
+    for key in ("status", "episodes", "env_steps", "updates", "agents", "seed"):
+        assert a[key] == b[key], key
+    assert a["lockstep"]["seeds"]
+    assert [r["episode"] for r in lock.curve] == [r["episode"] for r in plain.curve]
+    for ra, rb in zip(lock.curve, plain.curve, strict=True):
+        assert ra["J"] == pytest.approx(rb["J"], rel=_ATOL, abs=_ATOL)
+        assert ra["modes"] == rb["modes"]
+        if rb["train_return"] is None:
+            assert ra["train_return"] is None
+        else:
+            assert ra["train_return"] == pytest.approx(rb["train_return"], rel=_ATOL)
+    sa, sb = lock.algorithm.state_dicts(), plain.algorithm.state_dicts()
+    assert sa.keys() == sb.keys()
+    for name in sb:
+        for key, value in sb[name].items():
+            diff = float((sa[name][key] - value).abs().max()) if value.numel() else 0.0
+            assert diff <= _ATOL, f"{name} {key}: {diff}"
+
+
+def test_lockstep_matches_plain_per_seed(float64: Any) -> None:
+    from switched_marl.algorithms.lockstep import train_lockstep
+
+    seeds = [3, 4]
+    kw: dict[str, Any] = {"overrides": _PINNED, "train_overrides": _PINNED_TRAIN}
+    lock = train_lockstep("FO-v0", "ddpg", seeds=seeds, **kw)
+    plain = [train("FO-v0", "ddpg", seed=s, logger=None, **kw) for s in seeds]
+    assert [r.summary["seed"] for r in lock] == seeds
+    for a, b in zip(lock, plain, strict=True):
+        assert b.summary["status"] == "completed"
+        assert b.summary["updates"] >= 300
+        _compare(a, b)
+    # the seeds really differ (the comparison is not between copies of one run)
+    p0, p1 = (r.algorithm.state_dicts()["all/actor"] for r in lock)
+    assert any(not torch.allclose(p0[k], p1[k]) for k in p0)
+
+
+def test_lockstep_early_stops_and_random_x0_match_plain(float64: Any) -> None:
+    """Seeds that stop at different times (``diverged``), start states from each seed's
+    own stream (``random_x0``): the survivors go on, each seed matches its plain run."""
+    from switched_marl.algorithms.lockstep import train_lockstep
+
+    seeds = [0, 3, 7, 1]
+    kw: dict[str, Any] = {
+        # pinned: the stops below were measured with these settings
+        "overrides": {
+            "actor_hidden": [32, 32],
+            "critic_hidden": [32, 32],
+            "batch_size": 16,
+            "value_scale": 0.0,
+        },
+        "train_overrides": {
+            "episodes": 3,
+            "eval_every": 1,
+            "random_x0": True,
+            "max_abs_state": 4.0,
+        },
+    }
+    lock = train_lockstep("FO-v0", "ddpg", seeds=seeds, **kw)
+    plain = [train("FO-v0", "ddpg", seed=s, logger=None, **kw) for s in seeds]
+    # every seed stops, each at its own step (measured: 24, 250, 232, 88), some after updates
+    assert {r.summary["status"] for r in plain} == {"diverged"}
+    assert len({r.summary["env_steps"] for r in plain}) == len(seeds)
+    assert max(r.summary["updates"] for r in plain) > 100
+    for a, b in zip(lock, plain, strict=True):
+        _compare(a, b)
+
+
+@pytest.mark.parametrize(
+    ("algo", "overrides"),
+    [
+        ("smaddpg", {"bootstrap": "next_region"}),
+        ("smaddpg", {"bootstrap": "own"}),
+        ("iddpg", {}),
+    ],
+)
+def test_lockstep_per_region_learners_match_plain(
+    algo: str, overrides: dict[str, Any], float64: Any
+) -> None:
+    """SMADDPG / IDDPG in lockstep: only each seed's acting learners update (their own
+    Adam and targets), in the plain order; every learner of every seed matches, with
+    either bootstrap (``next_region``: the target reads the seed's other learners)."""
+    from switched_marl.algorithms.lockstep import train_lockstep
+
+    seeds = [3, 4]
+    # random start states, so that both regions' learners act and learn (from x0 = 2
+    # alone these seeds never leave R1)
+    kw: dict[str, Any] = {
+        "overrides": {**_PINNED, **overrides},
+        "train_overrides": {**_PINNED_TRAIN, "random_x0": True},
+    }
+    lock = train_lockstep("FO-v0", algo, seeds=seeds, **kw)
+    plain = [train("FO-v0", algo, seed=s, logger=None, **kw) for s in seeds]
+    for a, b in zip(lock, plain, strict=True):
+        assert b.summary["status"] == "completed"
+        assert b.summary["updates"] >= 250
+        # both regions act and learn, at different rates (the per-agent counts match)
+        counts = [c["updates"] for c in b.summary["agents"].values()]
+        assert all(counts) and len(set(counts)) > 1, counts
+        _compare(a, b)
+
+
+def test_lockstep_scope() -> None:
+    from switched_marl.algorithms.lockstep import supports_lockstep, train_lockstep
+
+    assert supports_lockstep("ddpg", "FO-v0")
+    assert supports_lockstep("smaddpg", "MR-v0") and supports_lockstep("iddpg", "FO-v0")
+    assert not supports_lockstep("ddpg", "FO-v0", train_overrides={"num_envs": 2})
+    assert not supports_lockstep("ddpg", "FO-v0", backend="pettingzoo")
+    with pytest.raises(ValueError, match="num_envs=2"):
+        train_lockstep("FO-v0", "smaddpg", seeds=[0, 1], train_overrides={"num_envs": 2})
+    with pytest.raises(ValueError, match="seeds"):
+        train_lockstep("FO-v0", "ddpg", seeds=[1, 1])

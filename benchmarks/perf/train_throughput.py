@@ -20,8 +20,11 @@ divided by this machine's sustained single-thread GEMM rate at the same shapes.
 
 Each configuration runs every path of :data:`PATHS` (``plain``: Adam ``for_loop`` and
 TorchRL's ``SoftUpdate``; ``foreach``: the default, Adam ``foreach`` and
-``ListSoftUpdate``; ``fused``: opt-in fused Adam), alternately in one process; medians
-over repeats. Usage::
+``ListSoftUpdate``; ``fused``: opt-in fused Adam) and, where the algorithm supports it,
+the lockstep path (:func:`switched_marl.algorithms.lockstep.train_lockstep`, S seeds side
+by side in one process, ``--lockstep 2 5 10``; its ms per update are per learner-update:
+the group's update time over S x updates), alternately in one process; medians over
+repeats. Usage::
 
     python benchmarks/perf/train_throughput.py --repeats 3 --episodes 5 \
         --out benchmarks/results/perf/train_throughput
@@ -207,6 +210,236 @@ def run_once(algo: str, env_id: str, episodes: int, seed: int, path: str) -> dic
     }
 
 
+def _timed_stacked_update(self: Any, meta: dict[str, Any], timer: dict[str, float]) -> None:
+    """``lockstep._StackedLockstep.update``, phase by phase (seconds into ``timer``)."""
+    pc = time.perf_counter
+    t0 = pc()
+    batch_size = int(self.config.batch_size)
+    index = torch.zeros(len(self.seeds), batch_size, dtype=torch.int64)
+    live = self.running()
+    for s in live:
+        torch.set_rng_state(self.rng[s])
+        index[s] = self.replay.draw(batch_size)
+        self.rng[s] = torch.get_rng_state()
+    sample = self.replay.gather(index)
+    t1 = pc()
+    total = self._loss(self.stacked, sample)
+    finite = torch.isfinite(total).tolist()
+    for s in live:
+        if not finite[s]:
+            self.finish(s, "nan_loss", "non-finite loss", meta)
+    t2 = pc()
+    for opt in self.optimizers:
+        opt.zero_grad(set_to_none=True)
+    total.sum().backward()
+    t3 = pc()
+    for opt in self.optimizers:
+        opt.step()
+    t4 = pc()
+    torch._foreach_lerp_(self._targets, self._sources, self._lerp_weight)
+    t5 = pc()
+    for s in self.running():
+        self.cores[s].record_update(0)
+    t6 = pc()
+    for name, a, b in (
+        ("sample", t0, t1),
+        ("loss_fwd", t1, t2),
+        ("backward", t2, t3),
+        ("optim", t3, t4),
+        ("target", t4, t5),
+        ("log", t5, t6),
+    ):
+        timer[name] += b - a
+    timer["update_total"] += t6 - t0
+
+
+def _timed_round(self: Any, round_: Any, meta: dict[str, Any], timer: dict[str, float]) -> None:
+    """``lockstep._PerLearnerLockstep.update_round``, phase by phase (into ``timer``)."""
+    pc = time.perf_counter
+    t0 = pc()
+    samples = []
+    for s, i in round_:
+        torch.set_rng_state(self.rng[s])
+        samples.append(self.cores[s].buffers[i].sample())
+        self.rng[s] = torch.get_rng_state()
+    params = torch.stack([self._own[s][i].detach() for s, i in round_])
+    for key in self._trainable:
+        params.get(key).requires_grad_(True)
+    sample = torch.stack(samples)
+    t1 = pc()
+    total = self._loss(params, sample)
+    finite = torch.isfinite(total).tolist()
+    for k, (s, _) in enumerate(round_):
+        if not finite[k]:
+            self.finish(s, "nan_loss", "non-finite loss", meta)
+    t2 = pc()
+    total.sum().backward()
+    t3 = pc()
+    optim = target = 0.0
+    for k, (s, i) in enumerate(round_):
+        if self.seeds[s].status != "running":
+            continue
+        core, own = self.cores[s], self._own[s][i]
+        a = pc()
+        for key in self._trainable:
+            own.get(key).grad = params.get(key).grad[k]
+        for opt in core.optimizers[i]:
+            opt.step()
+        b = pc()
+        core.updaters[i].step()
+        core.record_update(i)
+        optim += b - a
+        target += pc() - b
+    t4 = pc()
+    timer["sample"] += t1 - t0
+    timer["loss_fwd"] += t2 - t1
+    timer["backward"] += t3 - t2
+    timer["optim"] += optim
+    timer["target"] += target
+    timer["update_total"] += t4 - t0
+
+
+def run_lockstep_once(algo: str, env_id: str, episodes: int, n_seeds: int) -> dict[str, Any]:
+    """One short real lockstep run of ``n_seeds`` seeds (the default Adam), phases timed.
+
+    Per-update phases are per learner-update (the group's time over ``n_seeds`` x the
+    updates of one seed); ``env_steps_per_s`` counts the env steps of all seeds.
+    """
+    from switched_marl.algorithms import lockstep
+
+    timer = dict.fromkeys((*PHASES, "observe", "eval", "update_total"), 0.0)
+    stacked, per = lockstep._StackedLockstep, lockstep._PerLearnerLockstep
+    original = (
+        stacked.update,
+        stacked.observe,
+        per.update_round,
+        per.observe,
+        lockstep.evaluate,
+    )
+
+    def update(self: Any, meta: dict[str, Any]) -> None:
+        _timed_stacked_update(self, meta, timer)
+
+    def update_round(self: Any, round_: Any, meta: dict[str, Any]) -> None:
+        _timed_round(self, round_, meta, timer)
+
+    def timed_observe(inner: Any) -> Any:
+        def observe(self: Any, batch: Any, meta: dict[str, Any]) -> None:
+            t0 = time.perf_counter()
+            try:
+                inner(self, batch, meta)
+            finally:
+                timer["observe"] += time.perf_counter() - t0
+
+        return observe
+
+    def timed_evaluate(*args: Any, **kwargs: Any) -> Any:
+        t0 = time.perf_counter()
+        try:
+            return original[4](*args, **kwargs)
+        finally:
+            timer["eval"] += time.perf_counter() - t0
+
+    stacked.update, stacked.observe = update, timed_observe(original[1])  # type: ignore[method-assign]
+    per.update_round, per.observe = update_round, timed_observe(original[3])  # type: ignore[method-assign]
+    lockstep.evaluate = timed_evaluate  # type: ignore[assignment]
+    try:
+        t0 = time.perf_counter()
+        results = lockstep.train_lockstep(
+            env_id,
+            algo,
+            seeds=list(range(n_seeds)),
+            preset=default_preset_path(algo),
+            train_overrides={"episodes": episodes, "eval_every": 0},
+            threads=1,
+        )
+        wall = time.perf_counter() - t0
+    finally:
+        stacked.update, stacked.observe = original[:2]  # type: ignore[method-assign]
+        per.update_round, per.observe = original[2:4]  # type: ignore[method-assign]
+        lockstep.evaluate = original[4]  # type: ignore[assignment]
+    s = results[0].summary
+    train_wall = s["wall_time_s"] - timer["eval"]
+    timer["store"] = timer["observe"] - timer["update_total"]
+    timer["collect+loop"] = train_wall - timer["observe"]
+    learner_updates = sum(r.summary["updates"] for r in results)
+    steps = sum(r.summary["env_steps"] for r in results)
+    cls = get_algorithm(algo)
+    config, _ = resolve(cls.config_class, env_id, default_preset_path(algo), None, None)
+    return {
+        "status": ",".join(sorted({r.summary["status"] for r in results})),
+        "wall_s": wall,
+        "train_wall_s": train_wall,
+        "env_steps": steps,
+        "updates": learner_updates,
+        "updates_per_s": learner_updates / train_wall,
+        "env_steps_per_s": steps / train_wall,
+        "ms_per_update": 1e3 * timer["update_total"] / max(learner_updates, 1),
+        "phases_s": {k: timer[k] for k in (*PHASES, "eval")},
+        "final_J": statistics.median(r.summary["final"]["J"] for r in results),
+        "config": config,
+    }
+
+
+def paper_projection(
+    out: Path, envs: list[str], algos: list[str], episodes: int = 10, seeds: int = 10
+) -> None:
+    """Projected wall time of the ``paper`` suite (1000 episodes x 10 seeds per pair).
+
+    Per (env, algorithm): a plain ``episodes``-episode run (seed 0) and, where supported,
+    a lockstep run of ``seeds`` seeds, alternately in this process; wall time of the
+    training loop (``summary["wall_time_s"]``, evaluation at start and end only).
+    """
+    from switched_marl.algorithms.lockstep import supports_lockstep, train_lockstep
+
+    rows = []
+    info = machine()
+    for env_id in envs:
+        for algo in algos:
+            kw = {"train_overrides": {"episodes": episodes, "eval_every": 0}}
+            s = runner.train(env_id, algo, seed=0, logger=None, threads=1, **kw).summary
+            row: dict[str, Any] = {
+                "env": env_id,
+                "algo": algo,
+                "plain_s_per_episode": s["wall_time_s"] / episodes,
+                "plain_updates_per_s": s["updates_per_s"],
+            }
+            if supports_lockstep(algo, env_id):
+                res = train_lockstep(env_id, algo, seeds=list(range(seeds)), threads=1, **kw)
+                wall = res[0].summary["wall_time_s"]
+                row["lockstep_seeds"] = seeds
+                row["lockstep_wall_s"] = wall
+                row["lockstep_s_per_seed_episode"] = wall / (seeds * episodes)
+                row["lockstep_statuses"] = sorted({r.summary["status"] for r in res})
+            rows.append(row)
+            print(json.dumps(row), flush=True)
+    info_end = machine()
+    payload = {"machine": info, "load_average_end": info_end["load_average"], "rows": rows}
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(payload, indent=2) + "\n")
+    full = 1000 * 10  # episodes x seeds of the paper suite, per pair
+    plain = sum(r["plain_s_per_episode"] for r in rows) * full
+    lock = sum(r.get("lockstep_s_per_seed_episode", r["plain_s_per_episode"]) for r in rows)
+    print(f"plain: {plain / 3600:.1f} h serial, {plain / 7200:.1f} h on 2 workers")
+    # with lockstep, each pair's 10 seeds are one task: 2 workers take the longest first
+    tasks = sorted(
+        (
+            r["lockstep_s_per_seed_episode"] * full
+            if "lockstep_s_per_seed_episode" in r
+            else r["plain_s_per_episode"] * 1000
+        )
+        for r in rows
+        for _ in range(1 if "lockstep_s_per_seed_episode" in r else 10)
+    )[::-1]
+    loads = [0.0, 0.0]
+    for t in tasks:
+        loads[loads.index(min(loads))] += t
+    print(
+        f"lockstep: {lock * full / 3600:.1f} h serial, {max(loads) / 3600:.1f} h on 2 workers "
+        f"(longest task first; longest task {tasks[0] / 3600:.1f} h)"
+    )
+
+
 def machine() -> dict[str, Any]:
     """A short machine summary (runs are single-threaded)."""
     from switched_marl.machine import machine_summary
@@ -222,9 +455,26 @@ def main() -> None:
     ap.add_argument("--episodes", type=int, default=5)
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--paths", nargs="+", default=list(PATHS), choices=list(PATHS))
+    ap.add_argument(
+        "--lockstep",
+        nargs="*",
+        type=int,
+        default=[2, 5, 10],
+        help="seed counts of the lockstep path (where the algorithm supports it)",
+    )
     ap.add_argument("--out", default="benchmarks/results/perf/train_throughput")
     ap.add_argument("--render", help="only rewrite <out>.md from this JSON file")
+    ap.add_argument(
+        "--paper-projection",
+        metavar="JSON",
+        help="instead: time 10-episode runs of the paper suite's (env, algorithm) pairs, "
+        "plain (seed 0) and lockstep (10 seeds), write JSON, print the projection",
+    )
     args = ap.parse_args()
+    if args.paper_projection:
+        torch.set_num_threads(1)
+        paper_projection(Path(args.paper_projection), args.envs, args.algos)
+        return
     if args.render:
         payload = json.loads(Path(args.render).read_text())
         Path(args.out).with_suffix(".md").write_text(render(payload))
@@ -240,14 +490,23 @@ def main() -> None:
     rows: list[dict[str, Any]] = []
     for env_id in args.envs:
         for algo in args.algos:
-            runs: dict[str, list[dict[str, Any]]] = {p: [] for p in args.paths}
+            from switched_marl.algorithms.lockstep import supports_lockstep
+
+            lock = args.lockstep if supports_lockstep(algo, env_id) else []
+            names = [*args.paths, *(f"lockstep S={n}" for n in lock)]
+            runs: dict[str, list[dict[str, Any]]] = {p: [] for p in names}
             for rep in range(args.repeats):
-                for path in args.paths:  # alternate, so load drift hits both paths alike
-                    r = run_once(algo, env_id, args.episodes, seed=rep, path=path)
+                for path in names:  # alternate, so load drift hits every path alike
+                    if path.startswith("lockstep"):
+                        n_seeds = int(path.split("=")[1])
+                        r = run_lockstep_once(algo, env_id, args.episodes, n_seeds)
+                    else:
+                        r = run_once(algo, env_id, args.episodes, seed=rep, path=path)
                     runs[path].append(r)
                     print(
                         f"{env_id} {algo} {path} rep {rep}: {r['updates_per_s']:.0f} upd/s "
-                        f"{r['env_steps_per_s']:.0f} steps/s {r['ms_per_update']:.2f} ms/upd"
+                        f"{r['env_steps_per_s']:.0f} steps/s {r['ms_per_update']:.2f} ms/upd",
+                        flush=True,
                     )
             for path, rs in runs.items():
                 cfg = rs[0]["config"]
@@ -323,7 +582,10 @@ def render(payload: dict[str, Any]) -> str:
         "`path`: `plain` = Adam `for_loop` (torch's CPU default) and TorchRL's "
         "`SoftUpdate`; `foreach` = the new default, Adam `foreach` and `ListSoftUpdate` "
         "(bitwise equal to plain, tests/test_train_throughput.py); `fused` = fused Adam "
-        "and `ListSoftUpdate`, opt-in, not bitwise equal (see notes). "
+        "and `ListSoftUpdate`, opt-in, not bitwise equal (see notes); `lockstep S=k` = "
+        "`train_lockstep` with k seeds in one process (default Adam `foreach`), whose "
+        "updates/s, env steps/s and ms columns count every seed's learner-updates and "
+        "steps (ms per learner-update). "
         "Phase columns: ms per update (collection and store amortised over updates). "
         "FLOP limit: matmul FLOPs of one update (4 F_actor + 6 F_critic, batch 64) at "
         "the GEMM rate of the matching shape.",
@@ -342,8 +604,50 @@ def render(payload: dict[str, Any]) -> str:
             + " | ".join(f"{p[k]:.2f}" for k in PHASES)
             + f" | {r['flop_limit_ms_per_update']:.3f} | {r['update_flops'] / 1e6:.1f} |"
         )
-    lines += ["", *notes(payload["rows"]), ""]
+    lines += ["", *lockstep_table(payload["rows"]), *notes(payload["rows"]), ""]
     return "\n".join(lines)
+
+
+def lockstep_table(rows: list[dict[str, Any]]) -> list[str]:
+    """Plain (default ``foreach`` path, one seed per process) against lockstep S seeds."""
+    by = {(r["env"], r["algo"], r["path"]): r for r in rows}
+    sizes = sorted({int(r["path"].split("=")[1]) for r in rows if r["path"].startswith("lock")})
+    if not sizes:
+        return []
+    head = " | ".join(f"S={n}" for n in sizes)
+    out = [
+        "## Plain vs lockstep (median; lockstep ms are per learner-update)",
+        "",
+        "`plain` = the default path (`foreach`), one seed per process; `lockstep S=k` = "
+        "`train_lockstep` with k seeds in one process. env steps/s counts every seed's "
+        "steps: it is the rate at which one process turns out paper-regime training.",
+        "",
+        f"| env | algo | ms/update plain | {head} | env steps/s plain | {head} | "
+        f"speed-up (env steps/s) {head} |",
+        "|---|---|---|" + "---|" * (3 * len(sizes) + 1),
+    ]
+    for env, algo in dict.fromkeys((r["env"], r["algo"]) for r in rows):
+        plain = by.get((env, algo, "foreach"))
+        locks = [by.get((env, algo, f"lockstep S={n}")) for n in sizes]
+        if plain is None or all(r is None for r in locks):
+            continue
+
+        def cell(r: dict[str, Any] | None, key: str, fmt: str) -> str:
+            return "-" if r is None else format(r[key], fmt)
+
+        out.append(
+            f"| {env} | {algo} | {plain['ms_per_update']:.2f} | "
+            + " | ".join(cell(r, "ms_per_update", ".2f") for r in locks)
+            + f" | {plain['env_steps_per_s']:.0f} | "
+            + " | ".join(cell(r, "env_steps_per_s", ".0f") for r in locks)
+            + " | "
+            + " | ".join(
+                "-" if r is None else f"{r['env_steps_per_s'] / plain['env_steps_per_s']:.2f}x"
+                for r in locks
+            )
+            + " |"
+        )
+    return [*out, ""]
 
 
 def notes(rows: list[dict[str, Any]]) -> list[str]:
@@ -374,28 +678,54 @@ def notes(rows: list[dict[str, Any]]) -> list[str]:
         "",
         "## Notes",
         "",
-        "- The default path (`foreach`) changes nothing numerically: over a few hundred real "
-        "updates of DDPG, SMADDPG and IDDPG on FO every parameter and target is bitwise "
-        "equal to the plain path's (tests/test_train_throughput.py). Its gain is "
-        "`ListSoftUpdate` (one `torch._foreach_lerp_` over cached tensor lists instead of "
-        "`SoftUpdate`'s per-call TensorDict walk): target update ~0.3-0.6 ms -> 0.02-0.12 "
-        "ms. Adam `foreach` instead of `for_loop` is within noise here (the optimiser time "
-        "is not per-parameter kernel launches).",
-        "- `fused` Adam is the largest single saving on the 256-wide nets (optimiser ~1.2 "
-        "-> ~0.4 ms, ~2.2 -> ~0.8 ms on MR DDPG), but it rounds differently (1 ulp per step "
-        "in isolation) and the closed training loop amplifies that: DDPG on FO (256x256) "
-        "ended 8e-3 apart in parameters after 337 updates (final J 16.63 vs 18.10), so it "
-        "does not meet the same-results invariant and stays opt-in "
-        '(`adam_impl = "fused"`).',
-        "- The update is 6-100x its FLOP limit: `loss fwd` (TorchRL `DDPGLoss` with the "
-        "finite-horizon target: three forwards through TensorDict modules) is ~2 ms for 85 "
-        "MFLOP (~0.5 ms of GEMM work for the whole update) and ~1.5 ms for the 32-wide nets "
-        "(2 MFLOP). Per env step, collection (Collector + policy + env, one copy) costs "
-        "~2-3.5 ms and `store` (transition building + `extend`) ~1-1.9 ms, on top of the "
-        "update: with one env copy they are ~half of the wall time.",
-        "- Noise: the machine is shared with another job (load average ~2.5 on 2 CPUs); "
-        "single runs of the same path varied by up to 30%; paths were alternated so "
-        "drift hits them alike, and the table shows medians of the repeats.",
+        "- Lockstep (`switched_marl.algorithms.lockstep.train_lockstep`, the bench runner's "
+        "default for every (env, algorithm) whose config supports it): S seeds side by "
+        "side in one process, one batched env with a copy per seed, each seed's own "
+        "random streams. DDPG (one learner per seed): parameters, Adam state and replay "
+        "stacked over the seeds, one vmapped TorchRL `DDPGLoss` forward/backward, one "
+        "Adam step and one soft update for the S learners. SMADDPG / IDDPG (per-region "
+        "learners): each step's acting learners (one per seed) share one vmapped "
+        "`DDPGLoss` forward/backward; each then steps its own Adam and targets (the "
+        "plain objects), so agents that do not act do not move. Same runs per seed as the "
+        "plain path to floating-point tolerance: in float64, every parameter within "
+        "5e-14 (DDPG, 337 updates) and 2e-16 (SMADDPG, IDDPG, 237 updates) of the plain "
+        "run's "
+        "(tests/test_train_throughput.py). In float32 the runs are not bitwise equal: "
+        "batched and single matrix products round differently and the closed loop "
+        "amplifies it, as for fused Adam.",
+        "- Where the lockstep time goes: `collect+loop` and `store` per learner-update "
+        "shrink with S (one Collector step and one env step for all copies; each seed's "
+        "own exploration policy still runs once per step, so actions and noise stay the "
+        "plain path's bitwise). The update's fixed cost (TorchRL/TensorDict/vmap dispatch "
+        "in `loss fwd` and `backward`) is shared by the S learners; the rest grows with S "
+        "(batched GEMMs, elementwise work and, for DDPG, Adam over S x the parameters, "
+        "memory-bound). For SMADDPG / IDDPG the per-learner Adam step is not batched "
+        "(`optim` per update as on the plain path), which is why their lockstep gain on "
+        "the 256-wide MR nets is smaller.",
+        "- Against the issue-7 target (DDPG 256x256, batch 64: <= 2.5 ms per "
+        "learner-update on a quiet machine): lockstep S=10 takes 0.60 (FO) and 0.63 (MR) "
+        "of the plain update time measured beside it; on the earlier quiet-machine plain "
+        "time (4.5 ms, FO) that is ~2.7 ms, just short. Its largest remaining phases are "
+        "`loss fwd` and the memory-bound Adam over 10 x 134k parameters (`optim`); "
+        "`fused` Adam on the stacked tensors would cut the latter (opt-in, not measured "
+        "here).",
+        "- SMADDPG rows were measured with the preset's bootstrap then, `own`; the preset "
+        "now bootstraps with `next_region`, where each learner's target is computed by its "
+        "own `FiniteHorizonTarget` outside the vmapped loss (measured in "
+        "benchmarks/results/paper/projection.md: lockstep 0.68 (FO) and 0.80 (MR) of the "
+        "plain time per seed).",
+        "- `foreach` (the plain path's default) is bitwise equal to `plain` (Adam "
+        "`for_loop`, TorchRL `SoftUpdate`); its gain is `ListSoftUpdate`. `fused` Adam "
+        "is faster on the 256-wide nets but rounds differently and stays opt-in "
+        '(`adam_impl = "fused"`; the lockstep path honours the setting too).',
+        "- The plain update is many times its FLOP limit: `loss fwd` (TorchRL `DDPGLoss` "
+        "with the finite-horizon target: three forwards through TensorDict modules) "
+        "dominates for 85 MFLOP of GEMM work per update.",
+        "- Noise: the machine was shared with 2-3 other jobs (load average 6-8 on 2 CPUs "
+        "during this run, about 3x the earlier run's), so every absolute time here is "
+        "inflated about 3x against a quiet machine and single runs varied by up to 2x; "
+        "the paths were alternated in one process so drift hits them alike: compare "
+        "ratios within one table, medians of the repeats.",
     ]
     return out
 

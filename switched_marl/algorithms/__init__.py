@@ -7,6 +7,8 @@ and IDDPG.
 - :mod:`~switched_marl.algorithms.ddpg`: the DDPG core and its three configurations.
 - :mod:`~switched_marl.algorithms.evaluation`: the evaluation protocol.
 - :mod:`~switched_marl.algorithms.runner`: ``train()`` (collector, evaluation, outputs).
+- :mod:`~switched_marl.algorithms.lockstep`: ``train_lockstep()`` (the seeds of one
+  configuration side by side in one process; same results per seed as ``train()``).
 
 Importing this package is cheap; torchrl is imported by the submodules that need it.
 """

@@ -513,30 +513,50 @@ class DDPGCore:
 
     def observe(self, batch: TensorDictBase) -> dict[str, float]:
         """Store the batch's transitions, then run the configured updates."""
-        steps = read_steps(batch, self.groups)
-        owners = self.builder.agent_of(steps.active).reshape(-1)
-        turns = torch.bincount(owners, minlength=len(self.agent_names)).tolist()
-        for i, td in enumerate(self.builder(steps)):
-            self._counts["turns"][i] += turns[i]
-            if td is not None:
-                self.buffers[i].extend(td)
-                self._counts["transitions"][i] += td.shape[0]
+        turns = self.store(batch)
         sums: dict[str, float] = {}
         n_updates = 0
         for i, n_turns in enumerate(turns):
-            wanted = n_turns * self.config.updates_per_step + self._carry[i]
-            count = math.floor(wanted)
-            self._carry[i] = wanted - count
-            if count == 0:
-                continue
-            if len(self.buffers[i]) < max(self.config.batch_size, self.config.warmup):
-                self._counts["skipped_updates"][i] += count
-                continue
+            count = self.planned_updates(i, n_turns, len(self.buffers[i]))
             for _ in range(count):
                 for key, value in self.update(i).items():
                     sums[key] = sums.get(key, 0.0) + value
             n_updates += count
         return {k: v / n_updates for k, v in sums.items()}
+
+    def store(self, batch: TensorDictBase) -> list[int]:
+        """Store the batch's transitions in the learners' buffers; turns per learner."""
+        steps = read_steps(batch, self.groups)
+        owners = self.builder.agent_of(steps.active).reshape(-1)
+        turns = torch.bincount(owners, minlength=len(self.agent_names)).tolist()
+        for i, td in enumerate(self.builder(steps)):
+            self.record_stored(i, turns[i], 0 if td is None else td.shape[0])
+            if td is not None:
+                self.buffers[i].extend(td)
+        return turns
+
+    def record_stored(self, i: int, turns: int, transitions: int) -> None:
+        """Count ``turns`` turns of learner ``i`` and ``transitions`` stored transitions."""
+        self._counts["turns"][i] += turns
+        self._counts["transitions"][i] += transitions
+
+    def planned_updates(self, i: int, turns: int, stored: int) -> int:
+        """How many updates learner ``i`` runs now, after ``turns`` new turns.
+
+        ``updates_per_step`` per turn, fractions carried over; with fewer than
+        ``max(batch_size, warmup)`` transitions ``stored`` the updates are skipped
+        (counted in ``skipped_updates``) and 0 is returned. Shared by :meth:`observe` and
+        the lockstep trainer (``switched_marl.algorithms.lockstep``).
+        """
+        wanted = turns * self.config.updates_per_step + self._carry[i]
+        count = math.floor(wanted)
+        self._carry[i] = wanted - count
+        if count == 0:
+            return 0
+        if stored < max(self.config.batch_size, self.config.warmup):
+            self._counts["skipped_updates"][i] += count
+            return 0
+        return count
 
     def update(self, i: int) -> dict[str, float]:
         """One gradient step of learner ``i`` on a minibatch from its buffer."""

@@ -32,8 +32,9 @@ class ScaledTanh(nn.Module):
 
     def __init__(self, low: Sequence[float], high: Sequence[float]) -> None:
         super().__init__()
-        low_t = torch.as_tensor(low, dtype=torch.float32)
-        high_t = torch.as_tensor(high, dtype=torch.float32)
+        dtype = torch.get_default_dtype()  # float32 unless a caller (a test) changed it
+        low_t = torch.as_tensor(low, dtype=dtype)
+        high_t = torch.as_tensor(high, dtype=dtype)
         self.register_buffer("center", (high_t + low_t) / 2)
         self.register_buffer("half_range", (high_t - low_t) / 2)
 
@@ -47,10 +48,11 @@ class Affine(nn.Module):
 
     def __init__(self, loc: Sequence[float], scale: Sequence[float]) -> None:
         super().__init__()
-        scale_t = torch.as_tensor(scale, dtype=torch.float32)
+        dtype = torch.get_default_dtype()  # float32 unless a caller (a test) changed it
+        scale_t = torch.as_tensor(scale, dtype=dtype)
         if not bool((scale_t > 0).all()):
             raise ValueError(f"scales must be positive, got {list(scale)}")
-        self.register_buffer("loc", torch.as_tensor(loc, dtype=torch.float32))
+        self.register_buffer("loc", torch.as_tensor(loc, dtype=dtype))
         self.register_buffer("scale", scale_t)
 
     def forward(self, v: torch.Tensor) -> torch.Tensor:

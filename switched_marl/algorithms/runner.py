@@ -35,7 +35,17 @@ from switched_marl.algorithms.presets import default_preset_path, resolve
 from switched_marl.algorithms.registry import get_algorithm
 from switched_marl.catalogue import load_system
 
-__all__ = ["LOGGERS", "TrainResult", "make_env", "make_logger", "train"]
+__all__ = [
+    "LOGGERS",
+    "TrainResult",
+    "curve_row",
+    "make_env",
+    "make_logger",
+    "resolve_algorithm",
+    "run_summary",
+    "train",
+    "write_outputs",
+]
 
 LOGGERS = {"csv": None, "tensorboard": "tensorboard", "wandb": "wandb", "mlflow": "mlflow"}
 
@@ -154,10 +164,7 @@ def train(
         algorithm: an already built algorithm (its config is then taken as given).
     """
     system = load_system(env_id)
-    cls = get_algorithm(algo) if isinstance(algo, str) else algo
-    name = algo if isinstance(algo, str) else cls.__name__.lower()
-    if preset == "auto":
-        preset = default_preset_path(name) if isinstance(algo, str) and ":" not in algo else None
+    cls, name, preset = resolve_algorithm(algo, preset)
     config, train_cfg = resolve(cls.config_class, env_id, preset, overrides, train_overrides)
     old_threads = torch.get_num_threads()
     if threads is not None:
@@ -185,6 +192,87 @@ def train(
         )
     finally:
         torch.set_num_threads(old_threads)
+
+
+def resolve_algorithm(algo: str | type, preset: str | Path | None) -> tuple[type, str, Any]:
+    """``(class, name, preset path)`` of ``algo`` as :func:`train` resolves them.
+
+    ``preset="auto"`` becomes ``algorithms/<name>.toml`` for a registry name (None for a
+    class or ``module:Class``).
+    """
+    cls = get_algorithm(algo) if isinstance(algo, str) else algo
+    name = algo if isinstance(algo, str) else cls.__name__.lower()
+    if preset == "auto":
+        preset = default_preset_path(name) if isinstance(algo, str) and ":" not in algo else None
+    return cls, name, preset
+
+
+def curve_row(
+    ev: Evaluation,
+    stats: dict[str, dict[str, int]],
+    episodes: int,
+    steps: int,
+    wall_s: float,
+    returns: list[float],
+) -> dict[str, Any]:
+    """One ``curve.csv`` row: an evaluation ``ev`` after ``episodes`` episodes."""
+    return {
+        "episode": episodes,
+        "env_steps": steps,
+        "updates": sum(s.get("updates", 0) for s in stats.values()),
+        "wall_s": round(wall_s, 3),
+        "J": ev.J,
+        "gap": ev.gap,
+        "normalized_score": ev.normalized_score,
+        "modes": "-".join(ev.modes),
+        "switching_times": " ".join(f"{t:g}" for t in ev.switching_times),
+        "train_return": sum(returns) / len(returns) if returns else None,
+    }
+
+
+def run_summary(
+    *,
+    system: Any,
+    name: str,
+    cls: type,
+    seed: int,
+    backend: str,
+    preset: Any,
+    config: Any,
+    train_cfg: Any,
+    status: str,
+    message: str,
+    episodes: int,
+    steps: int,
+    wall: float,
+    train_wall: float,
+    final: Evaluation,
+    stats: dict[str, dict[str, int]],
+) -> dict[str, Any]:
+    """The ``summary.json`` dict of one run (see the module docstring)."""
+    updates = sum(s.get("updates", 0) for s in stats.values())
+    train_wall = max(train_wall, 1e-9)
+    return {
+        "env": system.id,
+        "algorithm": name,
+        "algorithm_class": f"{cls.__module__}:{cls.__qualname__}",
+        "seed": seed,
+        "backend": backend,
+        "preset": str(preset) if preset else None,
+        "config": dataclasses.asdict(config),
+        "train": dataclasses.asdict(train_cfg),
+        "status": status,
+        "message": message,
+        "episodes": episodes,
+        "env_steps": steps,
+        "updates": updates,
+        "wall_time_s": round(wall, 3),
+        "updates_per_s": round(updates / train_wall, 2),
+        "env_steps_per_s": round(steps / train_wall, 2),
+        "final": final.to_dict(),
+        "agents": stats,
+        "versions": _versions(),
+    }
 
 
 def _run(
@@ -242,18 +330,7 @@ def _run(
         ev = evaluate(system, algorithm, train_cfg.max_abs_state)
         eval_time += time.perf_counter() - t0
         stats = algorithm.agent_stats()
-        row = {
-            "episode": episodes,
-            "env_steps": steps,
-            "updates": sum(s.get("updates", 0) for s in stats.values()),
-            "wall_s": round(time.perf_counter() - start, 3),
-            "J": ev.J,
-            "gap": ev.gap,
-            "normalized_score": ev.normalized_score,
-            "modes": "-".join(ev.modes),
-            "switching_times": " ".join(f"{t:g}" for t in ev.switching_times),
-            "train_return": sum(returns) / len(returns) if returns else None,
-        }
+        row = curve_row(ev, stats, episodes, steps, time.perf_counter() - start, returns)
         if not final or not curve or curve[-1]["episode"] != episodes:
             curve.append(row)
         if out_dir is not None:  # rewritten at every evaluation, so long runs can be watched
@@ -309,32 +386,26 @@ def _run(
     final = record(final=True)
     if bar is not None:
         bar.close()
-    stats = algorithm.agent_stats()
-    updates = sum(s.get("updates", 0) for s in stats.values())
-    train_wall = max(wall - eval_time, 1e-9)
-    summary = {
-        "env": system.id,
-        "algorithm": name,
-        "algorithm_class": f"{cls.__module__}:{cls.__qualname__}",
-        "seed": seed,
-        "backend": backend,
-        "preset": str(preset) if preset else None,
-        "config": dataclasses.asdict(config),
-        "train": dataclasses.asdict(train_cfg),
-        "status": status,
-        "message": message,
-        "episodes": episodes,
-        "env_steps": steps,
-        "updates": updates,
-        "wall_time_s": round(wall, 3),
-        "updates_per_s": round(updates / train_wall, 2),
-        "env_steps_per_s": round(steps / train_wall, 2),
-        "final": final.to_dict(),
-        "agents": stats,
-        "versions": _versions(),
-    }
+    summary = run_summary(
+        system=system,
+        name=name,
+        cls=cls,
+        seed=seed,
+        backend=backend,
+        preset=preset,
+        config=config,
+        train_cfg=train_cfg,
+        status=status,
+        message=message,
+        episodes=episodes,
+        steps=steps,
+        wall=wall,
+        train_wall=wall - eval_time,
+        final=final,
+        stats=algorithm.agent_stats(),
+    )
     if out_dir is not None:
-        _write_outputs(out_dir, summary, curve, algorithm)
+        write_outputs(out_dir, summary, curve, algorithm)
     if log is not None and hasattr(log, "experiment") and hasattr(log.experiment, "flush"):
         log.experiment.flush()
     return TrainResult(summary=summary, curve=curve, algorithm=algorithm)
@@ -360,7 +431,8 @@ def _write_curve(out_dir: Path, curve: list[dict]) -> None:
         writer.writerows(curve)
 
 
-def _write_outputs(out_dir: Path, summary: dict, curve: list[dict], algorithm: Any) -> None:
+def write_outputs(out_dir: Path, summary: dict, curve: list[dict], algorithm: Any) -> None:
+    """Write ``summary.json``, ``curve.csv``/``.json`` and ``policy.pt`` into ``out_dir``."""
     (out_dir / "summary.json").write_text(json.dumps(_jsonable(summary), indent=2) + "\n")
     _write_curve(out_dir, curve)
     torch.save(algorithm.state_dicts(), out_dir / "policy.pt")

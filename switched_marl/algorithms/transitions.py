@@ -28,7 +28,7 @@ from dataclasses import dataclass
 import torch
 from tensordict import TensorDict, TensorDictBase
 
-__all__ = ["Steps", "TransitionBuilder", "read_steps"]
+__all__ = ["Steps", "TransitionBuilder", "read_steps", "step_keys"]
 
 
 @dataclass
@@ -42,6 +42,16 @@ class Steps:
     next_observation: torch.Tensor  # (B, T, n+1)
     next_region: torch.Tensor  # (B, T) int64, region of the next state
     done: torch.Tensor  # (B, T) bool, the step reached the horizon
+
+
+def step_keys(groups: list[str]) -> list[tuple[str, ...]]:
+    """The entries of a collected batch that :func:`read_steps` reads."""
+    g0 = groups[0]
+    keys: list[tuple[str, ...]] = [(g0, "observation"), ("next", g0, "observation")]
+    keys += [("next", g0, "reward"), ("next", "done")]
+    for g in groups:
+        keys += [(g, "mask"), (g, "action"), ("next", g, "mask")]
+    return keys
 
 
 def read_steps(batch: TensorDictBase, groups: list[str]) -> Steps:
@@ -140,8 +150,8 @@ class TransitionBuilder:
         m = self.n_agents
         if self._pending is None or self._pending["has"].shape[1] != n_envs:
             self._pending = {
-                "obs": torch.zeros(m, n_envs, s.observation.shape[-1]),
-                "act": torch.zeros(m, n_envs, s.action.shape[-1]),
+                "obs": s.observation.new_zeros(m, n_envs, s.observation.shape[-1]),
+                "act": s.action.new_zeros(m, n_envs, s.action.shape[-1]),
                 "ret": torch.zeros(m, n_envs),
                 "disc": torch.ones(m, n_envs),
                 "has": torch.zeros(m, n_envs, dtype=torch.bool),

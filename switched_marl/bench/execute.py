@@ -16,7 +16,13 @@ Mapping of the spec onto ``train``::
                            "eval_every": spec.eval_every},  # run settings
           out=None, logger=None, progress=False, threads=1)
 
-and of its result onto the outcome: ``summary["status"] == "completed"`` with a finite
+:func:`execute_runs` trains several seeds of one (env, algorithm, config) side by side in
+one process (``train_lockstep``, the same results per seed to floating-point tolerance);
+the local runner groups the seeds of each configuration that supports it
+(:func:`lockstep_group_key`) into one such task. Each seed's result maps onto its own
+outcome exactly as a plain run's; its ``wall_time_s`` is its share of the group's.
+
+The mapping of a result onto the outcome: ``summary["status"] == "completed"`` with a finite
 final J is ``ok``, any other status is ``failed`` with that status as the reason; the curve
 is ``[(row["episode"], row["J"])]``; ``summary["agents"]`` are the per-agent counts; the
 final evaluation's modes, switching times, visits and controls u(t) go to ``extra``.
@@ -29,9 +35,16 @@ import time
 from pathlib import Path
 from typing import Any
 
-from switched_marl.bench.spec import RunOutcome, RunSpec
+from switched_marl.bench.spec import RunOutcome, RunSpec, canonical_json
 
-__all__ = ["available_algorithms", "check_algorithm", "check_config", "execute_run"]
+__all__ = [
+    "available_algorithms",
+    "check_algorithm",
+    "check_config",
+    "execute_run",
+    "execute_runs",
+    "lockstep_group_key",
+]
 
 _INSTALL_HINT = "the algorithms package (switched_marl.algorithms) is not importable"
 
@@ -85,14 +98,16 @@ def _finite_or_none(value: Any) -> float | None:
     return value if math.isfinite(value) else None
 
 
+def _train_overrides(spec: RunSpec) -> dict[str, Any]:
+    return {**spec.train, "episodes": spec.episodes, "eval_every": spec.eval_every}
+
+
 def execute_run(spec: RunSpec) -> RunOutcome:
     """Train and evaluate one run (see the module docstring for the mapping).
 
     Exceptions propagate: the runner records them as failed runs with a traceback.
     """
-    from switched_marl.algorithms.evaluation import evaluate
     from switched_marl.algorithms.runner import train
-    from switched_marl.catalogue import load_system
 
     start = time.perf_counter()
     result = train(
@@ -101,12 +116,85 @@ def execute_run(spec: RunSpec) -> RunOutcome:
         seed=spec.seed,
         preset=spec.preset if spec.preset is not None else "auto",
         overrides=dict(spec.overrides),
-        train_overrides={**spec.train, "episodes": spec.episodes, "eval_every": spec.eval_every},
+        train_overrides=_train_overrides(spec),
         out=None,
         logger=None,
         progress=False,
         threads=1,
     )
+    return _outcome(spec, result, time.perf_counter() - start)
+
+
+def lockstep_group_key(spec: RunSpec) -> tuple[Any, ...] | None:
+    """The key grouping ``spec`` with the other seeds of its (env, algorithm, config) for
+    one lockstep task (:func:`execute_runs`), or None if its configuration trains only on
+    the plain path (:func:`switched_marl.algorithms.lockstep.lockstep_unsupported`)."""
+    from switched_marl.algorithms.lockstep import supports_lockstep
+
+    try:
+        ok = supports_lockstep(
+            spec.algo,
+            spec.env_id,
+            preset=spec.preset if spec.preset is not None else "auto",
+            overrides=dict(spec.overrides),
+            train_overrides=_train_overrides(spec),
+        )
+    except Exception:  # an invalid config fails in its own (plain) run, with its message
+        return None
+    return _group_key(spec) if ok else None
+
+
+def _group_key(spec: RunSpec) -> tuple[Any, ...]:
+    """Everything of ``spec`` that determines its run, except the seed."""
+    return (
+        spec.suite,
+        spec.env_id,
+        spec.algo,
+        spec.preset,
+        canonical_json(spec.overrides),
+        canonical_json(spec.train),
+        spec.episodes,
+        spec.eval_every,
+        spec.config_hash,
+    )
+
+
+def execute_runs(specs: list[RunSpec]) -> list[RunOutcome]:
+    """Train the seeds of ``specs`` (one env, algorithm and config) in lockstep, in one
+    process (:func:`switched_marl.algorithms.lockstep.train_lockstep`); one outcome per
+    spec, in order, as :func:`execute_run` maps a plain run. ``wall_time_s`` of each is
+    its share of the group's wall time (the group's wall time over its seeds).
+
+    Raises ``ValueError`` if the specs differ in anything but the seed. Exceptions
+    propagate: the runner records them as failed runs of the whole group.
+    """
+    from switched_marl.algorithms.lockstep import train_lockstep
+
+    if not specs:
+        return []
+    first = specs[0]
+    for spec in specs:
+        if _group_key(spec) != _group_key(first):
+            raise ValueError(f"execute_runs: {spec.label} is not a seed of {first.label}'s group")
+    start = time.perf_counter()
+    results = train_lockstep(
+        first.env_id,
+        first.algo,
+        seeds=[spec.seed for spec in specs],
+        preset=first.preset if first.preset is not None else "auto",
+        overrides=dict(first.overrides),
+        train_overrides=_train_overrides(first),
+        threads=1,
+    )
+    share = (time.perf_counter() - start) / len(specs)
+    return [_outcome(spec, res, share) for spec, res in zip(specs, results, strict=True)]
+
+
+def _outcome(spec: RunSpec, result: Any, wall_time_s: float) -> RunOutcome:
+    """The outcome of a finished ``train`` result (module docstring)."""
+    from switched_marl.algorithms.evaluation import evaluate
+    from switched_marl.catalogue import load_system
+
     summary = result.summary
     final = summary.get("final", {})
     final_J = _finite_or_none(final.get("J"))
@@ -129,6 +217,7 @@ def execute_run(spec: RunSpec) -> RunOutcome:
             "algorithm_class",
             "preset",
             "versions",
+            "lockstep",
         )
     }
     extra.update(
@@ -147,7 +236,7 @@ def execute_run(spec: RunSpec) -> RunOutcome:
         status="ok" if ok else "failed",
         final_J=final_J,
         curve=[(int(row["episode"]), float(row["J"])) for row in result.curve],
-        wall_time_s=time.perf_counter() - start,
+        wall_time_s=wall_time_s,
         reason="" if ok else (status if status != "completed" else "diverged"),
         message="" if ok else str(summary.get("message") or f"final J = {final.get('J')!r}"),
         agent_stats={k: dict(v) for k, v in summary.get("agents", {}).items()},

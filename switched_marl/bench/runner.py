@@ -1,8 +1,16 @@
 """The local runner: a suite's runs in a pool of worker processes, results into the store.
 
 - Each run is a task for a process pool (``spawn`` context; by default a fresh process
-  per run, so no state leaks from one run into the next). At most ``workers`` runs are in
-  flight at once, so an interruption loses at most those.
+  per task, so no state leaks from one task into the next). At most ``workers`` tasks are
+  in flight at once, so an interruption loses at most those.
+- Lockstep groups (default executor only): the pending seeds of one (env, algorithm,
+  config) whose configuration supports it
+  (:func:`switched_marl.algorithms.lockstep.lockstep_unsupported`) form one task that
+  trains them side by side in one process (:func:`switched_marl.bench.execute.
+  execute_runs`, the same results per seed to floating-point tolerance, several times
+  cheaper per run). The store still gets one row per seed; a crash of the group's
+  process loses only that group, whose seeds are then retried one by one on the plain
+  path; ``lockstep=False`` turns grouping off, an int caps the group size.
 - A run that raises, diverges or returns a failed outcome is recorded as failed with its
   reason; a worker that dies (segfault, out of memory) breaks the pool: its in-flight runs
   are retried one at a time in their own pool, and the one that kills its process again is
@@ -40,6 +48,7 @@ __all__ = [
     "Recorder",
     "SuiteReport",
     "machine_summary",
+    "make_tasks",
     "plan_runs",
     "provenance",
     "run_specs",
@@ -113,6 +122,55 @@ def _worker_init(parent: int) -> None:
     # Ctrl-C is the parent's to handle; it stops the workers itself.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     threading.Thread(target=_watch_parent, args=(parent,), daemon=True).start()
+
+
+def _run_task(executor: Executor, specs: list[RunSpec]) -> list[RunOutcome]:
+    """A task in a worker: one run through ``executor``, or a lockstep group of seeds."""
+    if len(specs) == 1:
+        return [_run_one(executor, specs[0])]
+    return _run_group(specs)
+
+
+def _run_group(specs: list[RunSpec]) -> list[RunOutcome]:
+    """Train ``specs`` in lockstep; any exception fails every run of the group."""
+    from switched_marl.bench.execute import execute_runs
+
+    start = time.perf_counter()
+    try:
+        outcomes = execute_runs(specs)
+        if len(outcomes) != len(specs) or not all(isinstance(o, RunOutcome) for o in outcomes):
+            raise TypeError("execute_runs did not return one RunOutcome per spec")
+    except Exception as exc:
+        tail = "".join(traceback.format_exception(exc)[-6:])
+        message = f"lockstep group: {type(exc).__name__}: {exc}\n{tail}"[-4000:]
+        share = (time.perf_counter() - start) / len(specs)
+        return [RunOutcome.failed("exception", message, share) for _ in specs]
+    return outcomes
+
+
+def make_tasks(
+    pending: list[RunSpec],
+    group_key: Callable[[RunSpec], Any] | None,
+    max_group: int | None = None,
+) -> list[list[RunSpec]]:
+    """The pending runs as tasks: lockstep groups of the specs sharing a non-None
+    ``group_key`` (at most ``max_group`` each), the others alone; in spec order (a group
+    where its first spec is)."""
+    if group_key is None:
+        return [[spec] for spec in pending]
+    tasks: list[list[RunSpec]] = []
+    open_groups: dict[Any, list[RunSpec]] = {}
+    for spec in pending:
+        key = group_key(spec)
+        if key is None:
+            tasks.append([spec])
+            continue
+        group = open_groups.get(key)
+        if group is None or (max_group is not None and len(group) >= max_group):
+            group = open_groups[key] = []
+            tasks.append(group)
+        group.append(spec)
+    return tasks
 
 
 def _run_one(executor: Executor, spec: RunSpec) -> RunOutcome:
@@ -275,6 +333,7 @@ def run_specs(
     retry_failed: bool = False,
     fresh_process_per_run: bool = True,
     progress: bool = True,
+    lockstep: bool | int = True,
 ) -> SuiteReport:
     """Run every spec not yet in ``store``; returns what this invocation did.
 
@@ -285,14 +344,24 @@ def run_specs(
             :func:`switched_marl.bench.execute.execute_run`.
         workers: processes in the pool (default: the number of cores).
         retry_failed: redo runs stored as failed (their rows are replaced).
-        fresh_process_per_run: one process per run (isolation; costs an interpreter
-            start per run).
+        fresh_process_per_run: one process per task (isolation; costs an interpreter
+            start per task).
         progress: show the rich progress display.
+        lockstep: with the default executor, train the pending seeds of each (env,
+            algorithm, config) that supports it as one lockstep task (module docstring);
+            an int caps the seeds per task; False runs every seed alone. Ignored with a
+            custom executor.
     """
+    group_key = None
     if executor is None:
-        from switched_marl.bench.execute import execute_run
+        from switched_marl.bench.execute import execute_run, lockstep_group_key
 
         executor = execute_run
+        if lockstep:
+            group_key = lockstep_group_key
+    if not isinstance(lockstep, bool) and int(lockstep) < 1:
+        raise ValueError(f"lockstep must be a bool or a group size >= 1, got {lockstep!r}")
+    max_group = None if isinstance(lockstep, bool) else int(lockstep)
     workers = max(1, workers or os.cpu_count() or 1)
     pending, report = plan_runs(store, specs, retry_failed)
     if not pending:
@@ -302,7 +371,7 @@ def run_specs(
     start = time.perf_counter()
 
     try:
-        queue = list(reversed(pending))
+        queue = list(reversed(make_tasks(pending, group_key, max_group)))
         suspects: list[RunSpec] = []
         while queue or suspects:
             if suspects:
@@ -319,26 +388,30 @@ def run_specs(
                 record(spec, outcome)
                 continue
             pool = _make_pool(workers, fresh_process_per_run)
-            in_flight: dict[Future[RunOutcome], RunSpec] = {}
+            in_flight: dict[Future[list[RunOutcome]], list[RunSpec]] = {}
             try:
                 while queue or in_flight:
                     while queue and len(in_flight) < workers:
-                        spec = queue.pop()
-                        in_flight[pool.submit(_run_one, executor, spec)] = spec
-                        shown.started(spec)
+                        task = queue.pop()
+                        in_flight[pool.submit(_run_task, executor, task)] = task
+                        for spec in task:
+                            shown.started(spec)
                     finished, _ = wait(in_flight, return_when=FIRST_COMPLETED)
                     for fut in finished:
-                        spec = in_flight[fut]
+                        task = in_flight[fut]
                         try:
-                            outcome = fut.result()
+                            outcomes = fut.result()
                         except BrokenProcessPool:
-                            raise  # spec stays in flight: it becomes a suspect below
+                            raise  # the task stays in flight: its runs become suspects below
                         except Exception as exc:  # e.g. an outcome that would not pickle
-                            outcome = RunOutcome.failed("exception", f"{type(exc).__name__}: {exc}")
+                            failed = RunOutcome.failed("exception", f"{type(exc).__name__}: {exc}")
+                            outcomes = [failed] * len(task)
                         del in_flight[fut]
-                        record(spec, outcome)
+                        for spec, outcome in zip(task, outcomes, strict=True):
+                            record(spec, outcome)
             except BrokenProcessPool:
-                suspects = [*in_flight.values()]
+                # each run of the tasks in flight alone (a group's seeds on the plain path)
+                suspects = [spec for task in in_flight.values() for spec in task]
                 for spec in suspects:
                     shown.retracted(spec)
             finally:
