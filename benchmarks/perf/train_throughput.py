@@ -97,6 +97,19 @@ def gemm_rate(m: int, k: int, n: int, seconds: float = 0.3) -> float:
     return statistics.median(rates)
 
 
+def _timed(fn: Any, timer: dict[str, float], key: str) -> Any:
+    """``fn`` wrapped to add its wall time to ``timer[key]``."""
+
+    def wrapper(*args: Any, **kwargs: Any) -> Any:
+        t0 = time.perf_counter()
+        try:
+            return fn(*args, **kwargs)
+        finally:
+            timer[key] += time.perf_counter() - t0
+
+    return wrapper
+
+
 def _timed_update(self: Any, i: int, timer: dict[str, float]) -> dict[str, float]:
     """:meth:`DDPGCore.update`, phase by phase, accumulating seconds into ``timer``."""
     pc = time.perf_counter
@@ -167,14 +180,7 @@ def run_once(algo: str, env_id: str, episodes: int, seed: int, path: str) -> dic
 
     original_evaluate = runner.evaluate
 
-    def timed_evaluate(*args: Any, **kwargs: Any) -> Any:
-        t0 = time.perf_counter()
-        try:
-            return original_evaluate(*args, **kwargs)
-        finally:
-            timer["eval"] += time.perf_counter() - t0
-
-    runner.evaluate = timed_evaluate  # type: ignore[assignment]
+    runner.evaluate = _timed(original_evaluate, timer, "eval")  # type: ignore[assignment]
     try:
         t0 = time.perf_counter()
         res = runner.train(
@@ -210,95 +216,6 @@ def run_once(algo: str, env_id: str, episodes: int, seed: int, path: str) -> dic
     }
 
 
-def _timed_stacked_update(self: Any, meta: dict[str, Any], timer: dict[str, float]) -> None:
-    """``lockstep._StackedLockstep.update``, phase by phase (seconds into ``timer``)."""
-    pc = time.perf_counter
-    t0 = pc()
-    batch_size = int(self.config.batch_size)
-    index = torch.zeros(len(self.seeds), batch_size, dtype=torch.int64)
-    live = self.running()
-    for s in live:
-        torch.set_rng_state(self.rng[s])
-        index[s] = self.replay.draw(batch_size)
-        self.rng[s] = torch.get_rng_state()
-    sample = self.replay.gather(index)
-    t1 = pc()
-    total = self._loss(self.stacked, sample)
-    finite = torch.isfinite(total).tolist()
-    for s in live:
-        if not finite[s]:
-            self.finish(s, "nan_loss", "non-finite loss", meta)
-    t2 = pc()
-    for opt in self.optimizers:
-        opt.zero_grad(set_to_none=True)
-    total.sum().backward()
-    t3 = pc()
-    for opt in self.optimizers:
-        opt.step()
-    t4 = pc()
-    torch._foreach_lerp_(self._targets, self._sources, self._lerp_weight)
-    t5 = pc()
-    for s in self.running():
-        self.cores[s].record_update(0)
-    t6 = pc()
-    for name, a, b in (
-        ("sample", t0, t1),
-        ("loss_fwd", t1, t2),
-        ("backward", t2, t3),
-        ("optim", t3, t4),
-        ("target", t4, t5),
-        ("log", t5, t6),
-    ):
-        timer[name] += b - a
-    timer["update_total"] += t6 - t0
-
-
-def _timed_round(self: Any, round_: Any, meta: dict[str, Any], timer: dict[str, float]) -> None:
-    """``lockstep._PerLearnerLockstep.update_round``, phase by phase (into ``timer``)."""
-    pc = time.perf_counter
-    t0 = pc()
-    samples = []
-    for s, i in round_:
-        torch.set_rng_state(self.rng[s])
-        samples.append(self.cores[s].buffers[i].sample())
-        self.rng[s] = torch.get_rng_state()
-    params = torch.stack([self._own[s][i].detach() for s, i in round_])
-    for key in self._trainable:
-        params.get(key).requires_grad_(True)
-    sample = torch.stack(samples)
-    t1 = pc()
-    total = self._loss(params, sample)
-    finite = torch.isfinite(total).tolist()
-    for k, (s, _) in enumerate(round_):
-        if not finite[k]:
-            self.finish(s, "nan_loss", "non-finite loss", meta)
-    t2 = pc()
-    total.sum().backward()
-    t3 = pc()
-    optim = target = 0.0
-    for k, (s, i) in enumerate(round_):
-        if self.seeds[s].status != "running":
-            continue
-        core, own = self.cores[s], self._own[s][i]
-        a = pc()
-        for key in self._trainable:
-            own.get(key).grad = params.get(key).grad[k]
-        for opt in core.optimizers[i]:
-            opt.step()
-        b = pc()
-        core.updaters[i].step()
-        core.record_update(i)
-        optim += b - a
-        target += pc() - b
-    t4 = pc()
-    timer["sample"] += t1 - t0
-    timer["loss_fwd"] += t2 - t1
-    timer["backward"] += t3 - t2
-    timer["optim"] += optim
-    timer["target"] += target
-    timer["update_total"] += t4 - t0
-
-
 def run_lockstep_once(algo: str, env_id: str, episodes: int, n_seeds: int) -> dict[str, Any]:
     """One short real lockstep run of ``n_seeds`` seeds (the default Adam), phases timed.
 
@@ -318,10 +235,10 @@ def run_lockstep_once(algo: str, env_id: str, episodes: int, n_seeds: int) -> di
     )
 
     def update(self: Any, meta: dict[str, Any]) -> None:
-        _timed_stacked_update(self, meta, timer)
+        original[0](self, meta, clock=timer)  # the library's own phase clock
 
     def update_round(self: Any, round_: Any, meta: dict[str, Any]) -> None:
-        _timed_round(self, round_, meta, timer)
+        original[2](self, round_, meta, clock=timer)  # the library's own phase clock
 
     def timed_observe(inner: Any) -> Any:
         def observe(self: Any, batch: Any, meta: dict[str, Any]) -> None:
@@ -333,16 +250,9 @@ def run_lockstep_once(algo: str, env_id: str, episodes: int, n_seeds: int) -> di
 
         return observe
 
-    def timed_evaluate(*args: Any, **kwargs: Any) -> Any:
-        t0 = time.perf_counter()
-        try:
-            return original[4](*args, **kwargs)
-        finally:
-            timer["eval"] += time.perf_counter() - t0
-
     stacked.update, stacked.observe = update, timed_observe(original[1])  # type: ignore[method-assign]
     per.update_round, per.observe = update_round, timed_observe(original[3])  # type: ignore[method-assign]
-    lockstep.evaluate = timed_evaluate  # type: ignore[assignment]
+    lockstep.evaluate = _timed(original[4], timer, "eval")  # type: ignore[assignment]
     try:
         t0 = time.perf_counter()
         results = lockstep.train_lockstep(
@@ -709,9 +619,9 @@ def notes(rows: list[dict[str, Any]]) -> list[str]:
         "`loss fwd` and the memory-bound Adam over 10 x 134k parameters (`optim`); "
         "`fused` Adam on the stacked tensors would cut the latter (opt-in, not measured "
         "here).",
-        "- SMADDPG rows were measured with the preset's bootstrap then, `own`; the preset "
-        "now bootstraps with `next_region`, where each learner's target is computed by its "
-        "own `FiniteHorizonTarget` outside the vmapped loss (measured in "
+        "- SMADDPG rows use the preset's bootstrap, `own` (the paper's). With the option "
+        "`bootstrap = next_region` each learner's target is computed by its own "
+        "`FiniteHorizonTarget` outside the vmapped loss (measured in "
         "benchmarks/results/paper/projection.md: lockstep 0.68 (FO) and 0.80 (MR) of the "
         "plain time per seed).",
         "- `foreach` (the plain path's default) is bitwise equal to `plain` (Adam "

@@ -556,8 +556,13 @@ class _StackedLockstep(_Lockstep):
             if not self.running():
                 return
 
-    def update(self, meta: dict[str, Any]) -> None:
-        """One update of every running seed: vmapped DDPGLoss, Adam, soft targets."""
+    def update(self, meta: dict[str, Any], clock: dict[str, float] | None = None) -> None:
+        """One update of every running seed: vmapped DDPGLoss, Adam, soft targets.
+
+        With ``clock``, the phases' wall times are added to it (as :func:`_add_phases`).
+        """
+        pc = time.perf_counter
+        t0 = pc()
         batch_size = int(self.config.batch_size)
         index = torch.zeros(len(self.seeds), batch_size, dtype=torch.int64)
         live = self.running()
@@ -565,21 +570,52 @@ class _StackedLockstep(_Lockstep):
             torch.set_rng_state(self.rng[s])
             index[s] = self.replay.draw(batch_size)
             self.rng[s] = torch.get_rng_state()
-        total = self._loss(self.stacked, self.replay.gather(index))
+        sample = self.replay.gather(index)
+        t1 = pc()
+        total = self._loss(self.stacked, sample)
         finite = torch.isfinite(total).tolist()
         for s in live:
             if not finite[s]:
                 agent = self.cores[s].agent_names[0]
                 message = f"agent {agent}: non-finite loss {float(total[s])}"
                 self.finish(s, "nan_loss", message, meta)
+        t2 = pc()
         for opt in self.optimizers:
             opt.zero_grad(set_to_none=True)
         total.sum().backward()
+        t3 = pc()
         for opt in self.optimizers:
             opt.step()
+        t4 = pc()
         torch._foreach_lerp_(self._targets, self._sources, self._lerp_weight)
+        t5 = pc()
         for s in self.running():
             self.cores[s].record_update(0)
+        if clock is not None:
+            _add_phases(clock, t0, t1, t2, t3, t4 - t3, t5 - t4, pc())
+
+
+def _add_phases(
+    clock: dict[str, float],
+    t0: float,
+    t1: float,
+    t2: float,
+    t3: float,
+    optim: float,
+    target: float,
+    end: float,
+) -> None:
+    """Add one update's phase times to ``clock``: ``sample`` (t0-t1), ``loss_fwd`` (t1-t2),
+    ``backward`` (t2-t3), ``optim``, ``target`` and ``update_total`` (t0-end)."""
+    for name, value in (
+        ("sample", t1 - t0),
+        ("loss_fwd", t2 - t1),
+        ("backward", t3 - t2),
+        ("optim", optim),
+        ("target", target),
+        ("update_total", end - t0),
+    ):
+        clock[name] = clock.get(name, 0.0) + value
 
 
 class _PerLearnerLockstep(_Lockstep):
@@ -631,8 +667,19 @@ class _PerLearnerLockstep(_Lockstep):
             for _ in range(core.planned_updates(i, n_turns, len(core.buffers[i]))):
                 yield i
 
-    def update_round(self, round_: list[tuple[int, int]], meta: dict[str, Any]) -> None:
-        """One update of each learner ``(seed, index)`` of ``round_``."""
+    def update_round(
+        self,
+        round_: list[tuple[int, int]],
+        meta: dict[str, Any],
+        clock: dict[str, float] | None = None,
+    ) -> None:
+        """One update of each learner ``(seed, index)`` of ``round_``.
+
+        With ``clock``, the phases' wall times are added to it (:func:`_add_phases`; used
+        by ``benchmarks/perf/train_throughput.py``).
+        """
+        pc = time.perf_counter
+        t0 = pc()
         samples = []
         for s, i in round_:
             torch.set_rng_state(self.rng[s])
@@ -645,6 +692,7 @@ class _PerLearnerLockstep(_Lockstep):
             for (s, i), sample in zip(round_, samples, strict=True):
                 estimator = self.cores[s].losses[i].value_estimator
                 sample.set("given_target", estimator.value_estimate(sample))
+        t1 = pc()
         total = self._loss(params, torch.stack(samples))
         finite = torch.isfinite(total).tolist()
         for k, (s, i) in enumerate(round_):
@@ -652,17 +700,26 @@ class _PerLearnerLockstep(_Lockstep):
                 agent = self.cores[s].agent_names[i]
                 message = f"agent {agent}: non-finite loss {float(total[k])}"
                 self.finish(s, "nan_loss", message, meta)
+        t2 = pc()
         total.sum().backward()
+        t3 = pc()
+        optim = target = 0.0
         for k, (s, i) in enumerate(round_):
             if self.seeds[s].status != "running":
                 continue
             core, own = self.cores[s], self._own[s][i]
+            a = pc()
             for key in self._trainable:
                 own.get(key).grad = params.get(key).grad[k]
             for opt in core.optimizers[i]:
                 opt.step()
+            b = pc()
             core.updaters[i].step()
             core.record_update(i)
+            optim += b - a
+            target += pc() - b
+        if clock is not None:
+            _add_phases(clock, t0, t1, t2, t3, optim, target, pc())
 
 
 def train_lockstep(
