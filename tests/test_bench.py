@@ -454,3 +454,16 @@ def test_lockstep_group_runs_store_one_row_per_seed_and_resume(tmp_path: Path) -
     plain = execute_run(specs[1])
     assert rows[1].final_J == pytest.approx(plain.final_J, rel=1e-3)
     assert rows[1].agent_stats == plain.agent_stats
+
+
+def test_long_runs_are_started_first() -> None:
+    from switched_marl.bench.runner import longest_first
+
+    suite = load_suite("quick")
+    tasks = [[spec] for spec in suite.runs()]
+    ordered = longest_first(tasks)
+    assert sorted(map(id, ordered)) == sorted(map(id, tasks))  # same tasks, reordered
+    envs = [t[0].env_id for t in ordered]
+    # MR-v0 (200 steps per episode) before FO-v0 (100), and the suite order kept within
+    assert envs == ["MR-v0"] * 6 + ["FO-v0"] * 6
+    assert [t[0].label for t in ordered[6:]] == [t[0].label for t in tasks[:6]]

@@ -209,6 +209,26 @@ def build_leaderboard(
         return _build(store, suite, references, reps)
 
 
+def _suite_order(suite: str | None, field_name: str) -> list[str]:
+    """The suite file's order of ``envs`` or ``algorithms`` ([] when it cannot be read; envs
+    then follow the catalogue's order), so the leaderboard does not depend on the order
+    in which runs finished."""
+    if suite is None:
+        return []
+    from switched_marl.bench.suite import SuiteError, load_suite
+
+    try:
+        loaded = load_suite(suite, algorithms=lambda name: None)
+    except (SuiteError, FileNotFoundError, OSError):
+        return []
+    return list(getattr(loaded, field_name))
+
+
+def _ordered(found: Mapping[str, None], preferred: list[str]) -> list[str]:
+    """``found`` (in first-seen order) with the names of ``preferred`` first, in its order."""
+    return [n for n in preferred if n in found] + [n for n in found if n not in preferred]
+
+
 def _build(
     store: ResultsStore,
     suite: str | None,
@@ -220,8 +240,12 @@ def _build(
     notes: list[str] = []
     if scores is None:
         notes.append("switched_marl.optimal.scores is not available: no gaps or scores.")
-    env_order = list(dict.fromkeys(r.env_id for r in runs))
-    algo_order = list(dict.fromkeys(r.algo for r in runs))
+    from switched_marl.catalogue import env_ids
+
+    env_order = _ordered(
+        dict.fromkeys(r.env_id for r in runs), _suite_order(suite, "envs") or env_ids()
+    )
+    algo_order = _ordered(dict.fromkeys(r.algo for r in runs), _suite_order(suite, "algorithms"))
     sections = []
     j_stars: dict[str, float | None] = {}
     refs: dict[str, Mapping[str, Any]] = {}

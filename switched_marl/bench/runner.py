@@ -24,6 +24,7 @@
 from __future__ import annotations
 
 import contextlib
+import functools
 import hashlib
 import multiprocessing
 import os
@@ -47,6 +48,7 @@ __all__ = [
     "Executor",
     "Recorder",
     "SuiteReport",
+    "longest_first",
     "machine_summary",
     "make_tasks",
     "plan_runs",
@@ -171,6 +173,32 @@ def make_tasks(
             tasks.append(group)
         group.append(spec)
     return tasks
+
+
+@functools.cache
+def _horizon(env_id: str) -> int:
+    """Steps per episode of ``env_id`` (1 for an id the catalogue does not know)."""
+    from switched_marl.catalogue import load_system
+
+    try:
+        return int(load_system(env_id).horizon)
+    except (KeyError, ValueError, FileNotFoundError):
+        return 1
+
+
+def _task_cost(task: list[RunSpec]) -> float:
+    """Rough cost of a task: env steps of its runs (episodes x the env's horizon)."""
+    return float(sum(spec.episodes * _horizon(spec.env_id) for spec in task))
+
+
+def longest_first(tasks: list[list[RunSpec]]) -> list[list[RunSpec]]:
+    """``tasks`` ordered by :func:`_task_cost`, largest first (stable among equals).
+
+    Starting the long runs first lets the pool's workers finish together (the longest-
+    processing-time rule), instead of one worker running the last long run alone.
+    """
+    costs = {id(t): _task_cost(t) for t in tasks}
+    return sorted(tasks, key=lambda t: -costs[id(t)])
 
 
 def _run_one(executor: Executor, spec: RunSpec) -> RunOutcome:
@@ -371,7 +399,7 @@ def run_specs(
     start = time.perf_counter()
 
     try:
-        queue = list(reversed(make_tasks(pending, group_key, max_group)))
+        queue = list(reversed(longest_first(make_tasks(pending, group_key, max_group))))
         suspects: list[RunSpec] = []
         while queue or suspects:
             if suspects:
