@@ -246,3 +246,47 @@ def test_lockstep_scope() -> None:
         train_lockstep("FO-v0", "smaddpg", seeds=[0, 1], train_overrides={"num_envs": 2})
     with pytest.raises(ValueError, match="seeds"):
         train_lockstep("FO-v0", "ddpg", seeds=[1, 1])
+    with pytest.raises(ValueError, match="adam must be"):
+        train_lockstep("FO-v0", "ddpg", seeds=[0], adam="sgd")
+
+
+def test_stacked_replay_rows_are_torchrl_buffers() -> None:
+    """Each row of ``StackedReplay`` holds what a TorchRL ring buffer of the same capacity
+    holds after the same writes, in the same slots, whatever the order rows are written."""
+    from tensordict import TensorDict
+    from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+
+    from switched_marl.algorithms.lockstep import StackedReplay
+
+    gen = torch.Generator().manual_seed(0)
+    n_rows, capacity = 4, 7
+    stacked = StackedReplay(n_rows, capacity)
+    buffers = [TensorDictReplayBuffer(storage=LazyTensorStorage(capacity)) for _ in range(n_rows)]
+    counter = 0
+    for _ in range(12):  # batches of 0..9 transitions to random rows, wrapping the rings
+        m = int(torch.randint(0, 10, (1,), generator=gen))
+        rows = torch.randint(0, n_rows, (m,), generator=gen)
+        td = TensorDict({"x": torch.arange(counter, counter + m).float()[:, None]}, [m])
+        counter += m
+        if m:
+            stacked.add(rows, td)
+        for r in range(n_rows):
+            if bool((rows == r).any()):
+                buffers[r].extend(td[rows == r])
+    for r in range(n_rows):
+        n = len(buffers[r])
+        assert stacked.length(r) == n
+        assert torch.equal(stacked.data[r, :n]["x"], buffers[r].storage[:n]["x"])
+    # sampling: TorchRL's RandomSampler indices from torch's generator
+    torch.manual_seed(5)
+    index = torch.stack([stacked.draw(r, 6) for r in range(n_rows)])
+    torch.manual_seed(5)
+    expected = [buffers[r].sample(6)["x"] for r in range(n_rows)]
+    got = stacked.gather(index, torch.arange(n_rows))["x"]
+    for r in range(n_rows):
+        assert torch.equal(got[r], expected[r])
+    with pytest.raises(ValueError, match="capacity"):
+        stacked.add(
+            torch.zeros(capacity + 1, dtype=torch.int64),
+            TensorDict({"x": torch.zeros(capacity + 1, 1)}, [capacity + 1]),
+        )

@@ -18,32 +18,40 @@ code). What is shared, and what is kept per seed:
   its draws in the plain path's order: construction, the draws the plain path's
   ``Collector`` makes when it is built, each step's exploration noise, each update's
   replay indices (``torch.randint``, as TorchRL's ``RandomSampler``).
+- **Parameters**: every learner's tensors (actor, critic, both targets, input maps) are
+  stacked into one TensorDict over the learners (``TensorDict.from_modules``), and each
+  seed's own modules are made views of their rows (:func:`_alias_rows`), so acting,
+  ``next_region`` targets, evaluation and the returned state dicts see every update
+  without a copy.
 - **Update, one learner per seed** (DDPG; ``agents = "single"``, ``transitions =
-  "step"``): the seeds' parameters (actor, critic, both targets) are stacked into one
-  ``TensorDictParams`` (``TensorDict.from_modules``), the working copy; one
-  ``torch.vmap`` over TorchRL's ``DDPGLoss`` (each seed's slice swapped into the loss
-  module with ``to_module``; the loss keeps its finite-horizon target,
-  :class:`~switched_marl.algorithms.ddpg.FiniteHorizonTarget`), one backward, one Adam
-  step per network over the stacked tensors (elementwise: every seed's slice gets its own
-  Adam update, and all seeds update at every step), one ``torch._foreach_lerp_`` for the
-  soft targets. Replay: one stacked ring buffer (:class:`StackedReplay`, TorchRL's
-  ``RoundRobinWriter`` / ``RandomSampler`` semantics per seed). Each seed's own core is
-  refreshed from its slice before it acts, is evaluated or is returned.
-- **Update, per-region learners** (SMADDPG, IDDPG): every seed keeps its own core's
-  buffers, transition builder, Adam optimisers and target updaters (the plain path's
-  objects). Each step's updates run in rounds, round r holding the r-th update of every
-  seed in the plain order (``DDPGCore.planned_updates``; at most one learner per seed per
-  round, so in the paper's regime one round per step: each seed's active learner); the
-  round's learners are stacked, one vmapped ``DDPGLoss`` forward and backward serves
-  them, and each steps its own Adam and targets. Learners that do not act do not update
-  and their Adam state does not move, as the paper's Algorithm 1 requires.
+  "step"``): one ``torch.vmap`` over TorchRL's ``DDPGLoss`` (the stacked parameters
+  swapped into the loss module with ``to_module``; the loss keeps its finite-horizon
+  target, :class:`~switched_marl.algorithms.ddpg.FiniteHorizonTarget`), one backward, one
+  Adam step per network over the stacked tensors (elementwise: every seed's slice gets
+  its own Adam update, and all seeds update at every step), one ``torch._foreach_lerp_``
+  for the soft targets. Replay: one stacked ring buffer (:class:`StackedReplay`,
+  TorchRL's ``RoundRobinWriter`` / ``RandomSampler`` semantics per seed).
+- **Update, per-region learners** (SMADDPG, IDDPG): the S x N learners are rows
+  ``s * N + i``. One :class:`~switched_marl.algorithms.transitions.TransitionBuilder`
+  over the S env copies builds the transitions (the builder is per env copy, so each
+  seed's are its own builder's), each goes to its learner's row of a
+  :class:`StackedReplay`. Each step's updates run in rounds, round r holding the r-th
+  update of every seed in the plain order (``DDPGCore.planned_updates``; at most one
+  learner per seed per round, so in the paper's regime one round per step: each seed's
+  active learner); the round's rows are gathered, one vmapped ``DDPGLoss`` forward and
+  backward serves them, then torch's Adam (``torch.optim.adam.adam``) steps the views of
+  those rows only, each with its own step count, and one foreach lerp moves their
+  targets. Learners that do not act do not update and their Adam state does not move, as
+  the paper's Algorithm 1 requires.
+- **Adam**: fused by default (``train_lockstep``'s ``adam``).
 
 Same results: acting, storing and sampling are bitwise those of the plain path; the
 vmapped loss runs batched matrix products instead of single ones, which round differently
-(~1e-7 relative in float32), and the closed training loop amplifies rounding (as for
-fused Adam, see ``DDPGConfig.adam_impl``). So the same seed gives the same run to
-floating-point tolerance: ``tests/test_train_throughput.py`` runs both paths in float64
-over a few hundred updates and compares every parameter of every learner.
+(~1e-7 relative in float32), fused Adam rounds differently from foreach by about an ulp,
+and the closed training loop amplifies rounding (see ``DDPGConfig.adam_impl``). So the
+same seed gives the same run to floating-point tolerance:
+``tests/test_train_throughput.py`` runs both paths in float64 over a few hundred updates
+and compares every parameter of every learner.
 
 Scope (:func:`lockstep_unsupported` says why a configuration is not supported):
 DDPG-core configurations (either bootstrap; with ``"next_region"`` each learner's
@@ -63,15 +71,15 @@ import random
 import time
 from collections.abc import Sequence
 from pathlib import Path
-from types import SimpleNamespace
 from typing import Any
 
 import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torch import nn
+from torch.optim.adam import adam as torch_adam
 
-from switched_marl.algorithms.ddpg import DDPGConfig, DDPGCore
+from switched_marl.algorithms.ddpg import ADAM_IMPLS, DDPGConfig, DDPGCore
 from switched_marl.algorithms.evaluation import Evaluation, evaluate
 from switched_marl.algorithms.presets import resolve
 from switched_marl.algorithms.runner import (
@@ -82,7 +90,7 @@ from switched_marl.algorithms.runner import (
     run_summary,
     write_outputs,
 )
-from switched_marl.algorithms.transitions import read_steps, step_keys
+from switched_marl.algorithms.transitions import TransitionBuilder, read_steps, step_keys
 from switched_marl.catalogue import load_system
 from switched_marl.envs.torchrl_env import SwitchedTorchEnv
 
@@ -174,50 +182,71 @@ class SeedCopiesEnv(SwitchedTorchEnv):
 
 
 class StackedReplay:
-    """S replay buffers in one ``(S, capacity)`` TensorDict, written and sampled together.
+    """R replay buffers in one ``(R, capacity)`` TensorDict, written and sampled together.
 
-    Per seed, the semantics of ``TensorDictReplayBuffer(LazyTensorStorage(capacity))``:
-    a round-robin write cursor, ``len = min(written, capacity)``, and uniform indices
-    ``torch.randint(0, len, (batch_size,))`` from torch's generator (TorchRL's
-    ``RandomSampler``; the caller swaps in each seed's generator state).
+    Row ``r`` is one learner's buffer (a seed's, or one region learner of a seed), with the
+    semantics of ``TensorDictReplayBuffer(LazyTensorStorage(capacity))``: a round-robin
+    write cursor, ``len = min(written, capacity)``, and uniform indices ``torch.randint(0,
+    len, (batch_size,))`` from torch's generator (TorchRL's ``RandomSampler``; the caller
+    swaps in the seed's generator state). The storage is allocated uninitialised, like
+    ``LazyTensorStorage``'s: slots that were never written are never sampled, and untouched
+    memory pages stay virtual.
     """
 
-    def __init__(self, n_seeds: int, capacity: int) -> None:
-        if n_seeds < 1 or capacity < 1:
-            raise ValueError(f"n_seeds and capacity must be >= 1, got {n_seeds}, {capacity}")
-        self.n_seeds, self.capacity = n_seeds, capacity
+    def __init__(self, n_rows: int, capacity: int) -> None:
+        if n_rows < 1 or capacity < 1:
+            raise ValueError(f"n_rows and capacity must be >= 1, got {n_rows}, {capacity}")
+        self.n_rows, self.capacity = n_rows, capacity
         self.data: TensorDictBase | None = None
-        self.cursor = self.written = 0
+        self.cursor = torch.zeros(n_rows, dtype=torch.int64)
+        self.lengths = [0] * n_rows
         self._rows: torch.Tensor | None = None
 
-    def __len__(self) -> int:
-        return min(self.written, self.capacity)
+    def length(self, row: int) -> int:
+        """How many transitions row ``row`` holds."""
+        return self.lengths[row]
 
     def extend(self, td: TensorDictBase) -> None:
-        """Append ``td`` of shape ``(S, F)``: F transitions of every seed."""
-        s, f = td.shape
-        if s != self.n_seeds:
-            raise ValueError(f"expected {self.n_seeds} seeds in dim 0, got shape {td.shape}")
-        if self.data is None:
-            cap = self.capacity
-            self.data = td[:, 0].apply(
-                lambda t: t.new_zeros((s, cap, *t.shape[1:])), batch_size=[s, cap]
-            )
-        index = torch.arange(self.cursor, self.cursor + f) % self.capacity
-        self.data[:, index] = td
-        self.cursor = (self.cursor + f) % self.capacity
-        self.written += f
+        """Append ``td`` of shape ``(R, F)``: F transitions to every row."""
+        r, f = td.shape
+        if r != self.n_rows:
+            raise ValueError(f"expected {self.n_rows} rows in dim 0, got shape {td.shape}")
+        self.add(torch.arange(r).repeat_interleave(f), td.reshape(r * f))
 
-    def draw(self, batch_size: int) -> torch.Tensor:
-        """One seed's sample indices, from torch's (swapped-in) generator."""
-        return torch.randint(0, len(self), (batch_size,))
-
-    def gather(self, index: torch.Tensor) -> TensorDictBase:
-        """The transitions at ``index`` ``(S, B)``: row s from seed s's buffer."""
+    def add(self, rows: torch.Tensor, td: TensorDictBase) -> None:
+        """Append transition ``td[m]`` to row ``rows[m]``, in order (``td`` of shape (M,))."""
+        if td.ndim != 1 or rows.shape != td.shape:
+            raise ValueError(f"rows {tuple(rows.shape)} and td {tuple(td.shape)} must be (M,)")
         if self.data is None:
-            raise RuntimeError("StackedReplay.gather before any extend")
+            cap, n = self.capacity, self.n_rows
+            self.data = td[0].apply(lambda t: t.new_empty((n, cap, *t.shape)), batch_size=[n, cap])
+        counts = torch.bincount(rows, minlength=self.n_rows)
+        if int(counts.max()) > self.capacity:
+            raise ValueError(f"more than capacity={self.capacity} transitions for one row")
+        # rank of each transition among those of its row, in order
+        order = torch.argsort(rows, stable=True)
+        starts = torch.cumsum(counts, 0) - counts
+        rank = torch.empty_like(rows)
+        rank[order] = torch.arange(rows.numel()) - starts[rows[order]]
+        self.data[rows, (self.cursor[rows] + rank) % self.capacity] = td
+        self.cursor = (self.cursor + counts) % self.capacity
+        for row, c in enumerate(counts.tolist()):
+            if c:
+                self.lengths[row] = min(self.lengths[row] + c, self.capacity)
+
+    def draw(self, row: int, batch_size: int) -> torch.Tensor:
+        """Sample indices for row ``row``, from torch's (swapped-in) generator."""
+        return torch.randint(0, self.lengths[row], (batch_size,))
+
+    def gather(self, index: torch.Tensor, rows: torch.Tensor | None = None) -> TensorDictBase:
+        """The transitions at ``index`` ``(L, B)``: row ``l`` of the result from buffer row
+        ``rows[l]`` (default: every row, in order)."""
+        if self.data is None:
+            raise RuntimeError("StackedReplay.gather before any add")
+        if rows is not None:
+            return self.data[rows[:, None].expand(index.shape), index]
         if self._rows is None or self._rows.shape != index.shape:
-            self._rows = torch.arange(self.n_seeds)[:, None].expand(index.shape)
+            self._rows = torch.arange(self.n_rows)[:, None].expand(index.shape)
         return self.data[self._rows, index]
 
 
@@ -252,7 +281,6 @@ class _LockstepPolicy(TensorDictModuleBase):
                 outs[s] = tr.policies[s](sub[s])
         else:
             for s in tr.running():
-                tr.sync(s, actor_only=True)
                 torch.set_rng_state(tr.rng[s])
                 outs[s] = tr.policies[s](sub[s])
                 tr.rng[s] = torch.get_rng_state()
@@ -335,10 +363,13 @@ class _Lockstep:
         config: DDPGConfig,
         train_cfg: Any,
         seeds: list[int],
+        adam: str = "fused",
     ) -> None:
         from torchrl.collectors import Collector
 
         self.system, self.cls, self.config, self.train_cfg = system, cls, config, train_cfg
+        #: torch's Adam implementation for the stacked steps (``train_lockstep``'s ``adam``)
+        self.adam_impl = config.adam_impl if adam == "config" else adam
         self.groups = list(system.region_names)
         self.frames = int(config.frames_per_batch)
         total = int(train_cfg.episodes) * system.horizon
@@ -370,9 +401,6 @@ class _Lockstep:
         self.eval_time = 0.0
         self.episodes = self.steps = 0
 
-    def sync(self, s: int, actor_only: bool = False) -> None:
-        """Bring seed ``s``'s own core up to date (nothing to do here)."""
-
     def observe(self, batch: TensorDictBase, meta: dict[str, Any]) -> None:
         """Store every running seed's transitions and run its planned updates."""
         raise NotImplementedError
@@ -386,7 +414,6 @@ class _Lockstep:
         """Evaluate seed ``s`` (as ``runner._run``'s ``record``) and append its curve row."""
         seed, core = self.seeds[s], self.cores[s]
         t0 = time.perf_counter()
-        self.sync(s)
         ev = evaluate(self.system, core, self.train_cfg.max_abs_state)
         self.eval_time += time.perf_counter() - t0
         row = curve_row(
@@ -406,6 +433,8 @@ class _Lockstep:
         """End seed ``s`` with ``status`` (its final evaluation is taken now)."""
         seed = self.seeds[s]
         seed.status, seed.message = status, message
+        for loss in self.cores[s].losses:
+            _own_rows(loss)  # its rows may still move (stacked steps): keep them as they are
         wall = time.perf_counter() - self.start
         final = self.record(s, final=True)
         summary = run_summary(
@@ -506,11 +535,18 @@ class _StackedLockstep(_Lockstep):
         super().__init__(*args)
         config = self.config
         self.stacked = TensorDict.from_modules(*[c.losses[0] for c in self.cores], as_module=True)
-        self.optimizers = self.cores[0].make_optimizers(
-            SimpleNamespace(
-                actor_network_params=self.stacked["actor_network_params"],
-                value_network_params=self.stacked["value_network_params"],
-            )
+        flags = _adam_flags(self.adam_impl)
+        self.optimizers = (
+            torch.optim.Adam(
+                self.stacked["actor_network_params"].values(True, True),
+                lr=config.actor_lr,
+                **flags,
+            ),
+            torch.optim.Adam(
+                self.stacked["value_network_params"].values(True, True),
+                lr=config.critic_lr,
+                **flags,
+            ),
         )
         self._sources: list[torch.Tensor] = []
         self._targets: list[torch.Tensor] = []
@@ -521,21 +557,11 @@ class _StackedLockstep(_Lockstep):
                 self._targets.append(tgt.get(key).data)
         # The same expression as ListSoftUpdate.step: lerp weight 1 - eps.
         self._lerp_weight = 1 - self.cores[0].updaters[0].eps
-        keys = list(self.stacked.keys(True, True))
-        self._pairs: list[list[tuple[str, torch.Tensor, torch.Tensor]]] = []
-        for core in self.cores:
-            own = TensorDict.from_module(core.losses[0])
-            self._pairs.append([(k, own.get(k).data, self.stacked.get(k).data) for k in keys])
+        # each seed's own modules view its slice: acting, evaluation and the returned
+        # state dicts see every update without a copy
+        _alias_rows([c.losses[0] for c in self.cores], self.stacked)
         capacity = min(int(config.buffer_size), self.total_frames)
         self.replay = StackedReplay(len(self.seeds), capacity)
-
-    @torch.no_grad()
-    def sync(self, s: int, actor_only: bool = False) -> None:
-        """Copy seed ``s``'s slice of the stacked parameters into its own core."""
-        pairs = self._pairs[s]
-        if actor_only:
-            pairs = [p for p in pairs if p[0][0] == "actor_network_params"]
-        torch._foreach_copy_([dst for _, dst, _ in pairs], [src[s] for _, _, src in pairs])
 
     def observe(self, batch: TensorDictBase, meta: dict[str, Any]) -> None:
         """Store every copy's transitions, then run the planned updates of all seeds."""
@@ -548,7 +574,7 @@ class _StackedLockstep(_Lockstep):
         counts = set()
         for s in self.running():
             self.cores[s].record_stored(0, frames, frames)
-            counts.add(self.cores[s].planned_updates(0, frames, len(self.replay)))
+            counts.add(self.cores[s].planned_updates(0, frames, self.replay.length(s)))
         if len(counts) > 1:
             raise RuntimeError(f"lockstep: the seeds planned different updates {counts}")
         for _ in range(counts.pop() if counts else 0):
@@ -568,7 +594,7 @@ class _StackedLockstep(_Lockstep):
         live = self.running()
         for s in live:
             torch.set_rng_state(self.rng[s])
-            index[s] = self.replay.draw(batch_size)
+            index[s] = self.replay.draw(s, batch_size)
             self.rng[s] = torch.get_rng_state()
         sample = self.replay.gather(index)
         t1 = pc()
@@ -619,20 +645,66 @@ def _add_phases(
 
 
 class _PerLearnerLockstep(_Lockstep):
-    """Per-region learners (SMADDPG, IDDPG): each seed keeps its own core (buffers,
-    transition builder, Adam, target updaters, all the plain path's objects); what is
-    batched across seeds is the collection and, for each round of updates (at most one
-    learner per seed, in the plain path's order), one vmapped ``DDPGLoss`` forward and
-    backward over the round's learners, whose parameters are stacked for it. Each learner
-    then steps its own Adam and target updater: only the learners that update move."""
+    """Per-region learners (SMADDPG, IDDPG), all S x N of them stacked (module docstring).
+
+    Row ``j = s * N + i`` is learner ``i`` of seed ``s``. Its parameters (actor, critic,
+    both targets) live in one ``(S * N,)`` TensorDict; each seed's own core keeps its
+    modules, whose tensors are views of their rows (so acting, ``next_region`` targets,
+    evaluation and the returned state dicts see every update without a copy). Its Adam
+    state is the matching stack, stepped with torch's own Adam
+    (``torch.optim.adam.adam``) on the views of the round's rows only, with each learner's
+    own step count: the arithmetic of each learner's ``torch.optim.Adam`` step. Its
+    transitions go to row ``j`` of a :class:`StackedReplay`.
+    """
 
     def __init__(self, *args: Any) -> None:
         super().__init__(*args)
-        self._own = [[TensorDict.from_module(loss) for loss in core.losses] for core in self.cores]
-        self._trainable = [
-            k for k, v in self._own[0][0].items(True, True) if isinstance(v, nn.Parameter)
+        n = self.n_learners = len(self.cores[0].losses)
+        losses = [loss for core in self.cores for loss in core.losses]
+        self.master = TensorDict.from_modules(*losses).detach()
+        keys = list(self.master.keys(True, True))
+        _alias_rows(losses, self.master)
+        first = TensorDict.from_module(losses[0])
+        self._trainable = [k for k in keys if isinstance(first.get(k), nn.Parameter)]
+        # The two optimisers of every learner (actor, critic), as DDPGCore.make_optimizers.
+        self._opt_keys = [
+            [k for k in self._trainable if k[0] == "actor_network_params"],
+            [k for k in self._trainable if k[0] == "value_network_params"],
         ]
+        if sum(map(len, self._opt_keys)) != len(self._trainable):
+            raise RuntimeError("lockstep: parameters outside the actor and critic")
+        rows = range(len(losses))
+        views = {k: self.master.get(k).unbind(0) for k in keys}
+        self._adam: list[list[dict[str, list[torch.Tensor]]]] = []
+        for opt_keys in self._opt_keys:
+            avg = {k: torch.zeros_like(self.master.get(k)).unbind(0) for k in opt_keys}
+            sq = {k: torch.zeros_like(self.master.get(k)).unbind(0) for k in opt_keys}
+            steps = torch.zeros(len(losses), len(opt_keys), dtype=_step_dtype()).unbind(0)
+            self._adam.append(
+                [
+                    {
+                        "params": [views[k][j] for k in opt_keys],
+                        "exp_avgs": [avg[k][j] for k in opt_keys],
+                        "exp_avg_sqs": [sq[k][j] for k in opt_keys],
+                        "state_steps": list(steps[j].unbind(0)),
+                    }
+                    for j in rows
+                ]
+            )
+        # soft targets, as ListSoftUpdate: every leaf of the actor and critic
+        pairs = [
+            (k, ("target_" + k[0], *k[1:]))
+            for k in keys
+            if k[0] in ("actor_network_params", "value_network_params")
+        ]
+        self._soft = [
+            ([views[t][j] for _, t in pairs], [views[k][j] for k, _ in pairs]) for j in rows
+        ]
+        self._lerp_weight = 1 - self.cores[0].updaters[0].eps
         self._step_keys = step_keys(self.groups)
+        self._builder = TransitionBuilder(n, self.config.transitions, self.config.gamma)
+        capacity = min(int(self.config.buffer_size), self.total_frames)
+        self.replay = StackedReplay(len(losses), capacity)
         # "next_region" targets read the networks of the seed's other learners: computed
         # by each learner's own FiniteHorizonTarget (bitwise the plain targets), then given
         # to the vmapped loss with the sample.
@@ -642,13 +714,30 @@ class _PerLearnerLockstep(_Lockstep):
             self._loss = _vmapped_loss(core.losses[0], core.loss_terms, given_target=True)
 
     def observe(self, batch: TensorDictBase, meta: dict[str, Any]) -> None:
-        """Store each running seed's transitions (its own buffers), then its updates in
-        rounds: the r-th update of every seed (in the plain order) in round r."""
+        """Store every running seed's transitions (one builder over the env copies, each
+        transition to its learner's row), then its updates in rounds: the r-th update of
+        every seed (in the plain order) in round r."""
+        n = self.n_learners
+        steps = read_steps(batch.select(*self._step_keys), self.groups)
+        td, agent, copy = self._builder.build(steps)
+        live = torch.zeros(len(self.seeds), dtype=torch.bool)
+        running = self.running()
+        live[running] = True
+        owners = torch.arange(len(self.seeds))[:, None] * n + self._builder.agent_of(steps.active)
+        turns = torch.bincount(owners.reshape(-1), minlength=len(self.seeds) * n).tolist()
+        stored = [0] * (len(self.seeds) * n)
+        if td is not None and td.shape[0]:
+            keep = live[copy]
+            rows = (copy * n + agent)[keep]
+            if rows.numel():
+                self.replay.add(rows, td[keep])
+                stored = torch.bincount(rows, minlength=len(stored)).tolist()
         plans: dict[int, Any] = {}
-        batch = batch.select(*self._step_keys)  # what DDPGCore.store reads, once
-        for s in self.running():
+        for s in running:
             core = self.cores[s]
-            plans[s] = self._plan(core, core.store(batch[s]))
+            for i in range(n):
+                core.record_stored(i, turns[s * n + i], stored[s * n + i])
+            plans[s] = self._plan(core, turns[s * n : (s + 1) * n], self.replay, s * n)
         while plans:
             round_: list[tuple[int, int]] = []
             for s in list(plans):
@@ -661,10 +750,10 @@ class _PerLearnerLockstep(_Lockstep):
                 self.update_round(round_, meta)
 
     @staticmethod
-    def _plan(core: DDPGCore, turns: list[int]) -> Any:
+    def _plan(core: DDPGCore, turns: list[int], replay: StackedReplay, first_row: int) -> Any:
         # Lazily, as DDPGCore.observe: learner i's count is planned after i - 1's updates.
         for i, n_turns in enumerate(turns):
-            for _ in range(core.planned_updates(i, n_turns, len(core.buffers[i]))):
+            for _ in range(core.planned_updates(i, n_turns, replay.length(first_row + i))):
                 yield i
 
     def update_round(
@@ -680,20 +769,26 @@ class _PerLearnerLockstep(_Lockstep):
         """
         pc = time.perf_counter
         t0 = pc()
-        samples = []
-        for s, i in round_:
+        n, batch_size = self.n_learners, int(self.config.batch_size)
+        rows = [s * n + i for s, i in round_]
+        index = torch.empty(len(rows), batch_size, dtype=torch.int64)
+        for k, (s, row) in enumerate(zip((s for s, _ in round_), rows, strict=True)):
             torch.set_rng_state(self.rng[s])
-            samples.append(self.cores[s].buffers[i].sample())
+            index[k] = self.replay.draw(row, batch_size)
             self.rng[s] = torch.get_rng_state()
-        params = torch.stack([self._own[s][i].detach() for s, i in round_])
+        row_index = torch.tensor(rows)
+        sample = self.replay.gather(index, row_index)
+        params = self.master[row_index]
         for key in self._trainable:
             params.get(key).requires_grad_(True)
         if self._given:
-            for (s, i), sample in zip(round_, samples, strict=True):
-                estimator = self.cores[s].losses[i].value_estimator
-                sample.set("given_target", estimator.value_estimate(sample))
+            targets = [
+                self.cores[s].losses[i].value_estimator.value_estimate(sample[k])
+                for k, (s, i) in enumerate(round_)
+            ]
+            sample.set("given_target", torch.stack(targets))
         t1 = pc()
-        total = self._loss(params, torch.stack(samples))
+        total = self._loss(params, sample)
         finite = torch.isfinite(total).tolist()
         for k, (s, i) in enumerate(round_):
             if not finite[k]:
@@ -703,23 +798,124 @@ class _PerLearnerLockstep(_Lockstep):
         t2 = pc()
         total.sum().backward()
         t3 = pc()
-        optim = target = 0.0
-        for k, (s, i) in enumerate(round_):
-            if self.seeds[s].status != "running":
-                continue
-            core, own = self.cores[s], self._own[s][i]
-            a = pc()
-            for key in self._trainable:
-                own.get(key).grad = params.get(key).grad[k]
-            for opt in core.optimizers[i]:
-                opt.step()
-            b = pc()
-            core.updaters[i].step()
-            core.record_update(i)
-            optim += b - a
-            target += pc() - b
+        live = [k for k, (s, _) in enumerate(round_) if self.seeds[s].status == "running"]
+        with torch.no_grad():
+            for g, opt_keys in enumerate(self._opt_keys):
+                grads = [params.get(key).grad.unbind(0) for key in opt_keys]
+                by_lr: dict[tuple[Any, ...], list[int]] = {}
+                for k in live:
+                    s, i = round_[k]
+                    hp = self.cores[s].optimizers[i][g].param_groups[0]
+                    by_lr.setdefault(_adam_hyper(hp, self.adam_impl), []).append(k)
+                for hyper, ks in by_lr.items():
+                    lists: dict[str, list[torch.Tensor]] = {
+                        "params": [],
+                        "grads": [],
+                        "exp_avgs": [],
+                        "exp_avg_sqs": [],
+                        "state_steps": [],
+                    }
+                    for k in ks:
+                        state = self._adam[g][rows[k]]
+                        for name, values in state.items():
+                            lists[name] += values
+                        lists["grads"] += [grad[k] for grad in grads]
+                    _adam_step(lists, hyper)
+            t4 = pc()
+            targets: list[torch.Tensor] = []
+            sources: list[torch.Tensor] = []
+            for k in live:
+                tgt, src = self._soft[rows[k]]
+                targets += tgt
+                sources += src
+            if targets:
+                torch._foreach_lerp_(targets, sources, self._lerp_weight)
+        t5 = pc()
+        for k in live:
+            s, i = round_[k]
+            self.cores[s].record_update(i)
         if clock is not None:
-            _add_phases(clock, t0, t1, t2, t3, optim, target, pc())
+            _add_phases(clock, t0, t1, t2, t3, t4 - t3, t5 - t4, pc())
+
+
+@torch.no_grad()
+def _alias_rows(losses: Sequence[Any], master: TensorDictBase) -> None:
+    """Make every tensor of ``losses[j]`` (parameters, targets, buffers) a view of row
+    ``j`` of the matching entry of ``master`` (in place: the modules keep their tensor
+    objects, so every holder of them, the exploration policy included, sees the rows)."""
+    keys = list(master.keys(True, True))
+    for j, loss in enumerate(losses):
+        own = TensorDict.from_module(loss)
+        for key in keys:
+            own.get(key).data = master.get(key).data[j]
+        loss.__dict__.pop("_cache", None)  # DDPGLoss's cached detached views of the old ones
+
+
+@torch.no_grad()
+def _own_rows(loss: Any) -> None:
+    """Give every tensor of ``loss`` its own copy of its data (undo :func:`_alias_rows`)."""
+    for value in TensorDict.from_module(loss).values(True, True):
+        value.data = value.data.clone()
+    loss.__dict__.pop("_cache", None)
+
+
+def _step_dtype() -> torch.dtype:
+    # torch.optim.Adam's CPU step counter: float64 under a float64 default dtype, else float32
+    return torch.float64 if torch.get_default_dtype() == torch.float64 else torch.float32
+
+
+_ADAM_FLAGS = (
+    "lr",
+    "betas",
+    "eps",
+    "weight_decay",
+    "amsgrad",
+    "maximize",
+    "foreach",
+    "fused",
+    "differentiable",
+    "decoupled_weight_decay",
+)
+
+
+def _adam_flags(impl: str) -> dict[str, bool | None]:
+    """``torch.optim.Adam``'s ``foreach`` / ``fused`` flags for ``impl`` (as
+    ``DDPGCore.make_optimizers`` reads ``DDPGConfig.adam_impl``)."""
+    if impl not in ADAM_IMPLS:
+        raise ValueError(f"adam must be 'config' or one of {ADAM_IMPLS}, got {impl!r}")
+    return {"foreach": impl == "foreach", "fused": True if impl == "fused" else None}
+
+
+def _adam_hyper(group: dict[str, Any], impl: str) -> tuple[Any, ...]:
+    """The settings of a ``torch.optim.Adam`` param group that its step uses, run with
+    the implementation ``impl``."""
+    if group.get("amsgrad") or group.get("capturable") or group.get("differentiable"):
+        raise ValueError("lockstep: Adam with amsgrad, capturable or differentiable")
+    return tuple({**group, **_adam_flags(impl)}.get(k) for k in _ADAM_FLAGS)
+
+
+def _adam_step(lists: dict[str, list[torch.Tensor]], hyper: tuple[Any, ...]) -> None:
+    """torch's Adam step (``torch.optim.adam.adam``) on the tensors of ``lists``."""
+    hp = dict(zip(_ADAM_FLAGS, hyper, strict=True))
+    beta1, beta2 = hp["betas"]
+    torch_adam(
+        lists["params"],
+        lists["grads"],
+        lists["exp_avgs"],
+        lists["exp_avg_sqs"],
+        [],
+        lists["state_steps"],
+        foreach=hp["foreach"],
+        fused=hp["fused"],
+        decoupled_weight_decay=bool(hp["decoupled_weight_decay"]),
+        amsgrad=False,
+        beta1=beta1,
+        beta2=beta2,
+        lr=hp["lr"],
+        weight_decay=hp["weight_decay"],
+        eps=hp["eps"],
+        maximize=hp["maximize"],
+    )
 
 
 def train_lockstep(
@@ -733,6 +929,7 @@ def train_lockstep(
     backend: str = "native",
     outs: Sequence[str | Path | None] | None = None,
     threads: int | None = 1,
+    adam: str = "fused",
 ) -> list[TrainResult]:
     """Train ``algo`` on ``env_id`` for every seed of ``seeds`` side by side.
 
@@ -743,7 +940,17 @@ def train_lockstep(
     tolerance). Each summary also has ``"lockstep"``: the group's seeds and the seed's
     share of the group's wall time. Raises ``ValueError`` for an unsupported configuration
     (:func:`lockstep_unsupported`) or bad ``seeds``/``outs``.
+
+    ``adam``: torch's Adam implementation for the stacked optimiser steps: ``"fused"``
+    (default; one kernel over each stacked tensor, the fastest on CPU), ``"foreach"``,
+    ``"for_loop"``, or ``"config"`` (the run's ``adam_impl``). The plain path's default,
+    ``"foreach"``, is bitwise torch's ``for_loop``; fused rounds differently, by about one
+    ulp per step. Lockstep results already equal the plain run's only to floating-point
+    tolerance (batched matrix products), and ``tests/test_train_throughput.py`` checks
+    that tolerance with the default here.
     """
+    if adam != "config":
+        _adam_flags(adam)
     seeds = [int(s) for s in seeds]
     if not seeds or len(set(seeds)) != len(seeds):
         raise ValueError(f"seeds must be distinct and non-empty, got {seeds!r}")
@@ -762,7 +969,7 @@ def train_lockstep(
     try:
         stacked = config.agents == "single" and config.transitions == "step"
         trainer_cls = _StackedLockstep if stacked else _PerLearnerLockstep
-        trainer = trainer_cls(system, cls, config, train_cfg, seeds)
+        trainer = trainer_cls(system, cls, config, train_cfg, seeds, adam)
         meta = {"name": name, "cls": cls, "backend": backend, "preset": preset}
         results = trainer.run(meta)
     finally:

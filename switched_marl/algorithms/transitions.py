@@ -124,12 +124,27 @@ class TransitionBuilder:
 
     def __call__(self, steps: Steps) -> list[TensorDict | None]:
         """Transitions completed by ``steps``, one entry per agent (``None``: none)."""
+        td, agent, _ = self.build(steps)
+        out: list[TensorDict | None] = []
+        for i in range(self.n_agents):
+            sel = agent == i
+            out.append(td[sel] if td is not None and bool(sel.any()) else None)
+        return out
+
+    def build(self, steps: Steps) -> tuple[TensorDict | None, torch.Tensor, torch.Tensor]:
+        """All transitions completed by ``steps``, in the order they complete, with the
+        agent that owns each and the env copy (row of ``steps``) it comes from.
+
+        Split by agent, this is :meth:`__call__`'s output (each agent's transitions keep
+        their order). The lockstep trainer routes them by ``(copy, agent)`` instead.
+        """
         if self.mode == "step":
             return self._by_step(steps)
         return self._by_turn(steps)
 
-    def _by_step(self, s: Steps) -> list[TensorDict | None]:
+    def _by_step(self, s: Steps) -> tuple[TensorDict, torch.Tensor, torch.Tensor]:
         agent = self.agent_of(s.active).reshape(-1)
+        n_envs, horizon = s.active.shape
         flat = _transitions(
             s.observation.reshape(agent.numel(), -1),
             s.action.reshape(agent.numel(), -1),
@@ -139,13 +154,9 @@ class TransitionBuilder:
             torch.full((agent.numel(),), self.gamma),
             s.next_region.reshape(-1),
         )
-        out: list[TensorDict | None] = []
-        for i in range(self.n_agents):
-            sel = agent == i
-            out.append(flat[sel] if bool(sel.any()) else None)
-        return out
+        return flat, agent, torch.arange(n_envs).repeat_interleave(horizon)
 
-    def _by_turn(self, s: Steps) -> list[TensorDict | None]:
+    def _by_turn(self, s: Steps) -> tuple[TensorDict | None, torch.Tensor, torch.Tensor]:
         n_envs, horizon = s.active.shape
         m = self.n_agents
         if self._pending is None or self._pending["has"].shape[1] != n_envs:
@@ -158,7 +169,7 @@ class TransitionBuilder:
             }
         p = self._pending
         envs = torch.arange(n_envs)
-        emitted: list[list[TensorDict]] = [[] for _ in range(m)]
+        emitted: list[tuple[TensorDict, torch.Tensor, torch.Tensor]] = []
 
         def emit(agents: torch.Tensor, env_idx: torch.Tensor, next_obs, done, next_region) -> None:
             td = _transitions(
@@ -170,8 +181,7 @@ class TransitionBuilder:
                 p["disc"][agents, env_idx],
                 next_region,
             )
-            for i in agents.unique().tolist():
-                emitted[i].append(td[agents == i])
+            emitted.append((td, agents, env_idx))
 
         for t in range(horizon):
             agent = self.agent_of(s.active[:, t])
@@ -202,4 +212,8 @@ class TransitionBuilder:
                     s.next_region[env_idx, t],
                 )
                 p["has"] &= ~done_t[None, :]
-        return [torch.cat(e) if e else None for e in emitted]
+        if not emitted:
+            empty = torch.zeros(0, dtype=torch.int64)
+            return None, empty, empty
+        tds, agents, copies = zip(*emitted, strict=True)
+        return torch.cat(tds), torch.cat(agents), torch.cat(copies)
