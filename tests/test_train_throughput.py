@@ -235,15 +235,41 @@ def test_lockstep_per_region_learners_match_plain(
         _compare(a, b)
 
 
+@pytest.mark.parametrize("algo", ["ddpg", "smaddpg", "iddpg"])
+def test_lockstep_with_env_copies_matches_plain(algo: str, float64: Any) -> None:
+    """``num_envs`` copies per seed (the quick and standard suites' regime): each seed's
+    block of copies runs as its own batched env (start states, noise, transitions and
+    updates per batch), and every learner matches its plain run."""
+    from switched_marl.algorithms.lockstep import train_lockstep
+
+    seeds = [3, 4]
+    kw: dict[str, Any] = {
+        "overrides": {
+            **_PINNED,
+            "frames_per_batch": 20,
+            "updates_per_step": 0.25,
+            "actor_hidden": [32, 32],
+            "critic_hidden": [32, 32],
+        },
+        "train_overrides": {"episodes": 9, "eval_every": 3, "random_x0": True, "num_envs": 3},
+    }
+    lock = train_lockstep("FO-v0", algo, seeds=seeds, **kw)
+    plain = [train("FO-v0", algo, seed=s, logger=None, **kw) for s in seeds]
+    for a, b in zip(lock, plain, strict=True):
+        assert b.summary["status"] == "completed"
+        assert b.summary["episodes"] == 9 and b.summary["updates"] >= 200
+        _compare(a, b)
+
+
 def test_lockstep_scope() -> None:
     from switched_marl.algorithms.lockstep import supports_lockstep, train_lockstep
 
     assert supports_lockstep("ddpg", "FO-v0")
     assert supports_lockstep("smaddpg", "MR-v0") and supports_lockstep("iddpg", "FO-v0")
-    assert not supports_lockstep("ddpg", "FO-v0", train_overrides={"num_envs": 2})
+    assert supports_lockstep("ddpg", "FO-v0", train_overrides={"num_envs": 2})
     assert not supports_lockstep("ddpg", "FO-v0", backend="pettingzoo")
-    with pytest.raises(ValueError, match="num_envs=2"):
-        train_lockstep("FO-v0", "smaddpg", seeds=[0, 1], train_overrides={"num_envs": 2})
+    with pytest.raises(ValueError, match="backend='pettingzoo'"):
+        train_lockstep("FO-v0", "smaddpg", seeds=[0, 1], backend="pettingzoo")
     with pytest.raises(ValueError, match="seeds"):
         train_lockstep("FO-v0", "ddpg", seeds=[1, 1])
     with pytest.raises(ValueError, match="adam must be"):

@@ -56,7 +56,7 @@ and compares every parameter of every learner.
 Scope (:func:`lockstep_unsupported` says why a configuration is not supported):
 DDPG-core configurations (either bootstrap; with ``"next_region"`` each learner's
 targets, which read the seed's other learners, are computed by its own
-``FiniteHorizonTarget`` before the vmapped loss), ``num_envs = 1`` (the paper's regime),
+``FiniteHorizonTarget`` before the vmapped loss), any ``num_envs`` (copies per seed),
 the native backend, and algorithm classes that do not override the core's learning
 methods. A seed that stops
 early (``nan_loss``, ``diverged``) is finished and evaluated at that point, as in the
@@ -130,8 +130,6 @@ def lockstep_unsupported(
         return f"config is a {type(config).__name__}, not a DDPGConfig"
     if backend != "native":
         return f"backend={backend!r}: lockstep needs the native batched env"
-    if int(train_cfg.num_envs) != 1:
-        return f"num_envs={train_cfg.num_envs!r}: lockstep runs one env copy per seed"
     return None
 
 
@@ -151,15 +149,22 @@ def supports_lockstep(
 
 
 class SeedCopiesEnv(SwitchedTorchEnv):
-    """The native env with one copy per seed, each copy with its own start-state stream.
+    """The native env with ``copies`` env copies per seed (copies ``s * copies`` to
+    ``(s + 1) * copies - 1`` are seed ``s``'s), each seed's with its own start-state stream.
 
-    With ``random_x0`` the copy of seed ``s`` draws its start states from a generator
-    seeded with ``s``, one ``(1, n)`` draw per reset, exactly as the seed's own unbatched
-    env (``make_env(..., seed=s)``) draws them; otherwise it is the plain batched env.
+    With ``random_x0`` the copies of seed ``s`` draw their start states from a generator
+    seeded with ``s``, one ``(copies, n)`` draw per reset, exactly as the seed's own env
+    (``make_env(..., batch_size=(copies,), seed=s)``, unbatched for one copy) draws them;
+    otherwise it is the plain batched env.
     """
 
-    def __init__(self, env: Any, seeds: Sequence[int], random_x0: bool = False) -> None:
-        super().__init__(env, batch_size=(len(seeds),), random_x0=random_x0)
+    def __init__(
+        self, env: Any, seeds: Sequence[int], random_x0: bool = False, copies: int = 1
+    ) -> None:
+        if copies < 1:
+            raise ValueError(f"copies must be >= 1, got {copies!r}")
+        super().__init__(env, batch_size=(len(seeds) * copies,), random_x0=random_x0)
+        self.copies = copies
         self.copy_rngs = [torch.Generator().manual_seed(int(s)) for s in seeds]
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs: Any) -> TensorDictBase:
@@ -167,16 +172,17 @@ class SeedCopiesEnv(SwitchedTorchEnv):
         if not self.random_x0 or (given and tensordict.get("state", None) is not None):
             return super()._reset(tensordict, **kwargs)
         mask = None if tensordict is None else tensordict.get("_reset", None)
-        flags = [True] * len(self.copy_rngs) if mask is None else mask.reshape(-1).tolist()
+        n_seeds, c = len(self.copy_rngs), self.copies
+        flags = [True] * n_seeds if mask is None else mask.reshape(n_seeds, c).any(1).tolist()
         n = self.system.state_dim
         rows = [
-            torch.rand((1, n), generator=rng, dtype=torch.float64)
+            torch.rand((c, n), generator=rng, dtype=torch.float64)
             if flag
-            else torch.zeros((1, n), dtype=torch.float64)  # not reset: TorchRL keeps it
+            else torch.zeros((c, n), dtype=torch.float64)  # not reset: TorchRL keeps it
             for rng, flag in zip(self.copy_rngs, flags, strict=True)
         ]
         x = self._x0_low + self._x0_span * torch.cat(rows).to(self.device)
-        k = torch.zeros(len(rows), dtype=torch.int64, device=self.device)
+        k = torch.zeros(x.shape[0], dtype=torch.int64, device=self.device)
         done = torch.zeros((*self.batch_size, 1), dtype=torch.bool, device=self.device)
         return self._build(x, k, self.sim.region(x), done, None)
 
@@ -271,9 +277,11 @@ class _LockstepPolicy(TensorDictModuleBase):
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         """Write every group's ``(group, "action")`` for every env copy."""
         tr = self._trainer
-        n_seeds = tensordict.shape[0]
+        n_seeds = len(tr.seeds)
         outs: list[TensorDictBase | None] = [None] * n_seeds
         sub = tensordict.select(*self.in_keys)
+        if tr.copies > 1:  # seed s's block of env copies, as its own batched env's
+            sub = sub.reshape(n_seeds, tr.copies)
         if not self.armed:
             # While the Collector is built (torch's generator is restored afterwards): the
             # same modules, so the Collector sizes its buffers with the same dtypes.
@@ -289,12 +297,10 @@ class _LockstepPolicy(TensorDictModuleBase):
             zero = (
                 live[0].new_zeros(live[0].shape)
                 if live
-                else torch.zeros(1, tr.system.control_dim, dtype=torch.float32)
+                else torch.zeros(*sub.shape[1:], 1, tr.system.control_dim, dtype=torch.float32)
             )
-            tensordict.set(
-                (g, "action"),
-                torch.stack([zero if o is None else o.get((g, "action")) for o in outs]),
-            )
+            action = torch.stack([zero if o is None else o.get((g, "action")) for o in outs])
+            tensordict.set((g, "action"), action.reshape(*tensordict.shape, *action.shape[-2:]))
         return tensordict
 
 
@@ -371,8 +377,11 @@ class _Lockstep:
         #: torch's Adam implementation for the stacked steps (``train_lockstep``'s ``adam``)
         self.adam_impl = config.adam_impl if adam == "config" else adam
         self.groups = list(system.region_names)
-        self.frames = int(config.frames_per_batch)
-        total = int(train_cfg.episodes) * system.horizon
+        #: env copies per seed (``num_envs``) and frames per seed and collected batch, and
+        #: the run's frame budget per seed: the plain path's (``runner._run``)
+        self.copies = c = int(train_cfg.num_envs)
+        self.frames = int(config.frames_per_batch) * c
+        total = -(-int(train_cfg.episodes) // c) * c * system.horizon
         self.total_frames = -(-total // self.frames) * self.frames
         self.cores: list[DDPGCore] = []
         self.policies: list[TensorDictModuleBase] = []
@@ -383,7 +392,13 @@ class _Lockstep:
             random.seed(seed)
             torch.manual_seed(seed)
             core = cls(system, config, seed=seed)
-            env1 = make_env(system.id, "native", random_x0=train_cfg.random_x0, seed=seed)
+            env1 = make_env(
+                system.id,
+                "native",
+                random_x0=train_cfg.random_x0,
+                batch_size=(c,) if c > 1 else (),
+                seed=seed,
+            )
             policy = core.exploration_policy(env1)
             Collector(
                 env1,
@@ -464,7 +479,10 @@ class _Lockstep:
 
         n_seeds = len(self.seeds)
         env = SeedCopiesEnv(
-            self.system, [s.seed for s in self.seeds], random_x0=self.train_cfg.random_x0
+            self.system,
+            [s.seed for s in self.seeds],
+            random_x0=self.train_cfg.random_x0,
+            copies=self.copies,
         )
         policy = _LockstepPolicy(self)
         saved = torch.get_rng_state()
@@ -482,7 +500,7 @@ class _Lockstep:
         self.start = time.perf_counter()
         for s in range(n_seeds):
             self.record(s)
-        running = torch.zeros(n_seeds, dtype=torch.float64)
+        running = torch.zeros(n_seeds, self.copies, dtype=torch.float64)
         g0 = self.groups[0]
         try:
             for batch in collector:
@@ -499,19 +517,19 @@ class _Lockstep:
                 self.observe(batch, meta)
                 if not self.running():
                     break
-                reward = batch["next", g0, "reward"].reshape(n_seeds, -1)
-                done = batch["next", "done"].reshape(n_seeds, -1)
-                self.steps += reward.shape[1]
-                for t in range(reward.shape[1]):
-                    running += reward[:, t].double()
-                    finished = done[:, t]
+                reward = batch["next", g0, "reward"].reshape(n_seeds, self.copies, -1)
+                done = batch["next", "done"].reshape(n_seeds, self.copies, -1)
+                self.steps += reward.shape[1] * reward.shape[2]
+                for t in range(reward.shape[2]):
+                    running += reward[..., t].double()
+                    finished = done[..., t]
                     if bool(finished.any()):
                         if not bool(finished.all()):
                             raise RuntimeError("lockstep: the env copies left step")
                         for s in self.running():
-                            self.seeds[s].returns.append(float(running[s]))
+                            self.seeds[s].returns.extend(running[s].tolist())
                         running.zero_()
-                        self.episodes += 1
+                        self.episodes += self.copies
                 if self.episodes >= cfg.episodes:
                     break
                 if self.episodes >= next_eval:
@@ -566,8 +584,10 @@ class _StackedLockstep(_Lockstep):
     def observe(self, batch: TensorDictBase, meta: dict[str, Any]) -> None:
         """Store every copy's transitions, then run the planned updates of all seeds."""
         steps = read_steps(batch, self.groups)
-        n_seeds, frames = steps.active.shape
-        td = self.cores[0].builder(steps)[0]  # "step" transitions: (S * F) rows, seed-major
+        n_seeds, frames = len(self.seeds), self.frames
+        # "step" transitions: one per step and copy, copy-major, so seed s's E x F are a
+        # block, in its own batched env's order
+        td = self.cores[0].builder(steps)[0]
         if td is None or td.shape[0] != n_seeds * frames:
             raise RuntimeError("lockstep: expected one transition per step and copy")
         self.replay.extend(td.reshape(n_seeds, frames))
@@ -723,12 +743,13 @@ class _PerLearnerLockstep(_Lockstep):
         live = torch.zeros(len(self.seeds), dtype=torch.bool)
         running = self.running()
         live[running] = True
-        owners = torch.arange(len(self.seeds))[:, None] * n + self._builder.agent_of(steps.active)
+        seed_of = torch.arange(len(self.seeds)).repeat_interleave(self.copies)  # per copy
+        owners = seed_of[:, None] * n + self._builder.agent_of(steps.active)
         turns = torch.bincount(owners.reshape(-1), minlength=len(self.seeds) * n).tolist()
         stored = [0] * (len(self.seeds) * n)
         if td is not None and td.shape[0]:
-            keep = live[copy]
-            rows = (copy * n + agent)[keep]
+            keep = live[seed_of[copy]]
+            rows = (seed_of[copy] * n + agent)[keep]
             if rows.numel():
                 self.replay.add(rows, td[keep])
                 stored = torch.bincount(rows, minlength=len(stored)).tolist()
