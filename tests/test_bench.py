@@ -8,6 +8,7 @@ the infrastructure is tested in seconds; ``execute_run`` itself is covered by on
 
 from __future__ import annotations
 
+import argparse
 import json
 import os
 import signal
@@ -407,16 +408,16 @@ def test_make_tasks_groups_lockstep_seeds() -> None:
     from switched_marl.bench.execute import lockstep_group_key
     from switched_marl.bench.runner import make_tasks
 
-    vec = {"num_envs": 2}  # a run setting the lockstep trainer does not support
+    bad = {"batch_size": 0}  # an invalid config: each of its runs fails on its own
     specs = [
-        RunSpec("t", env, algo, seed, episodes=2, eval_every=1, train=train)
+        RunSpec("t", env, algo, seed, episodes=2, eval_every=1, overrides=overrides)
         for env in ("FO-v0", "MR-v0")
-        for algo, train in (("ddpg", {}), ("smaddpg", vec))
+        for algo, overrides in (("ddpg", {}), ("smaddpg", bad))
         for seed in range(3)
     ]
     tasks = make_tasks(specs, lockstep_group_key)
     labels = [[s.label for s in t] for t in tasks]
-    # DDPG seeds grouped per env; the unsupported SMADDPG config alone, in spec order
+    # DDPG seeds grouped per env; the invalid SMADDPG config alone, in spec order
     assert [len(t) for t in tasks] == [3, 1, 1, 1, 3, 1, 1, 1]
     assert {s.algo for s in tasks[0]} == {"ddpg"} and {s.env_id for s in tasks[0]} == {"FO-v0"}
     # the default SMADDPG and IDDPG configs are grouped too
@@ -427,8 +428,19 @@ def test_make_tasks_groups_lockstep_seeds() -> None:
     capped = make_tasks(specs, lockstep_group_key, max_group=2)
     assert [len(t) for t in capped][:3] == [2, 1, 1] and len(capped) == 10
     assert all(len(t) == 1 for t in make_tasks(specs, None))
-    # a num_envs > 1 config is not lockstep-trained
-    assert lockstep_group_key(RunSpec("t", "FO-v0", "ddpg", 0, 2, 1, train=vec)) is None
+    # env copies per seed (num_envs) are lockstep-trained too
+    vec = RunSpec("t", "FO-v0", "ddpg", 0, 2, 1, train={"num_envs": 2})
+    assert lockstep_group_key(vec) is not None
+
+
+def test_bench_cli_lockstep_flag() -> None:
+    from switched_marl.bench.cli import _lockstep_arg
+
+    assert _lockstep_arg("on") is True and _lockstep_arg("OFF") is False
+    assert _lockstep_arg("3") == 3
+    for bad in ("0", "-2", "many"):
+        with pytest.raises(argparse.ArgumentTypeError, match=repr(bad)):
+            _lockstep_arg(bad)
 
 
 def test_lockstep_group_runs_store_one_row_per_seed_and_resume(tmp_path: Path) -> None:

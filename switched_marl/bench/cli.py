@@ -20,6 +20,22 @@ COMMANDS = ("bench", "leaderboard", "export", "plot")
 BACKENDS = ("local", "ray")
 
 
+def _lockstep_arg(value: str) -> bool | int:
+    """``--lockstep``: on / off / a group size >= 1."""
+    low = value.strip().lower()
+    if low in ("on", "true", "yes"):
+        return True
+    if low in ("off", "false", "no"):
+        return False
+    try:
+        size = int(low)
+    except ValueError:
+        size = 0
+    if size < 1:
+        raise argparse.ArgumentTypeError(f"expected on, off or a group size >= 1, got {value!r}")
+    return size
+
+
 def _store_arg(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--store",
@@ -57,6 +73,16 @@ def add_bench_parsers(subparsers: Any) -> None:
         "--reuse-workers",
         action="store_true",
         help="run several runs per worker process (faster start, less isolation)",
+    )
+    b.add_argument(
+        "--lockstep",
+        type=_lockstep_arg,
+        default=True,
+        metavar="on|off|N",
+        help="train the pending seeds of each (env, algorithm) together in one process "
+        "where the configuration allows (default: on; the same runs per seed to "
+        "floating-point tolerance); N: at most N seeds per group (smaller groups store "
+        "their results sooner); off: one process per run. Local backend only",
     )
     b.add_argument(
         "--executor",
@@ -278,6 +304,7 @@ def _run_bench(args: argparse.Namespace) -> int:
                 retry_failed=args.retry_failed,
                 fresh_process_per_run=not args.reuse_workers,
                 progress=not args.no_progress,
+                lockstep=args.lockstep,
             )
         for label, why in report.failures:
             print(f"failed: {label}: {why}", file=sys.stderr)
