@@ -235,17 +235,28 @@ def test_lockstep_per_region_learners_match_plain(
         _compare(a, b)
 
 
-@pytest.mark.parametrize("algo", ["ddpg", "smaddpg", "iddpg"])
-def test_lockstep_with_env_copies_matches_plain(algo: str, float64: Any) -> None:
+@pytest.mark.parametrize(
+    ("algo", "extra"),
+    [
+        ("ddpg", {}),
+        ("smaddpg", {}),
+        ("iddpg", {}),
+    ],
+)
+def test_lockstep_with_env_copies_matches_plain(
+    algo: str, extra: dict[str, Any], float64: Any
+) -> None:
     """``num_envs`` copies per seed (the quick and standard suites' regime): each seed's
     block of copies runs as its own batched env (start states, noise, transitions and
-    updates per batch), and every learner matches its plain run."""
+    updates per batch), and every learner matches its plain run, with a progress-driven
+    learning-rate schedule too."""
     from switched_marl.algorithms.lockstep import train_lockstep
 
     seeds = [3, 4]
     kw: dict[str, Any] = {
         "overrides": {
             **_PINNED,
+            **extra,
             "frames_per_batch": 20,
             "updates_per_step": 0.25,
             "actor_hidden": [32, 32],

@@ -462,7 +462,7 @@ def main() -> None:
     cmd = "python benchmarks/perf/train_throughput.py " + " ".join(
         f"--{k.replace('_', '-')} {' '.join(map(str, v)) if isinstance(v, list) else v}"
         for k, v in vars(args).items()
-        if k != "render"
+        if k != "render" and v is not None
     )
     payload = {"machine": info, "gemm_flops_per_s": gemm, "command": cmd, "rows": rows}
     out.with_suffix(".json").write_text(json.dumps(payload, indent=2) + "\n")
@@ -493,7 +493,7 @@ def render(payload: dict[str, Any]) -> str:
         "`SoftUpdate`; `foreach` = the new default, Adam `foreach` and `ListSoftUpdate` "
         "(bitwise equal to plain, tests/test_train_throughput.py); `fused` = fused Adam "
         "and `ListSoftUpdate`, opt-in, not bitwise equal (see notes); `lockstep S=k` = "
-        "`train_lockstep` with k seeds in one process (default Adam `foreach`), whose "
+        "`train_lockstep` with k seeds in one process (its default fused Adam), whose "
         "updates/s, env steps/s and ms columns count every seed's learner-updates and "
         "steps (ms per learner-update). "
         "Phase columns: ms per update (collection and store amortised over updates). "
@@ -584,58 +584,64 @@ def notes(rows: list[dict[str, Any]]) -> list[str]:
             f"{pp['optim']:.2f} -> {fp['optim']:.2f} | {pp['target']:.2f} -> "
             f"{fp['target']:.2f} | {plain['flop_limit_ms_per_update']:.3f} |"
         )
-    out += [
-        "",
-        "## Notes",
-        "",
+    out += ["", "## Notes", "", *_notes_text(rows)]
+    return out
+
+
+def _notes_text(rows: list[dict[str, Any]]) -> list[str]:
+    """The notes under the tables; the numbers in them are read from ``rows``."""
+    by = {(r["env"], r["algo"], r["path"]): r for r in rows}
+    sizes = sorted({int(r["path"].split("=")[1]) for r in rows if r["path"].startswith("lock")})
+    target: list[str] = []
+    big = sizes[-1] if sizes else None
+    for env in dict.fromkeys(r["env"] for r in rows):
+        plain, lock = by.get((env, "ddpg", "foreach")), by.get((env, "ddpg", f"lockstep S={big}"))
+        if plain is None or lock is None:
+            continue
+        a, b = lock["ms_per_update"], plain["ms_per_update"]
+        nets = "x".join(map(str, plain["actor_hidden"]))
+        target.append(
+            f"{env} (actor {nets}): {a:.2f} ms against {b:.2f} plain ({a / b:.2f}; "
+            + ("meets" if a <= 2.5 else "misses")
+            + " 2.5 ms)"
+        )
+    out = [
         "- Lockstep (`switched_marl.algorithms.lockstep.train_lockstep`, the bench runner's "
         "default for every (env, algorithm) whose config supports it): S seeds side by "
-        "side in one process, one batched env with a copy per seed, each seed's own "
-        "random streams. DDPG (one learner per seed): parameters, Adam state and replay "
-        "stacked over the seeds, one vmapped TorchRL `DDPGLoss` forward/backward, one "
-        "Adam step and one soft update for the S learners. SMADDPG / IDDPG (per-region "
-        "learners): each step's acting learners (one per seed) share one vmapped "
-        "`DDPGLoss` forward/backward; each then steps its own Adam and targets (the "
-        "plain objects), so agents that do not act do not move. Same runs per seed as the "
-        "plain path to floating-point tolerance: in float64, every parameter within "
-        "5e-14 (DDPG, 337 updates) and 2e-16 (SMADDPG, IDDPG, 237 updates) of the plain "
-        "run's "
-        "(tests/test_train_throughput.py). In float32 the runs are not bitwise equal: "
-        "batched and single matrix products round differently and the closed loop "
-        "amplifies it, as for fused Adam.",
+        "side in one process, one batched env with the seeds' copies, each seed's own "
+        "random streams. Every learner's tensors are stacked (one row per learner) and the "
+        "seeds' own modules are views of their rows. DDPG (one learner per seed): one "
+        "vmapped TorchRL `DDPGLoss` forward/backward, one fused Adam step and one soft "
+        "update for the S learners. SMADDPG / IDDPG (S x N region learners): one "
+        "transition builder over the copies and a per-row replay ring; each round's "
+        "acting learners (one per seed) share one vmapped `DDPGLoss` forward/backward, "
+        "then torch's Adam steps those rows only, each with its own step count, so agents "
+        "that do not act do not move. Same runs per seed as the plain path to "
+        "floating-point tolerance (tests/test_train_throughput.py compares every "
+        "parameter in float64, tolerance 1e-7). In float32 the runs are not bitwise "
+        "equal: batched and single matrix products round differently, fused and foreach "
+        "Adam by about an ulp, and the closed loop amplifies it.",
         "- Where the lockstep time goes: `collect+loop` and `store` per learner-update "
         "shrink with S (one Collector step and one env step for all copies; each seed's "
         "own exploration policy still runs once per step, so actions and noise stay the "
         "plain path's bitwise). The update's fixed cost (TorchRL/TensorDict/vmap dispatch "
         "in `loss fwd` and `backward`) is shared by the S learners; the rest grows with S "
-        "(batched GEMMs, elementwise work and, for DDPG, Adam over S x the parameters, "
-        "memory-bound). For SMADDPG / IDDPG the per-learner Adam step is not batched "
-        "(`optim` per update as on the plain path), which is why their lockstep gain on "
-        "the 256-wide MR nets is smaller.",
-        "- Against the issue-7 target (DDPG 256x256, batch 64: <= 2.5 ms per "
-        "learner-update on a quiet machine): lockstep S=10 takes 0.60 (FO) and 0.63 (MR) "
-        "of the plain update time measured beside it; on the earlier quiet-machine plain "
-        "time (4.5 ms, FO) that is ~2.7 ms, just short. Its largest remaining phases are "
-        "`loss fwd` and the memory-bound Adam over 10 x 134k parameters (`optim`); "
-        "`fused` Adam on the stacked tensors would cut the latter (opt-in, not measured "
-        "here).",
+        "(batched GEMMs, elementwise work). `loss fwd` is now the largest phase.",
+        "- Against the issue-7 target (DDPG, batch 64, 256x256 actor and critic: <= 2.5 "
+        f"ms per learner-update), lockstep S={big}: " + "; ".join(target) + ".",
         "- SMADDPG rows use the preset's bootstrap, `own` (the paper's). With the option "
         "`bootstrap = next_region` each learner's target is computed by its own "
-        "`FiniteHorizonTarget` outside the vmapped loss (measured in "
-        "benchmarks/results/paper/projection.md: lockstep 0.68 (FO) and 0.80 (MR) of the "
-        "plain time per seed).",
+        "`FiniteHorizonTarget` outside the vmapped loss.",
         "- `foreach` (the plain path's default) is bitwise equal to `plain` (Adam "
         "`for_loop`, TorchRL `SoftUpdate`); its gain is `ListSoftUpdate`. `fused` Adam "
-        "is faster on the 256-wide nets but rounds differently and stays opt-in "
-        '(`adam_impl = "fused"`; the lockstep path honours the setting too).',
+        "is faster on the 256-wide nets but rounds differently and stays opt-in on the "
+        'plain path (`adam_impl = "fused"`); lockstep uses it by default.',
         "- The plain update is many times its FLOP limit: `loss fwd` (TorchRL `DDPGLoss` "
         "with the finite-horizon target: three forwards through TensorDict modules) "
         "dominates for 85 MFLOP of GEMM work per update.",
-        "- Noise: the machine was shared with 2-3 other jobs (load average 6-8 on 2 CPUs "
-        "during this run, about 3x the earlier run's), so every absolute time here is "
-        "inflated about 3x against a quiet machine and single runs varied by up to 2x; "
-        "the paths were alternated in one process so drift hits them alike: compare "
-        "ratios within one table, medians of the repeats.",
+        "- Noise: the machine is shared (load average in the header); the paths were "
+        "alternated in one process so drift hits them alike: compare ratios within one "
+        "table, medians of the repeats.",
     ]
     return out
 

@@ -79,7 +79,7 @@ from tensordict.nn import TensorDictModuleBase
 from torch import nn
 from torch.optim.adam import adam as torch_adam
 
-from switched_marl.algorithms.ddpg import ADAM_IMPLS, DDPGConfig, DDPGCore
+from switched_marl.algorithms.ddpg import ADAM_IMPLS, ActiveGroupPolicy, DDPGConfig, DDPGCore
 from switched_marl.algorithms.evaluation import Evaluation, evaluate
 from switched_marl.algorithms.presets import resolve
 from switched_marl.algorithms.runner import (
@@ -277,6 +277,8 @@ class _LockstepPolicy(TensorDictModuleBase):
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         """Write every group's ``(group, "action")`` for every env copy."""
         tr = self._trainer
+        if self.armed and tr.batched_policy is not None:
+            return tr.batched_policy(tensordict)
         n_seeds = len(tr.seeds)
         outs: list[TensorDictBase | None] = [None] * n_seeds
         sub = tensordict.select(*self.in_keys)
@@ -301,6 +303,81 @@ class _LockstepPolicy(TensorDictModuleBase):
             )
             action = torch.stack([zero if o is None else o.get((g, "action")) for o in outs])
             tensordict.set((g, "action"), action.reshape(*tensordict.shape, *action.shape[-2:]))
+        return tensordict
+
+
+class _BatchedActing:
+    """All running seeds' exploration policies in one vmapped actor forward.
+
+    Replaces the per-seed calls of :class:`_LockstepPolicy` where every seed's policy is
+    an :class:`~switched_marl.algorithms.ddpg.ActiveGroupPolicy` (``policy_groups =
+    "active"``, the default): the actors of every (seed, group) run as one ``torch.vmap``
+    over their stacked parameter rows (the rows the learners update, so no copy), then
+    each running seed, with its generator state swapped in, walks its groups in order as
+    ``ActiveGroupPolicy.forward`` does: an active group's action gets its noise from the
+    group's own TorchRL ``AdditiveGaussianModule`` (its ``_add_noise``: the same
+    ``torch.normal`` draw and spec projection), an inactive group draws the same discarded
+    noise and gets zeros. So the random streams are the plain path's draw for draw; the
+    actions differ from it only by the rounding of batched against single matrix
+    products.
+    """
+
+    def __init__(self, trainer: _Lockstep, actor_rows: TensorDictBase, per_region: bool) -> None:
+        self.tr = trainer
+        self.per_region = per_region
+        self.rows = actor_rows  # (learners,) actor parameters, one row per learner
+        template = trainer.cores[0].actors[0]
+        self.policies = trainer.policies
+
+        def act(params: TensorDictBase, obs: torch.Tensor) -> torch.Tensor:
+            with params.to_module(template):
+                return template.module(obs)
+
+        self._act = torch.vmap(act, (0, 0))
+
+    @staticmethod
+    def applies(trainer: _Lockstep) -> bool:
+        """Whether every seed's policy is an ``ActiveGroupPolicy`` over its own actors."""
+        return all(type(p) is ActiveGroupPolicy for p in trainer.policies)
+
+    @torch.no_grad()
+    def __call__(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """Write every group's ``(group, "action")`` for every env copy."""
+        tr = self.tr
+        groups, n_seeds, copies = tr.groups, len(tr.seeds), tr.copies
+        n_groups = len(groups)
+        obs = torch.stack([tensordict.get((g, "observation")) for g in groups], 1)
+        # (S * E, G, 1, dim) -> per seed and group: its E copies
+        obs = obs.reshape(n_seeds, copies, n_groups, *obs.shape[2:]).transpose(1, 2)
+        mask = torch.stack([tensordict.get((g, "mask")) for g in groups], 1)
+        active = mask.reshape(n_seeds, copies, n_groups, -1).any(-1).any(1).tolist()
+        if self.per_region:  # row s * G + g acts for group g of seed s
+            flat = obs.reshape(n_seeds * n_groups, -1, obs.shape[-1])
+            out = self._act(self.rows, flat)
+        else:  # row s acts for every group of seed s
+            flat = obs.reshape(n_seeds, -1, obs.shape[-1])
+            out = self._act(self.rows, flat)
+        unit = (copies, 1) if copies > 1 else (1,)  # the plain env's shape per group
+        out = out.reshape(n_seeds, n_groups, *unit, out.shape[-1])
+        actions = torch.zeros_like(out)
+        for s in tr.running():
+            policy = self.policies[s]
+            torch.set_rng_state(tr.rng[s])
+            for gi, noise in enumerate(policy.noise):
+                if active[s][gi]:
+                    a = out[s, gi]
+                    actions[s, gi] = a if noise is None else noise._add_noise(a)
+                elif noise is not None:  # the discarded draw of ActiveGroupPolicy
+                    shape = out[s, gi].shape
+                    torch.normal(
+                        mean=noise.mean.expand(shape).to(out.dtype),
+                        std=noise.std.expand(shape).to(out.dtype),
+                    )
+            tr.rng[s] = torch.get_rng_state()
+        # (S, G, [E,] 1, m) -> every group's (S * E, 1, m)
+        actions = actions.reshape(n_seeds, n_groups, copies, 1, -1).transpose(0, 1)
+        for gi, g in enumerate(groups):
+            tensordict.set((g, "action"), actions[gi].reshape(n_seeds * copies, 1, -1))
         return tensordict
 
 
@@ -412,6 +489,9 @@ class _Lockstep:
             self.rng.append(torch.get_rng_state())
         self.seeds = [_Seed(s) for s in seeds]
         self._loss = _vmapped_loss(self.cores[0].losses[0], self.cores[0].loss_terms)
+        #: the collection policy over all seeds at once, where it applies (the subclasses
+        #: set it once their parameter rows exist)
+        self.batched_policy: _BatchedActing | None = None
         self.start = time.perf_counter()
         self.eval_time = 0.0
         self.episodes = self.steps = 0
@@ -578,6 +658,9 @@ class _StackedLockstep(_Lockstep):
         # each seed's own modules view its slice: acting, evaluation and the returned
         # state dicts see every update without a copy
         _alias_rows([c.losses[0] for c in self.cores], self.stacked)
+        if _BatchedActing.applies(self):
+            rows = self.stacked["actor_network_params"].detach()
+            self.batched_policy = _BatchedActing(self, rows, per_region=False)
         capacity = min(int(config.buffer_size), self.total_frames)
         self.replay = StackedReplay(len(self.seeds), capacity)
 
@@ -684,6 +767,9 @@ class _PerLearnerLockstep(_Lockstep):
         self.master = TensorDict.from_modules(*losses).detach()
         keys = list(self.master.keys(True, True))
         _alias_rows(losses, self.master)
+        if _BatchedActing.applies(self) and n == len(self.groups):
+            rows = self.master["actor_network_params"]
+            self.batched_policy = _BatchedActing(self, rows, per_region=True)
         first = TensorDict.from_module(losses[0])
         self._trainable = [k for k in keys if isinstance(first.get(k), nn.Parameter)]
         # The two optimisers of every learner (actor, critic), as DDPGCore.make_optimizers.
