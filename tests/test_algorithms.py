@@ -383,3 +383,101 @@ def test_active_group_policy_writes_zeros_for_inactive_groups():
     env.step(td)  # the env accepts the layout
     with pytest.raises(ValueError, match="policy_groups"):
         SMADDPGConfig(policy_groups="some")
+
+
+# ---- learning-rate schedule and critic activation ---------------------------------------
+@pytest.mark.parametrize(
+    ("field", "value"),
+    [
+        ("lr_schedule", "step"),
+        ("lr_final", -0.1),
+        ("lr_final", 1.5),
+        ("critic_activation", "gelu"),
+    ],
+)
+def test_schedule_and_activation_validation_names_field_and_value(field, value):
+    with pytest.raises(ValueError, match=rf"{field}.*{value!r}".replace("(", r"\(")):
+        SMADDPGConfig(**{field: value})
+
+
+def test_schedule_and_activation_defaults_are_table_i():
+    for cls in (DDPGConfig, SMADDPGConfig, IDDPGConfig):
+        cfg = cls()
+        assert (cfg.lr_schedule, cfg.critic_activation) == ("constant", "relu"), cls
+    critic = SMADDPG(load_system("FO-v0"), SMADDPGConfig()).losses[0].value_network.module
+    assert critic.activation == "relu"
+    assert any(isinstance(m, torch.nn.ReLU) for m in critic.net.modules())
+
+
+def test_lr_factor_shapes():
+    from switched_marl.algorithms.ddpg import lr_factor
+
+    assert lr_factor("constant", 0.7, 0.0) == 1.0
+    assert lr_factor("linear", 0.0, 0.1) == 1.0
+    assert lr_factor("linear", 0.5, 0.0) == pytest.approx(0.5)
+    assert lr_factor("linear", 1.0, 0.1) == pytest.approx(0.1)
+    assert lr_factor("cosine", 0.5, 0.0) == pytest.approx(0.5)
+    assert lr_factor("cosine", 1.0, 0.2) == pytest.approx(0.2)
+    assert lr_factor("cosine", 0.25, 0.0) == pytest.approx((1 + math.cos(math.pi / 4)) / 2)
+
+
+@pytest.mark.parametrize("schedule", ["linear", "cosine"])
+def test_lr_schedule_follows_training_progress(schedule):
+    """Before each batch's updates every optimiser's lr = initial * f(frames before / total)."""
+    from switched_marl.algorithms.ddpg import lr_factor
+
+    overrides = {"frames_per_batch": 100, "lr_schedule": schedule, "lr_final": 0.1}
+    seen: list[tuple[float, list[float]]] = []
+
+    class Spy(SMADDPG):
+        def observe(self, batch):
+            out = super().observe(batch)
+            lrs = [g["lr"] for opts in self.optimizers for o in opts for g in o.param_groups]
+            seen.append((self.frames_seen - batch.numel(), lrs))
+            return out
+
+    system = load_system("FO-v0")
+    torch.manual_seed(0)
+    algo = Spy(system, SMADDPGConfig(**overrides))
+    train_cfg = {"episodes": 4, "eval_every": 0, "num_envs": 2}
+    result = train("FO-v0", "smaddpg", seed=0, train_overrides=train_cfg, algorithm=algo)
+    assert result.summary["status"] == "completed"
+    assert algo.total_frames == 400 and [f for f, _ in seen] == [0, 200]
+    for frames, lrs in seen:
+        k = lr_factor(schedule, frames / 400, 0.1)
+        assert lrs == pytest.approx([1e-4 * k, 2e-4 * k] * 2)
+    assert seen[1][1][0] < 1e-4  # the second batch really ran at a lower rate
+
+
+def test_lr_schedule_needs_the_budget_and_constant_is_untouched():
+    system = load_system("FO-v0")
+    algo = SMADDPG(system, SMADDPGConfig(lr_schedule="linear"))
+    with pytest.raises(RuntimeError, match="set_training_budget"):
+        algo.apply_lr_schedule()
+    const = SMADDPG(system, SMADDPGConfig())
+    assert const.apply_lr_schedule() == 1.0
+    assert all("initial_lr" not in g for o in const.optimizers[0] for g in o.param_groups)
+
+
+def test_constant_schedule_is_bitwise_the_default_run():
+    kw = {"seed": 2, "train_overrides": TINY}
+    base = train("FO-v0", "smaddpg", overrides={"batch_size": 16}, **kw)
+    same = train(
+        "FO-v0", "smaddpg", overrides={"batch_size": 16, "lr_final": 0.3}, **kw
+    )  # lr_final is ignored by the default "constant" schedule
+    assert [r["J"] for r in base.curve] == [r["J"] for r in same.curve]
+    a, b = base.algorithm.state_dicts(), same.algorithm.state_dicts()
+    assert all(torch.equal(a[k][n], b[k][n]) for k in a for n in a[k])
+
+
+@pytest.mark.parametrize(("name", "cls"), [("elu", torch.nn.ELU), ("silu", torch.nn.SiLU)])
+def test_critic_activation_is_used(name, cls):
+    overrides = {"critic_activation": name, "critic_advantage": 0.05, "batch_size": 16}
+    result = train("FO-v0", "smaddpg", seed=0, train_overrides=TINY, overrides=overrides)
+    assert result.summary["status"] == "completed"
+    critic = result.algorithm.losses[0].value_network.module
+    for mlp in (critic.net, critic.value_net):
+        kinds = {type(m) for m in mlp.modules()}
+        assert cls in kinds and torch.nn.ReLU not in kinds
+    actor_kinds = {type(m) for m in result.algorithm.actors[0].modules()}
+    assert torch.nn.ReLU in actor_kinds and cls not in actor_kinds  # the actor keeps ReLU

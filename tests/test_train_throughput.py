@@ -207,10 +207,11 @@ def test_lockstep_early_stops_and_random_x0_match_plain(float64: Any) -> None:
         ("smaddpg", {"bootstrap": "next_region"}),
         ("smaddpg", {"bootstrap": "own"}),
         ("iddpg", {}),
+        ("smaddpg", {"policy_groups": "all"}),  # per-seed policy calls, not batched acting
     ],
 )
 def test_lockstep_per_region_learners_match_plain(
-    algo: str, overrides: dict[str, Any], float64: Any
+    algo: str, overrides: dict[str, Any], float64: Any, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     """SMADDPG / IDDPG in lockstep: only each seed's acting learners update (their own
     Adam and targets), in the plain order; every learner of every seed matches, with
@@ -224,7 +225,16 @@ def test_lockstep_per_region_learners_match_plain(
         "overrides": {**_PINNED, **overrides},
         "train_overrides": {**_PINNED_TRAIN, "random_x0": True},
     }
+    from switched_marl.algorithms import lockstep
+
+    calls = []
+    batched = lockstep._BatchedActing.__call__
+    monkeypatch.setattr(
+        lockstep._BatchedActing, "__call__", lambda self, td: calls.append(1) or batched(self, td)
+    )
     lock = train_lockstep("FO-v0", algo, seeds=seeds, **kw)
+    # the default policy runs every seed's actors in one batched call
+    assert bool(calls) == (overrides.get("policy_groups", "active") == "active")
     plain = [train("FO-v0", algo, seed=s, logger=None, **kw) for s in seeds]
     for a, b in zip(lock, plain, strict=True):
         assert b.summary["status"] == "completed"
@@ -241,6 +251,8 @@ def test_lockstep_per_region_learners_match_plain(
         ("ddpg", {}),
         ("smaddpg", {}),
         ("iddpg", {}),
+        ("ddpg", {"lr_schedule": "cosine", "lr_final": 0.2}),
+        ("smaddpg", {"lr_schedule": "linear", "lr_final": 0.0}),
     ],
 )
 def test_lockstep_with_env_copies_matches_plain(

@@ -198,6 +198,7 @@ def write_report(
         "actor_hidden", "critic_hidden", "batch_size", "actor_lr", "critic_lr", "noise",
         "tau", "gamma", "bootstrap", "transitions", "frames_per_batch", "updates_per_step",
         "warmup", "normalize_inputs", "value_scale", "value_max", "critic_advantage",
+        "lr_schedule", "lr_final", "critic_activation",
     )  # fmt: skip
     lines += ["", "Configs (from the presets plus the command's overrides):", ""]
     seen: set[tuple[str, str]] = set()

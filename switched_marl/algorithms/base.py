@@ -7,6 +7,8 @@ How the runner drives an algorithm (``switched_marl.algorithms.runner``)::
 
     config = Algo.config_class(**preset_overrides)        # a dataclass, defaults documented
     algo = Algo(system, config, seed=seed)                # torch is seeded before this call
+    algo.set_training_budget(total_frames)                # optional (if defined): the run's
+                                                          #   env frames, for schedules
     policy = algo.exploration_policy(env)                 # goes into torchrl's Collector
     for batch in Collector(env, policy, frames_per_batch=config.frames_per_batch, ...):
         metrics = algo.observe(batch)                     # store transitions and update

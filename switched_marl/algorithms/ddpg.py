@@ -47,14 +47,16 @@ from torchrl.modules import AdditiveGaussianModule
 from torchrl.objectives import DDPGLoss, LossModule, SoftUpdate
 
 from switched_marl.algorithms.base import AlgorithmConfig, TrainingStopped
-from switched_marl.algorithms.networks import Affine, make_actor, make_critic
+from switched_marl.algorithms.networks import ACTIVATIONS, Affine, make_actor, make_critic
 from switched_marl.algorithms.transitions import TransitionBuilder, read_steps
 from switched_marl.systems import SwitchedSystem
 
 __all__ = [
     "ADAM_IMPLS",
+    "CRITIC_ACTIVATIONS",
     "DDPG",
     "IDDPG",
+    "LR_SCHEDULES",
     "SMADDPG",
     "ActiveGroupPolicy",
     "DDPGConfig",
@@ -64,11 +66,33 @@ __all__ = [
     "ListSoftUpdate",
     "SMADDPGConfig",
     "input_maps",
+    "lr_factor",
     "resolve_value_scale",
 ]
 
 #: Values of ``DDPGConfig.adam_impl``.
 ADAM_IMPLS = ("for_loop", "foreach", "fused")
+#: Values of ``DDPGConfig.lr_schedule``.
+LR_SCHEDULES = ("constant", "linear", "cosine")
+#: Values of ``DDPGConfig.critic_activation``.
+CRITIC_ACTIVATIONS = tuple(ACTIVATIONS)
+
+
+def lr_factor(schedule: str, progress: float, final: float) -> float:
+    """The learning-rate multiplier of ``schedule`` at training ``progress`` in ``[0, 1]``.
+
+    ``"constant"``: 1. ``"linear"``: ``1 - (1 - final) * p``. ``"cosine"``:
+    ``final + (1 - final) * (1 + cos(pi p)) / 2``. Both go from 1 at ``p = 0`` to
+    ``final`` at ``p = 1``; ``p`` is clipped to ``[0, 1]``.
+    """
+    if schedule == "constant":
+        return 1.0
+    p = min(max(float(progress), 0.0), 1.0)
+    if schedule == "linear":
+        return 1.0 - (1.0 - final) * p
+    if schedule == "cosine":
+        return final + (1.0 - final) * 0.5 * (1.0 + math.cos(math.pi * p))
+    raise ValueError(f"lr_schedule must be one of {LR_SCHEDULES}, got {schedule!r}")
 
 
 @dataclass
@@ -130,6 +154,25 @@ class DDPGConfig(AlgorithmConfig):
             ~1 ulp per step, and the closed training loop amplifies that; measured on
             FO DDPG 256x256, parameters 8e-3 apart after 337 updates). Speed:
             ``benchmarks/results/perf/train_throughput.md``.
+        lr_schedule: how both learning rates of every learner follow the training
+            progress ``p`` (the fraction of the run's env frames collected before the
+            current batch, as SB3's ``progress_remaining = 1 - p``): ``"constant"``
+            (default, Table I), ``"linear"`` or ``"cosine"`` from the configured rate at
+            ``p = 0`` to ``lr_final`` times it at ``p = 1`` (:func:`lr_factor`). Before
+            every collected batch's updates each optimiser's ``param_group["lr"]`` is set
+            to its initial rate times the factor. Needs the run's frame budget, given by
+            the runner through :meth:`DDPGCore.set_training_budget`. Not in the paper.
+            Measured on FO-v0 (3 seeds, ``lr_final = 0``,
+            ``benchmarks/results/perf/quality_fo_screening.md``): no gain, it freezes
+            whichever local optimum a run is in near the end, hence off.
+        lr_final: the learning rates at the end of a non-constant ``lr_schedule``, as a
+            fraction of the initial ones (in ``[0, 1]``; ignored by ``"constant"``).
+        critic_activation: the critic's hidden activation: ``"relu"`` (default, Table I),
+            ``"elu"``, ``"silu"``, ``"tanh"`` or ``"softplus"``. A ReLU critic is
+            piecewise linear in the action, so its greedy action can sit on a kink; the
+            smooth ones give a smooth ``dQ/du``. Measured on FO-v0 (3 seeds, same file):
+            SiLU (SMADDPG) and ELU (DDPG) runs converge smoothly but to policies that
+            never switch or switch too early; no gain, hence ReLU.
         policy_groups: which groups' actions the collection policy computes at each
             step: ``"active"`` (default; only the groups that are the active region in
             at least one env copy of the batch; the others' action entries are zeros,
@@ -162,6 +205,9 @@ class DDPGConfig(AlgorithmConfig):
     critic_advantage: float = 0.0
     adam_impl: str = "foreach"
     policy_groups: str = "active"
+    lr_schedule: str = "constant"
+    lr_final: float = 0.0
+    critic_activation: str = "relu"
 
     def __post_init__(self) -> None:
         choices = {
@@ -170,6 +216,8 @@ class DDPGConfig(AlgorithmConfig):
             "bootstrap": ("own", "next_region"),
             "adam_impl": ADAM_IMPLS,
             "policy_groups": ("all", "active"),
+            "lr_schedule": LR_SCHEDULES,
+            "critic_activation": CRITIC_ACTIVATIONS,
         }
         for name, allowed in choices.items():
             if getattr(self, name) not in allowed:
@@ -181,6 +229,8 @@ class DDPGConfig(AlgorithmConfig):
             raise ValueError(f"gamma must be in (0, 1], got {self.gamma!r}")
         if not 0.0 < self.tau <= 1.0:
             raise ValueError(f"tau must be in (0, 1], got {self.tau!r}")
+        if not 0.0 <= self.lr_final <= 1.0:
+            raise ValueError(f"lr_final must be in [0, 1], got {self.lr_final!r}")
         if self.critic_advantage < 0:
             raise ValueError(f"critic_advantage must be >= 0, got {self.critic_advantage!r}")
         if self.value_scale < 0:
@@ -429,6 +479,7 @@ class DDPGCore:
                 copy.deepcopy(act_norm),
                 self.value_scale,
                 config.critic_advantage,
+                activation=getattr(config, "critic_activation", "relu"),
             )
             loss = self.make_loss(actor, critic, i)
             self.losses.append(loss)
@@ -443,6 +494,9 @@ class DDPGCore:
         n = len(self.agent_names)
         self._counts = {k: [0] * n for k in ("turns", "transitions", "updates", "skipped_updates")}
         self._carry = [0.0] * n
+        #: Env frames collected so far and the run's total (see ``set_training_budget``).
+        self.frames_seen = 0
+        self.total_frames: int | None = None
 
     # ---- the objective (override in variants) -------------------------------------
     def make_loss(self, actor: TensorDictModule, critic: TensorDictModule, index: int) -> Any:
@@ -511,8 +565,53 @@ class DDPGCore:
             out[sel] = self.actors[j].module(observation[sel])
         return out
 
+    def set_training_budget(self, total_frames: int) -> None:
+        """The run's total env frames (all env copies), for a progress-driven ``lr_schedule``.
+
+        The runner calls this once, before the first batch (an optional extension of the
+        protocol: a driver that does not call it can only train ``lr_schedule="constant"``).
+        """
+        if int(total_frames) < 1:
+            raise ValueError(f"total_frames must be >= 1, got {total_frames!r}")
+        self.total_frames = int(total_frames)
+
+    def progress(self) -> float:
+        """Training progress ``frames_seen / total_frames`` (0 without a budget)."""
+        if not self.total_frames:
+            return 0.0
+        return min(self.frames_seen / self.total_frames, 1.0)
+
+    def apply_lr_schedule(self) -> float:
+        """Set every optimiser's learning rates from ``lr_schedule`` at :meth:`progress`.
+
+        Each ``param_group["lr"] = param_group["initial_lr"] * lr_factor(...)``; the
+        initial rate is recorded at the first call (as torch's lr schedulers do). Does
+        nothing for ``"constant"`` (bitwise the unscheduled run). Returns the factor.
+        """
+        schedule = getattr(self.config, "lr_schedule", "constant")
+        if schedule == "constant":
+            return 1.0
+        if self.total_frames is None:
+            raise RuntimeError(
+                f"lr_schedule={schedule!r} needs the run's frame budget: call "
+                "set_training_budget(total_frames) before the first batch"
+            )
+        factor = lr_factor(schedule, self.progress(), self.config.lr_final)
+        for opts in self.optimizers:
+            for opt in opts:
+                for group in opt.param_groups:
+                    group.setdefault("initial_lr", group["lr"])
+                    group["lr"] = group["initial_lr"] * factor
+        return factor
+
     def observe(self, batch: TensorDictBase) -> dict[str, float]:
-        """Store the batch's transitions, then run the configured updates."""
+        """Store the batch's transitions, then run the configured updates.
+
+        The learning rates are first set from ``lr_schedule`` at the progress before this
+        batch (:meth:`apply_lr_schedule`), then ``frames_seen`` counts the batch.
+        """
+        self.apply_lr_schedule()
+        self.frames_seen += batch.numel()
         turns = self.store(batch)
         sums: dict[str, float] = {}
         n_updates = 0

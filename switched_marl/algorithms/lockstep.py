@@ -469,6 +469,7 @@ class _Lockstep:
             random.seed(seed)
             torch.manual_seed(seed)
             core = cls(system, config, seed=seed)
+            core.set_training_budget(self.total_frames)  # as runner._run: lr schedules
             env1 = make_env(
                 system.id,
                 "native",
@@ -594,6 +595,9 @@ class _Lockstep:
                         self.finish(s, "diverged", message, meta)
                 if not self.running():
                     break
+                for s in self.running():  # as DDPGCore.observe, before the batch's updates
+                    self.cores[s].apply_lr_schedule()
+                    self.cores[s].frames_seen += self.frames
                 self.observe(batch, meta)
                 if not self.running():
                     break
@@ -666,6 +670,12 @@ class _StackedLockstep(_Lockstep):
 
     def observe(self, batch: TensorDictBase, meta: dict[str, Any]) -> None:
         """Store every copy's transitions, then run the planned updates of all seeds."""
+        # the learning rates the seeds' own optimisers were given (DDPGCore.apply_lr_schedule;
+        # the seeds are in step, so one rate per network)
+        rates = self.cores[self.running()[0]].optimizers[0]
+        for opt, own in zip(self.optimizers, rates, strict=True):
+            for group in opt.param_groups:
+                group["lr"] = own.param_groups[0]["lr"]
         steps = read_steps(batch, self.groups)
         n_seeds, frames = len(self.seeds), self.frames
         # "step" transitions: one per step and copy, copy-major, so seed s's E x F are a
@@ -885,7 +895,7 @@ class _PerLearnerLockstep(_Lockstep):
             self.rng[s] = torch.get_rng_state()
         row_index = torch.tensor(rows)
         sample = self.replay.gather(index, row_index)
-        params = self.master[row_index]
+        params = self.master.apply(lambda t: t.index_select(0, row_index), batch_size=[len(rows)])
         for key in self._trainable:
             params.get(key).requires_grad_(True)
         if self._given:

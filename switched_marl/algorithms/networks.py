@@ -1,7 +1,8 @@
 """Actor and critic networks of the DDPG agents (the paper's Section V architecture).
 
 - Actor: ReLU hidden layers, tanh output scaled affinely to the card's control bounds.
-- Critic: ReLU hidden layers on ``[observation, action]`` and a **linear** output. The
+- Critic: ReLU hidden layers (Table I; ``critic_activation`` offers smooth ones) on
+  ``[observation, action]`` and a **linear** output. The
   paper's Table I gives the critic a ReLU output, but every return here is negative
   (reward = -L dt), which a ReLU output cannot represent; this is a documented deviation.
 
@@ -24,7 +25,24 @@ from tensordict.nn import TensorDictModule
 from torch import nn
 from torchrl.modules import MLP
 
-__all__ = ["Affine", "Critic", "ScaledTanh", "make_actor", "make_critic"]
+__all__ = ["ACTIVATIONS", "Affine", "Critic", "ScaledTanh", "make_actor", "make_critic"]
+
+#: Hidden activations a critic may use (``DDPGConfig.critic_activation``); ReLU is Table I.
+ACTIVATIONS: dict[str, type[nn.Module]] = {
+    "relu": nn.ReLU,
+    "elu": nn.ELU,
+    "silu": nn.SiLU,
+    "tanh": nn.Tanh,
+    "softplus": nn.Softplus,
+}
+
+
+def activation_class(name: str) -> type[nn.Module]:
+    """The ``nn.Module`` class of the activation ``name`` (a key of :data:`ACTIVATIONS`)."""
+    try:
+        return ACTIVATIONS[name]
+    except KeyError:
+        raise ValueError(f"activation must be one of {tuple(ACTIVATIONS)}, got {name!r}") from None
 
 
 class ScaledTanh(nn.Module):
@@ -65,12 +83,14 @@ class Critic(nn.Module):
 
     Args:
         obs_dim, action_dim: input sizes.
-        hidden: hidden layer widths (ReLU).
+        hidden: hidden layer widths.
         obs_norm, action_norm: fixed input maps (identity when None).
         value_scale: the linear output is multiplied by this constant.
         advantage_scale: 0 (default): one MLP on ``[o, u]`` (Table I). ``c > 0``:
             ``Q = value_scale * (V(o) + c * A(o, u))`` with a second MLP ``V`` of the same
             widths on the observation alone (an advantage decomposition; see DDPGConfig).
+        activation: the hidden activation of both MLPs, a key of :data:`ACTIVATIONS`
+            (default ``"relu"``, Table I).
     """
 
     def __init__(
@@ -82,13 +102,16 @@ class Critic(nn.Module):
         action_norm: Affine | None = None,
         value_scale: float = 1.0,
         advantage_scale: float = 0.0,
+        activation: str = "relu",
     ) -> None:
         super().__init__()
+        act = activation_class(activation)
+        self.activation = activation
         self.net = MLP(
             in_features=obs_dim + action_dim,
             out_features=1,
             num_cells=list(hidden),
-            activation_class=nn.ReLU,
+            activation_class=act,
         )
         self.obs_norm = obs_norm if obs_norm is not None else nn.Identity()
         self.action_norm = action_norm if action_norm is not None else nn.Identity()
@@ -100,7 +123,7 @@ class Critic(nn.Module):
                 in_features=obs_dim,
                 out_features=1,
                 num_cells=list(hidden),
-                activation_class=nn.ReLU,
+                activation_class=act,
             )
 
     def forward(self, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
@@ -144,10 +167,20 @@ def make_critic(
     action_norm: Affine | None = None,
     value_scale: float = 1.0,
     advantage_scale: float = 0.0,
+    activation: str = "relu",
 ) -> TensorDictModule:
     """Critic ``("observation", "action") -> "state_action_value"`` (linear output)."""
     return TensorDictModule(
-        Critic(obs_dim, action_dim, hidden, obs_norm, action_norm, value_scale, advantage_scale),
+        Critic(
+            obs_dim,
+            action_dim,
+            hidden,
+            obs_norm,
+            action_norm,
+            value_scale,
+            advantage_scale,
+            activation=activation,
+        ),
         in_keys=["observation", "action"],
         out_keys=["state_action_value"],
     )

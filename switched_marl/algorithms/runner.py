@@ -307,11 +307,14 @@ def _run(
     )
     frames = int(config.frames_per_batch) * n_envs
     total = -(-train_cfg.episodes // n_envs) * n_envs * system.horizon
+    total_frames = -(-total // frames) * frames
+    if hasattr(algorithm, "set_training_budget"):  # optional: progress-driven schedules
+        algorithm.set_training_budget(total_frames)
     collector = Collector(
         env,
         algorithm.exploration_policy(env),
         frames_per_batch=frames,
-        total_frames=-(-total // frames) * frames,
+        total_frames=total_frames,
         auto_register_policy_transforms=False,
     )
     curve: list[dict[str, Any]] = []
