@@ -481,3 +481,170 @@ def test_critic_activation_is_used(name, cls):
         assert cls in kinds and torch.nn.ReLU not in kinds
     actor_kinds = {type(m) for m in result.algorithm.actors[0].modules()}
     assert torch.nn.ReLU in actor_kinds and cls not in actor_kinds  # the actor keeps ReLU
+
+
+# ---- env layouts and OU exploration -------------------------------------------------------
+class _PerAgentSMADDPG(SMADDPG):
+    """SMADDPG on the env layout of one group per region (the wrapper's default map)."""
+
+    group_map = "one_group_per_agent"
+
+
+class _PerAgentDDPG(DDPG):
+    group_map = "one_group_per_agent"
+
+
+class _PerAgentIDDPG(IDDPG):
+    group_map = "one_group_per_agent"
+
+
+def _state_dicts_equal(a, b) -> None:
+    sa, sb = a.algorithm.state_dicts(), b.algorithm.state_dicts()
+    assert sa.keys() == sb.keys()
+    for key in sa:
+        for name in sa[key]:
+            assert torch.equal(sa[key][name], sb[key][name]), (key, name)
+
+
+@pytest.mark.parametrize(
+    ("env_id", "stacked", "per_agent"),
+    [
+        ("FO-v0", SMADDPG, _PerAgentSMADDPG),
+        ("FO-v0", DDPG, _PerAgentDDPG),
+        ("MR-v0", IDDPG, _PerAgentIDDPG),
+    ],
+)
+def test_stacked_layout_is_the_per_agent_run(env_id, stacked, per_agent):
+    """The built-in default (one stacked group) trains exactly as one group per region.
+
+    Unbatched with N * m < 16 noise values per step, torch draws the stacked layout's one
+    (N, m) Gaussian sample value by value, as the per-agent layout's N draws: so the
+    runs are bitwise the same (the paper regime's runs in the results stores stay valid).
+    """
+    assert stacked.group_map == "all_in_one_group"
+    over = {"batch_size": 16, "actor_hidden": [16], "critic_hidden": [16]}
+    kw = {"seed": 3, "overrides": over, "train_overrides": {**TINY, "random_x0": True}}
+    a, b = train(env_id, stacked, **kw), train(env_id, per_agent, **kw)
+    assert a.summary["updates"] > 0
+    assert a.summary["agents"] == b.summary["agents"]
+    assert [r["J"] for r in a.curve] == [r["J"] for r in b.curve]
+    _state_dicts_equal(a, b)
+
+
+def test_stacked_policy_writes_only_active_agents_then_noise():
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    from switched_marl.algorithms.ddpg import StackedGroupPolicy
+    from switched_marl.algorithms.runner import make_env
+
+    system = load_system("MR-v0")
+    torch.manual_seed(0)
+    algo = SMADDPG(system, SMADDPGConfig(policy_groups="active"))
+    env = make_env(
+        "MR-v0", "native", batch_size=(3,), seed=0, random_x0=True, group_map="all_in_one_group"
+    )
+    policy = algo.exploration_policy(env)
+    assert isinstance(policy, StackedGroupPolicy)
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        td = policy(env.reset())
+    mask, action = td["agents", "mask"], td["agents", "action"]
+    assert action.shape == (3, 4, 1)
+    used = mask.any(0)
+    assert bool(used.any())
+    for i in range(4):
+        if used[i]:
+            expected = algo.actors[i].module(td["agents", "observation"][:, i])
+            assert torch.equal(action[:, i], expected)
+        else:
+            assert torch.equal(action[:, i], torch.zeros_like(action[:, i]))
+    td = policy(env.reset())  # exploration: every column gets its noise
+    assert bool((td["agents", "action"] != 0).all())
+    env.step(td)  # the env accepts the layout
+
+
+def _ou_core(**kw):
+    system = load_system("FO-v0")
+    torch.manual_seed(0)
+    return SMADDPG(system, SMADDPGConfig(exploration="ou", noise=0.05, **kw))
+
+
+def test_ou_exploration_is_time_correlated_and_restarts_each_episode():
+    from torchrl.collectors import Collector
+    from torchrl.envs import Compose, TransformedEnv
+
+    from switched_marl.algorithms.runner import make_env
+
+    def noise_of(core, transforms):
+        env = make_env("FO-v0", batch_size=(4,), seed=0, group_map="all_in_one_group")
+        if transforms:
+            env = TransformedEnv(env, Compose(*transforms))
+        col = Collector(
+            env,
+            core.exploration_policy(env),
+            frames_per_batch=800,
+            total_frames=800,
+            auto_register_policy_transforms=False,
+        )
+        batch = next(iter(col))
+        col.shutdown()
+        obs = batch["agents", "observation"][..., 0, :]  # R1's column: R1 acts from x0 = 2
+        with torch.no_grad():
+            det = core.actors[0].module(obs)
+        return (batch["agents", "action"][..., 0, :] - det)[..., 0], batch
+
+    ou = _ou_core()
+    assert [type(t).__name__ for t in ou.env_transforms()] == ["InitTracker"]
+    n, batch = noise_of(ou, ou.env_transforms())
+    lag1 = torch.corrcoef(torch.stack([n[:, :-1].flatten(), n[:, 1:].flatten()]))[0, 1]
+    assert lag1 > 0.9
+    # sigma = 0.05 * 20 = 1: one step of the process from 0 has std sigma sqrt(dt) = 0.1,
+    # so the first noise of each episode (steps 0 and 100, where is_init is set) is small,
+    # while it has wandered off by the end of the episode
+    starts = batch["is_init"][..., 0]
+    assert bool(starts[:, 0].all()) and bool(starts[:, 100].all()) and int(starts.sum()) == 8
+    first = n[:, [0, 100]].abs()
+    late = n[:, 60:100].abs().mean()
+    assert float(first.max()) < 0.5 and float(late) > 2 * float(first.mean())
+    gauss = SMADDPG(load_system("FO-v0"), SMADDPGConfig(noise=0.05))
+    g, _ = noise_of(gauss, gauss.env_transforms())
+    assert gauss.env_transforms() == []
+    lag1_g = torch.corrcoef(torch.stack([g[:, :-1].flatten(), g[:, 1:].flatten()]))[0, 1]
+    assert abs(float(lag1_g)) < 0.2
+
+
+def test_ou_training_is_deterministic_and_policy_groups_agree():
+    over = {
+        "exploration": "ou",
+        "noise": 0.1,
+        "batch_size": 16,
+        "actor_hidden": [16],
+        "critic_hidden": [16],
+    }
+    kw = {"seed": 4, "train_overrides": {**TINY, "random_x0": True}}
+    runs = [
+        train("MR-v0", "smaddpg", overrides={**over, "policy_groups": pg}, **kw)
+        for pg in ("all", "active", "active")
+    ]
+    assert runs[0].summary["updates"] > 0
+    _state_dicts_equal(runs[0], runs[1])
+    _state_dicts_equal(runs[1], runs[2])
+    gauss = train("MR-v0", "smaddpg", overrides={**over, "exploration": "gaussian"}, **kw)
+    assert gauss.curve[-1]["J"] != runs[0].curve[-1]["J"]
+
+
+def test_ou_exploration_needs_the_stacked_layout_and_valid_settings():
+    from switched_marl.algorithms.lockstep import lockstep_unsupported
+    from switched_marl.algorithms.runner import make_env
+
+    system = load_system("FO-v0")
+    core = _PerAgentSMADDPG(system, SMADDPGConfig(exploration="ou"))
+    env = make_env("FO-v0", group_map="one_group_per_agent")
+    with pytest.raises(ValueError, match="stacked env layout"):
+        core.exploration_policy(env)
+    with pytest.raises(ValueError, match="exploration"):
+        SMADDPGConfig(exploration="brownian")
+    with pytest.raises(ValueError, match="ou_theta"):
+        SMADDPGConfig(exploration="ou", ou_theta=0.0)
+    why = lockstep_unsupported(SMADDPG, SMADDPGConfig(exploration="ou"), None)
+    assert why is not None and "exploration" in why
+    assert lockstep_unsupported(SMADDPG, SMADDPGConfig(), None) is None

@@ -7,6 +7,9 @@ How the runner drives an algorithm (``switched_marl.algorithms.runner``)::
 
     config = Algo.config_class(**preset_overrides)        # a dataclass, defaults documented
     algo = Algo(system, config, seed=seed)                # torch is seeded before this call
+    env = make_env(id, group_map=Algo.group_map)          # optional class attribute, default
+                                                          #   "one_group_per_agent"
+    env = TransformedEnv(env, *algo.env_transforms())     # optional (if defined and non-empty)
     algo.set_training_budget(total_frames)                # optional (if defined): the run's
                                                           #   env frames, for schedules
     policy = algo.exploration_policy(env)                 # goes into torchrl's Collector
@@ -17,10 +20,15 @@ How the runner drives an algorithm (``switched_marl.algorithms.runner``)::
     algo.agent_stats(); algo.state_dicts()                # reported and saved
 
 The env is any TorchRL env with the layout of ``PettingZooWrapper(aec_env(id),
-use_mask=True, categorical_actions=False)``: one group per region (named as the region),
+use_mask=True, categorical_actions=False, group_map=...)``. With the default group map
+(``"one_group_per_agent"``): one group per region (named as the region),
 ``(g, "observation")`` = float32 ``[x, t]``, ``(g, "mask")`` marking the acting region,
 ``(g, "action")`` written by the policy for every group, ``("next", g, "reward")`` the team
-reward ``-L dt``, and root ``("next", "done")`` at the horizon.
+reward ``-L dt``, and root ``("next", "done")`` at the horizon. With
+``group_map = "all_in_one_group"`` (TorchRL's ``MarlGroupMapType.ALL_IN_ONE_GROUP``, which
+the built-in algorithms ask for) the same entries live in one group with an agent
+dimension, agent i = region i (``switched_marl.algorithms.transitions.EnvLayout`` reads
+either).
 """
 
 from __future__ import annotations

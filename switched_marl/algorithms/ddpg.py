@@ -11,7 +11,8 @@ IDDPG      per_region    own_turn     own
 Each learner is TorchRL's ``DDPGLoss`` (actor, critic, target copies of both), its own
 ``TensorDictReplayBuffer`` over a ``LazyTensorStorage``, ``SoftUpdate`` target tracking and
 two Adam optimisers. Exploration is TorchRL's ``AdditiveGaussianModule`` with a standard
-deviation of ``noise`` times the control range.
+deviation of ``noise`` times the control range, or (``exploration = "ou"``) TorchRL's
+``OrnsteinUhlenbeckProcessModule``, the time-correlated noise of the original DDPG paper.
 
 The paper's Algorithm 1 (SMADDPG): at each step only the agent of the active region acts,
 stores the transition in its own buffer and updates. Here, after each collected batch
@@ -43,18 +44,19 @@ from tensordict.nn import TensorDictModule, TensorDictModuleBase, TensorDictSequ
 from torch import nn
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.envs.utils import ExplorationType, exploration_type
-from torchrl.modules import AdditiveGaussianModule
+from torchrl.modules import AdditiveGaussianModule, OrnsteinUhlenbeckProcessModule
 from torchrl.objectives import DDPGLoss, LossModule, SoftUpdate
 
 from switched_marl.algorithms.base import AlgorithmConfig, TrainingStopped
 from switched_marl.algorithms.networks import ACTIVATIONS, Affine, make_actor, make_critic
-from switched_marl.algorithms.transitions import TransitionBuilder, read_steps
+from switched_marl.algorithms.transitions import EnvLayout, TransitionBuilder, read_steps
 from switched_marl.systems import SwitchedSystem
 
 __all__ = [
     "ADAM_IMPLS",
     "CRITIC_ACTIVATIONS",
     "DDPG",
+    "EXPLORATIONS",
     "IDDPG",
     "LR_SCHEDULES",
     "SMADDPG",
@@ -65,6 +67,7 @@ __all__ = [
     "IDDPGConfig",
     "ListSoftUpdate",
     "SMADDPGConfig",
+    "StackedGroupPolicy",
     "input_maps",
     "lr_factor",
     "resolve_value_scale",
@@ -76,6 +79,8 @@ ADAM_IMPLS = ("for_loop", "foreach", "fused")
 LR_SCHEDULES = ("constant", "linear", "cosine")
 #: Values of ``DDPGConfig.critic_activation``.
 CRITIC_ACTIVATIONS = tuple(ACTIVATIONS)
+#: Values of ``DDPGConfig.exploration``.
+EXPLORATIONS = ("gaussian", "ou")
 
 
 def lr_factor(schedule: str, progress: float, final: float) -> float:
@@ -118,7 +123,23 @@ class DDPGConfig(AlgorithmConfig):
             one step per target refresh (~1/tau updates) over the N-step horizon; with
             0.005, 3000 FO updates left Q(x0) at +4.2 against a true -14.6 (0.05: -7.54
             against -7.55).
-        noise: exploration noise standard deviation, as a fraction of the control range.
+        noise: exploration noise scale, as a fraction of the control range: the standard
+            deviation of the Gaussian noise, or the OU process's ``sigma``.
+        exploration: ``"gaussian"`` (default; TorchRL's ``AdditiveGaussianModule``,
+            independent noise at every step) or ``"ou"`` (TorchRL's
+            ``OrnsteinUhlenbeckProcessModule``: ``n_k = n_{k-1} - theta n_{k-1} dt +
+            sigma sqrt(dt) W_k`` with the card's ``dt``, ``theta = ou_theta`` and
+            ``sigma = noise`` times the control range, reset to 0 at the start of every
+            episode; the time-correlated process of the original DDPG, which the paper's
+            "random process N" allows). Each group has its own process, which advances at
+            every step (the stock multi-group TorchRL policy's behaviour). The env gets
+            TorchRL's ``InitTracker`` transform for the episode starts
+            (:meth:`DDPGCore.env_transforms`). Needs equal control ranges (TorchRL's
+            ``sigma`` is one scalar). Not used by the lockstep trainer (those runs take
+            the plain path).
+        ou_theta: the OU process's mean-reversion rate in 1/s (``exploration = "ou"``);
+            its correlation time is ``1 / ou_theta`` seconds. Default 0.15, TorchRL's and
+            the DDPG paper's value.
         updates_per_step: updates per env step a learner acted in (fractions accumulate).
         warmup: a learner updates only once its buffer holds ``max(batch_size, warmup)``.
         frames_per_batch: env steps per collected batch (1 = update after every step).
@@ -208,6 +229,8 @@ class DDPGConfig(AlgorithmConfig):
     lr_schedule: str = "constant"
     lr_final: float = 0.0
     critic_activation: str = "relu"
+    exploration: str = "gaussian"
+    ou_theta: float = 0.15
 
     def __post_init__(self) -> None:
         choices = {
@@ -218,6 +241,7 @@ class DDPGConfig(AlgorithmConfig):
             "policy_groups": ("all", "active"),
             "lr_schedule": LR_SCHEDULES,
             "critic_activation": CRITIC_ACTIVATIONS,
+            "exploration": EXPLORATIONS,
         }
         for name, allowed in choices.items():
             if getattr(self, name) not in allowed:
@@ -231,6 +255,8 @@ class DDPGConfig(AlgorithmConfig):
             raise ValueError(f"tau must be in (0, 1], got {self.tau!r}")
         if not 0.0 <= self.lr_final <= 1.0:
             raise ValueError(f"lr_final must be in [0, 1], got {self.lr_final!r}")
+        if not (math.isfinite(self.ou_theta) and self.ou_theta > 0):
+            raise ValueError(f"ou_theta must be a finite number > 0, got {self.ou_theta!r}")
         if self.critic_advantage < 0:
             raise ValueError(f"critic_advantage must be >= 0, got {self.critic_advantage!r}")
         if self.value_scale < 0:
@@ -383,6 +409,69 @@ class ActiveGroupPolicy(TensorDictModuleBase):
         return tensordict
 
 
+class StackedGroupPolicy(TensorDictModuleBase):
+    """Collection policy for the stacked layout: one group of every region's agent.
+
+    The env's group ``group`` holds agent ``i`` = region ``i`` on an agent dimension
+    (``(group, "observation")`` of shape ``(*B, N, n+1)``, ``(group, "mask")`` ``(*B, N)``;
+    TorchRL's ``MarlGroupMapType.ALL_IN_ONE_GROUP``). ``actors[i]`` computes agent ``i``'s
+    action (the same module for every ``i`` for a single learner). With
+    ``active_only`` (``policy_groups = "active"``) only the agents active in some env copy
+    run their actor, over every copy's observation, and the other agents' columns stay 0
+    (the env moves the state with the active agent's action alone); otherwise every
+    agent's actor runs (the stock TorchRL policy). The cost per step is then that of the
+    active agents, whatever the number of regions. ``noise`` (TorchRL's
+    ``AdditiveGaussianModule`` or ``OrnsteinUhlenbeckProcessModule`` on the group's
+    action) then perturbs the whole ``(*B, N, m)`` action in one draw, as it does for the
+    stock policy, so both settings give the same random stream and the same run.
+    """
+
+    def __init__(
+        self,
+        group: str,
+        actors: list[nn.Module],
+        control_dim: int,
+        noise: TensorDictModuleBase | None,
+        active_only: bool = True,
+    ) -> None:
+        super().__init__()
+        self.group = group
+        self.actors = nn.ModuleList(actors)
+        self.single = all(a is actors[0] for a in actors)
+        self.noise = noise
+        self.control_dim = int(control_dim)
+        self.active_only = bool(active_only)
+        self.in_keys = [(group, "observation"), (group, "mask")]
+        self.out_keys = [(group, "action")]
+        if noise is not None:  # e.g. the OU process's state entries
+            self.out_keys += [k for k in noise.out_keys if k not in self.out_keys]
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """Write ``(group, "action")`` (and the noise module's state entries)."""
+        obs = tensordict.get((self.group, "observation"))
+        n_agents = obs.shape[-2]
+        flat = obs.reshape(-1, n_agents, obs.shape[-1])
+        if self.active_only:
+            mask = tensordict.get((self.group, "mask")).reshape(-1, n_agents)
+            agents = mask.any(0).nonzero().flatten().tolist()
+        else:
+            agents = list(range(n_agents))
+        outs: dict[int, torch.Tensor] = {}
+        for i in agents:
+            if self.single and outs:  # one actor, and every agent sees the same observation
+                outs[i] = next(iter(outs.values()))
+            else:
+                outs[i] = self.actors[i](flat[:, i])
+        dtype = next(iter(outs.values())).dtype if outs else obs.dtype  # the actors' dtype
+        action = flat.new_zeros(flat.shape[0], n_agents, self.control_dim, dtype=dtype)
+        for i, out in outs.items():
+            action[:, i] = out
+        tensordict.set((self.group, "action"), action.reshape(*obs.shape[:-1], self.control_dim))
+        if self.noise is not None:
+            self.noise(tensordict)
+        return tensordict
+
+
 def _target_q(loss: DDPGLoss, observation: torch.Tensor) -> torch.Tensor:
     # DDPGLoss caches this TensorDict of target parameters (same tensors, updated in place
     # by SoftUpdate); building it anew for every minibatch cost a tenth of an update.
@@ -497,6 +586,8 @@ class DDPGCore:
         #: Env frames collected so far and the run's total (see ``set_training_budget``).
         self.frames_seen = 0
         self.total_frames: int | None = None
+        #: the env layout :meth:`exploration_policy` was built for (None before)
+        self.layout: EnvLayout | None = None
 
     # ---- the objective (override in variants) -------------------------------------
     def make_loss(self, actor: TensorDictModule, critic: TensorDictModule, index: int) -> Any:
@@ -524,12 +615,81 @@ class DDPGCore:
         )
 
     # ---- the protocol ---------------------------------------------------------------
-    def exploration_policy(self, env: Any) -> TensorDictModuleBase:
-        """Each group's action from its learner's actor, plus Gaussian noise per group."""
-        spec = env.full_action_spec
-        std = torch.as_tensor(
-            self.config.noise * (self.system.u_high - self.system.u_low), dtype=torch.float32
+    #: The env layout this algorithm asks the runner for (``make_env(group_map=...)``):
+    #: TorchRL's ``ALL_IN_ONE_GROUP`` (one group, an agent dimension), whose per-step cost
+    #: does not grow with the number of regions. :meth:`exploration_policy` and the
+    #: transition reading accept either layout.
+    group_map: ClassVar[str] = "all_in_one_group"
+
+    def env_transforms(self) -> list[Any]:
+        """TorchRL transforms the runner appends to the training env.
+
+        ``[InitTracker()]`` for ``exploration = "ou"`` (the OU process restarts from 0
+        where ``"is_init"`` is set); none otherwise. An optional protocol extension.
+        """
+        if getattr(self.config, "exploration", "gaussian") == "ou":
+            from torchrl.envs import InitTracker
+
+            return [InitTracker()]
+        return []
+
+    def _noise_module(self, spec: Any, action_key: Any) -> TensorDictModuleBase | None:
+        """The configured TorchRL exploration module on ``action_key`` (or None)."""
+        if self.config.noise <= 0:
+            return None
+        span = self.system.u_high - self.system.u_low
+        if getattr(self.config, "exploration", "gaussian") == "ou":
+            if not bool((span == span[0]).all()):
+                raise ValueError(
+                    f"{self.system.id}: exploration='ou' needs equal control ranges "
+                    f"(TorchRL's OU sigma is one scalar), got {span.tolist()}"
+                )
+            return OrnsteinUhlenbeckProcessModule(
+                spec=spec,
+                eps_init=1.0,
+                eps_end=1.0,
+                annealing_num_steps=1,
+                theta=float(self.config.ou_theta),
+                sigma=float(self.config.noise * span[0]),
+                dt=float(self.system.dt),
+                action_key=action_key,
+                is_init_key="is_init",
+            )
+        return AdditiveGaussianModule(
+            spec=spec,
+            sigma_init=1.0,
+            sigma_end=1.0,
+            annealing_num_steps=1,
+            std=torch.as_tensor(self.config.noise * span, dtype=torch.float32).tolist(),
+            action_key=action_key,
         )
+
+    def exploration_policy(self, env: Any) -> TensorDictModuleBase:
+        """Each region's action from its learner's actor, plus exploration noise.
+
+        For the stacked layout (one group): a :class:`StackedGroupPolicy`. For one group
+        per region: per group, its learner's actor and Gaussian noise
+        (:class:`ActiveGroupPolicy`, or the stock sequence for ``policy_groups="all"``).
+        """
+        spec = env.full_action_spec
+        layout = self.layout = EnvLayout.of(env, self.groups)
+        active_only = getattr(self.config, "policy_groups", "active") == "active"
+        if layout.is_stacked:
+            group = layout.groups[0]
+            actors = [
+                self.actors[i if len(self.actors) > 1 else 0].module
+                for i in range(len(self.groups))
+            ]
+            noise = self._noise_module(spec[group, "action"], (group, "action"))
+            return StackedGroupPolicy(
+                group, actors, self.system.control_dim, noise, active_only=active_only
+            )
+        if getattr(self.config, "exploration", "gaussian") != "gaussian":
+            raise ValueError(
+                f"exploration={self.config.exploration!r} needs the stacked env layout "
+                "(group_map='all_in_one_group'): TorchRL's OU module keeps one state "
+                "per tensordict, not one per group"
+            )
         per_group: list[TensorDictSequential] = []
         for gi, group in enumerate(self.groups):
             actor = self.actors[gi if len(self.actors) > 1 else 0]
@@ -538,19 +698,11 @@ class DDPGCore:
                     actor.module, in_keys=[(group, "observation")], out_keys=[(group, "action")]
                 )
             ]
-            if self.config.noise > 0:
-                modules.append(
-                    AdditiveGaussianModule(
-                        spec=spec[group, "action"],
-                        sigma_init=1.0,
-                        sigma_end=1.0,
-                        annealing_num_steps=1,
-                        std=std.tolist(),
-                        action_key=(group, "action"),
-                    )
-                )
+            noise = self._noise_module(spec[group, "action"], (group, "action"))
+            if noise is not None:
+                modules.append(noise)
             per_group.append(TensorDictSequential(*modules))
-        if getattr(self.config, "policy_groups", "active") == "active":
+        if active_only:
             return ActiveGroupPolicy(self.groups, per_group, self.system.control_dim)
         return TensorDictSequential(*[m for seq in per_group for m in seq.module])
 
@@ -625,7 +777,7 @@ class DDPGCore:
 
     def store(self, batch: TensorDictBase) -> list[int]:
         """Store the batch's transitions in the learners' buffers; turns per learner."""
-        steps = read_steps(batch, self.groups)
+        steps = read_steps(batch, self.batch_layout(batch))
         owners = self.builder.agent_of(steps.active).reshape(-1)
         turns = torch.bincount(owners, minlength=len(self.agent_names)).tolist()
         for i, td in enumerate(self.builder(steps)):
@@ -633,6 +785,24 @@ class DDPGCore:
             if td is not None:
                 self.buffers[i].extend(td)
         return turns
+
+    def batch_layout(self, batch: TensorDictBase) -> EnvLayout:
+        """The env layout of a collected batch: the one :meth:`exploration_policy` saw,
+        else one group per region if the batch has the first region's group, else the
+        batch's one group with a ``"mask"`` entry (the stacked layout)."""
+        layout = getattr(self, "layout", None)
+        if layout is not None:
+            return layout
+        keys = set(batch.keys())
+        if self.groups[0] in keys:
+            return EnvLayout.per_agent(self.groups)
+        stacked = [k for k in keys if isinstance(k, str) and (k, "mask") in batch.keys(True)]
+        if len(stacked) != 1:
+            raise ValueError(
+                f"batch has neither the group {self.groups[0]!r} nor one stacked group "
+                f"with a 'mask' entry: {sorted(map(str, keys))}"
+            )
+        return EnvLayout.stacked(stacked[0], len(self.groups))
 
     def record_stored(self, i: int, turns: int, transitions: int) -> None:
         """Count ``turns`` turns of learner ``i`` and ``transitions`` stored transitions."""

@@ -78,19 +78,32 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torch import nn
 from torch.optim.adam import adam as torch_adam
+from torchrl.modules import AdditiveGaussianModule
 
-from switched_marl.algorithms.ddpg import ADAM_IMPLS, ActiveGroupPolicy, DDPGConfig, DDPGCore
+from switched_marl.algorithms.ddpg import (
+    ADAM_IMPLS,
+    ActiveGroupPolicy,
+    DDPGConfig,
+    DDPGCore,
+    StackedGroupPolicy,
+)
 from switched_marl.algorithms.evaluation import Evaluation, evaluate
 from switched_marl.algorithms.presets import resolve
 from switched_marl.algorithms.runner import (
     TrainResult,
     curve_row,
     make_env,
+    next_observations,
     resolve_algorithm,
     run_summary,
     write_outputs,
 )
-from switched_marl.algorithms.transitions import TransitionBuilder, read_steps, step_keys
+from switched_marl.algorithms.transitions import (
+    EnvLayout,
+    TransitionBuilder,
+    read_steps,
+    step_keys,
+)
 from switched_marl.catalogue import load_system
 from switched_marl.envs.torchrl_env import SwitchedTorchEnv
 
@@ -130,6 +143,11 @@ def lockstep_unsupported(
         return f"config is a {type(config).__name__}, not a DDPGConfig"
     if backend != "native":
         return f"backend={backend!r}: lockstep needs the native batched env"
+    if getattr(config, "exploration", "gaussian") != "gaussian":
+        return (
+            f"exploration={config.exploration!r}: lockstep acts with Gaussian noise only "
+            "(the OU process's per-seed state is not carried)"
+        )
     return None
 
 
@@ -159,11 +177,18 @@ class SeedCopiesEnv(SwitchedTorchEnv):
     """
 
     def __init__(
-        self, env: Any, seeds: Sequence[int], random_x0: bool = False, copies: int = 1
+        self,
+        env: Any,
+        seeds: Sequence[int],
+        random_x0: bool = False,
+        copies: int = 1,
+        group_map: str = "one_group_per_agent",
     ) -> None:
         if copies < 1:
             raise ValueError(f"copies must be >= 1, got {copies!r}")
-        super().__init__(env, batch_size=(len(seeds) * copies,), random_x0=random_x0)
+        super().__init__(
+            env, batch_size=(len(seeds) * copies,), random_x0=random_x0, group_map=group_map
+        )
         self.copies = copies
         self.copy_rngs = [torch.Generator().manual_seed(int(s)) for s in seeds]
 
@@ -271,7 +296,7 @@ class _LockstepPolicy(TensorDictModuleBase):
         self.__dict__["_trainer"] = trainer  # not a submodule
         first = trainer.policies[0]
         self.in_keys = list(first.in_keys)
-        self.out_keys = [(g, "action") for g in trainer.groups]
+        self.out_keys = [k for k in first.out_keys if isinstance(k, tuple) and k[-1] == "action"]
         self.armed = False
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -294,15 +319,17 @@ class _LockstepPolicy(TensorDictModuleBase):
                 torch.set_rng_state(tr.rng[s])
                 outs[s] = tr.policies[s](sub[s])
                 tr.rng[s] = torch.get_rng_state()
-        for g in tr.groups:
-            live = [o.get((g, "action")) for o in outs if o is not None]
+        # one group per region: (..., 1, m) each; stacked: (..., N, m)
+        unit = (len(tr.groups) if tr.layout.is_stacked else 1, tr.system.control_dim)
+        for key in self.out_keys:
+            live = [o.get(key) for o in outs if o is not None]
             zero = (
                 live[0].new_zeros(live[0].shape)
                 if live
-                else torch.zeros(*sub.shape[1:], 1, tr.system.control_dim, dtype=torch.float32)
+                else torch.zeros(*sub.shape[1:], *unit, dtype=torch.float32)
             )
-            action = torch.stack([zero if o is None else o.get((g, "action")) for o in outs])
-            tensordict.set((g, "action"), action.reshape(*tensordict.shape, *action.shape[-2:]))
+            action = torch.stack([zero if o is None else o.get(key) for o in outs])
+            tensordict.set(key, action.reshape(*tensordict.shape, *action.shape[-2:]))
         return tensordict
 
 
@@ -310,15 +337,18 @@ class _BatchedActing:
     """All running seeds' exploration policies in one vmapped actor forward.
 
     Replaces the per-seed calls of :class:`_LockstepPolicy` where every seed's policy is
-    an :class:`~switched_marl.algorithms.ddpg.ActiveGroupPolicy` (``policy_groups =
-    "active"``, the default): the actors of every (seed, group) run as one ``torch.vmap``
-    over their stacked parameter rows (the rows the learners update, so no copy), then
-    each running seed, with its generator state swapped in, walks its groups in order as
-    ``ActiveGroupPolicy.forward`` does: an active group's action gets its noise from the
-    group's own TorchRL ``AdditiveGaussianModule`` (its ``_add_noise``: the same
-    ``torch.normal`` draw and spec projection), an inactive group draws the same discarded
-    noise and gets zeros. So the random streams are the plain path's draw for draw; the
-    actions differ from it only by the rounding of batched against single matrix
+    an :class:`~switched_marl.algorithms.ddpg.ActiveGroupPolicy` (one group per region)
+    or a :class:`~switched_marl.algorithms.ddpg.StackedGroupPolicy` with Gaussian noise
+    (stacked layout), computing only the active agents' actions (``policy_groups =
+    "active"``, the default): the actors of every (seed, region) run as one ``torch.vmap``
+    over their stacked parameter rows (the rows the learners update, so no copy). Then
+    each running seed, with its generator state swapped in, draws its noise as its plain
+    policy does, through the same TorchRL ``AdditiveGaussianModule._add_noise`` (the same
+    ``torch.normal`` draw and spec projection): per group, in order, an inactive group's
+    draw discarded and its action zero (``ActiveGroupPolicy``), or one draw over the
+    seed's whole ``(copies, N, m)`` action whose inactive agents' columns are zero
+    (``StackedGroupPolicy``). So the random streams are the plain path's draw for draw;
+    the actions differ from it only by the rounding of batched against single matrix
     products.
     """
 
@@ -337,48 +367,96 @@ class _BatchedActing:
 
     @staticmethod
     def applies(trainer: _Lockstep) -> bool:
-        """Whether every seed's policy is an ``ActiveGroupPolicy`` over its own actors."""
-        return all(type(p) is ActiveGroupPolicy for p in trainer.policies)
+        """Whether every seed's policy is one this class reproduces (class docstring)."""
+        for p in trainer.policies:
+            if type(p) is ActiveGroupPolicy:
+                continue
+            stacked_ok = (
+                type(p) is StackedGroupPolicy
+                and p.active_only
+                and (p.noise is None or type(p.noise) is AdditiveGaussianModule)
+            )
+            if not stacked_ok:
+                return False
+        return True
+
+    def _inputs(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
+        """Observations ``(S * E, G, 1, dim)`` and masks ``(S * E, G, 1)`` of any layout."""
+        tr = self.tr
+        if tr.layout.is_stacked:
+            group = tr.layout.groups[0]
+            obs = tensordict.get((group, "observation")).unsqueeze(-2)
+            return obs, tensordict.get((group, "mask")).unsqueeze(-1)
+        obs = torch.stack([tensordict.get((g, "observation")) for g in tr.groups], 1)
+        return obs, torch.stack([tensordict.get((g, "mask")) for g in tr.groups], 1)
 
     @torch.no_grad()
     def __call__(self, tensordict: TensorDictBase) -> TensorDictBase:
-        """Write every group's ``(group, "action")`` for every env copy."""
+        """Write the action entries of every env copy."""
         tr = self.tr
         groups, n_seeds, copies = tr.groups, len(tr.seeds), tr.copies
         n_groups = len(groups)
-        obs = torch.stack([tensordict.get((g, "observation")) for g in groups], 1)
+        obs, mask = self._inputs(tensordict)
         # (S * E, G, 1, dim) -> per seed and group: its E copies
         obs = obs.reshape(n_seeds, copies, n_groups, *obs.shape[2:]).transpose(1, 2)
-        mask = torch.stack([tensordict.get((g, "mask")) for g in groups], 1)
-        active = mask.reshape(n_seeds, copies, n_groups, -1).any(-1).any(1).tolist()
+        active = mask.reshape(n_seeds, copies, n_groups, -1).any(-1).any(1)
         if self.per_region:  # row s * G + g acts for group g of seed s
             flat = obs.reshape(n_seeds * n_groups, -1, obs.shape[-1])
-            out = self._act(self.rows, flat)
         else:  # row s acts for every group of seed s
             flat = obs.reshape(n_seeds, -1, obs.shape[-1])
-            out = self._act(self.rows, flat)
+        out = self._act(self.rows, flat)
         unit = (copies, 1) if copies > 1 else (1,)  # the plain env's shape per group
         out = out.reshape(n_seeds, n_groups, *unit, out.shape[-1])
         actions = torch.zeros_like(out)
+        flags = active.tolist()
         for s in tr.running():
             policy = self.policies[s]
             torch.set_rng_state(tr.rng[s])
-            for gi, noise in enumerate(policy.noise):
-                if active[s][gi]:
-                    a = out[s, gi]
-                    actions[s, gi] = a if noise is None else noise._add_noise(a)
-                elif noise is not None:  # the discarded draw of ActiveGroupPolicy
-                    shape = out[s, gi].shape
-                    torch.normal(
-                        mean=noise.mean.expand(shape).to(out.dtype),
-                        std=noise.std.expand(shape).to(out.dtype),
-                    )
+            if type(policy) is StackedGroupPolicy:
+                actions[s] = self._stacked_noise(policy, out[s], active[s])
+            else:
+                self._group_noise(policy, out[s], flags[s], actions[s])
             tr.rng[s] = torch.get_rng_state()
-        # (S, G, [E,] 1, m) -> every group's (S * E, 1, m)
-        actions = actions.reshape(n_seeds, n_groups, copies, 1, -1).transpose(0, 1)
+        # (S, G, [E,] 1, m) -> (S * E, G, m)
+        actions = actions.reshape(n_seeds, n_groups, copies, -1).transpose(1, 2)
+        if tr.layout.is_stacked:
+            tensordict.set(
+                (tr.layout.groups[0], "action"), actions.reshape(n_seeds * copies, n_groups, -1)
+            )
+            return tensordict
         for gi, g in enumerate(groups):
-            tensordict.set((g, "action"), actions[gi].reshape(n_seeds * copies, 1, -1))
+            tensordict.set((g, "action"), actions[:, :, gi].reshape(n_seeds * copies, 1, -1))
         return tensordict
+
+    @staticmethod
+    def _group_noise(
+        policy: ActiveGroupPolicy, out: torch.Tensor, active: list[bool], actions: torch.Tensor
+    ) -> None:
+        """``ActiveGroupPolicy.forward``'s draws on one seed's ``(G, [E,] 1, m)`` actions."""
+        for gi, noise in enumerate(policy.noise):
+            if active[gi]:
+                a = out[gi]
+                actions[gi] = a if noise is None else noise._add_noise(a)
+            elif noise is not None:  # the discarded draw of ActiveGroupPolicy
+                shape = out[gi].shape
+                torch.normal(
+                    mean=noise.mean.expand(shape).to(out.dtype),
+                    std=noise.std.expand(shape).to(out.dtype),
+                )
+
+    @staticmethod
+    def _stacked_noise(
+        policy: StackedGroupPolicy, out: torch.Tensor, active: torch.Tensor
+    ) -> torch.Tensor:
+        """``StackedGroupPolicy.forward``'s noise on one seed's ``(G, [E,] 1, m)`` actions."""
+        shape = out.shape
+        a = torch.where(active.view(-1, *[1] * (out.ndim - 1)), out, 0.0)
+        # the plain env's (E, N, m) or (N, m) action
+        plain = a.squeeze(-2).transpose(0, 1) if out.ndim == 4 else a.squeeze(-2)
+        if policy.noise is not None:
+            plain = policy.noise._add_noise(plain)
+        back = plain.transpose(0, 1) if out.ndim == 4 else plain
+        return back.reshape(shape)
 
 
 class _Seed:
@@ -454,6 +532,8 @@ class _Lockstep:
         #: torch's Adam implementation for the stacked steps (``train_lockstep``'s ``adam``)
         self.adam_impl = config.adam_impl if adam == "config" else adam
         self.groups = list(system.region_names)
+        #: the env layout of every seed's env (the class's ``group_map``, as runner._run)
+        self.group_map = getattr(cls, "group_map", "one_group_per_agent")
         #: env copies per seed (``num_envs``) and frames per seed and collected batch, and
         #: the run's frame budget per seed: the plain path's (``runner._run``)
         self.copies = c = int(train_cfg.num_envs)
@@ -476,8 +556,10 @@ class _Lockstep:
                 random_x0=train_cfg.random_x0,
                 batch_size=(c,) if c > 1 else (),
                 seed=seed,
+                group_map=self.group_map,
             )
             policy = core.exploration_policy(env1)
+            self.layout = EnvLayout.of(env1, self.groups)
             Collector(
                 env1,
                 policy,
@@ -564,6 +646,7 @@ class _Lockstep:
             [s.seed for s in self.seeds],
             random_x0=self.train_cfg.random_x0,
             copies=self.copies,
+            group_map=self.group_map,
         )
         policy = _LockstepPolicy(self)
         saved = torch.get_rng_state()
@@ -582,11 +665,12 @@ class _Lockstep:
         for s in range(n_seeds):
             self.record(s)
         running = torch.zeros(n_seeds, self.copies, dtype=torch.float64)
-        g0 = self.groups[0]
+        g0 = self.layout.groups[0]
         try:
             for batch in collector:
-                x = torch.stack([batch["next", g, "observation"] for g in self.groups], 1)
-                x = x.reshape(n_seeds, -1, x.shape[-1])
+                x = next_observations(batch, self.layout).reshape(
+                    n_seeds, -1, self.system.state_dim + 1
+                )
                 finite = torch.isfinite(x).flatten(1).all(1)
                 big = x[..., :-1].abs().flatten(1).amax(1) > cfg.max_abs_state
                 for s in self.running():
@@ -601,7 +685,7 @@ class _Lockstep:
                 self.observe(batch, meta)
                 if not self.running():
                     break
-                reward = batch["next", g0, "reward"].reshape(n_seeds, self.copies, -1)
+                reward = batch["next", g0, "reward"][..., 0, 0].reshape(n_seeds, self.copies, -1)
                 done = batch["next", "done"].reshape(n_seeds, self.copies, -1)
                 self.steps += reward.shape[1] * reward.shape[2]
                 for t in range(reward.shape[2]):
@@ -676,7 +760,7 @@ class _StackedLockstep(_Lockstep):
         for opt, own in zip(self.optimizers, rates, strict=True):
             for group in opt.param_groups:
                 group["lr"] = own.param_groups[0]["lr"]
-        steps = read_steps(batch, self.groups)
+        steps = read_steps(batch, self.layout)
         n_seeds, frames = len(self.seeds), self.frames
         # "step" transitions: one per step and copy, copy-major, so seed s's E x F are a
         # block, in its own batched env's order
@@ -817,7 +901,7 @@ class _PerLearnerLockstep(_Lockstep):
             ([views[t][j] for _, t in pairs], [views[k][j] for k, _ in pairs]) for j in rows
         ]
         self._lerp_weight = 1 - self.cores[0].updaters[0].eps
-        self._step_keys = step_keys(self.groups)
+        self._step_keys = step_keys(self.layout)
         self._builder = TransitionBuilder(n, self.config.transitions, self.config.gamma)
         capacity = min(int(self.config.buffer_size), self.total_frames)
         self.replay = StackedReplay(len(losses), capacity)
@@ -834,7 +918,7 @@ class _PerLearnerLockstep(_Lockstep):
         transition to its learner's row), then its updates in rounds: the r-th update of
         every seed (in the plain order) in round r."""
         n = self.n_learners
-        steps = read_steps(batch.select(*self._step_keys), self.groups)
+        steps = read_steps(batch.select(*self._step_keys), self.layout)
         td, agent, copy = self._builder.build(steps)
         live = torch.zeros(len(self.seeds), dtype=torch.bool)
         running = self.running()

@@ -28,11 +28,13 @@ from pathlib import Path
 from typing import Any
 
 import torch
+from tensordict import TensorDictBase
 
 from switched_marl.algorithms.base import Algorithm, TrainingStopped
 from switched_marl.algorithms.evaluation import Evaluation, evaluate
 from switched_marl.algorithms.presets import default_preset_path, resolve
 from switched_marl.algorithms.registry import get_algorithm
+from switched_marl.algorithms.transitions import EnvLayout
 from switched_marl.catalogue import load_system
 
 __all__ = [
@@ -41,6 +43,7 @@ __all__ = [
     "curve_row",
     "make_env",
     "make_logger",
+    "next_observations",
     "resolve_algorithm",
     "run_summary",
     "train",
@@ -57,15 +60,31 @@ def make_env(
     random_x0: bool = False,
     batch_size: tuple[int, ...] = (),
     seed: int | None = None,
+    group_map: Any = "one_group_per_agent",
 ) -> Any:
     """The TorchRL env of ``env_id``: the fast native env or the PettingZoo AEC env.
 
     ``backend="pettingzoo"`` wraps the real AEC env in ``torchrl.envs.PettingZooWrapper``
     (same key layout, ~400 steps/s, unbatched only). ``"native"`` falls back to it, with a
     warning, while the native env module is not available.
+
+    ``group_map`` picks the key layout of either backend: ``"one_group_per_agent"``
+    (default: one group per region) or ``"all_in_one_group"`` (one group ``"agents"`` with
+    an agent dimension, agent i = region i), or the ``torchrl.envs.utils.MarlGroupMapType``
+    member of that name (passed to the wrapper as that member). Anything else raises
+    ``ValueError``. ``EnvLayout.of(env, region_names)`` reads the layout back.
     """
     if backend not in ("native", "pettingzoo"):
         raise ValueError(f"backend must be 'native' or 'pettingzoo', got {backend!r}")
+    from torchrl.envs.utils import MarlGroupMapType
+
+    if isinstance(group_map, MarlGroupMapType):
+        group_map = group_map.name.lower()
+    if group_map not in ("one_group_per_agent", "all_in_one_group"):
+        raise ValueError(
+            f"{env_id}: group_map must be 'one_group_per_agent', 'all_in_one_group' or a "
+            f"MarlGroupMapType member, got {group_map!r}"
+        )
     env: Any = None
     if backend == "native":
         try:
@@ -76,7 +95,9 @@ def make_env(
                 stacklevel=2,
             )
         else:
-            env = SwitchedTorchEnv(env_id, batch_size=batch_size, random_x0=random_x0)
+            env = SwitchedTorchEnv(
+                env_id, batch_size=batch_size, random_x0=random_x0, group_map=group_map
+            )
     if env is None:
         if batch_size:
             raise ValueError("the PettingZoo backend is unbatched; use batch_size=()")
@@ -85,11 +106,22 @@ def make_env(
         from switched_marl.envs import aec_env
 
         env = PettingZooWrapper(
-            aec_env(env_id, random_x0=random_x0), use_mask=True, categorical_actions=False
+            aec_env(env_id, random_x0=random_x0),
+            use_mask=True,
+            categorical_actions=False,
+            group_map=MarlGroupMapType[group_map.upper()],
         )
     if seed is not None:
         env.set_seed(seed)
     return env
+
+
+def next_observations(batch: TensorDictBase, layout: EnvLayout) -> torch.Tensor:
+    """The next observations of every group (one per region) or agent (stacked) of a
+    collected batch, stacked (the divergence check reads them all)."""
+    if layout.is_stacked:
+        return batch["next", layout.groups[0], "observation"]
+    return torch.stack([batch["next", g, "observation"] for g in layout.groups], 1)
 
 
 def make_logger(kind: str, log_dir: Path, name: str) -> Any:
@@ -304,7 +336,14 @@ def _run(
         random_x0=train_cfg.random_x0,
         batch_size=(n_envs,) if n_envs > 1 else (),
         seed=seed,
+        group_map=getattr(cls, "group_map", "one_group_per_agent"),
     )
+    transforms = algorithm.env_transforms() if hasattr(algorithm, "env_transforms") else []
+    if transforms:
+        from torchrl.envs import Compose, TransformedEnv
+
+        env = TransformedEnv(env, Compose(*transforms))
+    layout = EnvLayout.of(env, system.region_names)
     frames = int(config.frames_per_batch) * n_envs
     total = -(-train_cfg.episodes // n_envs) * n_envs * system.horizon
     total_frames = -(-total // frames) * frames
@@ -352,14 +391,14 @@ def _run(
     record()  # the initial policy: the baseline every learning curve starts from
     try:
         for batch in collector:
-            next_obs = torch.stack([batch["next", g, "observation"] for g in system.region_names])
+            next_obs = next_observations(batch, layout)
             if not bool(torch.isfinite(next_obs).all()) or bool(
                 next_obs[..., :-1].abs().max() > train_cfg.max_abs_state
             ):
                 raise TrainingStopped("diverged", f"state left |x| <= {train_cfg.max_abs_state}")
             metrics = algorithm.observe(batch)
             # Per-episode training returns, one running sum per env copy: (copies, T).
-            reward = batch["next", system.region_names[0], "reward"].reshape(n_envs, -1)
+            reward = batch["next", layout.groups[0], "reward"][..., 0, 0].reshape(n_envs, -1)
             done = batch["next", "done"].reshape(n_envs, -1)
             steps += reward.numel()
             for t in range(reward.shape[1]):

@@ -1,8 +1,17 @@
 """From collected multi-group batches to per-agent replay transitions.
 
-A collected batch has the PettingZoo-wrapper layout (one group per region, a mask marking
-the acting region). :func:`read_steps` turns it into plain per-step tensors and
-:class:`TransitionBuilder` turns those into each agent's transitions, in one of two ways:
+A collected batch has one of the PettingZoo wrapper's two layouts, described by an
+:class:`EnvLayout` (``EnvLayout.of(env, region_names)`` reads it from the env's
+``group_map``):
+
+- ``"one_group_per_agent"`` (the wrapper's AEC default): one group per region, named as
+  the region, each entry with a group dimension 1 and a ``mask`` marking the acting region;
+- ``"all_in_one_group"`` (``MarlGroupMapType.ALL_IN_ONE_GROUP``): one group (``"agents"``)
+  with an agent dimension R, agent i = region i, ``mask`` of shape ``(..., R)``.
+
+:func:`read_steps` turns either into the same plain per-step tensors (:class:`Steps`; the
+stacked layout is read without a loop over regions) and :class:`TransitionBuilder` turns
+those into each agent's transitions, in one of two ways:
 
 - ``"step"`` (DDPG, SMADDPG): every environment step is one transition
   ``(x_k, u_k, r_k, x_{k+1})`` of the agent that acted at step k.
@@ -23,12 +32,96 @@ Transition keys: ``observation``, ``action``, ``("next", "observation")``,
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import torch
 from tensordict import TensorDict, TensorDictBase
 
-__all__ = ["Steps", "TransitionBuilder", "read_steps", "step_keys"]
+__all__ = ["EnvLayout", "Steps", "TransitionBuilder", "read_steps", "step_keys"]
+
+_KINDS = ("one_group_per_agent", "all_in_one_group")
+
+
+@dataclass(frozen=True)
+class EnvLayout:
+    """Where each region's entries live in a collected batch.
+
+    Attributes:
+        kind: ``"one_group_per_agent"`` (one group per region, in card order, each with a
+            group dimension 1) or ``"all_in_one_group"`` (one stacked group whose agent
+            dimension holds the regions, agent i = region i).
+        groups: the group names: one per region in card order (per-agent), or the one
+            stacked group's name (stacked).
+        n_agents: number of regions (agents).
+
+    Build one with :meth:`per_agent`, :meth:`stacked` or, from an env, :meth:`of`.
+    """
+
+    kind: str
+    groups: tuple[str, ...]
+    n_agents: int
+
+    def __post_init__(self) -> None:
+        if self.kind not in _KINDS:
+            raise ValueError(f"EnvLayout kind must be one of {_KINDS}, got {self.kind!r}")
+        if not isinstance(self.groups, tuple) or not all(isinstance(g, str) for g in self.groups):
+            raise ValueError(f"EnvLayout groups must be a tuple of str, got {self.groups!r}")
+        expected = self.n_agents if self.kind == "one_group_per_agent" else 1
+        if self.n_agents < 1 or len(self.groups) != expected:
+            raise ValueError(
+                f"EnvLayout {self.kind!r} with {self.n_agents} agents needs {expected} "
+                f"group name(s), got {self.groups!r}"
+            )
+
+    @classmethod
+    def per_agent(cls, groups: Sequence[str]) -> EnvLayout:
+        """One group per region; ``groups`` lists them in card (region index) order."""
+        return cls("one_group_per_agent", tuple(groups), len(groups))
+
+    @classmethod
+    def stacked(cls, group: str, n_agents: int) -> EnvLayout:
+        """One group ``group`` holding ``n_agents`` agents, agent i = region i."""
+        return cls("all_in_one_group", (group,), int(n_agents))
+
+    @property
+    def is_stacked(self) -> bool:
+        """True for the one-group (stacked) layout."""
+        return self.kind == "all_in_one_group"
+
+    @classmethod
+    def of(cls, env: Any, region_names: Sequence[str]) -> EnvLayout:
+        """The layout of ``env`` (``SwitchedTorchEnv``, ``PettingZooWrapper``,
+        ``FastPettingZooWrapper``, or a transformed env forwarding ``group_map``).
+
+        ``env.group_map`` must be either ``{r: [r] for r in region_names}`` (one group per
+        agent) or one group listing exactly ``region_names`` in that order (all in one
+        group). Anything else raises ``ValueError``.
+        """
+        names = [str(r) for r in region_names]
+        group_map = getattr(env, "group_map", None)
+        if not isinstance(group_map, dict) or not group_map:
+            raise ValueError(f"env has no group_map dict to read a layout from: {group_map!r}")
+        agents = {g: list(a) for g, a in group_map.items()}
+        if agents == {r: [r] for r in names}:
+            return cls.per_agent(names)
+        if len(agents) == 1:
+            ((group, members),) = agents.items()
+            if members == names:
+                return cls.stacked(group, len(names))
+        raise ValueError(
+            "env.group_map is neither one group per region nor one group of all regions "
+            f"in card order {names}: {group_map!r}"
+        )
+
+
+def _as_layout(groups: EnvLayout | Sequence[str]) -> EnvLayout:
+    if isinstance(groups, EnvLayout):
+        return groups
+    if isinstance(groups, str):
+        raise ValueError(f"expected an EnvLayout or a list of group names, got {groups!r}")
+    return EnvLayout.per_agent(list(groups))
 
 
 @dataclass
@@ -44,8 +137,14 @@ class Steps:
     done: torch.Tensor  # (B, T) bool, the step reached the horizon
 
 
-def step_keys(groups: list[str]) -> list[tuple[str, ...]]:
-    """The entries of a collected batch that :func:`read_steps` reads."""
+def step_keys(groups: EnvLayout | Sequence[str]) -> list[tuple[str, ...]]:
+    """The entries of a collected batch that :func:`read_steps` reads.
+
+    ``groups`` is an :class:`EnvLayout`, or (one group per agent) the region groups'
+    names in card order.
+    """
+    layout = _as_layout(groups)
+    groups = list(layout.groups)
     g0 = groups[0]
     keys: list[tuple[str, ...]] = [(g0, "observation"), ("next", g0, "observation")]
     keys += [("next", g0, "reward"), ("next", "done")]
@@ -54,10 +153,19 @@ def step_keys(groups: list[str]) -> list[tuple[str, ...]]:
     return keys
 
 
-def read_steps(batch: TensorDictBase, groups: list[str]) -> Steps:
-    """Extract :class:`Steps` from a collected batch (shape ``[T]`` or ``[B, T]``)."""
+def read_steps(batch: TensorDictBase, groups: EnvLayout | Sequence[str]) -> Steps:
+    """Extract :class:`Steps` from a collected batch (shape ``[T]`` or ``[B, T]``).
+
+    ``groups`` is an :class:`EnvLayout`, or (one group per agent) the region groups'
+    names in card order. Both layouts give the same :class:`Steps` for the same
+    trajectory.
+    """
+    layout = _as_layout(groups)
     if batch.ndim == 1:
         batch = batch.unsqueeze(0)
+    if layout.is_stacked:
+        return _read_stacked(batch, layout)
+    groups = list(layout.groups)
     g0 = groups[0]
     masks = torch.stack([batch[g, "mask"].reshape(*batch.shape) for g in groups], dim=-1)
     active = masks.to(torch.int64).argmax(-1)
@@ -73,6 +181,26 @@ def read_steps(batch: TensorDictBase, groups: list[str]) -> Steps:
         next_observation=next_td[g0, "observation"][..., 0, :],
         next_region=next_masks.to(torch.int64).argmax(-1),
         done=next_td["done"].reshape(*batch.shape),
+    )
+
+
+def _read_stacked(batch: TensorDictBase, layout: EnvLayout) -> Steps:
+    # One group, agent dimension R right after the batch dims: no loop over regions.
+    g, r, shape = layout.groups[0], layout.n_agents, batch.shape
+    active = batch[g, "mask"].reshape(*shape, r).to(torch.int64).argmax(-1)
+    actions = batch[g, "action"]  # (B, T, R, m)
+    m = actions.shape[-1]
+    action = actions.gather(-2, active[..., None, None].expand(*shape, 1, m))
+    next_td = batch["next"]
+    next_mask = next_td[g, "mask"].reshape(*shape, r)
+    return Steps(
+        observation=batch[g, "observation"][..., 0, :],
+        action=action[..., 0, :],
+        active=active,
+        reward=next_td[g, "reward"][..., 0, :].reshape(*shape),
+        next_observation=next_td[g, "observation"][..., 0, :],
+        next_region=next_mask.to(torch.int64).argmax(-1),
+        done=next_td["done"].reshape(*shape),
     )
 
 

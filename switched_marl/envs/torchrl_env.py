@@ -4,11 +4,15 @@
 with the torch backend of :class:`~switched_marl.systems.simulator.Simulator` (float64
 state, so costs and evaluation are exact to double precision). Its key layout, dtypes and
 shapes are exactly those that ``torchrl.envs.PettingZooWrapper(aec_env(env_id),
-use_mask=True, categorical_actions=False)`` produces for the PettingZoo AEC env, plus the
-batch dimensions in front, so an algorithm written against the wrapped AEC env runs
+use_mask=True, categorical_actions=False, group_map=...)`` produces for the PettingZoo AEC
+env (in either of its two group layouts, below), plus the batch dimensions in front, so an algorithm written against the wrapped AEC env runs
 unchanged (and about four orders of magnitude faster) on this env.
 
-Layout (``*B`` = ``batch_size``; one group per region, named as the region, card order)::
+Two layouts, chosen by ``group_map`` (those of the wrapper's ``group_map`` argument).
+``*B`` = ``batch_size``, R = number of regions, n = state dim, m = control dim.
+
+``group_map="one_group_per_agent"`` (default; the wrapper's default for AEC envs): one
+group per region, named as the region, card order; a group holds one agent::
 
     (g, "observation")      float32 (*B, 1, n+1)  [x_1..x_n, t], t = k * dt, same for all g
     (g, "action")           float32 (*B, 1, m)    only the acting group's action is used
@@ -19,6 +23,22 @@ Layout (``*B`` = ``batch_size``; one group per region, named as the region, card
     (g, "done"|"terminated"|"truncated")  bool (*B, 1, 1)
     "done"|"terminated"|"truncated"       bool (*B, 1)       (root = all groups)
     "state"                 float64 (*B, n)       the exact state x (extra entry, see below)
+
+``group_map="all_in_one_group"`` (the wrapper's ``MarlGroupMapType.ALL_IN_ONE_GROUP``):
+one group ``"agents"`` holding every region as an agent dimension, agent i = region i in
+card order (``group_map == {"agents": region_names}``). Same entries, with the agent
+dimension R where the per-agent layout has its group dimension 1; the per-step cost no
+longer grows with the number of groups::
+
+    ("agents", "observation")      float32 (*B, R, n+1)  one row, repeated for every agent
+    ("agents", "action")           float32 (*B, R, m)    only the acting agent's row is used
+    ("agents", "mask")             bool    (*B, R)       True for the agent of the region
+    ("agents", "info", "region")   float32 (*B, R)       same value for every agent
+    ("agents", "info", "step")     float32 (*B, R)       same value for every agent
+    ("next", "agents", "reward")   float32 (*B, R, 1)    team reward, same for every agent
+    ("agents", "done"|"terminated"|"truncated")  bool (*B, R, 1)
+    "done"|"terminated"|"truncated"              bool (*B, 1)
+    "state"                        float64 (*B, n)
 
 ``"state"`` is this env's only addition to the wrapper's layout (it is what
 ``PettingZooWrapper(..., return_state=True)`` would name the global state). It carries the
@@ -49,11 +69,35 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
+from torchrl.envs.utils import MarlGroupMapType
 
 from switched_marl.catalogue import as_system
 from switched_marl.systems import SwitchedSystem
 
-__all__ = ["SwitchedTorchEnv"]
+__all__ = ["GROUP_MAPS", "SwitchedTorchEnv", "group_map_kind"]
+
+#: The accepted layouts (``group_map`` values), as torchrl's ``MarlGroupMapType`` names.
+GROUP_MAPS = ("one_group_per_agent", "all_in_one_group")
+#: Name of the one group of the stacked layout (as ``MarlGroupMapType.ALL_IN_ONE_GROUP``).
+STACKED_GROUP = "agents"
+
+
+def group_map_kind(group_map: str | MarlGroupMapType, env_id: str = "") -> str:
+    """Normalise a layout choice to ``"one_group_per_agent"`` or ``"all_in_one_group"``.
+
+    Accepts exactly those strings and torchrl's ``MarlGroupMapType.ONE_GROUP_PER_AGENT``
+    and ``MarlGroupMapType.ALL_IN_ONE_GROUP``; anything else (an explicit dict group map
+    included) raises ``ValueError`` naming ``env_id`` and the value.
+    """
+    if isinstance(group_map, MarlGroupMapType):
+        return group_map.name.lower()
+    if isinstance(group_map, str) and group_map in GROUP_MAPS:
+        return group_map
+    where = f"{env_id}: " if env_id else ""
+    raise ValueError(
+        f"{where}group_map must be 'one_group_per_agent', 'all_in_one_group' or a "
+        f"MarlGroupMapType member, got {group_map!r}"
+    )
 
 
 class SwitchedTorchEnv(EnvBase):
@@ -72,6 +116,16 @@ class SwitchedTorchEnv(EnvBase):
         x0: a fixed start state replacing the card's x0 for every reset (as the AEC env's
             ``x0`` argument); incompatible with ``random_x0``.
         validate_actions: raise on a NaN or infinite acting action (default True).
+        group_map: the key layout: ``"one_group_per_agent"`` (default, one group per
+            region) or ``"all_in_one_group"`` (one group ``"agents"`` with an agent
+            dimension), or the ``torchrl.envs.utils.MarlGroupMapType`` member of that
+            name. See the module docstring.
+
+    Attributes:
+        layout: the normalised ``group_map`` choice (``"one_group_per_agent"`` or
+            ``"all_in_one_group"``).
+        group_map: the wrapper's group map of that layout: ``{r: [r]}`` per region, or
+            ``{"agents": region_names}``.
     """
 
     _supports_set_state = True
@@ -87,8 +141,10 @@ class SwitchedTorchEnv(EnvBase):
         seed: int | None = None,
         validate_actions: bool = True,
         x0: Any = None,
+        group_map: str | MarlGroupMapType = "one_group_per_agent",
     ) -> None:
         system = as_system(env)
+        layout = group_map_kind(group_map, system.id)
         if isinstance(batch_size, int):
             batch_size = (batch_size,)
         batch_size = torch.Size(batch_size)
@@ -107,8 +163,14 @@ class SwitchedTorchEnv(EnvBase):
         self.random_x0 = random_x0
         self.validate_actions = validate_actions
         self.rng: torch.Generator | None = None
-        self.group_map = {name: [name] for name in system.region_names}
-        self._groups = list(system.region_names)
+        self.layout = layout
+        self._stacked = layout == "all_in_one_group"
+        if self._stacked:
+            self.group_map = {STACKED_GROUP: list(system.region_names)}
+        else:
+            self.group_map = {name: [name] for name in system.region_names}
+        self._groups = list(self.group_map)
+        self._agents = list(system.region_names)
         dev = self.device
         self.sim = system.simulator("torch", device=dev, dtype=torch.float64)
         self._n, self._m, self._r = system.state_dim, system.control_dim, system.n_regions
@@ -122,12 +184,13 @@ class SwitchedTorchEnv(EnvBase):
             self._x0_span = torch.as_tensor(high, dtype=torch.float64, device=dev) - self._x0_low
         self._region_ids = torch.arange(self._r, device=dev)
         self._rows = torch.arange(self._flat, device=dev)
-        self._group_size = torch.Size((*batch_size, 1))
+        self._group_size = torch.Size((*batch_size, self._r if self._stacked else 1))
         self._td_device = torch.device(dev)
         self._has_terminal = system.terminal_P is not None
         # terminated is always False (the horizon truncates): one constant per shape.
         false = torch.zeros((*batch_size, 1), dtype=torch.bool, device=dev)
-        self._false = (false, false.unsqueeze(-1))
+        false_g = torch.zeros((*self._group_size, 1), dtype=torch.bool, device=dev)
+        self._false = (false, false_g)
         u_low = torch.as_tensor(system.u_low, dtype=torch.float32, device=dev)
         self._u_low32 = u_low
         self._u_span32 = torch.as_tensor(system.u_high, dtype=torch.float32, device=dev) - u_low
@@ -138,7 +201,8 @@ class SwitchedTorchEnv(EnvBase):
     # ---------------------------------------------------------------- specs
     def _make_specs(self) -> None:
         bs, dev, n, m = self.batch_size, self.device, self._n, self._m
-        g1 = (*bs, 1)  # a group of one agent, as the wrapper's one-group-per-agent map
+        # A group of one agent (one group per agent) or of all R agents (one group).
+        g1 = tuple(self._group_size)
         inf = torch.full((n,), math.inf)
         obs_low = torch.cat([-inf, torch.zeros(1)]).float().expand(*g1, n + 1)
         obs_high = torch.cat([inf, torch.tensor([self.system.tf])]).float().expand(*g1, n + 1)
@@ -207,6 +271,8 @@ class SwitchedTorchEnv(EnvBase):
         TensorDict's public constructor are skipped (``_new_unsafe``): they cost as much
         as the simulation itself at batch 1024.
         """
+        if self._stacked:
+            return self._build_stacked(x, k, q, done, reward)
         bs, g1, n, dev = self.batch_size, self._group_size, self._n, self._td_device
         new = TensorDict._new_unsafe
         obs = torch.empty((self._flat, 1, n + 1), dtype=torch.float32, device=self.device)
@@ -242,6 +308,55 @@ class SwitchedTorchEnv(EnvBase):
         groups["truncated"] = done
         return new(groups, batch_size=bs, device=dev, nested=False)
 
+    def _build_stacked(
+        self,
+        x: torch.Tensor,
+        k: torch.Tensor,
+        q: torch.Tensor,
+        done: torch.Tensor,
+        reward: torch.Tensor | None,
+    ) -> TensorDictBase:
+        """:meth:`_build` for the one-group layout: every entry is built for all agents at
+        once (no loop over regions). ``reward`` has shape ``(*B, 1, 1)`` here too."""
+        bs, ga, n, r, dev = self.batch_size, self._group_size, self._n, self._r, self._td_device
+        new = TensorDict._new_unsafe
+        row = torch.empty((self._flat, 1, n + 1), dtype=torch.float32, device=self.device)
+        row[:, 0, :n] = x
+        row[:, 0, n] = k.to(torch.float64) * self._dt
+        # Every agent observes the same row: one expand, one copy (``contiguous``: a
+        # reshape of an expanded tensor may stay a stride-0 view), so the entries own their
+        # memory and TorchRL or a user may write into them as into the wrapper's.
+        obs = row.expand(self._flat, r, n + 1).contiguous().view(*ga, n + 1)
+        mask = (q.unsqueeze(-1) == self._region_ids).view(ga)
+        info_rows = torch.stack([q.to(torch.float32), k.to(torch.float32)], dim=-1)
+        info_all = info_rows.unsqueeze(1).expand(self._flat, r, 2).contiguous().view(*ga, 2)
+        info = new(
+            {"region": info_all[..., 0], "step": info_all[..., 1]},
+            batch_size=ga,
+            device=dev,
+            nested=False,
+        )
+        done_g = done.unsqueeze(-2).expand(*ga, 1).clone()
+        false, false_g = self._false
+        entries = {
+            "observation": obs,
+            "mask": mask,
+            "info": info,
+            "done": done_g,
+            "terminated": false_g,
+            "truncated": done_g,
+        }
+        if reward is not None:
+            entries["reward"] = reward.expand(*ga, 1).clone()
+        out = {
+            STACKED_GROUP: new(entries, batch_size=ga, device=dev, nested=False),
+            "state": x.view(*bs, n),
+            "done": done,
+            "terminated": false,
+            "truncated": done,
+        }
+        return new(out, batch_size=bs, device=dev, nested=False)
+
     def rand_action(self, tensordict: TensorDictBase | None = None) -> TensorDictBase:
         """Uniform random actions for every group, written into ``tensordict``.
 
@@ -252,15 +367,26 @@ class SwitchedTorchEnv(EnvBase):
         shape = (*self.batch_size, self._r, 1, self._m)
         u = torch.rand(shape, device=self.device)
         u = self._u_low32 + self._u_span32 * u
-        actions = {
-            g: TensorDict._new_unsafe(
-                {"action": u[..., i, :, :]},
-                batch_size=self._group_size,
-                device=self._td_device,
-                nested=False,
-            )
-            for i, g in enumerate(self._groups)
-        }
+        if self._stacked:
+            # The same draws as the per-agent layout, as one (*B, R, m) entry.
+            actions = {
+                STACKED_GROUP: TensorDict._new_unsafe(
+                    {"action": u.view(*self._group_size, self._m)},
+                    batch_size=self._group_size,
+                    device=self._td_device,
+                    nested=False,
+                )
+            }
+        else:
+            actions = {
+                g: TensorDict._new_unsafe(
+                    {"action": u[..., i, :, :]},
+                    batch_size=self._group_size,
+                    device=self._td_device,
+                    nested=False,
+                )
+                for i, g in enumerate(self._groups)
+            }
         if tensordict is None:
             return TensorDict._new_unsafe(
                 actions, batch_size=self.batch_size, device=self._td_device, nested=False
@@ -308,12 +434,16 @@ class SwitchedTorchEnv(EnvBase):
         x = tensordict.get("state").reshape(flat, n)
         # k and q(x) travel in the info entries (float32 holds these small integers
         # exactly); reading them back saves recomputing the region and carrying copies.
+        # (In the one-group layout every agent carries the same values: agent 0's are read.)
         info = tensordict.get((self._groups[0], "info"))
-        k = info.get("step").reshape(flat).to(torch.int64)
-        q = info.get("region").reshape(flat).to(torch.int64)
-        actions = torch.cat(
-            [tensordict.get((g, "action")).reshape(flat, 1, m) for g in self._groups], dim=1
-        )
+        k = info.get("step").reshape(flat, -1)[:, 0].to(torch.int64)
+        q = info.get("region").reshape(flat, -1)[:, 0].to(torch.int64)
+        if self._stacked:
+            actions = tensordict.get((STACKED_GROUP, "action")).reshape(flat, self._r, m)
+        else:
+            actions = torch.cat(
+                [tensordict.get((g, "action")).reshape(flat, 1, m) for g in self._groups], dim=1
+            )
         u = actions[self._rows, q].to(torch.float64)
         if self.validate_actions and not bool(torch.isfinite(u).all()):
             self._raise_bad_action(u, q)
@@ -326,7 +456,7 @@ class SwitchedTorchEnv(EnvBase):
             # Only the step that reaches the horizon pays psi(x_N), as in the AEC env.
             reward = torch.where(truncated, reward - sim.terminal_cost(x_next), reward)
         q_next = sim.region(x_next)
-        reward = reward.to(torch.float32).view(*self._group_size, 1)
+        reward = reward.to(torch.float32).view(*self.batch_size, 1, 1)
         return self._build(x_next, k_next, q_next, truncated.view(*self.batch_size, 1), reward)
 
     def _step_proc_data(self, next_tensordict_out: TensorDictBase) -> TensorDictBase:
@@ -337,7 +467,7 @@ class SwitchedTorchEnv(EnvBase):
 
     def _raise_bad_action(self, u: torch.Tensor, q: torch.Tensor) -> None:
         bad = (~torch.isfinite(u)).any(-1).nonzero()[0, 0]
-        agent = self._groups[int(q[bad])]
+        agent = self._agents[int(q[bad])]
         where = "" if not self.batch_size else f" at batch index {int(bad)}"
         raise ValueError(
             f"{self.system.id}: action of {agent}{where} is not finite: {u[bad].tolist()}"
