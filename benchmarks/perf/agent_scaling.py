@@ -44,7 +44,7 @@ def _peak_rss_mib() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
-def worker(k: int, episodes: int, seed: int, policy_groups: str) -> dict[str, Any]:
+def worker(k: int, episodes: int, seed: int, policy_groups: str, group_map: str) -> dict[str, Any]:
     """Train SMADDPG on GRID-k-v0 in this process and measure it (see module docstring)."""
     import torch
 
@@ -57,7 +57,8 @@ def worker(k: int, episodes: int, seed: int, policy_groups: str) -> dict[str, An
     torch.set_num_threads(1)
     env_id = f"GRID-{k}-v0"
     system = load_system(env_id)
-    cls = get_algorithm("smaddpg")
+    # the env layout: the class attribute the runner reads (DDPGCore.group_map)
+    cls = type("SMADDPG", (get_algorithm("smaddpg"),), {"group_map": group_map})
     overrides = {"frames_per_batch": 1, "updates_per_step": 1.0, "policy_groups": policy_groups}
     train_over = {"episodes": episodes, "eval_every": 0, "random_x0": True}
     config, _ = resolve(
@@ -113,6 +114,7 @@ def worker(k: int, episodes: int, seed: int, policy_groups: str) -> dict[str, An
     return {
         "k": k,
         "policy_groups": policy_groups,
+        "group_map": group_map,
         "agents": len(algorithm.agent_names),
         "agents_visited": visited,
         "episodes": s["episodes"],
@@ -139,14 +141,22 @@ def main() -> None:
     ap.add_argument("--episodes", type=int, default=4)
     ap.add_argument("--repeats", type=int, default=1)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--policy-groups", nargs="+", default=["active"], choices=["all", "active"])
     ap.add_argument(
-        "--policy-groups", nargs="+", default=["all", "active"], choices=["all", "active"]
+        "--group-maps",
+        nargs="+",
+        default=["one_group_per_agent", "all_in_one_group"],
+        choices=["one_group_per_agent", "all_in_one_group"],
+        help="env layouts: one group per region, or one stacked group (the default layout)",
     )
     ap.add_argument("--out", type=Path, default=None, help="write OUT.md and OUT.json")
     ap.add_argument("--worker", type=int, default=None, help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.worker is not None:
-        print(json.dumps(worker(args.worker, args.episodes, args.seed, args.policy_groups[0])))
+        out = worker(
+            args.worker, args.episodes, args.seed, args.policy_groups[0], args.group_maps[0]
+        )
+        print(json.dumps(out))
         return
 
     from switched_marl.machine import machine_summary
@@ -154,17 +164,18 @@ def main() -> None:
     rows: list[dict[str, Any]] = []
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     for k in args.ks:
-        reps: dict[str, list[dict[str, Any]]] = {pg: [] for pg in args.policy_groups}
+        variants = [(gm, pg) for gm in args.group_maps for pg in args.policy_groups]
+        reps: dict[tuple[str, str], list[dict[str, Any]]] = {v: [] for v in variants}
         for _ in range(args.repeats):
-            for pg in args.policy_groups:  # alternated, so load drift hits both alike
+            for gm, pg in variants:  # alternated, so load drift hits all alike
                 cmd = [sys.executable, __file__, "--worker", str(k)]
                 cmd += ["--episodes", str(args.episodes), "--seed", str(args.seed)]
-                cmd += ["--policy-groups", pg]
+                cmd += ["--policy-groups", pg, "--group-maps", gm]
                 proc = subprocess.run(cmd, capture_output=True, text=True, env=env, check=False)
                 if proc.returncode != 0:
                     raise SystemExit(f"GRID-{k}-v0 worker failed:\n{proc.stderr[-3000:]}")
-                reps[pg].append(json.loads(proc.stdout.strip().splitlines()[-1]))
-        for pg, runs in reps.items():
+                reps[gm, pg].append(json.loads(proc.stdout.strip().splitlines()[-1]))
+        for (gm, pg), runs in reps.items():
             row = dict(runs[0])
             for key in (
                 "env_steps_per_s",
@@ -178,7 +189,7 @@ def main() -> None:
                 row[key] = statistics.median(r[key] for r in runs)
             rows.append(row)
             print(
-                f"GRID-{k} ({pg}): {row['agents']} agents, {row['us_per_step']:.0f} us/step "
+                f"GRID-{k} ({gm}, {pg}): {row['agents']} agents, {row['us_per_step']:.0f} us/step "
                 f"(update {row['us_update_per_step']:.0f}, rest {row['us_rest_per_step']:.0f}), "
                 f"peak RSS {row['rss_peak_mib']:.0f} MiB",
                 flush=True,
@@ -194,6 +205,7 @@ def main() -> None:
                 ("episodes", args.episodes),
                 ("repeats", args.repeats),
                 ("policy-groups", args.policy_groups),
+                ("group-maps", args.group_maps),
             )
         )
         + f" --out {args.out}"
@@ -207,18 +219,19 @@ def main() -> None:
         "",
         "Paper regime (one update of the acting agent per env step), SMADDPG preset "
         "defaults, random starts, 1 torch thread, one fresh process per k. `rest` = the "
-        "training loop minus the updates (Collector env step and every group's policy "
-        "module, transition store). RSS in MiB: after imports, after building the agents, "
+        "training loop minus the updates (Collector env step, the policy, transition "
+        "store). `group_map`: the env layout, one group per region or one stacked group "
+        "with an agent dimension (TorchRL's ALL_IN_ONE_GROUP, the default). RSS in MiB: after imports, after building the agents, "
         "peak over training; model = parameters (actor, critic, targets) + Adam moments "
         "(float32); replay = allocated replay storage. Medians over repeats.",
         "",
-        "| env | policy_groups | agents | visited | env steps | env steps/s | µs/step | update µs/step | "
+        "| env | group_map | policy_groups | agents | visited | env steps | env steps/s | µs/step | update µs/step | "
         "rest µs/step | µs/update | RSS base | RSS built | RSS peak | model MiB | replay MiB |",
-        "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+        "|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for r in rows:
         lines.append(
-            f"| GRID-{r['k']}-v0 | {r['policy_groups']} | {r['agents']} | {r['agents_visited']} | {r['env_steps']} | "
+            f"| GRID-{r['k']}-v0 | {r['group_map']} | {r['policy_groups']} | {r['agents']} | {r['agents_visited']} | {r['env_steps']} | "
             f"{r['env_steps_per_s']:.0f} | {r['us_per_step']:.0f} | "
             f"{r['us_update_per_step']:.0f} | {r['us_rest_per_step']:.0f} | {r['us_per_update']:.0f} | "
             f"{r['rss_base_mib']:.0f} | {r['rss_built_mib']:.0f} | {r['rss_peak_mib']:.0f} | "

@@ -336,7 +336,7 @@ def _run(
         random_x0=train_cfg.random_x0,
         batch_size=(n_envs,) if n_envs > 1 else (),
         seed=seed,
-        group_map=getattr(cls, "group_map", "one_group_per_agent"),
+        group_map=getattr(algorithm, "group_map", "one_group_per_agent"),
     )
     transforms = algorithm.env_transforms() if hasattr(algorithm, "env_transforms") else []
     if transforms:
