@@ -150,6 +150,23 @@ def test_config_hash_tracks_config_not_seed(tmp_path: Path) -> None:
     assert a[0].config_hash != b[0].config_hash
 
 
+def test_config_hash_tracks_preset_values_not_comments(tmp_path: Path) -> None:
+    preset = tmp_path / "p.toml"
+    suite = write_suite(tmp_path, "hp", BASE + '[algorithm.alpha]\npreset = "p.toml"\n')
+
+    def alpha_hash(text: str) -> str:
+        preset.write_text(text)
+        runs = load_suite(suite, algorithms=FAKE_ALGOS).runs()
+        return next(r.config_hash for r in runs if r.algo == "alpha")
+
+    base = alpha_hash("[defaults]\nbatch_size = 16\n")
+    assert alpha_hash("# a note\n[defaults]\nbatch_size   = 16  # why\n\n") == base
+    assert alpha_hash("[defaults]\nbatch_size = 32\n") != base
+    preset.write_text("[defaults\n")
+    with pytest.raises(SuiteError, match="p.toml"):
+        load_suite(suite, algorithms=FAKE_ALGOS).runs()
+
+
 # -- store --------------------------------------------------------------------------------
 def test_store_schema_transactions_uniqueness(tmp_path: Path) -> None:
     path = tmp_path / "s.sqlite"

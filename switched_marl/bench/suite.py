@@ -107,8 +107,9 @@ def card_config_hash(env_id: str) -> str:
 
 
 def _preset_file_hash(spec: RunSpec) -> str | None:
-    """sha256 of the run's preset file: the suite's ``preset``, else the algorithm's default
-    ``algorithms/<algo>.toml`` (``None`` when there is none)."""
+    """sha256 of the content of the run's preset file (its parsed TOML, so comments and
+    formatting do not change run keys): the suite's ``preset``, else the algorithm's
+    default ``algorithms/<algo>.toml`` (``None`` when there is none)."""
     if spec.preset is not None:
         path: Path | None = Path(spec.preset)
     else:
@@ -120,15 +121,20 @@ def _preset_file_hash(spec: RunSpec) -> str | None:
             path = None
     if path is None or not path.is_file():
         return None
-    return sha256_text(path.read_text(encoding="utf-8"))
+    text = path.read_text(encoding="utf-8")
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise SuiteError(f"{path}: preset file is not valid TOML: {exc}") from exc
+    return sha256_text(canonical_json(data))
 
 
 def config_hash(spec: RunSpec) -> str:
     """sha256 over everything that determines a run except its seed and suite.
 
     Inputs: the run config (env, algorithm, budget, evaluation interval, overrides), the
-    content of the preset file (not its path, so the hash does not depend on where the
-    checkout lives) and :func:`card_config_hash` of the env. A change to any of them makes
+    parsed content of the preset file (not its path, so the hash does not depend on where
+    the checkout lives, nor on its comments) and :func:`card_config_hash` of the env. A change to any of them makes
     a new run key, so a rerun never mixes configurations.
     """
     config = spec.config()
