@@ -242,18 +242,22 @@ def test_collector_runs_with_auto_reset():
     assert batches == 4
 
 
+@pytest.mark.parametrize("stacked", [False, True], ids=["per_agent", "stacked"])
 @pytest.mark.parametrize("env_id", ["FO-v0", "MR-v0", "COULOMB-v0", "GRID-3-v0"])
-def test_fast_wrapper_equals_stock_wrapper(env_id):
-    stock, fast = _wrapped(env_id), _wrapped(env_id, fast=True)
+def test_fast_wrapper_equals_stock_wrapper(env_id, stacked):
+    make = _wrapped_stacked if stacked else _wrapped
+    stock, fast = make(env_id), make(env_id, fast=True)
     check_env_specs(fast, seed=0)
+    assert stock.group_map == fast.group_map
     assert stock.full_observation_spec == fast.full_observation_spec
     assert stock.full_action_spec == fast.full_action_spec
+    assert stock.full_done_spec == fast.full_done_spec
     steps = load_system(env_id).horizon + 7
     torch.manual_seed(0)
     a = stock.rollout(steps, break_when_any_done=False)
     torch.manual_seed(0)
     b = fast.rollout(steps, break_when_any_done=False)
-    assert (a == b).all()
+    assert set(a.keys(True, True)) == set(b.keys(True, True)) and (a == b).all()
     torch.manual_seed(1)
     ra = stock.rand_action()
     torch.manual_seed(1)
@@ -392,26 +396,6 @@ def test_stacked_equals_per_agent_layout(env_id):
                 row = a.get(key)[:, i : i + 1]
                 other = b.get((*key[:pos], g, *key[pos + 1 :]))
                 assert torch.equal(row, other), (k, key, g)
-
-
-@pytest.mark.parametrize("env_id", ["FO-v0", "MR-v0", "COULOMB-v0", "GRID-3-v0"])
-def test_fast_wrapper_equals_stock_wrapper_stacked(env_id):
-    stock, fast = _wrapped_stacked(env_id), _wrapped_stacked(env_id, fast=True)
-    check_env_specs(fast, seed=0)
-    assert stock.group_map == fast.group_map
-    assert stock.full_observation_spec == fast.full_observation_spec
-    assert stock.full_action_spec == fast.full_action_spec
-    assert stock.full_done_spec == fast.full_done_spec
-    steps = load_system(env_id).horizon + 7
-    torch.manual_seed(0)
-    a = stock.rollout(steps, break_when_any_done=False)
-    torch.manual_seed(0)
-    b = fast.rollout(steps, break_when_any_done=False)
-    assert set(a.keys(True, True)) == set(b.keys(True, True)) and (a == b).all()
-    torch.manual_seed(1)
-    ra = stock.rand_action()
-    torch.manual_seed(1)
-    assert (ra == fast.rand_action()).all()
 
 
 def test_collector_runs_with_auto_reset_stacked():

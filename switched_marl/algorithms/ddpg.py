@@ -194,15 +194,17 @@ class DDPGConfig(AlgorithmConfig):
             smooth ones give a smooth ``dQ/du``. Measured on FO-v0 (3 seeds, same file):
             SiLU (SMADDPG) and ELU (DDPG) runs converge smoothly but to policies that
             never switch or switch too early; no gain, hence ReLU.
-        policy_groups: which groups' actions the collection policy computes at each
-            step: ``"active"`` (default; only the groups that are the active region in
-            at least one env copy of the batch; the others' action entries are zeros,
-            which the env ignores: only the active group's action moves the state) or
-            ``"all"`` (every group's actor and TorchRL noise module: the stock
-            multi-group TorchRL policy). Same algorithm and the same random draws, so
-            bitwise the same run for the same seed (tests/test_algorithms.py); "active"
-            saves the inactive groups' forwards
-            (``benchmarks/results/perf/agent_scaling.md``).
+        policy_groups: which regions' actions the collection policy computes at each
+            step: ``"active"`` (default; only the regions that are active in at least
+            one env copy of the batch; the others' action entries are zeros, which the
+            env ignores: only the active region's action moves the state) or ``"all"``
+            (every region's actor: the stock TorchRL policy). Same algorithm and the
+            same random draws, so bitwise the same run for the same seed
+            (tests/test_algorithms.py); "active" saves the inactive regions' forwards
+            (``benchmarks/results/perf/agent_scaling.md``). In either env layout (one
+            group per region: :class:`ActiveGroupPolicy`; the stacked group that the
+            built-in algorithms ask for, :attr:`DDPGCore.group_map`:
+            :class:`StackedGroupPolicy`).
     """
 
     agents: str = "single"
