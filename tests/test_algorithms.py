@@ -645,6 +645,4 @@ def test_ou_exploration_needs_the_stacked_layout_and_valid_settings():
         SMADDPGConfig(exploration="brownian")
     with pytest.raises(ValueError, match="ou_theta"):
         SMADDPGConfig(exploration="ou", ou_theta=0.0)
-    why = lockstep_unsupported(SMADDPG, SMADDPGConfig(exploration="ou"), None)
-    assert why is not None and "exploration" in why
-    assert lockstep_unsupported(SMADDPG, SMADDPGConfig(), None) is None
+    assert lockstep_unsupported(SMADDPG, SMADDPGConfig(exploration="ou"), None) is None

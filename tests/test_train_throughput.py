@@ -208,6 +208,8 @@ def test_lockstep_early_stops_and_random_x0_match_plain(float64: Any) -> None:
         ("smaddpg", {"bootstrap": "own"}),
         ("iddpg", {}),
         ("smaddpg", {"policy_groups": "all"}),  # per-seed policy calls, not batched acting
+        ("smaddpg", {"exploration": "ou", "noise": 0.1}),  # each seed's OU state carried
+        ("smaddpg", {"exploration": "ou", "noise": 0.1, "policy_groups": "all"}),
     ],
 )
 def test_lockstep_per_region_learners_match_plain(
@@ -253,6 +255,8 @@ def test_lockstep_per_region_learners_match_plain(
         ("iddpg", {}),
         ("ddpg", {"lr_schedule": "cosine", "lr_final": 0.2}),
         ("smaddpg", {"lr_schedule": "linear", "lr_final": 0.0}),
+        ("ddpg", {"exploration": "ou", "noise": 0.1}),
+        ("iddpg", {"exploration": "ou", "noise": 0.1}),
     ],
 )
 def test_lockstep_with_env_copies_matches_plain(

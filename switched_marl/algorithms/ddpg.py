@@ -445,8 +445,13 @@ class StackedGroupPolicy(TensorDictModuleBase):
         self.active_only = bool(active_only)
         self.in_keys = [(group, "observation"), (group, "mask")]
         self.out_keys = [(group, "action")]
-        if noise is not None:  # e.g. the OU process's state entries
-            self.out_keys += [k for k in noise.out_keys if k not in self.out_keys]
+        #: entries the noise module carries from step to step (the OU process's state)
+        self.state_keys: list[Any] = []
+        if noise is not None:
+            self.state_keys = [k for k in noise.out_keys if k not in self.out_keys]
+            self.out_keys += self.state_keys
+            if isinstance(noise, OrnsteinUhlenbeckProcessModule):
+                self.in_keys.append(noise.is_init_key)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         """Write ``(group, "action")`` (and the noise module's state entries)."""

@@ -78,7 +78,7 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torch import nn
 from torch.optim.adam import adam as torch_adam
-from torchrl.modules import AdditiveGaussianModule
+from torchrl.modules import AdditiveGaussianModule, OrnsteinUhlenbeckProcessModule
 
 from switched_marl.algorithms.ddpg import (
     ADAM_IMPLS,
@@ -96,6 +96,7 @@ from switched_marl.algorithms.runner import (
     next_observations,
     resolve_algorithm,
     run_summary,
+    with_env_transforms,
     write_outputs,
 )
 from switched_marl.algorithms.transitions import (
@@ -143,11 +144,6 @@ def lockstep_unsupported(
         return f"config is a {type(config).__name__}, not a DDPGConfig"
     if backend != "native":
         return f"backend={backend!r}: lockstep needs the native batched env"
-    if getattr(config, "exploration", "gaussian") != "gaussian":
-        return (
-            f"exploration={config.exploration!r}: lockstep acts with Gaussian noise only "
-            "(the OU process's per-seed state is not carried)"
-        )
     return None
 
 
@@ -295,8 +291,12 @@ class _LockstepPolicy(TensorDictModuleBase):
         super().__init__()
         self.__dict__["_trainer"] = trainer  # not a submodule
         first = trainer.policies[0]
-        self.in_keys = list(first.in_keys)
+        #: entries a policy carries from step to step (e.g. the OU noise state): optional
+        #: inputs, absent before the first step
+        self.state_keys = list(getattr(first, "state_keys", []))
+        self.in_keys = list(first.in_keys) + self.state_keys
         self.out_keys = [k for k in first.out_keys if isinstance(k, tuple) and k[-1] == "action"]
+        self.out_keys += self.state_keys
         self.armed = False
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -306,7 +306,7 @@ class _LockstepPolicy(TensorDictModuleBase):
             return tr.batched_policy(tensordict)
         n_seeds = len(tr.seeds)
         outs: list[TensorDictBase | None] = [None] * n_seeds
-        sub = tensordict.select(*self.in_keys)
+        sub = tensordict.select(*self.in_keys, strict=False)
         if tr.copies > 1:  # seed s's block of env copies, as its own batched env's
             sub = sub.reshape(n_seeds, tr.copies)
         if not self.armed:
@@ -321,15 +321,18 @@ class _LockstepPolicy(TensorDictModuleBase):
                 tr.rng[s] = torch.get_rng_state()
         # one group per region: (..., 1, m) each; stacked: (..., N, m)
         unit = (len(tr.groups) if tr.layout.is_stacked else 1, tr.system.control_dim)
+        seed_dims = len(sub.shape) - 1  # a seed's own batch dims (its env copies)
         for key in self.out_keys:
             live = [o.get(key) for o in outs if o is not None]
+            if not live and key in self.state_keys:
+                continue
             zero = (
                 live[0].new_zeros(live[0].shape)
                 if live
                 else torch.zeros(*sub.shape[1:], *unit, dtype=torch.float32)
             )
-            action = torch.stack([zero if o is None else o.get(key) for o in outs])
-            tensordict.set(key, action.reshape(*tensordict.shape, *action.shape[-2:]))
+            value = torch.stack([zero if o is None else o.get(key) for o in outs])
+            tensordict.set(key, value.reshape(*tensordict.shape, *value.shape[1 + seed_dims :]))
         return tensordict
 
 
@@ -374,7 +377,10 @@ class _BatchedActing:
             stacked_ok = (
                 type(p) is StackedGroupPolicy
                 and p.active_only
-                and (p.noise is None or type(p.noise) is AdditiveGaussianModule)
+                and (
+                    p.noise is None
+                    or type(p.noise) in (AdditiveGaussianModule, OrnsteinUhlenbeckProcessModule)
+                )
             )
             if not stacked_ok:
                 return False
@@ -413,7 +419,7 @@ class _BatchedActing:
             policy = self.policies[s]
             torch.set_rng_state(tr.rng[s])
             if type(policy) is StackedGroupPolicy:
-                actions[s] = self._stacked_noise(policy, out[s], active[s])
+                actions[s] = self._stacked_noise(policy, out[s], active[s], tensordict, s)
             else:
                 self._group_noise(policy, out[s], flags[s], actions[s])
             tr.rng[s] = torch.get_rng_state()
@@ -444,19 +450,63 @@ class _BatchedActing:
                     std=noise.std.expand(shape).to(out.dtype),
                 )
 
-    @staticmethod
     def _stacked_noise(
-        policy: StackedGroupPolicy, out: torch.Tensor, active: torch.Tensor
+        self,
+        policy: StackedGroupPolicy,
+        out: torch.Tensor,
+        active: torch.Tensor,
+        tensordict: TensorDictBase,
+        s: int,
     ) -> torch.Tensor:
-        """``StackedGroupPolicy.forward``'s noise on one seed's ``(G, [E,] 1, m)`` actions."""
+        """``StackedGroupPolicy.forward``'s noise on seed ``s``'s ``(G, [E,] 1, m)`` actions.
+
+        Gaussian: ``AdditiveGaussianModule._add_noise`` on the seed's plain action. OU:
+        the seed's own ``OrnsteinUhlenbeckProcessModule`` on a TensorDict of its plain
+        env's shape holding its action, ``is_init`` and its rows of the process state
+        (carried in ``tensordict`` from step to step, as on the plain path), which are
+        written back.
+        """
         shape = out.shape
         a = torch.where(active.view(-1, *[1] * (out.ndim - 1)), out, 0.0)
         # the plain env's (E, N, m) or (N, m) action
         plain = a.squeeze(-2).transpose(0, 1) if out.ndim == 4 else a.squeeze(-2)
-        if policy.noise is not None:
-            plain = policy.noise._add_noise(plain)
+        noise = policy.noise
+        if isinstance(noise, OrnsteinUhlenbeckProcessModule):
+            plain = self._ou_step(policy, plain, tensordict, s)
+        elif noise is not None:
+            plain = noise._add_noise(plain)
         back = plain.transpose(0, 1) if out.ndim == 4 else plain
         return back.reshape(shape)
+
+    def _ou_step(
+        self, policy: StackedGroupPolicy, plain: torch.Tensor, tensordict: TensorDictBase, s: int
+    ) -> torch.Tensor:
+        """One OU step of seed ``s`` (see :meth:`_stacked_noise`); the noisy action."""
+        tr, noise = self.tr, policy.noise
+        copies = tr.copies
+        rows = slice(s * copies, (s + 1) * copies)
+        batch = (copies,) if copies > 1 else ()
+
+        def own(key: Any) -> torch.Tensor:
+            value = tensordict.get(key)[rows]
+            return value.reshape(*batch, *value.shape[1:])
+
+        entries: dict[Any, torch.Tensor] = {noise.is_init_key: own(noise.is_init_key)}
+        for key in policy.state_keys:
+            if key in tensordict:
+                entries[key] = own(key)
+        sub = TensorDict(entries, batch_size=batch)
+        # the group keeps its agent dimension, as the plain env's (the OU steps count has
+        # the group's batch shape)
+        sub.set(policy.group, TensorDict({"action": plain}, batch_size=plain.shape[:-1]))
+        noise(sub)
+        for key in policy.state_keys:
+            value = sub.get(key)
+            if key not in tensordict:
+                full = value.new_zeros(len(tr.seeds) * copies, *value.shape[len(batch) :])
+                tensordict.set(key, full)
+            tensordict.get(key)[rows] = value.reshape(copies, *value.shape[len(batch) :])
+        return sub.get((policy.group, "action"))
 
 
 class _Seed:
@@ -558,6 +608,7 @@ class _Lockstep:
                 seed=seed,
                 group_map=self.group_map,
             )
+            env1 = with_env_transforms(env1, core)
             policy = core.exploration_policy(env1)
             self.layout = EnvLayout.of(env1, self.groups)
             Collector(
@@ -648,6 +699,7 @@ class _Lockstep:
             copies=self.copies,
             group_map=self.group_map,
         )
+        env = with_env_transforms(env, self.cores[0])
         policy = _LockstepPolicy(self)
         saved = torch.get_rng_state()
         collector = Collector(

@@ -47,6 +47,7 @@ __all__ = [
     "resolve_algorithm",
     "run_summary",
     "train",
+    "with_env_transforms",
     "write_outputs",
 ]
 
@@ -114,6 +115,17 @@ def make_env(
     if seed is not None:
         env.set_seed(seed)
     return env
+
+
+def with_env_transforms(env: Any, algorithm: Any) -> Any:
+    """``env`` with the algorithm's ``env_transforms()`` appended (an optional protocol
+    method, e.g. TorchRL's ``InitTracker`` for OU noise), or ``env`` itself if none."""
+    transforms = algorithm.env_transforms() if hasattr(algorithm, "env_transforms") else []
+    if not transforms:
+        return env
+    from torchrl.envs import Compose, TransformedEnv
+
+    return TransformedEnv(env, Compose(*transforms))
 
 
 def next_observations(batch: TensorDictBase, layout: EnvLayout) -> torch.Tensor:
@@ -338,11 +350,7 @@ def _run(
         seed=seed,
         group_map=getattr(algorithm, "group_map", "one_group_per_agent"),
     )
-    transforms = algorithm.env_transforms() if hasattr(algorithm, "env_transforms") else []
-    if transforms:
-        from torchrl.envs import Compose, TransformedEnv
-
-        env = TransformedEnv(env, Compose(*transforms))
+    env = with_env_transforms(env, algorithm)
     layout = EnvLayout.of(env, system.region_names)
     frames = int(config.frames_per_batch) * n_envs
     total = -(-train_cfg.episodes // n_envs) * n_envs * system.horizon
