@@ -646,3 +646,61 @@ def test_ou_exploration_needs_the_stacked_layout_and_valid_settings():
     with pytest.raises(ValueError, match="ou_theta"):
         SMADDPGConfig(exploration="ou", ou_theta=0.0)
     assert lockstep_unsupported(SMADDPG, SMADDPGConfig(exploration="ou"), None) is None
+
+
+# ---- n-step transitions ---------------------------------------------------------------------
+def _toy_steps(n_envs: int = 2, horizon: int = 7, done_at: int = 4) -> Steps:
+    obs = torch.arange(n_envs * horizon * 2, dtype=torch.float32).reshape(n_envs, horizon, 2)
+    done = torch.zeros(n_envs, horizon, dtype=torch.bool)
+    done[:, done_at] = True
+    return Steps(
+        observation=obs,
+        action=torch.arange(n_envs * horizon, dtype=torch.float32).reshape(n_envs, horizon, 1),
+        active=(torch.arange(horizon) % 2).expand(n_envs, horizon).clone(),
+        reward=torch.arange(n_envs * horizon, dtype=torch.float32).reshape(n_envs, horizon),
+        next_observation=obs + 100,
+        next_region=torch.ones(n_envs, horizon, dtype=torch.int64),
+        done=done,
+    )
+
+
+def test_n_step_transitions_sum_rewards_and_stop_at_the_horizon():
+    td, agent, copy = TransitionBuilder(2, "step", 0.5, n_steps=3).build(_toy_steps())
+    # copy 0: rewards 0..6, the horizon is reached at step 4; steps 4..6 wait for 2 more
+    assert copy.tolist() == [0, 0, 0, 0, 1, 1, 1, 1]
+    assert agent.tolist() == [0, 1, 0, 1] * 2  # the agent acting at each window's start
+    c0 = td[:4]
+    assert c0["next", "reward"].flatten().tolist() == [1.0, 2.75, 4.5, 5.0]
+    assert c0["next", "discount"].flatten().tolist() == [0.125, 0.125, 0.125, 0.25]
+    assert c0["next", "terminated"].flatten().tolist() == [False, False, True, True]
+    assert c0["next", "observation"][:, 0].tolist() == [104.0, 106.0, 108.0, 108.0]
+    assert c0["observation"][:, 0].tolist() == [0.0, 2.0, 4.0, 6.0]
+    one = TransitionBuilder(2, "step", 0.5).build(_toy_steps())[0]
+    assert one.shape[0] == 14 and bool((one["next", "discount"] == 0.5).all())
+
+
+def test_n_step_transitions_span_collected_batches():
+    """One step per collected batch (the paper's regime) gives the same transitions as
+    the whole trajectory at once (TorchRL's MultiStepTransform keeps the window)."""
+    steps = _toy_steps(horizon=12, done_at=6)
+    whole = TransitionBuilder(1, "step", 0.9, n_steps=4).build(steps)[0]
+    builder = TransitionBuilder(1, "step", 0.9, n_steps=4)
+    parts = []
+    for t in range(12):
+        one = Steps(*(getattr(steps, f)[:, t : t + 1] for f in Steps.__dataclass_fields__))
+        td = builder.build(one)[0]
+        if td is not None:
+            parts.append(td)
+    # per step: copy 0 then copy 1, so order by copy to compare with the whole batch
+    got = torch.cat(parts)
+    order = torch.cat([torch.arange(0, got.shape[0], 2), torch.arange(1, got.shape[0], 2)])
+    assert (got[order] == whole).all()
+
+
+def test_n_step_validation():
+    with pytest.raises(ValueError, match="n_steps"):
+        SMADDPGConfig(n_steps=0)
+    with pytest.raises(ValueError, match="transitions='step'"):
+        IDDPGConfig(n_steps=3)
+    with pytest.raises(ValueError, match="own_turn"):
+        TransitionBuilder(2, "own_turn", 1.0, n_steps=2)

@@ -153,11 +153,12 @@ def _compare(lock: Any, plain: Any) -> None:
             assert diff <= _ATOL, f"{name} {key}: {diff}"
 
 
-def test_lockstep_matches_plain_per_seed(float64: Any) -> None:
+@pytest.mark.parametrize("extra", [{}, {"n_steps": 3}])
+def test_lockstep_matches_plain_per_seed(extra: dict[str, Any], float64: Any) -> None:
     from switched_marl.algorithms.lockstep import train_lockstep
 
     seeds = [3, 4]
-    kw: dict[str, Any] = {"overrides": _PINNED, "train_overrides": _PINNED_TRAIN}
+    kw: dict[str, Any] = {"overrides": {**_PINNED, **extra}, "train_overrides": _PINNED_TRAIN}
     lock = train_lockstep("FO-v0", "ddpg", seeds=seeds, **kw)
     plain = [train("FO-v0", "ddpg", seed=s, logger=None, **kw) for s in seeds]
     assert [r.summary["seed"] for r in lock] == seeds
@@ -210,6 +211,7 @@ def test_lockstep_early_stops_and_random_x0_match_plain(float64: Any) -> None:
         ("smaddpg", {"policy_groups": "all"}),  # per-seed policy calls, not batched acting
         ("smaddpg", {"exploration": "ou", "noise": 0.1}),  # each seed's OU state carried
         ("smaddpg", {"exploration": "ou", "noise": 0.1, "policy_groups": "all"}),
+        ("smaddpg", {"n_steps": 5}),  # n-step transitions across the one-step batches
     ],
 )
 def test_lockstep_per_region_learners_match_plain(
@@ -257,6 +259,7 @@ def test_lockstep_per_region_learners_match_plain(
         ("smaddpg", {"lr_schedule": "linear", "lr_final": 0.0}),
         ("ddpg", {"exploration": "ou", "noise": 0.1}),
         ("iddpg", {"exploration": "ou", "noise": 0.1}),
+        ("ddpg", {"n_steps": 4}),
     ],
 )
 def test_lockstep_with_env_copies_matches_plain(

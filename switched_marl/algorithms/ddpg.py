@@ -137,6 +137,14 @@ class DDPGConfig(AlgorithmConfig):
             (:meth:`DDPGCore.env_transforms`). Needs equal control ranges (TorchRL's
             ``sigma`` is one scalar). Not used by the lockstep trainer (those runs take
             the plain path).
+        n_steps: ``transitions = "step"`` only: 1 (default, the paper's one-step TD
+            target) or ``n > 1``: n-step transitions (TorchRL's ``MultiStepTransform`` on
+            each env copy's step stream, see
+            :class:`~switched_marl.algorithms.transitions.TransitionBuilder`): the
+            target sums the next ``n`` rewards and bootstraps ``gamma^n`` from the
+            critic at ``x_{k+n}`` (or stops at the horizon), so fewer of the critic's own
+            errors enter each target. The rewards come from the behaviour policy (no
+            off-policy correction, as in D4PG). Not in the paper.
         ou_theta: the OU process's mean-reversion rate in 1/s (``exploration = "ou"``);
             its correlation time is ``1 / ou_theta`` seconds. Default 0.15, TorchRL's and
             the DDPG paper's value.
@@ -233,6 +241,7 @@ class DDPGConfig(AlgorithmConfig):
     critic_activation: str = "relu"
     exploration: str = "gaussian"
     ou_theta: float = 0.15
+    n_steps: int = 1
 
     def __post_init__(self) -> None:
         choices = {
@@ -257,6 +266,13 @@ class DDPGConfig(AlgorithmConfig):
             raise ValueError(f"tau must be in (0, 1], got {self.tau!r}")
         if not 0.0 <= self.lr_final <= 1.0:
             raise ValueError(f"lr_final must be in [0, 1], got {self.lr_final!r}")
+        if int(self.n_steps) != self.n_steps or self.n_steps < 1:
+            raise ValueError(f"n_steps must be an integer >= 1, got {self.n_steps!r}")
+        if self.transitions == "own_turn" and self.n_steps != 1:
+            raise ValueError(
+                f"n_steps={self.n_steps!r} needs transitions='step' (own-turn transitions "
+                "already span a learner's turn)"
+            )
         if not (math.isfinite(self.ou_theta) and self.ou_theta > 0):
             raise ValueError(f"ou_theta must be a finite number > 0, got {self.ou_theta!r}")
         if self.critic_advantage < 0:
@@ -586,7 +602,12 @@ class DDPGCore:
                     storage=LazyTensorStorage(config.buffer_size), batch_size=config.batch_size
                 )
             )
-        self.builder = TransitionBuilder(len(self.agent_names), config.transitions, config.gamma)
+        self.builder = TransitionBuilder(
+            len(self.agent_names),
+            config.transitions,
+            config.gamma,
+            n_steps=getattr(config, "n_steps", 1),
+        )
         n = len(self.agent_names)
         self._counts = {k: [0] * n for k in ("turns", "transitions", "updates", "skipped_updates")}
         self._carry = [0.0] * n

@@ -814,15 +814,21 @@ class _StackedLockstep(_Lockstep):
                 group["lr"] = own.param_groups[0]["lr"]
         steps = read_steps(batch, self.layout)
         n_seeds, frames = len(self.seeds), self.frames
-        # "step" transitions: one per step and copy, copy-major, so seed s's E x F are a
-        # block, in its own batched env's order
-        td = self.cores[0].builder(steps)[0]
-        if td is None or td.shape[0] != n_seeds * frames:
-            raise RuntimeError("lockstep: expected one transition per step and copy")
-        self.replay.extend(td.reshape(n_seeds, frames))
+        # "step" transitions, copy-major, so seed s's are a block, in its own batched env's
+        # order: one per step and copy, or with n_steps > 1 the same number per copy (the
+        # copies step in time together), once n - 1 later steps are in
+        td, _, copy = self.cores[0].builder.build(steps)
+        per_seed = 0 if td is None else td.shape[0] // n_seeds
+        if td is not None:
+            seed_of = copy.reshape(n_seeds, -1) // self.copies
+            if per_seed * n_seeds != td.shape[0] or not bool(
+                (seed_of == torch.arange(n_seeds)[:, None]).all()
+            ):
+                raise RuntimeError("lockstep: expected the same transitions per copy")
+            self.replay.extend(td.reshape(n_seeds, per_seed))
         counts = set()
         for s in self.running():
-            self.cores[s].record_stored(0, frames, frames)
+            self.cores[s].record_stored(0, frames, per_seed)
             counts.add(self.cores[s].planned_updates(0, frames, self.replay.length(s)))
         if len(counts) > 1:
             raise RuntimeError(f"lockstep: the seeds planned different updates {counts}")
@@ -954,7 +960,9 @@ class _PerLearnerLockstep(_Lockstep):
         ]
         self._lerp_weight = 1 - self.cores[0].updaters[0].eps
         self._step_keys = step_keys(self.layout)
-        self._builder = TransitionBuilder(n, self.config.transitions, self.config.gamma)
+        self._builder = TransitionBuilder(
+            n, self.config.transitions, self.config.gamma, n_steps=self.config.n_steps
+        )
         capacity = min(int(self.config.buffer_size), self.total_frames)
         self.replay = StackedReplay(len(losses), capacity)
         # "next_region" targets read the networks of the seed's other learners: computed

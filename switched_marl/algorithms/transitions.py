@@ -38,6 +38,7 @@ from typing import Any
 
 import torch
 from tensordict import TensorDict, TensorDictBase
+from torchrl.envs.transforms import MultiStepTransform
 
 __all__ = ["EnvLayout", "Steps", "TransitionBuilder", "read_steps", "step_keys"]
 
@@ -238,13 +239,32 @@ class TransitionBuilder:
         n_agents: number of learners (1 for a single agent over the whole state space).
         mode: ``"step"`` or ``"own_turn"``.
         gamma: discount factor.
+        n_steps: ``"step"`` mode only: 1 (default) gives one-step transitions; ``n > 1``
+            gives n-step ones from TorchRL's ``MultiStepTransform``, applied to every env
+            copy's stream of steps (so they span collected batches): the transition of
+            step k, owned by the agent that acted at k, is ``(x_k, u_k, sum_{j<L}
+            gamma^j r_{k+j}, x_{k+L})`` with ``L = min(n, steps to the horizon)``, the
+            bootstrap discount ``gamma^L`` and ``terminated`` when ``k + L`` is the
+            horizon. A step's transition is emitted once the n - 1 steps after it are
+            collected (the last n - 1 steps of a run are never emitted).
     """
 
-    def __init__(self, n_agents: int, mode: str, gamma: float) -> None:
+    def __init__(self, n_agents: int, mode: str, gamma: float, n_steps: int = 1) -> None:
         if mode not in ("step", "own_turn"):
             raise ValueError(f"transitions must be 'step' or 'own_turn', got {mode!r}")
+        if int(n_steps) != n_steps or n_steps < 1:
+            raise ValueError(f"n_steps must be an integer >= 1, got {n_steps!r}")
+        if mode == "own_turn" and n_steps != 1:
+            raise ValueError(
+                f"n_steps={n_steps!r} applies to 'step' transitions; 'own_turn' transitions "
+                "already run from a turn to the next"
+            )
         self.n_agents, self.mode, self.gamma = n_agents, mode, gamma
+        self.n_steps = int(n_steps)
         self._pending: dict[str, torch.Tensor] | None = None
+        self._multi: MultiStepTransform | None = None
+        if self.n_steps > 1:
+            self._multi = MultiStepTransform(self.n_steps, gamma)
 
     def agent_of(self, active: torch.Tensor) -> torch.Tensor:
         """The learner owning each step: the acting region, or 0 for a single agent."""
@@ -270,7 +290,9 @@ class TransitionBuilder:
             return self._by_step(steps)
         return self._by_turn(steps)
 
-    def _by_step(self, s: Steps) -> tuple[TensorDict, torch.Tensor, torch.Tensor]:
+    def _by_step(self, s: Steps) -> tuple[TensorDict | None, torch.Tensor, torch.Tensor]:
+        if self._multi is not None:
+            return self._by_n_steps(s)
         agent = self.agent_of(s.active).reshape(-1)
         n_envs, horizon = s.active.shape
         flat = _transitions(
@@ -283,6 +305,44 @@ class TransitionBuilder:
             s.next_region.reshape(-1),
         )
         return flat, agent, torch.arange(n_envs).repeat_interleave(horizon)
+
+    def _by_n_steps(self, s: Steps) -> tuple[TensorDict | None, torch.Tensor, torch.Tensor]:
+        n_envs, horizon = s.active.shape
+        done = s.done.reshape(n_envs, horizon, 1).to(torch.bool)
+        stream = TensorDict(
+            {
+                "observation": s.observation,
+                "action": s.action,
+                "agent": self.agent_of(s.active),
+                "copy": torch.arange(n_envs)[:, None].expand(n_envs, horizon),
+                "next": {
+                    "observation": s.next_observation,
+                    "reward": s.reward.reshape(n_envs, horizon, 1).to(torch.float32),
+                    "done": done,
+                    # not a done key, so MultiStepTransform moves it to the window's end
+                    "horizon": done.clone(),
+                    "region": s.next_region,
+                },
+            },
+            batch_size=[n_envs, horizon],
+        )
+        if self._multi is None:  # pragma: no cover - guarded by _by_step
+            raise RuntimeError("n-step transitions need n_steps > 1")
+        out = self._multi.inv(stream)
+        if out is None or out.numel() == 0:
+            empty = torch.zeros(0, dtype=torch.int64)
+            return None, empty, empty
+        flat = out.reshape(-1)  # copy-major, in time order within a copy
+        td = _transitions(
+            flat["observation"],
+            flat["action"],
+            flat["next", "reward"].reshape(-1),
+            flat["next", "observation"],
+            flat["next", "horizon"].reshape(-1),
+            flat["gamma"].reshape(-1).to(torch.float32),
+            flat["next", "region"].reshape(-1),
+        )
+        return td, flat["agent"].reshape(-1), flat["copy"].reshape(-1)
 
     def _by_turn(self, s: Steps) -> tuple[TensorDict | None, torch.Tensor, torch.Tensor]:
         n_envs, horizon = s.active.shape
