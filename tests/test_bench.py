@@ -496,3 +496,15 @@ def test_long_runs_are_started_first() -> None:
     # MR-v0 (200 steps per episode) before FO-v0 (100), and the suite order kept within
     assert envs == ["MR-v0"] * 6 + ["FO-v0"] * 6
     assert [t[0].label for t in ordered[6:]] == [t[0].label for t in tasks[:6]]
+
+
+def test_makespan_is_the_longest_first_schedule() -> None:
+    from switched_marl.bench.runner import makespan
+
+    # longest first on 2 workers: 5 | 4, then 3 -> the 4, then 2 -> the 5: loads 7 and 7
+    assert makespan([2.0, 5.0, 3.0, 4.0], 2) == 7.0
+    assert makespan([2.0, 5.0, 3.0, 4.0], 1) == 14.0
+    assert makespan([3.0], 4) == 3.0
+    assert makespan([], 2) == 0.0
+    with pytest.raises(ValueError, match="workers must be >= 1"):
+        makespan([1.0], 0)

@@ -46,6 +46,7 @@ from torchrl.objectives import SoftUpdate
 from switched_marl.algorithms import runner
 from switched_marl.algorithms.presets import default_preset_path, resolve
 from switched_marl.algorithms.registry import get_algorithm
+from switched_marl.bench.runner import makespan
 from switched_marl.catalogue import load_system
 
 PHASES = ("collect+loop", "store", "sample", "loss_fwd", "backward", "optim", "target", "log")
@@ -341,11 +342,8 @@ def paper_projection(
         for r in rows
         for _ in range(1 if "lockstep_s_per_seed_episode" in r else 10)
     )[::-1]
-    loads = [0.0, 0.0]
-    for t in tasks:
-        loads[loads.index(min(loads))] += t
     print(
-        f"lockstep: {lock * full / 3600:.1f} h serial, {max(loads) / 3600:.1f} h on 2 workers "
+        f"lockstep: {lock * full / 3600:.1f} h serial, {makespan(tasks, 2) / 3600:.1f} h on 2 workers "
         f"(longest task first; longest task {tasks[0] / 3600:.1f} h)"
     )
 

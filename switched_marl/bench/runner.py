@@ -33,7 +33,7 @@ import subprocess
 import threading
 import time
 import traceback
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
@@ -51,6 +51,7 @@ __all__ = [
     "longest_first",
     "machine_summary",
     "make_tasks",
+    "makespan",
     "plan_runs",
     "provenance",
     "run_specs",
@@ -199,6 +200,18 @@ def longest_first(tasks: list[list[RunSpec]]) -> list[list[RunSpec]]:
     """
     costs = {id(t): _task_cost(t) for t in tasks}
     return sorted(tasks, key=lambda t: -costs[id(t)])
+
+
+def makespan(durations: Sequence[float], workers: int) -> float:
+    """Wall time of ``durations`` (one per task) on ``workers`` under the longest-first
+    rule of :func:`longest_first`: each task, longest first, goes to the least-loaded
+    worker. Used to turn measured task times into a suite's wall time."""
+    if workers < 1:
+        raise ValueError(f"workers must be >= 1, got {workers!r}")
+    loads = [0.0] * workers
+    for d in sorted(durations, reverse=True):
+        loads[loads.index(min(loads))] += float(d)
+    return max(loads)
 
 
 def _run_one(executor: Executor, spec: RunSpec) -> RunOutcome:
