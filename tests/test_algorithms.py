@@ -704,3 +704,48 @@ def test_n_step_validation():
         IDDPGConfig(n_steps=3)
     with pytest.raises(ValueError, match="own_turn"):
         TransitionBuilder(2, "own_turn", 1.0, n_steps=2)
+
+
+def test_denormals_are_flushed_during_training_only_and_change_no_run(monkeypatch):
+    from switched_marl.algorithms import ddpg as ddpg_module
+    from switched_marl.algorithms import lockstep
+    from switched_marl.algorithms.runner import denormals_flushed, training_numerics
+
+    if not torch.set_flush_denormal(False):
+        pytest.skip("this CPU cannot flush denormals")
+    # the magnitude where float32 holds a decaying Adam moment: 0.9 * 4 ulp rounds to 4 ulp
+    stuck = torch.tensor([4 * 2.0**-149])
+    assert torch.equal(stuck * 0.9, stuck)
+    with training_numerics(None, True):
+        assert float(torch.tensor([4 * 2.0**-149]) * 0.9) == 0.0
+    assert not denormals_flushed()
+
+    seen: list[bool] = []
+    observe = ddpg_module.DDPGCore.observe
+    update = lockstep._StackedLockstep.update
+
+    def spy_observe(self, *args, **kwargs):
+        seen.append(denormals_flushed())
+        return observe(self, *args, **kwargs)
+
+    def spy_update(self, *args, **kwargs):
+        seen.append(denormals_flushed())
+        return update(self, *args, **kwargs)
+
+    monkeypatch.setattr(ddpg_module.DDPGCore, "observe", spy_observe)
+    monkeypatch.setattr(lockstep._StackedLockstep, "update", spy_update)
+    kwargs = {"train_overrides": TINY, "overrides": {"batch_size": 16}}
+    runs = {}
+    for flush in (True, False):
+        seen.clear()
+        plain = train("FO-v0", "ddpg", seed=1, flush_denormal=flush, **kwargs)
+        grouped = lockstep.train_lockstep(
+            "FO-v0", "ddpg", seeds=[1, 2], flush_denormal=flush, **kwargs
+        )
+        assert seen and set(seen) == {flush}
+        assert not denormals_flushed()  # restored after each run
+        runs[flush] = [r.algorithm.state_dicts() for r in (plain, *grouped)]
+    for on, off in zip(runs[True], runs[False], strict=True):
+        for net in on:
+            for name in on[net]:
+                assert torch.equal(on[net][name], off[net][name]), (net, name)

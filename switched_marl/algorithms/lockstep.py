@@ -96,6 +96,7 @@ from switched_marl.algorithms.runner import (
     next_observations,
     resolve_algorithm,
     run_summary,
+    training_numerics,
     with_env_transforms,
     write_outputs,
 )
@@ -1191,6 +1192,7 @@ def train_lockstep(
     outs: Sequence[str | Path | None] | None = None,
     threads: int | None = 1,
     adam: str = "fused",
+    flush_denormal: bool = True,
 ) -> list[TrainResult]:
     """Train ``algo`` on ``env_id`` for every seed of ``seeds`` side by side.
 
@@ -1209,6 +1211,9 @@ def train_lockstep(
     ulp per step. Lockstep results already equal the plain run's only to floating-point
     tolerance (batched matrix products), and ``tests/test_train_throughput.py`` checks
     that tolerance with the default here.
+
+    ``threads`` and ``flush_denormal``: as :func:`~switched_marl.algorithms.runner.train`
+    (:func:`~switched_marl.algorithms.runner.training_numerics`).
     """
     if adam != "config":
         _adam_flags(adam)
@@ -1223,18 +1228,15 @@ def train_lockstep(
     reason = lockstep_unsupported(cls, config, train_cfg, backend)
     if reason is not None:
         raise ValueError(f"lockstep training does not support this run: {reason}")
-    old_threads = torch.get_num_threads()
     old_rng, old_py = torch.get_rng_state(), random.getstate()
-    if threads is not None:
-        torch.set_num_threads(threads)
     try:
-        stacked = config.agents == "single" and config.transitions == "step"
-        trainer_cls = _StackedLockstep if stacked else _PerLearnerLockstep
-        trainer = trainer_cls(system, cls, config, train_cfg, seeds, adam)
-        meta = {"name": name, "cls": cls, "backend": backend, "preset": preset}
-        results = trainer.run(meta)
+        with training_numerics(threads, flush_denormal):
+            stacked = config.agents == "single" and config.transitions == "step"
+            trainer_cls = _StackedLockstep if stacked else _PerLearnerLockstep
+            trainer = trainer_cls(system, cls, config, train_cfg, seeds, adam)
+            meta = {"name": name, "cls": cls, "backend": backend, "preset": preset}
+            results = trainer.run(meta)
     finally:
-        torch.set_num_threads(old_threads)
         torch.set_rng_state(old_rng)
         random.setstate(old_py)
     for out, res in zip(outs or [None] * len(results), results, strict=True):

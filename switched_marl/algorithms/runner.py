@@ -16,6 +16,7 @@ A run ends early, with ``summary["status"]`` recording why, on a non-finite loss
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import dataclasses
 import json
@@ -23,6 +24,7 @@ import math
 import random
 import time
 import warnings
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -41,12 +43,14 @@ __all__ = [
     "LOGGERS",
     "TrainResult",
     "curve_row",
+    "denormals_flushed",
     "make_env",
     "make_logger",
     "next_observations",
     "resolve_algorithm",
     "run_summary",
     "train",
+    "training_numerics",
     "with_env_transforms",
     "write_outputs",
 ]
@@ -189,6 +193,7 @@ def train(
     progress: bool = False,
     threads: int | None = 1,
     algorithm: Algorithm | None = None,
+    flush_denormal: bool = True,
 ) -> TrainResult:
     """Train ``algo`` on ``env_id`` and evaluate it by the common protocol.
 
@@ -206,14 +211,13 @@ def train(
         threads: torch intra-op threads during the run (1 is fastest for these small
             networks, especially on a shared machine); None leaves torch's setting.
         algorithm: an already built algorithm (its config is then taken as given).
+        flush_denormal: flush denormal floats to zero during the run (see
+            :func:`training_numerics`; the default, and the same results in practice).
     """
     system = load_system(env_id)
     cls, name, preset = resolve_algorithm(algo, preset)
     config, train_cfg = resolve(cls.config_class, env_id, preset, overrides, train_overrides)
-    old_threads = torch.get_num_threads()
-    if threads is not None:
-        torch.set_num_threads(threads)
-    try:
+    with training_numerics(threads, flush_denormal):
         random.seed(seed)
         torch.manual_seed(seed)
         if algorithm is None:
@@ -234,8 +238,44 @@ def train(
             progress,
             preset,
         )
+
+
+def denormals_flushed() -> bool:
+    """Whether torch's CPU arithmetic on this thread flushes denormal floats to zero."""
+    # with flushing on, the float32 product below (2^-139, a denormal) comes out as 0
+    return float(torch.tensor([2.0**-140], dtype=torch.float32).mul(2.0)) == 0.0
+
+
+@contextlib.contextmanager
+def training_numerics(threads: int | None = 1, flush_denormal: bool = True) -> Iterator[None]:
+    """torch's intra-op threads and denormal flushing for a training run; both restored.
+
+    ``threads``: intra-op threads (None leaves torch's setting). ``flush_denormal``: turn
+    on flush-to-zero for the run (``torch.set_flush_denormal``, on this thread: the
+    training loop's, which with one intra-op thread is every op's); False leaves the
+    thread's setting as it is.
+
+    Why: a ReLU unit that stops receiving gradient (a dead unit) leaves its Adam moments
+    decaying geometrically, and float32 rounding then holds them at a few units of the
+    smallest denormal forever (``0.9 * 4 ulp`` rounds back to ``4 ulp``). Arithmetic on
+    denormals takes a slow microcode path on x86: 13 % of the Adam moments of FO-v0
+    DDPG were denormal after 6k updates, and a fused Adam step with 10 % denormal moments
+    took 11x as long (``benchmarks/perf/denormals.py``). Flushing changes only values
+    below 1.2e-38 (float32), whose contributions to the parameters are below their
+    rounding: runs come out bitwise the same in the cases measured there and in
+    ``tests/test_algorithms.py``.
+    """
+    old_threads = torch.get_num_threads()
+    old_flush = denormals_flushed()
+    if threads is not None:
+        torch.set_num_threads(threads)
+    if flush_denormal:
+        torch.set_flush_denormal(True)
+    try:
+        yield
     finally:
         torch.set_num_threads(old_threads)
+        torch.set_flush_denormal(old_flush)
 
 
 def resolve_algorithm(algo: str | type, preset: str | Path | None) -> tuple[type, str, Any]:
