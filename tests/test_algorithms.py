@@ -5,6 +5,7 @@ Budgets are tiny (a few episodes of FO-v0) so the file runs in well under a minu
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 
@@ -749,3 +750,108 @@ def test_denormals_are_flushed_during_training_only_and_change_no_run(monkeypatc
         for net in on:
             for name in on[net]:
                 assert torch.equal(on[net][name], off[net][name]), (net, name)
+
+
+# ---- averaged evaluation policy (actor_average) -----------------------------------------
+def test_warm_ema_is_the_running_mean_then_an_ema():
+    from torch.optim.swa_utils import AveragedModel
+
+    from switched_marl.algorithms.ddpg import warm_ema_multi_avg_fn
+
+    horizon = 4
+    net = torch.nn.Linear(3, 2)
+    avg = AveragedModel(net, multi_avg_fn=warm_ema_multi_avg_fn(horizon), use_buffers=False)
+    gen = torch.Generator().manual_seed(0)
+    expected = None
+    for n in range(10):
+        with torch.no_grad():
+            net.weight.copy_(torch.randn(2, 3, generator=gen))
+        avg.update_parameters(net)
+        w = net.weight.detach().double()
+        # the mean of the first `horizon` iterates, then weight 1 / horizon per iterate
+        expected = (
+            w if expected is None else expected + max(1 / (n + 1), 1 / horizon) * (w - expected)
+        )
+        assert torch.allclose(avg.module.weight.double(), expected, atol=1e-6), n
+    assert int(avg.n_averaged) == 10
+    for bad in (0, -3, 2.5):
+        with pytest.raises(ValueError, match="horizon"):
+            warm_ema_multi_avg_fn(bad)
+    for bad in (-1, 1.5):
+        with pytest.raises(ValueError, match="actor_average"):
+            DDPGConfig(actor_average=bad)
+
+
+def test_actor_average_is_what_is_evaluated_and_saved_and_training_is_unchanged(monkeypatch):
+    """``actor_average``: the same training run bitwise; the evaluated and saved policy is
+    the warm EMA of the actor's iterates; the last iterate is evaluated alongside."""
+    from switched_marl.algorithms import ddpg as ddpg_module
+
+    horizon = 25
+    kwargs = {
+        "train_overrides": TINY,
+        "overrides": {"batch_size": 16, "actor_hidden": [32, 32], "critic_hidden": [32, 32]},
+    }
+    base = train("FO-v0", "ddpg", seed=1, **kwargs)
+    iterates: list[dict[str, torch.Tensor]] = []
+    update = ddpg_module.DDPGCore.update
+
+    def spy_update(self, i):
+        out = update(self, i)
+        iterates.append(
+            {k: v.detach().double().clone() for k, v in self.actors[i].module.state_dict().items()}
+        )
+        return out
+
+    monkeypatch.setattr(ddpg_module.DDPGCore, "update", spy_update)
+    kwargs["overrides"]["actor_average"] = horizon
+    run = train("FO-v0", "ddpg", seed=1, **kwargs)
+    n_updates = run.summary["updates"]
+    assert n_updates == base.summary["updates"] == len(iterates) > 2 * horizon
+    policy, plain = run.algorithm.state_dicts(), base.algorithm.state_dicts()
+    # training is untouched: the last iterate and every critic/target tensor are bitwise equal
+    assert (
+        plain["all/actor"].keys() == policy["all/actor_last"].keys() == policy["all/actor"].keys()
+    )
+    for key, value in plain["all/actor"].items():
+        assert torch.equal(policy["all/actor_last"][key], value), key
+    for key, value in plain["all/loss"].items():
+        assert torch.equal(policy["all/loss"][key], value), key
+    # the saved policy is the warm EMA of the iterates (float64 reference)
+    expected: dict[str, torch.Tensor] = {}
+    for n, it in enumerate(iterates):
+        w = max(1 / (n + 1), 1 / horizon)
+        expected = (
+            dict(it) if not expected else {k: v + w * (it[k] - v) for k, v in expected.items()}
+        )
+    moved = 0
+    for key, value in expected.items():
+        got = policy["all/actor"][f"module.{key}"].double()
+        assert torch.allclose(got, value, atol=1e-5), key
+        moved += not torch.equal(got, policy["all/actor_last"][f"module.{key}"].double())
+    assert moved  # the average is not the last iterate
+    # J is the averaged policy's, J_last the last iterate's (= the plain run's J)
+    assert [r["J_last"] for r in run.curve] == [r["J"] for r in base.curve]
+    assert run.summary["final_last_iterate"]["J"] == base.summary["final"]["J"]
+    assert run.summary["final"]["J"] != base.summary["final"]["J"]
+    # the saved "actor" loads into a plain actor and is the policy that J was measured on
+    fresh = DDPG(load_system("FO-v0"), dataclasses.replace(run.algorithm.config, actor_average=0))
+    fresh.actors[0].load_state_dict(policy["all/actor"])
+    assert evaluate(load_system("FO-v0"), fresh).J == run.summary["final"]["J"]
+
+
+def test_actor_average_follows_each_learners_updates():
+    run = train(
+        "FO-v0",
+        "smaddpg",
+        seed=0,
+        train_overrides={**TINY, "random_x0": True},
+        overrides={"batch_size": 16, "actor_average": 10},
+    )
+    algo = run.algorithm
+    updates = [algo.agent_stats()[name]["updates"] for name in algo.agent_names]
+    assert [int(avg.n_averaged) for avg in algo.averages] == updates
+    assert any(updates)
+    assert set(algo.state_dicts()) == {
+        f"{name}/{part}" for name in algo.agent_names for part in ("actor", "actor_last", "loss")
+    }

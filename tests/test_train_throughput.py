@@ -140,6 +140,9 @@ def _compare(lock: Any, plain: Any) -> None:
     assert [r["episode"] for r in lock.curve] == [r["episode"] for r in plain.curve]
     for ra, rb in zip(lock.curve, plain.curve, strict=True):
         assert ra["J"] == pytest.approx(rb["J"], rel=_ATOL, abs=_ATOL)
+        assert ra.keys() == rb.keys()
+        if "J_last" in rb:  # an averaged policy: its last iterate is evaluated too
+            assert ra["J_last"] == pytest.approx(rb["J_last"], rel=_ATOL, abs=_ATOL)
         assert ra["modes"] == rb["modes"]
         if rb["train_return"] is None:
             assert ra["train_return"] is None
@@ -153,7 +156,7 @@ def _compare(lock: Any, plain: Any) -> None:
             assert diff <= _ATOL, f"{name} {key}: {diff}"
 
 
-@pytest.mark.parametrize("extra", [{}, {"n_steps": 3}])
+@pytest.mark.parametrize("extra", [{}, {"n_steps": 3}, {"actor_average": 50}])
 def test_lockstep_matches_plain_per_seed(extra: dict[str, Any], float64: Any) -> None:
     from switched_marl.algorithms.lockstep import train_lockstep
 
@@ -212,6 +215,7 @@ def test_lockstep_early_stops_and_random_x0_match_plain(float64: Any) -> None:
         ("smaddpg", {"exploration": "ou", "noise": 0.1}),  # each seed's OU state carried
         ("smaddpg", {"exploration": "ou", "noise": 0.1, "policy_groups": "all"}),
         ("smaddpg", {"n_steps": 5}),  # n-step transitions across the one-step batches
+        ("iddpg", {"actor_average": 40}),  # each learner's average moves with its updates
     ],
 )
 def test_lockstep_per_region_learners_match_plain(

@@ -16,6 +16,10 @@ final J over seeds, gap, normalised score, wall time, updates/s; the machine; th
 overrides, ``smaddpg+bootstrap=next_region`` (a variant, reported on its own row).
 ``--reference ENV=J`` supplies J* for an env whose card has none yet (e.g. a best known
 upper bound); the report says so. All of it is recorded in the report.
+``--lockstep N`` trains the seeds of each env x algorithm in groups of at most N in one
+process (``train_lockstep``: the same runs per seed to floating-point tolerance, faster).
+For an algorithm that evaluates an averaged policy (``actor_average``), the report also
+gives the gap of its last iterate, evaluated alongside in the same run.
 """
 
 from __future__ import annotations
@@ -75,14 +79,9 @@ def _run_one(job: dict[str, Any]) -> dict[str, Any]:
     import torch
 
     torch.set_num_threads(1)
-    from switched_marl.algorithms.base import TrainConfig
     from switched_marl.algorithms.runner import train
 
-    overrides = dict(job["overrides"])
-    train_fields = set(TrainConfig.__dataclass_fields__)
-    train_overrides = {k: overrides.pop(k) for k in list(overrides) if k in train_fields}
-    train_overrides["episodes"] = job["episodes"]
-    train_overrides["eval_every"] = job["eval_every"]
+    overrides, train_overrides = _split_overrides(job)
     result = train(
         job["env"],
         job["algo"],
@@ -94,6 +93,49 @@ def _run_one(job: dict[str, Any]) -> dict[str, Any]:
         threads=1,
     )
     return {**result.summary, "label": job["label"]}
+
+
+def _run_group(jobs: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Train the seeds of ``jobs`` (one env x algorithm) in lockstep in this worker."""
+    import logging
+    import warnings
+
+    logging.getLogger("torchrl").setLevel(logging.WARNING)
+    warnings.filterwarnings("ignore")
+    from switched_marl.algorithms.lockstep import train_lockstep
+
+    job = jobs[0]
+    overrides, train_overrides = _split_overrides(job)
+    results = train_lockstep(
+        job["env"],
+        job["algo"],
+        seeds=[j["seed"] for j in jobs],
+        overrides=overrides,
+        train_overrides=train_overrides,
+        outs=[j["out"] for j in jobs],
+        threads=1,
+    )
+    return [{**r.summary, "label": job["label"]} for r in results]
+
+
+def _split_overrides(job: dict[str, Any]) -> tuple[dict[str, Any], dict[str, Any]]:
+    """A job's (config overrides, train overrides with its budget and eval interval)."""
+    from switched_marl.algorithms.base import TrainConfig
+
+    overrides = dict(job["overrides"])
+    train_fields = set(TrainConfig.__dataclass_fields__)
+    train_overrides = {k: overrides.pop(k) for k in list(overrides) if k in train_fields}
+    train_overrides["episodes"] = job["episodes"]
+    train_overrides["eval_every"] = job["eval_every"]
+    return overrides, train_overrides
+
+
+def _last_gap(summary: dict[str, Any], j_star: float | None) -> float | None:
+    """The gap of the last iterate of an averaged-policy run (None for other runs)."""
+    last = summary.get("final_last_iterate")
+    if last is None or j_star is None:
+        return None
+    return _gap(float(last["J"]), float(j_star))
 
 
 def _machine() -> dict[str, Any]:
@@ -133,8 +175,9 @@ def write_report(
         "    " + " ".join(["python", "benchmarks/perf/quality.py", *sys.argv[1:]]),
         "",
         "| env | algorithm | seeds | episodes | updates/run | final J (mean ± std) "
-        "| gap % (mean ± std) | best gap % | score | wall s/run | updates/s |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "| gap % (mean ± std) | best gap % | score | last-iterate gap % | wall s/run "
+        "| updates/s |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     best: dict[str, tuple[float, str]] = {}
     for env in args.envs:
@@ -152,6 +195,8 @@ def write_report(
             scores = [(j_zero - j) / (j_zero - float(j_star)) for j in js] if gaps else []
             failed = len(runs) - len(ok)
             seeds = f"{len(ok)}" + (f" (+{failed} stopped)" if failed else "")
+            lasts = [g for g in (_last_gap(r, j_star) for r in ok) if g is not None]
+            last = _fmt(lasts, 2, pct=True) if lasts else "-"
             mean_gap = statistics.fmean(gaps) if gaps else float("inf")
             if env not in best or mean_gap < best[env][0]:
                 best[env] = (mean_gap, algo)
@@ -159,18 +204,18 @@ def write_report(
                 f"| {env} | {algo} | {seeds} | {runs[0]['episodes']} "
                 f"| {statistics.fmean(s['updates'] for s in runs):.0f} | {_fmt(js)} "
                 f"| {_fmt(gaps, 2, pct=True)} | {100 * min(gaps):.2f} "
-                f"| {_fmt(scores, 3)} "
+                f"| {_fmt(scores, 3)} | {last} "
                 f"| {statistics.fmean(s['wall_time_s'] for s in runs):.0f} "
                 f"| {statistics.fmean(s['updates_per_s'] for s in runs):.0f} |"
                 if gaps
-                else f"| {env} | {algo} | {seeds} | - | - | - | - | - | - | - | - |"
+                else f"| {env} | {algo} | {seeds} | - | - | - | - | - | - | - | - | - |"
             )
         status = ref.get("status", "?")
         if env in references:
             status = f"--reference, card: {status}"
         lines.append(
             f"| {env} | J* ({status}) | | | | {j_star if j_star is not None else '-'} "
-            f"| J_zero = {j_zero:.4f} | | | | |"
+            f"| J_zero = {j_zero:.4f} | | | | | |"
         )
     lines += ["", "Best algorithm per env (mean gap over seeds):", ""]
     for env, (gap, algo) in best.items():
@@ -180,17 +225,19 @@ def write_report(
         "",
         "Per run:",
         "",
-        "| env | algorithm | seed | status | J | gap % | modes "
+        "| env | algorithm | seed | status | J | gap % | last-iterate gap % | modes "
         "| switching times | wall s | updates | updates/s |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for s in sorted(summaries, key=lambda s: (s["env"], s["label"], s["seed"])):
         f = s["final"]
         j_star = references.get(s["env"], f.get("J_star"))
         gap = f"{100 * _gap(float(f['J']), float(j_star)):.2f}" if j_star is not None else "-"
+        last_gap = _last_gap(s, j_star)
+        last = "-" if last_gap is None else f"{100 * last_gap:.2f}"
         lines.append(
             f"| {s['env']} | {s['label']} | {s['seed']} | {s['status']} "
-            f"| {float(f['J']):.4f} | {gap} | {'-'.join(f['modes'])} "
+            f"| {float(f['J']):.4f} | {gap} | {last} | {'-'.join(f['modes'])} "
             f"| {' '.join(f'{t:g}' for t in f['switching_times'])} | {s['wall_time_s']:.0f} "
             f"| {s['updates']} | {s['updates_per_s']:.0f} |"
         )
@@ -198,7 +245,7 @@ def write_report(
         "actor_hidden", "critic_hidden", "batch_size", "actor_lr", "critic_lr", "noise",
         "tau", "gamma", "bootstrap", "transitions", "frames_per_batch", "updates_per_step",
         "warmup", "normalize_inputs", "value_scale", "value_max", "critic_advantage",
-        "lr_schedule", "lr_final", "critic_activation",
+        "lr_schedule", "lr_final", "critic_activation", "actor_average",
     )  # fmt: skip
     lines += ["", "Configs (from the presets plus the command's overrides):", ""]
     seen: set[tuple[str, str]] = set()
@@ -214,7 +261,8 @@ def write_report(
         "",
         "Machine: "
         + ", ".join(f"{k} {v}" for k, v in machine.items())
-        + f". Runs in parallel: {args.workers}, 1 torch thread each.",
+        + f". Processes in parallel: {args.workers}, 1 torch thread each"
+        + (f"; seeds in lockstep groups of at most {args.lockstep}." if args.lockstep else "."),
         "Load average (1/5/15 min) at the start and end of this invocation (runs it "
         "skipped as finished ran earlier, under their own load): "
         + "; ".join("/".join(f"{v:.1f}" for v in la) for la in loads)
@@ -246,6 +294,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--runs", default=str(ROOT / "results" / "quality"), help="run folders")
     p.add_argument("--report", default=str(REPORT))
     p.add_argument("--report-only", action="store_true", help="only rewrite the report")
+    p.add_argument(
+        "--lockstep",
+        type=int,
+        default=0,
+        metavar="N",
+        help="train each env x algorithm's seeds in lockstep, N per process",
+    )
     args = p.parse_args(argv)
 
     common = _parse_sets(args.sets)
@@ -284,24 +339,43 @@ def main(argv: list[str] | None = None) -> int:
     if jobs and not args.report_only:
         # MR runs first: they are the longest, so the pool finishes evenly.
         jobs.sort(key=lambda j: (j["env"] != "MR-v0", j["seed"]))
+        tasks: list[list[dict[str, Any]]] = [[job] for job in jobs]
+        if args.lockstep:
+            by_key: dict[tuple[str, str], list[dict[str, Any]]] = {}
+            for job in jobs:
+                by_key.setdefault((job["env"], job["label"]), []).append(job)
+            tasks = [
+                group[i : i + args.lockstep]
+                for group in by_key.values()
+                for i in range(0, len(group), args.lockstep)
+            ]
         with cf.ProcessPoolExecutor(max_workers=args.workers) as pool:
-            futures = {pool.submit(_run_one, job): job for job in jobs}
+            futures = {
+                (
+                    pool.submit(_run_group, task)
+                    if args.lockstep
+                    else pool.submit(_run_one, task[0])
+                ): task
+                for task in tasks
+            }
             for fut in cf.as_completed(futures):
-                job = futures[fut]
+                task = futures[fut]
                 t = time.strftime("%H:%M:%S")
                 try:
-                    s = fut.result()
+                    out = fut.result()
                 except Exception as exc:  # report it and go on with the other runs
-                    print(f"{t} {job['env']} {job['label']} s{job['seed']}: FAILED {exc!r}")
+                    seeds = " ".join(f"s{j['seed']}" for j in task)
+                    print(f"{t} {task[0]['env']} {task[0]['label']} {seeds}: FAILED {exc!r}")
                     continue
-                summaries.append(s)
-                f = s["final"]
-                print(
-                    f"{t} {s['env']} {s['label']} s{s['seed']}: {s['status']} "
-                    f"J={f['J']:.4f} wall={s['wall_time_s']:.0f}s "
-                    f"updates/s={s['updates_per_s']:.0f}",
-                    flush=True,
-                )
+                for s in out if isinstance(out, list) else [out]:
+                    summaries.append(s)
+                    f = s["final"]
+                    print(
+                        f"{t} {s['env']} {s['label']} s{s['seed']}: {s['status']} "
+                        f"J={f['J']:.4f} wall={s['wall_time_s']:.0f}s "
+                        f"updates/s={s['updates_per_s']:.0f}",
+                        flush=True,
+                    )
                 loads.append(os.getloadavg())
                 write_report(summaries, args, [loads[0], loads[-1]], references)
     loads.append(os.getloadavg())

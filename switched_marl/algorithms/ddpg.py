@@ -42,6 +42,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModule, TensorDictModuleBase, TensorDictSequential
 from torch import nn
+from torch.optim.swa_utils import AveragedModel
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.envs.utils import ExplorationType, exploration_type
 from torchrl.modules import AdditiveGaussianModule, OrnsteinUhlenbeckProcessModule
@@ -71,6 +72,7 @@ __all__ = [
     "input_maps",
     "lr_factor",
     "resolve_value_scale",
+    "warm_ema_multi_avg_fn",
 ]
 
 #: Values of ``DDPGConfig.adam_impl``.
@@ -202,6 +204,17 @@ class DDPGConfig(AlgorithmConfig):
             smooth ones give a smooth ``dQ/du``. Measured on FO-v0 (3 seeds, same file):
             SiLU (SMADDPG) and ELU (DDPG) runs converge smoothly but to policies that
             never switch or switch too early; no gain, hence ReLU.
+        actor_average: 0 (default, the paper): evaluate and save the last iterate of
+            each actor. ``K > 0``: evaluate and save an average of each learner's actor
+            weights over its last ~``K`` updates instead (torch's
+            ``torch.optim.swa_utils.AveragedModel`` with :func:`warm_ema_multi_avg_fn`:
+            the running mean of the first ``K`` iterates, then an exponential moving
+            average with weight ``1 / K``). Training, exploration and the critics are
+            unchanged (the same run for the same seed, bitwise); only the policy that
+            :meth:`DDPGCore.act` evaluates differs. The last iterate is still evaluated
+            alongside (:meth:`DDPGCore.last_iterate`; ``J_last`` and ``gap_last`` in the
+            curve) and saved (``<agent>/actor_last``). Not in the paper: Polyak-Ruppert
+            averaging of the iterates, for policies that oscillate between evaluations.
         policy_groups: which regions' actions the collection policy computes at each
             step: ``"active"`` (default; only the regions that are active in at least
             one env copy of the batch; the others' action entries are zeros, which the
@@ -242,6 +255,7 @@ class DDPGConfig(AlgorithmConfig):
     exploration: str = "gaussian"
     ou_theta: float = 0.15
     n_steps: int = 1
+    actor_average: int = 0
 
     def __post_init__(self) -> None:
         choices = {
@@ -272,6 +286,10 @@ class DDPGConfig(AlgorithmConfig):
             raise ValueError(
                 f"n_steps={self.n_steps!r} needs transitions='step' (own-turn transitions "
                 "already span a learner's turn)"
+            )
+        if int(self.actor_average) != self.actor_average or self.actor_average < 0:
+            raise ValueError(
+                f"actor_average must be an integer >= 0 (0 = off), got {self.actor_average!r}"
             )
         if not (math.isfinite(self.ou_theta) and self.ou_theta > 0):
             raise ValueError(f"ou_theta must be a finite number > 0, got {self.ou_theta!r}")
@@ -578,6 +596,17 @@ class DDPGCore:
             make_actor(self.obs_dim, low, high, config.actor_hidden, copy.deepcopy(obs_norm))
             for _ in self.agent_names
         )
+        #: per learner, torch's ``AveragedModel`` of its actor network (``actor_average``;
+        #: empty when off): the policy :meth:`act` evaluates
+        self.averages: list[AveragedModel] = []
+        horizon = int(getattr(config, "actor_average", 0))
+        if horizon:
+            self.averages = [
+                AveragedModel(
+                    actor.module, multi_avg_fn=warm_ema_multi_avg_fn(horizon), use_buffers=False
+                )
+                for actor in self.actors
+            ]
         self.losses: list[LossModule] = []
         self.optimizers: list[tuple[torch.optim.Optimizer, ...]] = []
         self.updaters: list[SoftUpdate] = []
@@ -734,16 +763,24 @@ class DDPGCore:
             return ActiveGroupPolicy(self.groups, per_group, self.system.control_dim)
         return TensorDictSequential(*[m for seq in per_group for m in seq.module])
 
+    def policy_networks(self, last_iterate: bool = False) -> list[nn.Module]:
+        """The actor network of each learner that evaluation runs: the averaged one with
+        ``actor_average`` (unless ``last_iterate``), else the trained actor itself."""
+        if self.averages and not last_iterate:
+            return [avg.module for avg in self.averages]
+        return [actor.module for actor in self.actors]
+
     @torch.no_grad()
     def act(self, observation: torch.Tensor, region: torch.Tensor) -> torch.Tensor:
-        """Deterministic control of the actor owning each state's region."""
-        if len(self.actors) == 1:
-            return self.actors[0].module(observation)
-        out = torch.zeros(observation.shape[0], self.system.control_dim)
-        for j in region.unique().tolist():
-            sel = region == j
-            out[sel] = self.actors[j].module(observation[sel])
-        return out
+        """Deterministic control of the actor owning each state's region (the averaged
+        actor with ``actor_average``, see :meth:`policy_networks`)."""
+        return _act(self.policy_networks(), observation, region, self.system.control_dim)
+
+    def last_iterate(self) -> _LastIterate | None:
+        """With ``actor_average``: the last-iterate policy, an object with :meth:`act`,
+        which the evaluation protocol also evaluates (``J_last`` in the curve); else None.
+        An optional protocol extension."""
+        return _LastIterate(self) if self.averages else None
 
     def set_training_budget(self, total_frames: int) -> None:
         """The run's total env frames (all env copies), for a progress-driven ``lr_schedule``.
@@ -871,8 +908,12 @@ class DDPGCore:
         return {k: float(out[k].detach()) for k in self.loss_terms}
 
     def record_update(self, i: int) -> None:
-        """Count one update of learner ``i`` (for variants overriding :meth:`update`)."""
+        """Count one update of learner ``i`` and move its averaged actor
+        (``actor_average``) toward the updated actor. Called after every update, by
+        :meth:`update`, by variants overriding it and by the lockstep trainer."""
         self._counts["updates"][i] += 1
+        if self.averages:
+            self.averages[i].update_parameters(self.actors[i].module)
 
     @staticmethod
     def check_finite(total: torch.Tensor, agent: str) -> None:
@@ -890,10 +931,61 @@ class DDPGCore:
     def state_dicts(self) -> dict[str, dict[str, torch.Tensor]]:
         """Per learner: ``actor`` and ``loss`` (critic and targets) state dicts."""
         out: dict[str, dict[str, torch.Tensor]] = {}
-        for name, actor, loss in zip(self.agent_names, self.actors, self.losses, strict=True):
-            out[f"{name}/actor"] = {k: v.detach().clone() for k, v in actor.state_dict().items()}
+        for i, (name, actor, loss) in enumerate(
+            zip(self.agent_names, self.actors, self.losses, strict=True)
+        ):
+            own = {k: v.detach().clone() for k, v in actor.state_dict().items()}
+            if self.averages:  # the evaluated policy, in the actor's own key layout
+                avg = self.averages[i].module.state_dict()
+                out[f"{name}/actor"] = {f"module.{k}": v.detach().clone() for k, v in avg.items()}
+                out[f"{name}/actor_last"] = own
+            else:
+                out[f"{name}/actor"] = own
             out[f"{name}/loss"] = {k: v.detach().clone() for k, v in loss.state_dict().items()}
         return out
+
+
+def _act(
+    networks: list[nn.Module], observation: torch.Tensor, region: torch.Tensor, control_dim: int
+) -> torch.Tensor:
+    """Each state's control from the network of its region (one network: all states)."""
+    if len(networks) == 1:
+        return networks[0](observation)
+    out = torch.zeros(observation.shape[0], control_dim)
+    for j in region.unique().tolist():
+        sel = region == j
+        out[sel] = networks[j](observation[sel])
+    return out
+
+
+class _LastIterate:
+    """The last-iterate policy of a core that evaluates averaged actors."""
+
+    def __init__(self, core: DDPGCore) -> None:
+        self._core = core
+
+    @torch.no_grad()
+    def act(self, observation: torch.Tensor, region: torch.Tensor) -> torch.Tensor:
+        """As :meth:`DDPGCore.act`, with the trained (not averaged) actors."""
+        core = self._core
+        networks = core.policy_networks(last_iterate=True)
+        return _act(networks, observation, region, core.system.control_dim)
+
+
+def warm_ema_multi_avg_fn(horizon: int) -> Any:
+    """A ``multi_avg_fn`` for torch's ``AveragedModel``: after ``n`` averaged iterates,
+    the next moves the average by ``max(1 / (n + 1), 1 / horizon)`` toward it (one
+    ``torch._foreach_lerp_``): the running mean of the first ``horizon`` iterates, then an
+    exponential moving average over about ``horizon`` of them (without the plain EMA's
+    pull toward the initial weights)."""
+    if int(horizon) != horizon or horizon < 1:
+        raise ValueError(f"horizon must be an integer >= 1, got {horizon!r}")
+
+    def avg_fn(averaged: list[torch.Tensor], current: list[torch.Tensor], n: Any) -> None:
+        weight = max(1.0 / (float(n) + 1.0), 1.0 / float(horizon))
+        torch._foreach_lerp_(averaged, current, weight)
+
+    return avg_fn
 
 
 class DDPG(DDPGCore):

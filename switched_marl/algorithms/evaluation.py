@@ -7,6 +7,11 @@ Reported: J, the optimality gap ``J / J* - 1`` and the normalised score
 ``(J_zero - J) / (J_zero - J*)`` (``switched_marl.optimal.scores``) when the card has a
 reference J* (status ``optimal`` or ``upper_bound``), the mode sequence with
 switching times, and the visits per region.
+
+An algorithm that evaluates a policy other than its last iterate (an average of the
+iterates, ``DDPGConfig.actor_average``) offers the last iterate through the optional
+``last_iterate()`` method; :func:`evaluate_last_iterate` evaluates it by the same protocol,
+and the runners report it next to the main evaluation (``J_last``, ``gap_last``).
 """
 
 from __future__ import annotations
@@ -20,7 +25,7 @@ import torch
 
 from switched_marl.systems import SwitchedSystem
 
-__all__ = ["Evaluation", "evaluate", "reference_scores"]
+__all__ = ["Evaluation", "evaluate", "evaluate_last_iterate", "reference_scores"]
 
 
 @dataclass
@@ -124,3 +129,13 @@ def evaluate(system: SwitchedSystem, algorithm: Any, max_abs_state: float = 1e6)
         diverged=diverged,
         controls=controls,
     )
+
+
+def evaluate_last_iterate(
+    system: SwitchedSystem, algorithm: Any, max_abs_state: float = 1e6
+) -> Evaluation | None:
+    """:func:`evaluate` of ``algorithm.last_iterate()`` (module docstring), or None when
+    the algorithm has no such method or it returns None (it evaluates its last iterate)."""
+    method = getattr(algorithm, "last_iterate", None)
+    policy = method() if callable(method) else None
+    return None if policy is None else evaluate(system, policy, max_abs_state)

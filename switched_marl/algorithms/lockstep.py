@@ -87,7 +87,7 @@ from switched_marl.algorithms.ddpg import (
     DDPGCore,
     StackedGroupPolicy,
 )
-from switched_marl.algorithms.evaluation import Evaluation, evaluate
+from switched_marl.algorithms.evaluation import Evaluation, evaluate, evaluate_last_iterate
 from switched_marl.algorithms.presets import resolve
 from switched_marl.algorithms.runner import (
     TrainResult,
@@ -519,6 +519,8 @@ class _Seed:
         self.curve: list[dict[str, Any]] = []
         self.returns: list[float] = []
         self.result: TrainResult | None = None
+        #: the last iterate's latest evaluation (averaged policies only)
+        self.last: Evaluation | None = None
 
 
 class _GivenTarget:
@@ -645,6 +647,7 @@ class _Lockstep:
         seed, core = self.seeds[s], self.cores[s]
         t0 = time.perf_counter()
         ev = evaluate(self.system, core, self.train_cfg.max_abs_state)
+        seed.last = evaluate_last_iterate(self.system, core, self.train_cfg.max_abs_state)
         self.eval_time += time.perf_counter() - t0
         row = curve_row(
             ev,
@@ -653,6 +656,7 @@ class _Lockstep:
             self.steps,
             time.perf_counter() - self.start,
             seed.returns,
+            seed.last,
         )
         if not final or not seed.curve or seed.curve[-1]["episode"] != self.episodes:
             seed.curve.append(row)
@@ -680,6 +684,7 @@ class _Lockstep:
             steps=self.steps,
             wall=wall,
             train_wall=wall - self.eval_time,
+            final_last=seed.last,
             **meta,
         )
         summary["lockstep"] = {

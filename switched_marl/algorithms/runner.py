@@ -33,7 +33,7 @@ import torch
 from tensordict import TensorDictBase
 
 from switched_marl.algorithms.base import Algorithm, TrainingStopped
-from switched_marl.algorithms.evaluation import Evaluation, evaluate
+from switched_marl.algorithms.evaluation import Evaluation, evaluate, evaluate_last_iterate
 from switched_marl.algorithms.presets import default_preset_path, resolve
 from switched_marl.algorithms.registry import get_algorithm
 from switched_marl.algorithms.transitions import EnvLayout
@@ -298,9 +298,12 @@ def curve_row(
     steps: int,
     wall_s: float,
     returns: list[float],
+    last: Evaluation | None = None,
 ) -> dict[str, Any]:
-    """One ``curve.csv`` row: an evaluation ``ev`` after ``episodes`` episodes."""
-    return {
+    """One ``curve.csv`` row: an evaluation ``ev`` after ``episodes`` episodes (and, for
+    an algorithm that evaluates an averaged policy, ``J_last`` and ``gap_last`` of its
+    last iterate ``last``)."""
+    row = {
         "episode": episodes,
         "env_steps": steps,
         "updates": sum(s.get("updates", 0) for s in stats.values()),
@@ -312,6 +315,9 @@ def curve_row(
         "switching_times": " ".join(f"{t:g}" for t in ev.switching_times),
         "train_return": sum(returns) / len(returns) if returns else None,
     }
+    if last is not None:
+        row.update(J_last=last.J, gap_last=last.gap)
+    return row
 
 
 def run_summary(
@@ -332,11 +338,12 @@ def run_summary(
     train_wall: float,
     final: Evaluation,
     stats: dict[str, dict[str, int]],
+    final_last: Evaluation | None = None,
 ) -> dict[str, Any]:
     """The ``summary.json`` dict of one run (see the module docstring)."""
     updates = sum(s.get("updates", 0) for s in stats.values())
     train_wall = max(train_wall, 1e-9)
-    return {
+    out = {
         "env": system.id,
         "algorithm": name,
         "algorithm_class": f"{cls.__module__}:{cls.__qualname__}",
@@ -357,6 +364,9 @@ def run_summary(
         "agents": stats,
         "versions": _versions(),
     }
+    if final_last is not None:  # the last iterate of an averaged policy (evaluation.py)
+        out["final_last_iterate"] = final_last.to_dict()
+    return out
 
 
 def _run(
@@ -414,13 +424,17 @@ def _run(
     eval_time = 0.0
     bar = _Progress(train_cfg.episodes) if progress else None
 
+    final_last: Evaluation | None = None  # the last iterate, for an averaged policy
+
     def record(final: bool = False) -> Evaluation:
-        nonlocal eval_time
+        nonlocal eval_time, final_last
         t0 = time.perf_counter()
         ev = evaluate(system, algorithm, train_cfg.max_abs_state)
+        final_last = evaluate_last_iterate(system, algorithm, train_cfg.max_abs_state)
         eval_time += time.perf_counter() - t0
         stats = algorithm.agent_stats()
-        row = curve_row(ev, stats, episodes, steps, time.perf_counter() - start, returns)
+        wall_s = time.perf_counter() - start
+        row = curve_row(ev, stats, episodes, steps, wall_s, returns, final_last)
         if not final or not curve or curve[-1]["episode"] != episodes:
             curve.append(row)
         if out_dir is not None:  # rewritten at every evaluation, so long runs can be watched
@@ -493,6 +507,7 @@ def _run(
         train_wall=wall - eval_time,
         final=final,
         stats=algorithm.agent_stats(),
+        final_last=final_last,
     )
     if out_dir is not None:
         write_outputs(out_dir, summary, curve, algorithm)
