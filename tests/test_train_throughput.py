@@ -310,6 +310,106 @@ def test_lockstep_scope() -> None:
         train_lockstep("FO-v0", "ddpg", seeds=[0], adam="sgd")
 
 
+@pytest.mark.parametrize(
+    ("env_id", "algo", "extra"),
+    [
+        ("FO-v0", "ddpg", {}),
+        ("MR-v0", "ddpg", {"actor_hidden": [32, 32, 32], "critic_hidden": [32, 32]}),
+        ("FO-v0", "smaddpg", {"bootstrap": "next_region"}),  # targets given with the sample
+        ("FO-v0", "iddpg", {"normalize_inputs": False}),
+        (
+            "FO-v0",
+            "ddpg",
+            {"critic_activation": "elu", "critic_advantage": 0.5, "value_max": 0.0},
+        ),
+    ],
+)
+def test_rowwise_loss_is_the_vmapped_loss_bitwise(
+    env_id: str, algo: str, extra: dict[str, Any], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The lockstep default runs the stacked DDPGLoss as one call on a row-wise copy of
+    the loss module (batched linear layers) instead of vmap: the same products, so whole
+    runs are bitwise equal, in float32, every parameter and evaluation."""
+    from switched_marl.algorithms import lockstep
+
+    used: list[str] = []
+    batched, vmapped = lockstep._batched_loss, lockstep._vmapped_loss
+
+    def spy_batched(*args: Any, **kwargs: Any) -> Any:
+        out = batched(*args, **kwargs)
+        used.append("rowwise" if out is not None else "none")
+        return out
+
+    def spy_vmapped(*args: Any, **kwargs: Any) -> Any:
+        used.append("vmap")
+        return vmapped(*args, **kwargs)
+
+    converted: list[int] = []
+    to_rowwise = lockstep._to_rowwise
+
+    def spy_rowwise(nets: Any) -> bool:
+        converted.append(len(nets))
+        return to_rowwise(nets)
+
+    monkeypatch.setattr(lockstep, "_batched_loss", spy_batched)
+    monkeypatch.setattr(lockstep, "_vmapped_loss", spy_vmapped)
+    monkeypatch.setattr(lockstep, "_to_rowwise", spy_rowwise)
+    kw: dict[str, Any] = {
+        "overrides": {"batch_size": 16, **extra},
+        "train_overrides": {"episodes": 3, "eval_every": 1, "random_x0": True},
+    }
+    fast = lockstep.train_lockstep(env_id, algo, seeds=[3, 4], **kw)
+    assert used and set(used) == {"rowwise"}, used  # no fallback for the library's nets
+    assert 1 in converted  # the batched acting policy's actor too
+    used.clear()
+    converted.clear()
+    slow = lockstep.train_lockstep(env_id, algo, seeds=[3, 4], loss="vmap", **kw)
+    assert used and set(used) == {"vmap"} and not converted, (used, converted)
+    for a, b in zip(fast, slow, strict=True):
+        assert a.summary["updates"] == b.summary["updates"] >= 100
+        assert [r["J"] for r in a.curve] == [r["J"] for r in b.curve]
+        sa, sb = a.algorithm.state_dicts(), b.algorithm.state_dicts()
+        assert sa.keys() == sb.keys()
+        for name in sb:
+            for key, value in sb[name].items():
+                assert torch.equal(sa[name][key], value), f"{name} {key}"
+    with pytest.raises(ValueError, match="loss must be"):
+        lockstep.train_lockstep(env_id, algo, seeds=[0], loss="jit")
+
+
+def test_rowwise_copy_refuses_unknown_modules() -> None:
+    """A network with a module the row-wise copy does not know (here a LayerNorm, whose
+    parameters are not per-row linear weights) falls back to vmap, and the template
+    loss is left untouched."""
+    from tensordict.nn import TensorDictModule
+    from torch import nn
+    from torchrl.objectives import DDPGLoss
+
+    from switched_marl.algorithms import lockstep
+
+    actor = TensorDictModule(
+        nn.Sequential(nn.Linear(2, 8), nn.LayerNorm(8), nn.Linear(8, 1)),
+        in_keys=["observation"],
+        out_keys=["action"],
+    )
+
+    class Q(nn.Module):
+        def __init__(self) -> None:
+            super().__init__()
+            self.net = nn.Linear(3, 1)
+
+        def forward(self, o: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
+            return self.net(torch.cat([o, a], -1))
+
+    critic = TensorDictModule(
+        Q(), in_keys=["observation", "action"], out_keys=["state_action_value"]
+    )
+    loss = DDPGLoss(actor, critic, delay_actor=True, delay_value=True)
+    assert lockstep._rowwise_copy(loss) is None
+    assert lockstep._batched_loss(loss, ("loss_actor",)) is None
+    assert type(loss.actor_network.module[0]) is nn.Linear  # the template is not modified
+
+
 def test_stacked_replay_rows_are_torchrl_buffers() -> None:
     """Each row of ``StackedReplay`` holds what a TorchRL ring buffer of the same capacity
     holds after the same writes, in the same slots, whatever the order rows are written."""

@@ -24,9 +24,11 @@ code). What is shared, and what is kept per seed:
   ``next_region`` targets, evaluation and the returned state dicts see every update
   without a copy.
 - **Update, one learner per seed** (DDPG; ``agents = "single"``, ``transitions =
-  "step"``): one ``torch.vmap`` over TorchRL's ``DDPGLoss`` (the stacked parameters
-  swapped into the loss module with ``to_module``; the loss keeps its finite-horizon
-  target, :class:`~switched_marl.algorithms.ddpg.FiniteHorizonTarget`), one backward, one
+  "step"``): one call of TorchRL's ``DDPGLoss`` over all rows (the stacked parameters
+  swapped with ``to_module`` into a row-wise copy of the loss module, whose linear layers
+  are batched products, :func:`_batched_loss`; or ``torch.vmap`` of the loss, the
+  fallback; the loss keeps its finite-horizon target,
+  :class:`~switched_marl.algorithms.ddpg.FiniteHorizonTarget`), one backward, one
   Adam step per network over the stacked tensors (elementwise: every seed's slice gets
   its own Adam update, and all seeds update at every step), one ``torch._foreach_lerp_``
   for the soft targets. Replay: one stacked ring buffer (:class:`StackedReplay`,
@@ -38,7 +40,7 @@ code). What is shared, and what is kept per seed:
   :class:`StackedReplay`. Each step's updates run in rounds, round r holding the r-th
   update of every seed in the plain order (``DDPGCore.planned_updates``; at most one
   learner per seed per round, so in the paper's regime one round per step: each seed's
-  active learner); the round's rows are gathered, one vmapped ``DDPGLoss`` forward and
+  active learner); the round's rows are gathered, one stacked ``DDPGLoss`` forward and
   backward serves them, then torch's Adam (``torch.optim.adam.adam``) steps the views of
   those rows only, each with its own step count, and one foreach lerp moves their
   targets. Learners that do not act do not update and their Adam state does not move, as
@@ -46,7 +48,7 @@ code). What is shared, and what is kept per seed:
 - **Adam**: fused by default (``train_lockstep``'s ``adam``).
 
 Same results: acting, storing and sampling are bitwise those of the plain path; the
-vmapped loss runs batched matrix products instead of single ones, which round differently
+stacked loss runs batched matrix products instead of single ones, which round differently
 (~1e-7 relative in float32), fused Adam rounds differently from foreach by about an ulp,
 and the closed training loop amplifies rounding (see ``DDPGConfig.adam_impl``). So the
 same seed gives the same run to floating-point tolerance:
@@ -56,7 +58,7 @@ and compares every parameter of every learner.
 Scope (:func:`lockstep_unsupported` says why a configuration is not supported):
 DDPG-core configurations (either bootstrap; with ``"next_region"`` each learner's
 targets, which read the seed's other learners, are computed by its own
-``FiniteHorizonTarget`` before the vmapped loss), any ``num_envs`` (copies per seed),
+``FiniteHorizonTarget`` before the stacked loss), any ``num_envs`` (copies per seed),
 the native backend, and algorithm classes that do not override the core's learning
 methods. A seed that stops
 early (``nan_loss``, ``diverged``) is finished and evaluated at that point, as in the
@@ -67,6 +69,7 @@ on. An error raised by the env or the loss ends every running seed of the group 
 
 from __future__ import annotations
 
+import copy
 import random
 import time
 from collections.abc import Sequence
@@ -338,14 +341,15 @@ class _LockstepPolicy(TensorDictModuleBase):
 
 
 class _BatchedActing:
-    """All running seeds' exploration policies in one vmapped actor forward.
+    """All running seeds' exploration policies in one stacked actor forward.
 
     Replaces the per-seed calls of :class:`_LockstepPolicy` where every seed's policy is
     an :class:`~switched_marl.algorithms.ddpg.ActiveGroupPolicy` (one group per region)
     or a :class:`~switched_marl.algorithms.ddpg.StackedGroupPolicy` with Gaussian noise
     (stacked layout), computing only the active agents' actions (``policy_groups =
-    "active"``, the default): the actors of every (seed, region) run as one ``torch.vmap``
-    over their stacked parameter rows (the rows the learners update, so no copy). Then
+    "active"``, the default): the actors of every (seed, region) run as one call over their
+    stacked parameter rows (the rows the learners update, so no copy; a row-wise copy of
+    the actor, :func:`_to_rowwise`, or ``torch.vmap`` with ``loss="vmap"``). Then
     each running seed, with its generator state swapped in, draws its noise as its plain
     policy does, through the same TorchRL ``AdditiveGaussianModule._add_noise`` (the same
     ``torch.normal`` draw and spec projection): per group, in order, an inactive group's
@@ -362,6 +366,16 @@ class _BatchedActing:
         self.rows = actor_rows  # (learners,) actor parameters, one row per learner
         template = trainer.cores[0].actors[0]
         self.policies = trainer.policies
+        if trainer.loss_impl == "rowwise":  # as the loss: one call over the rows
+            rowwise = copy.deepcopy(template)
+            if _to_rowwise([rowwise]):
+
+                def act_rows(params: TensorDictBase, obs: torch.Tensor) -> torch.Tensor:
+                    with params.to_module(rowwise):
+                        return rowwise.module(obs)
+
+                self._act = act_rows
+                return
 
         def act(params: TensorDictBase, obs: torch.Tensor) -> torch.Tensor:
             with params.to_module(template):
@@ -562,6 +576,161 @@ def _vmapped_loss(template: Any, terms: Sequence[str], given_target: bool = Fals
     return torch.vmap(total_loss, (0, 0))
 
 
+class _RowLinear(nn.Module):
+    """``nn.Linear`` over stacked rows: ``x`` of shape ``(R, B, in)``, ``weight`` and
+    ``bias`` of shapes ``(R, out, in)`` and ``(R, out)`` (swapped in with ``to_module``).
+
+    The same products as ``torch.vmap`` of ``nn.Linear`` (``bmm`` with the transposed
+    weight, then the bias), without vmap's per-operation batching."""
+
+    def __init__(self, linear: nn.Linear) -> None:
+        super().__init__()
+        self.weight = linear.weight
+        self.bias = linear.bias
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """``x @ weight^T + bias`` per row."""
+        out = torch.bmm(x, self.weight.transpose(-1, -2))
+        return out if self.bias is None else out + self.bias.unsqueeze(-2)
+
+
+class _RowBuffers:
+    """Mixin for a buffer-only module (:class:`~switched_marl.algorithms.networks.Affine`,
+    :class:`~switched_marl.algorithms.networks.ScaledTanh`) over stacked rows: its
+    ``(R, d)`` buffers are broadcast over the batch of ``(R, B, d)`` inputs, by the
+    module's own ``forward`` (the buffer names, so the stacked keys, stay the same)."""
+
+    _buffers: dict[str, torch.Tensor | None]
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """The module's own ``forward`` with every buffer given a batch axis."""
+        saved = dict(self._buffers)
+        try:
+            for name, value in saved.items():
+                if value is not None:
+                    self._buffers[name] = value.unsqueeze(-2)
+            return super().forward(x)  # type: ignore[misc]
+        finally:
+            self._buffers.update(saved)
+
+
+#: Modules without parameters or buffers that act elementwise on the last axis (or not at
+#: all): the same on ``(R, B, d)`` inputs as on each row's ``(B, d)``.
+_ROWWISE = (nn.Identity, nn.ReLU, nn.ELU, nn.SiLU, nn.Tanh, nn.Softplus)
+
+
+def _rowwise_copy(template: Any) -> Any | None:
+    """A copy of the loss module ``template`` whose networks run on stacked rows
+    (:func:`_to_rowwise`), or None when a submodule is not one known to be row-safe (the
+    caller then uses :func:`_vmapped_loss`)."""
+
+    estimator = template.value_estimator
+    try:
+        template.value_estimator = None
+        clone = copy.deepcopy(template)
+    finally:
+        template.value_estimator = estimator
+    # DDPGLoss keeps its networks outside its registered submodules (in __dict__)
+    nets = [v for v in vars(clone).values() if isinstance(v, nn.Module)]
+    return clone if _to_rowwise(nets) else None
+
+
+def _to_rowwise(nets: Sequence[nn.Module]) -> bool:
+    """Make the modules ``nets`` run on stacked rows, in place: each ``nn.Linear`` becomes a
+    :class:`_RowLinear`, each :class:`~switched_marl.algorithms.networks.Affine` and
+    :class:`~switched_marl.algorithms.networks.ScaledTanh` gets the :class:`_RowBuffers`
+    mixin (the parameter and buffer names stay, so ``to_module`` of the stacked rows
+    fits). False when some module is not one known to be row-safe."""
+    from switched_marl.algorithms.networks import Affine, Critic, ScaledTanh
+
+    containers = (nn.Sequential, Critic, nn.ModuleList)
+    known = (_RowLinear, _RowBuffers, Affine, ScaledTanh, *_ROWWISE, *containers)
+    for net in nets:
+        for module in list(net.modules()):
+            for name, child in list(module._modules.items()):
+                if type(child) is nn.Linear:
+                    module._modules[name] = _RowLinear(child)
+                elif type(child) in (Affine, ScaledTanh):
+                    cls = type(child)
+                    child.__class__ = type(f"Row{cls.__name__}", (_RowBuffers, cls), {})
+    for net in nets:
+        for module in net.modules():
+            if isinstance(module, known):
+                continue
+            own = list(module.parameters(recurse=False)) + list(module.buffers(recurse=False))
+            if own or type(module).__name__ not in _WRAPPERS:
+                return False
+    return True
+
+
+#: Parameter-free wrapper classes of TorchRL / tensordict that only route keys.
+_WRAPPERS = {
+    "TensorDictModule",
+    "TensorDictSequential",
+    "ActorCriticWrapper",
+    "Actor",
+    "ValueOperator",
+    "MLP",
+    "TensorDictParams",
+}
+
+
+def _batched_loss(template: Any, terms: Sequence[str], given_target: bool = False) -> Any:
+    """The per-row total loss of ``template`` over stacked rows, without ``vmap``: TorchRL's
+    ``DDPGLoss`` (a row-wise copy, :func:`_rowwise_copy`) on a ``(R, B)`` sample with
+    ``reduction="none"``, each term averaged over its row's batch. None when the template
+    has a module the copy does not support."""
+    clone = _rowwise_copy(template)
+    if clone is None:
+        return None
+    from switched_marl.algorithms.ddpg import FiniteHorizonTarget
+
+    estimator = template.value_estimator
+    if given_target:
+        clone.value_estimator = _GivenTarget()
+    elif isinstance(estimator, FiniteHorizonTarget) and estimator.bootstrap == "own":
+        clone.value_estimator = FiniteHorizonTarget(_OneLoss(clone, estimator), 0, "own")
+    else:
+        return None
+    clone.reduction = "none"
+
+    def total_loss(params: TensorDictBase, sample: TensorDictBase) -> torch.Tensor:
+        with params.to_module(clone):
+            clone.__dict__.pop("_cache", None)
+            try:
+                out = clone(sample)
+            finally:
+                clone.__dict__.pop("_cache", None)
+            return sum(out[k].reshape(out[k].shape[0], -1).mean(-1) for k in terms)
+
+    return total_loss
+
+
+class _OneLoss:
+    """What :class:`~switched_marl.algorithms.ddpg.FiniteHorizonTarget` reads of its core
+    (``losses`` and ``config``), for the row-wise copy's own target."""
+
+    def __init__(self, loss: Any, estimator: Any) -> None:
+        self.losses = [loss]
+        self.config = estimator._core.config
+
+
+#: How the lockstep trainer runs the stacked loss (``train_lockstep``'s ``loss``).
+LOSS_IMPLS = ("rowwise", "vmap")
+
+
+def _stacked_loss(
+    template: Any, terms: Sequence[str], impl: str, given_target: bool = False
+) -> Any:
+    """The per-row total loss over stacked rows: :func:`_batched_loss` (``"rowwise"``,
+    where the networks allow it) or :func:`_vmapped_loss`."""
+    if impl == "rowwise":
+        loss = _batched_loss(template, terms, given_target)
+        if loss is not None:
+            return loss
+    return _vmapped_loss(template, terms, given_target)
+
+
 class _Lockstep:
     """The lockstep trainer of one (env, algorithm) over S seeds (module docstring).
 
@@ -578,8 +747,14 @@ class _Lockstep:
         train_cfg: Any,
         seeds: list[int],
         adam: str = "fused",
+        loss: str = "rowwise",
     ) -> None:
         from torchrl.collectors import Collector
+
+        if loss not in LOSS_IMPLS:
+            raise ValueError(f"loss must be one of {LOSS_IMPLS}, got {loss!r}")
+        #: how the stacked loss runs (``train_lockstep``'s ``loss``)
+        self.loss_impl = loss
 
         self.system, self.cls, self.config, self.train_cfg = system, cls, config, train_cfg
         #: torch's Adam implementation for the stacked steps (``train_lockstep``'s ``adam``)
@@ -625,7 +800,8 @@ class _Lockstep:
             self.policies.append(policy)
             self.rng.append(torch.get_rng_state())
         self.seeds = [_Seed(s) for s in seeds]
-        self._loss = _vmapped_loss(self.cores[0].losses[0], self.cores[0].loss_terms)
+        #: the stacked loss over rows (each subclass builds it: :func:`_stacked_loss`)
+        self._loss: Any = None
         #: the collection policy over all seeds at once, where it applies (the subclasses
         #: set it once their parameter rows exist)
         self.batched_policy: _BatchedActing | None = None
@@ -809,6 +985,8 @@ class _StackedLockstep(_Lockstep):
             self.batched_policy = _BatchedActing(self, rows, per_region=False)
         capacity = min(int(config.buffer_size), self.total_frames)
         self.replay = StackedReplay(len(self.seeds), capacity)
+        core = self.cores[0]
+        self._loss = _stacked_loss(core.losses[0], core.loss_terms, self.loss_impl)
 
     def observe(self, batch: TensorDictBase, meta: dict[str, Any]) -> None:
         """Store every copy's transitions, then run the planned updates of all seeds."""
@@ -844,7 +1022,7 @@ class _StackedLockstep(_Lockstep):
                 return
 
     def update(self, meta: dict[str, Any], clock: dict[str, float] | None = None) -> None:
-        """One update of every running seed: vmapped DDPGLoss, Adam, soft targets.
+        """One update of every running seed: stacked DDPGLoss, Adam, soft targets.
 
         With ``clock``, the phases' wall times are added to it (as :func:`_add_phases`).
         """
@@ -973,11 +1151,12 @@ class _PerLearnerLockstep(_Lockstep):
         self.replay = StackedReplay(len(losses), capacity)
         # "next_region" targets read the networks of the seed's other learners: computed
         # by each learner's own FiniteHorizonTarget (bitwise the plain targets), then given
-        # to the vmapped loss with the sample.
+        # to the stacked loss with the sample.
         self._given = self.config.bootstrap != "own"
-        if self._given:
-            core = self.cores[0]
-            self._loss = _vmapped_loss(core.losses[0], core.loss_terms, given_target=True)
+        core = self.cores[0]
+        self._loss = _stacked_loss(
+            core.losses[0], core.loss_terms, self.loss_impl, given_target=self._given
+        )
 
     def observe(self, batch: TensorDictBase, meta: dict[str, Any]) -> None:
         """Store every running seed's transitions (one builder over the env copies, each
@@ -1063,12 +1242,16 @@ class _PerLearnerLockstep(_Lockstep):
                 message = f"agent {agent}: non-finite loss {float(total[k])}"
                 self.finish(s, "nan_loss", message, meta)
         t2 = pc()
+        # backward, not autograd.grad: AccumulateGrad gives every gradient its parameter's
+        # layout, and torch's fused CPU Adam misreads gradients of another layout (a
+        # transposed gradient of a contiguous parameter is stepped as if contiguous)
         total.sum().backward()
+        grad_of = {key: params.get(key).grad for key in self._trainable}
         t3 = pc()
         live = [k for k, (s, _) in enumerate(round_) if self.seeds[s].status == "running"]
         with torch.no_grad():
             for g, opt_keys in enumerate(self._opt_keys):
-                grads = [params.get(key).grad.unbind(0) for key in opt_keys]
+                grads = [grad_of[key].unbind(0) for key in opt_keys]
                 by_lr: dict[tuple[Any, ...], list[int]] = {}
                 for k in live:
                     s, i = round_[k]
@@ -1198,6 +1381,7 @@ def train_lockstep(
     threads: int | None = 1,
     adam: str = "fused",
     flush_denormal: bool = True,
+    loss: str = "rowwise",
 ) -> list[TrainResult]:
     """Train ``algo`` on ``env_id`` for every seed of ``seeds`` side by side.
 
@@ -1219,9 +1403,19 @@ def train_lockstep(
 
     ``threads`` and ``flush_denormal``: as :func:`~switched_marl.algorithms.runner.train`
     (:func:`~switched_marl.algorithms.runner.training_numerics`).
+
+    ``loss``: how the stacked ``DDPGLoss`` runs. ``"rowwise"`` (default): one copy of the
+    loss module whose linear layers multiply all the rows' weights at once (``bmm``),
+    called once on the ``(rows, batch)`` sample, where the networks are the library's own
+    (:func:`_rowwise_copy`; others fall back to vmap); ``"vmap"``: ``torch.vmap`` of the
+    loss over the rows. Both are the same products; the losses and gradients are bitwise
+    equal (``tests/test_train_throughput.py``), the row-wise one without vmap's
+    per-operation cost.
     """
     if adam != "config":
         _adam_flags(adam)
+    if loss not in LOSS_IMPLS:
+        raise ValueError(f"loss must be one of {LOSS_IMPLS}, got {loss!r}")
     seeds = [int(s) for s in seeds]
     if not seeds or len(set(seeds)) != len(seeds):
         raise ValueError(f"seeds must be distinct and non-empty, got {seeds!r}")
@@ -1238,7 +1432,7 @@ def train_lockstep(
         with training_numerics(threads, flush_denormal):
             stacked = config.agents == "single" and config.transitions == "step"
             trainer_cls = _StackedLockstep if stacked else _PerLearnerLockstep
-            trainer = trainer_cls(system, cls, config, train_cfg, seeds, adam)
+            trainer = trainer_cls(system, cls, config, train_cfg, seeds, adam, loss)
             meta = {"name": name, "cls": cls, "backend": backend, "preset": preset}
             results = trainer.run(meta)
     finally:

@@ -18,10 +18,12 @@ from __future__ import annotations
 
 import contextlib
 import csv
+import ctypes
 import dataclasses
 import json
 import math
 import random
+import sys
 import time
 import warnings
 from collections.abc import Iterator
@@ -44,6 +46,7 @@ __all__ = [
     "TrainResult",
     "curve_row",
     "denormals_flushed",
+    "keep_heap",
     "make_env",
     "make_logger",
     "next_observations",
@@ -246,9 +249,50 @@ def denormals_flushed() -> bool:
     return float(torch.tensor([2.0**-140], dtype=torch.float32).mul(2.0)) == 0.0
 
 
+#: glibc's ``mallopt`` parameters (``malloc.h``) and the values :func:`keep_heap` sets: the
+#: largest mmap threshold glibc accepts on 64-bit systems, and a trim threshold well above
+#: a training process's churn.
+_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3
+_MMAP_THRESHOLD = 32 * 1024 * 1024
+_TRIM_THRESHOLD = 256 * 1024 * 1024
+_heap_kept = False
+
+
+def keep_heap() -> bool:
+    """Keep freed memory in this process's heap (glibc ``mallopt``); True where applied.
+
+    A training step allocates and frees the same few hundred tensors again and again,
+    many of them 0.1-2 MB (a round's gathered parameter rows, activations, gradients).
+    glibc serves those from fresh ``mmap`` pages or trims them off the heap top when they
+    are freed, so the next step touches new pages, each a page fault (and, in a VM, an
+    exit to the host): 620k minor faults in a 4-episode MR-v0 SMADDPG lockstep run of 5
+    seeds, against 107k with the heap kept, which ran its updates about 15 % faster
+    (``benchmarks/perf/lockstep_levers.py``). This sets glibc's mmap threshold to 32 MiB
+    (its largest) and its trim threshold to 256 MiB, the effect of the
+    ``MALLOC_MMAP_THRESHOLD_`` / ``MALLOC_TRIM_THRESHOLD_`` variables, for the rest of the
+    process: the resident size stays near its peak (the same peak). No result changes.
+    Elsewhere (no glibc) it does nothing and returns False.
+    """
+    global _heap_kept
+    if _heap_kept:
+        return True
+    if not sys.platform.startswith("linux"):
+        return False
+    try:
+        mallopt = ctypes.CDLL(None).mallopt
+    except (OSError, AttributeError):  # not glibc (musl has no mallopt)
+        return False
+    mallopt.argtypes, mallopt.restype = [ctypes.c_int, ctypes.c_int], ctypes.c_int
+    ok = mallopt(_M_MMAP_THRESHOLD, _MMAP_THRESHOLD) == 1
+    ok = mallopt(_M_TRIM_THRESHOLD, _TRIM_THRESHOLD) == 1 and ok
+    _heap_kept = ok
+    return ok
+
+
 @contextlib.contextmanager
 def training_numerics(threads: int | None = 1, flush_denormal: bool = True) -> Iterator[None]:
     """torch's intra-op threads and denormal flushing for a training run; both restored.
+    Also keeps freed memory in the heap (:func:`keep_heap`, process-wide, not undone).
 
     ``threads``: intra-op threads (None leaves torch's setting). ``flush_denormal``: turn
     on flush-to-zero for the run (``torch.set_flush_denormal``, on this thread: the
@@ -267,6 +311,7 @@ def training_numerics(threads: int | None = 1, flush_denormal: bool = True) -> I
     """
     old_threads = torch.get_num_threads()
     old_flush = denormals_flushed()
+    keep_heap()
     if threads is not None:
         torch.set_num_threads(threads)
     if flush_denormal:
