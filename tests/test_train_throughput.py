@@ -450,3 +450,39 @@ def test_stacked_replay_rows_are_torchrl_buffers() -> None:
             torch.zeros(capacity + 1, dtype=torch.int64),
             TensorDict({"x": torch.zeros(capacity + 1, 1)}, [capacity + 1]),
         )
+
+
+def test_keep_heap_stops_the_page_faults_of_a_training_step() -> None:
+    """``runner.keep_heap`` (called by ``training_numerics``): after it, a loop that
+    allocates and frees MB-sized tensors, as a training step does, no longer faults in
+    fresh pages. In a fresh process (the setting is process-wide), which first pins
+    glibc's default mmap threshold (128 KiB) so that the heap's starting state does not
+    depend on what ran before."""
+    import subprocess
+    import sys
+
+    code = """
+import ctypes, resource, torch
+from switched_marl.algorithms.runner import keep_heap
+def churn():
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+    for _ in range(50):
+        live = [torch.empty(2560, 256).fill_(1.0) for _ in range(8)]
+        del live
+    return resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before
+try:
+    pinned = ctypes.CDLL(None).mallopt(-3, 128 * 1024) == 1  # M_MMAP_THRESHOLD
+except AttributeError:
+    pinned = False
+default = [churn() for _ in range(2)]
+applied = keep_heap()
+kept = [churn() for _ in range(3)]
+print(int(pinned and applied), default[-1], kept[-1])
+"""
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    applied, default, kept = map(int, out.stdout.split())
+    if not applied:
+        pytest.skip("not glibc: keep_heap does nothing here")
+    # 400 allocations of 2.5 MiB: each one fresh pages by default (640 faults each)
+    assert default > 100_000, default
+    assert kept * 100 < default, (default, kept)

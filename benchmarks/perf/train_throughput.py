@@ -609,10 +609,12 @@ def _notes_text(rows: list[dict[str, Any]]) -> list[str]:
         "side in one process, one batched env with the seeds' copies, each seed's own "
         "random streams. Every learner's tensors are stacked (one row per learner) and the "
         "seeds' own modules are views of their rows. DDPG (one learner per seed): one "
-        "vmapped TorchRL `DDPGLoss` forward/backward, one fused Adam step and one soft "
+        "stacked TorchRL `DDPGLoss` forward/backward (one call on a row-wise copy of the "
+        'loss module, batched linear layers; `loss="vmap"`: torch.vmap, bitwise the '
+        "same runs), one fused Adam step and one soft "
         "update for the S learners. SMADDPG / IDDPG (S x N region learners): one "
         "transition builder over the copies and a per-row replay ring; each round's "
-        "acting learners (one per seed) share one vmapped `DDPGLoss` forward/backward, "
+        "acting learners (one per seed) share one stacked `DDPGLoss` forward/backward, "
         "then torch's Adam steps those rows only, each with its own step count, so agents "
         "that do not act do not move. Same runs per seed as the plain path to "
         "floating-point tolerance (tests/test_train_throughput.py compares every "
@@ -622,14 +624,14 @@ def _notes_text(rows: list[dict[str, Any]]) -> list[str]:
         "- Where the lockstep time goes: `collect+loop` and `store` per learner-update "
         "shrink with S (one Collector step and one env step for all copies; each seed's "
         "own exploration policy still runs once per step, so actions and noise stay the "
-        "plain path's bitwise). The update's fixed cost (TorchRL/TensorDict/vmap dispatch "
+        "plain path's bitwise). The update's fixed cost (TorchRL/TensorDict dispatch "
         "in `loss fwd` and `backward`) is shared by the S learners; the rest grows with S "
         "(batched GEMMs, elementwise work). `loss fwd` is now the largest phase.",
         "- Against the issue-7 target (DDPG, batch 64, 256x256 actor and critic: <= 2.5 "
         f"ms per learner-update), lockstep S={big}: " + "; ".join(target) + ".",
         "- SMADDPG rows use the preset's bootstrap, `own` (the paper's). With the option "
         "`bootstrap = next_region` each learner's target is computed by its own "
-        "`FiniteHorizonTarget` outside the vmapped loss.",
+        "`FiniteHorizonTarget` outside the stacked loss.",
         "- `foreach` (the plain path's default) is bitwise equal to `plain` (Adam "
         "`for_loop`, TorchRL `SoftUpdate`); its gain is `ListSoftUpdate`. `fused` Adam "
         "is faster on the 256-wide nets but rounds differently and stays opt-in on the "
