@@ -643,8 +643,6 @@ def _to_rowwise(nets: Sequence[nn.Module]) -> bool:
     fits). False when some module is not one known to be row-safe."""
     from switched_marl.algorithms.networks import Affine, Critic, ScaledTanh
 
-    containers = (nn.Sequential, Critic, nn.ModuleList)
-    known = (_RowLinear, _RowBuffers, Affine, ScaledTanh, *_ROWWISE, *containers)
     for net in nets:
         for module in list(net.modules()):
             for name, child in list(module._modules.items()):
@@ -653,26 +651,22 @@ def _to_rowwise(nets: Sequence[nn.Module]) -> bool:
                 elif type(child) in (Affine, ScaledTanh):
                     cls = type(child)
                     child.__class__ = type(f"Row{cls.__name__}", (_RowBuffers, cls), {})
+    # exact classes: a subclass may compute something else in its own forward
+    known = (_RowLinear, Critic, nn.Sequential, nn.ModuleList, *_ROWWISE, *_wrappers())
     for net in nets:
         for module in net.modules():
-            if isinstance(module, known):
-                continue
-            own = list(module.parameters(recurse=False)) + list(module.buffers(recurse=False))
-            if own or type(module).__name__ not in _WRAPPERS:
+            if not (type(module) in known or isinstance(module, _RowBuffers)):
                 return False
     return True
 
 
-#: Parameter-free wrapper classes of TorchRL / tensordict that only route keys.
-_WRAPPERS = {
-    "TensorDictModule",
-    "TensorDictSequential",
-    "ActorCriticWrapper",
-    "Actor",
-    "ValueOperator",
-    "MLP",
-    "TensorDictParams",
-}
+def _wrappers() -> tuple[type, ...]:
+    """TorchRL / tensordict classes that only route keys to the modules they hold, and
+    TorchRL's ``MLP`` (a ``Sequential`` of linear layers and activations)."""
+    from tensordict.nn import TensorDictModule, TensorDictSequential
+    from torchrl.modules import MLP, Actor, ActorCriticWrapper, ValueOperator
+
+    return (TensorDictModule, TensorDictSequential, ActorCriticWrapper, Actor, ValueOperator, MLP)
 
 
 def _batched_loss(template: Any, terms: Sequence[str], given_target: bool = False) -> Any:
