@@ -9,7 +9,7 @@ from importlib import metadata
 from pathlib import Path
 from typing import Any
 
-__all__ = ["machine_summary"]
+__all__ = ["machine_line", "machine_summary"]
 
 
 def _version(dist: str) -> str | None:
@@ -49,3 +49,14 @@ def machine_summary() -> dict[str, Any]:
         "load_average": [round(v, 2) for v in load] if load else None,
         "date": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
     }
+
+
+def machine_line(summary: dict[str, Any]) -> str:
+    """One line for a report's header from a :func:`machine_summary`: CPU, cores, torch
+    and TorchRL versions, the load average when the measurement started, and the date."""
+    m = summary
+    return (
+        f"Machine: {m.get('cpu')}, {m.get('cores')} logical CPUs, torch {m.get('torch')}, "
+        f"torchrl {m.get('torchrl')}; load average at start {m.get('load_average')}; "
+        f"{m.get('date')}."
+    )

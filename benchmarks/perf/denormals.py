@@ -31,7 +31,7 @@ import torch
 
 from switched_marl.algorithms.lockstep import train_lockstep
 from switched_marl.algorithms.runner import train
-from switched_marl.machine import machine_summary
+from switched_marl.machine import machine_line, machine_summary
 
 #: the smallest normal float32; nonzero values below it are denormal
 TINY = torch.finfo(torch.float32).tiny
@@ -131,8 +131,7 @@ def render(payload: dict[str, Any]) -> str:
     lines = [
         "# Denormal floats in training (flush-to-zero on / off)",
         "",
-        f"Machine: {m['cpu']}, {m['cores']} logical CPUs, load average at start "
-        f"{m['load_average']}, torch {m['torch']}, 1 torch thread.",
+        f"{machine_line(m)} 1 torch thread.",
         "",
         f"Command: `{payload['command']}`",
         "",

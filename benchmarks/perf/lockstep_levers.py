@@ -33,6 +33,8 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from switched_marl.machine import machine_line
+
 #: (loss, heap) variants; the first is the baseline the ratios are taken against
 VARIANTS = (("vmap", "default"), ("rowwise", "default"), ("rowwise", "kept"))
 ALGOS = ("ddpg", "smaddpg", "iddpg")
@@ -145,9 +147,8 @@ def render(payload: dict[str, Any]) -> str:
     lines = [
         "# Lockstep speed levers, each against the code without it",
         "",
-        f"Machine: {m['cpu']}, {m['cores']} cores, torch {m['torch']}, torchrl "
-        f"{m['torchrl']}; load average at start {m['load_average']}, at end "
-        f"{payload['load_average_end']}; {m['date']}. One torch thread per process.",
+        f"{machine_line(m)} Load average at end {payload['load_average_end']}. One torch "
+        "thread per process.",
         "",
         f"Command: `{payload['command']}`",
         "",
