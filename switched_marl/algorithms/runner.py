@@ -265,9 +265,10 @@ def keep_heap() -> bool:
     many of them 0.1-2 MB (a round's gathered parameter rows, activations, gradients).
     glibc serves those from fresh ``mmap`` pages or trims them off the heap top when they
     are freed, so the next step touches new pages, each a page fault (and, in a VM, an
-    exit to the host): 620k minor faults in a 4-episode MR-v0 SMADDPG lockstep run of 5
-    seeds, against 107k with the heap kept, which ran its updates about 15 % faster
-    (``benchmarks/perf/lockstep_levers.py``). This sets glibc's mmap threshold to 32 MiB
+    exit to the host): 5.1 million minor faults in a 10-episode MR-v0 SMADDPG lockstep
+    run of 10 seeds, against 52 thousand with the heap kept, which took 48.9 s instead of
+    56.0 s (``benchmarks/results/perf/lockstep_levers_mr_ddpg_smaddpg.md``; the gain
+    differs by configuration, 0-13 % there). This sets glibc's mmap threshold to 32 MiB
     (its largest) and its trim threshold to 256 MiB, the effect of the
     ``MALLOC_MMAP_THRESHOLD_`` / ``MALLOC_TRIM_THRESHOLD_`` variables, for the rest of the
     process: the resident size stays near its peak (the same peak). No result changes.
