@@ -745,11 +745,8 @@ class _Lockstep:
     ) -> None:
         from torchrl.collectors import Collector
 
-        if loss not in LOSS_IMPLS:
-            raise ValueError(f"loss must be one of {LOSS_IMPLS}, got {loss!r}")
-        #: how the stacked loss runs (``train_lockstep``'s ``loss``)
+        #: how the stacked loss runs (``train_lockstep``'s ``loss``, validated there)
         self.loss_impl = loss
-
         self.system, self.cls, self.config, self.train_cfg = system, cls, config, train_cfg
         #: torch's Adam implementation for the stacked steps (``train_lockstep``'s ``adam``)
         self.adam_impl = config.adam_impl if adam == "config" else adam
@@ -1240,12 +1237,11 @@ class _PerLearnerLockstep(_Lockstep):
         # layout, and torch's fused CPU Adam misreads gradients of another layout (a
         # transposed gradient of a contiguous parameter is stepped as if contiguous)
         total.sum().backward()
-        grad_of = {key: params.get(key).grad for key in self._trainable}
         t3 = pc()
         live = [k for k, (s, _) in enumerate(round_) if self.seeds[s].status == "running"]
         with torch.no_grad():
             for g, opt_keys in enumerate(self._opt_keys):
-                grads = [grad_of[key].unbind(0) for key in opt_keys]
+                grads = [params.get(key).grad.unbind(0) for key in opt_keys]
                 by_lr: dict[tuple[Any, ...], list[int]] = {}
                 for k in live:
                     s, i = round_[k]
