@@ -21,6 +21,7 @@ from switched_marl.algorithms.ddpg import (
     DDPGConfig,
     IDDPGConfig,
     SMADDPGConfig,
+    input_maps,
 )
 from switched_marl.algorithms.evaluation import evaluate
 from switched_marl.algorithms.presets import PresetError, default_preset_path, resolve
@@ -64,6 +65,59 @@ def test_fo_presets_train_from_the_card_distribution():
     smaddpg, _ = resolve(SMADDPGConfig, "MR-v0", default_preset_path("smaddpg"))
     # the paper's own-target bootstrap stays the default (next_region is an option)
     assert smaddpg.bootstrap == "own" and smaddpg.agents == "per_region"
+
+
+@pytest.mark.parametrize(
+    ("train", "match"),
+    [
+        ("x0_high = [2.0]\n", r"bad\.toml.*x0_high = \[2\.0\] needs random_x0"),
+        ("random_x0 = true\nx0_high = [2.0, 1.0]\n", r"bad\.toml.*x0_high must have 1 entries"),
+        ("random_x0 = true\nx0_low = [2.5]\nx0_high = [2.0]\n", r"bad\.toml.*must be below"),
+        ("random_x0 = true\nx0_high = [30.0]\n", r"bad\.toml.*inside the card's domain"),
+        ("random_x0 = true\nx0_low = [nan]\n", r"bad\.toml.*x0_low must be a list of finite"),
+        ('random_x0 = true\nx0_low = "low"\n', r"bad\.toml.*x0_low must be a list of finite"),
+    ],
+)
+def test_preset_rejects_a_bad_training_start_box(tmp_path, train, match):
+    path = tmp_path / "bad.toml"
+    path.write_text(f'[envs."FO-v0".train]\n{train}')
+    with pytest.raises(PresetError, match=match):
+        resolve(DDPGConfig, "FO-v0", path)
+
+
+def test_training_start_box_replaces_the_cards_for_training_only(monkeypatch):
+    """x0_low / x0_high: every training episode starts inside the box, the algorithm sees
+    the box (its input maps follow it), evaluation still starts at the card's x0."""
+    from switched_marl.envs.torchrl_env import SwitchedTorchEnv
+
+    starts: list[torch.Tensor] = []
+    reset = SwitchedTorchEnv._reset
+
+    def spy(self, tensordict=None, **kwargs):
+        out = reset(self, tensordict, **kwargs)
+        starts.append(out["state"].reshape(-1).clone())
+        return out
+
+    monkeypatch.setattr(SwitchedTorchEnv, "_reset", spy)
+    box = {"random_x0": True, "x0_low": [1.5], "x0_high": [1.75]}
+    over = {"batch_size": 16, "actor_hidden": [16], "critic_hidden": [16]}
+    run = train("FO-v0", "ddpg", seed=0, overrides=over, train_overrides={**TINY, **box})
+    x = torch.cat(starts)
+    assert len(starts) >= 2 and bool(((x >= 1.5) & (x <= 1.75)).all()), x
+    low, high = run.algorithm.system.x0_distribution
+    assert (low.tolist(), high.tolist()) == ([1.5], [1.75])
+    assert load_system("FO-v0").x0_distribution[1].tolist() == [3.0]  # the card is untouched
+    obs_map, _ = input_maps(run.algorithm.system)
+    assert obs_map.loc[0].item() == pytest.approx(1.625)
+    # evaluation from the card's x0: the final J is the card system's evaluation
+    card_eval = evaluate(load_system("FO-v0"), run.algorithm, 1e6)
+    assert run.summary["final"]["J"] == card_eval.J
+    # only the given corner changes
+    _, cfg = resolve(
+        DDPGConfig, "FO-v0", None, train_overrides={"random_x0": True, "x0_high": [2.0]}
+    )
+    low, high = cfg.training_system(load_system("FO-v0")).x0_distribution
+    assert (low.tolist(), high.tolist()) == ([0.0], [2.0])
 
 
 @pytest.mark.parametrize(

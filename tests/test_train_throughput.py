@@ -174,6 +174,31 @@ def test_lockstep_matches_plain_per_seed(extra: dict[str, Any], float64: Any) ->
     assert any(not torch.allclose(p0[k], p1[k]) for k in p0)
 
 
+@pytest.mark.parametrize("algo", ["ddpg", "smaddpg"])
+def test_lockstep_trains_from_the_given_start_box_as_plain(algo: str, float64: Any) -> None:
+    """``x0_low`` / ``x0_high``: the lockstep trainer draws its starts in the given box, as
+    the plain runs do (the same starts, so the same runs per seed)."""
+    from switched_marl.algorithms.lockstep import train_lockstep
+
+    seeds = [0, 5]
+    kw: dict[str, Any] = {
+        "overrides": {"actor_hidden": [16], "critic_hidden": [16], "batch_size": 16},
+        "train_overrides": {
+            "episodes": 3,
+            "eval_every": 1,
+            "random_x0": True,
+            "x0_low": [0.5],
+            "x0_high": [2.2],
+        },
+    }
+    lock = train_lockstep("FO-v0", algo, seeds=seeds, **kw)
+    plain = [train("FO-v0", algo, seed=s, logger=None, **kw) for s in seeds]
+    for a, b in zip(lock, plain, strict=True):
+        assert b.summary["updates"] > 100
+        assert a.algorithm.system.x0_distribution[1].tolist() == [2.2]
+        _compare(a, b)
+
+
 def test_lockstep_early_stops_and_random_x0_match_plain(float64: Any) -> None:
     """Seeds that stop at different times (``diverged``), start states from each seed's
     own stream (``random_x0``): the survivors go on, each seed matches its plain run."""

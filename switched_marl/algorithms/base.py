@@ -33,9 +33,12 @@ either).
 
 from __future__ import annotations
 
+import dataclasses
+import math
 from dataclasses import dataclass
 from typing import Any, ClassVar, Protocol, runtime_checkable
 
+import numpy as np
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
@@ -67,6 +70,11 @@ class TrainConfig:
         random_x0: train from random start states drawn from the card's
             ``x0_distribution`` (the paper trains from the fixed x0; evaluation always
             starts at the card's x0).
+        x0_low, x0_high: with ``random_x0``, the corners of the uniform training-start box
+            instead of the card's (either one alone replaces that corner). One number per
+            state dimension; the box must lie inside the card's domain. The algorithm
+            sees the system with this box as its ``x0_distribution`` (so its input
+            normalisation follows it); evaluation and the reference are unchanged.
         max_abs_state: a collected state with a larger absolute entry (or a non-finite
             one) ends the run with reason ``"diverged"``.
         num_envs: independent env copies collected side by side (native backend only).
@@ -79,12 +87,67 @@ class TrainConfig:
     episodes: int = 1000
     eval_every: int = 50
     random_x0: bool = False
+    x0_low: tuple[float, ...] | None = None
+    x0_high: tuple[float, ...] | None = None
     max_abs_state: float = 1e6
     num_envs: int = 1
 
     def __post_init__(self) -> None:
         if int(self.num_envs) < 1:
             raise ValueError(f"num_envs must be >= 1, got {self.num_envs!r}")
+        for name in ("x0_low", "x0_high"):
+            value = getattr(self, name)
+            if value is None:
+                continue
+            if not self.random_x0:
+                raise ValueError(f"{name} = {value!r} needs random_x0 = true")
+            if (
+                not isinstance(value, list | tuple)
+                or not value
+                or not all(
+                    isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+                    for v in value
+                )
+            ):
+                raise ValueError(f"{name} must be a list of finite numbers, got {value!r}")
+            setattr(self, name, tuple(float(v) for v in value))
+
+    def training_system(self, system: Any) -> Any:
+        """``system`` as training sees it: with the ``x0_low`` / ``x0_high`` box as its
+        ``x0_distribution`` (the same object when neither is set).
+
+        Raises ``ValueError`` naming the field and value when a corner has the wrong
+        length, the box is empty or inverted, or it leaves the card's domain.
+        """
+        if self.x0_low is None and self.x0_high is None:
+            return system
+        if system.x0_distribution is None:
+            raise ValueError(f"{system.id}: x0_low / x0_high need a card with x0_distribution")
+        card_low, card_high = system.x0_distribution
+        corners = []
+        for name, given, card in (
+            ("x0_low", self.x0_low, card_low),
+            ("x0_high", self.x0_high, card_high),
+        ):
+            if given is not None and len(given) != system.state_dim:
+                raise ValueError(
+                    f"{system.id}: {name} must have {system.state_dim} entries (one per "
+                    f"state dimension), got {list(given)!r}"
+                )
+            corners.append(np.asarray(card if given is None else given, dtype=np.float64))
+        low, high = corners
+        if not bool(np.all(low < high)):
+            raise ValueError(
+                f"{system.id}: x0_low {low.tolist()!r} must be below x0_high {high.tolist()!r} "
+                "in every dimension"
+            )
+        if bool(np.any(low < system.domain_low) or np.any(high > system.domain_high)):
+            raise ValueError(
+                f"{system.id}: the box x0_low {low.tolist()!r}, x0_high {high.tolist()!r} "
+                f"must lie inside the card's domain [{system.domain_low.tolist()!r}, "
+                f"{system.domain_high.tolist()!r}]"
+            )
+        return dataclasses.replace(system, x0_distribution=(low, high))
 
 
 class TrainingStopped(RuntimeError):

@@ -770,7 +770,7 @@ class _Lockstep:
             core = cls(system, config, seed=seed)
             core.set_training_budget(self.total_frames)  # as runner._run: lr schedules
             env1 = make_env(
-                system.id,
+                system,
                 "native",
                 random_x0=train_cfg.random_x0,
                 batch_size=(c,) if c > 1 else (),
@@ -1411,9 +1411,9 @@ def train_lockstep(
         raise ValueError(f"seeds must be distinct and non-empty, got {seeds!r}")
     if outs is not None and len(outs) != len(seeds):
         raise ValueError(f"outs must have one entry per seed ({len(seeds)}), got {len(outs)}")
-    system = load_system(env_id)
     cls, name, preset = resolve_algorithm(algo, preset)
     config, train_cfg = resolve(cls.config_class, env_id, preset, overrides, train_overrides)
+    system = train_cfg.training_system(load_system(env_id))
     reason = lockstep_unsupported(cls, config, train_cfg, backend)
     if reason is not None:
         raise ValueError(f"lockstep training does not support this run: {reason}")

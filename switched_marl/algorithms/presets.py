@@ -139,7 +139,13 @@ def resolve(
             build_config(config_class, table, f"{preset} [envs.{other!r}]")
     algo_values.update(overrides or {})
     train_values.update(train_overrides or {})
-    return (
-        build_config(config_class, algo_values, where),
-        build_config(TrainConfig, train_values, where),
-    )
+    config = build_config(config_class, algo_values, where)
+    train_cfg = build_config(TrainConfig, train_values, where)
+    if train_cfg.x0_low is not None or train_cfg.x0_high is not None:
+        from switched_marl.catalogue import load_system
+
+        try:
+            train_cfg.training_system(load_system(env_id))
+        except ValueError as exc:
+            raise PresetError(f"{where}: {exc}") from None
+    return config, train_cfg

@@ -40,6 +40,7 @@ from switched_marl.algorithms.presets import default_preset_path, resolve
 from switched_marl.algorithms.registry import get_algorithm
 from switched_marl.algorithms.transitions import EnvLayout
 from switched_marl.catalogue import load_system
+from switched_marl.systems.system import SwitchedSystem
 
 __all__ = [
     "LOGGERS",
@@ -62,7 +63,7 @@ LOGGERS = {"csv": None, "tensorboard": "tensorboard", "wandb": "wandb", "mlflow"
 
 
 def make_env(
-    env_id: str,
+    env_id: str | SwitchedSystem,
     backend: str = "native",
     *,
     random_x0: bool = False,
@@ -90,8 +91,8 @@ def make_env(
         group_map = group_map.name.lower()
     if group_map not in ("one_group_per_agent", "all_in_one_group"):
         raise ValueError(
-            f"{env_id}: group_map must be 'one_group_per_agent', 'all_in_one_group' or a "
-            f"MarlGroupMapType member, got {group_map!r}"
+            f"{getattr(env_id, 'id', env_id)}: group_map must be 'one_group_per_agent', "
+            f"'all_in_one_group' or a MarlGroupMapType member, got {group_map!r}"
         )
     env: Any = None
     if backend == "native":
@@ -217,9 +218,9 @@ def train(
         flush_denormal: flush denormal floats to zero during the run (see
             :func:`training_numerics`; the default, and the same results in practice).
     """
-    system = load_system(env_id)
     cls, name, preset = resolve_algorithm(algo, preset)
     config, train_cfg = resolve(cls.config_class, env_id, preset, overrides, train_overrides)
+    system = train_cfg.training_system(load_system(env_id))
     with training_numerics(threads, flush_denormal):
         random.seed(seed)
         torch.manual_seed(seed)
@@ -439,7 +440,7 @@ def _run(
             log = make_logger(logger_kind, out_dir / "logs", f"{system.id}-{name}-s{seed}")
     n_envs = int(train_cfg.num_envs)
     env = make_env(
-        system.id,
+        system,
         backend,
         random_x0=train_cfg.random_x0,
         batch_size=(n_envs,) if n_envs > 1 else (),
