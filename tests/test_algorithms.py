@@ -67,24 +67,6 @@ def test_fo_presets_train_from_the_card_distribution():
     assert smaddpg.bootstrap == "own" and smaddpg.agents == "per_region"
 
 
-@pytest.mark.parametrize(
-    ("train", "match"),
-    [
-        ("x0_high = [2.0]\n", r"bad\.toml.*x0_high = \[2\.0\] needs random_x0"),
-        ("random_x0 = true\nx0_high = [2.0, 1.0]\n", r"bad\.toml.*x0_high must have 1 entries"),
-        ("random_x0 = true\nx0_low = [2.5]\nx0_high = [2.0]\n", r"bad\.toml.*must be below"),
-        ("random_x0 = true\nx0_high = [30.0]\n", r"bad\.toml.*inside the card's domain"),
-        ("random_x0 = true\nx0_low = [nan]\n", r"bad\.toml.*x0_low must be a list of finite"),
-        ('random_x0 = true\nx0_low = "low"\n', r"bad\.toml.*x0_low must be a list of finite"),
-    ],
-)
-def test_preset_rejects_a_bad_training_start_box(tmp_path, train, match):
-    path = tmp_path / "bad.toml"
-    path.write_text(f'[envs."FO-v0".train]\n{train}')
-    with pytest.raises(PresetError, match=match):
-        resolve(DDPGConfig, "FO-v0", path)
-
-
 def test_training_start_box_replaces_the_cards_for_training_only(monkeypatch):
     """x0_low / x0_high: every training episode starts inside the box, the algorithm sees
     the box (its input maps follow it), evaluation still starts at the card's x0."""
@@ -128,6 +110,31 @@ def test_training_start_box_replaces_the_cards_for_training_only(monkeypatch):
         ('[envs."FO-v0".train]\nepisodez = 3\n', r"bad\.toml.*'episodez' = 3"),
         ("[optimizer]\nlr = 1\n", r"bad\.toml.*'optimizer'"),
         ('[defaults]\nagents = "every"\n', r"bad\.toml.*agents must be one of"),
+        # the training-start box (TrainConfig.x0_low / x0_high)
+        (
+            '[envs."FO-v0".train]\nx0_high = [2.0]\n',
+            r"bad\.toml.*x0_high = \[2\.0\] needs random_x0",
+        ),
+        (
+            '[envs."FO-v0".train]\nrandom_x0 = true\nx0_high = [2.0, 1.0]\n',
+            r"bad\.toml.*x0_high must have 1 entries",
+        ),
+        (
+            '[envs."FO-v0".train]\nrandom_x0 = true\nx0_low = [2.5]\nx0_high = [2.0]\n',
+            r"bad\.toml.*must be below",
+        ),
+        (
+            '[envs."FO-v0".train]\nrandom_x0 = true\nx0_high = [30.0]\n',
+            r"bad\.toml.*inside the card's domain",
+        ),
+        (
+            '[envs."FO-v0".train]\nrandom_x0 = true\nx0_low = [nan]\n',
+            r"bad\.toml.*x0_low must be a list of finite",
+        ),
+        (
+            '[envs."FO-v0".train]\nrandom_x0 = true\nx0_low = "low"\n',
+            r"bad\.toml.*x0_low must be a list of finite",
+        ),
     ],
 )
 def test_preset_rejects_unknown_or_bad_fields(tmp_path, text, match):
