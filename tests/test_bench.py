@@ -167,6 +167,26 @@ def test_config_hash_tracks_preset_values_not_comments(tmp_path: Path) -> None:
         load_suite(suite, algorithms=FAKE_ALGOS).runs()
 
 
+def test_config_hash_tracks_only_the_preset_tables_of_its_env(tmp_path: Path) -> None:
+    preset = tmp_path / "p.toml"
+    suite = write_suite(tmp_path, "he", BASE + '[algorithm.alpha]\npreset = "p.toml"\n')
+
+    def alpha_hashes(text: str) -> dict[str, str]:
+        preset.write_text(text)
+        runs = load_suite(suite, algorithms=FAKE_ALGOS).runs()
+        return {r.env_id: r.config_hash for r in runs if r.algo == "alpha" and r.seed == 0}
+
+    base = alpha_hashes('[defaults]\nbatch_size = 16\n[envs."FO-v0"]\nnoise = 0.1\n')
+    fo_edit = alpha_hashes('[defaults]\nbatch_size = 16\n[envs."FO-v0"]\nnoise = 0.2\n')
+    assert fo_edit["FO-v0"] != base["FO-v0"] and fo_edit["MR-v0"] == base["MR-v0"]
+    mr_added = alpha_hashes(
+        '[defaults]\nbatch_size = 16\n[envs."FO-v0"]\nnoise = 0.1\n[envs."MR-v0".train]\nrandom_x0 = true\n'
+    )
+    assert mr_added["FO-v0"] == base["FO-v0"] and mr_added["MR-v0"] != base["MR-v0"]
+    shared = alpha_hashes('[defaults]\nbatch_size = 32\n[envs."FO-v0"]\nnoise = 0.1\n')
+    assert shared["FO-v0"] != base["FO-v0"] and shared["MR-v0"] != base["MR-v0"]
+
+
 # -- store --------------------------------------------------------------------------------
 def test_store_schema_transactions_uniqueness(tmp_path: Path) -> None:
     path = tmp_path / "s.sqlite"
@@ -360,6 +380,25 @@ def test_leaderboard_from_store(filled_store: tuple[Path, dict]) -> None:
         assert "alpha" in text and "FO-v0" in text
     md = render(board, "md")
     assert "| alpha | 3 | 0 |" in md and "switched-marl 0." in md and "FO-v0 v0" in md
+
+
+def test_leaderboard_is_reproducible_from_its_store(filled_store: tuple[Path, dict]) -> None:
+    path, refs = filled_store
+
+    def board_md(global_seed: int | None = None) -> str:
+        if global_seed is not None:
+            np.random.seed(global_seed)  # rliable resamples from numpy's global generator
+        with ResultsStore(path) as store:
+            board = build_leaderboard(store, "lb", references=refs, reps=200)
+        return render(board, "md")
+
+    np.random.seed(123)
+    expected_next = np.random.random()
+    first = board_md(0)
+    assert board_md(1) == first  # the CIs do not depend on the global generator's state
+    np.random.seed(123)
+    board_md()
+    assert np.random.random() == expected_next  # and leave that state as it was
 
 
 def test_export_formats(filled_store: tuple[Path, dict]) -> None:

@@ -19,7 +19,8 @@ from __future__ import annotations
 
 import math
 import warnings
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -132,15 +133,33 @@ def usable_j_star(ref: Mapping[str, Any]) -> float | None:
     return None
 
 
+@contextmanager
+def _bootstrap_seed(seed: int) -> Iterator[np.random.RandomState]:
+    """A fixed random state for one rliable bootstrap.
+
+    rliable 1.2's ``StratifiedBootstrap.update_indices`` draws its resamples from numpy's
+    global generator (``np.random.choice``), not from the ``random_state`` it is given, so
+    that argument alone left the CIs random from one call to the next. This seeds the global
+    generator as well, and restores its state afterwards, so nothing else is disturbed.
+    """
+    saved = np.random.get_state()
+    np.random.seed(seed)
+    try:
+        yield np.random.RandomState(seed)
+    finally:
+        np.random.set_state(saved)
+
+
 def _iqm_ci(values: np.ndarray, reps: int, seed: int) -> tuple[float, tuple[float, float]]:
     from rliable import library, metrics
 
-    point, interval = library.get_interval_estimates(
-        {"x": values.reshape(-1, 1) if values.ndim == 1 else values},
-        lambda s: np.array([metrics.aggregate_iqm(s)]),
-        reps=reps,
-        random_state=np.random.RandomState(seed),
-    )
+    with _bootstrap_seed(seed) as random_state:
+        point, interval = library.get_interval_estimates(
+            {"x": values.reshape(-1, 1) if values.ndim == 1 else values},
+            lambda s: np.array([metrics.aggregate_iqm(s)]),
+            reps=reps,
+            random_state=random_state,
+        )
     return float(point["x"][0]), (float(interval["x"][0][0]), float(interval["x"][1][0]))
 
 
@@ -349,12 +368,13 @@ def _aggregate(
             if pair_seeds:
                 x = _matrix(neg_j, algo, envs, pair_seeds)
                 y = _matrix(neg_j, BASELINE, envs, pair_seeds)
-                point, interval = library.get_interval_estimates(
-                    {"p": (x, y)},
-                    metrics.probability_of_improvement,
-                    reps=reps,
-                    random_state=np.random.RandomState(2),
-                )
+                with _bootstrap_seed(2) as random_state:
+                    point, interval = library.get_interval_estimates(
+                        {"p": (x, y)},
+                        metrics.probability_of_improvement,
+                        reps=reps,
+                        random_state=random_state,
+                    )
                 row.poi = float(point["p"])
                 low, high = np.ravel(interval["p"])
                 row.poi_ci = (float(low), float(high))

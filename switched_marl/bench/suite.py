@@ -51,6 +51,7 @@ __all__ = [
     "card_config_hash",
     "config_hash",
     "load_suite",
+    "preset_tables_for",
     "suite_path",
     "suites_dir",
 ]
@@ -106,10 +107,22 @@ def card_config_hash(env_id: str) -> str:
     return sha256_text(canonical_json(data))
 
 
+def preset_tables_for(data: dict[str, Any], env_id: str) -> dict[str, Any]:
+    """The part of a parsed preset file that configures runs on ``env_id``: every table
+    but ``envs``, and of ``envs`` only the env's own table (what
+    :func:`switched_marl.algorithms.presets.resolve` reads for that env)."""
+    tables = {key: value for key, value in data.items() if key != "envs"}
+    envs = data.get("envs", {})
+    if isinstance(envs, dict) and env_id in envs:
+        tables["envs"] = {env_id: envs[env_id]}
+    return tables
+
+
 def _preset_file_hash(spec: RunSpec) -> str | None:
-    """sha256 of the content of the run's preset file (its parsed TOML, so comments and
-    formatting do not change run keys): the suite's ``preset``, else the algorithm's
-    default ``algorithms/<algo>.toml`` (``None`` when there is none)."""
+    """sha256 of the part of the run's preset file that configures its env (parsed TOML, so
+    comments and formatting do not change run keys, and editing another env's table
+    does not either; :func:`preset_tables_for`): the suite's ``preset``, else the
+    algorithm's default ``algorithms/<algo>.toml`` (``None`` when there is none)."""
     if spec.preset is not None:
         path: Path | None = Path(spec.preset)
     else:
@@ -126,16 +139,17 @@ def _preset_file_hash(spec: RunSpec) -> str | None:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise SuiteError(f"{path}: preset file is not valid TOML: {exc}") from exc
-    return sha256_text(canonical_json(data))
+    return sha256_text(canonical_json(preset_tables_for(data, spec.env_id)))
 
 
 def config_hash(spec: RunSpec) -> str:
     """sha256 over everything that determines a run except its seed and suite.
 
     Inputs: the run config (env, algorithm, budget, evaluation interval, overrides), the
-    parsed content of the preset file (not its path, so the hash does not depend on where
-    the checkout lives, nor on its comments) and :func:`card_config_hash` of the env. A change to any of them makes
-    a new run key, so a rerun never mixes configurations.
+    parsed content of the preset file's tables for the run's env (not its path, so the
+    hash does not depend on where the checkout lives, nor on its comments, nor on the
+    tables of other envs) and :func:`card_config_hash` of the env. A change to any of them
+    makes a new run key, so a rerun never mixes configurations.
     """
     config = spec.config()
     config["preset"] = None if spec.preset is None else Path(spec.preset).name

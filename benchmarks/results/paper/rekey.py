@@ -3,14 +3,17 @@
 The store's unique key holds ``config_hash`` (``switched_marl.bench.suite.config_hash``).
 Until git 2615b46 the preset file entered that hash as its raw bytes, so editing a
 comment of ``algorithms/*.toml`` orphaned every stored run; it now enters as its parsed
-TOML. This script gives each stored run of the ``paper`` suite the current key of the
-same (env, algorithm, seed), but only when the run provably had the same configuration:
+TOML. Later only the preset's tables that configure the run's env
+enter (``switched_marl.bench.suite.preset_tables_for``), so editing the FO-v0 table of
+``algorithms/ddpg.toml`` no longer orphans the MR-v0 DDPG runs. This script gives each
+stored run of the ``paper`` suite the current key of the same (env, algorithm, seed), but
+only when the run provably had the same configuration:
 
 - its stored run config (``config_json``: env, algorithm, budget, evaluation interval,
   overrides, run settings) equals the current spec's, and
-- the preset file and the env card at the run's own git commit (``git_commit``, the
-  ``-dirty`` suffix stripped) parse to the same TOML as now (the card without its
-  ``reference`` table, as ``card_config_hash``).
+- the preset file's tables for the run's env and the env card at the run's own git
+  commit (``git_commit``, the ``-dirty`` suffix stripped) parse to the same TOML as now
+  (the card without its ``reference`` table, as ``card_config_hash``).
 
 Anything else is left as it is and reported. Dry run by default; ``--write`` updates.
 
@@ -27,7 +30,7 @@ from pathlib import Path
 
 import tomllib
 
-from switched_marl.bench.suite import load_suite
+from switched_marl.bench.suite import load_suite, preset_tables_for
 
 ROOT = Path(__file__).resolve().parents[3]
 STORE = ROOT / "benchmarks" / "results" / "paper" / "bench.sqlite"
@@ -77,7 +80,11 @@ def main() -> None:
         at = (commit or "").removesuffix("-dirty")
         preset = f"algorithms/{algo}.toml" if spec.preset is None else spec.preset
         card = f"envs/{env_id}.toml"
-        same_preset = _toml_at(at, preset) == tomllib.loads((ROOT / preset).read_text())
+        then = _toml_at(at, preset)
+        now = tomllib.loads((ROOT / preset).read_text())
+        same_preset = then is not None and preset_tables_for(then, env_id) == preset_tables_for(
+            now, env_id
+        )
         same_card = _card(_toml_at(at, card)) == _card(tomllib.loads((ROOT / card).read_text()))
         if not (at and same_preset and same_card):
             print(f"{label}: preset or card at {at or '(no commit)'} differs, left alone")
