@@ -6,7 +6,7 @@ comment of ``algorithms/*.toml`` orphaned every stored run; it now enters as its
 TOML. Later only the preset's tables that configure the run's env
 enter (``switched_marl.bench.suite.preset_tables_for``), so editing the FO-v0 table of
 ``algorithms/ddpg.toml`` no longer orphans the MR-v0 DDPG runs. This script gives each
-stored run of the ``paper`` suite the current key of the same (env, algorithm, seed), but
+stored run of the ``paper`` suite (or ``--suite``) the current key of the same (env, algorithm, seed), but
 only when the run provably had the same configuration:
 
 - its stored run config (``config_json``: env, algorithm, budget, evaluation interval,
@@ -17,7 +17,9 @@ only when the run provably had the same configuration:
 
 Anything else is left as it is and reported. Dry run by default; ``--write`` updates.
 
-    python benchmarks/results/paper/rekey.py [--store benchmarks/results/paper/bench.sqlite] [--write]
+    python benchmarks/results/paper/rekey.py [--suite paper] [--store benchmarks/results/paper/bench.sqlite] [--write]
+
+(``--suite quick --store benchmarks/results/quick/bench.sqlite`` for another suite's store.)
 """
 
 from __future__ import annotations
@@ -55,21 +57,23 @@ def _card(data: dict | None) -> dict | None:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--suite", default="paper")
     ap.add_argument("--store", type=Path, default=STORE)
     ap.add_argument("--write", action="store_true", help="update the store (default: report)")
     args = ap.parse_args()
-    specs = {(s.env_id, s.algo, s.seed): s for s in load_suite("paper").runs()}
+    specs = {(s.env_id, s.algo, s.seed): s for s in load_suite(args.suite).runs()}
     con = sqlite3.connect(args.store)
     rows = con.execute(
         "SELECT id, env_id, algo, seed, config_hash, config_json, git_commit FROM runs "
-        "WHERE suite = 'paper'"
+        "WHERE suite = ?",
+        (args.suite,),
     ).fetchall()
     updates = []
     for run_id, env_id, algo, seed, key, config_json, commit in rows:
         spec = specs.get((env_id, algo, seed))
         label = f"{env_id}/{algo}/s{seed} (run {run_id})"
         if spec is None:
-            print(f"{label}: not a run of the current paper suite, left alone")
+            print(f"{label}: not a run of the current {args.suite} suite, left alone")
             continue
         if key == spec.config_hash:
             print(f"{label}: already has the current key")
