@@ -401,6 +401,29 @@ def test_leaderboard_is_reproducible_from_its_store(filled_store: tuple[Path, di
     assert np.random.random() == expected_next  # and leave that state as it was
 
 
+def test_leaderboard_counts_one_run_per_seed_the_current_configurations(
+    tmp_path: Path,
+) -> None:
+    from dataclasses import replace
+
+    specs = [r for r in load_suite("quick").runs() if r.env_id == "FO-v0" and r.algo == "ddpg"]
+    assert [r.seed for r in specs] == [0, 1]
+    older = [replace(r, config_hash="0" * 64, overrides={"gain": 0.3}) for r in specs]
+    with ResultsStore(tmp_path / "s.sqlite") as store:
+        # seed 0: an older configuration, then the current one; seed 1: only an older one
+        kw = {"executor": fixture_execute, "workers": 1, "progress": False}
+        run_specs([older[0], older[1]], store, fresh_process_per_run=False, **kw)
+        run_specs([specs[0]], store, fresh_process_per_run=False, **kw)
+        by_seed = {(r.seed, r.config_hash): r.final_J for r in store.runs("quick")}
+        board = build_leaderboard(store, "quick", reps=50)
+    row = next(r for r in board.sections[0].rows if r.label == "ddpg")
+    assert row.n_ok == 2  # not 3: seed 0's older run is left out
+    expected = [by_seed[0, specs[0].config_hash], by_seed[1, "0" * 64]]
+    assert row.J_mean == pytest.approx(np.mean(expected), rel=1e-12)
+    assert any("1 of 2 runs are from an older configuration" in n for n in board.notes)
+    assert any("1 stored runs left out" in n for n in board.notes)
+
+
 def test_export_formats(filled_store: tuple[Path, dict]) -> None:
     from switched_marl.bench.export import CSV_COLUMNS, export_csv, marl_eval_data
 

@@ -23,7 +23,9 @@ which rliable score arrays are built), one file for all runs::
 ``normalized_score`` is present when the env has a reference J* and
 :mod:`switched_marl.optimal.scores` is available. Failed runs are left out of the JSON (they
 have no final policy) and are in the CSV with their reason. Every list holds one value:
-the evaluation protocol runs one deterministic episode from the card's x0.
+the evaluation protocol runs one deterministic episode from the card's x0. The JSON holds
+one run per seed, as the leaderboard counts them (the current configuration's when the
+store also holds older ones); the CSV holds every stored run, with its ``config_hash``.
 """
 
 from __future__ import annotations
@@ -112,10 +114,13 @@ def _score(env_id: str, j: float, refs: dict[str, Any]) -> float | None:
 def marl_eval_data(
     store: ResultsStore, suite: str | None = None, references: dict[str, Any] | None = None
 ) -> dict[str, Any]:
-    """The ok runs in the marl-eval raw-data layout (see the module docstring)."""
+    """The ok runs in the marl-eval raw-data layout (see the module docstring), one per
+    seed (:func:`~switched_marl.bench.leaderboard.one_run_per_seed`)."""
+    from switched_marl.bench.leaderboard import one_run_per_seed
+
     refs: dict[str, Any] = dict(references or {})
     tasks: dict[str, Any] = {}
-    for r in store.runs(suite):
+    for r in one_run_per_seed(store.runs(suite), suite):
         if r.status != "ok" or r.final_J is None:
             continue
         run: dict[str, Any] = {}

@@ -34,6 +34,7 @@ __all__ = [
     "Leaderboard",
     "Row",
     "build_leaderboard",
+    "one_run_per_seed",
     "reference_of",
     "scores_module",
     "usable_j_star",
@@ -215,7 +216,9 @@ def build_leaderboard(
 
     Args:
         store: the results store.
-        suite: the suite's name; None takes every run.
+        suite: the suite's name; None takes every run. One run stands for each (env,
+            algorithm, seed): the one with the current suite file's run key, else the
+            latest (noted), so runs of an older configuration are never counted twice.
         references: per env id, ``J_zero``, ``J_star`` and ``status`` overriding the cards'
             (the default reads each card's reference and computes J_zero).
         reps: bootstrap replications (the CIs use a fixed random state, so a leaderboard
@@ -243,6 +246,60 @@ def _suite_order(suite: str | None, field_name: str) -> list[str]:
     return list(getattr(loaded, field_name))
 
 
+def _suite_keys(suite: str | None) -> set[tuple[str, str, str, int, str]] | None:
+    """The run keys of the current ``suite`` file (None when it cannot be read)."""
+    if suite is None:
+        return None
+    from switched_marl.bench.suite import SuiteError, load_suite
+
+    try:
+        return {spec.key for spec in load_suite(suite, algorithms=lambda name: None).runs()}
+    except (SuiteError, FileNotFoundError, OSError, ValueError):
+        return None
+
+
+def one_run_per_seed(
+    runs: list[RunRecord], suite: str | None, notes: list[str] | None = None
+) -> list[RunRecord]:
+    """One run per (suite, env, algorithm, seed), so a store that holds runs of an older
+    configuration next to the current ones never counts a seed twice.
+
+    The run whose key is the current suite file's wins; without one, the latest stored
+    run of that seed stands, and ``notes`` (when given) says how many rows rest on such
+    older runs. The leaderboard, the plots and the marl-eval export all read runs through
+    this; the CSV export keeps every stored row (with its ``config_hash``).
+    """
+    keys = _suite_keys(suite)
+    cells: dict[tuple[str, str, str, int], list[RunRecord]] = {}
+    for r in runs:
+        cells.setdefault((r.suite, r.env_id, r.algo, r.seed), []).append(r)
+    chosen: list[RunRecord] = []
+    older = dropped = 0
+    for cell_runs in cells.values():
+        current = [
+            r
+            for r in cell_runs
+            if keys is not None and (r.suite, r.env_id, r.algo, r.seed, r.config_hash) in keys
+        ]
+        pick = max(current or cell_runs, key=lambda r: (r.finished_at, r.id))
+        older += keys is not None and not current
+        dropped += len(cell_runs) - 1
+        chosen.append(pick)
+    if notes is not None and older:
+        notes.append(
+            f"{older} of {len(chosen)} runs are from an older configuration of suite "
+            f"{suite!r} (their run key is not the current suite file's); rerun the suite to "
+            "replace them."
+        )
+    if notes is not None and dropped:
+        notes.append(
+            f"{dropped} stored runs left out: another run of the same (env, algorithm, seed) "
+            "stands for it (the current configuration's, else the latest)."
+        )
+    chosen.sort(key=lambda r: r.id)
+    return chosen
+
+
 def _ordered(found: Mapping[str, None], preferred: list[str]) -> list[str]:
     """``found`` (in first-seen order) with the names of ``preferred`` first, in its order."""
     return [n for n in preferred if n in found] + [n for n in found if n not in preferred]
@@ -254,9 +311,9 @@ def _build(
     references: Mapping[str, Mapping[str, Any]] | None,
     reps: int,
 ) -> Leaderboard:
-    runs = store.runs(suite)
-    scores = scores_module()
     notes: list[str] = []
+    runs = one_run_per_seed(store.runs(suite), suite, notes)
+    scores = scores_module()
     if scores is None:
         notes.append("switched_marl.optimal.scores is not available: no gaps or scores.")
     from switched_marl.catalogue import env_ids

@@ -21,7 +21,12 @@ from typing import Any
 
 import numpy as np
 
-from switched_marl.bench.leaderboard import reference_of, scores_module, usable_j_star
+from switched_marl.bench.leaderboard import (
+    one_run_per_seed,
+    reference_of,
+    scores_module,
+    usable_j_star,
+)
 from switched_marl.bench.store import ResultsStore, RunRecord
 
 __all__ = ["OptimalControls", "plot_all", "stored_optimal_controls"]
@@ -239,7 +244,7 @@ def plot_all(
     """
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    records = store.runs(suite)
+    records = one_run_per_seed(store.runs(suite), suite)
     files: list[Path] = []
     refs: dict[str, Mapping[str, Any]] = {}
     for env_id in dict.fromkeys(r.env_id for r in records):
