@@ -255,7 +255,8 @@ def write_report(
             continue
         seen.add(key)
         cfg = {k: s["config"].get(k) for k in cfg_keys if k in s["config"]}
-        cfg.update({k: s["train"].get(k) for k in ("num_envs", "random_x0") if k in s["train"]})
+        train_keys = ("num_envs", "random_x0", "x0_low", "x0_high")
+        cfg.update({k: s["train"][k] for k in train_keys if s["train"].get(k) is not None})
         lines.append(f"- {key[0]} {key[1]}: `{json.dumps(cfg)}`")
     lines += [
         "",
