@@ -55,13 +55,18 @@ def test_presets_hold_table_i():
     assert iddpg.transitions == "own_turn" and iddpg.agents == "per_region"
 
 
-def test_fo_presets_train_from_the_card_distribution():
-    """FO-v0: every preset trains from x0 ~ U[0, 3] at value_scale 5; only FO changes."""
+def test_fo_presets_train_from_random_starts_below_the_jump():
+    """FO-v0: every preset trains from x0 ~ U[0, 2.1] (the card's U[0, 3] cut below the
+    optimal feedback's jump at x = 2.19) at value_scale 5; only FO changes."""
     for name, cls in (("ddpg", DDPGConfig), ("smaddpg", SMADDPGConfig), ("iddpg", IDDPGConfig)):
         fo, fo_train = resolve(cls, "FO-v0", default_preset_path(name))
         mr, mr_train = resolve(cls, "MR-v0", default_preset_path(name))
         assert fo_train.random_x0 and fo.value_scale == 5.0, name
+        low, high = fo_train.training_system(load_system("FO-v0")).x0_distribution
+        assert (fo_train.x0_low, fo_train.x0_high) == (None, (2.1,)), name
+        assert list(low) == [0.0] and list(high) == [2.1], name
         assert not mr_train.random_x0 and mr.value_scale == 0.0, name
+        assert mr_train.x0_low is None and mr_train.x0_high is None, name
     smaddpg, _ = resolve(SMADDPGConfig, "MR-v0", default_preset_path("smaddpg"))
     # the paper's own-target bootstrap stays the default (next_region is an option)
     assert smaddpg.bootstrap == "own" and smaddpg.agents == "per_region"
