@@ -10,6 +10,9 @@ unless ``--replace`` (then the SOURCE run replaces it: e.g. the seeds of one loc
 measured together replace older pieces of the same runs). Failed runs are not copied.
 Dry run by default; ``--write`` changes the store. Run keys that the current suite does not
 have are reported and skipped: a merged store never mixes configurations.
+``--drop-superseded`` also deletes the store's runs of an older configuration (a key the
+current suite does not have) of every (env, algo, seed) that has an ok run with the
+current key after the merge, e.g. the FO-v0 runs of a preset since changed.
 """
 
 from __future__ import annotations
@@ -31,6 +34,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--store", type=Path, default=STORE)
     parser.add_argument("--replace", action="store_true", help="SOURCE runs replace stored ones")
     parser.add_argument("--write", action="store_true", help="change the store (else dry run)")
+    parser.add_argument(
+        "--drop-superseded",
+        action="store_true",
+        help="delete runs of an older configuration whose seed now has a current run",
+    )
     args = parser.parse_args(argv)
     for path in (args.source, args.store):
         if not path.is_file():
@@ -83,6 +91,24 @@ def main(argv: list[str] | None = None) -> int:
                 )
                 print(f"{'replace' if old is not None else 'copy'} {label}")
                 copied += 1
+            dropped = 0
+            if args.drop_superseded:
+                current = {k[1:4] for k in keys}
+                stored = dst.execute(
+                    "SELECT id, suite, env_id, algo, seed, config_hash, status FROM runs "
+                    "WHERE suite = 'paper'"
+                ).fetchall()
+                have = {
+                    (e, a, sd)
+                    for _, su, e, a, sd, h, st in stored
+                    if (su, e, a, sd, h) in keys and st == "ok"
+                }
+                for run_id, su, e, a, sd, h, _ in stored:
+                    if (su, e, a, sd, h) not in keys and (e, a, sd) in current & have:
+                        dst.execute("DELETE FROM curves WHERE run_id = ?", (run_id,))
+                        dst.execute("DELETE FROM runs WHERE id = ?", (run_id,))
+                        print(f"drop {e}/{a}/s{sd}: superseded older configuration ({h[:12]})")
+                        dropped += 1
             if not args.write:
                 dst.rollback()
         total = dst.execute("SELECT count(*) FROM runs WHERE suite = 'paper'").fetchone()[0]
@@ -92,7 +118,8 @@ def main(argv: list[str] | None = None) -> int:
     mode = "written" if args.write else "dry run, nothing written"
     print(
         f"{copied} copied ({replaced} of them replacing ok runs), {kept} kept, "
-        f"{skipped} skipped; the store holds {total} paper runs ({mode})"
+        f"{skipped} skipped, {dropped} superseded dropped; the store holds {total} paper "
+        f"runs ({mode})"
     )
     return 0
 
