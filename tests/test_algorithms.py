@@ -67,6 +67,11 @@ def test_fo_presets_train_from_random_starts_below_the_jump():
         assert list(low) == [0.0] and list(high) == [2.1], name
         assert not mr_train.random_x0 and mr.value_scale == 0.0, name
         assert mr_train.x0_low is None and mr_train.x0_high is None, name
+        # an explicit random_x0 = false turns the preset's box off with the random starts
+        _, fixed = resolve(cls, "FO-v0", default_preset_path(name), None, {"random_x0": False})
+        assert not fixed.random_x0 and fixed.x0_high is None, name
+        with pytest.raises(PresetError, match="x0_high = \\[2.5\\] needs random_x0"):
+            resolve(cls, "FO-v0", None, None, {"random_x0": False, "x0_high": [2.5]})
     smaddpg, _ = resolve(SMADDPGConfig, "MR-v0", default_preset_path("smaddpg"))
     # the paper's own-target bootstrap stays the default (next_region is an option)
     assert smaddpg.bootstrap == "own" and smaddpg.agents == "per_region"

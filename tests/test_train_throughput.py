@@ -217,6 +217,7 @@ def test_lockstep_early_stops_and_random_x0_match_plain(float64: Any) -> None:
             "episodes": 3,
             "eval_every": 1,
             "random_x0": True,
+            "x0_high": [3.0],  # the card's U[0, 3], where the stops were measured
             "max_abs_state": 4.0,
         },
     }

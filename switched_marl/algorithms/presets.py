@@ -10,7 +10,9 @@ overrides, in four optional tables::
 
 Precedence (later wins): dataclass defaults, ``[defaults]``, ``[envs.ID]``, explicit
 overrides (e.g. the command line). Unknown tables or fields, and values of the wrong type,
-raise :class:`PresetError` naming the file, the field and the value.
+raise :class:`PresetError` naming the file, the field and the value. An explicit
+``random_x0 = false`` also turns off the preset's training-start box (``x0_low`` /
+``x0_high``, which only shape random starts), unless the same overrides give a box.
 """
 
 from __future__ import annotations
@@ -138,7 +140,13 @@ def resolve(
             build_config(TrainConfig, table.pop("train", {}), f"{preset} [envs.{other!r}.train]")
             build_config(config_class, table, f"{preset} [envs.{other!r}]")
     algo_values.update(overrides or {})
-    train_values.update(train_overrides or {})
+    explicit = dict(train_overrides or {})
+    if explicit.get("random_x0") is False:
+        # fixed starts: the preset's start box has nothing to shape
+        for corner in ("x0_low", "x0_high"):
+            if corner not in explicit:
+                train_values.pop(corner, None)
+    train_values.update(explicit)
     config = build_config(config_class, algo_values, where)
     train_cfg = build_config(TrainConfig, train_values, where)
     if train_cfg.x0_low is not None or train_cfg.x0_high is not None:
