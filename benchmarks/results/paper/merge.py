@@ -93,7 +93,6 @@ def main(argv: list[str] | None = None) -> int:
                 copied += 1
             dropped = 0
             if args.drop_superseded:
-                current = {k[1:4] for k in keys}
                 stored = dst.execute(
                     "SELECT id, suite, env_id, algo, seed, config_hash, status FROM runs "
                     "WHERE suite = 'paper'"
@@ -104,7 +103,7 @@ def main(argv: list[str] | None = None) -> int:
                     if (su, e, a, sd, h) in keys and st == "ok"
                 }
                 for run_id, su, e, a, sd, h, _ in stored:
-                    if (su, e, a, sd, h) not in keys and (e, a, sd) in current & have:
+                    if (su, e, a, sd, h) not in keys and (e, a, sd) in have:
                         dst.execute("DELETE FROM curves WHERE run_id = ?", (run_id,))
                         dst.execute("DELETE FROM runs WHERE id = ?", (run_id,))
                         print(f"drop {e}/{a}/s{sd}: superseded older configuration ({h[:12]})")
