@@ -26,7 +26,7 @@ from switched_marl.algorithms.ddpg import (
 from switched_marl.algorithms.evaluation import evaluate
 from switched_marl.algorithms.presets import PresetError, default_preset_path, resolve
 from switched_marl.algorithms.runner import make_logger, train
-from switched_marl.algorithms.transitions import Steps, TransitionBuilder, _transitions
+from switched_marl.algorithms.transitions import Steps, TransitionBuilder, _transitions, read_steps
 from switched_marl.catalogue import load_system
 
 pytestmark = pytest.mark.filterwarnings("ignore::UserWarning")
@@ -464,6 +464,9 @@ def test_active_group_policy_writes_zeros_for_inactive_groups():
         ("lr_schedule", "step"),
         ("lr_final", -0.1),
         ("lr_final", 1.5),
+        ("noise_schedule", "exp"),
+        ("noise_final", -0.1),
+        ("noise_final", 1.5),
         ("critic_activation", "gelu"),
     ],
 )
@@ -476,6 +479,7 @@ def test_schedule_and_activation_defaults_are_table_i():
     for cls in (DDPGConfig, SMADDPGConfig, IDDPGConfig):
         cfg = cls()
         assert (cfg.lr_schedule, cfg.critic_activation) == ("constant", "relu"), cls
+        assert cfg.noise_schedule == "constant", cls
     critic = SMADDPG(load_system("FO-v0"), SMADDPGConfig()).losses[0].value_network.module
     assert critic.activation == "relu"
     assert any(isinstance(m, torch.nn.ReLU) for m in critic.net.modules())
@@ -519,6 +523,47 @@ def test_lr_schedule_follows_training_progress(schedule):
         k = lr_factor(schedule, frames / 400, 0.1)
         assert lrs == pytest.approx([1e-4 * k, 2e-4 * k] * 2)
     assert seen[1][1][0] < 1e-4  # the second batch really ran at a lower rate
+
+
+@pytest.mark.parametrize("layout", ["stacked", "per_group"])
+def test_noise_schedule_scales_the_collected_noise(layout):
+    """With ``noise_schedule = "linear"`` to 0 the second of two batches is collected at
+    half the noise: the TorchRL module's multiplier is 0.5 and the actions' deviations
+    from the actor (the noise actually added) shrink to about half."""
+    from switched_marl.algorithms.ddpg import lr_factor, noise_scale
+
+    overrides = {"frames_per_batch": 100, "noise_schedule": "linear", "noise": 0.02}
+    seen: list[tuple[int, list[float], float]] = []
+
+    class Spy(DDPG):
+        if layout == "per_group":
+            group_map = "one_group_per_agent"
+
+        def observe(self, batch):
+            rows = read_steps(batch, self.batch_layout(batch))
+            with torch.no_grad():
+                mu = self.actors[0].module(rows.observation)
+            dev = (rows.action - mu).std().item()
+            scales = [float(noise_scale(m)) for m in self.noise_modules]
+            seen.append((self.frames_seen, scales, dev))
+            return super().observe(batch)
+
+    system = load_system("FO-v0")
+    torch.manual_seed(0)
+    algo = Spy(system, DDPGConfig(**overrides))
+    train_cfg = {"episodes": 4, "eval_every": 0, "num_envs": 2}
+    result = train("FO-v0", "ddpg", seed=0, train_overrides=train_cfg, algorithm=algo)
+    assert result.summary["status"] == "completed"
+    assert [f for f, _, _ in seen] == [0, 200]
+    assert len(algo.noise_modules) == (1 if layout == "stacked" else 2)
+    for frames, scales, _ in seen:
+        assert scales == [lr_factor("linear", frames / 400, 0.0)] * len(scales)
+    std = 0.02 * 20.0  # noise * the FO control range
+    assert seen[0][2] == pytest.approx(std, rel=0.2)
+    assert seen[1][2] == pytest.approx(std / 2, rel=0.2)
+    assert algo.apply_noise_schedule() == 0.0  # the end of the run
+    with pytest.raises(RuntimeError, match="set_training_budget"):
+        DDPG(system, DDPGConfig(noise_schedule="cosine")).apply_noise_schedule()
 
 
 def test_lr_schedule_needs_the_budget_and_constant_is_untouched():

@@ -290,6 +290,8 @@ def test_lockstep_per_region_learners_match_plain(
         ("ddpg", {"exploration": "ou", "noise": 0.1}),
         ("iddpg", {"exploration": "ou", "noise": 0.1}),
         ("ddpg", {"n_steps": 4}),
+        ("ddpg", {"noise_schedule": "linear", "noise_final": 0.0}),
+        ("iddpg", {"exploration": "ou", "noise": 0.1, "noise_schedule": "cosine"}),
     ],
 )
 def test_lockstep_with_env_copies_matches_plain(

@@ -245,7 +245,8 @@ def write_report(
         "actor_hidden", "critic_hidden", "batch_size", "actor_lr", "critic_lr", "noise",
         "tau", "gamma", "bootstrap", "transitions", "frames_per_batch", "updates_per_step",
         "warmup", "normalize_inputs", "value_scale", "value_max", "critic_advantage",
-        "lr_schedule", "lr_final", "critic_activation", "actor_average",
+        "lr_schedule", "lr_final", "noise_schedule", "noise_final", "critic_activation",
+        "actor_average",
     )  # fmt: skip
     lines += ["", "Configs (from the presets plus the command's overrides):", ""]
     seen: set[tuple[str, str]] = set()

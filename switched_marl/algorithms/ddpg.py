@@ -71,13 +71,14 @@ __all__ = [
     "StackedGroupPolicy",
     "input_maps",
     "lr_factor",
+    "noise_scale",
     "resolve_value_scale",
     "warm_ema_multi_avg_fn",
 ]
 
 #: Values of ``DDPGConfig.adam_impl``.
 ADAM_IMPLS = ("for_loop", "foreach", "fused")
-#: Values of ``DDPGConfig.lr_schedule``.
+#: Values of ``DDPGConfig.lr_schedule`` and ``DDPGConfig.noise_schedule``.
 LR_SCHEDULES = ("constant", "linear", "cosine")
 #: Values of ``DDPGConfig.critic_activation``.
 CRITIC_ACTIVATIONS = tuple(ACTIVATIONS)
@@ -86,7 +87,8 @@ EXPLORATIONS = ("gaussian", "ou")
 
 
 def lr_factor(schedule: str, progress: float, final: float) -> float:
-    """The learning-rate multiplier of ``schedule`` at training ``progress`` in ``[0, 1]``.
+    """The multiplier of ``schedule`` at training ``progress`` in ``[0, 1]`` (of the
+    learning rates for ``lr_schedule``, of the exploration noise for ``noise_schedule``).
 
     ``"constant"``: 1. ``"linear"``: ``1 - (1 - final) * p``. ``"cosine"``:
     ``final + (1 - final) * (1 + cos(pi p)) / 2``. Both go from 1 at ``p = 0`` to
@@ -99,7 +101,19 @@ def lr_factor(schedule: str, progress: float, final: float) -> float:
         return 1.0 - (1.0 - final) * p
     if schedule == "cosine":
         return final + (1.0 - final) * 0.5 * (1.0 + math.cos(math.pi * p))
-    raise ValueError(f"lr_schedule must be one of {LR_SCHEDULES}, got {schedule!r}")
+    raise ValueError(f"schedule must be one of {LR_SCHEDULES}, got {schedule!r}")
+
+
+def noise_scale(module: nn.Module) -> torch.Tensor:
+    """The scalar multiplier buffer of a TorchRL exploration module: ``sigma`` of
+    ``AdditiveGaussianModule`` (its noise is ``N(mean, std) * sigma``), ``eps`` of
+    ``OrnsteinUhlenbeckProcessModule`` (its noise is ``eps`` times the OU state). These
+    are the buffers TorchRL's own annealing (``module.step(frames)``) writes."""
+    if isinstance(module, AdditiveGaussianModule):
+        return module.sigma
+    if isinstance(module, OrnsteinUhlenbeckProcessModule):
+        return module.eps
+    raise TypeError(f"not a TorchRL exploration module: {type(module).__name__}")
 
 
 @dataclass
@@ -198,6 +212,18 @@ class DDPGConfig(AlgorithmConfig):
             whichever local optimum a run is in near the end, hence off.
         lr_final: the learning rates at the end of a non-constant ``lr_schedule``, as a
             fraction of the initial ones (in ``[0, 1]``; ignored by ``"constant"``).
+        noise_schedule: how the exploration noise follows the training progress ``p``,
+            with the shapes of ``lr_schedule``: ``"constant"`` (default, Table I),
+            ``"linear"`` or ``"cosine"`` from ``noise`` at ``p = 0`` to ``noise_final``
+            times it at ``p = 1``. The multiplier is the TorchRL module's own annealing
+            buffer (:func:`noise_scale`: the Gaussian module's ``sigma``, the OU module's
+            ``eps``), set after each collected batch from the progress before the next
+            one, so every step of a batch collected from frame ``F`` on draws its noise
+            at ``p = F / total_frames`` (TorchRL's ``module.step(frames)`` anneals
+            linearly only, and per call rather than per progress). Not in the paper: the
+            paper keeps one noise level; decaying it is the usual DDPG practice.
+        noise_final: the noise at the end of a non-constant ``noise_schedule``, as a
+            fraction of ``noise`` (in ``[0, 1]``; ignored by ``"constant"``).
         critic_activation: the critic's hidden activation: ``"relu"`` (default, Table I),
             ``"elu"``, ``"silu"``, ``"tanh"`` or ``"softplus"``. A ReLU critic is
             piecewise linear in the action, so its greedy action can sit on a kink; the
@@ -251,6 +277,8 @@ class DDPGConfig(AlgorithmConfig):
     policy_groups: str = "active"
     lr_schedule: str = "constant"
     lr_final: float = 0.0
+    noise_schedule: str = "constant"
+    noise_final: float = 0.0
     critic_activation: str = "relu"
     exploration: str = "gaussian"
     ou_theta: float = 0.15
@@ -265,6 +293,7 @@ class DDPGConfig(AlgorithmConfig):
             "adam_impl": ADAM_IMPLS,
             "policy_groups": ("all", "active"),
             "lr_schedule": LR_SCHEDULES,
+            "noise_schedule": LR_SCHEDULES,
             "critic_activation": CRITIC_ACTIVATIONS,
             "exploration": EXPLORATIONS,
         }
@@ -278,8 +307,9 @@ class DDPGConfig(AlgorithmConfig):
             raise ValueError(f"gamma must be in (0, 1], got {self.gamma!r}")
         if not 0.0 < self.tau <= 1.0:
             raise ValueError(f"tau must be in (0, 1], got {self.tau!r}")
-        if not 0.0 <= self.lr_final <= 1.0:
-            raise ValueError(f"lr_final must be in [0, 1], got {self.lr_final!r}")
+        for name in ("lr_final", "noise_final"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise ValueError(f"{name} must be in [0, 1], got {getattr(self, name)!r}")
         if int(self.n_steps) != self.n_steps or self.n_steps < 1:
             raise ValueError(f"n_steps must be an integer >= 1, got {self.n_steps!r}")
         if self.transitions == "own_turn" and self.n_steps != 1:
@@ -645,6 +675,9 @@ class DDPGCore:
         self.total_frames: int | None = None
         #: the env layout :meth:`exploration_policy` was built for (None before)
         self.layout: EnvLayout | None = None
+        #: the exploration modules of the latest :meth:`exploration_policy` (for
+        #: :meth:`apply_noise_schedule`)
+        self.noise_modules: list[TensorDictModuleBase] = []
 
     # ---- the objective (override in variants) -------------------------------------
     def make_loss(self, actor: TensorDictModule, critic: TensorDictModule, index: int) -> Any:
@@ -695,13 +728,14 @@ class DDPGCore:
         if self.config.noise <= 0:
             return None
         span = self.system.u_high - self.system.u_low
+        module: TensorDictModuleBase
         if getattr(self.config, "exploration", "gaussian") == "ou":
             if not bool((span == span[0]).all()):
                 raise ValueError(
                     f"{self.system.id}: exploration='ou' needs equal control ranges "
                     f"(TorchRL's OU sigma is one scalar), got {span.tolist()}"
                 )
-            return OrnsteinUhlenbeckProcessModule(
+            module = OrnsteinUhlenbeckProcessModule(
                 spec=spec,
                 eps_init=1.0,
                 eps_end=1.0,
@@ -712,14 +746,17 @@ class DDPGCore:
                 action_key=action_key,
                 is_init_key="is_init",
             )
-        return AdditiveGaussianModule(
-            spec=spec,
-            sigma_init=1.0,
-            sigma_end=1.0,
-            annealing_num_steps=1,
-            std=torch.as_tensor(self.config.noise * span, dtype=torch.float32).tolist(),
-            action_key=action_key,
-        )
+        else:
+            module = AdditiveGaussianModule(
+                spec=spec,
+                sigma_init=1.0,
+                sigma_end=1.0,
+                annealing_num_steps=1,
+                std=torch.as_tensor(self.config.noise * span, dtype=torch.float32).tolist(),
+                action_key=action_key,
+            )
+        self.noise_modules.append(module)
+        return module
 
     def exploration_policy(self, env: Any) -> TensorDictModuleBase:
         """Each region's action from its learner's actor, plus exploration noise.
@@ -731,6 +768,16 @@ class DDPGCore:
         spec = env.full_action_spec
         layout = self.layout = EnvLayout.of(env, self.groups)
         active_only = getattr(self.config, "policy_groups", "active") == "active"
+        self.noise_modules = []
+        policy = self._build_policy(spec, layout, active_only)
+        if self.total_frames is not None:
+            self.apply_noise_schedule()
+        return policy
+
+    def _build_policy(
+        self, spec: Any, layout: EnvLayout, active_only: bool
+    ) -> TensorDictModuleBase:
+        """:meth:`exploration_policy` for ``layout``."""
         if layout.is_stacked:
             group = layout.groups[0]
             actors = [
@@ -821,14 +868,35 @@ class DDPGCore:
                     group["lr"] = group["initial_lr"] * factor
         return factor
 
+    def apply_noise_schedule(self) -> float:
+        """Set the exploration modules' multiplier from ``noise_schedule`` at
+        :meth:`progress` (:func:`noise_scale`); the noise of the steps collected next.
+
+        Does nothing for ``"constant"`` (bitwise the unscheduled run). Returns the factor.
+        """
+        schedule = getattr(self.config, "noise_schedule", "constant")
+        if schedule == "constant":
+            return 1.0
+        if self.total_frames is None:
+            raise RuntimeError(
+                f"noise_schedule={schedule!r} needs the run's frame budget: call "
+                "set_training_budget(total_frames) before the first batch"
+            )
+        factor = lr_factor(schedule, self.progress(), self.config.noise_final)
+        for module in self.noise_modules:
+            noise_scale(module).fill_(factor)
+        return factor
+
     def observe(self, batch: TensorDictBase) -> dict[str, float]:
         """Store the batch's transitions, then run the configured updates.
 
         The learning rates are first set from ``lr_schedule`` at the progress before this
-        batch (:meth:`apply_lr_schedule`), then ``frames_seen`` counts the batch.
+        batch (:meth:`apply_lr_schedule`), then ``frames_seen`` counts the batch and the
+        noise of the next batch is set from ``noise_schedule`` (:meth:`apply_noise_schedule`).
         """
         self.apply_lr_schedule()
         self.frames_seen += batch.numel()
+        self.apply_noise_schedule()
         turns = self.store(batch)
         sums: dict[str, float] = {}
         n_updates = 0

@@ -907,6 +907,7 @@ class _Lockstep:
                 for s in self.running():  # as DDPGCore.observe, before the batch's updates
                     self.cores[s].apply_lr_schedule()
                     self.cores[s].frames_seen += self.frames
+                    self.cores[s].apply_noise_schedule()
                 self.observe(batch, meta)
                 if not self.running():
                     break
