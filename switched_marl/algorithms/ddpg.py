@@ -206,10 +206,14 @@ class DDPGConfig(AlgorithmConfig):
             ``p = 0`` to ``lr_final`` times it at ``p = 1`` (:func:`lr_factor`). Before
             every collected batch's updates each optimiser's ``param_group["lr"]`` is set
             to its initial rate times the factor. Needs the run's frame budget, given by
-            the runner through :meth:`DDPGCore.set_training_budget`. Not in the paper.
-            Measured on FO-v0 (3 seeds, ``lr_final = 0``,
-            ``benchmarks/results/perf/quality_fo_screening.md``): no gain, it freezes
-            whichever local optimum a run is in near the end, hence off.
+            the runner through :meth:`DDPGCore.set_training_budget`. Not in the paper,
+            hence off by default. Measured on FO-v0
+            (``benchmarks/results/perf/quality_fo_screening.md``, ``lr_final = 0``): with
+            the card's start box it freezes whichever local optimum a run is in near the
+            end (3 seeds, no gain); with the training starts below the optimal
+            feedback's jump (``x0_high = [2.1]``) it keeps DDPG's runs in the switching
+            basin (10 seeds, paper regime: mean gap 8.53 -> 3.86 %), so the FO-v0 DDPG
+            preset sets it.
         lr_final: the learning rates at the end of a non-constant ``lr_schedule``, as a
             fraction of the initial ones (in ``[0, 1]``; ignored by ``"constant"``).
         noise_schedule: how the exploration noise follows the training progress ``p``,
