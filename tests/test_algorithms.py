@@ -19,6 +19,7 @@ from switched_marl.algorithms.ddpg import (
     IDDPG,
     SMADDPG,
     DDPGConfig,
+    DDPGCore,
     IDDPGConfig,
     SMADDPGConfig,
     input_maps,
@@ -497,6 +498,17 @@ def test_lr_factor_shapes():
     assert lr_factor("cosine", 0.25, 0.0) == pytest.approx((1 + math.cos(math.pi / 4)) / 2)
 
 
+def _train_two_batches(cls: type, config: DDPGConfig, algo: str) -> DDPGCore:
+    """Train ``cls(FO-v0, config)`` (as ``algo``) (``frames_per_batch = 100``) for 4 episodes on 2 env
+    copies: two collected batches of 200 frames, the second from progress 0.5."""
+    torch.manual_seed(0)
+    learner = cls(load_system("FO-v0"), config)
+    train_cfg = {"episodes": 4, "eval_every": 0, "num_envs": 2}
+    result = train("FO-v0", algo, seed=0, train_overrides=train_cfg, algorithm=learner)
+    assert result.summary["status"] == "completed"
+    return learner
+
+
 @pytest.mark.parametrize("schedule", ["linear", "cosine"])
 def test_lr_schedule_follows_training_progress(schedule):
     """Before each batch's updates every optimiser's lr = initial * f(frames before / total)."""
@@ -512,12 +524,7 @@ def test_lr_schedule_follows_training_progress(schedule):
             seen.append((self.frames_seen - batch.numel(), lrs))
             return out
 
-    system = load_system("FO-v0")
-    torch.manual_seed(0)
-    algo = Spy(system, SMADDPGConfig(**overrides))
-    train_cfg = {"episodes": 4, "eval_every": 0, "num_envs": 2}
-    result = train("FO-v0", "smaddpg", seed=0, train_overrides=train_cfg, algorithm=algo)
-    assert result.summary["status"] == "completed"
+    algo = _train_two_batches(Spy, SMADDPGConfig(**overrides), "smaddpg")
     assert algo.total_frames == 400 and [f for f, _ in seen] == [0, 200]
     for frames, lrs in seen:
         k = lr_factor(schedule, frames / 400, 0.1)
@@ -548,12 +555,7 @@ def test_noise_schedule_scales_the_collected_noise(layout):
             seen.append((self.frames_seen, scales, dev))
             return super().observe(batch)
 
-    system = load_system("FO-v0")
-    torch.manual_seed(0)
-    algo = Spy(system, DDPGConfig(**overrides))
-    train_cfg = {"episodes": 4, "eval_every": 0, "num_envs": 2}
-    result = train("FO-v0", "ddpg", seed=0, train_overrides=train_cfg, algorithm=algo)
-    assert result.summary["status"] == "completed"
+    algo = _train_two_batches(Spy, DDPGConfig(**overrides), "ddpg")
     assert [f for f, _, _ in seen] == [0, 200]
     assert len(algo.noise_modules) == (1 if layout == "stacked" else 2)
     for frames, scales, _ in seen:
@@ -563,7 +565,7 @@ def test_noise_schedule_scales_the_collected_noise(layout):
     assert seen[1][2] == pytest.approx(std / 2, rel=0.2)
     assert algo.apply_noise_schedule() == 0.0  # the end of the run
     with pytest.raises(RuntimeError, match="set_training_budget"):
-        DDPG(system, DDPGConfig(noise_schedule="cosine")).apply_noise_schedule()
+        DDPG(load_system("FO-v0"), DDPGConfig(noise_schedule="cosine")).apply_noise_schedule()
 
 
 def test_lr_schedule_needs_the_budget_and_constant_is_untouched():

@@ -849,6 +849,20 @@ class DDPGCore:
             return 0.0
         return min(self.frames_seen / self.total_frames, 1.0)
 
+    def scheduled_factor(self, name: str) -> float | None:
+        """The multiplier of the schedule ``name`` (``"lr"`` or ``"noise"``: the config's
+        ``<name>_schedule`` and ``<name>_final``) at :meth:`progress`; None for
+        ``"constant"``."""
+        schedule = getattr(self.config, f"{name}_schedule", "constant")
+        if schedule == "constant":
+            return None
+        if self.total_frames is None:
+            raise RuntimeError(
+                f"{name}_schedule={schedule!r} needs the run's frame budget: call "
+                "set_training_budget(total_frames) before the first batch"
+            )
+        return lr_factor(schedule, self.progress(), getattr(self.config, f"{name}_final"))
+
     def apply_lr_schedule(self) -> float:
         """Set every optimiser's learning rates from ``lr_schedule`` at :meth:`progress`.
 
@@ -856,15 +870,9 @@ class DDPGCore:
         initial rate is recorded at the first call (as torch's lr schedulers do). Does
         nothing for ``"constant"`` (bitwise the unscheduled run). Returns the factor.
         """
-        schedule = getattr(self.config, "lr_schedule", "constant")
-        if schedule == "constant":
+        factor = self.scheduled_factor("lr")
+        if factor is None:
             return 1.0
-        if self.total_frames is None:
-            raise RuntimeError(
-                f"lr_schedule={schedule!r} needs the run's frame budget: call "
-                "set_training_budget(total_frames) before the first batch"
-            )
-        factor = lr_factor(schedule, self.progress(), self.config.lr_final)
         for opts in self.optimizers:
             for opt in opts:
                 for group in opt.param_groups:
@@ -878,15 +886,9 @@ class DDPGCore:
 
         Does nothing for ``"constant"`` (bitwise the unscheduled run). Returns the factor.
         """
-        schedule = getattr(self.config, "noise_schedule", "constant")
-        if schedule == "constant":
+        factor = self.scheduled_factor("noise")
+        if factor is None:
             return 1.0
-        if self.total_frames is None:
-            raise RuntimeError(
-                f"noise_schedule={schedule!r} needs the run's frame budget: call "
-                "set_training_budget(total_frames) before the first batch"
-            )
-        factor = lr_factor(schedule, self.progress(), self.config.noise_final)
         for module in self.noise_modules:
             noise_scale(module).fill_(factor)
         return factor
