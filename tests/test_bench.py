@@ -424,6 +424,38 @@ def test_leaderboard_counts_one_run_per_seed_the_current_configurations(
     assert any("1 stored runs left out" in n for n in board.notes)
 
 
+def test_prune_deletes_only_runs_that_a_current_run_replaces(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """``switched-marl prune``: seed 0 has an older and a current run, seed 1 only an
+    older one; only seed 0's older run goes, with its curve, and only with --write."""
+    from dataclasses import replace
+
+    from switched_marl.cli import main as cli_main
+
+    specs = [r for r in load_suite("quick").runs() if r.env_id == "FO-v0" and r.algo == "ddpg"]
+    older = [replace(r, config_hash="0" * 64, overrides={"gain": 0.3}) for r in specs]
+    path = tmp_path / "s.sqlite"
+    with ResultsStore(path) as store:
+        kw = {"executor": fixture_execute, "workers": 1, "progress": False}
+        run_specs([older[0], older[1], specs[0]], store, fresh_process_per_run=False, **kw)
+    argv = ["prune", "--suite", "quick", "--store", str(path)]
+    assert cli_main(argv) == 0
+    assert "would drop FO-v0/ddpg/s0 (000000000000)" in capsys.readouterr().out
+    with ResultsStore(path) as store:
+        assert len(store.runs("quick")) == 3  # a dry run
+    assert cli_main([*argv, "--write"]) == 0
+    assert "1 superseded runs of suite 'quick' (deleted)" in capsys.readouterr().out
+    with ResultsStore(path) as store:
+        left = {(r.seed, r.config_hash) for r in store.runs("quick")}
+        assert store.drop_superseded("quick", {s.key for s in specs}) == []
+    assert left == {(0, specs[0].config_hash), (1, "0" * 64)}
+    con = sqlite3.connect(path)
+    orphans = con.execute("SELECT count(*) FROM curves WHERE run_id NOT IN (SELECT id FROM runs)")
+    assert orphans.fetchone()[0] == 0
+    con.close()
+
+
 def test_export_formats(filled_store: tuple[Path, dict]) -> None:
     from switched_marl.bench.export import CSV_COLUMNS, export_csv, marl_eval_data
 
@@ -449,6 +481,10 @@ def test_plots(filled_store: tuple[Path, dict], tmp_path: Path) -> None:
     if scores_module() is not None:
         assert "performance_profile.png" in names
     assert all(f.stat().st_size > 1000 for f in files)
+    with ResultsStore(path) as store:  # the same store gives the same files, byte for byte
+        again = plot_all(store, tmp_path / "again", "lb", references=refs)
+    assert [f.name for f in again] == [f.name for f in files]
+    assert all(a.read_bytes() == f.read_bytes() for a, f in zip(again, files, strict=True))
 
 
 def test_execute_run_trains_a_tiny_run() -> None:

@@ -46,7 +46,7 @@ def _store_arg(p: argparse.ArgumentParser) -> None:
 
 
 def add_bench_parsers(subparsers: Any) -> None:
-    """Add ``bench``, ``leaderboard``, ``export`` and ``plot`` to ``subparsers``."""
+    """Add ``bench``, ``leaderboard``, ``export``, ``prune`` and ``plot`` to ``subparsers``."""
     from switched_marl.bench.render import FORMATS
 
     b = subparsers.add_parser("bench", help="run a benchmark suite, then print its leaderboard")
@@ -152,6 +152,20 @@ def add_bench_parsers(subparsers: Any) -> None:
     _store_arg(ex)
     ex.add_argument("--format", choices=("csv", "json"), default="csv")
     ex.add_argument("--output", type=Path, default=None)
+
+    pr = subparsers.add_parser(
+        "prune",
+        help="delete a suite's runs of an older configuration that a current run replaces",
+        description=(
+            "Delete the stored runs of SUITE whose configuration is not the suite's current "
+            "one (a preset or card changed since) where the same env, algorithm and seed "
+            "has an ok run with the current configuration. Runs without such a "
+            "replacement are kept. Dry run unless --write."
+        ),
+    )
+    pr.add_argument("--suite", required=True, help="suite name (quick, paper, standard) or path")
+    _store_arg(pr)
+    pr.add_argument("--write", action="store_true", help="delete (default: only list)")
 
     pl = subparsers.add_parser("plot", help="learning curves, u(t), trajectories, profiles")
     pl.add_argument("--suite", default=None)
@@ -326,7 +340,7 @@ def _run_bench(args: argparse.Namespace) -> int:
 
 
 def run_bench_command(args: argparse.Namespace) -> int:
-    """Run the parsed ``bench``/``leaderboard``/``export``/``plot`` command."""
+    """Run the parsed ``bench``/``leaderboard``/``export``/``prune``/``plot`` command."""
     if args.command == "bench":
         return _run_bench(args)
     with _open_store(args.store, must_exist=True) as store:
@@ -340,6 +354,18 @@ def run_bench_command(args: argparse.Namespace) -> int:
 
             fn = export_csv if args.format == "csv" else export_json
             _emit(fn(store, args.suite), args.output)
+        elif args.command == "prune":
+            from switched_marl.bench.suite import load_suite
+
+            suite = load_suite(args.suite)
+            keys = {spec.key for spec in suite.runs()}
+            dropped = store.drop_superseded(suite.name, keys, write=args.write)
+            for _, env, algo, seed, h in dropped:
+                print(
+                    f"{'dropped' if args.write else 'would drop'} {env}/{algo}/s{seed} ({h[:12]})"
+                )
+            mode = "deleted" if args.write else "dry run, nothing deleted: add --write"
+            print(f"{len(dropped)} superseded runs of suite {suite.name!r} ({mode})")
         elif args.command == "plot":
             from switched_marl.bench.plots import plot_all
 
@@ -352,7 +378,7 @@ def run_bench_command(args: argparse.Namespace) -> int:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """``python -m switched_marl.bench.cli``: the four commands without the main CLI."""
+    """``python -m switched_marl.bench.cli``: the five commands without the main CLI."""
     parser = argparse.ArgumentParser(prog="switched-marl")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     add_bench_parsers(sub)

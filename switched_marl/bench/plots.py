@@ -22,6 +22,7 @@ from typing import Any
 import numpy as np
 
 from switched_marl.bench.leaderboard import (
+    _bootstrap_seed,
     one_run_per_seed,
     reference_of,
     scores_module,
@@ -62,7 +63,10 @@ def _pyplot() -> Any:
 def _save(fig: Any, out: Path, stem: str) -> list[Path]:
     paths = [out / f"{stem}.png", out / f"{stem}.pdf"]
     for p in paths:
-        fig.savefig(p, dpi=150 if p.suffix == ".png" else None, bbox_inches="tight")
+        if p.suffix == ".png":
+            fig.savefig(p, dpi=150, bbox_inches="tight")
+        else:  # no creation date: the same store gives the same file
+            fig.savefig(p, bbox_inches="tight", metadata={"CreationDate": None})
     _pyplot().close(fig)
     return paths
 
@@ -213,7 +217,8 @@ def _profile(records: list[RunRecord], refs: dict[str, Mapping[str, Any]], out: 
     if not matrices:
         return []
     taus = np.linspace(min(0.0, *(m.min() for m in matrices.values())), 1.05, 101)
-    profiles, cis = library.create_performance_profile(matrices, taus, reps=500)
+    with _bootstrap_seed(3):  # rliable draws its resamples from numpy's global generator
+        profiles, cis = library.create_performance_profile(matrices, taus, reps=500)
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(6.4, 4.0))
     plot_utils.plot_performance_profiles(

@@ -37,6 +37,7 @@ __all__ = [
     "RunProvenance",
     "RunRecord",
     "StoreError",
+    "delete_superseded",
 ]
 
 SCHEMA_VERSION = 1
@@ -251,6 +252,16 @@ class ResultsStore:
             )
         return run_id
 
+    def drop_superseded(
+        self, suite: str, current_keys: set[tuple[str, str, str, int, str]], write: bool = True
+    ) -> list[tuple[str, str, str, int, str]]:
+        """Delete the runs of ``suite`` from an older configuration: a key not in
+        ``current_keys`` (e.g. ``{s.key for s in load_suite(suite).runs()}``) whose
+        (env, algorithm, seed) has an ok run with a current key. Returns their keys;
+        ``write=False`` only lists them. Runs without a current replacement stay."""
+        with self._transaction() as conn:
+            return delete_superseded(conn, suite, current_keys, write=write)
+
     def delete_failed(self, suite: str | None = None) -> int:
         """Delete failed runs (of ``suite``, or all) so that a rerun redoes them."""
         with self._transaction() as conn:
@@ -323,6 +334,34 @@ class ResultsStore:
     def count(self) -> int:
         """Number of stored runs."""
         return int(self._conn.execute("SELECT COUNT(*) FROM runs").fetchone()[0])
+
+
+def delete_superseded(
+    conn: Any,
+    suite: str,
+    current_keys: set[tuple[str, str, str, int, str]],
+    write: bool = True,
+) -> list[tuple[str, str, str, int, str]]:
+    """:meth:`ResultsStore.drop_superseded` on an open connection (``sqlite3`` or the
+    store's, inside the caller's transaction); deletes the curves too, so it does not
+    rely on ``PRAGMA foreign_keys``."""
+    stored = conn.execute(
+        "SELECT id, suite, env_id, algo, seed, config_hash, status FROM runs WHERE suite = ?",
+        (suite,),
+    ).fetchall()
+    current = {
+        (env, algo, seed)
+        for _, su, env, algo, seed, h, status in stored
+        if (su, env, algo, seed, h) in current_keys and status == "ok"
+    }
+    dropped = []
+    for run_id, su, env, algo, seed, h, _ in stored:
+        if (su, env, algo, seed, h) not in current_keys and (env, algo, seed) in current:
+            if write:
+                conn.execute("DELETE FROM curves WHERE run_id = ?", (run_id,))
+                conn.execute("DELETE FROM runs WHERE id = ?", (run_id,))
+            dropped.append((su, env, algo, seed, h))
+    return dropped
 
 
 class _TxConnection:

@@ -21,6 +21,7 @@ import argparse
 import sqlite3
 from pathlib import Path
 
+from switched_marl.bench.store import delete_superseded
 from switched_marl.bench.suite import load_suite
 
 ROOT = Path(__file__).resolve().parents[3]
@@ -93,21 +94,9 @@ def main(argv: list[str] | None = None) -> int:
                 copied += 1
             dropped = 0
             if args.drop_superseded:
-                stored = dst.execute(
-                    "SELECT id, suite, env_id, algo, seed, config_hash, status FROM runs "
-                    "WHERE suite = 'paper'"
-                ).fetchall()
-                have = {
-                    (e, a, sd)
-                    for _, su, e, a, sd, h, st in stored
-                    if (su, e, a, sd, h) in keys and st == "ok"
-                }
-                for run_id, su, e, a, sd, h, _ in stored:
-                    if (su, e, a, sd, h) not in keys and (e, a, sd) in have:
-                        dst.execute("DELETE FROM curves WHERE run_id = ?", (run_id,))
-                        dst.execute("DELETE FROM runs WHERE id = ?", (run_id,))
-                        print(f"drop {e}/{a}/s{sd}: superseded older configuration ({h[:12]})")
-                        dropped += 1
+                for _, env, algo, seed, h in delete_superseded(dst, "paper", keys):
+                    print(f"drop {env}/{algo}/s{seed}: superseded older configuration ({h[:12]})")
+                    dropped += 1
             if not args.write:
                 dst.rollback()
         total = dst.execute("SELECT count(*) FROM runs WHERE suite = 'paper'").fetchone()[0]
