@@ -225,7 +225,11 @@ class DDPGConfig(AlgorithmConfig):
             one, so every step of a batch collected from frame ``F`` on draws its noise
             at ``p = F / total_frames`` (TorchRL's ``module.step(frames)`` anneals
             linearly only, and per call rather than per progress). Not in the paper: the
-            paper keeps one noise level; decaying it is the usual DDPG practice.
+            paper keeps one noise level; decaying it is the usual DDPG practice. Measured
+            on FO-v0 (DDPG, 10 seeds, paper regime, with the start box and the lr decay;
+            ``benchmarks/results/perf/quality_fo_screening.md``): ``noise = 0.1``
+            decaying linearly to 0 took the mean gap from 3.86 % to 1.66 %, with every
+            seed switching, so the FO-v0 DDPG preset sets it.
         noise_final: the noise at the end of a non-constant ``noise_schedule``, as a
             fraction of ``noise`` (in ``[0, 1]``; ignored by ``"constant"``).
         critic_activation: the critic's hidden activation: ``"relu"`` (default, Table I),
