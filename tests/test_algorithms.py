@@ -56,6 +56,25 @@ def test_presets_hold_table_i():
     assert iddpg.transitions == "own_turn" and iddpg.agents == "per_region"
 
 
+def test_only_fo_ddpg_decays_its_rates_and_noise():
+    """FO-v0 DDPG: both lrs and the noise (from 0.1) decay linearly to 0; every other
+    preset keeps Table I's constant rates and noise 0.05."""
+    fo, _ = resolve(DDPGConfig, "FO-v0", default_preset_path("ddpg"))
+    assert (fo.lr_schedule, fo.lr_final) == ("linear", 0.0)
+    assert (fo.noise, fo.noise_schedule, fo.noise_final) == (0.1, "linear", 0.0)
+    assert (fo.actor_lr, fo.critic_lr, fo.batch_size) == (1e-4, 2e-4, 64)
+    for name, cls in (("ddpg", DDPGConfig), ("smaddpg", SMADDPGConfig), ("iddpg", IDDPGConfig)):
+        for env_id in ("FO-v0", "MR-v0"):
+            if (name, env_id) == ("ddpg", "FO-v0"):
+                continue
+            cfg, _ = resolve(cls, env_id, default_preset_path(name))
+            assert (cfg.lr_schedule, cfg.noise_schedule, cfg.noise) == (
+                "constant",
+                "constant",
+                0.05,
+            ), (name, env_id)
+
+
 def test_fo_presets_train_from_random_starts_below_the_jump():
     """FO-v0: every preset trains from x0 ~ U[0, 2.1] (the card's U[0, 3] cut below the
     optimal feedback's jump at x = 2.19) at value_scale 5; only FO changes."""
