@@ -355,7 +355,7 @@ def filled_store(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict]:
 def test_leaderboard_from_store(filled_store: tuple[Path, dict]) -> None:
     path, refs = filled_store
     with ResultsStore(path) as store:
-        board = build_leaderboard(store, "lb", references=refs, reps=200)
+        board = build_leaderboard(store, path.with_suffix(".toml"), references=refs, reps=200)
     assert [s.env_id for s in board.sections] == ["FO-v0", "MR-v0"]
     fo = board.sections[0]
     labels = [r.label for r in fo.rows]
@@ -389,7 +389,7 @@ def test_leaderboard_is_reproducible_from_its_store(filled_store: tuple[Path, di
         if global_seed is not None:
             np.random.seed(global_seed)  # rliable resamples from numpy's global generator
         with ResultsStore(path) as store:
-            board = build_leaderboard(store, "lb", references=refs, reps=200)
+            board = build_leaderboard(store, path.with_suffix(".toml"), references=refs, reps=200)
         return render(board, "md")
 
     np.random.seed(123)
@@ -462,7 +462,7 @@ def test_export_formats(filled_store: tuple[Path, dict]) -> None:
     path, refs = filled_store
     with ResultsStore(path) as store:
         lines = export_csv(store, "lb").splitlines()
-        data = marl_eval_data(store, "lb", refs)
+        data = marl_eval_data(store, path.with_suffix(".toml"), refs)
     assert lines[0].split(",") == CSV_COLUMNS and len(lines) == 1 + 18
     run = data["switched_marl"]["FO-v0"]["alpha"]["run_0"]
     assert run["step_0"]["step_count"] == 0 and run["step_4"]["step_count"] == 20
@@ -475,14 +475,14 @@ def test_plots(filled_store: tuple[Path, dict], tmp_path: Path) -> None:
 
     path, refs = filled_store
     with ResultsStore(path) as store:
-        files = plot_all(store, tmp_path, "lb", references=refs)
+        files = plot_all(store, tmp_path, path.with_suffix(".toml"), references=refs)
     names = {f.name for f in files}
     assert {"curves_FO-v0.png", "curves_FO-v0.pdf", "controls_MR-v0.png"} <= names
     if scores_module() is not None:
         assert "performance_profile.png" in names
     assert all(f.stat().st_size > 1000 for f in files)
     with ResultsStore(path) as store:  # the same store gives the same files, byte for byte
-        again = plot_all(store, tmp_path / "again", "lb", references=refs)
+        again = plot_all(store, tmp_path / "again", path.with_suffix(".toml"), references=refs)
     assert [f.name for f in again] == [f.name for f in files]
     assert all(a.read_bytes() == f.read_bytes() for a, f in zip(again, files, strict=True))
 

@@ -36,6 +36,17 @@ def _lockstep_arg(value: str) -> bool | int:
     return size
 
 
+def _timeout_arg(value: str) -> float:
+    """``--timeout``: seconds >= 0 (0: no timeout)."""
+    try:
+        seconds = float(value)
+    except ValueError:
+        seconds = -1.0
+    if not 0 <= seconds < float("inf"):
+        raise argparse.ArgumentTypeError(f"expected seconds >= 0 (0: none), got {value!r}")
+    return seconds
+
+
 def _store_arg(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--store",
@@ -58,6 +69,19 @@ def add_bench_parsers(subparsers: Any) -> None:
         default=None,
         help="processes (default: cores); with Ray, the most runs in flight "
         "(default: cluster CPUs / --ray-cpus-per-run)",
+    )
+    b.add_argument("--envs", nargs="+", default=None, metavar="ID", help="only these envs")
+    b.add_argument("--algos", nargs="+", default=None, metavar="NAME", help="only these algorithms")
+    b.add_argument(
+        "--seeds", nargs="+", type=int, default=None, metavar="N", help="only these seeds"
+    )
+    b.add_argument(
+        "--timeout",
+        type=_timeout_arg,
+        default=None,
+        metavar="SECONDS",
+        help="wall-clock limit per run (default: the suite's 'timeout', else derived from "
+        "the run's budget; 0: none); a run past it is recorded failed, reason 'timeout'",
     )
     b.add_argument("--retry-failed", action="store_true", help="redo runs stored as failed")
     b.add_argument("--dry-run", action="store_true", help="list the runs to do and stop")
@@ -240,10 +264,10 @@ def _ray_options(args: argparse.Namespace) -> Any:
 
 
 def _open_store(path: Path, must_exist: bool) -> Any:
-    from switched_marl.bench.store import ResultsStore
+    from switched_marl.bench.store import ResultsStore, StoreError
 
     if must_exist and not path.is_file():
-        raise SystemExit(f"no results store at {path} (run `switched-marl bench` first)")
+        raise StoreError(f"{path}: no results store there (run `switched-marl bench` first)")
     return ResultsStore(path)
 
 
@@ -279,10 +303,11 @@ def _run_bench(args: argparse.Namespace) -> int:
         options = _ray_options(args)
     try:
         suite = load_suite(args.suite, algorithms=(lambda name: None) if executor else None)
+        specs = suite.select(args.envs, args.algos, args.seeds)
     except (SuiteError, ImportError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    specs = suite.runs()
+    timeout_s = args.timeout if args.timeout is not None else suite.timeout_s
     with _open_store(args.store, must_exist=False) as store:
         done = store.finished_keys(include_failed=not args.retry_failed)
         todo = [s for s in specs if s.key not in done]
@@ -305,6 +330,7 @@ def _run_bench(args: argparse.Namespace) -> int:
                     options=options,
                     retry_failed=args.retry_failed,
                     progress=not args.no_progress,
+                    timeout_s=timeout_s,
                 )
             except (ValueError, ConnectionError) as exc:  # bad resources, no cluster there
                 print(f"error: {exc}", file=sys.stderr)
@@ -319,6 +345,7 @@ def _run_bench(args: argparse.Namespace) -> int:
                 fresh_process_per_run=not args.reuse_workers,
                 progress=not args.no_progress,
                 lockstep=args.lockstep,
+                timeout_s=timeout_s,
             )
         for label, why in report.failures:
             print(f"failed: {label}: {why}", file=sys.stderr)
@@ -326,10 +353,15 @@ def _run_bench(args: argparse.Namespace) -> int:
             f"done: {report.ok} ok, {report.failed} failed, {report.skipped} skipped, "
             f"{report.wall_time_s:.1f} s"
         )
+        if report.claimed_elsewhere:
+            print(
+                f"{report.claimed_elsewhere} runs left to another bench process on this store "
+                "(rerun when it is done to get the leaderboard of the whole suite)"
+            )
         if report.interrupted:
             print("interrupted: rerun the same command to finish the suite", file=sys.stderr)
             return 130
-        print(render(build_leaderboard(store, suite.name), "table"), end="")
+        print(render(build_leaderboard(store, suite), "table"), end="")
         if not args.no_plots:
             from switched_marl.bench.plots import plot_all
 
@@ -340,9 +372,38 @@ def _run_bench(args: argparse.Namespace) -> int:
 
 
 def run_bench_command(args: argparse.Namespace) -> int:
-    """Run the parsed ``bench``/``leaderboard``/``export``/``prune``/``plot`` command."""
+    """Run the parsed ``bench``/``leaderboard``/``export``/``prune``/``plot``/``store``
+    command. A store, suite or empty-leaderboard error is one line on stderr and exit code
+    1 (``--debug``: the traceback)."""
+    import sqlite3
+
+    from switched_marl.bench.leaderboard import EmptyLeaderboardError
+    from switched_marl.bench.store import StoreError
+    from switched_marl.bench.suite import SuiteError
+
+    try:
+        return _run_command(args)
+    except (StoreError, SuiteError, EmptyLeaderboardError, sqlite3.Error) as exc:
+        if getattr(args, "debug", False):
+            raise
+        message = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        if isinstance(exc, sqlite3.Error):
+            message = f"{getattr(args, 'store', '?')}: {message}"
+        print(f"error: {message}", file=sys.stderr)
+        return 1
+
+
+def _run_command(args: argparse.Namespace) -> int:
     if args.command == "bench":
         return _run_bench(args)
+    if args.command == "store":
+        from switched_marl.bench.store_cli import run_store_command
+
+        return run_store_command(args)
+    if args.command in ("leaderboard", "plot", "export") and args.suite is not None:
+        from switched_marl.bench.leaderboard import resolve_suite
+
+        args.suite = resolve_suite(args.suite)  # a name or a path; SuiteError if neither
     with _open_store(args.store, must_exist=True) as store:
         if args.command == "leaderboard":
             from switched_marl.bench.leaderboard import build_leaderboard
@@ -353,7 +414,8 @@ def run_bench_command(args: argparse.Namespace) -> int:
             from switched_marl.bench.export import export_csv, export_json
 
             fn = export_csv if args.format == "csv" else export_json
-            _emit(fn(store, args.suite), args.output)
+            name = None if args.suite is None else args.suite.name
+            _emit(fn(store, name if args.format == "csv" else args.suite), args.output)
         elif args.command == "prune":
             from switched_marl.bench.suite import load_suite
 
@@ -369,7 +431,8 @@ def run_bench_command(args: argparse.Namespace) -> int:
         elif args.command == "plot":
             from switched_marl.bench.plots import plot_all
 
-            out = _plots_dir(args.store, args.suite, args.out)
+            name = None if args.suite is None else args.suite.name
+            out = _plots_dir(args.store, name, args.out)
             files = plot_all(store, out, args.suite)
             print(f"plots: {len(files)} files in {out}")
         else:
@@ -380,6 +443,7 @@ def run_bench_command(args: argparse.Namespace) -> int:
 def main(argv: Sequence[str] | None = None) -> int:
     """``python -m switched_marl.bench.cli``: the five commands without the main CLI."""
     parser = argparse.ArgumentParser(prog="switched-marl")
+    parser.add_argument("--debug", action="store_true", help="show tracebacks of errors")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     add_bench_parsers(sub)
     return run_bench_command(parser.parse_args(argv))

@@ -116,11 +116,11 @@ def marl_eval_data(
 ) -> dict[str, Any]:
     """The ok runs in the marl-eval raw-data layout (see the module docstring), one per
     seed (:func:`~switched_marl.bench.leaderboard.one_run_per_seed`)."""
-    from switched_marl.bench.leaderboard import one_run_per_seed
+    from switched_marl.bench.leaderboard import suite_runs
 
     refs: dict[str, Any] = dict(references or {})
     tasks: dict[str, Any] = {}
-    for r in one_run_per_seed(store.runs(suite), suite):
+    for r in suite_runs(store, suite):
         if r.status != "ok" or r.final_J is None:
             continue
         run: dict[str, Any] = {}

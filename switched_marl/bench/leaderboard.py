@@ -11,6 +11,12 @@ the probability of improvement of each algorithm over DDPG (rliable), computed o
 env: the statistic is rank-based per env, so it needs no J* and equals the one on
 normalised scores. Runs stored as failed are excluded from the statistics and counted.
 
+A suite (a name, a path or a loaded :class:`~switched_marl.bench.suite.Suite`) is always
+reloaded from its file, so the leaderboard knows its current run keys: stored runs of
+envs, algorithms or seeds the suite no longer has are left out, and a run of an older
+configuration stands only where its seed has no current run; both are said in the notes.
+A suite that cannot be loaded, or with no runs in the store, raises (the CLI exits 1).
+
 Scores come from :mod:`switched_marl.optimal.scores` (the suite's one definition); without
 that module the gap and score columns are empty and the leaderboard says why.
 """
@@ -22,26 +28,38 @@ import warnings
 from collections.abc import Iterator, Mapping
 from contextlib import contextmanager
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from switched_marl.bench.store import ResultsStore, RunRecord
+from switched_marl.bench.suite import Suite
+
+SuiteArg = str | Path | Suite | None
 
 __all__ = [
     "AggregateRow",
+    "EmptyLeaderboardError",
     "EnvSection",
     "Leaderboard",
     "Row",
+    "bootstrap_seed",
     "build_leaderboard",
     "one_run_per_seed",
     "reference_of",
+    "resolve_suite",
     "scores_module",
+    "suite_runs",
     "usable_j_star",
 ]
 
 BASELINE = "ddpg"
 WITHIN = 0.05  # "episodes to reach within 5% of J*"
+
+
+class EmptyLeaderboardError(ValueError):
+    """The store has no runs of the suite asked for (or none at all)."""
 
 
 @dataclass
@@ -135,7 +153,7 @@ def usable_j_star(ref: Mapping[str, Any]) -> float | None:
 
 
 @contextmanager
-def _bootstrap_seed(seed: int) -> Iterator[np.random.RandomState]:
+def bootstrap_seed(seed: int) -> Iterator[np.random.RandomState]:
     """A fixed random state for one rliable bootstrap.
 
     rliable 1.2's ``StratifiedBootstrap.update_indices`` draws its resamples from numpy's
@@ -154,7 +172,7 @@ def _bootstrap_seed(seed: int) -> Iterator[np.random.RandomState]:
 def _iqm_ci(values: np.ndarray, reps: int, seed: int) -> tuple[float, tuple[float, float]]:
     from rliable import library, metrics
 
-    with _bootstrap_seed(seed) as random_state:
+    with bootstrap_seed(seed) as random_state:
         point, interval = library.get_interval_estimates(
             {"x": values.reshape(-1, 1) if values.ndim == 1 else values},
             lambda s: np.array([metrics.aggregate_iqm(s)]),
@@ -207,7 +225,7 @@ def _common_seeds(
 
 def build_leaderboard(
     store: ResultsStore,
-    suite: str | None = None,
+    suite: SuiteArg = None,
     *,
     references: Mapping[str, Mapping[str, Any]] | None = None,
     reps: int = 2000,
@@ -216,9 +234,14 @@ def build_leaderboard(
 
     Args:
         store: the results store.
-        suite: the suite's name; None takes every run. One run stands for each (env,
+        suite: the suite (name, path or :class:`Suite`, reloaded from its file; see the
+            module docstring); None takes every run. One run stands for each (env,
             algorithm, seed): the one with the current suite file's run key, else the
             latest (noted), so runs of an older configuration are never counted twice.
+
+    Raises:
+        SuiteError: the suite cannot be loaded.
+        EmptyLeaderboardError: the store has no runs of it.
         references: per env id, ``J_zero``, ``J_star`` and ``status`` overriding the cards'
             (the default reads each card's reference and computes J_zero).
         reps: bootstrap replications (the CIs use a fixed random state, so a leaderboard
@@ -231,48 +254,50 @@ def build_leaderboard(
         return _build(store, suite, references, reps)
 
 
-def _suite_order(suite: str | None, field_name: str) -> list[str]:
-    """The suite file's order of ``envs`` or ``algorithms`` ([] when it cannot be read; envs
-    then follow the catalogue's order), so the leaderboard does not depend on the order
-    in which runs finished."""
-    if suite is None:
-        return []
-    from switched_marl.bench.suite import SuiteError, load_suite
+def resolve_suite(suite: SuiteArg) -> Suite | None:
+    """``suite`` loaded from its file (a name or a path; a :class:`Suite` as it is), or None.
 
-    try:
-        loaded = load_suite(suite, algorithms=lambda name: None)
-    except (SuiteError, FileNotFoundError, OSError):
-        return []
-    return list(getattr(loaded, field_name))
+    Raises :class:`~switched_marl.bench.suite.SuiteError` when it cannot be loaded.
+    """
+    if suite is None or isinstance(suite, Suite):
+        return suite
+    from switched_marl.bench.suite import load_suite
+
+    return load_suite(suite, algorithms=lambda name: None)
 
 
-def _suite_keys(suite: str | None) -> set[tuple[str, str, str, int, str]] | None:
-    """The run keys of the current ``suite`` file (None when it cannot be read)."""
-    if suite is None:
-        return None
-    from switched_marl.bench.suite import SuiteError, load_suite
-
-    try:
-        return {spec.key for spec in load_suite(suite, algorithms=lambda name: None).runs()}
-    except (SuiteError, FileNotFoundError, OSError, ValueError):
-        return None
+def suite_runs(
+    store: ResultsStore, suite: SuiteArg, notes: list[str] | None = None
+) -> list[RunRecord]:
+    """The stored runs of ``suite`` (every run when None), one per seed
+    (:func:`one_run_per_seed`); what the leaderboard, plots and exports read."""
+    loaded = resolve_suite(suite)
+    return one_run_per_seed(store.runs(None if loaded is None else loaded.name), loaded, notes)
 
 
 def one_run_per_seed(
-    runs: list[RunRecord], suite: str | None, notes: list[str] | None = None
+    runs: list[RunRecord], suite: SuiteArg, notes: list[str] | None = None
 ) -> list[RunRecord]:
     """One run per (suite, env, algorithm, seed), so a store that holds runs of an older
     configuration next to the current ones never counts a seed twice.
 
-    The run whose key is the current suite file's wins; without one, the latest stored
-    run of that seed stands, and ``notes`` (when given) says how many rows rest on such
-    older runs. The leaderboard, the plots and the marl-eval export all read runs through
-    this; the CSV export keeps every stored row (with its ``config_hash``).
+    With a suite (reloaded from its file, :func:`resolve_suite`), runs of an env, an
+    algorithm or a seed that it does not have are left out; the run whose key is the
+    current suite file's wins; without one, the latest stored run of that seed stands.
+    ``notes`` (when given) says how many runs each rule left out or let stand.
     """
-    keys = _suite_keys(suite)
+    loaded = resolve_suite(suite)
+    keys = None if loaded is None else {spec.key for spec in loaded.runs()}
     cells: dict[tuple[str, str, str, int], list[RunRecord]] = {}
+    outside = 0
+    if keys is not None:
+        in_suite = {key[:4] for key in keys}
     for r in runs:
-        cells.setdefault((r.suite, r.env_id, r.algo, r.seed), []).append(r)
+        cell = (r.suite, r.env_id, r.algo, r.seed)
+        if keys is not None and cell not in in_suite:
+            outside += 1
+            continue
+        cells.setdefault(cell, []).append(r)
     chosen: list[RunRecord] = []
     older = dropped = 0
     for cell_runs in cells.values():
@@ -285,10 +310,16 @@ def one_run_per_seed(
         older += keys is not None and not current
         dropped += len(cell_runs) - 1
         chosen.append(pick)
+    name = None if loaded is None else loaded.name
+    if notes is not None and outside:
+        notes.append(
+            f"{outside} stored runs of suite {name!r} left out: their env, algorithm or seed "
+            "is not in the current suite file."
+        )
     if notes is not None and older:
         notes.append(
             f"{older} of {len(chosen)} runs are from an older configuration of suite "
-            f"{suite!r} (their run key is not the current suite file's); rerun the suite to "
+            f"{name!r} (their run key is not the current suite file's); rerun the suite to "
             "replace them."
         )
     if notes is not None and dropped:
@@ -307,21 +338,28 @@ def _ordered(found: Mapping[str, None], preferred: list[str]) -> list[str]:
 
 def _build(
     store: ResultsStore,
-    suite: str | None,
+    suite_arg: SuiteArg,
     references: Mapping[str, Mapping[str, Any]] | None,
     reps: int,
 ) -> Leaderboard:
     notes: list[str] = []
-    runs = one_run_per_seed(store.runs(suite), suite, notes)
+    loaded = resolve_suite(suite_arg)
+    suite = None if loaded is None else loaded.name
+    runs = suite_runs(store, loaded, notes)
+    if not runs:
+        where = "no runs" if suite is None else f"no runs of suite {suite!r}"
+        raise EmptyLeaderboardError(f"{store.path}: {where} (run `switched-marl bench` first)")
     scores = scores_module()
     if scores is None:
         notes.append("switched_marl.optimal.scores is not available: no gaps or scores.")
     from switched_marl.catalogue import env_ids
 
     env_order = _ordered(
-        dict.fromkeys(r.env_id for r in runs), _suite_order(suite, "envs") or env_ids()
+        dict.fromkeys(r.env_id for r in runs), list(loaded.envs) if loaded else env_ids()
     )
-    algo_order = _ordered(dict.fromkeys(r.algo for r in runs), _suite_order(suite, "algorithms"))
+    algo_order = _ordered(
+        dict.fromkeys(r.algo for r in runs), list(loaded.algorithms) if loaded else []
+    )
     sections = []
     j_stars: dict[str, float | None] = {}
     refs: dict[str, Mapping[str, Any]] = {}
@@ -425,7 +463,7 @@ def _aggregate(
             if pair_seeds:
                 x = _matrix(neg_j, algo, envs, pair_seeds)
                 y = _matrix(neg_j, BASELINE, envs, pair_seeds)
-                with _bootstrap_seed(2) as random_state:
+                with bootstrap_seed(2) as random_state:
                     point, interval = library.get_interval_estimates(
                         {"p": (x, y)},
                         metrics.probability_of_improvement,

@@ -22,10 +22,10 @@ from typing import Any
 import numpy as np
 
 from switched_marl.bench.leaderboard import (
-    _bootstrap_seed,
-    one_run_per_seed,
+    bootstrap_seed,
     reference_of,
     scores_module,
+    suite_runs,
     usable_j_star,
 )
 from switched_marl.bench.store import ResultsStore, RunRecord
@@ -217,7 +217,7 @@ def _profile(records: list[RunRecord], refs: dict[str, Mapping[str, Any]], out: 
     if not matrices:
         return []
     taus = np.linspace(min(0.0, *(m.min() for m in matrices.values())), 1.05, 101)
-    with _bootstrap_seed(3):  # rliable draws its resamples from numpy's global generator
+    with bootstrap_seed(3):  # rliable draws its resamples from numpy's global generator
         profiles, cis = library.create_performance_profile(matrices, taus, reps=500)
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(6.4, 4.0))
@@ -249,7 +249,7 @@ def plot_all(
     """
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    records = one_run_per_seed(store.runs(suite), suite)
+    records = suite_runs(store, suite)
     files: list[Path] = []
     refs: dict[str, Mapping[str, Any]] = {}
     for env_id in dict.fromkeys(r.env_id for r in records):

@@ -35,12 +35,14 @@ from typing import Any
 
 from switched_marl.bench.runner import (
     Executor,
+    Progress,
     Recorder,
     SuiteReport,
-    _Progress,
-    _run_one,
+    lost_outcomes,
     machine_summary,
     plan_runs,
+    run_one,
+    task_timeout,
 )
 from switched_marl.bench.spec import RunOutcome, RunSpec
 from switched_marl.bench.store import ResultsStore
@@ -142,19 +144,27 @@ def init_ray(options: RayOptions) -> bool:
 def _ray_task(executor: Executor, spec: RunSpec) -> tuple[RunOutcome, dict[str, Any]]:
     """The body of one Ray task: the run (exceptions become failed outcomes) and the
     machine it ran on (stored as the run's provenance)."""
-    return _run_one(executor, spec), {**machine_summary(), "executor": "ray"}
+    return run_one(executor, spec), {**machine_summary(), "executor": "ray"}
+
+
+def _cluster_lost(exc: BaseException) -> bool:
+    """Whether ``exc`` says this driver lost its Ray cluster (its own raylet or the GCS):
+    then no result can come back, and the runs not recorded are left pending."""
+    from ray import exceptions as rex
+
+    lost = tuple(
+        getattr(rex, name)
+        for name in ("LocalRayletDiedError", "RaySystemError")
+        if hasattr(rex, name)
+    )
+    return isinstance(exc, lost)
 
 
 def _failure_from(exc: BaseException, retries: int) -> RunOutcome:
     """A failed outcome for a task that Ray could not complete."""
     from ray import exceptions as rex
 
-    died = (
-        rex.WorkerCrashedError,
-        rex.NodeDiedError,
-        rex.OutOfMemoryError,
-        rex.LocalRayletDiedError,
-    )
+    died = (rex.WorkerCrashedError, rex.NodeDiedError, rex.OutOfMemoryError)
     if isinstance(exc, died):
         return RunOutcome.failed(
             "worker_died",
@@ -196,13 +206,17 @@ def run_specs_ray(
     options: RayOptions | None = None,
     retry_failed: bool = False,
     progress: bool = True,
+    timeout_s: float | None = None,
 ) -> SuiteReport:
     """Run every spec not yet in ``store`` as a Ray task; returns what this invocation did.
 
     The same contract as :func:`switched_marl.bench.runner.run_specs` (``executor`` must be a
-    module-level callable importable on the cluster's workers), with the Ray settings in
-    ``options`` (default :class:`RayOptions`: a local instance, one CPU per run, two
-    retries for a dead worker).
+    module-level callable importable on the cluster's workers; ``timeout_s`` likewise,
+    counted from the task's submission: a task past it is cancelled with its worker and
+    recorded failed, reason ``timeout``), with the Ray settings in ``options`` (default
+    :class:`RayOptions`: a local instance, one CPU per run, two retries for a dead
+    worker). If the driver loses its cluster, the runs without a result are left pending
+    (``report.interrupted``), never recorded as failed.
     """
     ray = require_ray()
     options = options or RayOptions()
@@ -222,10 +236,10 @@ def run_specs_ray(
         retry_exceptions=False,
         max_calls=1 if options.fresh_process_per_run else 0,
     )(_ray_task)
-    shown = _Progress(progress, total=len(specs), skipped=report.skipped)
-    record = Recorder(store, pending, report, shown)
+    shown = Progress(progress, total=len(specs), skipped=report.skipped)
+    record = Recorder(store, pending, report, shown, retry_failed=retry_failed)
     start = time.perf_counter()
-    in_flight: dict[Any, RunSpec] = {}
+    in_flight: dict[Any, tuple[RunSpec, float | None]] = {}
 
     try:
         _check_feasible(ray, options, local=started_ray and options.address is None)
@@ -233,26 +247,61 @@ def run_specs_ray(
         queue = list(reversed(pending))
         while queue or in_flight:
             while queue and len(in_flight) < limit:
-                spec = queue.pop()
-                in_flight[task.remote(executor, spec)] = spec
+                taken = record.take([queue.pop()])
+                if not taken:
+                    continue
+                spec = taken[0]
+                limit_s = task_timeout(taken, timeout_s)
+                deadline = None if limit_s is None else time.monotonic() + limit_s
+                in_flight[task.remote(executor, spec)] = (spec, deadline)
                 shown.started(spec)
-            finished, _ = ray.wait(list(in_flight), num_returns=1)
+            deadlines = [d for _, d in in_flight.values() if d is not None]
+            wait_s = max(0.0, min(deadlines) - time.monotonic()) if deadlines else None
+            finished, _ = ray.wait(list(in_flight), num_returns=1, timeout=wait_s)
             for ref in finished:
-                spec = in_flight.pop(ref)
+                spec, _ = in_flight.pop(ref)
                 machine = None
                 try:
                     outcome, machine = ray.get(ref)
                 except ray.exceptions.RayError as exc:
+                    if _cluster_lost(exc):
+                        in_flight[ref] = (spec, None)
+                        raise _ClusterLost(exc) from exc
                     outcome = _failure_from(exc, options.max_retries)
                 record(spec, outcome, machine)
+            now = time.monotonic()
+            for ref, (spec, deadline) in list(in_flight.items()):
+                if deadline is not None and now >= deadline:
+                    with contextlib.suppress(Exception):  # finished or gone meanwhile
+                        ray.cancel(ref, force=True)
+                    del in_flight[ref]
+                    record(
+                        spec, lost_outcomes("timeout", task_timeout([spec], timeout_s), [spec])[0]
+                    )
     except KeyboardInterrupt:
         report.interrupted = True
         for ref in in_flight:
             with contextlib.suppress(Exception):  # already finished or gone
                 ray.cancel(ref, force=True)
+    except _ClusterLost as exc:
+        report.interrupted = True
+        report.failures.append(
+            (
+                "ray",
+                f"the Ray cluster was lost ({exc}); {len(in_flight)} runs in flight left pending",
+            )
+        )
     finally:
+        for spec, _ in in_flight.values():
+            record.release(spec)
+        record.close()
         shown.close()
         report.wall_time_s = time.perf_counter() - start
         if started_ray:
-            ray.shutdown()
+            with contextlib.suppress(Exception):
+                ray.shutdown()
     return report
+
+
+class _ClusterLost(Exception):
+    """The driver lost its Ray cluster: stop, leaving the unrecorded runs pending."""

@@ -1,8 +1,9 @@
 """The local runner: a suite's runs in a pool of worker processes, results into the store.
 
-- Each run is a task for a process pool (``spawn`` context; by default a fresh process
-  per task, so no state leaks from one task into the next). At most ``workers`` tasks are
-  in flight at once, so an interruption loses at most those.
+- Each run is a task for a pool of worker processes (:class:`~switched_marl.bench.workers.
+  WorkerPool`, ``spawn`` context; by default a fresh process per task, so no state leaks
+  from one task into the next). At most ``workers`` tasks are in flight at once, so an
+  interruption loses at most those.
 - Lockstep groups (default executor only): the pending seeds of one (env, algorithm,
   config) whose configuration supports it
   (:func:`switched_marl.algorithms.lockstep.lockstep_unsupported`) form one task that
@@ -12,10 +13,15 @@
   process loses only that group, whose seeds are then retried one by one on the plain
   path; ``lockstep=False`` turns grouping off, an int caps the group size.
 - A run that raises, diverges or returns a failed outcome is recorded as failed with its
-  reason; a worker that dies (segfault, out of memory) breaks the pool: its in-flight runs
-  are retried one at a time in their own pool, and the one that kills its process again is
-  recorded as failed with reason ``worker_died``. The suite always goes on.
-- Only this (parent) process writes the store, one transaction per finished run.
+  reason. A run whose worker dies (segfault, out of memory) is recorded as failed with
+  reason ``worker_died`` (the pool knows which process ran which task, so no other run is
+  disturbed). A run still going after its wall-clock timeout (:func:`task_timeout`;
+  default :func:`default_timeout`, from its budget) has its worker killed and is recorded
+  as failed with reason ``timeout``; a lockstep group that times out records each of its
+  seeds so. The suite always goes on.
+- Only this (parent) process writes the store, one transaction per finished run. Each run
+  is claimed before it starts (:mod:`switched_marl.bench.claims`), so two ``bench``
+  processes on one store split the runs instead of both training them.
 - Resumable: runs whose key is in the store are skipped (failed ones too, unless
   ``retry_failed``). Ctrl-C stops the workers and returns; SIGKILL loses only the in-flight
   runs, whose orphaned workers notice the dead parent and exit.
@@ -23,41 +29,53 @@
 
 from __future__ import annotations
 
-import contextlib
 import functools
 import hashlib
-import multiprocessing
+import itertools
 import os
-import signal
 import subprocess
-import threading
 import time
 import traceback
 from collections.abc import Callable, Iterable, Sequence
-from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
-from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from switched_marl.bench.claims import RunClaims
+from switched_marl.bench.progress import Progress
 from switched_marl.bench.spec import RunOutcome, RunSpec
-from switched_marl.bench.store import ResultsStore, RunProvenance
+from switched_marl.bench.store import DuplicateRunError, ResultsStore, RunProvenance
+from switched_marl.bench.workers import WorkerPool
 from switched_marl.machine import machine_summary
 
 __all__ = [
+    "TIMEOUT_BASE_S",
+    "TIMEOUT_S_PER_STEP",
     "Executor",
+    "Progress",
     "Recorder",
     "SuiteReport",
+    "default_timeout",
     "longest_first",
+    "lost_outcomes",
     "machine_summary",
     "make_tasks",
     "makespan",
     "plan_runs",
     "provenance",
+    "run_one",
     "run_specs",
+    "run_task",
+    "task_timeout",
 ]
 
 Executor = Callable[[RunSpec], RunOutcome]
+
+#: The default timeout of a run (:func:`default_timeout`): a fixed allowance for start-up
+#: and evaluation, plus about 5x the slowest env step measured in the committed stores
+#: (0.01 s per env step, standard suite, MR-v0 DDPG).
+TIMEOUT_BASE_S = 300.0
+TIMEOUT_S_PER_STEP = 0.05
 
 
 @dataclass
@@ -71,6 +89,7 @@ class SuiteReport:
     interrupted: bool = False
     wall_time_s: float = 0.0
     failures: list[tuple[str, str]] = field(default_factory=list)
+    claimed_elsewhere: int = 0  # runs left to another bench process on the same store
 
     @property
     def done(self) -> int:
@@ -110,27 +129,10 @@ def provenance() -> RunProvenance:
 
 
 # -- the worker side ----------------------------------------------------------------------
-def _watch_parent(parent: int) -> None:
-    while True:
-        if os.getppid() != parent:
-            os._exit(1)  # the runner is gone: nobody would store this run's result
-        time.sleep(0.5)
-
-
-def _worker_init(parent: int) -> None:
-    # One thread per run: the pool provides the parallelism, and oversubscribed BLAS
-    # threads slow every run down on a small machine.
-    for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
-        os.environ.setdefault(var, "1")
-    # Ctrl-C is the parent's to handle; it stops the workers itself.
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    threading.Thread(target=_watch_parent, args=(parent,), daemon=True).start()
-
-
-def _run_task(executor: Executor, specs: list[RunSpec]) -> list[RunOutcome]:
+def run_task(executor: Executor, specs: list[RunSpec]) -> list[RunOutcome]:
     """A task in a worker: one run through ``executor``, or a lockstep group of seeds."""
     if len(specs) == 1:
-        return [_run_one(executor, specs[0])]
+        return [run_one(executor, specs[0])]
     return _run_group(specs)
 
 
@@ -214,7 +216,7 @@ def makespan(durations: Sequence[float], workers: int) -> float:
     return max(loads)
 
 
-def _run_one(executor: Executor, spec: RunSpec) -> RunOutcome:
+def run_one(executor: Executor, spec: RunSpec) -> RunOutcome:
     """Run ``executor(spec)`` in a worker, turning any exception into a failed outcome."""
     start = time.perf_counter()
     try:
@@ -242,85 +244,6 @@ def _card_info(env_ids: Iterable[str]) -> dict[str, tuple[str, int | None]]:
     return info
 
 
-def _make_pool(workers: int, fresh: bool) -> ProcessPoolExecutor:
-    ctx = multiprocessing.get_context("spawn")
-    return ProcessPoolExecutor(
-        max_workers=workers,
-        mp_context=ctx,
-        initializer=_worker_init,
-        initargs=(os.getpid(),),
-        max_tasks_per_child=1 if fresh else None,
-    )
-
-
-def _stop_pool(pool: ProcessPoolExecutor) -> None:
-    # shutdown() alone waits for running tasks; terminate the workers so Ctrl-C is prompt.
-    processes = list(getattr(pool, "_processes", {}).values())
-    pool.shutdown(wait=False, cancel_futures=True)
-    for proc in processes:
-        with contextlib.suppress(Exception):
-            proc.terminate()
-
-
-class _Progress:
-    """A rich progress display: the suite bar (done/total, failures, ETA) and a line per
-    run in flight; silent when disabled."""
-
-    def __init__(self, enabled: bool, total: int, skipped: int) -> None:
-        self.enabled = enabled
-        self._runs: dict[str, Any] = {}
-        if not enabled:
-            return
-        from rich.progress import (
-            BarColumn,
-            MofNCompleteColumn,
-            Progress,
-            SpinnerColumn,
-            TextColumn,
-            TimeElapsedColumn,
-            TimeRemainingColumn,
-        )
-
-        self._progress = Progress(
-            SpinnerColumn(),
-            TextColumn("{task.description}"),
-            BarColumn(),
-            MofNCompleteColumn(),
-            TextColumn("[red]{task.fields[failed]} failed"),
-            TimeElapsedColumn(),
-            TextColumn("ETA"),
-            TimeRemainingColumn(),
-        )
-        self._progress.start()
-        self._suite = self._progress.add_task(
-            f"suite ({skipped} already stored)", total=total, completed=skipped, failed=0
-        )
-
-    def started(self, spec: RunSpec) -> None:
-        if self.enabled:
-            self._runs[spec.label] = self._progress.add_task(
-                f"  {spec.label}", total=None, failed=""
-            )
-
-    def finished(self, spec: RunSpec, failed: int) -> None:
-        if self.enabled:
-            task = self._runs.pop(spec.label, None)
-            if task is not None:
-                self._progress.remove_task(task)
-            self._progress.update(self._suite, advance=1, failed=failed)
-
-    def retracted(self, spec: RunSpec) -> None:
-        """A run that left the pool unfinished (it is retried)."""
-        if self.enabled:
-            task = self._runs.pop(spec.label, None)
-            if task is not None:
-                self._progress.remove_task(task)
-
-    def close(self) -> None:
-        if self.enabled:
-            self._progress.stop()
-
-
 def plan_runs(
     store: ResultsStore, specs: list[RunSpec], retry_failed: bool
 ) -> tuple[list[RunSpec], SuiteReport]:
@@ -337,15 +260,48 @@ def plan_runs(
 
 
 class Recorder:
-    """Writes each finished run to the store (the parent is its only writer) and keeps the
-    report and the progress display up to date. Shared by every executor."""
+    """Writes each finished run to the store (the parent is its only writer), holds the
+    claims of the runs in flight (:mod:`switched_marl.bench.claims`) and keeps the report
+    and the progress display up to date. Shared by every executor."""
 
     def __init__(
-        self, store: ResultsStore, pending: list[RunSpec], report: SuiteReport, shown: Any
+        self,
+        store: ResultsStore,
+        pending: list[RunSpec],
+        report: SuiteReport,
+        shown: Any,
+        *,
+        retry_failed: bool = False,
     ) -> None:
         self.store, self.report, self.shown = store, report, shown
+        self.retry_failed = retry_failed
         self.prov = provenance()
         self.cards = _card_info(s.env_id for s in pending)
+        self.claims = RunClaims(store.path)
+
+    def take(self, task: list[RunSpec]) -> list[RunSpec]:
+        """The runs of ``task`` this process may start now, claimed: a run another bench
+        process has claimed, or has stored since this one planned, is left to it."""
+        taken = []
+        for spec in task:
+            if not self.claims.claim(spec):
+                self.report.claimed_elsewhere += 1
+                self.shown.finished(spec, self.report.failed)
+            elif self.store.has_run(spec.key, include_failed=not self.retry_failed):
+                self.claims.release(spec)
+                self.report.skipped += 1
+                self.shown.finished(spec, self.report.failed)
+            else:
+                taken.append(spec)
+        return taken
+
+    def release(self, spec: RunSpec) -> None:
+        """Give up the claim of a run left pending (it was not started or not finished)."""
+        self.claims.release(spec)
+
+    def close(self) -> None:
+        """Give every claim up."""
+        self.claims.close()
 
     def __call__(
         self, spec: RunSpec, outcome: RunOutcome, machine: dict[str, Any] | None = None
@@ -355,14 +311,51 @@ class Recorder:
         prov = self.prov
         if machine is not None:
             prov = RunProvenance(prov.package_version, prov.git_commit, machine)
-        self.store.record(spec, outcome, prov, env_card_hash=card_hash, env_version=version)
         report = self.report
+        try:
+            self.store.record(spec, outcome, prov, env_card_hash=card_hash, env_version=version)
+        except DuplicateRunError:  # a process that does not claim stored it meanwhile
+            report.skipped += 1
+            self.shown.finished(spec, report.failed)
+            return
+        finally:
+            self.claims.release(spec)
         if outcome.status == "ok":
             report.ok += 1
         else:
             report.failed += 1
             report.failures.append((spec.label, f"{outcome.reason}: {outcome.message[:200]}"))
         self.shown.finished(spec, report.failed)
+
+
+def default_timeout(spec: RunSpec) -> float:
+    """The wall-clock limit of a run when none is given: :data:`TIMEOUT_BASE_S` plus
+    :data:`TIMEOUT_S_PER_STEP` per env step of its budget (episodes x the env's horizon)."""
+    return TIMEOUT_BASE_S + TIMEOUT_S_PER_STEP * spec.episodes * _horizon(spec.env_id)
+
+
+def task_timeout(task: list[RunSpec], timeout_s: float | None) -> float | None:
+    """A task's wall-clock limit: ``timeout_s`` per run (``None``: :func:`default_timeout`;
+    0: none), summed over the seeds of a lockstep group."""
+    if timeout_s is not None and timeout_s <= 0:
+        return None
+    return float(sum(default_timeout(s) if timeout_s is None else timeout_s for s in task))
+
+
+def lost_outcomes(kind: str, value: Any, task: list[RunSpec]) -> list[RunOutcome]:
+    """The failed outcomes of a task that returned none: ``timeout`` (``value``: its limit
+    in s), ``died`` (exit code) or ``error`` (message)."""
+    if kind == "timeout":
+        message = (
+            f"no result within the run's timeout of {value:g} s, so its worker was ended "
+            "(raise it with the suite's 'timeout' field or --timeout SECONDS; 0 = none)"
+        )
+        share = float(value) / len(task)
+        return [RunOutcome.failed("timeout", message, share) for _ in task]
+    if kind == "died":
+        message = f"the worker process died (exit code {value})"
+        return [RunOutcome.failed("worker_died", message) for _ in task]
+    return [RunOutcome.failed("exception", str(value)) for _ in task]
 
 
 def run_specs(
@@ -375,6 +368,7 @@ def run_specs(
     fresh_process_per_run: bool = True,
     progress: bool = True,
     lockstep: bool | int = True,
+    timeout_s: float | None = None,
 ) -> SuiteReport:
     """Run every spec not yet in ``store``; returns what this invocation did.
 
@@ -392,6 +386,8 @@ def run_specs(
             algorithm, config) that supports it as one lockstep task (module docstring);
             an int caps the seeds per task; False runs every seed alone. Ignored with a
             custom executor.
+        timeout_s: wall-clock limit per run in seconds (``None``: :func:`default_timeout`
+            from its budget; 0: none). A run past it is recorded failed (``timeout``).
     """
     group_key = None
     if executor is None:
@@ -407,59 +403,49 @@ def run_specs(
     pending, report = plan_runs(store, specs, retry_failed)
     if not pending:
         return report
-    shown = _Progress(progress, total=len(specs), skipped=report.skipped)
-    record = Recorder(store, pending, report, shown)
+    shown = Progress(progress, total=len(specs), skipped=report.skipped)
+    record = Recorder(store, pending, report, shown, retry_failed=retry_failed)
     start = time.perf_counter()
-
+    pool = WorkerPool(workers, fresh=fresh_process_per_run)
+    tasks: dict[int, list[RunSpec]] = {}
     try:
         queue = list(reversed(longest_first(make_tasks(pending, group_key, max_group))))
-        suspects: list[RunSpec] = []
-        while queue or suspects:
-            if suspects:
-                # After a worker death: each suspect alone, so the culprit is identified.
-                spec = suspects.pop()
-                pool = _make_pool(1, fresh_process_per_run)
-                try:
+        ids = itertools.count()
+        while queue or pool.in_flight:
+            while queue and pool.has_capacity():
+                task = record.take(queue.pop())
+                if not task:
+                    continue
+                task_id = next(ids)
+                tasks[task_id] = task
+                pool.submit(task_id, run_task, (executor, task), task_timeout(task, timeout_s))
+                for spec in task:
                     shown.started(spec)
-                    outcome = pool.submit(_run_one, executor, spec).result()
-                except BrokenProcessPool as exc:
-                    outcome = RunOutcome.failed("worker_died", f"the worker process died: {exc}")
-                finally:
-                    _stop_pool(pool)
-                record(spec, outcome)
-                continue
-            pool = _make_pool(workers, fresh_process_per_run)
-            in_flight: dict[Future[list[RunOutcome]], list[RunSpec]] = {}
-            try:
-                while queue or in_flight:
-                    while queue and len(in_flight) < workers:
-                        task = queue.pop()
-                        in_flight[pool.submit(_run_task, executor, task)] = task
-                        for spec in task:
-                            shown.started(spec)
-                    finished, _ = wait(in_flight, return_when=FIRST_COMPLETED)
-                    for fut in finished:
-                        task = in_flight[fut]
-                        try:
-                            outcomes = fut.result()
-                        except BrokenProcessPool:
-                            raise  # the task stays in flight: its runs become suspects below
-                        except Exception as exc:  # e.g. an outcome that would not pickle
-                            failed = RunOutcome.failed("exception", f"{type(exc).__name__}: {exc}")
-                            outcomes = [failed] * len(task)
-                        del in_flight[fut]
-                        for spec, outcome in zip(task, outcomes, strict=True):
-                            record(spec, outcome)
-            except BrokenProcessPool:
-                # each run of the tasks in flight alone (a group's seeds on the plain path)
-                suspects = [spec for task in in_flight.values() for spec in task]
-                for spec in suspects:
-                    shown.retracted(spec)
-            finally:
-                _stop_pool(pool)
+            for event in pool.wait():
+                task = tasks.pop(event.task_id)
+                if event.kind == "died" and len(task) > 1:
+                    # a lockstep group's process died: each seed again alone (plain path)
+                    for spec in task:
+                        shown.retracted(spec)
+                        queue.append([spec])
+                    continue
+                outcomes = event.value if event.kind == "done" else None
+                if not (
+                    isinstance(outcomes, list)
+                    and len(outcomes) == len(task)
+                    and all(isinstance(o, RunOutcome) for o in outcomes)
+                ):
+                    outcomes = lost_outcomes(event.kind, event.value, task)
+                for spec, outcome in zip(task, outcomes, strict=True):
+                    record(spec, outcome)
     except KeyboardInterrupt:
         report.interrupted = True
     finally:
+        pool.close()
+        for task in tasks.values():
+            for spec in task:
+                record.release(spec)
+        record.close()
         shown.close()
         report.wall_time_s = time.perf_counter() - start
     return report

@@ -11,7 +11,10 @@ applies :data:`MIGRATIONS` in order, a newer one is refused)::
     curves(run_id -> runs.id ON DELETE CASCADE, episode, J (NULL: NaN), PRIMARY KEY(run_id, episode))
 
 A finished run and its evaluation curve are written in one transaction, so a killed runner
-leaves either the whole run or nothing. WAL mode lets readers (leaderboard, export) read
+leaves either the whole run or nothing. Opening a store runs SQLite's ``PRAGMA quick_check``
+first, so a damaged file is refused (naming it) before anything trains, not when the
+first result is written. Every SQLite or file-system error is a :class:`StoreError` whose
+one-line message names the file. WAL mode lets readers (leaderboard, export) read
 while a suite is running. Workers never open the store: they return outcomes to the
 parent, which is the only writer, so concurrent workers cannot corrupt it.
 """
@@ -134,19 +137,44 @@ class ResultsStore:
     runner's parent); any number may read.
     """
 
-    def __init__(self, path: str | Path) -> None:
+    def __init__(self, path: str | Path, *, check: bool = True) -> None:
         self.path = Path(path)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        # isolation_level=None: transactions are explicit (BEGIN IMMEDIATE ... COMMIT).
-        self._conn = sqlite3.connect(self.path, timeout=60.0, isolation_level=None)
-        self._conn.execute("PRAGMA foreign_keys = ON")
+        if self.path.is_dir():
+            raise StoreError(f"{self.path}: is a folder, not a results store file")
         try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise StoreError(f"{self.path}: cannot create its folder ({_why(exc)})") from exc
+        try:
+            # isolation_level=None: transactions are explicit (BEGIN IMMEDIATE ... COMMIT).
+            self._conn = sqlite3.connect(self.path, timeout=60.0, isolation_level=None)
+        except sqlite3.Error as exc:
+            raise StoreError(f"{self.path}: cannot open the results store ({exc})") from exc
+        try:
+            self._conn.execute("PRAGMA foreign_keys = ON")
             self._conn.execute("PRAGMA journal_mode = WAL")
+            self._conn.execute("PRAGMA synchronous = NORMAL")
+            if check:
+                self.check_integrity()
+            self._init_schema()
+        except StoreError:
+            self._conn.close()
+            raise
         except sqlite3.DatabaseError as exc:
             self._conn.close()
-            raise StoreError(f"{self.path}: not an SQLite results store ({exc})") from exc
-        self._conn.execute("PRAGMA synchronous = NORMAL")
-        self._init_schema()
+            raise StoreError(f"{self.path}: not a usable SQLite results store ({exc})") from exc
+
+    def check_integrity(self) -> None:
+        """Raise :class:`StoreError` unless SQLite's ``PRAGMA quick_check`` passes."""
+        try:
+            rows = [r[0] for r in self._conn.execute("PRAGMA quick_check")]
+        except sqlite3.DatabaseError as exc:
+            raise StoreError(f"{self.path}: the store file is damaged ({exc})") from exc
+        if rows != ["ok"]:
+            raise StoreError(
+                f"{self.path}: the store file is damaged (quick_check: {'; '.join(rows[:3])}); "
+                "nothing was trained. Restore it from a copy, or `sqlite3 FILE .recover`"
+            )
 
     # -- lifecycle ------------------------------------------------------------------------
     def close(self) -> None:
@@ -160,7 +188,7 @@ class ResultsStore:
         self.close()
 
     def _transaction(self) -> _Transaction:
-        return _Transaction(self._conn)
+        return _Transaction(self._conn, self.path)
 
     def _init_schema(self) -> None:
         with self._transaction() as conn:
@@ -279,6 +307,13 @@ class ResultsStore:
             sql += " WHERE status='ok'"
         return {tuple(r) for r in self._conn.execute(sql)}  # type: ignore[misc]
 
+    def has_run(self, key: tuple[str, str, str, int, str], include_failed: bool = True) -> bool:
+        """Whether a run with ``key`` is stored (ok, or failed unless ``include_failed``)."""
+        sql = "SELECT status FROM runs WHERE suite=? AND env_id=? AND algo=? AND seed=? "
+        sql += "AND config_hash=?"
+        row = self._conn.execute(sql, key).fetchone()
+        return row is not None and (include_failed or row[0] == "ok")
+
     def suites(self) -> list[str]:
         """Names of the suites with runs in the store."""
         return [r[0] for r in self._conn.execute("SELECT DISTINCT suite FROM runs ORDER BY suite")]
@@ -383,20 +418,38 @@ class _TxConnection:
 
 
 class _Transaction:
-    """``BEGIN IMMEDIATE`` ... ``COMMIT`` (``ROLLBACK`` on any exception)."""
+    """``BEGIN IMMEDIATE`` ... ``COMMIT`` (``ROLLBACK`` on any exception); an SQLite error
+    becomes a :class:`StoreError` naming the file."""
 
-    def __init__(self, conn: sqlite3.Connection) -> None:
-        self._conn = conn
+    def __init__(self, conn: sqlite3.Connection, path: Path) -> None:
+        self._conn, self._path = conn, path
 
     def __enter__(self) -> _TxConnection:
-        self._conn.execute("BEGIN IMMEDIATE")
+        try:
+            self._conn.execute("BEGIN IMMEDIATE")
+        except sqlite3.Error as exc:
+            raise StoreError(f"{self._path}: cannot write the store ({_why(exc)})") from exc
         return _TxConnection(self._conn)
 
-    def __exit__(self, exc_type: object, *rest: object) -> None:
-        if exc_type is None:
-            self._conn.execute("COMMIT")
-        else:
+    def __exit__(self, exc_type: object, exc: object, tb: object) -> bool:
+        try:
+            if exc_type is None:
+                self._conn.execute("COMMIT")
+                return False
             self._conn.execute("ROLLBACK")
+        except sqlite3.Error as err:
+            raise StoreError(f"{self._path}: cannot write the store ({_why(err)})") from err
+        if isinstance(exc, sqlite3.Error):
+            raise StoreError(f"{self._path}: cannot write the store ({_why(exc)})") from exc
+        return False
+
+
+def _why(exc: BaseException) -> str:
+    """A short reason for an SQLite or OS error (read-only files are the common case)."""
+    text = str(exc) or type(exc).__name__
+    if isinstance(exc, PermissionError) or "readonly" in text or "read-only" in text:
+        return f"{text}; the file or its folder is read-only"
+    return text
 
 
 def _real(value: float | None) -> float | None:

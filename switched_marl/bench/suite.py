@@ -10,6 +10,8 @@ evaluation interval. The format (every key but ``algorithm`` is required)::
     seeds = 2                            # n (seeds 0..n-1) or an explicit list [0, 7]
     episodes = 200                       # training budget per run
     eval_every = 20                      # evaluation interval in episodes (0: only the end)
+    timeout = 3600                       # optional: wall-clock limit per run in s (0: none;
+                                         # default: from the budget, runner.default_timeout)
 
     [algorithm.smaddpg]                  # optional, one table per listed algorithm
     preset = "paper"                     # preset to start from
@@ -25,6 +27,12 @@ evaluation interval. The format (every key but ``algorithm`` is required)::
 A run's settings are the top level, then its ``[algorithm.<name>]`` table, then its
 ``[env."<id>"]`` table (``overrides`` and ``train`` merged key by key).
 
+Algorithm names are case-insensitive: registry names are stored lower-case (``"DDPG"`` is
+``ddpg``), and a name listed twice in any spelling is an error. A suite has at most
+:data:`MAX_SEEDS` seeds and :data:`MAX_RUNS` runs (raise them with the environment
+variables ``SWITCHED_MARL_MAX_SEEDS`` / ``SWITCHED_MARL_MAX_RUNS``), checked before any run
+is built, so a typo such as ``seeds = 100000000`` fails at once.
+
 Every error (:class:`SuiteError`) names the file, the field and the value, and is raised by
 :func:`load_suite` before anything runs.
 """
@@ -32,6 +40,8 @@ Every error (:class:`SuiteError`) names the file, the field and the value, and i
 from __future__ import annotations
 
 import difflib
+import functools
+import os
 import sys
 from collections.abc import Callable, Collection
 from dataclasses import dataclass, field
@@ -46,10 +56,14 @@ else:  # pragma: no cover
     import tomli as tomllib
 
 __all__ = [
+    "MAX_RUNS",
+    "MAX_SEEDS",
     "Suite",
     "SuiteError",
+    "canonical_algorithm",
     "card_config_hash",
     "config_hash",
+    "limit",
     "load_suite",
     "preset_tables_for",
     "suite_path",
@@ -60,6 +74,29 @@ _PACKAGE = Path(__file__).resolve().parents[1]
 _TOP_KEYS = {"name", "description", "envs", "algorithms", "seeds", "episodes", "eval_every"}
 _ALGO_KEYS = {"preset", "overrides", "train", "episodes", "eval_every"}
 _ENV_KEYS = {"overrides", "train", "episodes", "eval_every"}
+_OPTIONAL_TOP_KEYS = {"timeout"}
+
+#: The most seeds and runs (envs x algorithms x seeds) of one suite, unless raised by
+#: ``SWITCHED_MARL_MAX_SEEDS`` / ``SWITCHED_MARL_MAX_RUNS``.
+MAX_SEEDS = 1000
+MAX_RUNS = 20000
+
+
+def limit(name: str, default: int) -> int:
+    """The limit ``default`` unless the environment variable ``name`` raises it."""
+    raw = os.environ.get(name)
+    if raw is None:
+        return default
+    try:
+        return int(raw)
+    except ValueError:
+        raise ValueError(f"environment variable {name}={raw!r} must be an integer") from None
+
+
+def canonical_algorithm(name: str) -> str:
+    """An algorithm name as stored: registry names lower-case (the registry ignores case),
+    ``module:Class`` plug-ins as written."""
+    return name if ":" in name else name.lower()
 
 
 class SuiteError(ValueError):
@@ -102,7 +139,13 @@ def card_config_hash(env_id: str) -> str:
     """
     from switched_marl.catalogue import card_path
 
-    data = tomllib.loads(card_path(env_id).read_text(encoding="utf-8"))
+    path = card_path(env_id)
+    return _card_hash(str(path), path.stat().st_mtime_ns)
+
+
+@functools.cache
+def _card_hash(path: str, mtime_ns: int) -> str:
+    data = tomllib.loads(Path(path).read_text(encoding="utf-8"))
     data.pop("reference", None)
     return sha256_text(canonical_json(data))
 
@@ -191,6 +234,7 @@ class Suite:
     path: Path
     per_algorithm: dict[str, dict[str, Any]] = field(default_factory=dict)
     per_env: dict[str, dict[str, Any]] = field(default_factory=dict)
+    timeout_s: float | None = None  # per run; None: from the budget; 0: none
 
     def settings(self, algo: str, env_id: str) -> dict[str, Any]:
         """The ``[algorithm.<algo>]`` table with the ``[env."<env_id>"]`` table on top."""
@@ -198,24 +242,68 @@ class Suite:
 
     def runs(self) -> list[RunSpec]:
         """Every run of the suite (env-major order), each with its config hash."""
+        from dataclasses import replace
+
         specs = []
         for env_id in self.envs:
             for algo in self.algorithms:
                 extra = self.settings(algo, env_id)
-                for seed in self.seeds:
-                    spec = RunSpec(
-                        suite=self.name,
-                        env_id=env_id,
-                        algo=algo,
-                        seed=seed,
-                        episodes=int(extra.get("episodes", self.episodes)),
-                        eval_every=int(extra.get("eval_every", self.eval_every)),
-                        preset=extra.get("preset"),
-                        overrides=dict(extra.get("overrides", {})),
-                        train=dict(extra.get("train", {})),
-                    )
-                    specs.append(_with_hash(spec))
+                first = RunSpec(
+                    suite=self.name,
+                    env_id=env_id,
+                    algo=algo,
+                    seed=self.seeds[0],
+                    episodes=int(extra.get("episodes", self.episodes)),
+                    eval_every=int(extra.get("eval_every", self.eval_every)),
+                    preset=extra.get("preset"),
+                    overrides=dict(extra.get("overrides", {})),
+                    train=dict(extra.get("train", {})),
+                )
+                h = config_hash(first)  # the same for every seed (the seed is not hashed)
+                specs.extend(replace(first, seed=seed, config_hash=h) for seed in self.seeds)
         return specs
+
+    def select(
+        self,
+        envs: Collection[str] | None = None,
+        algorithms: Collection[str] | None = None,
+        seeds: Collection[int] | None = None,
+    ) -> list[RunSpec]:
+        """The runs of a subset of the suite (the same run keys as in the full suite).
+
+        Raises :class:`SuiteError` for a name or seed that the suite does not have.
+        """
+        chosen = []
+        for what, given, have in (
+            ("envs", envs, self.envs),
+            ("algorithms", algorithms, self.algorithms),
+            ("seeds", seeds, self.seeds),
+        ):
+            if given is None:
+                chosen.append(set(have))
+                continue
+            if what == "algorithms":
+                given = [canonical_algorithm(str(a)) for a in given]
+            unknown = [g for g in given if g not in have]
+            if unknown:
+                raise SuiteError(
+                    f"{self.path}: {what} {unknown} not in the suite "
+                    f"(it has: {', '.join(map(str, have))})"
+                )
+            chosen.append(set(given))
+        env_set, algo_set, seed_set = chosen
+        return [s for s in replace_suite(self, env_set, algo_set).runs() if s.seed in seed_set]
+
+
+def replace_suite(suite: Suite, envs: Collection[str], algorithms: Collection[str]) -> Suite:
+    """``suite`` restricted to ``envs`` and ``algorithms`` (in the suite's order)."""
+    from dataclasses import replace
+
+    return replace(
+        suite,
+        envs=tuple(e for e in suite.envs if e in envs),
+        algorithms=tuple(a for a in suite.algorithms if a in algorithms),
+    )
 
 
 def merge_settings(algo_table: dict[str, Any], env_table: dict[str, Any]) -> dict[str, Any]:
@@ -229,12 +317,6 @@ def merge_settings(algo_table: dict[str, Any], env_table: dict[str, Any]) -> dic
     return out
 
 
-def _with_hash(spec: RunSpec) -> RunSpec:
-    from dataclasses import replace
-
-    return replace(spec, config_hash=config_hash(spec))
-
-
 def _err(path: Path, field_name: str, value: Any, problem: str) -> SuiteError:
     return SuiteError(f"{path}: field {field_name!r} = {value!r}: {problem}")
 
@@ -245,20 +327,32 @@ def _int(path: Path, name: str, value: Any, minimum: int) -> int:
     return value
 
 
-def _names(path: Path, name: str, value: Any) -> list[str]:
+def _names(path: Path, name: str, value: Any, canonical: Callable[[str], str] = str) -> list[str]:
     if not isinstance(value, list) or not value or not all(isinstance(v, str) for v in value):
         raise _err(path, name, value, "must be a non-empty list of strings")
-    for i, v in enumerate(value):
-        if value.index(v) != i:
-            raise _err(path, f"{name}[{i}]", v, "listed twice")
-    return value
+    names = [canonical(v) for v in value]
+    for i, v in enumerate(names):
+        first = names.index(v)
+        if first != i:
+            same = "" if value[first] == value[i] else f" (as {value[first]!r}; names ignore case)"
+            raise _err(path, f"{name}[{i}]", value[i], f"listed twice{same}")
+    return names
 
 
 def _seeds(path: Path, value: Any) -> tuple[int, ...]:
+    most = limit("SWITCHED_MARL_MAX_SEEDS", MAX_SEEDS)
+    too_many = (
+        f"more than the {most} seeds a suite may have (MAX_SEEDS; raise it with the "
+        "environment variable SWITCHED_MARL_MAX_SEEDS)"
+    )
     if isinstance(value, int) and not isinstance(value, bool):
+        if value > most:
+            raise _err(path, "seeds", value, too_many)
         return tuple(range(_int(path, "seeds", value, 1)))
     if not isinstance(value, list) or not value:
         raise _err(path, "seeds", value, "must be a count n >= 1 or a non-empty list of integers")
+    if len(value) > most:
+        raise _err(path, "seeds", f"<list of {len(value)}>", too_many)
     seeds = tuple(_int(path, f"seeds[{i}]", s, 0) for i, s in enumerate(value))
     if len(set(seeds)) != len(seeds):
         raise _err(path, "seeds", value, "a seed is listed twice")
@@ -266,19 +360,19 @@ def _seeds(path: Path, value: Any) -> tuple[int, ...]:
 
 
 def _check_envs(path: Path, envs: list[str]) -> None:
-    from switched_marl.catalogue import env_ids
+    """Every env entry must be something the catalogue resolves (and loads)."""
+    from switched_marl.catalogue import card_path, load_system
+    from switched_marl.systems.card import CardError
 
-    known = env_ids()
     for i, env_id in enumerate(envs):
-        if env_id not in known:
-            close = difflib.get_close_matches(env_id, known, n=3)
-            hint = f"; did you mean {', '.join(close)}?" if close else ""
-            raise _err(
-                path,
-                f"envs[{i}]",
-                env_id,
-                f"unknown environment id{hint} (known: {', '.join(known)})",
-            )
+        try:
+            card_path(env_id)
+        except (KeyError, FileNotFoundError, ValueError) as exc:
+            raise _err(path, f"envs[{i}]", env_id, str(exc).strip("'\"")) from None
+        try:
+            load_system(env_id)
+        except CardError as exc:
+            raise _err(path, f"envs[{i}]", env_id, f"its card is invalid: {exc}") from None
 
 
 def _check_algorithms(
@@ -330,8 +424,11 @@ def _tables(
     if not isinstance(table, dict):
         raise _err(path, section, table, f"must be a table of [{section}.<name>] tables")
     out: dict[str, dict[str, Any]] = {}
-    for name, sub in table.items():
-        where = f'{section}."{name}"' if section == "env" else f"{section}.{name}"
+    for given, sub in table.items():
+        name = canonical_algorithm(given) if section == "algorithm" else given
+        where = f'{section}."{given}"' if section == "env" else f"{section}.{given}"
+        if name in out:
+            raise _err(path, where, given, f"a second [{section}] table for {name!r}")
         if name not in names:
             raise _err(path, where, name, f"not in '{listed_in}' ({', '.join(names)})")
         if not isinstance(sub, dict):
@@ -393,8 +490,8 @@ def load_suite(
     except tomllib.TOMLDecodeError as exc:
         raise SuiteError(f"{path}: not valid TOML: {exc}") from exc
     for key in data:
-        if key not in _TOP_KEYS | {"algorithm", "env"}:
-            allowed = sorted(_TOP_KEYS | {"algorithm", "env"})
+        if key not in _TOP_KEYS | _OPTIONAL_TOP_KEYS | {"algorithm", "env"}:
+            allowed = sorted(_TOP_KEYS | _OPTIONAL_TOP_KEYS | {"algorithm", "env"})
             raise _err(path, key, data[key], f"unknown key (allowed: {', '.join(allowed)})")
     for key in sorted(_TOP_KEYS):
         if key not in data:
@@ -405,7 +502,27 @@ def load_suite(
     if not isinstance(data["description"], str) or not data["description"].strip():
         raise _err(path, "description", data["description"], "must be a non-empty string")
     envs = _names(path, "envs", data["envs"])
-    algos = _names(path, "algorithms", data["algorithms"])
+    algos = _names(path, "algorithms", data["algorithms"], canonical_algorithm)
+    seeds = _seeds(path, data["seeds"])
+    most = limit("SWITCHED_MARL_MAX_RUNS", MAX_RUNS)
+    n_runs = len(envs) * len(algos) * len(seeds)
+    if n_runs > most:
+        raise _err(
+            path,
+            "seeds",
+            data["seeds"],
+            f"{len(envs)} envs x {len(algos)} algorithms x {len(seeds)} seeds = {n_runs} runs, "
+            f"more than the {most} a suite may have (MAX_RUNS; raise it with the environment "
+            "variable SWITCHED_MARL_MAX_RUNS)",
+        )
+    timeout_s = None
+    if "timeout" in data:
+        raw = data["timeout"]
+        if isinstance(raw, bool) or not isinstance(raw, (int, float)) or not raw >= 0:
+            raise _err(path, "timeout", raw, "must be a number of seconds >= 0 (0: no timeout)")
+        if raw == float("inf"):
+            raise _err(path, "timeout", raw, "must be finite (0 turns the timeout off)")
+        timeout_s = float(raw)
     _check_envs(path, envs)
     _check_algorithms(path, algos, algorithms)
     per_algorithm = _tables(
@@ -419,10 +536,11 @@ def load_suite(
         description=data["description"].strip(),
         envs=tuple(envs),
         algorithms=tuple(algos),
-        seeds=_seeds(path, data["seeds"]),
+        seeds=seeds,
         episodes=_int(path, "episodes", data["episodes"], 1),
         eval_every=_int(path, "eval_every", data["eval_every"], 0),
         path=path,
         per_algorithm=per_algorithm,
         per_env=per_env,
+        timeout_s=timeout_s,
     )
