@@ -24,12 +24,21 @@ _PLUGINS: list[tuple[str, str, str]] = [
 ]
 
 
-def _catalogue_rows() -> list[dict[str, Any]]:
+def _catalogue_rows(errors: list[str] | None = None) -> list[dict[str, Any]]:
+    """One row per catalogue card; a card that fails to load goes to ``errors`` (when
+    given, else it raises), so one bad card does not hide the others."""
     from switched_marl.catalogue import env_ids, load_system
+    from switched_marl.systems.card import CardError
 
     rows = []
     for env_id in env_ids():
-        system = load_system(env_id)
+        try:
+            system = load_system(env_id)
+        except CardError as exc:
+            if errors is None:
+                raise
+            errors.append(str(exc))
+            continue
         ref = system.reference
         rows.append(
             {
@@ -49,10 +58,13 @@ def _catalogue_rows() -> list[dict[str, Any]]:
 
 
 def _run_envs(args: argparse.Namespace) -> int:
-    rows = _catalogue_rows()
+    errors: list[str] = []
+    rows = _catalogue_rows(errors)
+    for message in errors:
+        print(f"error: {message}", file=sys.stderr)
     if args.format == "json":
         print(json.dumps(rows, indent=2))
-        return 0
+        return 1 if errors else 0
     from rich.console import Console
     from rich.table import Table
 
@@ -72,7 +84,7 @@ def _run_envs(args: argparse.Namespace) -> int:
             r["reference"],
         )
     Console(width=max(120, Console().width)).print(table)
-    return 0
+    return 1 if errors else 0
 
 
 def build_parser() -> tuple[argparse.ArgumentParser, dict[str, Callable[[Any], int]]]:
@@ -84,6 +96,7 @@ def build_parser() -> tuple[argparse.ArgumentParser, dict[str, Callable[[Any], i
         description="Benchmark suite for optimal control of state-dependent switched systems.",
     )
     parser.add_argument("--version", action="version", version=f"switched-marl {__version__}")
+    parser.add_argument("--debug", action="store_true", help="show tracebacks of errors")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     envs = sub.add_parser("envs", help="list the environment catalogue")
     envs.add_argument("--format", choices=("table", "json"), default="table")

@@ -41,7 +41,6 @@ from __future__ import annotations
 
 import difflib
 import functools
-import os
 import sys
 from collections.abc import Callable, Collection
 from dataclasses import dataclass, field
@@ -49,6 +48,7 @@ from pathlib import Path
 from typing import Any
 
 from switched_marl.bench.spec import RunSpec, canonical_json, sha256_text
+from switched_marl.limits import LIMITS, hint, limit
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -63,7 +63,6 @@ __all__ = [
     "canonical_algorithm",
     "card_config_hash",
     "config_hash",
-    "limit",
     "load_suite",
     "preset_tables_for",
     "suite_path",
@@ -76,21 +75,10 @@ _ALGO_KEYS = {"preset", "overrides", "train", "episodes", "eval_every"}
 _ENV_KEYS = {"overrides", "train", "episodes", "eval_every"}
 _OPTIONAL_TOP_KEYS = {"timeout"}
 
-#: The most seeds and runs (envs x algorithms x seeds) of one suite, unless raised by
-#: ``SWITCHED_MARL_MAX_SEEDS`` / ``SWITCHED_MARL_MAX_RUNS``.
-MAX_SEEDS = 1000
-MAX_RUNS = 20000
-
-
-def limit(name: str, default: int) -> int:
-    """The limit ``default`` unless the environment variable ``name`` raises it."""
-    raw = os.environ.get(name)
-    if raw is None:
-        return default
-    try:
-        return int(raw)
-    except ValueError:
-        raise ValueError(f"environment variable {name}={raw!r} must be an integer") from None
+#: The most seeds and runs (envs x algorithms x seeds) of one suite
+#: (:mod:`switched_marl.limits`).
+MAX_SEEDS = LIMITS["MAX_SEEDS"][0]
+MAX_RUNS = LIMITS["MAX_RUNS"][0]
 
 
 def canonical_algorithm(name: str) -> str:
@@ -340,11 +328,8 @@ def _names(path: Path, name: str, value: Any, canonical: Callable[[str], str] = 
 
 
 def _seeds(path: Path, value: Any) -> tuple[int, ...]:
-    most = limit("SWITCHED_MARL_MAX_SEEDS", MAX_SEEDS)
-    too_many = (
-        f"more than the {most} seeds a suite may have (MAX_SEEDS; raise it with the "
-        "environment variable SWITCHED_MARL_MAX_SEEDS)"
-    )
+    most = limit("MAX_SEEDS")
+    too_many = f"more than the {most} seeds a suite may have " + hint("MAX_SEEDS")
     if isinstance(value, int) and not isinstance(value, bool):
         if value > most:
             raise _err(path, "seeds", value, too_many)
@@ -504,7 +489,7 @@ def load_suite(
     envs = _names(path, "envs", data["envs"])
     algos = _names(path, "algorithms", data["algorithms"], canonical_algorithm)
     seeds = _seeds(path, data["seeds"])
-    most = limit("SWITCHED_MARL_MAX_RUNS", MAX_RUNS)
+    most = limit("MAX_RUNS")
     n_runs = len(envs) * len(algos) * len(seeds)
     if n_runs > most:
         raise _err(
@@ -512,8 +497,7 @@ def load_suite(
             "seeds",
             data["seeds"],
             f"{len(envs)} envs x {len(algos)} algorithms x {len(seeds)} seeds = {n_runs} runs, "
-            f"more than the {most} a suite may have (MAX_RUNS; raise it with the environment "
-            "variable SWITCHED_MARL_MAX_RUNS)",
+            f"more than the {most} a suite may have " + hint("MAX_RUNS"),
         )
     timeout_s = None
     if "timeout" in data:

@@ -17,12 +17,72 @@ from typing import Any
 
 import numpy as np
 
+from switched_marl.limits import LIMITS, hint, limit
+
 if sys.version_info >= (3, 11):
     import tomllib
 else:  # pragma: no cover - exercised on Python 3.10 only
     import tomli as tomllib
 
-__all__ = ["CARD_KEYS", "CardError", "load_card", "parse_card"]
+__all__ = [
+    "CARD_KEYS",
+    "MAX_HORIZON_STEPS",
+    "REFERENCE_STATUSES",
+    "RESERVED_REGION_NAMES",
+    "CardError",
+    "load_card",
+    "parse_card",
+]
+
+#: The most steps (tf / dt) a card's horizon may have (:mod:`switched_marl.limits`):
+#: J_zero alone costs one simulator step per horizon step, and the envs keep per-episode
+#: arrays of that length.
+MAX_HORIZON_STEPS = LIMITS["MAX_HORIZON_STEPS"][0]
+
+#: Names a region may not have: the keys of the TorchRL env's tensordicts (a region is a
+#: group there), and ``all``, the agent name of the single-agent algorithms' statistics.
+RESERVED_REGION_NAMES = frozenset(
+    {
+        "next",
+        "done",
+        "terminated",
+        "truncated",
+        "reward",
+        "action",
+        "action_mask",
+        "observation",
+        "mask",
+        "state",
+        "info",
+        "agents",
+        "step",
+        "region",
+        "params",
+        "episode_reward",
+        "all",
+    }
+)
+
+#: Allowed ``[reference] status`` values (``pending``: no J* yet).
+REFERENCE_STATUSES = ("optimal", "upper_bound", "pending")
+
+# The [reference] fields this library reads or writes, by kind. Other keys are allowed (the
+# solvers add provenance), but must be plain values, and a near miss of a known key is
+# refused as a likely typo.
+_REF_COSTS = (
+    "J_star",
+    "J_zero",
+    "J_infimum",
+    "lower_bound",
+    "lower_bound_in_box",
+    "box_exit_bound",
+    "J_star_continuous",
+)
+_REF_NONNEG = ("tolerance", "seconds", "interior_margin", "interior_gap")
+_REF_NUMBERS = ("switching_time_continuous",)
+_REF_STRINGS = ("status", "method", "solver", "date", "trajectory", "continuous_method", "note")
+_REF_LISTS = ("search_box", "mode_sequence", "switching_times")
+_REF_INTS = ("nodes",)
 
 #: Allowed top-level keys, with whether they are required.
 CARD_KEYS: dict[str, bool] = {
@@ -106,6 +166,8 @@ class _Reader:
         return float(value)
 
     def array(self, value: Any, field: str, shape: tuple[int, ...]) -> np.ndarray:
+        if not _all_numbers(value):
+            raise self.error(field, f"expected numbers of shape {shape}, got {_fmt(value)}")
         try:
             arr = np.asarray(value, dtype=np.float64)
         except (TypeError, ValueError):
@@ -148,20 +210,46 @@ class _Reader:
         return mat
 
 
+def _all_numbers(value: Any) -> bool:
+    """Whether ``value`` is a number or nested lists of numbers (no bools, no strings)."""
+    if isinstance(value, list):
+        return all(_all_numbers(v) for v in value)
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
 def load_card(path: str | Path) -> Any:
     """Read and validate the card at ``path``; return a ``SwitchedSystem``.
 
+    The card's ``id`` must be the file's name (``FO-v0.toml`` holds ``id = "FO-v0"``).
+
     Raises:
-        CardError: on any malformed field (the message names file, field and value).
+        CardError: on any malformed field (the message names file, field and value), or a
+            path that is not a UTF-8 text file.
         FileNotFoundError: if ``path`` does not exist.
     """
     path = Path(path)
-    text = path.read_text(encoding="utf-8")
+    if path.is_dir():
+        raise CardError(path, "<file>", "is a folder, not a card file")
+    raw = path.read_bytes()
+    if b"\x00" in raw:
+        raise CardError(path, "<file>", "is not a text file (it holds NUL bytes: binary or UTF-16)")
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise CardError(path, "<file>", f"is not UTF-8 text ({exc})") from None
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise CardError(path, "<toml>", f"not valid TOML: {exc}") from None
-    return parse_card(data, path)
+    system = parse_card(data, path)
+    if system.id != path.stem:
+        raise CardError(
+            path,
+            "id",
+            f"{system.id!r} does not match the file name {path.name!r} (an env is served "
+            f"under its file's name: rename the file to {system.id}.toml or fix the id)",
+        )
+    return system
 
 
 def parse_card(data: dict[str, Any], path: str | Path = "<card>") -> Any:
@@ -184,6 +272,13 @@ def parse_card(data: dict[str, Any], path: str | Path = "<card>") -> Any:
     steps = round(tf / dt)
     if steps < 1 or abs(steps * dt - tf) > 1e-9 * max(1.0, tf):
         raise rd.error("tf", f"tf / dt must be a whole number of steps, got tf={tf}, dt={dt}")
+    most = limit("MAX_HORIZON_STEPS")
+    if steps > most:
+        raise rd.error(
+            "tf",
+            f"tf / dt = {steps} steps, more than the {most} a card may have "
+            + hint("MAX_HORIZON_STEPS"),
+        )
     u_low, u_high = rd.box(data["control"], "control", m)
     d_low, d_high = rd.box(data["domain"], "domain", n)
     x0 = rd.array(data["x0"], "x0", (n,))
@@ -217,6 +312,12 @@ def parse_card(data: dict[str, Any], path: str | Path = "<card>") -> Any:
         f = f"regions[{i}]"
         rd.check_keys(reg, _REGION_KEYS, f)
         name = rd.string(reg["name"], f"{f}.name")
+        if name in RESERVED_REGION_NAMES or name.startswith("_"):
+            raise rd.error(
+                f"{f}.name",
+                f"{_fmt(name)} is reserved (a key of the TorchRL env's tensordicts, or "
+                f"starts with '_'); reserved: {', '.join(sorted(RESERVED_REGION_NAMES))}",
+            )
         if name in names:
             raise rd.error(f"{f}.name", f"duplicate region name {_fmt(name)}")
         names.add(name)
@@ -285,7 +386,58 @@ def _check_docs(rd: _Reader, data: dict[str, Any]) -> None:
         raise rd.error("history", f"expected a non-empty array of tables, got {_fmt(hist)}")
     for i, item in enumerate(hist):
         rd.check_keys(item, {"version": True, "date": True, "change": True}, f"history[{i}]")
-    if not isinstance(data["reference"], dict):
-        raise rd.error("reference", f"expected a table, got {_fmt(data['reference'])}")
+    _check_reference(rd, data["reference"])
     if "generator" in data and not isinstance(data["generator"], dict):
         raise rd.error("generator", f"expected a table, got {_fmt(data['generator'])}")
+
+
+def _check_reference(rd: _Reader, ref: Any) -> None:
+    """The ``[reference]`` table: typed, finite, non-negative costs, J* <= J_zero, a known
+    status; other keys must be plain values and no near miss of a known key."""
+    import difflib
+
+    if not isinstance(ref, dict):
+        raise rd.error("reference", f"expected a table, got {_fmt(ref)}")
+    known = _REF_COSTS + _REF_NONNEG + _REF_NUMBERS + _REF_STRINGS + _REF_LISTS + _REF_INTS
+    for key, value in ref.items():
+        field = f"reference.{key}"
+        if key in _REF_COSTS + _REF_NONNEG + _REF_NUMBERS:
+            if isinstance(value, bool) or not isinstance(value, (int, float)):
+                raise rd.error(field, f"expected a number, got {_fmt(value)}")
+            if not math.isfinite(value):
+                raise rd.error(field, f"expected a finite number, got {_fmt(value)}")
+            if key not in _REF_NUMBERS and value < 0:
+                raise rd.error(field, f"expected a number >= 0 (a cost), got {_fmt(value)}")
+        elif key in _REF_INTS:
+            rd.integer(value, field, minimum=0)
+        elif key in _REF_STRINGS:
+            if not isinstance(value, str):
+                raise rd.error(field, f"expected a string, got {_fmt(value)}")
+        elif key in _REF_LISTS:
+            if not isinstance(value, list):
+                raise rd.error(field, f"expected an array, got {_fmt(value)}")
+        else:
+            close = difflib.get_close_matches(key, known, n=1, cutoff=0.8)
+            if close:
+                raise rd.error(field, f"unknown key; did you mean {close[0]!r}?")
+            if isinstance(value, dict):
+                raise rd.error(field, f"expected a plain value, got a table {_fmt(value)}")
+    status = ref.get("status", "pending")
+    if status not in REFERENCE_STATUSES:
+        raise rd.error(
+            "reference.status",
+            f"expected one of {', '.join(REFERENCE_STATUSES)}, got {_fmt(status)}",
+        )
+    if status != "pending" and "J_star" not in ref:
+        raise rd.error("reference.J_star", f"missing (status is {status!r})")
+    j_star, j_zero = ref.get("J_star"), ref.get("J_zero")
+    if j_star is not None and j_zero is not None and j_star > j_zero * (1 + 1e-9) + 1e-12:
+        raise rd.error(
+            "reference.J_star",
+            f"J_star = {j_star!r} exceeds J_zero = {j_zero!r}: zero control would beat the optimum",
+        )
+    lower = ref.get("lower_bound")
+    if lower is not None and j_star is not None and lower > j_star * (1 + 1e-9) + 1e-12:
+        raise rd.error(
+            "reference.lower_bound", f"lower_bound = {lower!r} exceeds J_star = {j_star!r}"
+        )
