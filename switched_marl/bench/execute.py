@@ -23,7 +23,8 @@ the local runner groups the seeds of each configuration that supports it
 outcome exactly as a plain run's; its ``wall_time_s`` is its share of the group's.
 
 The mapping of a result onto the outcome: ``summary["status"] == "completed"`` with a finite
-final J is ``ok``, any other status is ``failed`` with that status as the reason; the curve
+final J is ``ok``, any other status is ``failed`` with that status as the reason and no
+final J (the J it reached goes to ``extra["J_at_failure"]``); the curve
 is ``[(row["episode"], row["J"])]``; ``summary["agents"]`` are the per-agent counts; the
 final evaluation's modes, switching times, visits and controls u(t) go to ``extra``.
 """
@@ -197,15 +198,21 @@ def _outcome(spec: RunSpec, result: Any, wall_time_s: float) -> RunOutcome:
 
     summary = result.summary
     final = summary.get("final", {})
+    status = summary.get("status", "completed")
     final_J = _finite_or_none(final.get("J"))
+    ok = status == "completed" and final_J is not None and not final.get("diverged", False)
     # The controls u(t) of the final policy (closed loop, float64): with the card's x0
-    # they reproduce the trajectory exactly, for the u(t) and partition plots.
+    # they reproduce the trajectory exactly, for the u(t) and partition plots. Taken from
+    # the final evaluation when the trainer keeps them there; else evaluated once more.
     controls: list[list[float]] = []
-    try:
-        ev = evaluate(load_system(spec.env_id), result.algorithm)
-        controls = [[float(v) for v in row] for row in ev.controls]
-    except Exception:  # the plots lose one run's controls; the result stands
-        controls = []
+    if ok and final.get("controls") is not None:
+        controls = [[float(v) for v in row] for row in final["controls"]]
+    elif ok:
+        try:
+            ev = evaluate(load_system(spec.env_id), result.algorithm)
+            controls = [[float(v) for v in row] for row in ev.controls]
+        except Exception:  # the plots lose one run's controls; the result stands
+            controls = []
     extra = {
         key: summary.get(key)
         for key in (
@@ -230,11 +237,11 @@ def _outcome(spec: RunSpec, result: Any, wall_time_s: float) -> RunOutcome:
             "controls": controls,
         }
     )
-    status = summary.get("status", "completed")
-    ok = status == "completed" and final_J is not None and not final.get("diverged", False)
+    if not ok:  # a failed row keeps the J it reached in the message, never as final_J
+        extra["J_at_failure"] = final.get("J")
     return RunOutcome(
         status="ok" if ok else "failed",
-        final_J=final_J,
+        final_J=final_J if ok else None,
         curve=[(int(row["episode"]), float(row["J"])) for row in result.curve],
         wall_time_s=wall_time_s,
         reason="" if ok else (status if status != "completed" else "diverged"),
