@@ -69,6 +69,16 @@ def raise_always(spec: RunSpec) -> RunOutcome:
     raise RuntimeError(f"genuine failure in {spec.label}")
 
 
+def hang_on_ray(spec: RunSpec) -> RunOutcome:
+    """``overrides.hang``: write the worker's pid to ``overrides.pidfile``, then hang."""
+    from test_bench import fixture_execute
+
+    if spec.overrides.get("hang"):
+        Path(spec.overrides["pidfile"]).write_text(str(os.getpid()))
+        time.sleep(3600)
+    return fixture_execute(spec)
+
+
 # -- fixtures -----------------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def ray_cluster() -> Iterator[Any]:
@@ -263,6 +273,106 @@ def test_cli_driver_killed_then_resumed(
         main([*argv[:7], "--executor", "ray", "--backend", "local"])
     with pytest.raises(SystemExit, match="--address.*only with --backend ray"):
         main([*argv[:7], "--address", "auto"])
+
+
+def test_a_hung_ray_task_times_out_and_its_worker_is_ended(
+    ray_cluster: Any, tmp_path: Path
+) -> None:
+    from switched_marl.bench.ray_executor import RayOptions, run_specs_ray
+
+    pidfile = tmp_path / "hung.pid"
+    specs = [
+        RunSpec(
+            "rh", "FO-v0", "alpha", 0, 10, 5, overrides={"hang": True, "pidfile": str(pidfile)}
+        ),
+        RunSpec("rh", "FO-v0", "ddpg", 0, 10, 5),
+    ]
+    start = time.monotonic()
+    with ResultsStore(tmp_path / "h.sqlite") as store:
+        opts = RayOptions(fresh_process_per_run=False)
+        report = run_specs_ray(
+            specs, store, executor=hang_on_ray, options=opts, progress=False, timeout_s=8
+        )
+        rows = {r.algo: r for r in store.runs()}
+    assert time.monotonic() - start < 90  # before: waited for ever
+    assert (report.ok, report.failed) == (1, 1)
+    assert (rows["alpha"].status, rows["alpha"].reason) == ("failed", "timeout")
+    assert "timeout of 8 s" in rows["alpha"].message and rows["ddpg"].status == "ok"
+    pid = int(pidfile.read_text())
+    deadline = time.monotonic() + 30
+    while time.monotonic() < deadline:
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            break
+        time.sleep(0.2)
+    else:
+        pytest.fail(f"the hung Ray worker {pid} is still alive")
+
+
+def _descendants(pid: int) -> list[int]:
+    """Every process below ``pid`` (from /proc)."""
+    parents: dict[int, list[int]] = {}
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            with contextlib.suppress(OSError, IndexError, ValueError):
+                ppid = int((entry / "stat").read_text().rsplit(")", 1)[1].split()[1])
+                parents.setdefault(ppid, []).append(int(entry.name))
+    out, todo = [], [pid]
+    while todo:
+        for child in parents.get(todo.pop(), []):
+            out.append(child)
+            todo.append(child)
+    return out
+
+
+@pytest.mark.skipif(not Path("/proc").is_dir(), reason="finds the raylet through /proc")
+def test_runs_not_started_when_the_raylet_dies_stay_pending(tmp_path: Path) -> None:
+    """The CLI's own local Ray instance loses its raylet mid-suite: the runs without a
+    result are left pending (exit 130), and the rerun does them."""
+    suite = tmp_path / "rl.toml"
+    suite.write_text(
+        SUITE.replace("gain = 0.5 }", "gain = 0.5, sleep = 1.0 }").replace('"rq"', '"rl"')
+    )
+    store = tmp_path / "rl.sqlite"
+    path = os.pathsep.join([str(TESTS), str(REPO), os.environ.get("PYTHONPATH", "")])
+    cmd = [
+        sys.executable, "-m", "switched_marl.bench.cli", "bench", "--suite", str(suite),
+        "--store", str(store), "--executor", "test_bench:fixture_execute", "--backend", "ray",
+        "--ray-num-cpus", "1", "--reuse-workers", "--no-plots", "--no-progress",
+    ]  # fmt: skip
+    env = {**os.environ, "PYTHONPATH": path}
+    proc = subprocess.Popen(
+        cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, start_new_session=True
+    )
+    try:
+        deadline = time.monotonic() + 90
+        while time.monotonic() < deadline and proc.poll() is None and _stored(store) < 2:
+            time.sleep(0.05)
+        assert proc.poll() is None, proc.stdout.read().decode()
+        raylets = [
+            p
+            for p in _descendants(proc.pid)
+            if "raylet" in Path(f"/proc/{p}/cmdline").read_bytes().decode(errors="replace")[:400]
+        ]
+        assert raylets
+        for pid in raylets:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGKILL)
+        out, _ = proc.communicate(timeout=120)
+    finally:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(proc.pid, signal.SIGKILL)
+    assert proc.returncode == 130, out.decode()[-3000:]
+    assert b"the Ray cluster was lost" in out
+    with ResultsStore(store) as results:
+        rows = results.runs()
+    assert 2 <= len(rows) < 8 and all(r.status == "ok" for r in rows)  # before: worker_died rows
+    again = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=180)
+    assert again.returncode == 0, again.stdout + again.stderr
+    assert f"{len(rows)} already in" in again.stdout
+    with ResultsStore(store) as results:
+        assert results.count() == 8 and all(r.status == "ok" for r in results.runs())
 
 
 def test_without_ray_the_hint_comes_at_once(
