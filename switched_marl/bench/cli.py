@@ -16,7 +16,7 @@ from typing import Any
 __all__ = ["DEFAULT_STORE", "add_bench_parsers", "main", "run_bench_command"]
 
 DEFAULT_STORE = Path("results") / "bench.sqlite"
-COMMANDS = ("bench", "leaderboard", "export", "plot")
+COMMANDS = ("bench", "leaderboard", "export", "prune", "store", "plot")
 BACKENDS = ("local", "ray")
 
 
@@ -57,7 +57,8 @@ def _store_arg(p: argparse.ArgumentParser) -> None:
 
 
 def add_bench_parsers(subparsers: Any) -> None:
-    """Add ``bench``, ``leaderboard``, ``export``, ``prune`` and ``plot`` to ``subparsers``."""
+    """Add ``bench``, ``leaderboard``, ``export``, ``prune``, ``store`` and ``plot`` to
+    ``subparsers``."""
     from switched_marl.bench.render import FORMATS
 
     b = subparsers.add_parser("bench", help="run a benchmark suite, then print its leaderboard")
@@ -190,6 +191,10 @@ def add_bench_parsers(subparsers: Any) -> None:
     pr.add_argument("--suite", required=True, help="suite name (quick, paper, standard) or path")
     _store_arg(pr)
     pr.add_argument("--write", action="store_true", help="delete (default: only list)")
+
+    from switched_marl.bench.store_cli import add_store_parser
+
+    add_store_parser(subparsers, _store_arg)
 
     pl = subparsers.add_parser("plot", help="learning curves, u(t), trajectories, profiles")
     pl.add_argument("--suite", default=None)
@@ -396,9 +401,11 @@ def run_bench_command(args: argparse.Namespace) -> int:
 def _run_command(args: argparse.Namespace) -> int:
     if args.command == "bench":
         return _run_bench(args)
-    if args.command == "store":
+    if args.command in ("store", "prune"):
         from switched_marl.bench.store_cli import run_store_command
 
+        if args.command == "prune":  # the same as `store prune`
+            args.store_command = "prune"
         return run_store_command(args)
     if args.command in ("leaderboard", "plot", "export") and args.suite is not None:
         from switched_marl.bench.leaderboard import resolve_suite
@@ -416,18 +423,6 @@ def _run_command(args: argparse.Namespace) -> int:
             fn = export_csv if args.format == "csv" else export_json
             name = None if args.suite is None else args.suite.name
             _emit(fn(store, name if args.format == "csv" else args.suite), args.output)
-        elif args.command == "prune":
-            from switched_marl.bench.suite import load_suite
-
-            suite = load_suite(args.suite)
-            keys = {spec.key for spec in suite.runs()}
-            dropped = store.drop_superseded(suite.name, keys, write=args.write)
-            for _, env, algo, seed, h in dropped:
-                print(
-                    f"{'dropped' if args.write else 'would drop'} {env}/{algo}/s{seed} ({h[:12]})"
-                )
-            mode = "deleted" if args.write else "dry run, nothing deleted: add --write"
-            print(f"{len(dropped)} superseded runs of suite {suite.name!r} ({mode})")
         elif args.command == "plot":
             from switched_marl.bench.plots import plot_all
 

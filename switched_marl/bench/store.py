@@ -290,6 +290,52 @@ class ResultsStore:
         with self._transaction() as conn:
             return delete_superseded(conn, suite, current_keys, write=write)
 
+    def merge_from(
+        self,
+        source: ResultsStore,
+        keys: set[tuple[str, str, str, int, str]] | None = None,
+        *,
+        replace: bool = False,
+        write: bool = True,
+    ) -> list[tuple[str, tuple[str, str, str, int, str]]]:
+        """Copy the ok runs of ``source`` (those whose key is in ``keys``, when given) into
+        this store with their curves and provenance, in one transaction. A key stored here
+        as ok is kept unless ``replace``; a failed one is replaced. Returns ``(action, key)``
+        per source run, action ``copy`` | ``replace`` | ``keep`` | ``skip`` (not in
+        ``keys``); ``write=False`` only lists them."""
+        actions: list[tuple[str, tuple[str, str, str, int, str]]] = []
+        with self._transaction() as conn:
+            for rec in source.runs():
+                if rec.status != "ok":
+                    continue
+                key = (rec.suite, rec.env_id, rec.algo, rec.seed, rec.config_hash)
+                if keys is not None and key not in keys:
+                    actions.append(("skip", key))
+                    continue
+                old = conn.execute(
+                    "SELECT id, status FROM runs WHERE suite=? AND env_id=? AND algo=? AND seed=? "
+                    "AND config_hash=?",
+                    key,
+                ).fetchone()
+                if old is not None and old[1] == "ok" and not replace:
+                    actions.append(("keep", key))
+                    continue
+                actions.append(("replace" if old is not None and old[1] == "ok" else "copy", key))
+                if write:
+                    if old is not None:
+                        conn.execute("DELETE FROM curves WHERE run_id = ?", (old[0],))
+                        conn.execute("DELETE FROM runs WHERE id = ?", (old[0],))
+                    _insert_record(conn, rec)
+        return actions
+
+    def rekey(self, updates: list[tuple[int, str]]) -> int:
+        """Give the runs ``(run id, new config_hash)`` their new keys, in one transaction
+        (``switched-marl store rekey`` decides which runs provably kept their config)."""
+        with self._transaction() as conn:
+            for run_id, new_hash in updates:
+                conn.execute("UPDATE runs SET config_hash = ? WHERE id = ?", (new_hash, run_id))
+        return len(updates)
+
     def delete_failed(self, suite: str | None = None) -> int:
         """Delete failed runs (of ``suite``, or all) so that a rerun redoes them."""
         with self._transaction() as conn:
@@ -397,6 +443,42 @@ def delete_superseded(
                 conn.execute("DELETE FROM runs WHERE id = ?", (run_id,))
             dropped.append((su, env, algo, seed, h))
     return dropped
+
+
+def _insert_record(conn: Any, rec: RunRecord) -> None:
+    """Insert ``rec`` (from another store) with its curve, keeping every stored field."""
+    cur = conn.execute(
+        "INSERT INTO runs (suite, env_id, algo, seed, config_hash, config_json, status, "
+        "reason, message, final_J, wall_time_s, episodes, agent_stats_json, extra_json, "
+        "package_version, env_version, env_card_hash, git_commit, machine_json, "
+        "finished_at) VALUES (?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?)",
+        (
+            rec.suite,
+            rec.env_id,
+            rec.algo,
+            rec.seed,
+            rec.config_hash,
+            canonical_json(rec.config),
+            rec.status,
+            rec.reason,
+            rec.message,
+            rec.final_J,
+            rec.wall_time_s,
+            rec.episodes,
+            canonical_json(rec.agent_stats),
+            canonical_json(rec.extra),
+            rec.package_version,
+            rec.env_version,
+            rec.env_card_hash,
+            rec.git_commit,
+            canonical_json(rec.machine),
+            rec.finished_at,
+        ),
+    )
+    conn.executemany(
+        "INSERT INTO curves (run_id, episode, J) VALUES (?, ?, ?)",
+        [(cur.lastrowid, int(ep), j) for ep, j in rec.curve],
+    )
 
 
 class _TxConnection:
