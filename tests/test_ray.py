@@ -86,7 +86,7 @@ def ray_cluster() -> Iterator[Any]:
     ray = pytest.importorskip(
         "ray", reason="Ray is not installed (pip install 'switched-marl[ray]')"
     )
-    from switched_marl.bench.ray_executor import RayOptions, init_ray
+    from switched_marl.bench.ray_backend import RayOptions, init_ray
 
     if ray.is_initialized():
         pytest.skip("this process is already connected to Ray")
@@ -131,7 +131,7 @@ def test_same_results_as_local_executor(ray_cluster: Any, tmp_path: Path) -> Non
     from test_bench import fixture_execute
 
     from switched_marl.bench.execute import execute_run
-    from switched_marl.bench.ray_executor import RayOptions, run_specs_ray
+    from switched_marl.bench.ray_backend import RayOptions, run_specs_ray
 
     specs = _specs(tmp_path)
     with ResultsStore(tmp_path / "local.sqlite") as store:
@@ -165,7 +165,7 @@ def test_same_results_as_local_executor(ray_cluster: Any, tmp_path: Path) -> Non
 
 
 def test_killed_worker_is_retried_and_dead_one_recorded(ray_cluster: Any, tmp_path: Path) -> None:
-    from switched_marl.bench.ray_executor import RayOptions, run_specs_ray
+    from switched_marl.bench.ray_backend import RayOptions, run_specs_ray
 
     opts = RayOptions(max_retries=1)
     with ResultsStore(tmp_path / "k.sqlite") as store:
@@ -269,8 +269,8 @@ def test_cli_driver_killed_then_resumed(
     assert len(after) == 8 and all(after[k] == v for k, v in before.items())
     assert all(status == "ok" for status, *_ in after.values())
 
-    with pytest.raises(SystemExit, match="contradicts"):
-        main([*argv[:7], "--executor", "ray", "--backend", "local"])
+    with pytest.raises(SystemExit, match="is a backend .* use --backend ray"):
+        main([*argv[:7], "--executor", "ray"])
     with pytest.raises(SystemExit, match="--address.*only with --backend ray"):
         main([*argv[:7], "--address", "auto"])
 
@@ -278,7 +278,7 @@ def test_cli_driver_killed_then_resumed(
 def test_a_hung_ray_task_times_out_and_its_worker_is_ended(
     ray_cluster: Any, tmp_path: Path
 ) -> None:
-    from switched_marl.bench.ray_executor import RayOptions, run_specs_ray
+    from switched_marl.bench.ray_backend import RayOptions, run_specs_ray
 
     pidfile = tmp_path / "hung.pid"
     specs = [
@@ -382,7 +382,7 @@ def test_without_ray_the_hint_comes_at_once(
 
     monkeypatch.setitem(sys.modules, "ray", None)  # makes `import ray` raise ImportError
     code = main(
-        ["bench", "--suite", "nope", "--store", str(tmp_path / "s.sqlite"), "--executor", "ray"]
+        ["bench", "--suite", "nope", "--store", str(tmp_path / "s.sqlite"), "--backend", "ray"]
     )
     assert code == 2
     assert 'pip install "switched-marl[ray]"' in capsys.readouterr().err

@@ -115,7 +115,7 @@ def add_bench_parsers(subparsers: Any) -> None:
         metavar="MODULE:FUNCTION",
         help="run each spec with this callable instead of the built-in training "
         "(RunSpec -> RunOutcome); its algorithm names are not checked against "
-        "the registry. 'local' or 'ray' instead is shorthand for --backend",
+        "the registry. Where the runs execute is --backend",
     )
     b.add_argument(
         "--backend",
@@ -123,7 +123,7 @@ def add_bench_parsers(subparsers: Any) -> None:
         default=None,
         help="where the runs execute: a local process pool (default) or Ray tasks",
     )
-    r = b.add_argument_group("Ray backend (--backend ray / --executor ray)")
+    r = b.add_argument_group("Ray backend (--backend ray)")
     r.add_argument(
         "--address",
         default=None,
@@ -213,13 +213,13 @@ def _load_callable(target: str) -> Any:
 
 
 def _backend_and_executor(args: argparse.Namespace) -> tuple[str, Any]:
-    """``--backend`` and ``--executor`` (which may name a backend) -> (backend, run callable)."""
-    backend, target = args.backend, args.executor
+    """``--backend`` and ``--executor`` -> (backend, run callable or None: the built-in one)."""
+    backend, target = args.backend or "local", args.executor
     if target in BACKENDS:
-        if backend is not None and backend != target:
-            raise SystemExit(f"--executor {target} contradicts --backend {backend}")
-        backend, target = target, None
-    backend = backend or "local"
+        raise SystemExit(
+            f"--executor {target}: {target!r} is a backend (where runs execute): use "
+            f"--backend {target}; --executor is the MODULE:FUNCTION that does one run"
+        )
     if backend == "local":
         given = [
             flag
@@ -234,14 +234,14 @@ def _backend_and_executor(args: argparse.Namespace) -> tuple[str, Any]:
             if value != default
         ]
         if given:
-            raise SystemExit(f"{', '.join(given)}: only with --backend ray (or --executor ray)")
+            raise SystemExit(f"{', '.join(given)}: only with --backend ray")
     return backend, (_load_callable(target) if target else None)
 
 
 def _ray_options(args: argparse.Namespace) -> Any:
     import json
 
-    from switched_marl.bench.ray_executor import RayOptions
+    from switched_marl.bench.ray_backend import RayOptions
 
     resources: dict[str, float] = {}
     if args.ray_resources:
@@ -298,7 +298,7 @@ def _run_bench(args: argparse.Namespace) -> int:
     backend, executor = _backend_and_executor(args)
     options = None
     if backend == "ray":
-        from switched_marl.bench.ray_executor import RayUnavailableError, require_ray
+        from switched_marl.bench.ray_backend import RayUnavailableError, require_ray
 
         try:
             require_ray()
@@ -325,7 +325,7 @@ def _run_bench(args: argparse.Namespace) -> int:
                 print(f"  {s.label} ({s.episodes} episodes, eval every {s.eval_every})")
             return 0
         if options is not None:
-            from switched_marl.bench.ray_executor import run_specs_ray
+            from switched_marl.bench.ray_backend import run_specs_ray
 
             try:
                 report = run_specs_ray(
@@ -399,6 +399,8 @@ def run_bench_command(args: argparse.Namespace) -> int:
 
 
 def _run_command(args: argparse.Namespace) -> int:
+    from switched_marl.bench.suite import SuiteError
+
     if args.command == "bench":
         return _run_bench(args)
     if args.command in ("store", "prune"):
@@ -410,7 +412,17 @@ def _run_command(args: argparse.Namespace) -> int:
     if args.command in ("leaderboard", "plot", "export") and args.suite is not None:
         from switched_marl.bench.leaderboard import resolve_suite
 
-        args.suite = resolve_suite(args.suite)  # a name or a path; SuiteError if neither
+        try:
+            args.suite = resolve_suite(args.suite)  # a name or a path; SuiteError if neither
+        except SuiteError as exc:
+            if Path(args.store).is_file():
+                with _open_store(args.store, must_exist=True) as store:
+                    if str(args.suite) in store.suites():
+                        raise SuiteError(
+                            f"{exc}; the store has runs of a suite {args.suite!r}: pass the "
+                            "path of its suite file, so the leaderboard knows its current runs"
+                        ) from exc
+            raise
     with _open_store(args.store, must_exist=True) as store:
         if args.command == "leaderboard":
             from switched_marl.bench.leaderboard import build_leaderboard

@@ -1,7 +1,8 @@
 """The Ray backend: a suite's runs as Ray tasks on a cluster, results into the same store.
 
-``switched-marl bench --suite NAME --executor ray [--address ADDR]`` (or ``--backend ray``)
-runs here instead of in the local process pool. What stays the same as the local runner
+``switched-marl bench --suite NAME --backend ray [--address ADDR]`` runs here instead of in
+the local process pool. (Words: the *backend* is where runs execute, ``local`` or ``ray``;
+the *executor* is the function that does one run, ``RunSpec -> RunOutcome``.) What stays the same as the local runner
 (:mod:`switched_marl.bench.runner`):
 
 - the run function (``execute_run`` or a ``MODULE:FUNCTION`` executor), called through the
