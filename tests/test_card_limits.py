@@ -200,3 +200,22 @@ def test_non_text_card_files_give_the_card_error(tmp_path: Path) -> None:
         with pytest.raises(CardError) as info:
             load_card(path)
         assert str(path) in str(info.value) and fragment in str(info.value)
+
+
+def test_envs_lists_the_good_cards_and_names_the_bad_one(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    import switched_marl.catalogue as catalogue
+    from switched_marl.cli import main as cli_main
+
+    (tmp_path / "envs").mkdir()
+    write(tmp_path / "envs", fo())
+    bad = fo()
+    bad["id"] = "BAD-v0"
+    bad["reference"]["J_star"] = "six"
+    write(tmp_path / "envs", bad)
+    monkeypatch.setattr(catalogue, "data_dir", lambda kind: tmp_path / kind)
+    assert cli_main(["envs", "--format", "json"]) == 1  # before: a traceback for them all
+    captured = capsys.readouterr()
+    assert "BAD-v0.toml: field 'reference.J_star'" in captured.err
+    assert [row["id"] for row in json.loads(captured.out)] == ["FO-v0"]
