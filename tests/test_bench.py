@@ -205,7 +205,8 @@ def test_store_schema_transactions_uniqueness(tmp_path: Path) -> None:
         # a failing write (bad curve point) leaves neither run nor curve behind
         bad = RunOutcome(status="ok", final_J=1.0, curve=[(0, 1.0), (0, 2.0)])
         other = RunSpec("t", "FO-v0", "alpha", 1, 10, 5, config_hash="h")
-        with pytest.raises(sqlite3.IntegrityError):
+        # (an SQLite error is a StoreError naming the file since issue 22)
+        with pytest.raises(StoreError, match="s.sqlite: cannot write.*UNIQUE constraint"):
             store.record(other, bad, prov, env_card_hash="c", env_version=0)
         (rec,) = store.runs()
         assert rec.id == run_id and rec.status == "ok" and rec.curve == ok.curve

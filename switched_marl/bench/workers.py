@@ -25,7 +25,11 @@ from dataclasses import dataclass
 from multiprocessing.connection import Connection, wait
 from typing import Any
 
-__all__ = ["TaskEvent", "WorkerPool"]
+__all__ = ["START_ALLOWANCE_S", "TaskEvent", "WorkerPool"]
+
+#: Seconds a task with a timeout may take to reach its worker (process start, unpickling)
+#: before its own timeout starts counting; a worker stuck before that is ended too.
+START_ALLOWANCE_S = 300.0
 
 
 @dataclass(frozen=True)
@@ -93,7 +97,9 @@ class _Worker:
         child.close()
         self.task_id: Hashable | None = None
         self.timeout_s: float | None = None
-        self.deadline: float | None = None  # set when the worker says it started the task
+        # submission + start allowance + timeout, then, once the worker says it started
+        # the task, start + timeout
+        self.deadline: float | None = None
 
     def kill(self) -> None:
         with contextlib.suppress(Exception):
@@ -141,6 +147,8 @@ class WorkerPool:
             raise RuntimeError("WorkerPool.submit: every worker is busy")
         worker = self._idle.pop() if self._idle else _Worker(self._ctx, self.fresh)
         worker.task_id, worker.timeout_s, worker.deadline = task_id, timeout_s, None
+        if timeout_s is not None and timeout_s > 0:
+            worker.deadline = time.monotonic() + START_ALLOWANCE_S + timeout_s
         worker.conn.send((fn, args))
         self._busy.append(worker)
 
