@@ -332,3 +332,25 @@ def test_a_failed_training_keeps_no_final_J() -> None:
     outcome = _outcome(spec, result, 1.0)
     assert (outcome.status, outcome.reason, outcome.final_J) == ("failed", "env_error", None)
     assert outcome.extra["J_at_failure"] == 7.5 and outcome.message == "boom"
+
+
+def test_a_leaderboard_without_a_suite_never_mixes_suites_or_configs_silently(
+    tmp_path: Path,
+) -> None:
+    from dataclasses import replace
+
+    from switched_marl.bench.leaderboard import LeaderboardError, build_leaderboard
+
+    spec = RunSpec("one", "FO-v0", "ddpg", 0, episodes=20, eval_every=5, config_hash="a" * 64)
+    older = replace(spec, seed=1, config_hash="b" * 64, overrides={"gain": 0.3})
+    path = tmp_path / "s.sqlite"
+    kw = {"executor": fixture_execute, "workers": 1, "progress": False}
+    with ResultsStore(path) as store:
+        run_specs([spec, older], store, fresh_process_per_run=False, **kw)
+        board = build_leaderboard(store, reps=50)
+        assert any("FO-v0/ddpg: the seeds' runs come from more than one" in n for n in board.notes)
+        run_specs([replace(spec, suite="two")], store, fresh_process_per_run=False, **kw)
+        with pytest.raises(LeaderboardError, match="2 suites \\(one, two\\).*pass --suite"):
+            build_leaderboard(store, reps=50)
+    done = _bench("leaderboard", "--store", str(path))
+    assert done.returncode == 1 and "pass --suite" in done.stderr  # before: one mixed row

@@ -382,13 +382,13 @@ def run_bench_command(args: argparse.Namespace) -> int:
     1 (``--debug``: the traceback)."""
     import sqlite3
 
-    from switched_marl.bench.leaderboard import EmptyLeaderboardError
+    from switched_marl.bench.leaderboard import LeaderboardError
     from switched_marl.bench.store import StoreError
     from switched_marl.bench.suite import SuiteError
 
     try:
         return _run_command(args)
-    except (StoreError, SuiteError, EmptyLeaderboardError, sqlite3.Error) as exc:
+    except (StoreError, SuiteError, LeaderboardError, sqlite3.Error) as exc:
         if getattr(args, "debug", False):
             raise
         message = str(exc).splitlines()[0] if str(exc) else type(exc).__name__

@@ -43,6 +43,7 @@ __all__ = [
     "EmptyLeaderboardError",
     "EnvSection",
     "Leaderboard",
+    "LeaderboardError",
     "Row",
     "bootstrap_seed",
     "build_leaderboard",
@@ -58,7 +59,11 @@ BASELINE = "ddpg"
 WITHIN = 0.05  # "episodes to reach within 5% of J*"
 
 
-class EmptyLeaderboardError(ValueError):
+class LeaderboardError(ValueError):
+    """No honest leaderboard can be built from these runs (the message says why)."""
+
+
+class EmptyLeaderboardError(LeaderboardError):
     """The store has no runs of the suite asked for (or none at all)."""
 
 
@@ -322,6 +327,16 @@ def one_run_per_seed(
             f"{name!r} (their run key is not the current suite file's); rerun the suite to "
             "replace them."
         )
+    if notes is not None and keys is None:
+        configs: dict[tuple[str, str, str], set[str]] = {}
+        for r in chosen:
+            configs.setdefault((r.suite, r.env_id, r.algo), set()).add(r.config_hash)
+        mixed = [f"{env}/{algo}" for (_, env, algo), hashes in configs.items() if len(hashes) > 1]
+        if mixed:
+            notes.append(
+                f"{', '.join(mixed)}: the seeds' runs come from more than one configuration "
+                "(no suite given to tell the current one); pass --suite to count only its runs."
+            )
     if notes is not None and dropped:
         notes.append(
             f"{dropped} stored runs left out: another run of the same (env, algorithm, seed) "
@@ -349,6 +364,12 @@ def _build(
     if not runs:
         where = "no runs" if suite is None else f"no runs of suite {suite!r}"
         raise EmptyLeaderboardError(f"{store.path}: {where} (run `switched-marl bench` first)")
+    suites = sorted({r.suite for r in runs})
+    if suite is None and len(suites) > 1:
+        raise LeaderboardError(
+            f"{store.path}: holds runs of {len(suites)} suites ({', '.join(suites)}), whose "
+            "budgets and configurations differ: pass --suite NAME_OR_PATH"
+        )
     scores = scores_module()
     if scores is None:
         notes.append("switched_marl.optimal.scores is not available: no gaps or scores.")
