@@ -1,7 +1,9 @@
-"""``switched-marl bench | leaderboard | export | plot``: the benchmark commands.
+"""``switched-marl bench | leaderboard | export | plot | prune | store``: the benchmark
+commands (``store`` and ``prune``: :mod:`switched_marl.bench.store_cli`).
 
 Wired into the main CLI through :func:`add_bench_parsers` and :func:`run_bench_command`;
-also runnable alone as ``python -m switched_marl.bench.cli COMMAND ...``.
+also runnable alone as ``python -m switched_marl.bench.cli COMMAND ...``. A store, suite or
+leaderboard error is one line on stderr and exit code 1; ``--debug`` shows the traceback.
 """
 
 from __future__ import annotations
