@@ -40,7 +40,12 @@ class RunClaims:
         self.path = claims_path(store_path)
         # One descriptor for the process's life: closing any descriptor of a file drops
         # every POSIX lock the process holds on it.
-        self._fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            self._fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+        except OSError as exc:
+            from switched_marl.bench.store import StoreError
+
+            raise StoreError(f"{self.path}: cannot open the run claims file ({exc})") from exc
         self._held: dict[tuple[object, ...], int] = {}
 
     def claim(self, spec: RunSpec) -> bool:
