@@ -69,6 +69,7 @@ __all__ = [
     "task_timeout",
 ]
 
+#: An executor: the function that does one run (where it runs is the backend).
 Executor = Callable[[RunSpec], RunOutcome]
 
 #: The default timeout of a run (:func:`default_timeout`): a fixed allowance for start-up
@@ -249,7 +250,7 @@ def plan_runs(
 ) -> tuple[list[RunSpec], SuiteReport]:
     """The specs still to run (not finished in ``store``) and a fresh report.
 
-    Raises ``ValueError`` if two specs share a run key. Shared by every executor.
+    Raises ``ValueError`` if two specs share a run key. Shared by every backend (local, Ray).
     """
     done_keys = store.finished_keys(include_failed=not retry_failed)
     keys = [s.key for s in specs]
@@ -262,7 +263,7 @@ def plan_runs(
 class Recorder:
     """Writes each finished run to the store (the parent is its only writer), holds the
     claims of the runs in flight (:mod:`switched_marl.bench.claims`) and keeps the report
-    and the progress display up to date. Shared by every executor."""
+    and the progress display up to date. Shared by every backend (local, Ray)."""
 
     def __init__(
         self,
