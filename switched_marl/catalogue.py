@@ -2,17 +2,31 @@
 
 From a source checkout the cards are the repository's ``envs/`` and ``algorithms/``
 folders; a built wheel ships the same folders as ``switched_marl/_data/``.
+
+Wherever an env id is accepted (the adapters, ``train --env``, ``optimal``, ``bench``,
+suite files' ``envs``), a path to a user's own ``.toml`` card is accepted too: every caller
+goes through :func:`card_path`, the one resolver. A string is a path when it ends in
+``.toml`` (or is a ``Path``); a relative path is relative to the working directory.
 """
 
 from __future__ import annotations
 
 import difflib
 import functools
+import os
 from pathlib import Path
 
 from switched_marl.systems import SwitchedSystem, load_card
 
-__all__ = ["as_system", "card_path", "data_dir", "env_ids", "load_system"]
+__all__ = [
+    "as_system",
+    "card_path",
+    "data_dir",
+    "env_ids",
+    "env_label",
+    "is_card_path",
+    "load_system",
+]
 
 _PACKAGE = Path(__file__).resolve().parent
 
@@ -39,8 +53,26 @@ def env_ids() -> list[str]:
     return sorted(ids, key=lambda i: (_sort_key(i)[0], len(i), i))
 
 
-def card_path(env_id: str) -> Path:
-    """Path of the card of ``env_id``; a clear error (with suggestions) if unknown."""
+def is_card_path(env: str | os.PathLike[str]) -> bool:
+    """Whether ``env`` names a card file (a ``Path``, or a string ending in ``.toml``)."""
+    return isinstance(env, os.PathLike) or (isinstance(env, str) and env.lower().endswith(".toml"))
+
+
+def env_label(env: str | os.PathLike[str]) -> str:
+    """A file-name-safe label of ``env``: the id, or a card path's file stem."""
+    return Path(env).stem if is_card_path(env) else str(env)
+
+
+def card_path(env_id: str | os.PathLike[str]) -> Path:
+    """The card file of a catalogue id or of a path to a ``.toml`` card (the one resolver).
+
+    Raises ``KeyError`` naming the id (with suggestions) or the missing file.
+    """
+    if is_card_path(env_id):
+        path = Path(env_id).expanduser()
+        if not path.is_file():
+            raise KeyError(f"no card file {str(env_id)!r} (resolved to {path.resolve()})")
+        return path.resolve()
     path = data_dir("envs") / f"{env_id}.toml"
     if not path.is_file():
         close = difflib.get_close_matches(env_id, env_ids(), n=3)
@@ -54,16 +86,18 @@ def _load(path: str, mtime_ns: int) -> SwitchedSystem:
     return load_card(path)
 
 
-def load_system(env_id: str) -> SwitchedSystem:
-    """Load (and cache) the validated system of catalogue id ``env_id``."""
+def load_system(env_id: str | os.PathLike[str]) -> SwitchedSystem:
+    """Load (and cache) the validated system of a catalogue id or a card path."""
     path = card_path(env_id)
     return _load(str(path), path.stat().st_mtime_ns)
 
 
-def as_system(env: str | SwitchedSystem) -> SwitchedSystem:
-    """Accept a catalogue id or an already loaded system (what every adapter takes)."""
+def as_system(env: str | os.PathLike[str] | SwitchedSystem) -> SwitchedSystem:
+    """Accept a catalogue id, a card path or a loaded system (what every adapter takes)."""
     if isinstance(env, SwitchedSystem):
         return env
-    if isinstance(env, str):
+    if isinstance(env, str | os.PathLike):
         return load_system(env)
-    raise TypeError(f"expected an environment id or a SwitchedSystem, got {type(env).__name__}")
+    raise TypeError(
+        f"expected an environment id, a card path or a SwitchedSystem, got {type(env).__name__}"
+    )

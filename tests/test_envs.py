@@ -37,7 +37,8 @@ def test_api_test_with_an_agent_that_never_acts() -> None:
     turns = {a: 0 for a in env.possible_agents}
     for agent in env.agent_iter():
         obs, reward, term, trunc, info = env.last()
-        if trunc:
+        if term:
+            assert not trunc
             env.step(None)
             continue
         turns[agent] += 1
@@ -68,7 +69,9 @@ def _aec_rollout(env_id: str, controls: np.ndarray, x0=None) -> dict:
         k += 1
         rewards.append(env.rewards[agent])
         states.append(env.state_vector)
-        dones.append(env.truncations[env.agent_selection])
+        # The horizon is a termination, never a truncation (issue 23).
+        assert not env.truncations[env.agent_selection]
+        dones.append(env.terminations[env.agent_selection])
     return {
         "x": np.array(states),
         "r": np.array(rewards),
@@ -86,10 +89,10 @@ def _gym_rollout(env_id: str, controls: np.ndarray, x0=None) -> dict:
     for u in controls:
         actors.append(names[info["region"]])
         _, reward, term, trunc, info = env.step(u)
-        assert not term
+        assert not trunc
         states.append(env.state_vector)
         rewards.append(reward)
-        dones.append(trunc)
+        dones.append(term)
     return {"x": np.array(states), "r": np.array(rewards), "actors": actors, "done": dones}
 
 
@@ -138,9 +141,9 @@ def test_last_reports_the_cost_accrued_since_the_agents_previous_turn() -> None:
     team: list[float] = []
     turns: list[str] = []
     for agent in env.agent_iter():
-        _, reward, _, trunc, _ = env.last()
+        _, reward, term, _, _ = env.last()
         seen[agent].append(reward)
-        if trunc:
+        if term:
             env.step(None)
             continue
         turns.append(agent)

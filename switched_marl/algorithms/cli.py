@@ -28,7 +28,7 @@ def add_train_parser(subparsers: Any) -> argparse.ArgumentParser:
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("--env", required=True, help="environment id, e.g. FO-v0")
+    p.add_argument("--env", required=True, help="environment id (FO-v0) or path to a .toml card")
     p.add_argument(
         "--algo", default="smaddpg", help="smaddpg, ddpg, iddpg, a plug-in name, or module:Class"
     )
@@ -83,7 +83,9 @@ def run_train(args: argparse.Namespace) -> int:
     if args.eval_every is not None:
         train_overrides["eval_every"] = args.eval_every
     preset = None if args.preset == "none" else args.preset
-    out = args.out or f"runs/{args.env}-{args.algo.replace(':', '.')}-s{args.seed}"
+    from switched_marl.catalogue import env_label
+
+    out = args.out or f"runs/{env_label(args.env)}-{args.algo.replace(':', '.')}-s{args.seed}"
     try:
         result = train(
             args.env,

@@ -21,9 +21,9 @@ those into each agent's transitions, in one of two ways:
   transition carries its own ``("next", "discount")``. Pending transitions survive from one
   collected batch to the next.
 
-Finite horizon: the step reaching the horizon is stored with ``("next", "terminated")``
-True, whatever the env calls it (a time-limit truncation): at t = tf there is no future,
-so the target must not bootstrap there.
+Finite horizon: ``("next", "terminated")`` is the env's own flag (the suite's envs set it
+at t = tf, where there is no future, so the target does not bootstrap there); ``done``
+only ends episodes (own-turn transitions and n-step windows never span two).
 
 Transition keys: ``observation``, ``action``, ``("next", "observation")``,
 ``("next", "reward")`` (1), ``("next", "done")`` (1), ``("next", "terminated")`` (1),
@@ -136,6 +136,7 @@ class Steps:
     next_observation: torch.Tensor  # (B, T, n+1)
     next_region: torch.Tensor  # (B, T) int64, region of the next state
     done: torch.Tensor  # (B, T) bool, the step reached the horizon
+    terminated: torch.Tensor  # (B, T) bool, the env's terminated flag (no bootstrap)
 
 
 def step_keys(groups: EnvLayout | Sequence[str]) -> list[tuple[str, ...]]:
@@ -148,7 +149,7 @@ def step_keys(groups: EnvLayout | Sequence[str]) -> list[tuple[str, ...]]:
     groups = list(layout.groups)
     g0 = groups[0]
     keys: list[tuple[str, ...]] = [(g0, "observation"), ("next", g0, "observation")]
-    keys += [("next", g0, "reward"), ("next", "done")]
+    keys += [("next", g0, "reward"), ("next", "done"), ("next", "terminated")]
     for g in groups:
         keys += [(g, "mask"), (g, "action"), ("next", g, "mask")]
     return keys
@@ -182,6 +183,7 @@ def read_steps(batch: TensorDictBase, groups: EnvLayout | Sequence[str]) -> Step
         next_observation=next_td[g0, "observation"][..., 0, :],
         next_region=next_masks.to(torch.int64).argmax(-1),
         done=next_td["done"].reshape(*batch.shape),
+        terminated=next_td["terminated"].reshape(*batch.shape),
     )
 
 
@@ -202,6 +204,7 @@ def _read_stacked(batch: TensorDictBase, layout: EnvLayout) -> Steps:
         next_observation=next_td[g, "observation"][..., 0, :],
         next_region=next_mask.to(torch.int64).argmax(-1),
         done=next_td["done"].reshape(*shape),
+        terminated=next_td["terminated"].reshape(*shape),
     )
 
 
@@ -300,7 +303,7 @@ class TransitionBuilder:
             s.action.reshape(agent.numel(), -1),
             s.reward.reshape(-1),
             s.next_observation.reshape(agent.numel(), -1),
-            s.done.reshape(-1),
+            s.terminated.reshape(-1),
             torch.full((agent.numel(),), self.gamma),
             s.next_region.reshape(-1),
         )
@@ -320,7 +323,7 @@ class TransitionBuilder:
                     "reward": s.reward.reshape(n_envs, horizon, 1).to(torch.float32),
                     "done": done,
                     # not a done key, so MultiStepTransform moves it to the window's end
-                    "horizon": done.clone(),
+                    "horizon": s.terminated.reshape(n_envs, horizon, 1).to(torch.bool),
                     "region": s.next_region,
                 },
             },
@@ -396,7 +399,7 @@ class TransitionBuilder:
                     agents_idx,
                     env_idx,
                     s.next_observation[env_idx, t],
-                    torch.ones(len(env_idx), dtype=torch.bool),
+                    s.terminated[env_idx, t],
                     s.next_region[env_idx, t],
                 )
                 p["has"] &= ~done_t[None, :]

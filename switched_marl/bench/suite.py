@@ -266,11 +266,16 @@ def _seeds(path: Path, value: Any) -> tuple[int, ...]:
 
 
 def _check_envs(path: Path, envs: list[str]) -> None:
-    from switched_marl.catalogue import env_ids
+    from switched_marl.catalogue import card_path, env_ids, is_card_path
 
     known = env_ids()
     for i, env_id in enumerate(envs):
-        if env_id not in known:
+        if is_card_path(env_id):  # a user's card: relative to the working directory
+            try:
+                card_path(env_id)
+            except KeyError as exc:
+                raise _err(path, f"envs[{i}]", env_id, str(exc).strip("'\"")) from exc
+        elif env_id not in known:
             close = difflib.get_close_matches(env_id, known, n=3)
             hint = f"; did you mean {', '.join(close)}?" if close else ""
             raise _err(

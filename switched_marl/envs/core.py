@@ -4,6 +4,19 @@
 start-state choice, action validation (the documented treatment of bad actions), the
 step with its reward, the horizon, and the trajectory kept for rendering. The adapters
 only translate it into their APIs.
+
+Two rules shared by every adapter (the TorchRL env included) also live here:
+
+- **The horizon is a termination** (:data:`HORIZON_SIGNALS`): at t = tf the problem ends
+  (time is in the observation, the terminal cost is in the last reward), so every adapter
+  reports ``terminated=True`` on step N by default. ``horizon_signal="truncated"`` restores
+  the old time-limit signal for a user who wants it (learners then bootstrap past tf).
+- **Bounded observations** (:func:`observation_bounds`): t in [0, tf] and every state
+  coordinate in [-R, R], where R bounds ``|x_k|_2`` for k <= N from any start state of norm
+  at most r0 under any controls in bounds (the Euler growth bound of
+  :func:`switched_marl.optimal.qp.euler_growth`). r0 is the largest norm of the card's
+  domain box corners, its x0, its ``x0_distribution`` corners and a given ``x0``; a start
+  state of larger norm is refused with a ``ValueError``, so the state never leaves the box.
 """
 
 from __future__ import annotations
@@ -16,7 +29,59 @@ from gymnasium import spaces
 from switched_marl.catalogue import as_system
 from switched_marl.systems import SwitchedSystem
 
-__all__ = ["Episode", "as_system"]
+__all__ = [
+    "HORIZON_SIGNALS",
+    "Episode",
+    "as_system",
+    "check_horizon_signal",
+    "observation_bounds",
+    "start_radius",
+]
+
+#: What the step reaching the horizon reports: ``"terminated"`` (default) or ``"truncated"``.
+HORIZON_SIGNALS = ("terminated", "truncated")
+
+
+def check_horizon_signal(value: str, env_id: str) -> str:
+    """Return ``value`` if it is one of :data:`HORIZON_SIGNALS`, else raise ``ValueError``."""
+    if value not in HORIZON_SIGNALS:
+        raise ValueError(
+            f"{env_id}: horizon_signal must be 'terminated' or 'truncated', got {value!r}"
+        )
+    return value
+
+
+def start_radius(system: SwitchedSystem, x0: Any = None) -> float:
+    """r0: the largest norm of the domain box corners, x0, x0_distribution corners, ``x0``."""
+    lo, hi = np.asarray(system.domain_low, float), np.asarray(system.domain_high, float)
+    norms = [np.linalg.norm(np.maximum(np.abs(lo), np.abs(hi))), np.linalg.norm(system.x0)]
+    if system.x0_distribution is not None:
+        dlo, dhi = (np.asarray(b, float) for b in system.x0_distribution)
+        norms.append(np.linalg.norm(np.maximum(np.abs(dlo), np.abs(dhi))))
+    if x0 is not None:
+        norms.append(np.linalg.norm(np.asarray(x0, float)))
+    return float(max(norms))
+
+
+def observation_bounds(system: SwitchedSystem, x0: Any = None) -> tuple[np.ndarray, np.ndarray]:
+    """float32 ``(low, high)`` of the observation ``(x, t)`` (see the module docstring).
+
+    ``|x_N| <= f^N r0 + dt beta sum_{j<N} f^j`` with ``(f, beta)`` the Euler growth bound;
+    the bound is rounded up (relative 1e-6), so float32 observations stay inside.
+    """
+    from switched_marl.optimal.qp import euler_growth
+
+    f, beta = euler_growth(system)
+    r = start_radius(system, x0)
+    for _ in range(int(system.horizon)):
+        r = f * r + system.dt * beta
+    bound = np.float32(r * (1.0 + 1e-6) + 1e-6)
+    n = system.state_dim
+    low = np.concatenate([np.full(n, -bound), [0.0]]).astype(np.float32)
+    high = np.concatenate([np.full(n, bound), [system.tf]]).astype(np.float32)
+    if not np.all(np.isfinite(high)):
+        raise ValueError(f"{system.id}: the observation bound {r!r} overflows float32")
+    return low, high
 
 
 class Episode:
@@ -24,24 +89,29 @@ class Episode:
 
     Reward convention: each step returns ``-L_q(x_k, u_k) * dt``; the step that reaches
     the horizon also subtracts the terminal cost, so the undiscounted return is ``-J``.
+    ``horizon_signal`` says whether that step is a termination (default) or a truncation.
     """
 
-    def __init__(self, system: SwitchedSystem, random_x0: bool = False, x0: Any = None) -> None:
+    def __init__(
+        self,
+        system: SwitchedSystem,
+        random_x0: bool = False,
+        x0: Any = None,
+        horizon_signal: str = "terminated",
+    ) -> None:
         if random_x0 and system.x0_distribution is None:
             raise ValueError(f"{system.id}: random_x0=True but the card has no x0_distribution")
         if random_x0 and x0 is not None:
             raise ValueError(f"{system.id}: give either x0 or random_x0=True, not both")
         self.system = system
         self.random_x0 = random_x0
+        self.horizon_signal = check_horizon_signal(horizon_signal, system.id)
         self.x0 = system.x0 if x0 is None else self._check_x0(x0, "x0")
+        self.start_radius = start_radius(system, self.x0)
         self.sim = system.simulator("numpy")
         n, m = system.state_dim, system.control_dim
-        inf = np.full(n, np.inf, dtype=np.float32)
-        self.observation_space = spaces.Box(
-            low=np.concatenate([-inf, [0.0]]).astype(np.float32),
-            high=np.concatenate([inf, [system.tf]]).astype(np.float32),
-            dtype=np.float32,
-        )
+        low, high = observation_bounds(system, self.x0)
+        self.observation_space = spaces.Box(low=low, high=high, dtype=np.float32)
         self.action_space = spaces.Box(
             low=system.u_low.astype(np.float32),
             high=system.u_high.astype(np.float32),
@@ -59,6 +129,12 @@ class Episode:
         system = self.system
         if options and options.get("x0") is not None:
             x0 = self._check_x0(options["x0"], "options['x0']")
+            if np.linalg.norm(x0) > self.start_radius:
+                raise ValueError(
+                    f"{system.id}: options['x0'] = {options['x0']!r} has norm "
+                    f"{np.linalg.norm(x0):.6g} > {self.start_radius:.6g}, the largest start "
+                    "the bounded observation space allows (pass x0= to the constructor)"
+                )
         elif self.random_x0:
             low, high = system.x0_distribution
             x0 = rng.uniform(low, high)
@@ -93,6 +169,16 @@ class Episode:
     def done(self) -> bool:
         """Whether the horizon has been reached."""
         return self.k >= self.system.horizon
+
+    @property
+    def terminated(self) -> bool:
+        """The episode's ``terminated`` flag: the horizon, unless it is signalled as truncation."""
+        return self.done and self.horizon_signal == "terminated"
+
+    @property
+    def truncated(self) -> bool:
+        """The episode's ``truncated`` flag (only with ``horizon_signal="truncated"``)."""
+        return self.done and self.horizon_signal == "truncated"
 
     def observation(self) -> np.ndarray:
         """The observation (x, t) as float32."""

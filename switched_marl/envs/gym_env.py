@@ -2,11 +2,11 @@
 
 | | |
 |---|---|
-| Observation | ``Box`` float32 ``[x_1, ..., x_n, t]``, t = k dt in [0, tf] |
+| Observation | ``Box`` float32 ``[x_1, ..., x_n, t]``, t = k dt in [0, tf], each x_i in [-R, R] (the Euler growth bound, ``switched_marl.envs.core.observation_bounds``) |
 | Action | ``Box(u_low, u_high, (m,))`` float32; out-of-range entries are clipped; NaN, infinite or wrongly shaped actions raise ``ValueError`` |
 | Reward | ``-L_q(x, u) dt``, minus the terminal cost on the last step; the return is ``-J`` |
-| Start | the card's x0; ``reset(options={"x0": ...})``; ``random_x0=True`` draws from the card's ``x0_distribution`` |
-| Episode end | truncated after N = tf / dt steps; never terminated |
+| Start | the card's x0; ``reset(options={"x0": ...})`` (norm at most the bound's start radius); ``random_x0=True`` draws from the card's ``x0_distribution`` |
+| Episode end | terminated after N = tf / dt steps (t = tf ends the problem: no bootstrap past it); ``horizon_signal="truncated"`` reports a truncation instead; stepping after the end raises |
 | Info | ``{"region": index, "region_name": name, "step": k}`` of the state after the step |
 
 Registered as ``switched_marl/<ID>`` for every catalogue id, e.g.
@@ -37,6 +37,7 @@ class SwitchedControlEnv(gym.Env):
         render_mode: ``None`` or ``"rgb_array"``.
         random_x0: draw the start state from the card's ``x0_distribution``.
         x0: a fixed start state replacing the card's (for every reset without options).
+        horizon_signal: ``"terminated"`` (default) or ``"truncated"``: what step N reports.
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 20}
@@ -47,12 +48,15 @@ class SwitchedControlEnv(gym.Env):
         render_mode: str | None = None,
         random_x0: bool = False,
         x0: Any = None,
+        horizon_signal: str = "terminated",
     ) -> None:
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
         self.system = as_system(env)
         self.render_mode = render_mode
-        self._episode = Episode(self.system, random_x0=random_x0, x0=x0)
+        self._episode = Episode(
+            self.system, random_x0=random_x0, x0=x0, horizon_signal=horizon_signal
+        )
         self.observation_space = self._episode.observation_space
         self.action_space = self._episode.action_space
 
@@ -74,7 +78,8 @@ class SwitchedControlEnv(gym.Env):
             raise RuntimeError(f"{self.system.id}: step() after the horizon; call reset()")
         u = self._episode.validate(action, "the controller")
         reward = self._episode.step(u)
-        return self._episode.observation(), reward, False, self._episode.done, self._info()
+        ep = self._episode
+        return ep.observation(), reward, ep.terminated, ep.truncated, self._info()
 
     @property
     def state_vector(self) -> np.ndarray:

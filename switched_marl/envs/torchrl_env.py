@@ -46,9 +46,13 @@ float64 state from step to step: the env is stateless in TorchRL's sense (``_ste
 ``"state"`` and the step and region from ``(g, "info")``), so float32 observations never
 round the dynamics. Algorithms written for the wrapped AEC env never read it.
 
-Episodes: all groups are truncated together on step N = tf / dt (``terminated`` is always
-False, as in the AEC env); TorchRL's auto-reset (``rollout(break_when_any_done=False)``,
-collectors) resets the finished copies. Start state: the card's x0, or with
+Episodes: all groups are terminated together on step N = tf / dt, as in the AEC env
+(``horizon_signal="truncated"`` reports a truncation instead); TorchRL's auto-reset
+(``rollout(break_when_any_done=False)``, collectors) resets the finished copies. Stepping
+a copy that is already at the horizon (without that reset) raises ``RuntimeError``: the
+env refuses to run past tf rather than auto-resetting on its own. Observations are
+``Bounded``: t in [0, tf], x in the Euler growth box of
+:func:`switched_marl.envs.core.observation_bounds`. Start state: the card's x0, or with
 ``random_x0=True`` a uniform draw from the card's ``x0_distribution`` using this env's own
 generator (seeded by :meth:`set_seed`; without a seed, torch's global generator). A given
 start state is honoured by ``reset(td, set_state=True)`` with ``"state"`` in ``td``.
@@ -57,7 +61,7 @@ Actions: the acting group's action is cast to float64 and clipped to the card's 
 (as in the AEC env); a NaN or infinite acting action raises ``ValueError`` naming the
 agent, the batch index and the value (``validate_actions=False`` skips the check, which
 saves a device synchronisation per step on GPU). Actions of non-acting groups are ignored,
-whatever their value.
+whatever their value. With ``validate_actions=False`` the horizon check is skipped too.
 """
 
 from __future__ import annotations
@@ -72,6 +76,7 @@ from torchrl.envs import EnvBase
 from torchrl.envs.utils import MarlGroupMapType
 
 from switched_marl.catalogue import as_system
+from switched_marl.envs.core import check_horizon_signal, observation_bounds, start_radius
 from switched_marl.systems import SwitchedSystem
 
 __all__ = ["GROUP_MAPS", "SwitchedTorchEnv", "group_map_kind"]
@@ -116,6 +121,7 @@ class SwitchedTorchEnv(EnvBase):
         x0: a fixed start state replacing the card's x0 for every reset (as the AEC env's
             ``x0`` argument); incompatible with ``random_x0``.
         validate_actions: raise on a NaN or infinite acting action (default True).
+        horizon_signal: ``"terminated"`` (default) or ``"truncated"``: what step N reports.
         group_map: the key layout: ``"one_group_per_agent"`` (default, one group per
             region) or ``"all_in_one_group"`` (one group ``"agents"`` with an agent
             dimension), or the ``torchrl.envs.utils.MarlGroupMapType`` member of that
@@ -142,9 +148,11 @@ class SwitchedTorchEnv(EnvBase):
         validate_actions: bool = True,
         x0: Any = None,
         group_map: str | MarlGroupMapType = "one_group_per_agent",
+        horizon_signal: str = "terminated",
     ) -> None:
         system = as_system(env)
         layout = group_map_kind(group_map, system.id)
+        self_signal = check_horizon_signal(horizon_signal, system.id)
         if isinstance(batch_size, int):
             batch_size = (batch_size,)
         batch_size = torch.Size(batch_size)
@@ -162,6 +170,9 @@ class SwitchedTorchEnv(EnvBase):
         self.system = system
         self.random_x0 = random_x0
         self.validate_actions = validate_actions
+        self.horizon_signal = self_signal
+        self._obs_low, self._obs_high = observation_bounds(system, start.numpy())
+        self._start_radius = start_radius(system, start.numpy())
         self.rng: torch.Generator | None = None
         self.layout = layout
         self._stacked = layout == "all_in_one_group"
@@ -187,10 +198,11 @@ class SwitchedTorchEnv(EnvBase):
         self._group_size = torch.Size((*batch_size, self._r if self._stacked else 1))
         self._td_device = torch.device(dev)
         self._has_terminal = system.terminal_P is not None
-        # terminated is always False (the horizon truncates): one constant per shape.
+        # The flag that the horizon does not set stays False: one constant per shape.
         false = torch.zeros((*batch_size, 1), dtype=torch.bool, device=dev)
         false_g = torch.zeros((*self._group_size, 1), dtype=torch.bool, device=dev)
         self._false = (false, false_g)
+        self._terminates = self_signal == "terminated"
         u_low = torch.as_tensor(system.u_low, dtype=torch.float32, device=dev)
         self._u_low32 = u_low
         self._u_span32 = torch.as_tensor(system.u_high, dtype=torch.float32, device=dev) - u_low
@@ -203,9 +215,8 @@ class SwitchedTorchEnv(EnvBase):
         bs, dev, n, m = self.batch_size, self.device, self._n, self._m
         # A group of one agent (one group per agent) or of all R agents (one group).
         g1 = tuple(self._group_size)
-        inf = torch.full((n,), math.inf)
-        obs_low = torch.cat([-inf, torch.zeros(1)]).float().expand(*g1, n + 1)
-        obs_high = torch.cat([inf, torch.tensor([self.system.tf])]).float().expand(*g1, n + 1)
+        obs_low = torch.as_tensor(self._obs_low).expand(*g1, n + 1)
+        obs_high = torch.as_tensor(self._obs_high).expand(*g1, n + 1)
         u_low = torch.as_tensor(self.system.u_low, dtype=torch.float32).expand(*g1, m)
         u_high = torch.as_tensor(self.system.u_high, dtype=torch.float32).expand(*g1, m)
 
@@ -284,7 +295,7 @@ class SwitchedTorchEnv(EnvBase):
         region = q.to(torch.float32).view(g1)
         step = k.to(torch.float32).view(g1)
         done_g = done.unsqueeze(-1)
-        false, false_g = self._false
+        term, trunc, term_g, trunc_g = self._flags(done, done_g)
         # Every group sees the same observation, info, reward and done flags, so one
         # tensor serves all groups: TorchRL copies when it stacks or stores, and never
         # writes into a step's outputs.
@@ -296,16 +307,16 @@ class SwitchedTorchEnv(EnvBase):
                 "mask": mask[..., i : i + 1],
                 "info": info,
                 "done": done_g,
-                "terminated": false_g,
-                "truncated": done_g,
+                "terminated": term_g,
+                "truncated": trunc_g,
             }
             if reward is not None:
                 entries["reward"] = reward
             groups[g] = new(entries, batch_size=g1, device=dev, nested=False)
         groups["state"] = x.view(*bs, n)
         groups["done"] = done
-        groups["terminated"] = false
-        groups["truncated"] = done
+        groups["terminated"] = term
+        groups["truncated"] = trunc
         return new(groups, batch_size=bs, device=dev, nested=False)
 
     def _build_stacked(
@@ -337,14 +348,14 @@ class SwitchedTorchEnv(EnvBase):
             nested=False,
         )
         done_g = done.unsqueeze(-2).expand(*ga, 1).clone()
-        false, false_g = self._false
+        term, trunc, term_g, trunc_g = self._flags(done, done_g)
         entries = {
             "observation": obs,
             "mask": mask,
             "info": info,
             "done": done_g,
-            "terminated": false_g,
-            "truncated": done_g,
+            "terminated": term_g,
+            "truncated": trunc_g,
         }
         if reward is not None:
             entries["reward"] = reward.expand(*ga, 1).clone()
@@ -352,10 +363,17 @@ class SwitchedTorchEnv(EnvBase):
             STACKED_GROUP: new(entries, batch_size=ga, device=dev, nested=False),
             "state": x.view(*bs, n),
             "done": done,
-            "terminated": false,
-            "truncated": done,
+            "terminated": term,
+            "truncated": trunc,
         }
         return new(out, batch_size=bs, device=dev, nested=False)
+
+    def _flags(self, done: torch.Tensor, done_g: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """``(terminated, truncated)`` at the root and per group: the horizon sets one."""
+        false, false_g = self._false
+        if self._terminates:
+            return done, false, done_g, false_g
+        return false, done, false_g, done_g
 
     def rand_action(self, tensordict: TensorDictBase | None = None) -> TensorDictBase:
         """Uniform random actions for every group, written into ``tensordict``.
@@ -426,6 +444,11 @@ class SwitchedTorchEnv(EnvBase):
             )
         if not bool(torch.isfinite(x).all()):
             raise ValueError(f"{self.system.id}: 'state' is not finite: {x}")
+        if bool((torch.linalg.vector_norm(x, dim=-1) > self._start_radius).any()):
+            raise ValueError(
+                f"{self.system.id}: a 'state' has norm > {self._start_radius:.6g}, the "
+                "largest start the bounded observation spec allows (pass x0= instead)"
+            )
         return x.reshape(self._flat, self._n).clone()
 
     # ---------------------------------------------------------------- step
@@ -445,19 +468,27 @@ class SwitchedTorchEnv(EnvBase):
                 [tensordict.get((g, "action")).reshape(flat, 1, m) for g in self._groups], dim=1
             )
         u = actions[self._rows, q].to(torch.float64)
-        if self.validate_actions and not bool(torch.isfinite(u).all()):
-            self._raise_bad_action(u, q)
+        if self.validate_actions:
+            if not bool(torch.isfinite(u).all()):
+                self._raise_bad_action(u, q)
+            if bool((k >= self._horizon).any()):
+                bad = int((k >= self._horizon).nonzero()[0, 0])
+                where = "" if not self.batch_size else f" (batch index {bad})"
+                raise RuntimeError(
+                    f"{self.system.id}: step past the horizon{where}: the episode ended at "
+                    f"t = tf; reset it (TorchRL's step_and_maybe_reset and collectors do)"
+                )
         u = sim.clip(u)
         x_next, cost, _ = sim.step(x, u, q)
         k_next = k + 1
-        truncated = k_next >= self._horizon
+        at_horizon = k_next >= self._horizon
         reward = -cost
         if self._has_terminal:
             # Only the step that reaches the horizon pays psi(x_N), as in the AEC env.
-            reward = torch.where(truncated, reward - sim.terminal_cost(x_next), reward)
+            reward = torch.where(at_horizon, reward - sim.terminal_cost(x_next), reward)
         q_next = sim.region(x_next)
         reward = reward.to(torch.float32).view(*self.batch_size, 1, 1)
-        return self._build(x_next, k_next, q_next, truncated.view(*self.batch_size, 1), reward)
+        return self._build(x_next, k_next, q_next, at_horizon.view(*self.batch_size, 1), reward)
 
     def _step_proc_data(self, next_tensordict_out: TensorDictBase) -> TensorDictBase:
         # EnvBase reshapes rewards and fills in missing done keys here; ``_build`` already

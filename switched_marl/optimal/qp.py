@@ -33,6 +33,7 @@ __all__ = [
     "Mode",
     "QPResult",
     "SequenceQP",
+    "euler_growth",
     "modes_of",
     "search_box",
     "solver_version",
@@ -615,6 +616,24 @@ class _Triplets:
         return sp.csc_matrix((self.v, (self.r, self.c)), shape=(self.rows, ncols))
 
 
+def euler_growth(system: SwitchedSystem) -> tuple[float, float]:
+    """``(f, beta)`` with ``|x_{k+1}|_2 <= f |x_k|_2 + dt beta`` for every mode and control.
+
+    ``f = max_i ||I + dt A_i||_2`` and ``beta = max_i (||B_i||_2 |u|_max + |c_i|)``, with
+    ``|u|_max`` the norm of the largest control in bounds (``beta = inf`` if unbounded).
+    """
+    s = system
+    u_abs = np.maximum(np.abs(np.asarray(s.u_low, float)), np.abs(np.asarray(s.u_high, float)))
+    n, dt = s.state_dim, s.dt
+    f, beta = 0.0, 0.0
+    for reg in s.regions:
+        F = np.eye(n) + dt * np.asarray(reg.A, float)
+        f = max(f, float(np.linalg.norm(F, 2)))
+        bnorm = float(np.linalg.norm(np.atleast_2d(np.asarray(reg.B, float)), 2))
+        beta = max(beta, bnorm * float(np.linalg.norm(u_abs)) + float(np.linalg.norm(reg.c)))
+    return f, beta
+
+
 def box_exit_cost(system: SwitchedSystem) -> float:
     """A lower bound on J of every trajectory (any controls in bounds) leaving :func:`search_box`.
 
@@ -640,13 +659,10 @@ def box_exit_cost(system: SwitchedSystem) -> float:
     if not np.all(np.isfinite(u_abs)):
         return 0.0
     rho = float(min((-lo).min(), hi.min()))
-    n, dt = s.state_dim, s.dt
-    f, beta, lam = 0.0, 0.0, np.inf
+    dt = s.dt
+    f, beta = euler_growth(s)
+    lam = np.inf
     for reg in s.regions:
-        F = np.eye(n) + dt * np.asarray(reg.A, float)
-        f = max(f, float(np.linalg.norm(F, 2)))
-        bnorm = float(np.linalg.norm(np.atleast_2d(np.asarray(reg.B, float)), 2))
-        beta = max(beta, bnorm * float(np.linalg.norm(u_abs)) + float(np.linalg.norm(reg.c)))
         Q = np.asarray(reg.Q, float)
         lam = min(lam, float(np.linalg.eigvalsh(0.5 * (Q + Q.T)).min()))
     if lam <= 0.0 or f <= 0.0:

@@ -33,6 +33,12 @@ __all__ = ["GRID_SEED", "GRID_SIZES", "grid_card", "write_grid_cards"]
 GRID_SIZES = tuple(range(2, 9))
 GRID_SEED = 2026
 _X0 = [-0.85, -0.65]
+#: the v0 in-place change recorded in every card's history (as in envs/*.toml)
+HISTORY_ISSUE_23 = (
+    "Changed in place (pre-release, issue 23): the horizon t = tf is reported as "
+    "terminated (was truncated); observation spaces are bounded (t in [0, tf], x in the "
+    "Euler growth box of switched_marl.envs.core.observation_bounds)."
+)
 
 
 def _dynamics(seed: int, k: int, r: int, c: int) -> tuple[list, list, list, str]:
@@ -145,7 +151,10 @@ below it (x2) or to its left (x1).
             "citation": "switched-marl generated family GRID-k (this suite).",
             "notes": "Deterministic from (k, seed); see switched_marl/systems/grid.py.",
         },
-        "history": [{"version": 0, "date": "2026-12-14", "change": "Initial version."}],
+        "history": [
+            {"version": 0, "date": "2026-12-14", "change": "Initial version."},
+            {"version": 0, "date": "2026-12-16", "change": HISTORY_ISSUE_23},
+        ],
         "reference": {"status": "pending"},
     }
 
