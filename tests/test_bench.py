@@ -466,7 +466,7 @@ def test_export_formats(filled_store: tuple[Path, dict]) -> None:
     assert lines[0].split(",") == CSV_COLUMNS and len(lines) == 1 + 18
     run = data["switched_marl"]["FO-v0"]["alpha"]["run_0"]
     assert run["step_0"]["step_count"] == 0 and run["step_4"]["step_count"] == 20
-    assert run["absolute_metrics"]["return"][0] == -run["absolute_metrics"]["cost_J"][0]
+    assert "cost_J" not in run["absolute_metrics"]  # J is exported as return = -J
     json.dumps(data)
 
 

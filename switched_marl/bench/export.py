@@ -1,31 +1,44 @@
 """Export the results store: ``csv`` (one row per run) or ``json`` (marl-eval layout).
 
-The JSON is the raw-data layout that marl-eval's ``data_process_pipeline`` reads (and from
-which rliable score arrays are built), one file for all runs::
+The JSON is the raw-data layout that marl-eval's ``data_process_pipeline`` and
+``create_matrices_for_rliable`` read (marl-eval 0.0.4), one file for all runs::
 
     {
       "switched_marl": {                      # environment name (the suite's family)
         "FO-v0": {                            # task name (the env id)
           "smaddpg": {                        # algorithm name
             "run_0": {                        # "run_<seed>"
-              "step_0":   {"step_count": 0,   "return": [-21.1], "cost_J": [21.1]},
-              "step_1":   {"step_count": 10,  "return": [-14.2], "cost_J": [14.2]},
+              "step_0":   {"step_count": 0,  "return": [-21.1], "normalized_score": [0.2]},
+              "step_1":   {"step_count": 10, "return": [-14.2], "normalized_score": [0.6]},
               ...                             # one per evaluation (step_count = episodes)
-              "absolute_metrics": {"return": [-3.02], "cost_J": [3.02],
-                                   "normalized_score": [0.97]}   # the final policy
+              "absolute_metrics": {"return": [-3.02], "normalized_score": [0.97]}
             }
           }
         }
       }
     }
 
-``return`` = -J (higher is better, as marl-eval assumes); ``cost_J`` = J;
-``normalized_score`` is present when the env has a reference J* and
-:mod:`switched_marl.optimal.scores` is available. Failed runs are left out of the JSON (they
-have no final policy) and are in the CSV with their reason. Every list holds one value:
-the evaluation protocol runs one deterministic episode from the card's x0. The JSON holds
-one run per seed, as the leaderboard counts them (the current configuration's when the
-store also holds older ones); the CSV holds every stored run, with its ``config_hash``.
+What marl-eval needs, and this layout guarantees:
+
+- **the same metrics in every step** (``absolute_metrics`` included): marl-eval reads each
+  absolute metric's ``mean_<metric>`` in every step. ``normalized_score`` is exported for
+  all tasks or for none (only when every exported env has a usable reference J* and
+  :mod:`switched_marl.optimal.scores` is available).
+- **higher is better**: marl-eval treats every metric so. The cost J is therefore
+  exported as ``return`` = -J only (J itself is in the CSV).
+- **the same steps in every run**: marl-eval indexes every run by the first run's step
+  names, so only the evaluation points (``step_count``) that every exported run has are
+  exported, numbered ``step_0, step_1, ...`` alike in every run.
+- algorithm names without commas (marl-eval rejects them: ``ValueError`` here).
+
+marl-eval min/max-normalises a metric listed in ``metrics_to_normalize`` by the smallest
+and largest value over the runs it is given, not by J*: pass ``metrics_to_normalize=[]``
+and read ``normalized_score`` (``(J_zero - J) / (J_zero - J*)``, 1 = optimal) for scores
+comparable across papers. Failed runs are left out of the JSON (they have no final
+policy) and are in the CSV with their reason. Every list holds one value: the evaluation
+protocol runs one deterministic episode from the card's x0. The JSON holds one run per
+seed, as the leaderboard counts them (the current configuration's when the store also
+holds older ones); the CSV holds every stored run, with its ``config_hash``.
 """
 
 from __future__ import annotations
@@ -119,18 +132,34 @@ def marl_eval_data(
     from switched_marl.bench.leaderboard import one_run_per_seed
 
     refs: dict[str, Any] = dict(references or {})
+    runs = [
+        r
+        for r in one_run_per_seed(store.runs(suite), suite)
+        if r.status == "ok" and r.final_J is not None
+    ]
+    for r in runs:
+        if "," in r.algo:
+            raise ValueError(f"marl-eval rejects algorithm names with commas: {r.algo!r}")
+    curves = [
+        {int(e): float(j) for e, j in r.curve if j is not None and math.isfinite(j)} for r in runs
+    ]
+    common = sorted(set.intersection(*(set(c) for c in curves))) if curves else []
+    scores: dict[int, list[float | None]] = {}
+    for i, (r, curve) in enumerate(zip(runs, curves, strict=True)):
+        js = [curve[e] for e in common] + [float(r.final_J)]
+        scores[i] = [_score(r.env_id, j, refs) for j in js]
+    with_score = bool(scores) and all(v is not None for s in scores.values() for v in s)
     tasks: dict[str, Any] = {}
-    for r in one_run_per_seed(store.runs(suite), suite):
-        if r.status != "ok" or r.final_J is None:
-            continue
+    for i, (r, curve) in enumerate(zip(runs, curves, strict=True)):
         run: dict[str, Any] = {}
-        points = [(e, j) for e, j in r.curve if j is not None and math.isfinite(j)]
-        for i, (episode, j) in enumerate(points):
-            run[f"step_{i}"] = {"step_count": int(episode), "return": [-j], "cost_J": [j]}
-        absolute: dict[str, list[float]] = {"return": [-r.final_J], "cost_J": [r.final_J]}
-        score = _score(r.env_id, r.final_J, refs)
-        if score is not None:
-            absolute["normalized_score"] = [score]
+        for k, episode in enumerate(common):
+            step: dict[str, Any] = {"step_count": episode, "return": [-curve[episode]]}
+            if with_score:
+                step["normalized_score"] = [scores[i][k]]
+            run[f"step_{k}"] = step
+        absolute: dict[str, list[Any]] = {"return": [-float(r.final_J)]}
+        if with_score:
+            absolute["normalized_score"] = [scores[i][-1]]
         run["absolute_metrics"] = absolute
         tasks.setdefault(r.env_id, {}).setdefault(r.algo, {})[f"run_{r.seed}"] = run
     return {"switched_marl": tasks}
