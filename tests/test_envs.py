@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import warnings
 
 import gymnasium as gym
@@ -10,7 +11,7 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 from pettingzoo.test import api_test, seed_test
 
-from switched_marl.catalogue import env_ids, load_system
+from switched_marl.catalogue import card_path, env_ids, env_label, is_card_path, load_system
 from switched_marl.envs import SwitchedControlEnv, aec_env
 
 ALL_IDS = env_ids()
@@ -216,3 +217,58 @@ def test_random_x0_is_seeded_and_inside_the_box() -> None:
     for seed in range(20):
         obs, _ = env.reset(seed=seed)
         assert np.all(obs[:2] >= low) and np.all(obs[:2] <= high)
+
+
+# ---------------------------------------------------------------- user cards by path
+def _user_card(folder) -> str:
+    """A copy of FO-v0 as the user's own card ``MY-v0`` (no reference optimum yet)."""
+    text = card_path("FO-v0").read_text(encoding="utf-8")
+    text = text.replace('id = "FO-v0"', 'id = "MY-v0"')
+    text = text[: text.index("[reference]")] + '[reference]\nstatus = "pending"\n'
+    path = folder / "MY-v0.toml"
+    path.write_text(text, encoding="utf-8")
+    return str(path)
+
+
+def test_a_card_path_works_wherever_an_id_does(tmp_path, monkeypatch) -> None:
+    path = _user_card(tmp_path)
+    assert is_card_path(path) and not is_card_path("FO-v0") and env_label(path) == "MY-v0"
+    system = load_system(path)
+    assert system.id == "MY-v0" and card_path(path) == (tmp_path / "MY-v0.toml").resolve()
+    api_test(aec_env(path), num_cycles=120)
+    check_env(SwitchedControlEnv(path), skip_render_check=True)
+    # a relative path is relative to the working directory
+    monkeypatch.chdir(tmp_path)
+    assert load_system("MY-v0.toml").id == "MY-v0"
+    with pytest.raises(KeyError, match="no card file 'nope/MY-v1.toml'"):
+        load_system("nope/MY-v1.toml")
+
+
+def test_a_suite_accepts_card_paths(tmp_path) -> None:
+    from switched_marl.bench.suite import SuiteError, load_suite
+
+    path = _user_card(tmp_path)
+    body = f'name = "mine"\ndescription = "a user card"\nenvs = ["FO-v0", "{path}"]\n'
+    body += 'algorithms = ["ddpg"]\nseeds = 1\nepisodes = 2\n'
+    body += "eval_every = 1\n"
+    (tmp_path / "mine.toml").write_text(body, encoding="utf-8")
+    suite = load_suite(tmp_path / "mine.toml", algorithms=["ddpg"])
+    assert suite.envs == ("FO-v0", path)
+    bad = body.replace("MY-v0.toml", "MY-v9.toml").replace('"mine"', '"bad"')
+    (tmp_path / "bad.toml").write_text(bad, encoding="utf-8")
+    with pytest.raises(SuiteError, match=r"envs\[1\].*no card file"):
+        load_suite(tmp_path / "bad.toml", algorithms=["ddpg"])
+
+
+def test_train_cli_takes_a_card_path(tmp_path, monkeypatch) -> None:
+    from switched_marl.cli import main
+
+    path = _user_card(tmp_path)
+    monkeypatch.chdir(tmp_path)
+    code = main(
+        ["train", "--env", path, "--algo", "ddpg", "--episodes", "2", "--no-progress",
+         "--set", "frames_per_batch=100"]
+    )  # fmt: skip
+    assert code == 0
+    summary = json.loads((tmp_path / "runs" / "MY-v0-ddpg-s0" / "summary.json").read_text())
+    assert summary["final"]["J"] > 0
