@@ -136,7 +136,11 @@ class Steps:
     next_observation: torch.Tensor  # (B, T, n+1)
     next_region: torch.Tensor  # (B, T) int64, region of the next state
     done: torch.Tensor  # (B, T) bool, the step reached the horizon
-    terminated: torch.Tensor  # (B, T) bool, the env's terminated flag (no bootstrap)
+    terminated: torch.Tensor | None = None  # (B, T) bool, the env's flag; None: = done
+
+    def __post_init__(self) -> None:
+        if self.terminated is None:
+            self.terminated = self.done
 
 
 def step_keys(groups: EnvLayout | Sequence[str]) -> list[tuple[str, ...]]:

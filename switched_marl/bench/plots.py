@@ -29,6 +29,7 @@ from switched_marl.bench.leaderboard import (
     usable_j_star,
 )
 from switched_marl.bench.store import ResultsStore, RunRecord
+from switched_marl.catalogue import env_label
 
 __all__ = ["OptimalControls", "plot_all", "stored_optimal_controls"]
 
@@ -102,7 +103,7 @@ def _curves(env_id: str, runs: list[RunRecord], ref: Mapping[str, Any], out: Pat
     ax.set(xlabel="training episodes", ylabel="J (evaluation from x0)", title=env_id)
     ax.set_yscale("log" if all(v > 0 for v in ax.get_ylim()) else "linear")
     ax.legend(fontsize=8)
-    return _save(fig, out, f"curves_{env_id}")
+    return _save(fig, out, f"curves_{env_label(env_id)}")
 
 
 def _median_runs(runs: list[RunRecord]) -> dict[str, RunRecord]:
@@ -147,7 +148,7 @@ def _controls(
         ax.set(xlabel="t", ylabel=f"u{i + 1}(t)")
     axes[0, 0].set_title(f"{env_id}: final policy (median seed)")
     axes[0, 0].legend(fontsize=8)
-    return _save(fig, out, f"controls_{env_id}")
+    return _save(fig, out, f"controls_{env_label(env_id)}")
 
 
 def _trajectories(
@@ -193,7 +194,7 @@ def _trajectories(
     ax.plot(*system.x0, "ko", ms=4)
     ax.set(xlabel="x1", ylabel="x2", title=f"{env_id}: trajectories over the partition")
     ax.legend(fontsize=8)
-    return _save(fig, out, f"trajectories_{env_id}")
+    return _save(fig, out, f"trajectories_{env_label(env_id)}")
 
 
 def _profile(records: list[RunRecord], refs: dict[str, Mapping[str, Any]], out: Path) -> list[Path]:

@@ -11,7 +11,7 @@ __all__ = ["add_optimal_parser", "run_optimal"]
 def add_optimal_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     """Register the ``optimal`` sub-command."""
     p = subparsers.add_parser("optimal", help="print the reference optimum of an env and plot it")
-    p.add_argument("env_id", help="catalogue id, e.g. FO-v0")
+    p.add_argument("env_id", help="catalogue id (FO-v0) or path to a .toml card")
     p.add_argument("--recompute", action="store_true", help="recompute and compare with the card")
     p.add_argument("--time-limit", type=float, default=60.0, help="search budget in seconds")
     p.add_argument("--out", type=Path, default=Path("."), help="folder for the plot")
@@ -21,7 +21,7 @@ def add_optimal_parser(subparsers: argparse._SubParsersAction) -> argparse.Argum
 
 def run_optimal(args: argparse.Namespace) -> int:
     """Print J*, status, mode sequence and switching times; write the plot; 0 on success."""
-    from switched_marl.catalogue import load_system
+    from switched_marl.catalogue import env_label, load_system
     from switched_marl.optimal.plot import plot_optimum
     from switched_marl.optimal.store import compute_reference, load_trajectory
 
@@ -58,7 +58,7 @@ def run_optimal(args: argparse.Namespace) -> int:
     print(f"  J_zero = {ref['J_zero']:.10g}")
     print("  mode sequence: " + ", ".join(f"{r} x{n}" for r, n in ref["mode_sequence"]))
     print(f"  switching times: {ref['switching_times']}")
-    path = plot_optimum(system, u, x, Path(args.out) / f"{args.env_id}-optimum.png")
+    path = plot_optimum(system, u, x, Path(args.out) / f"{env_label(args.env_id)}-optimum.png")
     print(f"  plot: {path}")
     return rc
 
