@@ -132,11 +132,7 @@ def marl_eval_data(
     from switched_marl.bench.leaderboard import suite_runs
 
     refs: dict[str, Any] = dict(references or {})
-    runs = [
-        r
-        for r in suite_runs(store, suite)
-        if r.status == "ok" and r.final_J is not None
-    ]
+    runs = [r for r in suite_runs(store, suite) if r.status == "ok" and r.final_J is not None]
     for r in runs:
         if "," in r.algo:
             raise ValueError(f"marl-eval rejects algorithm names with commas: {r.algo!r}")
