@@ -21,6 +21,7 @@ _PLUGINS: list[tuple[str, str, str]] = [
     ("switched_marl.optimal.cli", "add_optimal_parser", "run_optimal"),
     ("switched_marl.algorithms.cli", "add_train_parser", "run_train"),
     ("switched_marl.bench.cli", "add_bench_parsers", "run_bench_command"),
+    ("switched_marl.tune.cli", "add_tune_parser", "run_tune"),
 ]
 
 

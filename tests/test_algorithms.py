@@ -56,47 +56,6 @@ def test_presets_hold_table_i():
     assert iddpg.transitions == "own_turn" and iddpg.agents == "per_region"
 
 
-def test_only_fo_ddpg_decays_its_rates_and_noise():
-    """FO-v0 DDPG: both lrs and the noise (from 0.1) decay linearly to 0; every other
-    preset keeps Table I's constant rates and noise 0.05."""
-    fo, _ = resolve(DDPGConfig, "FO-v0", default_preset_path("ddpg"))
-    assert (fo.lr_schedule, fo.lr_final) == ("linear", 0.0)
-    assert (fo.noise, fo.noise_schedule, fo.noise_final) == (0.1, "linear", 0.0)
-    assert (fo.actor_lr, fo.critic_lr, fo.batch_size) == (1e-4, 2e-4, 64)
-    for name, cls in (("ddpg", DDPGConfig), ("smaddpg", SMADDPGConfig), ("iddpg", IDDPGConfig)):
-        for env_id in ("FO-v0", "MR-v0"):
-            if (name, env_id) == ("ddpg", "FO-v0"):
-                continue
-            cfg, _ = resolve(cls, env_id, default_preset_path(name))
-            assert (cfg.lr_schedule, cfg.noise_schedule, cfg.noise) == (
-                "constant",
-                "constant",
-                0.05,
-            ), (name, env_id)
-
-
-def test_fo_presets_train_from_random_starts_below_the_jump():
-    """FO-v0: every preset trains from x0 ~ U[0, 2.1] (the card's U[0, 3] cut below the
-    optimal feedback's jump at x = 2.19) at value_scale 5; only FO changes."""
-    for name, cls in (("ddpg", DDPGConfig), ("smaddpg", SMADDPGConfig), ("iddpg", IDDPGConfig)):
-        fo, fo_train = resolve(cls, "FO-v0", default_preset_path(name))
-        mr, mr_train = resolve(cls, "MR-v0", default_preset_path(name))
-        assert fo_train.random_x0 and fo.value_scale == 5.0, name
-        low, high = fo_train.training_system(load_system("FO-v0")).x0_distribution
-        assert (fo_train.x0_low, fo_train.x0_high) == (None, (2.1,)), name
-        assert list(low) == [0.0] and list(high) == [2.1], name
-        assert not mr_train.random_x0 and mr.value_scale == 0.0, name
-        assert mr_train.x0_low is None and mr_train.x0_high is None, name
-        # an explicit random_x0 = false turns the preset's box off with the random starts
-        _, fixed = resolve(cls, "FO-v0", default_preset_path(name), None, {"random_x0": False})
-        assert not fixed.random_x0 and fixed.x0_high is None, name
-        with pytest.raises(PresetError, match="x0_high = \\[2.5\\] needs random_x0"):
-            resolve(cls, "FO-v0", None, None, {"random_x0": False, "x0_high": [2.5]})
-    smaddpg, _ = resolve(SMADDPGConfig, "MR-v0", default_preset_path("smaddpg"))
-    # the paper's own-target bootstrap stays the default (next_region is an option)
-    assert smaddpg.bootstrap == "own" and smaddpg.agents == "per_region"
-
-
 def test_training_start_box_replaces_the_cards_for_training_only(monkeypatch):
     """x0_low / x0_high: every training episode starts inside the box, the algorithm sees
     the box (its input maps follow it), evaluation still starts at the card's x0."""

@@ -13,6 +13,10 @@ overrides (e.g. the command line). Unknown tables or fields, and values of the w
 raise :class:`PresetError` naming the file, the field and the value. An explicit
 ``random_x0 = false`` also turns off the preset's training-start box (``x0_low`` /
 ``x0_high``, which only shape random starts), unless the same overrides give a box.
+
+A tuned-track preset (written by ``switched-marl tune``, docs/protocol.md) also has a
+top-level ``track = "tuned"`` and an ``[envs."ID".provenance]`` table per env (read by
+``switched_marl.tune``, not a config field); it configures only the envs it names.
 """
 
 from __future__ import annotations
@@ -56,6 +60,8 @@ def load_preset(path: str | Path) -> dict[str, Any]:
     except tomllib.TOMLDecodeError as exc:
         raise PresetError(f"{path}: invalid TOML: {exc}") from None
     for key, value in data.items():
+        if key == "track" and value in ("paper", "tuned"):  # issue 19: the preset's track
+            continue
         if key not in ("defaults", "train", "envs"):
             raise PresetError(
                 f"{path}: unknown table or key {key!r} = {value!r} "
@@ -131,12 +137,19 @@ def resolve(
         where = str(preset)
         algo_values.update(data.get("defaults", {}))
         train_values.update(data.get("train", {}))
+        if data.get("track") == "tuned" and env_id not in data.get("envs", {}):
+            raise PresetError(  # issue 19: a tuned track never falls back to defaults
+                f"{preset}: no tuned configuration for {env_id!r} (tuned: "
+                f"{', '.join(data.get('envs', {})) or 'none'}); run `switched-marl tune`"
+            )
         env_table = dict(data.get("envs", {}).get(env_id, {}))
+        env_table.pop("provenance", None)  # issue 19: a tuning study's record, not a field
         train_values.update(env_table.pop("train", {}))
         algo_values.update(env_table)
         # Validate every env's table, not only the one used, so typos never hide.
         for other, table in data.get("envs", {}).items():
             table = dict(table)
+            table.pop("provenance", None)
             build_config(TrainConfig, table.pop("train", {}), f"{preset} [envs.{other!r}.train]")
             build_config(config_class, table, f"{preset} [envs.{other!r}]")
     algo_values.update(overrides or {})

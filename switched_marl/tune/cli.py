@@ -1,0 +1,84 @@
+"""``switched-marl tune``: run (a piece of) one tuning study and write the tuned preset.
+
+Example (a resumable piece of at most 10 trials; rerun the same command to go on)::
+
+    switched-marl tune --env FO-v0 --algo ddpg --trials 40 --seeds-per-trial 3 \\
+        --episodes 300 --storage benchmarks/results/tuning/studies.sqlite --max-trials 10
+
+The protocol and the budget plan: docs/protocol.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from typing import Any
+
+__all__ = ["add_tune_parser", "run_tune"]
+
+_INSTALL = 'switched-marl tune needs Optuna: pip install "switched-marl[tune]"'
+
+
+def add_tune_parser(subparsers: Any) -> argparse.ArgumentParser:
+    """Add the ``tune`` subcommand to an ``argparse`` subparsers object."""
+    p = subparsers.add_parser(
+        "tune",
+        help="tune an algorithm on one env (Optuna study, resumable); writes a tuned preset",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("--env", required=True, help="environment id, e.g. FO-v0")
+    p.add_argument("--algo", required=True, help="ddpg, smaddpg, iddpg, or a plug-in")
+    p.add_argument("--trials", type=int, required=True, help="budget: trials per study")
+    p.add_argument("--seeds-per-trial", type=int, required=True, help="budget: seeds per trial")
+    p.add_argument("--episodes", type=int, required=True, help="budget: episodes per trial")
+    p.add_argument("--storage", required=True, help="SQLite file of the Optuna storage")
+    p.add_argument("--max-trials", type=int, default=None, help="at most N trials in this call")
+    p.add_argument("--space", default=None, help="search-space TOML (default: the algorithm's)")
+    p.add_argument("--objective", default="mean", choices=("mean", "iqm"))
+    p.add_argument("--evaluations", type=int, default=5, help="evaluation checkpoints per run")
+    p.add_argument("--no-prune", action="store_true", help="train every trial on every seed")
+    p.add_argument("--sampler-seed", type=int, default=0)
+    p.add_argument(
+        "--preset-out",
+        default="auto",
+        help="tuned preset file to write ('auto': algorithms/tuned/<algo>.toml; 'none')",
+    )
+    p.set_defaults(func=run_tune)
+    return p
+
+
+def run_tune(args: argparse.Namespace) -> int:
+    """Run the ``tune`` subcommand; prints the study's report as JSON."""
+    import importlib.util
+
+    if importlib.util.find_spec("optuna") is None:
+        raise SystemExit(_INSTALL)
+    from switched_marl.catalogue import data_dir
+    from switched_marl.tune.study import Budget, TuneError, run_study
+
+    preset_out = args.preset_out
+    if preset_out == "auto":
+        preset_out = data_dir("algorithms") / "tuned" / f"{args.algo.lower()}.toml"
+    elif preset_out == "none":
+        preset_out = None
+    try:
+        budget = Budget(args.trials, args.seeds_per_trial, args.episodes)
+        report = run_study(
+            args.env,
+            args.algo,
+            budget,
+            args.storage,
+            space=args.space,
+            objective=args.objective,
+            max_trials=args.max_trials,
+            sampler_seed=args.sampler_seed,
+            evaluations=args.evaluations,
+            prune=not args.no_prune,
+            preset_out=preset_out,
+        )
+    except (TuneError, ValueError) as exc:
+        raise SystemExit(f"switched-marl tune: {exc}") from None
+    out = {**report.__dict__, "budget": report.budget.__dict__, "preset": str(report.preset)}
+    print(json.dumps(out, indent=2))
+    return 0

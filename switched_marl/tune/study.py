@@ -1,0 +1,330 @@
+"""One tuning study per (algorithm, env): Optuna's TPE sampler, a median pruner over the
+first tuning seed's evaluation checkpoints, and RDB storage on SQLite (resumable).
+
+The budget (:class:`Budget`: trials, seeds per trial, episodes per trial) is fixed when a
+study is created and must be the same for every algorithm compared (docs/protocol.md).
+A killed study resumes from its storage: finished trials are kept, a trial that was running
+when the process died is marked failed and enqueued again with the same parameters, and
+the sampler is reseeded with the number of stored trials, so no trial is lost or repeated.
+One process per study (a lock file next to the storage enforces it).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import fcntl
+import hashlib
+import json
+import math
+import statistics
+import time
+import warnings
+from collections.abc import Iterator, Sequence
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+from switched_marl.tune.space import SearchSpace, load_search_space, search_space_path
+from switched_marl.tune.trainer import TrialConfig, train_trials
+
+__all__ = [
+    "OBJECTIVES",
+    "TUNING_SEED_BASE",
+    "Budget",
+    "StudyReport",
+    "TuneError",
+    "check_seeds_disjoint",
+    "run_study",
+    "study_name",
+    "tuning_seeds",
+]
+
+#: The first tuning seed; evaluation seeds are 0..n-1 (suites), so tuning starts far above.
+TUNING_SEED_BASE = 1000
+#: How a trial's per-seed scores become its objective value.
+OBJECTIVES = ("mean", "iqm")
+#: Lowest score a run counts with (a diverged run, or one far worse than zero control).
+SCORE_FLOOR = -1.0
+
+
+class TuneError(ValueError):
+    """A study that cannot run as asked (overlapping seeds, a changed budget, ...)."""
+
+
+@dataclass(frozen=True)
+class Budget:
+    """A study's budget, the same for every algorithm compared."""
+
+    trials: int
+    seeds_per_trial: int
+    episodes_per_trial: int
+
+    def __post_init__(self) -> None:
+        for name, value in asdict(self).items():
+            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+                raise TuneError(f"budget field {name!r} = {value!r}: must be an integer >= 1")
+
+
+@dataclass
+class StudyReport:
+    """What :func:`run_study` did: trials run (this call and in all), the best so far."""
+
+    study: str
+    storage: str
+    trials_run: int
+    trials_this_call: int
+    budget: Budget
+    best_value: float | None
+    best_trial: int | None
+    preset: Path | None
+    wall_s: float
+
+
+def tuning_seeds(budget: Budget, base: int = TUNING_SEED_BASE) -> list[int]:
+    """The tuning seeds of a study: ``base .. base + seeds_per_trial - 1``."""
+    return list(range(base, base + budget.seeds_per_trial))
+
+
+def check_seeds_disjoint(seeds: Sequence[int], suites: Sequence[str] | None = None) -> None:
+    """Raise :class:`TuneError` if a tuning seed is an evaluation seed of a suite (every
+    suite in ``benchmarks/suites/`` when ``suites`` is None)."""
+    from switched_marl.bench.suite import load_suite, suites_dir
+
+    names = (
+        list(suites) if suites is not None else sorted(p.stem for p in suites_dir().glob("*.toml"))
+    )
+    for name in names:
+        suite = load_suite(name, algorithms=lambda _name: None)
+        overlap = sorted(set(seeds) & set(suite.seeds))
+        if overlap:
+            raise TuneError(
+                f"tuning seeds {overlap} are evaluation seeds of suite {name!r} "
+                f"({suite.path}); tune on seeds >= {TUNING_SEED_BASE}"
+            )
+
+
+def study_name(algo: str, env_id: str, budget: Budget) -> str:
+    """The study's name in the storage: algorithm, env and budget."""
+    b = budget
+    return f"{algo}-{env_id}-t{b.trials}-s{b.seeds_per_trial}-e{b.episodes_per_trial}"
+
+
+def aggregate(scores: Sequence[float | None], objective: str) -> float:
+    """A trial's objective: the mean or (rliable) IQM of its seeds' scores, each floored at
+    :data:`SCORE_FLOOR` (a missing or non-finite score counts as the floor)."""
+    values = [
+        max(SCORE_FLOOR, s) if s is not None and math.isfinite(s) else SCORE_FLOOR for s in scores
+    ]
+    if objective == "mean":
+        return float(statistics.fmean(values))
+    if objective == "iqm":
+        import numpy as np
+        from rliable import metrics
+
+        return float(metrics.aggregate_iqm(np.asarray(values)[:, None]))
+    raise TuneError(f"objective must be one of {OBJECTIVES}, got {objective!r}")
+
+
+@contextlib.contextmanager
+def _one_process(storage: Path) -> Iterator[None]:
+    lock = storage.with_name(storage.name + ".lock")
+    with open(lock, "w") as fh:
+        try:
+            fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise TuneError(f"{storage}: another process is running a study on it") from None
+        yield
+
+
+def _sha256(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def _jsonable(d: dict[str, Any]) -> dict[str, Any]:
+    return json.loads(json.dumps(d, default=list))
+
+
+def paper_start(
+    algo: str, env_id: str, space: SearchSpace, config_class: type
+) -> dict[str, Any] | None:
+    """The Optuna params of the algorithm's `paper` preset on ``env_id`` (its Table I
+    column and the dataclass defaults), enqueued as every study's first trial; None if a
+    value lies outside the space."""
+    from switched_marl.algorithms.presets import default_preset_path, resolve
+
+    preset = default_preset_path(algo)
+    config, train_cfg = resolve(config_class, env_id, preset)
+    params: dict[str, Any] = {}
+    for p in space.params:
+        value = getattr(train_cfg if p.target == "train" else config, p.name)
+        if p.unit == "J_zero":
+            value = 1.0 if value == 0 else None  # 0 = the automatic rule, 1 x J_zero
+        found = None if value is None else p.optuna_params(value)
+        if found is None:
+            return None
+        params.update(found)
+    return params
+
+
+def _requeue_stale(study: Any) -> int:
+    """Mark trials left running by a killed process failed, and enqueue their params."""
+    from optuna.trial import TrialState
+
+    stale = study.get_trials(deepcopy=False, states=(TrialState.RUNNING,))
+    for t in stale:
+        study._storage.set_trial_state_values(t._trial_id, TrialState.FAIL)
+        study.enqueue_trial(dict(t.params), user_attrs={"retry_of": t.number})
+    return len(stale)
+
+
+def run_study(
+    env_id: str,
+    algo: str,
+    budget: Budget,
+    storage: str | Path,
+    *,
+    space: str | Path | None = None,
+    objective: str = "mean",
+    max_trials: int | None = None,
+    sampler_seed: int = 0,
+    evaluations: int = 5,
+    prune: bool = True,
+    preset_out: str | Path | None = None,
+    seed_base: int = TUNING_SEED_BASE,
+) -> StudyReport:
+    """Run (or resume) the study of ``algo`` on ``env_id`` until ``budget.trials`` trials
+    have finished, or ``max_trials`` more in this call (a resumable piece); then write the
+    best configuration so far as a tuned preset (``preset_out``, if given)."""
+    import optuna
+    from optuna.trial import TrialState
+
+    from switched_marl.algorithms.base import TrainConfig
+    from switched_marl.algorithms.registry import get_algorithm
+    from switched_marl.catalogue import load_system
+
+    if objective not in OBJECTIVES:
+        raise TuneError(f"objective must be one of {OBJECTIVES}, got {objective!r}")
+    space_path = Path(space) if space is not None else search_space_path(algo)
+    search = load_search_space(space_path)
+    cls = get_algorithm(algo)
+    search.check_fields(cls.config_class, TrainConfig)
+    seeds = tuning_seeds(budget, seed_base)
+    check_seeds_disjoint(seeds)
+    j_zero = float(load_system(env_id).zero_control_cost())
+    storage = Path(storage)
+    storage.parent.mkdir(parents=True, exist_ok=True)
+    name = study_name(algo, env_id, budget)
+    attrs = {
+        "env": env_id,
+        "algorithm": algo,
+        "budget": asdict(budget),
+        "tuning_seeds": seeds,
+        "objective": objective,
+        "evaluations": evaluations,
+        "prune": prune,
+        "search_space": space_path.name,
+        "search_space_sha256": _sha256(search.path),
+    }
+    episodes = budget.episodes_per_trial
+    eval_every = max(1, episodes // evaluations)
+    finished_states = (TrialState.COMPLETE, TrialState.PRUNED)
+    start = time.perf_counter()
+    with _one_process(storage), warnings.catch_warnings():
+        warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
+        url = f"sqlite:///{storage.resolve()}"
+        optuna.logging.set_verbosity(optuna.logging.WARNING)
+        study = optuna.create_study(study_name=name, storage=url, load_if_exists=True)
+        stored = study.user_attrs
+        if not stored:
+            for key, value in attrs.items():
+                study.set_user_attr(key, value)
+        elif {k: stored.get(k) for k in attrs} != _jsonable(attrs):
+            diff = sorted(k for k in attrs if stored.get(k) != _jsonable(attrs)[k])
+            raise TuneError(f"{storage}: study {name!r} was created with other {', '.join(diff)}")
+        n_stored = len(study.get_trials(deepcopy=False))
+        study = optuna.load_study(
+            study_name=name,
+            storage=url,
+            # reseeded by the number of stored trials, so a resumed piece draws new points
+            sampler=optuna.samplers.TPESampler(seed=sampler_seed + n_stored, multivariate=True),
+            pruner=optuna.pruners.MedianPruner(n_startup_trials=5) if prune else None,
+        )
+        _requeue_stale(study)
+        if n_stored == 0:
+            first = paper_start(algo, env_id, search, cls.config_class)
+            if first is not None:
+                study.enqueue_trial(first, user_attrs={"start": "paper preset"})
+
+        def run_trial(trial: Any) -> float:
+            overrides, train = search.sample(trial, j_zero)
+            config = TrialConfig(overrides, train)
+            trial.set_user_attr("overrides", _jsonable(overrides))
+            trial.set_user_attr("train", _jsonable(train))
+            head, rest = (seeds[:1], seeds[1:]) if prune else (seeds, [])
+            runs = train_trials(env_id, algo, [config], head, episodes, eval_every=eval_every)[0]
+            for ep, score in runs[0].curve:
+                if score is not None and ep > 0:
+                    trial.report(max(SCORE_FLOOR, score), ep)
+            if prune and rest and trial.should_prune():
+                trial.set_user_attr("scores", [r.score for r in runs])
+                raise optuna.TrialPruned()
+            if rest:
+                runs += train_trials(env_id, algo, [config], rest, episodes, eval_every=eval_every)[
+                    0
+                ]
+            trial.set_user_attr("scores", [r.score for r in runs])
+            trial.set_user_attr("J", [r.J for r in runs])
+            trial.set_user_attr("status", [r.status for r in runs])
+            trial.set_user_attr("wall_s", round(sum(r.wall_s for r in runs), 1))
+            return aggregate([r.score for r in runs], objective)
+
+        done = len(study.get_trials(deepcopy=False, states=finished_states))
+        todo = max(0, budget.trials - done)
+        if max_trials is not None:
+            todo = min(todo, max_trials)
+        if todo:
+            study.optimize(run_trial, n_trials=todo)
+        trials_run = len(study.get_trials(deepcopy=False, states=finished_states))
+        complete = study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,))
+        best = max(complete, key=lambda t: t.value) if complete else None
+        written = None
+        if best is not None and preset_out is not None:
+            from switched_marl.tune.preset import write_tuned_preset
+
+            provenance = {
+                "study": name,
+                "storage": storage.name,
+                "trials_run": trials_run,
+                "complete": trials_run >= budget.trials,
+                "best_trial": best.number,
+                "best_value": float(best.value),
+                "objective": f"{objective} normalized score of the final deterministic policy",
+                "budget": asdict(budget),
+                "tuning_seeds": seeds,
+                "search_space": space_path.name,
+                "search_space_sha256": attrs["search_space_sha256"],
+                "sampler": f"optuna TPESampler(multivariate, seed {sampler_seed} + trials stored)",
+                "pruner": "MedianPruner(n_startup_trials=5) on the first seed's evaluations"
+                if prune
+                else "none",
+                "optuna": optuna.__version__,
+            }
+            written = write_tuned_preset(
+                preset_out,
+                algo,
+                env_id,
+                best.user_attrs["overrides"],
+                best.user_attrs["train"],
+                provenance,
+            )
+    return StudyReport(
+        study=name,
+        storage=str(storage),
+        trials_run=trials_run,
+        trials_this_call=todo,
+        budget=budget,
+        best_value=None if best is None else float(best.value),
+        best_trial=None if best is None else best.number,
+        preset=written,
+        wall_s=round(time.perf_counter() - start, 1),
+    )
