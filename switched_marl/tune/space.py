@@ -209,6 +209,8 @@ def _read(path: Path, seen: tuple[Path, ...]) -> dict[str, Param]:
         target = local if local.is_file() else data_dir("algorithms") / "search" / name
         if target in seen:
             raise _err(path, "extends", base, "extends itself (a cycle)")
+        if not target.is_file():
+            raise _err(path, "extends", base, f"no such space (looked at {local} and {target})")
         params.update(_read(target, (*seen, target)))
     table = data.get("params", {})
     if not isinstance(table, dict):

@@ -1,0 +1,177 @@
+"""Tuning studies: search-space files, seeds, budget, resume after a kill, tuned presets."""
+
+from __future__ import annotations
+
+import pytest
+
+optuna = pytest.importorskip("optuna")
+
+from switched_marl.algorithms.ddpg import DDPGConfig, SMADDPGConfig  # noqa: E402
+from switched_marl.algorithms.presets import PresetError, resolve  # noqa: E402
+from switched_marl.tune import study as study_mod  # noqa: E402
+from switched_marl.tune.preset import PROVENANCE_KEYS, read_provenance  # noqa: E402
+from switched_marl.tune.space import (  # noqa: E402
+    SearchSpaceError,
+    load_search_space,
+    search_space_path,
+)
+from switched_marl.tune.study import (  # noqa: E402
+    Budget,
+    TuneError,
+    aggregate,
+    check_seeds_disjoint,
+    run_study,
+)
+from switched_marl.tune.trainer import TrialRun  # noqa: E402
+
+COMMON = {"actor_lr", "critic_lr", "lr_schedule", "noise", "noise_schedule", "tau"}
+COMMON |= {"batch_size", "actor_hidden", "critic_hidden", "value_scale", "random_x0"}
+
+
+def test_builtin_spaces_share_the_common_knobs():
+    for algo in ("ddpg", "smaddpg", "iddpg"):
+        space = load_search_space(search_space_path(algo))
+        common = {p.name for p in space.params if not p.specific}
+        specific = {p.name for p in space.params if p.specific}
+        assert common == COMMON, algo
+        assert specific == ({"bootstrap"} if algo == "smaddpg" else set()), algo
+
+
+@pytest.mark.parametrize(
+    ("body", "words"),
+    [
+        ('[params.noise]\nkind = "gauss"\n', ["[params.noise].kind", "'gauss'"]),
+        ('[params.noise]\nkind = "float"\nlow = 0.3\nhigh = 0.1\n', ["high", "0.1"]),
+        ('[params.noise]\nkind = "float"\nlow = 0\nhigh = 1\nlog = true\n', ["low", "log"]),
+        ('[params.noise]\nkind = "float"\nlow = 0.1\nhigh = 1\nstep = 2\n', ["step", "unknown"]),
+        ('[params.bs]\nkind = "categorical"\nchoices = []\n', ["choices", "non-empty"]),
+        ('[params.h]\nkind = "layers"\nwidths = [0]\ndepths = [2]\n', ["widths", ">= 1"]),
+        ('extends = "nowhere"\n', ["extends", "no such space"]),
+        ("paramz = 1\n", ["paramz", "unknown key"]),
+    ],
+)
+def test_bad_search_space_names_field_and_value(tmp_path, body, words):
+    path = tmp_path / "space.toml"
+    path.write_text(body)
+    with pytest.raises(SearchSpaceError) as info:
+        load_search_space(path)
+    assert str(path) in str(info.value)
+    for w in words:
+        assert w in str(info.value)
+
+
+def test_space_fields_must_exist(tmp_path):
+    path = tmp_path / "space.toml"
+    path.write_text('extends = "common"\n[params.lr]\nkind = "float"\nlow = 0.1\nhigh = 1.0\n')
+    space = load_search_space(path)  # extends the built-in common space from elsewhere
+    assert "actor_lr" in space.names()
+    with pytest.raises(SearchSpaceError, match=r"\[params.lr\] is not a field of DDPGConfig"):
+        from switched_marl.algorithms.base import TrainConfig
+
+        space.check_fields(DDPGConfig, TrainConfig)
+
+
+def test_tuning_seeds_must_not_be_evaluation_seeds():
+    check_seeds_disjoint([1000, 1001, 1002])
+    with pytest.raises(TuneError, match=r"tuning seeds \[1\] are evaluation seeds of suite"):
+        check_seeds_disjoint([1, 1000])
+    with pytest.raises(TuneError, match="'paper'"):
+        check_seeds_disjoint([9], suites=["paper"])
+    with pytest.raises(TuneError, match="seeds_per_trial"):
+        Budget(3, 0, 10)
+
+
+def test_objective_mean_and_iqm():
+    assert aggregate([0.5, 1.0, None], "mean") == pytest.approx((0.5 + 1.0 - 1.0) / 3)
+    assert aggregate([-5.0, 0.0], "mean") == pytest.approx(-0.5)  # floored at -1
+    # rliable's IQM of 8 values: the mean of the middle 4
+    assert aggregate([0, 0, 1, 2, 3, 4, 9, 9], "iqm") == pytest.approx(2.5)
+    with pytest.raises(TuneError):
+        aggregate([1.0], "median")
+
+
+class FakeTrainer:
+    """Stands in for the training adapter: a score from the config, no training."""
+
+    def __init__(self) -> None:
+        self.calls: list[tuple[dict, tuple[int, ...]]] = []
+
+    def __call__(self, env_id, algo, configs, seeds, episodes, *, eval_every=0):
+        out = []
+        for c in configs:
+            self.calls.append((dict(c.overrides), tuple(seeds)))
+            base = 1.0 - abs(c.overrides["actor_lr"] - 1e-4) * 1e3
+            runs = [
+                TrialRun(
+                    s, "completed", 7.0, base - 0.01 * (s - 1000), [(0, 0.0), (episodes, base)], 0.1
+                )
+                for s in seeds
+            ]
+            out.append(runs)
+        return out
+
+
+def test_study_runs_resumes_and_writes_a_tuned_preset(tmp_path, monkeypatch):
+    fake = FakeTrainer()
+    monkeypatch.setattr(study_mod, "train_trials", fake)
+    storage = tmp_path / "studies.sqlite"
+    preset = tmp_path / "smaddpg.toml"
+    budget = Budget(trials=6, seeds_per_trial=2, episodes_per_trial=10)
+    kw = {"preset_out": preset, "prune": False}
+    first = run_study("FO-v0", "smaddpg", budget, storage, max_trials=2, **kw)
+    assert (first.trials_run, first.trials_this_call) == (2, 2)
+    # the first trial is the paper preset (Table I, FO SMADDPG)
+    assert fake.calls[0][0]["actor_hidden"] == (32, 32, 32) and fake.calls[0][0]["noise"] == 0.05
+    assert all(seeds == (1000, 1001) for _, seeds in fake.calls)
+    # a process killed mid-trial leaves it RUNNING: the next piece requeues its params
+    name = study_mod.study_name("smaddpg", "FO-v0", budget)
+    url = f"sqlite:///{storage}"
+    killed = optuna.load_study(study_name=name, storage=url).ask()
+    killed.suggest_float("actor_lr", 1e-5, 1e-3, log=True)
+    lost_lr = killed.params["actor_lr"]
+    second = run_study("FO-v0", "smaddpg", budget, storage, **kw)
+    assert second.trials_run == 6 and second.trials_this_call == 4
+    done = optuna.load_study(study_name=name, storage=url).get_trials()
+    complete = [t for t in done if t.state.name == "COMPLETE"]
+    assert len(complete) == 6
+    assert any(t.params["actor_lr"] == lost_lr for t in complete)
+    keys = [tuple(sorted(t.params.items())) for t in complete]
+    assert len(set(keys)) == len(keys)  # nothing repeated
+    assert run_study("FO-v0", "smaddpg", budget, storage, **kw).trials_this_call == 0
+    # the preset: the best trial, with its provenance; the tuned track reads it
+    prov = read_provenance(preset)["FO-v0"]
+    assert set(PROVENANCE_KEYS) <= set(prov) and prov["trials_run"] == 6 and prov["complete"]
+    assert prov["budget"] == {"trials": 6, "seeds_per_trial": 2, "episodes_per_trial": 10}
+    assert prov["best_value"] == pytest.approx(second.best_value)
+    cfg, _ = resolve(SMADDPGConfig, "FO-v0", preset)
+    best = max(complete, key=lambda t: t.value)
+    assert cfg.actor_lr == pytest.approx(best.params["actor_lr"])
+    with pytest.raises(PresetError, match="no tuned configuration for 'MR-v0'"):
+        resolve(SMADDPGConfig, "MR-v0", preset)
+    # another budget is another study; the same study name with other settings is refused
+    with pytest.raises(TuneError, match="objective"):
+        run_study("FO-v0", "smaddpg", budget, storage, objective="iqm", **kw)
+
+
+def test_pruned_trials_skip_their_other_seeds(tmp_path, monkeypatch):
+    fake = FakeTrainer()
+    monkeypatch.setattr(study_mod, "train_trials", fake)
+    budget = Budget(trials=12, seeds_per_trial=3, episodes_per_trial=10)
+    run_study("FO-v0", "ddpg", budget, tmp_path / "s.sqlite", prune=True)
+    name = study_mod.study_name("ddpg", "FO-v0", budget)
+    trials = optuna.load_study(study_name=name, storage=f"sqlite:///{tmp_path / 's.sqlite'}")
+    states = [t.state.name for t in trials.get_trials()]
+    assert states.count("COMPLETE") + states.count("PRUNED") == 12 and "PRUNED" in states
+    # a pruned trial trained only its first seed; a complete one all three
+    assert sum(seeds == (1000,) for _, seeds in fake.calls) == 12
+    assert sum(seeds == (1001, 1002) for _, seeds in fake.calls) == states.count("COMPLETE")
+
+
+def test_tune_cli_refuses_a_bad_budget(capsys):
+    from switched_marl.cli import main
+
+    with pytest.raises(SystemExit, match="episodes_per_trial"):
+        main(
+            ["tune", "--env", "FO-v0", "--algo", "ddpg", "--trials", "2"]
+            + ["--seeds-per-trial", "1", "--episodes", "0", "--storage", "/tmp/x.sqlite"]
+        )
