@@ -26,6 +26,7 @@ from typing import Any
 
 import numpy as np
 
+from switched_marl.bench.protocol import protocol_block  # issue 19
 from switched_marl.bench.store import ResultsStore, RunRecord
 
 __all__ = [
@@ -99,6 +100,7 @@ class Leaderboard:
     sections: list[EnvSection]
     aggregate: list[AggregateRow]
     notes: list[str] = field(default_factory=list)
+    protocol: list[str] = field(default_factory=list)  # issue 19: bench/protocol.py
 
 
 def _reference_row_label(ref: dict[str, Any]) -> str:
@@ -382,6 +384,7 @@ def _build(
         sections=sections,
         aggregate=aggregate,
         notes=notes,
+        protocol=protocol_block(runs, suite),  # issue 19: the protocol block
     )
 
 

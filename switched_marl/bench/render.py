@@ -90,7 +90,7 @@ def _header(board: Leaderboard) -> list[str]:
             for s in board.sections
         ),
     ]
-    return lines
+    return lines + board.protocol  # issue 19: the protocol block (bench/protocol.py)
 
 
 def _env_title(board: Leaderboard, i: int) -> str:
@@ -213,6 +213,8 @@ def _render_csv(board: Leaderboard) -> str:
                 pci[1],
             ]
         )
+    for line in board.protocol:  # issue 19: the protocol block, one row per line
+        w.writerow(["protocol", "", line] + [""] * 16)
     return buf.getvalue()
 
 

@@ -1,0 +1,230 @@
+"""The benchmark protocol: what presets may set, equal defaults, the leaderboard's block."""
+
+from __future__ import annotations
+
+import dataclasses
+import sys
+from pathlib import Path
+
+import pytest
+
+from switched_marl.algorithms.base import TrainConfig
+from switched_marl.algorithms.ddpg import DDPGConfig, IDDPGConfig, SMADDPGConfig
+from switched_marl.algorithms.presets import default_preset_path, resolve
+from switched_marl.catalogue import data_dir
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover
+    import tomli as tomllib
+
+ROOT = Path(__file__).resolve().parents[1]
+CLASSES = {"ddpg": DDPGConfig, "smaddpg": SMADDPGConfig, "iddpg": IDDPGConfig}
+
+# The paper's Table I (Zhou et al. 2023, arXiv 2312.04767, "Best hyperparameters for
+# different environments"), typed in from the paper, not read from the presets. IDDPG is
+# not in the paper; it takes SMADDPG's column (algorithms/iddpg.toml says so).
+_SHARED = {"batch_size": 64, "actor_lr": 1e-4, "critic_lr": 2e-4, "noise": 0.05}
+TABLE_I = {
+    ("smaddpg", "FO-v0"): {"actor_hidden": (32, 32, 32), "critic_hidden": (32, 32), **_SHARED},
+    ("ddpg", "FO-v0"): {"actor_hidden": (256, 256), "critic_hidden": (256, 256), **_SHARED},
+    ("smaddpg", "MR-v0"): {"actor_hidden": (256, 256), "critic_hidden": (256, 256), **_SHARED},
+    ("ddpg", "MR-v0"): {"actor_hidden": (256, 256, 256), "critic_hidden": (256, 256), **_SHARED},
+}
+TABLE_I.update({("iddpg", env): TABLE_I[("smaddpg", env)] for env in ("FO-v0", "MR-v0")})
+#: The paper's training budget, and the evaluation cadence (scores only).
+PAPER_TRAIN = {"episodes": 1000, "eval_every": 50}
+#: The generic defaults (docs/protocol.md): what every algorithm gets on an unnamed card.
+GENERIC = {"actor_hidden": (256, 256), "critic_hidden": (256, 256)}
+#: Project-wide deviations from the paper: dataclass defaults, the same for every
+#: algorithm, each documented once in docs/protocol.md.
+DEVIATIONS = ("tau", "normalize_inputs", "value_scale", "value_max")
+#: Fields that make the algorithm what it is (not hyperparameters).
+IDENTITY = ("agents", "transitions")
+
+
+def _as_tuple(v):
+    return tuple(v) if isinstance(v, list) else v
+
+
+def preset_violations(path: Path, algo: str) -> list[str]:
+    """Every field a `paper` preset sets that is neither a Table I value (of its own
+    algorithm and env), a generic default, the paper's budget, nor a project-wide
+    deviation set alike in every algorithm's preset."""
+    data = tomllib.loads(path.read_text())
+    bad = []
+    for name, value in data.get("defaults", {}).items():
+        if name in DEVIATIONS:
+            continue  # checked across the presets below
+        if GENERIC.get(name) != _as_tuple(value):
+            bad.append(f"{path.name} [defaults] {name} = {value!r}")
+    for name, value in data.get("train", {}).items():
+        if PAPER_TRAIN.get(name) != value:
+            bad.append(f"{path.name} [train] {name} = {value!r}")
+    for env_id, table in data.get("envs", {}).items():
+        table = dict(table)
+        for name, value in table.pop("train", {}).items():
+            bad.append(f"{path.name} [envs.{env_id}.train] {name} = {value!r}")
+        column = TABLE_I.get((algo, env_id), {})
+        for name, value in table.items():
+            if column.get(name) != _as_tuple(value):
+                bad.append(f"{path.name} [envs.{env_id}] {name} = {value!r} (not Table I)")
+    return bad
+
+
+@pytest.mark.parametrize("algo", sorted(CLASSES))
+def test_paper_presets_set_only_table_i_values(algo):
+    assert preset_violations(default_preset_path(algo), algo) == []
+
+
+def test_the_checker_catches_what_was_removed(tmp_path):
+    """The FO-v0 settings of the old presets: the start box below the optimum's feedback
+    jump, value_scale 5 and DDPG's lr and noise decays."""
+    old = tmp_path / "ddpg.toml"
+    old.write_text(
+        '[envs."FO-v0"]\nactor_hidden = [256, 256]\nvalue_scale = 5.0\nnoise = 0.1\n'
+        'lr_schedule = "linear"\n[envs."FO-v0".train]\nrandom_x0 = true\nx0_high = [2.1]\n'
+    )
+    found = " ".join(preset_violations(old, "ddpg"))
+    for field in ("value_scale", "noise = 0.1", "lr_schedule", "random_x0", "x0_high"):
+        assert field in found
+    assert "actor_hidden" not in found
+
+
+def test_deviations_are_the_same_for_every_algorithm_and_documented():
+    docs = (ROOT / "docs" / "protocol.md").read_text()
+    for name in DEVIATIONS:
+        assert f"`{name}`" in docs, name
+        defaults = {
+            algo: next(f for f in dataclasses.fields(cls) if f.name == name).default
+            for algo, cls in CLASSES.items()
+        }
+        assert len(set(defaults.values())) == 1, (name, defaults)
+        sets = {
+            algo: tomllib.loads(default_preset_path(algo).read_text()).get("defaults", {}).get(name)
+            for algo in CLASSES
+        }
+        assert len(set(map(repr, sets.values()))) == 1, (name, sets)
+
+
+def test_a_card_no_preset_names_gets_the_same_config_for_every_algorithm():
+    configs = {}
+    for algo, cls in CLASSES.items():
+        config, train = resolve(cls, "EX1-v0", default_preset_path(algo))
+        values = dataclasses.asdict(config)
+        for name in IDENTITY:
+            values.pop(name)
+        configs[algo] = (values, dataclasses.asdict(train))
+        assert (config.actor_hidden, config.critic_hidden) == ((256, 256), (256, 256))
+        assert not train.random_x0 and train.x0_high is None, algo  # the card's x0
+    assert configs["ddpg"] == configs["smaddpg"] == configs["iddpg"]
+
+
+def test_paper_track_trains_from_the_cards_x0_for_every_algorithm():
+    for algo, cls in CLASSES.items():
+        for env_id in ("FO-v0", "MR-v0"):
+            config, train = resolve(cls, env_id, default_preset_path(algo))
+            assert not train.random_x0 and train.x0_low is None and train.x0_high is None
+            assert config.value_scale == 0.0 and config.lr_schedule == "constant"
+            assert config.noise_schedule == "constant" and config.bootstrap == "own"
+
+
+def test_tuned_presets_hold_only_study_outputs():
+    """Every tuned env table: knobs of the algorithm's search space and the study's
+    provenance; the same budget for every algorithm on one env."""
+    pytest.importorskip("optuna")
+    from switched_marl.tune.preset import PROVENANCE_KEYS
+    from switched_marl.tune.space import load_search_space, search_space_path
+
+    budgets: dict[str, set[str]] = {}
+    for algo in CLASSES:
+        path = data_dir("algorithms") / "tuned" / f"{algo}.toml"
+        data = tomllib.loads(path.read_text())
+        assert data.get("track") == "tuned" and set(data) <= {"track", "envs"}, path
+        space = set(load_search_space(search_space_path(algo)).names())
+        for env_id, table in data.get("envs", {}).items():
+            table = dict(table)
+            prov = table.pop("provenance")
+            assert set(PROVENANCE_KEYS) <= set(prov), (path, env_id)
+            assert set(table.pop("train", {})) | set(table) <= space, (path, env_id)
+            budgets.setdefault(env_id, set()).add(repr(sorted(prov["budget"].items())))
+    assert all(len(b) == 1 for b in budgets.values()), budgets
+
+
+def test_train_config_has_the_fields_the_tuned_track_sets():
+    names = {f.name for f in dataclasses.fields(TrainConfig)}
+    assert {"random_x0", "episodes", "eval_every"} <= names
+
+
+# ---- the leaderboard's protocol block ----------------------------------------------------
+def _records(suite_name, *, cpus=("cpu A",), stale=False):
+    from types import SimpleNamespace
+
+    from switched_marl.bench.suite import load_suite
+
+    specs = load_suite(suite_name, algorithms=lambda name: None).runs()
+    machine = {"torch": "2.13.0+cpu", "python": "3.11.7"}
+    return [
+        SimpleNamespace(
+            suite=s.suite,
+            env_id=s.env_id,
+            algo=s.algo,
+            seed=s.seed,
+            config_hash="old" if stale else s.config_hash,
+            config=s.config(),
+            machine={**machine, "cpu": cpus[i % len(cpus)]},
+        )
+        for i, s in enumerate(specs)
+    ]
+
+
+def test_protocol_block_names_track_seeds_budget_cpu_and_j_star():
+    from switched_marl.bench.protocol import protocol_block
+
+    lines = protocol_block(_records("paper"), "paper")
+    text = "\n".join(lines)
+    assert "track paper" in text and "evaluation seeds: 0-9" in text
+    assert "ddpg on FO-v0: paper preset" in text and "1000 episodes" in text
+    assert "J* source: FO-v0: J* = 6.59" in text and "CPU: cpu A (60 runs)" in text
+    assert "torch 2.13.0+cpu" in text and "WARNING" not in text
+    two = "\n".join(protocol_block(_records("paper", cpus=("cpu A", "cpu B")), "paper"))
+    assert "WARNING: runs came from 2 CPU models" in two
+    stale = "\n".join(protocol_block(_records("paper", stale=True), "paper"))
+    assert "WARNING: 60 of 60 runs were made under another configuration" in stale
+    assert "not paper-track runs" in stale
+
+
+def test_protocol_block_of_the_tuned_track_prints_each_budget(tmp_path, monkeypatch):
+    pytest.importorskip("optuna")
+    from switched_marl.bench.protocol import protocol_block
+    from switched_marl.tune.preset import write_tuned_preset
+
+    def prov(trials):
+        budget = {"trials": trials, "seeds_per_trial": 3, "episodes_per_trial": 300}
+        return {"study": f"s{trials}", "trials_run": trials, "best_value": 0.9, "budget": budget}
+
+    files = {}
+    for algo, trials in (("ddpg", 40), ("smaddpg", 40), ("iddpg", 30)):
+        files[algo] = tmp_path / f"{algo}.toml"
+        for env_id in ("FO-v0", "MR-v0"):
+            write_tuned_preset(files[algo], algo, env_id, {"noise": 0.1}, {}, prov(trials))
+    suite = tmp_path / "t.toml"
+    body = 'name = "t"\ndescription = "d"\nenvs = ["FO-v0", "MR-v0"]\n'
+    body += 'algorithms = ["ddpg", "smaddpg", "iddpg"]\nseeds = 2\nepisodes = 5\neval_every = 5\n'
+    for algo, path in files.items():
+        body += f'[algorithm.{algo}]\npreset = "{path}"\n'
+    suite.write_text(body)
+    text = "\n".join(protocol_block(_records(str(suite)), str(suite)))
+    assert "track tuned" in text
+    assert "smaddpg on FO-v0: study s40, 40 of 40 trials run" in text
+    assert "40 trials x 3 seeds x 300 episodes, tuning seeds" in text
+    assert "WARNING: the algorithms' tuning budgets differ on FO-v0, MR-v0" in text
+
+
+def test_every_leaderboard_format_carries_the_protocol_block():
+    from switched_marl.bench.leaderboard import Leaderboard
+    from switched_marl.bench.render import render
+
+    board = Leaderboard(None, [], [], [], [], protocol=["protocol: track paper"])
+    for fmt in ("md", "csv", "latex", "table"):
+        assert "protocol: track paper" in render(board, fmt), fmt
