@@ -1,9 +1,9 @@
 """``switched-marl tune``: run (a piece of) one tuning study and write the tuned preset.
 
-Example (a resumable piece of at most 10 trials; rerun the same command to go on)::
+Example (a resumable piece: no new trial after 2 hours; rerun the same command to go on)::
 
     switched-marl tune --env FO-v0 --algo ddpg --trials 40 --seeds-per-trial 3 \\
-        --episodes 300 --storage benchmarks/results/tuning/studies.sqlite --max-trials 10
+        --episodes 300 --storage benchmarks/results/tuning/studies.sqlite --max-hours 2
 
 The protocol and the budget plan: docs/protocol.md.
 """
@@ -34,6 +34,12 @@ def add_tune_parser(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("--episodes", type=int, required=True, help="budget: episodes per trial")
     p.add_argument("--storage", required=True, help="SQLite file of the Optuna storage")
     p.add_argument("--max-trials", type=int, default=None, help="at most N trials in this call")
+    p.add_argument(
+        "--max-hours",
+        type=float,
+        default=None,
+        help="start no new trial after H hours (a piece; the running trial finishes)",
+    )
     p.add_argument("--space", default=None, help="search-space TOML (default: the algorithm's)")
     p.add_argument("--objective", default="mean", choices=("mean", "iqm"))
     p.add_argument("--evaluations", type=int, default=5, help="evaluation checkpoints per run")
@@ -72,6 +78,7 @@ def run_tune(args: argparse.Namespace) -> int:
             space=args.space,
             objective=args.objective,
             max_trials=args.max_trials,
+            max_hours=args.max_hours,
             sampler_seed=args.sampler_seed,
             evaluations=args.evaluations,
             prune=not args.no_prune,

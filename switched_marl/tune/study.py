@@ -166,13 +166,15 @@ def paper_start(
     return params
 
 
-def _requeue_stale(study: Any) -> int:
+def _requeue_stale(study: Any, storage: Any) -> int:
     """Mark trials left running by a killed process failed, and enqueue their params."""
     from optuna.trial import TrialState
 
     stale = study.get_trials(deepcopy=False, states=(TrialState.RUNNING,))
+    study_id = storage.get_study_id_from_name(study.study_name)
     for t in stale:
-        study._storage.set_trial_state_values(t._trial_id, TrialState.FAIL)
+        trial_id = storage.get_trial_id_from_study_id_trial_number(study_id, t.number)
+        storage.set_trial_state_values(trial_id, TrialState.FAIL)
         study.enqueue_trial(dict(t.params), user_attrs={"retry_of": t.number})
     return len(stale)
 
@@ -186,6 +188,7 @@ def run_study(
     space: str | Path | None = None,
     objective: str = "mean",
     max_trials: int | None = None,
+    max_hours: float | None = None,
     sampler_seed: int = 0,
     evaluations: int = 5,
     prune: bool = True,
@@ -193,8 +196,9 @@ def run_study(
     seed_base: int = TUNING_SEED_BASE,
 ) -> StudyReport:
     """Run (or resume) the study of ``algo`` on ``env_id`` until ``budget.trials`` trials
-    have finished, or ``max_trials`` more in this call (a resumable piece); then write the
-    best configuration so far as a tuned preset (``preset_out``, if given)."""
+    have finished, or ``max_trials`` more in this call, or no new trial starts after
+    ``max_hours`` (a resumable piece); then write the best configuration so far as a tuned
+    preset (``preset_out``, if given)."""
     import optuna
     from optuna.trial import TrialState
 
@@ -231,9 +235,9 @@ def run_study(
     start = time.perf_counter()
     with _one_process(storage), warnings.catch_warnings():
         warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
-        url = f"sqlite:///{storage.resolve()}"
+        rdb = optuna.storages.RDBStorage(f"sqlite:///{storage.resolve()}")
         optuna.logging.set_verbosity(optuna.logging.WARNING)
-        study = optuna.create_study(study_name=name, storage=url, load_if_exists=True)
+        study = optuna.create_study(study_name=name, storage=rdb, load_if_exists=True)
         stored = study.user_attrs
         if not stored:
             for key, value in attrs.items():
@@ -244,12 +248,12 @@ def run_study(
         n_stored = len(study.get_trials(deepcopy=False))
         study = optuna.load_study(
             study_name=name,
-            storage=url,
+            storage=rdb,
             # reseeded by the number of stored trials, so a resumed piece draws new points
             sampler=optuna.samplers.TPESampler(seed=sampler_seed + n_stored, multivariate=True),
             pruner=optuna.pruners.MedianPruner(n_startup_trials=5) if prune else None,
         )
-        _requeue_stale(study)
+        _requeue_stale(study, rdb)
         if n_stored == 0:
             first = paper_start(algo, env_id, search, cls.config_class)
             if first is not None:
@@ -283,7 +287,8 @@ def run_study(
         if max_trials is not None:
             todo = min(todo, max_trials)
         if todo:
-            study.optimize(run_trial, n_trials=todo)
+            timeout = None if max_hours is None else max_hours * 3600.0
+            study.optimize(run_trial, n_trials=todo, timeout=timeout)
         trials_run = len(study.get_trials(deepcopy=False, states=finished_states))
         complete = study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,))
         best = max(complete, key=lambda t: t.value) if complete else None
@@ -321,7 +326,7 @@ def run_study(
         study=name,
         storage=str(storage),
         trials_run=trials_run,
-        trials_this_call=todo,
+        trials_this_call=trials_run - done,
         budget=budget,
         best_value=None if best is None else float(best.value),
         best_trial=None if best is None else best.number,
