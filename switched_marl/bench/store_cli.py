@@ -21,6 +21,7 @@ import argparse
 import json
 import subprocess
 import sys
+import tempfile
 from collections import defaultdict
 from pathlib import Path
 from typing import Any
@@ -135,29 +136,41 @@ def run_store_command(args: argparse.Namespace) -> int:
 
 
 # -- rekey --------------------------------------------------------------------------------
-def _toml_at(repo: Path, commit: str, rel: str) -> dict[str, Any] | None:
+def _text_at(repo: Path, commit: str, rel: str) -> str | None:
     proc = subprocess.run(
         ["git", "-C", str(repo), "show", f"{commit}:{rel}"],
         capture_output=True,
         text=True,
         check=False,
     )
-    return tomllib.loads(proc.stdout) if proc.returncode == 0 else None
+    return proc.stdout if proc.returncode == 0 else None
 
 
-def _without_reference(data: dict[str, Any] | None) -> dict[str, Any] | None:
-    if data is not None:
-        data = {k: v for k, v in data.items() if k != "reference"}
-    return data
+def _preset_content_of(text: str, name: str, algo: str, env_id: str) -> dict[str, Any] | None:
+    """:func:`~switched_marl.bench.suite.preset_run_content` of a preset file's old text."""
+    from switched_marl.bench.suite import SuiteError, preset_run_content
+
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / name
+        path.write_text(text, encoding="utf-8")
+        try:
+            return preset_run_content(path, algo, env_id)
+        except SuiteError:
+            return None
 
 
 def rekey_plan(
     store: ResultsStore, suite: Any, repo: Path | None = None
 ) -> tuple[list[tuple[int, str]], list[str]]:
     """``(run id, current config_hash)`` for the runs of ``suite`` whose configuration
-    provably did not change (module docstring), and a line per stored run saying why."""
-    from switched_marl.bench.suite import preset_tables_for
-    from switched_marl.catalogue import card_path, data_dir
+    provably did not change (module docstring), and a line per stored run saying why.
+
+    "Provably": the stored run config equals the current spec's, and the preset file and
+    the card at the run's own commit determine the same run as they do now (the preset's
+    resolved configs and the card without its documentation, as the run key hashes them).
+    """
+    from switched_marl.bench.suite import card_run_content, preset_file, preset_run_content
+    from switched_marl.catalogue import card_path
 
     repo = repo or Path(__file__).resolve().parents[2]
     specs = {(s.env_id, s.algo, s.seed): s for s in suite.runs()}
@@ -176,20 +189,21 @@ def rekey_plan(
             lines.append(f"{label}: its run config differs from the current spec, left alone")
             continue
         at = (rec.git_commit or "").removesuffix("-dirty")
-        preset = Path(spec.preset) if spec.preset else data_dir("algorithms") / f"{rec.algo}.toml"
+        preset = preset_file(spec)
         card = card_path(rec.env_id)
-        rel_preset = _relative(preset, repo)
+        same_preset = preset is None
+        if preset is not None:
+            rel_preset = _relative(preset, repo)
+            then = _text_at(repo, at, rel_preset) if at and rel_preset else None
+            same_preset = then is not None and _preset_content_of(
+                then, preset.name, rec.algo, rec.env_id
+            ) == preset_run_content(preset, rec.algo, rec.env_id)
         rel_card = _relative(card, repo)
-        then = _toml_at(repo, at, rel_preset) if at and rel_preset else None
-        now = tomllib.loads(preset.read_text(encoding="utf-8"))
-        same_preset = then is not None and preset_tables_for(then, rec.env_id) == preset_tables_for(
-            now, rec.env_id
-        )
-        card_then = _toml_at(repo, at, rel_card) if at and rel_card else None
+        card_then = _text_at(repo, at, rel_card) if at and rel_card else None
         card_now = tomllib.loads(card.read_text(encoding="utf-8"))
-        same_card = card_then is not None and _without_reference(card_then) == _without_reference(
-            card_now
-        )
+        same_card = card_then is not None and card_run_content(
+            tomllib.loads(card_then)
+        ) == card_run_content(card_now)
         if not (same_preset and same_card):
             lines.append(f"{label}: preset or card at {at or '(no commit)'} differs, left alone")
             continue

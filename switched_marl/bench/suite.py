@@ -39,6 +39,7 @@ Every error (:class:`SuiteError`) names the file, the field and the value, and i
 
 from __future__ import annotations
 
+import dataclasses
 import difflib
 import functools
 import sys
@@ -56,14 +57,18 @@ else:  # pragma: no cover
     import tomli as tomllib
 
 __all__ = [
+    "CARD_DOC_FIELDS",
     "MAX_RUNS",
     "MAX_SEEDS",
     "Suite",
     "SuiteError",
     "canonical_algorithm",
     "card_config_hash",
+    "card_run_content",
     "config_hash",
     "load_suite",
+    "preset_file",
+    "preset_run_content",
     "preset_tables_for",
     "suite_path",
     "suites_dir",
@@ -119,12 +124,28 @@ def suite_path(name_or_path: str | Path) -> Path:
     return candidate
 
 
-def card_config_hash(env_id: str) -> str:
-    """sha256 of the parts of an env card that determine a run.
+# Card fields that document a system without changing it: editing them (a version-history
+# line, a description) must not orphan the runs already done.
+CARD_DOC_FIELDS = ("reference", "history", "name", "summary", "description", "source",
+                   "boundary_ownership")  # fmt: skip
 
-    The card's ``reference`` table is left out: filling in J* later must not invalidate
-    runs already done. (The store also keeps the sha256 of the whole card file.)
-    """
+
+def card_run_content(data: dict[str, Any]) -> dict[str, Any]:
+    """The parts of a parsed card that determine a run: all but its documentation
+    (:data:`CARD_DOC_FIELDS`, region descriptions) and its ``reference`` table."""
+    out = {k: v for k, v in data.items() if k not in CARD_DOC_FIELDS}
+    if isinstance(out.get("regions"), list):
+        out["regions"] = [
+            {k: v for k, v in r.items() if k != "description"} if isinstance(r, dict) else r
+            for r in out["regions"]
+        ]
+    return out
+
+
+def card_config_hash(env_id: str) -> str:
+    """sha256 of :func:`card_run_content` of an env card (filling in J* or documenting the
+    card later does not invalidate runs already done; the store also keeps the sha256 of
+    the whole card file)."""
     from switched_marl.catalogue import card_path
 
     path = card_path(env_id)
@@ -134,8 +155,7 @@ def card_config_hash(env_id: str) -> str:
 @functools.cache
 def _card_hash(path: str, mtime_ns: int) -> str:
     data = tomllib.loads(Path(path).read_text(encoding="utf-8"))
-    data.pop("reference", None)
-    return sha256_text(canonical_json(data))
+    return sha256_text(canonical_json(card_run_content(data)))
 
 
 def preset_tables_for(data: dict[str, Any], env_id: str) -> dict[str, Any]:
@@ -149,11 +169,34 @@ def preset_tables_for(data: dict[str, Any], env_id: str) -> dict[str, Any]:
     return tables
 
 
-def _preset_file_hash(spec: RunSpec) -> str | None:
-    """sha256 of the part of the run's preset file that configures its env (parsed TOML, so
-    comments and formatting do not change run keys, and editing another env's table
-    does not either; :func:`preset_tables_for`): the suite's ``preset``, else the
-    algorithm's default ``algorithms/<algo>.toml`` (``None`` when there is none)."""
+def preset_run_content(path: Path, algo: str, env_id: str) -> dict[str, Any]:
+    """What a preset file sets for runs of ``algo`` on ``env_id``: the full algorithm and
+    train configs it resolves to (dataclass defaults included), so restating a default or
+    moving a value between tables changes nothing, while changing a default does. For an
+    algorithm whose config class cannot be loaded, its parsed tables for the env."""
+    from switched_marl.algorithms.presets import PresetError, resolve
+    from switched_marl.algorithms.registry import get_algorithm
+
+    try:
+        cls = get_algorithm(algo).config_class
+    except (KeyError, ValueError, TypeError, ImportError, AttributeError):
+        cls = None
+    if cls is None:
+        text = path.read_text(encoding="utf-8")
+        try:
+            return preset_tables_for(tomllib.loads(text), env_id)
+        except tomllib.TOMLDecodeError as exc:
+            raise SuiteError(f"{path}: preset file is not valid TOML: {exc}") from exc
+    try:
+        config, train = resolve(cls, env_id, path)
+    except PresetError as exc:
+        raise SuiteError(str(exc)) from None
+    return {"algorithm": dataclasses.asdict(config), "train": dataclasses.asdict(train)}
+
+
+def preset_file(spec: RunSpec) -> Path | None:
+    """The run's preset file: the suite's ``preset``, else the algorithm's default
+    ``algorithms/<algo>.toml`` (``None`` when there is none)."""
     if spec.preset is not None:
         path: Path | None = Path(spec.preset)
     else:
@@ -163,14 +206,15 @@ def _preset_file_hash(spec: RunSpec) -> str | None:
             path = data_dir("algorithms") / f"{spec.algo.lower()}.toml"
         except FileNotFoundError:
             path = None
-    if path is None or not path.is_file():
+    return path if path is not None and path.is_file() else None
+
+
+def _preset_file_hash(spec: RunSpec) -> str | None:
+    """sha256 of :func:`preset_run_content` of the run's preset file (``None`` without one)."""
+    path = preset_file(spec)
+    if path is None:
         return None
-    text = path.read_text(encoding="utf-8")
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise SuiteError(f"{path}: preset file is not valid TOML: {exc}") from exc
-    return sha256_text(canonical_json(preset_tables_for(data, spec.env_id)))
+    return sha256_text(canonical_json(preset_run_content(path, spec.algo, spec.env_id)))
 
 
 def config_hash(spec: RunSpec) -> str:
