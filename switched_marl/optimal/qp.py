@@ -13,7 +13,7 @@ region rule, control bounds, stage and terminal costs; see ``systems.system``):
   relaxation. Branch and bound fixes ``lambda`` entries through their bounds.
 
 A *mode* is one convex cell of one region (a region made of several cells gives several
-modes). All programs are sparse and go to Clarabel (its Python API) directly.
+modes; :mod:`~switched_marl.optimal.model`). All programs are sparse and go to Clarabel (its Python API) directly.
 """
 
 from __future__ import annotations
@@ -25,6 +25,14 @@ from typing import Any
 import numpy as np
 import scipy.sparse as sp
 
+from switched_marl.optimal.model import (
+    Mode,
+    box_exit_cost,
+    modes_of,
+    reachable_boxes,
+    search_box,
+)
+from switched_marl.optimal.reach import ReachPolygons, template_directions
 from switched_marl.systems import SwitchedSystem
 
 __all__ = [
@@ -33,10 +41,11 @@ __all__ = [
     "Mode",
     "QPResult",
     "SequenceQP",
+    "box_exit_cost",
     "modes_of",
     "search_box",
     "solver_version",
-]
+]  # Mode, box_exit_cost, modes_of, search_box: re-exported from optimal.model
 
 #: Clarabel tolerances used for every QP (absolute and relative duality gap, feasibility).
 CLARABEL_SETTINGS = {
@@ -52,36 +61,6 @@ def solver_version() -> str:
     import clarabel
 
     return f"clarabel {clarabel.__version__} (Python API)"
-
-
-@dataclass(frozen=True)
-class Mode:
-    """One convex cell ``{G x <= h}`` of region ``region`` (index in card order)."""
-
-    region: int
-    cell: int
-    G: np.ndarray
-    h: np.ndarray
-
-
-def modes_of(system: SwitchedSystem) -> list[Mode]:
-    """Every (region, cell) pair of ``system``, in card order."""
-    return [
-        Mode(i, j, np.asarray(c.G, float), np.asarray(c.h, float))
-        for i, r in enumerate(system.regions)
-        for j, c in enumerate(r.cells)
-    ]
-
-
-def search_box(system: SwitchedSystem) -> tuple[np.ndarray, np.ndarray]:
-    """The state box the solvers search in: the card's domain box widened by half its size.
-
-    The env does not bound the state, but the optimisers need bounded cells for the hull
-    relaxation; every solution is checked to stay strictly inside this box.
-    """
-    lo, hi = np.asarray(system.domain_low, float), np.asarray(system.domain_high, float)
-    pad = 0.5 * (hi - lo)
-    return lo - pad, hi + pad
 
 
 @dataclass
@@ -268,7 +247,7 @@ class HullRelaxation:
     def __init__(
         self,
         system: SwitchedSystem,
-        reach: Any = None,
+        reach: ReachPolygons | None = None,
         directions: int = 16,
         reach_pad: float = 1e-6,
     ) -> None:
@@ -289,8 +268,6 @@ class HullRelaxation:
         self.active = np.ones((N, M), dtype=bool)
         dirs = None
         if reach is not None:
-            from switched_marl.optimal.reach import template_directions
-
             dirs = template_directions(directions)
             for k in range(N):
                 for i in range(M):
@@ -553,45 +530,6 @@ class HullRelaxation:
         return QPResult(True, J, lower, u=u, x=x, lam=lam, status=status)
 
 
-def reachable_boxes(system: SwitchedSystem) -> list[tuple[np.ndarray, np.ndarray]]:
-    """Boxes ``[lo_k, hi_k]`` containing every state reachable at step k (k = 0..N).
-
-    Interval arithmetic over every mode whose cell meets the previous box, intersected
-    with :func:`search_box`; a valid over-approximation of the reachable sets.
-    """
-    s = system
-    slo, shi = search_box(s)
-    lo = hi = np.asarray(s.x0, float)
-    out = [(lo.copy(), hi.copy())]
-    n, dt = s.state_dim, s.dt
-    for _ in range(s.horizon):
-        nlo, nhi = np.full(n, np.inf), np.full(n, -np.inf)
-        for md in modes_of(s):
-            reg = s.regions[md.region]
-            F = np.eye(n) + dt * reg.A
-            Bd = dt * reg.B
-            # crude cell intersection: skip modes whose cell misses the box
-            cmin = np.minimum(md.G * lo, md.G * hi).sum(axis=1)
-            if np.any(cmin > md.h + 1e-12):
-                continue
-            mid, rad = 0.5 * (lo + hi), 0.5 * (hi - lo)
-            umid, urad = 0.5 * (s.u_low + s.u_high), 0.5 * (s.u_high - s.u_low)
-            c = F @ mid + Bd @ umid + dt * reg.c
-            r = np.abs(F) @ rad + np.abs(Bd) @ urad
-            nlo, nhi = np.minimum(nlo, c - r), np.maximum(nhi, c + r)
-        lo, hi = np.maximum(nlo, slo), np.minimum(nhi, shi)
-        out.append((lo.copy(), hi.copy()))
-    return out
-
-
-def _common_lower(mats: list[np.ndarray]) -> np.ndarray:
-    """A matrix below every one of ``mats`` in the PSD order (the common one if all equal)."""
-    if all(np.array_equal(m, mats[0]) for m in mats):
-        return mats[0]
-    low = min(float(np.linalg.eigvalsh(0.5 * (m + m.T)).min()) for m in mats)
-    return max(low, 0.0) * np.eye(mats[0].shape[0])
-
-
 class _Triplets:
     """Sparse matrix assembly by rows."""
 
@@ -613,55 +551,3 @@ class _Triplets:
 
     def matrix(self, ncols: int) -> sp.csc_matrix:
         return sp.csc_matrix((self.v, (self.r, self.c)), shape=(self.rows, ncols))
-
-
-def box_exit_cost(system: SwitchedSystem) -> float:
-    """A lower bound on J of every trajectory (any controls in bounds) leaving :func:`search_box`.
-
-    The searches restrict ``x_1..x_N`` to the search box; this bound is what makes that
-    restriction harmless. A state outside the box has ``|x|_2 >= rho``, the distance from the
-    origin to the box's nearest face. Every Euler step satisfies
-    ``|x_{k+1}| <= f |x_k| + dt beta`` with ``f = max_i ||I + dt A_i||_2`` and
-    ``beta = max_i (||B_i||_2 |u|_max + |c_i|)`` over all modes, so the first step K at
-    which the state can reach ``rho`` from ``x0`` is bounded below, and the states before
-    it satisfy ``|x_{K-j}| >= s_j`` with ``s_0 = rho``, ``s_j = (s_{j-1} - dt beta) / f``.
-    Their stage costs give ``J >= dt/2 * lambda * sum_{j=1}^{K-1} s_j^2`` with ``lambda``
-    the smallest eigenvalue of every mode's Q. The global lower bound over the
-    unrestricted problem is ``min(bound in the box, this)``; when this exceeds the best J
-    found, the box cannot exclude a better solution. Returns ``inf`` when the box cannot be
-    left within the horizon and 0 when no bound holds (origin outside the box, unbounded
-    controls or a singular Q).
-    """
-    s = system
-    lo, hi = search_box(s)
-    if not (np.all(lo < 0.0) and np.all(hi > 0.0)):
-        return 0.0
-    u_abs = np.maximum(np.abs(np.asarray(s.u_low, float)), np.abs(np.asarray(s.u_high, float)))
-    if not np.all(np.isfinite(u_abs)):
-        return 0.0
-    rho = float(min((-lo).min(), hi.min()))
-    n, dt = s.state_dim, s.dt
-    f, beta, lam = 0.0, 0.0, np.inf
-    for reg in s.regions:
-        F = np.eye(n) + dt * np.asarray(reg.A, float)
-        f = max(f, float(np.linalg.norm(F, 2)))
-        bnorm = float(np.linalg.norm(np.atleast_2d(np.asarray(reg.B, float)), 2))
-        beta = max(beta, bnorm * float(np.linalg.norm(u_abs)) + float(np.linalg.norm(reg.c)))
-        Q = np.asarray(reg.Q, float)
-        lam = min(lam, float(np.linalg.eigvalsh(0.5 * (Q + Q.T)).min()))
-    if lam <= 0.0 or f <= 0.0:
-        return 0.0
-    r = float(np.linalg.norm(np.asarray(s.x0, float)))
-    K = None
-    for k in range(1, s.horizon + 1):
-        r = f * r + dt * beta
-        if r >= rho:
-            K = k
-            break
-    if K is None:
-        return np.inf
-    total, sj = 0.0, rho
-    for _ in range(1, K):
-        sj = max(0.0, (sj - dt * beta) / f)
-        total += sj * sj
-    return 0.5 * dt * lam * total

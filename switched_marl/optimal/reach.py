@@ -35,7 +35,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from switched_marl.optimal.qp import modes_of, search_box
+from switched_marl.optimal.model import modes_of, search_box
 from switched_marl.systems import SwitchedSystem
 
 __all__ = ["ReachPolygons", "reachable_polygons", "template_directions"]

@@ -38,12 +38,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from switched_marl.optimal.incumbent import Incumbents, improve, interior_solution, runs
 from switched_marl.optimal.qp import (
     HullRelaxation,
     QPResult,
-    SequenceQP,
     box_exit_cost,
-    modes_of,
 )
 from switched_marl.optimal.reach import ReachPolygons, reachable_polygons
 from switched_marl.systems import SwitchedSystem
@@ -54,7 +53,7 @@ __all__ = [
     "runs",
     "solve_discrete",
     "tightened_relaxation",
-]
+]  # interior_solution, runs: re-exported from optimal.incumbent
 
 
 @dataclass
@@ -74,112 +73,10 @@ class DiscreteOptimum:
     log: list[str] = field(default_factory=list)
     #: certified lower bound over trajectories inside the search box (conditional on it)
     J_lower_box: float = np.nan
+    #: where the best sequence came from (:attr:`Incumbents.source`)
+    source: str = ""
     #: lower bound on J of every trajectory leaving the search box (:func:`box_exit_cost`)
     exit_cost: float = np.nan
-
-
-def runs(labels: list[str]) -> list[list]:
-    """Run-length encoding ``[[label, count], ...]`` of a label per step."""
-    out: list[list] = []
-    for lab in labels:
-        if out and out[-1][0] == lab:
-            out[-1][1] += 1
-        else:
-            out.append([lab, 1])
-    return out
-
-
-class _Incumbent:
-    def __init__(self, system: SwitchedSystem) -> None:
-        self.system = system
-        self.qp = SequenceQP(system)
-        self.modes = modes_of(system)
-        self.best: QPResult | None = None
-        self.seq: np.ndarray | None = None
-        self.tried: dict[bytes, float] = {}
-
-    @property
-    def J(self) -> float:
-        return np.inf if self.best is None else self.best.J
-
-    def evaluate(self, seq: np.ndarray) -> float:
-        key = seq.astype(np.int16).tobytes()
-        if key in self.tried:
-            return self.tried[key]
-        res = self.qp.solve(seq)
-        self.tried[key] = res.J if res.ok else np.inf
-        if res.ok and res.J < self.J:
-            self.best, self.seq = res, seq.copy()
-        return self.tried[key]
-
-    def sequence_of_states(self, x: np.ndarray) -> np.ndarray:
-        """Mode of each state x_0..x_{N-1} by the region rule (first cell containing it)."""
-        regions = self.system.region_of(x[:-1])
-        seq = np.empty(len(regions), dtype=np.int64)
-        for k, (q, xk) in enumerate(zip(regions, x[:-1], strict=True)):
-            cands = [j for j, md in enumerate(self.modes) if md.region == q]
-            viol = [float(np.max(self.modes[j].G @ xk - self.modes[j].h)) for j in cands]
-            seq[k] = cands[int(np.argmin(viol))]
-        return seq
-
-    def from_controls(self, u: np.ndarray, rounds: int = 5) -> None:
-        """Roll ``u`` out in the simulator and iterate sequence -> QP -> rollout."""
-        for _ in range(rounds):
-            roll = self.system.rollout(u)
-            seq = self.sequence_of_states(roll["x"])
-            key = seq.astype(np.int16).tobytes()
-            if key in self.tried:
-                break
-            self.evaluate(seq)
-            res = self.qp.solve(seq)
-            if not res.ok or res.u is None:
-                break
-            u = res.u
-
-    def local_search(self, deadline: float) -> None:
-        """Move every switch of the incumbent by 8, 4, 2, 1 steps while J improves."""
-        for step in (8, 4, 2, 1):
-            improved = True
-            while improved and self.seq is not None and time.perf_counter() < deadline:
-                improved = False
-                seq = self.seq
-                switches = np.nonzero(seq[1:] != seq[:-1])[0] + 1
-                for s_ in switches:
-                    base = self.J
-                    early, late = seq.copy(), seq.copy()
-                    early[max(s_ - step, 1) : s_] = seq[s_]  # switch earlier
-                    late[s_ : s_ + step] = seq[s_ - 1]  # switch later
-                    for cand in (early, late):
-                        if self.evaluate(cand) < base - 1e-12:
-                            improved = True
-                    if improved:
-                        break
-        self.flip_search(deadline)
-
-    def flip_search(self, deadline: float, tail: int = 3, around: int = 2) -> None:
-        """Change single steps (the last ``tail`` ones and those within ``around`` of a
-        switch) to each mode the incumbent uses, while J improves."""
-        improved = True
-        while improved and self.seq is not None and time.perf_counter() < deadline:
-            improved = False
-            seq = self.seq
-            N = len(seq)
-            switches = np.nonzero(seq[1:] != seq[:-1])[0] + 1
-            steps = set(range(max(N - tail, 1), N))
-            for s_ in switches:
-                steps.update(range(max(s_ - around, 1), min(s_ + around, N)))
-            modes = np.unique(seq)
-            base = self.J
-            for k in sorted(steps):
-                for j in modes:
-                    if j == seq[k]:
-                        continue
-                    cand = seq.copy()
-                    cand[k] = j
-                    if self.evaluate(cand) < base - 1e-12:
-                        improved = True
-                if improved or time.perf_counter() > deadline:
-                    break
 
 
 def _sweep_cuts(
@@ -329,13 +226,16 @@ def solve_discrete(
     tighten: bool = True,
     sweeps: int = 2,
     sweep_share: float = 0.6,
+    seeds: list[tuple[np.ndarray, str]] | None = None,
 ) -> DiscreteOptimum:
     """Branch and bound for the global discrete-time optimum of ``system`` (closed cells).
 
     With ``tighten`` (2-D states), the tree runs on the relaxation tightened by
     :func:`tightened_relaxation` for trajectories with J at most the first incumbent's:
     reachable polygons and ``sweeps`` rounds of cell-facet cuts, which stop at
-    ``sweep_share`` of ``time_limit`` (the rest is left to the tree).
+    ``sweep_share`` of ``time_limit`` (the rest is left to the tree). ``seeds`` are
+    ``(controls, provenance)`` pairs (e.g. learned runs' evaluations) that seed the
+    incumbent (:class:`~switched_marl.optimal.incumbent.Incumbents`).
     """
     t0 = time.perf_counter()
     deadline = t0 + time_limit
@@ -343,7 +243,7 @@ def solve_discrete(
     N = s.horizon
     hull = HullRelaxation(s)
     M = hull.n_modes
-    inc = _Incumbent(s)
+    inc = Incumbents(s)
     log: list[str] = []
     lb = np.zeros((N, M))
     ub = np.ones((N, M))
@@ -359,14 +259,17 @@ def solve_discrete(
     root = hull.solve(lb, ub)
     if not root.ok or root.u is None:
         raise RuntimeError(f"{s.id}: the root relaxation failed ({root.status})")
-    inc.from_controls(root.u)
-    inc.from_controls(np.zeros((N, s.control_dim)))
+    inc.from_controls(root.u, source="root relaxation")
+    inc.from_controls(np.zeros((N, s.control_dim)), source="zero control")
     if M <= 4:  # one switch from the start mode to each other mode, every 4 steps
         for j in range(M):
             for ks in range(4, N, 4):
                 if j != seq0:
-                    inc.evaluate(np.array([seq0] * ks + [j] * (N - ks)))
+                    inc.evaluate(np.array([seq0] * ks + [j] * (N - ks)), "one-switch sweep")
+    for u_seed, source in seeds or []:
+        inc.from_controls(np.asarray(u_seed, float).reshape(N, s.control_dim), 5, source)
     inc.local_search(deadline)
+    improve(inc, min(0.1 * time_limit, max(0.0, deadline - time.perf_counter())))
     log.append(f"root bound {root.lower:.10g}, first incumbent {inc.J:.10g}")
     if s.state_dim == 2 and tighten:
         # bound tightening: per-step, per-mode reachable polygons of the trajectories with
@@ -452,6 +355,7 @@ def solve_discrete(
         if verbose and nodes % 100 == 0:
             print(f"{s.id}: {nodes} nodes, bound {bound:.8g}, incumbent {inc.J:.8g}")
     inc.local_search(deadline + 5.0)
+    improve(inc, 5.0)
     open_min = heap[0][0] if heap else np.inf
     global_lower = min(inc.J, pruned_min, open_min, failed_min)
     if inc.best is None or inc.seq is None:
@@ -484,29 +388,5 @@ def solve_discrete(
         log=log,
         J_lower_box=box_lower,
         exit_cost=float(exit_cost),
-    )
-
-
-def interior_solution(
-    system: SwitchedSystem, sequence: np.ndarray, margins: tuple[float, ...] = (1e-7, 1e-6, 1e-5)
-) -> tuple[dict, float]:
-    """Controls for ``sequence`` whose rollout stays strictly inside the intended cells.
-
-    Re-solves the sequence QP with cells shrunk by each margin in turn until the
-    simulator's rollout (the env's exact semantics) visits exactly the intended regions.
-    Returns the rollout dict and the margin used.
-    """
-    qp = SequenceQP(system)
-    modes = modes_of(system)
-    want = np.array([modes[i].region for i in sequence])
-    for margin in margins:
-        res = qp.solve(sequence, margin=margin)
-        if not res.ok or res.u is None:
-            continue
-        roll = system.rollout(res.u)
-        if np.array_equal(roll["region"], want):
-            return roll, margin
-    raise RuntimeError(
-        f"{system.id}: no interior solution follows the optimal mode sequence "
-        f"(margins tried: {margins})"
+        source=inc.source,
     )

@@ -1,7 +1,9 @@
-"""Compute, store and replay the reference optimum of a catalogue card.
+"""Compute, store and replay the reference optimum of a card (catalogue id or path).
 
 The card's ``[reference]`` table is rewritten in place (the rest of the file is untouched);
-the optimal trajectory goes to ``envs/reference/<ID>.npz`` (``u``, ``x``, ``region``).
+the optimal trajectory goes to ``reference/<ID>.npz`` beside the card (``u``, ``x``,
+``region``): ``envs/reference/<ID>.npz`` for the catalogue, the same layout for a user's
+card anywhere.
 """
 
 from __future__ import annotations
@@ -20,11 +22,13 @@ except ModuleNotFoundError:  # Python 3.10
 import numpy as np
 import tomli_w
 
-from switched_marl.catalogue import card_path, data_dir, load_system
+from switched_marl.catalogue import load_system
 from switched_marl.optimal.qp import search_box, solver_version
 from switched_marl.optimal.search import interior_solution, runs, solve_discrete
+from switched_marl.systems import SwitchedSystem, load_card
 
 __all__ = [
+    "as_card",
     "compute_reference",
     "domain_text",
     "load_trajectory",
@@ -70,29 +74,73 @@ def domain_text(exit_cost: float, J_upper: float, lo: np.ndarray, hi: np.ndarray
     )
 
 
-def load_trajectory(env_id: str) -> dict[str, np.ndarray]:
+def as_card(env: str | Path | SwitchedSystem) -> SwitchedSystem:
+    """A catalogue id, a path to a card (``*.toml``) or a loaded system, as a system."""
+    if isinstance(env, SwitchedSystem):
+        return env
+    if isinstance(env, Path) or str(env).endswith(".toml"):
+        path = Path(env)
+        if not path.is_file():
+            raise FileNotFoundError(f"card {path}: no such file")
+        return load_card(path)
+    return load_system(str(env))
+
+
+def load_trajectory(env: str | Path | SwitchedSystem) -> dict[str, np.ndarray]:
     """The stored optimal trajectory (``u`` (N, m), ``x`` (N+1, n), ``region`` (N,))."""
-    system = load_system(env_id)
+    system = as_card(env)
     rel = system.reference.get("trajectory")
     if not rel:
-        raise KeyError(f"{env_id}: the card has no reference trajectory (status pending?)")
-    with np.load(data_dir("envs") / rel) as f:
+        raise KeyError(f"{system.id}: the card has no reference trajectory (status pending?)")
+    with np.load(Path(system.card_path).parent / rel) as f:
         return {k: f[k] for k in f.files}
 
 
-def replay_controls(env_id: str) -> float:
+def replay_controls(env: str | Path | SwitchedSystem) -> float:
     """J of the stored optimal controls replayed through the simulator (``rollout``)."""
-    system = load_system(env_id)
-    return float(system.rollout(load_trajectory(env_id)["u"])["J"])
+    system = as_card(env)
+    return float(system.rollout(load_trajectory(system)["u"])["J"])
 
 
 def compute_reference(
-    env_id: str, time_limit: float = 60.0, rel_tol: float = 1e-6
+    env: str | Path | SwitchedSystem,
+    time_limit: float = 60.0,
+    rel_tol: float = 1e-6,
+    miqp_time_limit: float = 0.0,
+    seeds: list[tuple[np.ndarray, str]] | None = None,
 ) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
-    """Solve ``env_id`` and return (reference table, trajectory arrays)."""
-    system = load_system(env_id)
+    """Solve the card ``env`` (id, path or system); return (reference table, trajectory).
+
+    The branch and bound runs first (``time_limit`` s, incumbent seeded by ``seeds``); if it
+    does not certify and ``miqp_time_limit`` > 0, SCIP's MIQP
+    (:func:`~switched_marl.optimal.miqp.solve_miqp`) runs from its incumbent. Both lower
+    bounds are certified, so the larger holds; the better sequence is kept.
+    """
+    system = as_card(env)
+    env_id = system.id
     t0 = time.perf_counter()
-    opt = solve_discrete(system, rel_tol=rel_tol, time_limit=time_limit)
+    opt = solve_discrete(system, rel_tol=rel_tol, time_limit=time_limit, seeds=seeds)
+    certified_by = "branch and bound" if opt.status == "optimal" else "none"
+    solver = solver_version()
+    if opt.status != "optimal" and miqp_time_limit > 0.0:
+        from switched_marl.optimal.miqp import scip_version, solve_miqp
+
+        mi = solve_miqp(system, time_limit=miqp_time_limit, rel_tol=rel_tol, start=opt.sequence)
+        solver += "; " + scip_version()
+        opt.log.append(
+            f"SCIP MIQP: {mi.scip_status}, lower {mi.J_lower:.10g}, upper {mi.J_upper:.10g}, "
+            f"{mi.nodes} nodes, {mi.seconds:.1f} s"
+        )
+        if mi.sequence is not None and mi.u is not None and mi.J_upper < opt.J_upper:
+            opt.J_upper, opt.sequence, opt.source = mi.J_upper, mi.sequence, "SCIP MIQP"
+            opt.u, opt.x = mi.u, mi.x
+        tol = rel_tol * max(1.0, abs(opt.J_upper))
+        bounds = (("branch and bound", opt.J_lower), ("SCIP MIQP", mi.J_lower))
+        by = [name for name, lb in bounds if lb >= opt.J_upper - tol]
+        opt.J_lower = max(opt.J_lower, mi.J_lower)
+        opt.J_lower_box = max(opt.J_lower_box, mi.J_lower)
+        if by:
+            opt.status, certified_by = "optimal", " and ".join(by)
     roll, margin = interior_solution(system, opt.sequence)
     seconds = time.perf_counter() - t0
     names = [system.region_names[q] for q in roll["region"]]
@@ -115,7 +163,10 @@ def compute_reference(
         "switching_times": [round(float(k) * system.dt, 12) for k in switch_steps],
         "method": METHOD + "; " + domain_text(opt.exit_cost, opt.J_upper, box_lo, box_hi),
         "tolerance": rel_tol,
-        "solver": solver_version(),
+        "solver": solver,
+        "certified_by": certified_by,
+        "incumbent_source": opt.source,
+        "time_limit": float(time_limit + miqp_time_limit),
         "nodes": opt.nodes,
         "seconds": round(seconds, 2),
         "date": datetime.date.today().isoformat(),
@@ -152,10 +203,13 @@ def compute_reference(
 _REF_RE = re.compile(r"^\[reference\]\n.*?(?=^\[(?!reference)|\Z)", re.S | re.M)
 
 
-def write_reference(env_id: str, ref: dict[str, Any], arrays: dict[str, np.ndarray]) -> Path:
-    """Replace the card's ``[reference]`` table and write the trajectory file."""
-    path = card_path(env_id)
-    out = data_dir("envs") / ref["trajectory"]
+def write_reference(
+    env: str | Path | SwitchedSystem, ref: dict[str, Any], arrays: dict[str, np.ndarray]
+) -> Path:
+    """Replace the card's ``[reference]`` table and write the trajectory file beside it."""
+    system = as_card(env)
+    env_id, path = system.id, Path(system.card_path)
+    out = path.parent / ref["trajectory"]
     out.parent.mkdir(parents=True, exist_ok=True)
     np.savez_compressed(out, **arrays)
     text = path.read_text(encoding="utf-8")
