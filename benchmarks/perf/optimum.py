@@ -1,10 +1,13 @@
 """Time the reference-optimum computation per catalogue system.
 
-    python benchmarks/perf/optimum.py [--time-limit S] [--write] [--merge] [ENV_ID ...]
+    python benchmarks/perf/optimum.py [--time-limit S] [--miqp-time-limit S] [--write]
+        [--merge] [--out FILE] [ENV_ID_OR_CARD_PATH ...]
 
-Writes ``benchmarks/results/perf/optimum.md`` (J*, lower bound, J_zero, status, seconds);
-``--write`` also stores the results in the cards' ``[reference]`` tables. ``--merge`` keeps
-the rows of the systems not rerun from the existing file (marked as such).
+Writes ``benchmarks/results/perf/optimum.md`` (per card: J*, lower bound, status, seconds,
+the method that certified it, the incumbent's provenance); ``--write`` also stores the
+results in the cards' ``[reference]`` tables. ``--merge`` keeps the rows of the systems not
+rerun from the existing file (marked as such). ``--miqp-time-limit`` gives SCIP's MIQP that
+budget on every card the branch and bound leaves uncertified.
 """
 
 from __future__ import annotations
@@ -16,10 +19,11 @@ import sys
 import time
 from pathlib import Path
 
-from switched_marl.catalogue import env_ids, load_system
+from switched_marl.catalogue import env_ids
 from switched_marl.optimal.dp import grid_dp_1d
+from switched_marl.optimal.miqp import scip_version
 from switched_marl.optimal.qp import solver_version
-from switched_marl.optimal.store import compute_reference, write_reference
+from switched_marl.optimal.store import as_card, compute_reference, write_reference
 
 OUT = Path(__file__).resolve().parents[1] / "results" / "perf" / "optimum.md"
 
@@ -31,6 +35,10 @@ def main() -> None:
     parser.add_argument(
         "--grid-time-limit", type=float, default=60.0, help="budget per GRID-k card (s)"
     )
+    parser.add_argument(
+        "--miqp-time-limit", type=float, default=0.0, help="SCIP budget per uncertified card (s)"
+    )
+    parser.add_argument("--out", type=Path, default=OUT, help="the table (markdown)")
     parser.add_argument("--write", action="store_true")
     parser.add_argument(
         "--merge", action="store_true", help="keep the existing rows of systems not rerun"
@@ -38,15 +46,18 @@ def main() -> None:
     args = parser.parse_args()
     rows = []
     run_ids = args.env_ids or env_ids()
-    for env_id in run_ids:
+    for i, env in enumerate(run_ids):
+        system = as_card(env)
+        env_id = run_ids[i] = system.id
         limit = args.grid_time_limit if env_id.startswith("GRID-") else args.time_limit
         t0 = time.perf_counter()
-        ref, arrays = compute_reference(env_id, time_limit=limit)
+        ref, arrays = compute_reference(
+            system, time_limit=limit, miqp_time_limit=args.miqp_time_limit
+        )
         seconds = time.perf_counter() - t0
         if args.write:
-            write_reference(env_id, ref, arrays)
+            write_reference(system, ref, arrays)
         dp = ""
-        system = load_system(env_id)
         if system.state_dim == 1:
             xs = arrays["x"][:, 0]
             j_dp = grid_dp_1d(system, float(xs.min()) - 1.0, float(xs.max()) + 1.0)
@@ -56,7 +67,8 @@ def main() -> None:
             f"| {env_id} | {ref['J_star']:.10g} | {ref['lower_bound']:.10g} | "
             f"{ref['lower_bound_in_box']:.10g} | {ref['box_exit_bound']:.6g} | "
             f"{'' if cont is None else f'{cont:.6f}'} | {ref['J_zero']:.8g} | "
-            f"{ref['status']} | {ref['nodes']} | {limit:.0f} | {seconds:.1f} | {dp} |"
+            f"{ref['status']} | {ref['certified_by']} | {ref['incumbent_source']} | "
+            f"{ref['nodes']} | {ref['time_limit']:.0f} | {seconds:.1f} | {dp} |"
         )
         print(rows[-1], flush=True)
     head = [
@@ -65,7 +77,7 @@ def main() -> None:
         f"Machine: {platform.machine()} {platform.processor() or 'cpu'}, "
         f"{os.cpu_count()} cores (shared; load average at the end "
         f"{', '.join(f'{v:.1f}' for v in os.getloadavg())}), Python "
-        f"{platform.python_version()}, {solver_version()}.",
+        f"{platform.python_version()}, {solver_version()}; {scip_version()}.",
         "",
         f"Command: `python benchmarks/perf/optimum.py {' '.join(sys.argv[1:])}`",
         "",
@@ -75,13 +87,14 @@ def main() -> None:
         "`upper_bound` rows give the best trajectory found.",
         "",
         "| env | J* (discrete) | certified lower bound | lower bound in box | box exit bound "
-        "| J* continuous | J_zero | status | B&B nodes | budget s | seconds "
-        "| grid DP cross-check (rel.) |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| J* continuous | J_zero | status | certified by | best incumbent from | B&B nodes "
+        "| budget s | seconds | grid DP cross-check (rel.) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
-    if args.merge and OUT.exists():
+    out = Path(args.out)
+    if args.merge and out.exists():
         old = {}
-        for line in OUT.read_text(encoding="utf-8").splitlines():
+        for line in out.read_text(encoding="utf-8").splitlines():
             cells = line.split("|")
             if len(cells) > 2 and cells[1].strip() in env_ids():
                 old[cells[1].strip()] = line
@@ -94,9 +107,9 @@ def main() -> None:
                 "Rows kept from the previous file (earlier code and command, see its git "
                 f"history): {', '.join(kept)}.",
             ]
-    OUT.parent.mkdir(parents=True, exist_ok=True)
-    OUT.write_text("\n".join(head + rows) + "\n", encoding="utf-8")
-    print(f"wrote {OUT}")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text("\n".join(head + rows) + "\n", encoding="utf-8")
+    print(f"wrote {out}")
 
 
 if __name__ == "__main__":

@@ -1,4 +1,10 @@
-"""``switched-marl optimal ENV_ID [--recompute] [--out DIR]``: show (or recompute) J*."""
+"""``switched-marl optimal CARD [--recompute | --write] [--time-limit S]``: show or compute J*.
+
+``CARD`` is a catalogue id (``FO-v0``) or the path of a card (``my/MY-v0.toml``). ``--write``
+computes the reference and stores it: the card's ``[reference]`` table is rewritten and the
+trajectory goes to ``reference/<ID>.npz`` beside the card (the catalogue's layout, for any
+card).
+"""
 
 from __future__ import annotations
 
@@ -8,31 +14,86 @@ from pathlib import Path
 __all__ = ["add_optimal_parser", "run_optimal"]
 
 
+def _positive(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected seconds, got {text!r}") from None
+    if not value > 0.0 or value != value or value == float("inf"):
+        raise argparse.ArgumentTypeError(f"expected a positive finite number, got {text!r}")
+    return value
+
+
+def _nonnegative(text: str) -> float:
+    if text.strip() in ("0", "0.0"):
+        return 0.0
+    return _positive(text)
+
+
 def add_optimal_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     """Register the ``optimal`` sub-command."""
     p = subparsers.add_parser("optimal", help="print the reference optimum of an env and plot it")
-    p.add_argument("env_id", help="catalogue id, e.g. FO-v0")
+    p.add_argument("env_id", metavar="CARD", help="catalogue id (FO-v0) or a card's path (.toml)")
     p.add_argument("--recompute", action="store_true", help="recompute and compare with the card")
-    p.add_argument("--time-limit", type=float, default=60.0, help="search budget in seconds")
+    p.add_argument(
+        "--write", action="store_true", help="recompute and store the reference in the card"
+    )
+    p.add_argument(
+        "--time-limit", type=_positive, default=60.0, help="branch-and-bound budget in seconds"
+    )
+    p.add_argument(
+        "--miqp-time-limit",
+        type=_nonnegative,
+        default=0.0,
+        help="SCIP MIQP budget in seconds when the branch and bound does not certify (0: off)",
+    )
     p.add_argument("--out", type=Path, default=Path("."), help="folder for the plot")
     p.set_defaults(func=run_optimal)
     return p
 
 
+def _show(ref: dict) -> None:
+    """Print what the reference table says is known."""
+    if ref["status"] == "optimal":
+        print(f"  J* = {ref['J_star']:.10g}  [status: optimal, rel. gap {ref['tolerance']:g}]")
+    else:
+        print(f"  J = {ref['J_star']:.10g}  [status: {ref['status']}: an UPPER BOUND on J*]")
+        print(f"  certified lower bound: {ref['lower_bound']:.10g}")
+    if "certified_by" in ref:
+        print(f"  certified by: {ref['certified_by']}; solver: {ref['solver']}")
+    if ref.get("incumbent_source"):
+        print(f"  best trajectory from: {ref['incumbent_source']}")
+    if "seconds" in ref:
+        budget = f" of a {ref['time_limit']:g} s budget" if "time_limit" in ref else ""
+        print(f"  computed in {ref['seconds']:g} s{budget} on {ref.get('date', '?')}")
+
+
 def run_optimal(args: argparse.Namespace) -> int:
     """Print J*, status, mode sequence and switching times; write the plot; 0 on success."""
-    from switched_marl.catalogue import load_system
     from switched_marl.optimal.plot import plot_optimum
-    from switched_marl.optimal.store import compute_reference, load_trajectory
+    from switched_marl.optimal.store import (
+        as_card,
+        compute_reference,
+        load_trajectory,
+        write_reference,
+    )
 
-    system = load_system(args.env_id)
+    try:
+        system = as_card(args.env_id)
+    except (KeyError, FileNotFoundError) as exc:
+        print(f"error: {exc.args[0] if exc.args else exc}")
+        return 1
+    name = system.id
     ref = system.reference
-    if ref.get("status", "pending") == "pending" and not args.recompute:
-        print(f"{args.env_id}: no reference optimum stored yet (use --recompute)")
+    compute = args.recompute or args.write
+    if ref.get("status", "pending") == "pending" and not compute:
+        print(f"{name}: no reference optimum stored yet (use --write)")
         return 1
     rc = 0
-    if args.recompute:
-        new, arrays = compute_reference(args.env_id, time_limit=args.time_limit)
+    if compute:
+        new, arrays = compute_reference(
+            system, time_limit=args.time_limit, miqp_time_limit=args.miqp_time_limit
+        )
         if ref.get("J_star") is not None:
             rel = abs(new["J_star"] - ref["J_star"]) / abs(ref["J_star"])
             same = rel <= 1e-6 and new["status"] == ref["status"]
@@ -41,15 +102,16 @@ def run_optimal(args: argparse.Namespace) -> int:
                 f"{ref['J_star']:.10g} ({ref['status']}): rel. diff {rel:.2e} "
                 f"{'OK' if same else 'DIFFERS'}"
             )
-            rc = 0 if same else 2
+            rc = 0 if same or args.write else 2
+        if args.write:
+            path = write_reference(system, new, arrays)
+            print(f"  wrote the reference to {path} and {path.parent / new['trajectory']}")
         ref, u, x = new, arrays["u"], arrays["x"]
     else:
-        traj = load_trajectory(args.env_id)
+        traj = load_trajectory(system)
         u, x = traj["u"], traj["x"]
-    label = "J*" if ref["status"] == "optimal" else "J (best found, UPPER BOUND)"
-    print(f"{args.env_id}: {label} = {ref['J_star']:.10g}  [status: {ref['status']}]")
-    if "lower_bound" in ref:
-        print(f"  certified lower bound: {ref['lower_bound']:.10g}")
+    print(f"{name}:")
+    _show(ref)
     if "J_star_continuous" in ref:
         print(
             f"  continuous-time J* = {ref['J_star_continuous']:.10g}, "
@@ -58,7 +120,7 @@ def run_optimal(args: argparse.Namespace) -> int:
     print(f"  J_zero = {ref['J_zero']:.10g}")
     print("  mode sequence: " + ", ".join(f"{r} x{n}" for r, n in ref["mode_sequence"]))
     print(f"  switching times: {ref['switching_times']}")
-    path = plot_optimum(system, u, x, Path(args.out) / f"{args.env_id}-optimum.png")
+    path = plot_optimum(system, u, x, Path(args.out) / f"{name}-optimum.png")
     print(f"  plot: {path}")
     return rc
 

@@ -184,18 +184,23 @@ class Incumbents:
                     improved = True
                     break
 
-    def perturb(self, deadline: float, rng: np.random.Generator, tries: int = 50) -> None:
-        """Shift every switch of the incumbent by a random amount (up to 10 steps)."""
-        for _ in range(tries):
+    def perturb(self, deadline: float, rng: np.random.Generator, tries: int = 60) -> None:
+        """Shift every switch of the incumbent at once, each by a random amount.
+
+        Single-switch moves stall where switches must move together; the amounts are
+        drawn up to 1, 2, 4 and 10 steps in turn.
+        """
+        for t in range(tries):
             if self.seq is None or time.perf_counter() > deadline:
                 return
             seq = self.seq
             switches = np.nonzero(seq[1:] != seq[:-1])[0] + 1
             if len(switches) == 0:
                 return
+            reach = (1, 2, 4, 10)[t % 4]
             c = seq.copy()
             for s_ in switches:
-                d = int(rng.integers(-10, 11))
+                d = int(rng.integers(-reach, reach + 1))
                 a, b = sorted((max(int(s_), 1), max(int(s_) + d, 1)))
                 c[a:b] = seq[s_ - 1] if d > 0 else seq[s_]
             self.evaluate(c, "random perturbation")

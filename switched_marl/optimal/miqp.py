@@ -11,6 +11,8 @@ same model as :class:`~switched_marl.optimal.qp.HullRelaxation`, whose relaxatio
 perspective one). The stage cost is ``dt/2 (x_k' Q x_k + u_k' R u_k)`` on the sums when every
 mode has the same weights, else ``dt/2 sum_i (x^i' Q_i x^i + u^i' R_i u^i)`` on the copies
 (equal for integral binaries, since inactive copies are 0); epigraph variables carry it.
+(Per-copy costs with shared weights, which SCIP's perspective handler could strengthen,
+were measured slower on 30-step MR, NEW, YOYO and COULOMB instances.)
 
 SCIP's branch and cut (its own relaxations, cuts, heuristics and presolve) is independent
 of the custom search in :mod:`~switched_marl.optimal.search`; only the fixed-sequence QP

@@ -75,6 +75,9 @@ class DiscreteOptimum:
     J_lower_box: float = np.nan
     #: where the best sequence came from (:attr:`Incumbents.source`)
     source: str = ""
+    #: (polygons, excluded step-mode pairs, J_max) of the tightened relaxation, if any:
+    #: valid for the trajectories with J <= J_max (for the MIQP's tightened model)
+    tightening: tuple | None = None
     #: lower bound on J of every trajectory leaving the search box (:func:`box_exit_cost`)
     exit_cost: float = np.nan
 
@@ -271,6 +274,7 @@ def solve_discrete(
     inc.local_search(deadline)
     improve(inc, min(0.1 * time_limit, max(0.0, deadline - time.perf_counter())))
     log.append(f"root bound {root.lower:.10g}, first incumbent {inc.J:.10g}")
+    tightening = None
     if s.state_dim == 2 and tighten:
         # bound tightening: per-step, per-mode reachable polygons of the trajectories with
         # J <= incumbent (the others cannot improve on it; the final lower bound is
@@ -285,9 +289,10 @@ def solve_discrete(
             if res.lam is not None:
                 inc.evaluate(res.lam.argmax(axis=1))
 
-        _reach, t_hull, t_root, t_ub = tightened_relaxation(
+        tight_cap = inc.J * (1.0 + 1e-9)
+        t_reach, t_hull, t_root, t_ub = tightened_relaxation(
             s,
-            inc.J * (1.0 + 1e-9),
+            tight_cap,
             lb,
             ub.copy(),
             used=used,
@@ -298,6 +303,7 @@ def solve_discrete(
         )
         if t_hull is not None and t_root is not None:
             hull, root, ub = t_hull, t_root, t_ub
+            tightening = (t_reach, t_ub <= 0.0, tight_cap)
     heap: list = [(root.lower, 0, lb, ub, root)]
     counter, nodes = 1, 0
     global_lower = root.lower
@@ -354,8 +360,9 @@ def solve_discrete(
                 heapq.heappush(heap, (child.lower, counter, l2, u2, child))
         if verbose and nodes % 100 == 0:
             print(f"{s.id}: {nodes} nodes, bound {bound:.8g}, incumbent {inc.J:.8g}")
-    inc.local_search(deadline + 5.0)
-    improve(inc, 5.0)
+    # the final polish gets a share of the budget (past the deadline: time_limit is honoured
+    # up to this and the solves in flight)
+    improve(inc, max(1.0, 0.05 * time_limit))
     open_min = heap[0][0] if heap else np.inf
     global_lower = min(inc.J, pruned_min, open_min, failed_min)
     if inc.best is None or inc.seq is None:
@@ -389,4 +396,5 @@ def solve_discrete(
         J_lower_box=box_lower,
         exit_cost=float(exit_cost),
         source=inc.source,
+        tightening=tightening,
     )

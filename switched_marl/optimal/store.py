@@ -118,6 +118,12 @@ def compute_reference(
     """
     system = as_card(env)
     env_id = system.id
+    seeds = list(seeds or [])
+    try:  # the stored reference seeds the incumbent: a recomputation never ends worse
+        stored = load_trajectory(system)["u"]
+        seeds.append((stored, f"stored reference of {system.reference.get('date', '?')}"))
+    except (KeyError, FileNotFoundError, ValueError):
+        pass
     t0 = time.perf_counter()
     opt = solve_discrete(system, rel_tol=rel_tol, time_limit=time_limit, seeds=seeds)
     certified_by = "branch and bound" if opt.status == "optimal" else "none"
@@ -125,7 +131,16 @@ def compute_reference(
     if opt.status != "optimal" and miqp_time_limit > 0.0:
         from switched_marl.optimal.miqp import scip_version, solve_miqp
 
-        mi = solve_miqp(system, time_limit=miqp_time_limit, rel_tol=rel_tol, start=opt.sequence)
+        reach, exclude, J_max = opt.tightening or (None, None, np.inf)
+        mi = solve_miqp(
+            system,
+            time_limit=miqp_time_limit,
+            rel_tol=rel_tol,
+            start=opt.sequence,
+            reach=reach,
+            exclude=exclude,
+            J_max=J_max,
+        )
         solver += "; " + scip_version()
         opt.log.append(
             f"SCIP MIQP: {mi.scip_status}, lower {mi.J_lower:.10g}, upper {mi.J_upper:.10g}, "
