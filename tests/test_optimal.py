@@ -153,6 +153,7 @@ def _brute_force(system) -> dict:
 def test_tiny_system_matches_brute_force(x0: list[float]) -> None:
     """The certified optimum (cut sweeps included) equals the enumerated one, and the cuts
     and tightened polygons keep every sequence's optimum with J <= J_max."""
+    from switched_marl.optimal.miqp import solve_miqp
     from switched_marl.optimal.search import tightened_relaxation
 
     system = _tiny_mr(x0)
@@ -162,6 +163,12 @@ def test_tiny_system_matches_brute_force(x0: list[float]) -> None:
     assert opt.status == "optimal"
     assert opt.J_upper == pytest.approx(best, rel=1e-7)
     assert opt.J_lower <= best * (1 + 1e-9)
+    # the independent MIQP (SCIP) certifies the same optimum
+    mi = solve_miqp(system, time_limit=30.0)
+    assert mi.status == "optimal"
+    assert mi.J_upper == pytest.approx(best, rel=1e-7)
+    assert mi.J_lower <= best * (1 + 1e-9)
+    assert abs(mi.J_upper - opt.J_upper) <= 1e-6 * best
     # bound tightening with a looser cap: every trajectory below the cap survives it
     J_max = 1.3 * best
     N, M = system.horizon, len(system.regions)

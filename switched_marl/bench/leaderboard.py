@@ -336,6 +336,13 @@ def _build(
         j_star = usable_j_star(ref)
         j_stars[env_id] = j_star
         j_zero = float(ref["J_zero"])
+        # --- issue 21 hook: a run below the card's J* is polished and explained in the notes
+        if j_star is not None and not (references and env_id in references):
+            from switched_marl.catalogue import load_system
+            from switched_marl.optimal.incumbent import runs_beating_reference
+
+            notes.extend(runs_beating_reference(load_system(env_id), env_runs, str(store.path)))
+        # --- end of the issue 21 hook
         rows = [
             _algo_row(a, [r for r in env_runs if r.algo == a], j_star, j_zero, scores, reps)
             for a in algo_order

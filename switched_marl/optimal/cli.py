@@ -47,6 +47,15 @@ def add_optimal_parser(subparsers: argparse._SubParsersAction) -> argparse.Argum
         default=0.0,
         help="SCIP MIQP budget in seconds when the branch and bound does not certify (0: off)",
     )
+    p.add_argument(
+        "--seed-store",
+        type=Path,
+        action="append",
+        default=[],
+        metavar="STORE",
+        help="results store (bench.sqlite) whose runs of this card seed the incumbent "
+        "(each run's evaluation controls, polished by the QP); repeatable",
+    )
     p.add_argument("--out", type=Path, default=Path("."), help="folder for the plot")
     p.set_defaults(func=run_optimal)
     return p
@@ -91,8 +100,23 @@ def run_optimal(args: argparse.Namespace) -> int:
         return 1
     rc = 0
     if compute:
+        seeds = []
+        for store_path in args.seed_store:
+            if not Path(store_path).is_file():
+                print(f"error: results store {store_path}: no such file")
+                return 1
+            from switched_marl.bench.store import ResultsStore
+            from switched_marl.optimal.incumbent import run_seeds
+
+            with ResultsStore(store_path) as store:
+                seeds += run_seeds(store.runs(with_curves=False), name)
+        if args.seed_store:
+            print(f"{name}: {len(seeds)} stored runs seed the incumbent")
         new, arrays = compute_reference(
-            system, time_limit=args.time_limit, miqp_time_limit=args.miqp_time_limit
+            system,
+            time_limit=args.time_limit,
+            miqp_time_limit=args.miqp_time_limit,
+            seeds=seeds,
         )
         if ref.get("J_star") is not None:
             rel = abs(new["J_star"] - ref["J_star"]) / abs(ref["J_star"])

@@ -14,7 +14,9 @@ from __future__ import annotations
 
 import itertools
 import time
+from collections.abc import Iterable
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -29,7 +31,9 @@ __all__ = [
     "improve",
     "interior_solution",
     "polish_controls",
+    "run_seeds",
     "runs",
+    "runs_beating_reference",
 ]
 
 
@@ -240,12 +244,13 @@ class BetterIncumbent:
     u: np.ndarray
     mode_sequence: list[list]
 
-    def message(self, card: str) -> str:
+    def message(self, card: str, store: str | None = None) -> str:
         """One line for the user: what beat the card and how to update it."""
+        seed = f" --seed-store {store}" if store else ""
         return (
             f"{card}: {self.provenance} reached J = {self.run_J:.8g} and its polished "
             f"sequence J = {self.J:.8g}, below the card's J* = {self.J_star:.8g}: the card's "
-            f"reference is an upper bound to update (switched-marl optimal {card} --write)"
+            f"reference is an upper bound to update (switched-marl optimal {card} --write{seed})"
         )
 
 
@@ -306,3 +311,74 @@ def interior_solution(
         f"{system.id}: no interior solution follows the optimal mode sequence "
         f"(margins tried: {margins})"
     )
+
+
+def _provenance(record: Any) -> str:
+    """``suite/algo seed S (run id)`` of a results-store record."""
+    return (
+        f"{getattr(record, 'suite', '?')}/{getattr(record, 'algo', '?')} seed "
+        f"{getattr(record, 'seed', '?')} (run {getattr(record, 'id', '?')})"
+    )
+
+
+def run_seeds(records: Iterable[Any], env_id: str) -> list[tuple[np.ndarray, str]]:
+    """``(controls, provenance)`` of every stored run of ``env_id`` with evaluation controls.
+
+    ``records`` are results-store rows (``env_id``, ``status``, ``extra["controls"]``, ...);
+    the pairs seed :func:`~switched_marl.optimal.search.solve_discrete`'s incumbent.
+    """
+    out = []
+    for r in records:
+        controls = (getattr(r, "extra", None) or {}).get("controls")
+        if r.env_id == env_id and r.status == "ok" and controls:
+            out.append((np.asarray(controls, float), _provenance(r)))
+    return out
+
+
+def runs_beating_reference(
+    system: SwitchedSystem,
+    records: Iterable[Any],
+    store: str | None = None,
+    polish_time: float = 5.0,
+) -> list[str]:
+    """One note per run of ``system`` whose evaluation J is below the card's J*.
+
+    The bench's check: such a run is polished (:func:`check_run`) and the note gives the
+    polished J, the provenance and the command that updates the card. Runs above J* cost
+    nothing (no polishing), so a leaderboard can call this on every section. ``store``
+    (the results store's path) goes into the suggested command.
+    """
+    ref = system.reference
+    if ref.get("J_star") is None:
+        return []
+    J_star = float(ref["J_star"])
+    notes = []
+    for r in records:
+        if r.env_id != system.id or r.status != "ok" or r.final_J is None:
+            continue
+        if not float(r.final_J) < J_star * (1.0 - 1e-9):
+            continue
+        controls = (getattr(r, "extra", None) or {}).get("controls")
+        what = _provenance(r)
+        if not controls:
+            notes.append(
+                f"{system.id}: {what} reached J = {float(r.final_J):.8g}, below the card's J* "
+                f"= {J_star:.8g} ({ref.get('status')}); its controls are not stored, so it "
+                "cannot be polished: its gap is negative because the reference is an upper "
+                "bound to recompute (switched-marl optimal "
+                f"{system.id} --write)"
+            )
+            continue
+        u = np.asarray(controls, float)
+        better = check_run(system, u, what, polish_time)
+        if better is not None:
+            notes.append(better.message(system.id, store))
+        else:
+            replay = float(system.rollout(u.reshape(system.horizon, -1))["J"])
+            notes.append(
+                f"{system.id}: {what} reports J = {float(r.final_J):.8g}, below the card's "
+                f"J* = {J_star:.8g}, but its stored controls replay (float64) to J = "
+                f"{replay:.8g} and their polish does not beat J*: the negative gap is the "
+                "run's evaluation error, not a better trajectory"
+            )
+    return notes
