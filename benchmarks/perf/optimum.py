@@ -1,7 +1,7 @@
 """Time the reference-optimum computation per catalogue system.
 
     python benchmarks/perf/optimum.py [--time-limit S] [--miqp-time-limit S] [--write]
-        [--merge] [--out FILE] [ENV_ID_OR_CARD_PATH ...]
+        [--merge] [--out FILE] [--seed-store STORE ...] [ENV_ID_OR_CARD_PATH ...]
 
 Writes ``benchmarks/results/perf/optimum.md`` (per card: J*, lower bound, status, seconds,
 the method that certified it, the incumbent's provenance); ``--write`` also stores the
@@ -19,8 +19,10 @@ import sys
 import time
 from pathlib import Path
 
+from switched_marl.bench.store import ResultsStore
 from switched_marl.catalogue import env_ids
 from switched_marl.optimal.dp import grid_dp_1d
+from switched_marl.optimal.incumbent import run_seeds
 from switched_marl.optimal.miqp import scip_version
 from switched_marl.optimal.qp import solver_version
 from switched_marl.optimal.store import as_card, compute_reference, write_reference
@@ -39,6 +41,13 @@ def main() -> None:
         "--miqp-time-limit", type=float, default=0.0, help="SCIP budget per uncertified card (s)"
     )
     parser.add_argument("--out", type=Path, default=OUT, help="the table (markdown)")
+    parser.add_argument(
+        "--seed-store",
+        type=Path,
+        action="append",
+        default=[],
+        help="results store whose runs' evaluation controls seed the incumbent (repeatable)",
+    )
     parser.add_argument("--write", action="store_true")
     parser.add_argument(
         "--merge", action="store_true", help="keep the existing rows of systems not rerun"
@@ -46,13 +55,18 @@ def main() -> None:
     args = parser.parse_args()
     rows = []
     run_ids = args.env_ids or env_ids()
+    records = []
+    for store_path in args.seed_store:
+        with ResultsStore(store_path) as store:
+            records += store.runs(with_curves=False)
     for i, env in enumerate(run_ids):
         system = as_card(env)
         env_id = run_ids[i] = system.id
         limit = args.grid_time_limit if env_id.startswith("GRID-") else args.time_limit
         t0 = time.perf_counter()
+        seeds = run_seeds(records, env_id)
         ref, arrays = compute_reference(
-            system, time_limit=limit, miqp_time_limit=args.miqp_time_limit
+            system, time_limit=limit, miqp_time_limit=args.miqp_time_limit, seeds=seeds
         )
         seconds = time.perf_counter() - t0
         if args.write:

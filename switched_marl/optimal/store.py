@@ -47,7 +47,18 @@ METHOD = (
     "stage cost capped at that incumbent: g'x_k >= the certified minimum holds for every "
     "such trajectory; pairs whose cell lies beyond a cut are excluded; "
     "switched_marl.optimal.search.tightened_relaxation), so "
-    "lower_bound_in_box = min(tree bound, best J) bounds every trajectory in the box"
+    "lower_bound_in_box = min(tree bound, best J) bounds every trajectory in the box; "
+    "incumbents seeded by the stored reference and stored runs' evaluation controls, "
+    "improved by switch shifts (single and joint random ones), single-step changes and "
+    "run inserts and deletes, each polished by the sequence QP "
+    "(switched_marl.optimal.incumbent)"
+)
+
+MIQP_METHOD = (
+    "; then SCIP's branch and cut on the convex-hull MIQP of the same model "
+    "(switched_marl.optimal.miqp), restricted by the same polygons and exclusions, started "
+    "from the incumbent; its dual bound (min with that incumbent) is certified too, and "
+    "lower_bound is the larger of the two"
 )
 
 
@@ -55,11 +66,12 @@ def domain_text(exit_cost: float, J_upper: float, lo: np.ndarray, hi: np.ndarray
     """The card's statement of the state-domain restriction and whether it is justified."""
     box = ", ".join(f"[{a:g}, {b:g}]" for a, b in zip(lo, hi, strict=True))
     text = (
-        f"states x_1..x_N searched in the box {box} (the card's domain widened by half its "
-        "size per side; the env itself does not bound the state); box_exit_bound is a "
+        f"states x_1..x_N searched in the box {box} (the card's domain widened per side by "
+        "the first of 0.5, 1, 2, 4, 8, 16 times its size whose box_exit_bound exceeds J_zero, "
+        "switched_marl.optimal.model.search_pad; the env itself does not bound the state); box_exit_bound is a "
         "certified lower bound on J of every trajectory that leaves the box (Euler growth "
         "bound |x_k+1| <= f|x_k| + dt*beta over all modes and the bounded controls, and the "
-        "least eigenvalue of the modes' Q; switched_marl.optimal.qp.box_exit_cost), so "
+        "least eigenvalue of the modes' Q; switched_marl.optimal.model.box_exit_cost), so "
         "lower_bound = min(lower_bound_in_box, box_exit_bound) holds for the unrestricted "
         "env problem"
     )
@@ -128,7 +140,10 @@ def compute_reference(
     opt = solve_discrete(system, rel_tol=rel_tol, time_limit=time_limit, seeds=seeds)
     certified_by = "branch and bound" if opt.status == "optimal" else "none"
     solver = solver_version()
+    budget, method = float(time_limit), METHOD
     if opt.status != "optimal" and miqp_time_limit > 0.0:
+        budget += float(miqp_time_limit)
+        method += MIQP_METHOD
         from switched_marl.optimal.miqp import scip_version, solve_miqp
 
         reach, exclude, J_max = opt.tightening or (None, None, np.inf)
@@ -176,12 +191,12 @@ def compute_reference(
         "interior_gap": J_star - opt.J_upper,
         "mode_sequence": seq_runs,
         "switching_times": [round(float(k) * system.dt, 12) for k in switch_steps],
-        "method": METHOD + "; " + domain_text(opt.exit_cost, opt.J_upper, box_lo, box_hi),
+        "method": method + "; " + domain_text(opt.exit_cost, opt.J_upper, box_lo, box_hi),
         "tolerance": rel_tol,
         "solver": solver,
         "certified_by": certified_by,
         "incumbent_source": opt.source,
-        "time_limit": float(time_limit + miqp_time_limit),
+        "time_limit": budget,
         "nodes": opt.nodes,
         "seconds": round(seconds, 2),
         "date": datetime.date.today().isoformat(),
