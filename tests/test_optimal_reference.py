@@ -160,6 +160,10 @@ def test_cli_time_limit_is_honoured_and_bad_input_is_one_line(
         assert "certified lower bound" in capsys.readouterr().out
     assert optimal_main(["optimal", str(tmp_path / "none.toml")]) == 1
     assert "none.toml: no such file" in capsys.readouterr().out
+    bad = tmp_path / "BAD-v0.toml"
+    bad.write_text(path.read_text(encoding="utf-8").replace("dt = 0.01", "dt = -1.0"))
+    assert optimal_main(["optimal", str(bad)]) == 1
+    assert "field 'dt'" in capsys.readouterr().out
     with pytest.raises(SystemExit):
         optimal_main(["optimal", str(path), "--time-limit", "-1"])
     assert "positive finite number" in capsys.readouterr().err

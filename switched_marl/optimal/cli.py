@@ -86,10 +86,11 @@ def run_optimal(args: argparse.Namespace) -> int:
         load_trajectory,
         write_reference,
     )
+    from switched_marl.systems import CardError
 
     try:
         system = as_card(args.env_id)
-    except (KeyError, FileNotFoundError) as exc:
+    except (KeyError, FileNotFoundError, CardError) as exc:
         print(f"error: {exc.args[0] if exc.args else exc}")
         return 1
     name = system.id
