@@ -30,6 +30,31 @@ from switched_marl.optimal.store import as_card, compute_reference, write_refere
 OUT = Path(__file__).resolve().parents[1] / "results" / "perf" / "optimum.md"
 
 
+def compare(cards: list[str], tf: float, limit: float) -> None:
+    """Branch and bound beside SCIP's MIQP on every card cut to horizon ``tf``."""
+    import dataclasses
+
+    from switched_marl.optimal.miqp import solve_miqp
+    from switched_marl.optimal.search import solve_discrete
+
+    print(f"horizon tf = {tf}, budget {limit:g} s each; {solver_version()}; {scip_version()}")
+    print("| card | B&B status | B&B J | B&B LB | B&B s | MIQP status | MIQP J | MIQP LB "
+          "| MIQP s | rel. diff of J |")  # fmt: skip
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    for card in cards:
+        full = as_card(card)
+        system = dataclasses.replace(full, tf=tf, horizon=round(tf / full.dt))
+        bnb = solve_discrete(system, time_limit=limit)
+        mi = solve_miqp(system, time_limit=limit)
+        diff = abs(mi.J_upper - bnb.J_upper) / bnb.J_upper
+        print(
+            f"| {full.id} | {bnb.status} | {bnb.J_upper:.10g} | {bnb.J_lower:.10g} | "
+            f"{bnb.seconds:.1f} | {mi.status} | {mi.J_upper:.10g} | {mi.J_lower:.10g} | "
+            f"{mi.seconds:.1f} | {diff:.1e} |",
+            flush=True,
+        )
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("env_ids", nargs="*")
@@ -52,7 +77,17 @@ def main() -> None:
     parser.add_argument(
         "--merge", action="store_true", help="keep the existing rows of systems not rerun"
     )
+    parser.add_argument(
+        "--compare-tf",
+        type=float,
+        default=None,
+        help="instead: cut every card to this horizon and time the branch and bound beside "
+        "SCIP's MIQP (each with --time-limit), printing one row per card",
+    )
     args = parser.parse_args()
+    if args.compare_tf is not None:
+        compare(args.env_ids or env_ids(), args.compare_tf, args.time_limit)
+        return
     rows = []
     run_ids = args.env_ids or env_ids()
     records = []
