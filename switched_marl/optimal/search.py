@@ -272,7 +272,7 @@ def solve_discrete(
     for u_seed, source in seeds or []:
         inc.from_controls(np.asarray(u_seed, float).reshape(N, s.control_dim), 5, source)
     inc.local_search(deadline)
-    improve(inc, min(0.1 * time_limit, max(0.0, deadline - time.perf_counter())))
+    improve(inc, min(0.05 * time_limit, max(0.0, deadline - time.perf_counter())))
     log.append(f"root bound {root.lower:.10g}, first incumbent {inc.J:.10g}")
     tightening = None
     if s.state_dim == 2 and tighten:
