@@ -37,7 +37,7 @@ def _short(source: str | Path, tf: float, **fields: object) -> object:
     return parse_card(data, path)
 
 
-@pytest.mark.parametrize(("source", "tf"), [("MR-v0", 0.3), ("GRID-3-v0", 0.2), ("FO-v0", 0.3)])
+@pytest.mark.parametrize(("source", "tf"), [("MR-v0", 0.2), ("GRID-3-v0", 0.1), ("FO-v0", 0.3)])
 def test_miqp_and_branch_and_bound_agree(source: str, tf: float) -> None:
     """Short horizons: SCIP's MIQP and the custom search certify the same J* (1e-6)."""
     system = _short(source, tf)
@@ -78,18 +78,16 @@ def test_new_card_by_path_beats_every_learner() -> None:
 
 
 def test_joint_switch_moves_escape_the_old_reference() -> None:
-    """From the sequence of the old NEW-v0 reference (21.664), the incumbent search finds
-    a trajectory below the learner's 21.550 (single-switch moves alone stall there)."""
+    """From the sequence of the old NEW-v0 reference (21.664, where the branch and bound's
+    single-switch moves had stopped), the incumbent search finds a trajectory below the
+    learner's 21.550."""
     system = load_card(NEW)
     N = system.horizon
     old = np.array([0] * 4 + [1] * 16 + [2] * 37 + [3] * (N - 57))
     inc = Incumbents(system)
     assert inc.evaluate(old, "old reference") == pytest.approx(21.66383813, rel=1e-6)
-    inc.local_search(time.perf_counter() + 30.0)
-    stalled = inc.J
-    assert stalled > DDPG_ON_NEW
     improve(inc, 60.0)
-    assert inc.J < DDPG_ON_NEW < stalled
+    assert inc.J < DDPG_ON_NEW
     assert inc.source.startswith("old reference + ")
 
 

@@ -30,6 +30,42 @@ from switched_marl.optimal.store import as_card, compute_reference, write_refere
 OUT = Path(__file__).resolve().parents[1] / "results" / "perf" / "optimum.md"
 
 
+def before_after(cards: list[str], commit: str) -> None:
+    """One row per card: its ``[reference]`` at git ``commit`` and now (no solving)."""
+    import subprocess
+
+    try:
+        import tomllib
+    except ModuleNotFoundError:  # Python 3.10
+        import tomli as tomllib
+
+    print(
+        "| card | J before | LB before | status before | J after | LB after | gap after "
+        "| status after | certified by | best incumbent from | seconds (budget) |"
+    )
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    for card in cards:
+        system = as_card(card)
+        a = system.reference
+        path = Path(system.card_path).resolve()
+        rel = path.relative_to(Path(__file__).resolve().parents[2])
+        old = subprocess.run(
+            ["git", "show", f"{commit}:{rel.as_posix()}"], capture_output=True, text=True
+        )
+        b = tomllib.loads(old.stdout).get("reference", {}) if old.returncode == 0 else {}
+        gap = (a["J_star"] - a["lower_bound"]) / a["J_star"]
+
+        def g(ref: dict, key: str) -> str:
+            return f"{ref[key]:.10g}" if key in ref else "-"
+
+        print(
+            f"| {system.id} | {g(b, 'J_star')} | {g(b, 'lower_bound')} | "
+            f"{b.get('status', '-')} | {a['J_star']:.10g} | {a['lower_bound']:.10g} | "
+            f"{gap:.2e} | {a['status']} | {a.get('certified_by', '-')} | "
+            f"{a.get('incumbent_source', '-')} | {a['seconds']:g} ({a.get('time_limit', 0):g}) |"
+        )
+
+
 def compare(cards: list[str], tf: float, limit: float) -> None:
     """Branch and bound beside SCIP's MIQP on every card cut to horizon ``tf``."""
     import dataclasses
@@ -84,7 +120,16 @@ def main() -> None:
         help="instead: cut every card to this horizon and time the branch and bound beside "
         "SCIP's MIQP (each with --time-limit), printing one row per card",
     )
+    parser.add_argument(
+        "--before-after",
+        metavar="COMMIT",
+        default=None,
+        help="instead: print the cards' references at git COMMIT beside the current ones",
+    )
     args = parser.parse_args()
+    if args.before_after is not None:
+        before_after(args.env_ids or env_ids(), args.before_after)
+        return
     if args.compare_tf is not None:
         compare(args.env_ids or env_ids(), args.compare_tf, args.time_limit)
         return
