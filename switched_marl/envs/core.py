@@ -14,7 +14,7 @@ Two rules shared by every adapter (the TorchRL env included) also live here:
 - **Bounded observations** (:func:`observation_bounds`): t in [0, tf] and every state
   coordinate in [-R, R], where R bounds ``|x_k|_2`` for k <= N from any start state of norm
   at most r0 under any controls in bounds (the Euler growth bound of
-  :func:`switched_marl.optimal.qp.euler_growth`). r0 is the largest norm of the card's
+  :func:`switched_marl.optimal.model.euler_growth`). r0 is the largest norm of the card's
   domain box corners, its x0, its ``x0_distribution`` corners and a given ``x0``; a start
   state of larger norm is refused with a ``ValueError``, so the state never leaves the box.
 """
@@ -69,7 +69,7 @@ def observation_bounds(system: SwitchedSystem, x0: Any = None) -> tuple[np.ndarr
     ``|x_N| <= f^N r0 + dt beta sum_{j<N} f^j`` with ``(f, beta)`` the Euler growth bound;
     the bound is rounded up (relative 1e-6), so float32 observations stay inside.
     """
-    from switched_marl.optimal.qp import euler_growth
+    from switched_marl.optimal.model import euler_growth
 
     f, beta = euler_growth(system)
     r = start_radius(system, x0)
