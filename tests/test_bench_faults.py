@@ -28,8 +28,9 @@ ENV = {**os.environ, "PYTHONPATH": os.pathsep.join([str(REPO / "tests"), str(REP
 
 
 def hang_or_run(spec: RunSpec) -> RunOutcome:
-    """``overrides.hang``: write this worker's pid to ``overrides.pidfile`` and hang."""
-    if spec.overrides.get("hang"):
+    """``overrides.hang`` (true, or the env id to hang on): write this worker's pid to
+    ``overrides.pidfile`` and hang."""
+    if spec.overrides.get("hang") in (True, spec.env_id):
         Path(spec.overrides["pidfile"]).write_text(str(os.getpid()))
         time.sleep(3600)
     return fixture_execute(spec)
@@ -58,8 +59,9 @@ def _alive(pid: int) -> bool:
 def test_a_hung_run_times_out_its_worker_is_ended_and_the_suite_goes_on(tmp_path: Path) -> None:
     pidfile = tmp_path / "hung.pid"
     body = (
-        'envs = ["FO-v0"]\nalgorithms = ["alpha", "ddpg"]\nseeds = 2\nepisodes = 10\n'
-        f'eval_every = 5\n[algorithm.alpha]\noverrides = {{ hang = true, pidfile = "{pidfile}" }}\n'
+        'envs = ["FO-v0", "MR-v0"]\nalgorithms = ["alpha", "ddpg"]\nseeds = 1\nepisodes = 10\n'
+        "eval_every = 5\n[algorithm.alpha]\n"
+        f'overrides = {{ hang = "FO-v0", pidfile = "{pidfile}" }}\n'
     )
     suite = load_suite(write_suite(tmp_path, "hang", body), algorithms=FAKE_ALGOS)
     start = time.monotonic()
@@ -71,21 +73,20 @@ def test_a_hung_run_times_out_its_worker_is_ended_and_the_suite_goes_on(tmp_path
             workers=1,  # before: the one worker hung for ever, nothing else ran
             progress=False,
             fresh_process_per_run=False,
-            timeout_s=1.5,
+            timeout_s=8,  # the runs after the hung one start a fresh worker (imports) in it
         )
-        rows = {(r.algo, r.seed): r for r in store.runs()}
-    assert time.monotonic() - start < 60
-    assert (report.ok, report.failed) == (2, 2)
+        rows = {(r.env_id, r.algo): r for r in store.runs()}
+    assert time.monotonic() - start < 90
+    assert (report.ok, report.failed) == (3, 1), report.failures
     assert {k: (r.status, r.reason) for k, r in rows.items()} == {
-        ("alpha", 0): ("failed", "timeout"),
-        ("alpha", 1): ("failed", "timeout"),
-        ("ddpg", 0): ("ok", ""),
-        ("ddpg", 1): ("ok", ""),
+        ("FO-v0", "alpha"): ("failed", "timeout"),
+        ("FO-v0", "ddpg"): ("ok", ""),
+        ("MR-v0", "alpha"): ("ok", ""),
+        ("MR-v0", "ddpg"): ("ok", ""),
     }
-    assert (
-        "timeout of 1.5 s" in rows["alpha", 0].message and "--timeout" in rows["alpha", 0].message
-    )
-    assert rows["alpha", 0].final_J is None
+    hung = rows["FO-v0", "alpha"]
+    assert "timeout of 8 s" in hung.message and "--timeout" in hung.message
+    assert hung.final_J is None
     assert not _alive(int(pidfile.read_text()))  # its worker was ended
 
 
