@@ -39,9 +39,9 @@ def test_replay_in_every_adapter(env_id: str) -> None:
     returns = dict.fromkeys(aec.possible_agents, 0.0)
     k = 0
     for agent in aec.agent_iter():
-        _, reward, _, trunc, _ = aec.last()
+        _, reward, term, trunc, _ = aec.last()
         returns[agent] += reward
-        if trunc:
+        if term or trunc:
             aec.step(None)
         else:
             aec.step(u[k])
