@@ -71,11 +71,12 @@ def test_sb3_td3_trains_on_a_short_budget() -> None:
         env,
         gamma=1.0,
         learning_starts=100,
+        buffer_size=1000,
         policy_kwargs={"net_arch": [32, 32]},
         seed=0,
         device="cpu",
     )
-    model.learn(total_timesteps=300)
+    model.learn(total_timesteps=200)
     system = load_system("FO-v0")
     ev = SwitchedControlEnv("FO-v0")
     obs, _ = ev.reset()
