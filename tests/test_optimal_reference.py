@@ -98,7 +98,12 @@ def test_check_run_flags_a_run_that_beats_the_card() -> None:
     true = solve_discrete(base, time_limit=30.0)
     assert true.status == "optimal"
     data = dict(base.card)
-    data["reference"] = dict(data["reference"], J_star=1.05 * true.J_upper)
+    # a card whose J* is a loose upper bound (its own certified lower bound beside it)
+    data["reference"] = {
+        "status": "upper_bound",
+        "J_star": 1.05 * true.J_upper,
+        "lower_bound": true.J_lower,
+    }
     loose = parse_card(data)
     zero = np.zeros((loose.horizon, loose.control_dim))
     better = check_run(loose, zero, "DDPG seed 0 (store quick)", time_limit=5.0)
@@ -108,7 +113,7 @@ def test_check_run_flags_a_run_that_beats_the_card() -> None:
     assert better.J >= true.J_lower * (1 - 1e-9)  # nothing beats the certified optimum
     msg = better.message("MRSC-v0")
     assert "DDPG seed 0" in msg and "--write" in msg
-    data["reference"] = dict(data["reference"], J_star=true.J_upper)
+    data["reference"] = {"status": "optimal", "J_star": true.J_upper, "lower_bound": true.J_lower}
     assert check_run(parse_card(data), zero, "DDPG seed 0", time_limit=5.0) is None
 
 

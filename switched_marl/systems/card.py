@@ -78,9 +78,19 @@ _REF_COSTS = (
     "box_exit_bound",
     "J_star_continuous",
 )
-_REF_NONNEG = ("tolerance", "seconds", "interior_margin", "interior_gap")
+_REF_NONNEG = ("tolerance", "seconds", "time_limit", "interior_margin", "interior_gap")
 _REF_NUMBERS = ("switching_time_continuous",)
-_REF_STRINGS = ("status", "method", "solver", "date", "trajectory", "continuous_method", "note")
+_REF_STRINGS = (
+    "status",
+    "method",
+    "solver",
+    "certified_by",
+    "incumbent_source",
+    "date",
+    "trajectory",
+    "continuous_method",
+    "note",
+)
 _REF_LISTS = ("search_box", "mode_sequence", "switching_times")
 _REF_INTS = ("nodes",)
 
