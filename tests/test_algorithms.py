@@ -24,11 +24,17 @@ from switched_marl.algorithms.ddpg import (
     SMADDPGConfig,
     input_maps,
 )
+from switched_marl.algorithms.ddpg.transitions import (
+    Steps,
+    TransitionBuilder,
+    _transitions,
+    read_steps,
+)
 from switched_marl.algorithms.evaluation import evaluate
 from switched_marl.algorithms.presets import PresetError, default_preset_path, resolve
-from switched_marl.algorithms.runner import make_logger, train
-from switched_marl.algorithms.transitions import Steps, TransitionBuilder, _transitions, read_steps
 from switched_marl.catalogue import load_system
+from switched_marl.training.api import train
+from switched_marl.training.outputs import make_logger
 
 pytestmark = pytest.mark.filterwarnings("ignore::UserWarning")
 
@@ -172,6 +178,23 @@ def test_preset_rejects_unknown_or_bad_fields(tmp_path, text, match):
     path.write_text(text)
     with pytest.raises(PresetError, match=match):
         resolve(SMADDPGConfig, "FO-v0", path)
+
+
+def test_restated_defaults_finds_entries_that_only_repeat_the_dataclass(tmp_path):
+    from switched_marl.algorithms.presets import restated_defaults
+
+    path = tmp_path / "p.toml"
+    path.write_text(
+        "[defaults]\nbatch_size = 64\nnoise = 0.1\n[train]\neval_every = 50\n"
+        '[envs."FO-v0"]\nactor_hidden = [32, 32, 32]\nnoise = 0.05\n'
+        '[envs."MR-v0"]\nactor_hidden = [64]\n'
+    )
+    # noise = 0.05 in FO-v0 undoes [defaults]' 0.1: a difference, not a restatement
+    assert restated_defaults(path, SMADDPGConfig) == [
+        "[defaults] batch_size",
+        "[train] eval_every",
+        "[envs.'FO-v0'] actor_hidden",
+    ]
 
 
 # ---- transitions and targets ------------------------------------------------------------
@@ -455,7 +478,7 @@ def test_active_group_policy_is_the_same_algorithm(algo):
 
 
 def test_active_group_policy_writes_zeros_for_inactive_groups():
-    from switched_marl.algorithms.runner import make_env
+    from switched_marl.training.env import make_env
 
     system = load_system("MR-v0")
     torch.manual_seed(0)
@@ -673,7 +696,7 @@ def test_stacked_policy_writes_only_active_agents_then_noise():
     from torchrl.envs.utils import ExplorationType, set_exploration_type
 
     from switched_marl.algorithms.ddpg import StackedGroupPolicy
-    from switched_marl.algorithms.runner import make_env
+    from switched_marl.training.env import make_env
 
     system = load_system("MR-v0")
     torch.manual_seed(0)
@@ -710,7 +733,7 @@ def test_ou_exploration_is_time_correlated_and_restarts_each_episode():
     from torchrl.collectors import Collector
     from torchrl.envs import Compose, TransformedEnv
 
-    from switched_marl.algorithms.runner import make_env
+    from switched_marl.training.env import make_env
 
     def noise_of(core, transforms):
         env = make_env("FO-v0", batch_size=(4,), seed=0, group_map="all_in_one_group")
@@ -771,8 +794,8 @@ def test_ou_training_is_deterministic_and_policy_groups_agree():
 
 
 def test_ou_exploration_needs_the_stacked_layout_and_valid_settings():
-    from switched_marl.algorithms.lockstep import lockstep_unsupported
-    from switched_marl.algorithms.runner import make_env
+    from switched_marl.training.env import make_env
+    from switched_marl.training.lockstep import lockstep_unsupported
 
     system = load_system("FO-v0")
     core = _PerAgentSMADDPG(system, SMADDPGConfig(exploration="ou"))
@@ -846,8 +869,9 @@ def test_n_step_validation():
 
 def test_denormals_are_flushed_during_training_only_and_change_no_run(monkeypatch):
     from switched_marl.algorithms import ddpg as ddpg_module
-    from switched_marl.algorithms import lockstep
-    from switched_marl.algorithms.runner import denormals_flushed, training_numerics
+    from switched_marl.training import lockstep
+    from switched_marl.training.api import train_lockstep
+    from switched_marl.training.numerics import denormals_flushed, training_numerics
 
     if not torch.set_flush_denormal(False):
         pytest.skip("this CPU cannot flush denormals")
@@ -860,7 +884,7 @@ def test_denormals_are_flushed_during_training_only_and_change_no_run(monkeypatc
 
     seen: list[bool] = []
     observe = ddpg_module.DDPGCore.observe
-    update = lockstep._StackedLockstep.update
+    update = lockstep.StackedEngine.update
 
     def spy_observe(self, *args, **kwargs):
         seen.append(denormals_flushed())
@@ -871,15 +895,13 @@ def test_denormals_are_flushed_during_training_only_and_change_no_run(monkeypatc
         return update(self, *args, **kwargs)
 
     monkeypatch.setattr(ddpg_module.DDPGCore, "observe", spy_observe)
-    monkeypatch.setattr(lockstep._StackedLockstep, "update", spy_update)
+    monkeypatch.setattr(lockstep.StackedEngine, "update", spy_update)
     kwargs = {"train_overrides": TINY, "overrides": {"batch_size": 16}}
     runs = {}
     for flush in (True, False):
         seen.clear()
         plain = train("FO-v0", "ddpg", seed=1, flush_denormal=flush, **kwargs)
-        grouped = lockstep.train_lockstep(
-            "FO-v0", "ddpg", seeds=[1, 2], flush_denormal=flush, **kwargs
-        )
+        grouped = train_lockstep("FO-v0", "ddpg", seeds=[1, 2], flush_denormal=flush, **kwargs)
         assert seen and set(seen) == {flush}
         assert not denormals_flushed()  # restored after each run
         runs[flush] = [r.algorithm.state_dicts() for r in (plain, *grouped)]

@@ -67,6 +67,18 @@ def test_entry_point_registers_td3(td3_plugin):
     assert get_algorithm("td3_plugin:TD3") is td3_plugin
 
 
+def test_plugin_ships_its_own_preset(td3_plugin):
+    from switched_marl.algorithms.presets import algorithm_file, default_preset_path
+    from switched_marl.algorithms.registry import algorithm_package
+
+    assert algorithm_package("td3") == "td3_plugin"
+    assert algorithm_package("ddpg") is None
+    path = default_preset_path("td3")
+    assert path is not None and path.parent.name == "td3_plugin"
+    assert algorithm_file("td3", "no_such_file.toml") is None
+    assert default_preset_path("ddpg").parent.name == "algorithms"
+
+
 def test_td3_plugin_runs_through_the_cli_and_evaluation(td3_plugin, tmp_path, capsys):
     out = tmp_path / "td3"
     code = cli_main(
@@ -93,6 +105,9 @@ def test_td3_plugin_runs_through_the_cli_and_evaluation(td3_plugin, tmp_path, ca
     summary = json.loads((out / "summary.json").read_text())
     assert summary["algorithm_class"] == "td3_plugin:TD3"
     assert summary["config"]["policy_delay"] == 2
+    # the plug-in's own preset, found in its package through the entry point
+    assert summary["preset"].endswith("td3_plugin/td3.toml")
+    assert summary["config"]["noise_clip"] == 0.5
     assert summary["status"] == "completed"
     # The same evaluation protocol as the built-ins: J from x0, modes, per-agent counts.
     assert summary["final"]["J"] > 0 and summary["final"]["modes"]

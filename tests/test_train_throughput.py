@@ -21,7 +21,7 @@ from torchrl.objectives import SoftUpdate
 from switched_marl.algorithms.ddpg import ADAM_IMPLS, DDPGConfig, ListSoftUpdate
 from switched_marl.algorithms.presets import default_preset_path
 from switched_marl.algorithms.registry import get_algorithm
-from switched_marl.algorithms.runner import train
+from switched_marl.training.api import train, train_lockstep
 
 
 def _run(algo: str, adam_impl: str, episodes: int, plain: bool = False) -> tuple[dict, dict]:
@@ -158,7 +158,6 @@ def _compare(lock: Any, plain: Any) -> None:
 
 @pytest.mark.parametrize("extra", [{}, {"n_steps": 3}, {"actor_average": 50}])
 def test_lockstep_matches_plain_per_seed(extra: dict[str, Any], float64: Any) -> None:
-    from switched_marl.algorithms.lockstep import train_lockstep
 
     seeds = [3, 4]
     kw: dict[str, Any] = {"overrides": {**_PINNED, **extra}, "train_overrides": _PINNED_TRAIN}
@@ -178,7 +177,6 @@ def test_lockstep_matches_plain_per_seed(extra: dict[str, Any], float64: Any) ->
 def test_lockstep_trains_from_the_given_start_box_as_plain(algo: str, float64: Any) -> None:
     """``x0_low`` / ``x0_high``: the lockstep trainer draws its starts in the given box, as
     the plain runs do (the same starts, so the same runs per seed)."""
-    from switched_marl.algorithms.lockstep import train_lockstep
 
     seeds = [0, 5]
     kw: dict[str, Any] = {
@@ -202,7 +200,6 @@ def test_lockstep_trains_from_the_given_start_box_as_plain(algo: str, float64: A
 def test_lockstep_early_stops_and_random_x0_match_plain(float64: Any) -> None:
     """Seeds that stop at different times (``diverged``), start states from each seed's
     own stream (``random_x0``): the survivors go on, each seed matches its plain run."""
-    from switched_marl.algorithms.lockstep import train_lockstep
 
     seeds = [0, 3, 7, 1]
     kw: dict[str, Any] = {
@@ -250,7 +247,6 @@ def test_lockstep_per_region_learners_match_plain(
     """SMADDPG / IDDPG in lockstep: only each seed's acting learners update (their own
     Adam and targets), in the plain order; every learner of every seed matches, with
     either bootstrap (``next_region``: the target reads the seed's other learners)."""
-    from switched_marl.algorithms.lockstep import train_lockstep
 
     seeds = [3, 4]
     # random start states, so that both regions' learners act and learn (from x0 = 2
@@ -259,12 +255,12 @@ def test_lockstep_per_region_learners_match_plain(
         "overrides": {**_PINNED, **overrides},
         "train_overrides": {**_PINNED_TRAIN, "random_x0": True},
     }
-    from switched_marl.algorithms import lockstep
+    from switched_marl.training.acting import BatchedActing
 
     calls = []
-    batched = lockstep._BatchedActing.__call__
+    batched = BatchedActing.__call__
     monkeypatch.setattr(
-        lockstep._BatchedActing, "__call__", lambda self, td: calls.append(1) or batched(self, td)
+        BatchedActing, "__call__", lambda self, td: calls.append(1) or batched(self, td)
     )
     lock = train_lockstep("FO-v0", algo, seeds=seeds, **kw)
     # the default policy runs every seed's actors in one batched call
@@ -301,7 +297,6 @@ def test_lockstep_with_env_copies_matches_plain(
     block of copies runs as its own batched env (start states, noise, transitions and
     updates per batch), and every learner matches its plain run, with a progress-driven
     learning-rate schedule too."""
-    from switched_marl.algorithms.lockstep import train_lockstep
 
     seeds = [3, 4]
     kw: dict[str, Any] = {
@@ -323,8 +318,65 @@ def test_lockstep_with_env_copies_matches_plain(
         _compare(a, b)
 
 
+#: rows of one lockstep group with their own hyperparameters (every kind of ROW_FIELDS)
+_ROWS: list[tuple[int, dict[str, Any]]] = [
+    (3, {}),
+    (
+        4,
+        {
+            "actor_lr": 3e-4,
+            "critic_lr": 1e-3,
+            "tau": 0.1,
+            "noise": 0.2,
+            "noise_schedule": "linear",
+            "noise_final": 0.25,
+            "lr_schedule": "cosine",
+            "lr_final": 0.5,
+        },
+    ),
+    (3, {"tau": 0.01, "noise": 0.02, "actor_lr": 5e-5}),
+]
+
+
+@pytest.mark.parametrize("algo", ["ddpg", "smaddpg"])
+def test_lockstep_rows_with_their_own_hyperparameters_match_their_own_runs(
+    algo: str, float64: Any
+) -> None:
+    """A group whose rows differ in learning rates, their schedule, noise, its schedule and
+    tau (two rows share a seed): each row is the plain run of its own seed and config."""
+    from switched_marl.training.api import Row, train_rows
+
+    train_kw = {**_PINNED_TRAIN, "random_x0": algo != "ddpg"}  # both regions act
+    rows = [Row(seed, {**_PINNED, **extra}) for seed, extra in _ROWS]
+    lock = train_rows("FO-v0", algo, rows, train_overrides=train_kw)
+    for row, a in zip(rows, lock, strict=True):
+        b = train(
+            "FO-v0",
+            algo,
+            seed=row.seed,
+            logger=None,
+            overrides=dict(row.overrides),
+            train_overrides=train_kw,
+        )
+        assert b.summary["status"] == "completed" and b.summary["updates"] >= 250
+        assert a.summary["config"] == b.summary["config"]
+        _compare(a, b)
+    # rows 0 and 2 share seed 3 but not their settings: they really differ
+    first, third = (lock[k].algorithm.state_dicts() for k in (0, 2))
+    assert any(not torch.allclose(first[n][k], third[n][k]) for n in first for k in first[n])
+
+
+def test_lockstep_rows_may_differ_only_in_row_fields() -> None:
+    from switched_marl.training.api import Row, train_rows
+
+    with pytest.raises(ValueError, match="'batch_size'.*may differ only in actor_lr"):
+        train_rows("FO-v0", "ddpg", [Row(0), Row(1, {"batch_size": 32})])
+    with pytest.raises(ValueError, match="rows must be non-empty"):
+        train_rows("FO-v0", "ddpg", [])
+
+
 def test_lockstep_scope() -> None:
-    from switched_marl.algorithms.lockstep import supports_lockstep, train_lockstep
+    from switched_marl.training.api import supports_lockstep, train_lockstep
 
     assert supports_lockstep("ddpg", "FO-v0")
     assert supports_lockstep("smaddpg", "MR-v0") and supports_lockstep("iddpg", "FO-v0")
@@ -358,10 +410,10 @@ def test_rowwise_loss_is_the_vmapped_loss_bitwise(
     """The lockstep default runs the stacked DDPGLoss as one call on a row-wise copy of
     the loss module (batched linear layers) instead of vmap: the same products, so whole
     runs are bitwise equal, in float32, every parameter and evaluation."""
-    from switched_marl.algorithms import lockstep
+    from switched_marl.training import acting, rowwise
 
     used: list[str] = []
-    batched, vmapped = lockstep._batched_loss, lockstep._vmapped_loss
+    batched, vmapped = rowwise.batched_loss, rowwise.vmapped_loss
 
     def spy_batched(*args: Any, **kwargs: Any) -> Any:
         out = batched(*args, **kwargs)
@@ -373,25 +425,26 @@ def test_rowwise_loss_is_the_vmapped_loss_bitwise(
         return vmapped(*args, **kwargs)
 
     converted: list[int] = []
-    to_rowwise = lockstep._to_rowwise
+    to_rowwise = rowwise.to_rowwise
 
     def spy_rowwise(nets: Any) -> bool:
         converted.append(len(nets))
         return to_rowwise(nets)
 
-    monkeypatch.setattr(lockstep, "_batched_loss", spy_batched)
-    monkeypatch.setattr(lockstep, "_vmapped_loss", spy_vmapped)
-    monkeypatch.setattr(lockstep, "_to_rowwise", spy_rowwise)
+    monkeypatch.setattr(rowwise, "batched_loss", spy_batched)
+    monkeypatch.setattr(rowwise, "vmapped_loss", spy_vmapped)
+    monkeypatch.setattr(rowwise, "to_rowwise", spy_rowwise)
+    monkeypatch.setattr(acting, "to_rowwise", spy_rowwise)
     kw: dict[str, Any] = {
         "overrides": {"batch_size": 16, **extra},
         "train_overrides": {"episodes": 3, "eval_every": 1, "random_x0": True},
     }
-    fast = lockstep.train_lockstep(env_id, algo, seeds=[3, 4], **kw)
+    fast = train_lockstep(env_id, algo, seeds=[3, 4], **kw)
     assert used and set(used) == {"rowwise"}, used  # no fallback for the library's nets
     assert 1 in converted  # the batched acting policy's actor too
     used.clear()
     converted.clear()
-    slow = lockstep.train_lockstep(env_id, algo, seeds=[3, 4], loss="vmap", **kw)
+    slow = train_lockstep(env_id, algo, seeds=[3, 4], loss="vmap", **kw)
     assert used and set(used) == {"vmap"} and not converted, (used, converted)
     for a, b in zip(fast, slow, strict=True):
         assert a.summary["updates"] == b.summary["updates"] >= 100
@@ -402,7 +455,7 @@ def test_rowwise_loss_is_the_vmapped_loss_bitwise(
             for key, value in sb[name].items():
                 assert torch.equal(sa[name][key], value), f"{name} {key}"
     with pytest.raises(ValueError, match="loss must be"):
-        lockstep.train_lockstep(env_id, algo, seeds=[0], loss="jit")
+        train_lockstep(env_id, algo, seeds=[0], loss="jit")
 
 
 def test_rowwise_copy_refuses_unknown_modules() -> None:
@@ -413,7 +466,7 @@ def test_rowwise_copy_refuses_unknown_modules() -> None:
     from torch import nn
     from torchrl.objectives import DDPGLoss
 
-    from switched_marl.algorithms import lockstep
+    from switched_marl.training import rowwise
 
     actor = TensorDictModule(
         nn.Sequential(nn.Linear(2, 8), nn.LayerNorm(8), nn.Linear(8, 1)),
@@ -433,8 +486,8 @@ def test_rowwise_copy_refuses_unknown_modules() -> None:
         Q(), in_keys=["observation", "action"], out_keys=["state_action_value"]
     )
     loss = DDPGLoss(actor, critic, delay_actor=True, delay_value=True)
-    assert lockstep._rowwise_copy(loss) is None
-    assert lockstep._batched_loss(loss, ("loss_actor",)) is None
+    assert rowwise.rowwise_copy(loss) is None
+    assert rowwise.batched_loss(loss, ("loss_actor",)) is None
     assert type(loss.actor_network.module[0]) is nn.Linear  # the template is not modified
 
 
@@ -444,7 +497,7 @@ def test_stacked_replay_rows_are_torchrl_buffers() -> None:
     from tensordict import TensorDict
     from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 
-    from switched_marl.algorithms.lockstep import StackedReplay
+    from switched_marl.training.replay import StackedReplay
 
     gen = torch.Generator().manual_seed(0)
     n_rows, capacity = 4, 7
@@ -481,7 +534,7 @@ def test_stacked_replay_rows_are_torchrl_buffers() -> None:
 
 
 def test_keep_heap_stops_the_page_faults_of_a_training_step() -> None:
-    """``runner.keep_heap`` (called by ``training_numerics``): after it, a loop that
+    """``keep_heap`` (called by ``training_numerics``): after it, a loop that
     allocates and frees MB-sized tensors, as a training step does, no longer faults in
     fresh pages. In a fresh process (the setting is process-wide), which first pins
     glibc's default mmap threshold (128 KiB) so that the heap's starting state does not
@@ -491,7 +544,7 @@ def test_keep_heap_stops_the_page_faults_of_a_training_step() -> None:
 
     code = """
 import ctypes, resource, torch
-from switched_marl.algorithms.runner import keep_heap
+from switched_marl.training.numerics import keep_heap
 def churn():
     before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
     for _ in range(50):

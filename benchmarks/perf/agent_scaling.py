@@ -48,7 +48,7 @@ def worker(k: int, episodes: int, seed: int, policy_groups: str, group_map: str)
     """Train SMADDPG on GRID-k-v0 in this process and measure it (see module docstring)."""
     import torch
 
-    from switched_marl.algorithms import runner
+    from switched_marl import training
     from switched_marl.algorithms.ddpg import DDPGCore
     from switched_marl.algorithms.presets import default_preset_path, resolve
     from switched_marl.algorithms.registry import get_algorithm
@@ -81,7 +81,7 @@ def worker(k: int, episodes: int, seed: int, policy_groups: str, group_map: str)
 
     DDPGCore.update = timed_update  # type: ignore[method-assign]
     try:
-        res = runner.train(
+        res = training.train(
             env_id,
             "smaddpg",
             seed=seed,

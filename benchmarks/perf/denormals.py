@@ -3,12 +3,12 @@
 A ReLU unit that stops receiving gradient leaves its Adam moments decaying
 geometrically; float32 rounding then holds them at a few units of the smallest denormal
 (``0.9 * 4 ulp`` rounds back to ``4 ulp``), and x86 does arithmetic on denormals through
-a slow microcode path. :func:`switched_marl.algorithms.runner.training_numerics` turns on
+a slow microcode path. :func:`switched_marl.training.numerics.training_numerics` turns on
 flush-to-zero for training runs (the default). This script measures:
 
 1. ``adam``: one fused Adam step over a (10 x 256 x 256) parameter whose moments are
    stuck denormal for a fraction of the entries, with flushing off and on (median ms).
-2. ``run``: real training runs (``runner.train``, or ``train_lockstep`` with
+2. ``run``: real training runs (``switched_marl.training.train``, or ``train_lockstep`` with
    ``--lockstep S``), the same seed with flushing on and off, one after the other in one
    process: wall time, the fraction of denormal Adam moments at the end of the run
    without flushing (plain path), and whether the two runs' final parameters and J are
@@ -29,9 +29,8 @@ from typing import Any
 
 import torch
 
-from switched_marl.algorithms.lockstep import train_lockstep
-from switched_marl.algorithms.runner import train
 from switched_marl.machine import machine_line, machine_summary
+from switched_marl.training.api import train, train_lockstep
 
 #: the smallest normal float32; nonzero values below it are denormal
 TINY = torch.finfo(torch.float32).tiny

@@ -1,13 +1,13 @@
 """The lockstep trainer's speed levers, each measured against the code without it.
 
-Levers (``switched_marl.algorithms.lockstep`` / ``runner``):
+Levers (``switched_marl.training``):
 
 - ``loss``: the stacked ``DDPGLoss`` as ``torch.vmap`` over the rows (``vmap``, the old
   path) or as one call on a row-wise copy of the loss module whose linear layers multiply
   every row at once (``rowwise``, the default). The two give bitwise equal runs
   (``tests/test_train_throughput.py``), so only time differs.
-- ``heap``: glibc's default malloc (``default``) or :func:`~switched_marl.algorithms.
-  runner.keep_heap` (``kept``, the default: freed memory stays in the heap, so a step's
+- ``heap``: glibc's default malloc (``default``) or
+  :func:`~switched_marl.training.numerics.keep_heap` (``kept``, the default: freed memory stays in the heap, so a step's
   tensors do not fault in fresh pages). Process-wide, so every measurement runs in a
   fresh subprocess; the ``default`` ones replace ``keep_heap`` by a no-op before training.
 
@@ -42,12 +42,13 @@ ALGOS = ("ddpg", "smaddpg", "iddpg")
 _CHILD = """
 import json, resource, sys
 import torch
-from switched_marl.algorithms import lockstep, runner
+from switched_marl.training import numerics
+from switched_marl.training.api import train_lockstep
 env_id, algo, seeds, episodes, loss, heap = json.loads(sys.argv[1])
 if heap == "default":
-    runner.keep_heap = lambda: False  # training_numerics calls it by this name
+    numerics.keep_heap = lambda: False  # training_numerics calls it by this name
 faults = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
-res = lockstep.train_lockstep(
+res = train_lockstep(
     env_id, algo, seeds=list(range(seeds)), loss=loss,
     train_overrides={"episodes": episodes, "eval_every": 0},
 )

@@ -1,6 +1,6 @@
 """Quality benchmark (issue 4): final J and optimality gap of DDPG, SMADDPG and IDDPG.
 
-Every run is ``switched_marl.algorithms.runner.train`` with the algorithm's preset
+Every run is ``switched_marl.training.train`` with the algorithm's preset
 (``algorithms/<algo>.toml``: Table I plus the documented defaults) and the given budget;
 the final deterministic evaluation from the card's x0 gives J, the gap ``J / J* - 1`` and
 the normalised score. Runs go to ``--runs`` (one folder per env/algo/seed with
@@ -79,7 +79,7 @@ def _run_one(job: dict[str, Any]) -> dict[str, Any]:
     import torch
 
     torch.set_num_threads(1)
-    from switched_marl.algorithms.runner import train
+    from switched_marl.training.api import train
 
     overrides, train_overrides = _split_overrides(job)
     result = train(
@@ -102,7 +102,7 @@ def _run_group(jobs: list[dict[str, Any]]) -> list[dict[str, Any]]:
 
     logging.getLogger("torchrl").setLevel(logging.WARNING)
     warnings.filterwarnings("ignore")
-    from switched_marl.algorithms.lockstep import train_lockstep
+    from switched_marl.training.api import train_lockstep
 
     job = jobs[0]
     overrides, train_overrides = _split_overrides(job)

@@ -1,6 +1,6 @@
 """Training throughput of DDPG / SMADDPG / IDDPG: updates/s, env steps/s, time split.
 
-Runs short *real* training runs through :func:`switched_marl.algorithms.runner.train` (the
+Runs short *real* training runs through :func:`switched_marl.training.train` (the
 preset of each algorithm and env, Table I) and times the phases with ``time.perf_counter``:
 
 - ``collect+loop``: wall time outside ``observe`` and evaluation (the Collector's env
@@ -21,7 +21,7 @@ divided by this machine's sustained single-thread GEMM rate at the same shapes.
 Each configuration runs every path of :data:`PATHS` (``plain``: Adam ``for_loop`` and
 TorchRL's ``SoftUpdate``; ``foreach``: the default, Adam ``foreach`` and
 ``ListSoftUpdate``; ``fused``: opt-in fused Adam) and, where the algorithm supports it,
-the lockstep path (:func:`switched_marl.algorithms.lockstep.train_lockstep`, S seeds side
+the lockstep engine (:func:`switched_marl.training.train_lockstep`, S seeds side
 by side in one process, ``--lockstep 2 5 10``; its ms per update are per learner-update:
 the group's update time over S x updates), alternately in one process; medians over
 repeats. Usage::
@@ -43,11 +43,11 @@ from typing import Any
 import torch
 from torchrl.objectives import SoftUpdate
 
-from switched_marl.algorithms import runner
 from switched_marl.algorithms.presets import default_preset_path, resolve
 from switched_marl.algorithms.registry import get_algorithm
 from switched_marl.bench.runner import makespan
 from switched_marl.catalogue import load_system
+from switched_marl.training import Callbacks, train, train_lockstep
 
 PHASES = ("collect+loop", "store", "sample", "loss_fwd", "backward", "optim", "target", "log")
 ALGOS = ("ddpg", "smaddpg", "iddpg")
@@ -96,19 +96,6 @@ def gemm_rate(m: int, k: int, n: int, seconds: float = 0.3) -> float:
             torch.mm(a, b, out=out)
         rates.append(2 * m * k * n * reps / (time.perf_counter() - t0))
     return statistics.median(rates)
-
-
-def _timed(fn: Any, timer: dict[str, float], key: str) -> Any:
-    """``fn`` wrapped to add its wall time to ``timer[key]``."""
-
-    def wrapper(*args: Any, **kwargs: Any) -> Any:
-        t0 = time.perf_counter()
-        try:
-            return fn(*args, **kwargs)
-        finally:
-            timer[key] += time.perf_counter() - t0
-
-    return wrapper
 
 
 def _timed_update(self: Any, i: int, timer: dict[str, float]) -> dict[str, float]:
@@ -179,25 +166,20 @@ def run_once(algo: str, env_id: str, episodes: int, seed: int, path: str) -> dic
             finally:
                 timer["observe"] += time.perf_counter() - t0
 
-    original_evaluate = runner.evaluate
-
-    runner.evaluate = _timed(original_evaluate, timer, "eval")  # type: ignore[assignment]
-    try:
-        t0 = time.perf_counter()
-        res = runner.train(
-            env_id,
-            Timed,
-            seed=seed,
-            preset=default_preset_path(algo),
-            overrides={"adam_impl": adam_impl},
-            train_overrides={"episodes": episodes, "eval_every": 0},
-            logger=None,
-            threads=1,
-        )
-        wall = time.perf_counter() - t0
-    finally:
-        runner.evaluate = original_evaluate  # type: ignore[assignment]
+    t0 = time.perf_counter()
+    res = train(
+        env_id,
+        Timed,
+        seed=seed,
+        preset=default_preset_path(algo),
+        overrides={"adam_impl": adam_impl},
+        train_overrides={"episodes": episodes, "eval_every": 0},
+        logger=None,
+        threads=1,
+    )
+    wall = time.perf_counter() - t0
     s = res.summary
+    timer["eval"] = s["eval_wall_time_s"]
     train_wall = s["wall_time_s"] - timer["eval"]
     timer["store"] = timer["observe"] - timer["update_total"]
     timer["collect+loop"] = train_wall - timer["observe"]
@@ -217,64 +199,49 @@ def run_once(algo: str, env_id: str, episodes: int, seed: int, path: str) -> dic
     }
 
 
-def run_lockstep_once(algo: str, env_id: str, episodes: int, n_seeds: int) -> dict[str, Any]:
-    """One short real lockstep run of ``n_seeds`` seeds (the default Adam), phases timed.
+class PhaseClock(Callbacks):
+    """Loop hooks timing the engine's ``observe`` (store and updates) per collected batch."""
 
-    Per-update phases are per learner-update (the group's time over ``n_seeds`` x the
+    def __init__(self) -> None:
+        self.observe = 0.0
+        self._t = 0.0
+
+    def on_batch(self, batch: Any) -> None:
+        """A batch was collected: the update phase starts."""
+        self._t = time.perf_counter()
+
+    def on_observed(self, metrics: dict[str, float]) -> None:
+        """The engine has learnt from it."""
+        self.observe += time.perf_counter() - self._t
+
+
+def run_lockstep_once(algo: str, env_id: str, episodes: int, n_seeds: int) -> dict[str, Any]:
+    """One short real lockstep run of ``n_seeds`` seeds (the default Adam), timed by the
+    loop's hooks (:class:`PhaseClock`): ``store`` is the engine's whole ``observe`` (store and
+    stacked updates); the finer update phases are not split (``nan``).
+
+    Per-update times are per learner-update (the group's time over ``n_seeds`` x the
     updates of one seed); ``env_steps_per_s`` counts the env steps of all seeds.
     """
-    from switched_marl.algorithms import lockstep
-
-    timer = dict.fromkeys((*PHASES, "observe", "eval", "update_total"), 0.0)
-    stacked, per = lockstep._StackedLockstep, lockstep._PerLearnerLockstep
-    original = (
-        stacked.update,
-        stacked.observe,
-        per.update_round,
-        per.observe,
-        lockstep.evaluate,
+    clock = PhaseClock()
+    t0 = time.perf_counter()
+    results = train_lockstep(
+        env_id,
+        algo,
+        seeds=list(range(n_seeds)),
+        preset=default_preset_path(algo),
+        train_overrides={"episodes": episodes, "eval_every": 0},
+        threads=1,
+        callbacks=clock,
     )
-
-    def update(self: Any, meta: dict[str, Any]) -> None:
-        original[0](self, meta, clock=timer)  # the library's own phase clock
-
-    def update_round(self: Any, round_: Any, meta: dict[str, Any]) -> None:
-        original[2](self, round_, meta, clock=timer)  # the library's own phase clock
-
-    def timed_observe(inner: Any) -> Any:
-        def observe(self: Any, batch: Any, meta: dict[str, Any]) -> None:
-            t0 = time.perf_counter()
-            try:
-                inner(self, batch, meta)
-            finally:
-                timer["observe"] += time.perf_counter() - t0
-
-        return observe
-
-    stacked.update, stacked.observe = update, timed_observe(original[1])  # type: ignore[method-assign]
-    per.update_round, per.observe = update_round, timed_observe(original[3])  # type: ignore[method-assign]
-    lockstep.evaluate = _timed(original[4], timer, "eval")  # type: ignore[assignment]
-    try:
-        t0 = time.perf_counter()
-        results = lockstep.train_lockstep(
-            env_id,
-            algo,
-            seeds=list(range(n_seeds)),
-            preset=default_preset_path(algo),
-            train_overrides={"episodes": episodes, "eval_every": 0},
-            threads=1,
-        )
-        wall = time.perf_counter() - t0
-    finally:
-        stacked.update, stacked.observe = original[:2]  # type: ignore[method-assign]
-        per.update_round, per.observe = original[2:4]  # type: ignore[method-assign]
-        lockstep.evaluate = original[4]  # type: ignore[assignment]
+    wall = time.perf_counter() - t0
     s = results[0].summary
-    train_wall = s["wall_time_s"] - timer["eval"]
-    timer["store"] = timer["observe"] - timer["update_total"]
-    timer["collect+loop"] = train_wall - timer["observe"]
+    train_wall = s["wall_time_s"] - s["eval_wall_time_s"]
     learner_updates = sum(r.summary["updates"] for r in results)
     steps = sum(r.summary["env_steps"] for r in results)
+    phases = dict.fromkeys(PHASES, float("nan"))
+    phases.update({"store": clock.observe, "collect+loop": train_wall - clock.observe})
+    phases["eval"] = s["eval_wall_time_s"]
     cls = get_algorithm(algo)
     config, _ = resolve(cls.config_class, env_id, default_preset_path(algo), None, None)
     return {
@@ -285,8 +252,8 @@ def run_lockstep_once(algo: str, env_id: str, episodes: int, n_seeds: int) -> di
         "updates": learner_updates,
         "updates_per_s": learner_updates / train_wall,
         "env_steps_per_s": steps / train_wall,
-        "ms_per_update": 1e3 * timer["update_total"] / max(learner_updates, 1),
-        "phases_s": {k: timer[k] for k in (*PHASES, "eval")},
+        "ms_per_update": 1e3 * clock.observe / max(learner_updates, 1),
+        "phases_s": phases,
         "final_J": statistics.median(r.summary["final"]["J"] for r in results),
         "config": config,
     }
@@ -301,14 +268,14 @@ def paper_projection(
     a lockstep run of ``seeds`` seeds, alternately in this process; wall time of the
     training loop (``summary["wall_time_s"]``, evaluation at start and end only).
     """
-    from switched_marl.algorithms.lockstep import supports_lockstep, train_lockstep
+    from switched_marl.training.api import supports_lockstep
 
     rows = []
     info = machine()
     for env_id in envs:
         for algo in algos:
             kw = {"train_overrides": {"episodes": episodes, "eval_every": 0}}
-            s = runner.train(env_id, algo, seed=0, logger=None, threads=1, **kw).summary
+            s = train(env_id, algo, seed=0, logger=None, threads=1, **kw).summary
             row: dict[str, Any] = {
                 "env": env_id,
                 "algo": algo,
@@ -398,7 +365,7 @@ def main() -> None:
     rows: list[dict[str, Any]] = []
     for env_id in args.envs:
         for algo in args.algos:
-            from switched_marl.algorithms.lockstep import supports_lockstep
+            from switched_marl.training.api import supports_lockstep
 
             lock = args.lockstep if supports_lockstep(algo, env_id) else []
             names = [*args.paths, *(f"lockstep S={n}" for n in lock)]
@@ -484,7 +451,7 @@ def render(payload: dict[str, Any]) -> str:
         + ", ".join(f"{k} {v / 1e9:.1f} GFLOP/s" for k, v in g.items())
         + ".",
         "",
-        "Short real training runs (`runner.train`, the Table I preset of each algorithm, "
+        "Short real training runs (`switched_marl.training.train`, the Table I preset of each algorithm, "
         "`eval_every = 0`, 1 env copy, paper regime: one update per env step of the "
         "acting learner), medians over repeats, the paths alternated in one process. "
         "`path`: `plain` = Adam `for_loop` (torch's CPU default) and TorchRL's "
@@ -604,7 +571,7 @@ def _notes_text(rows: list[dict[str, Any]]) -> list[str]:
             + " 2.5 ms)"
         )
     out = [
-        "- Lockstep (`switched_marl.algorithms.lockstep.train_lockstep`, the bench runner's "
+        "- Lockstep (`switched_marl.training.train_lockstep`, the bench runner's "
         "default for every (env, algorithm) whose config supports it): S seeds side by "
         "side in one process, one batched env with the seeds' copies, each seed's own "
         "random streams. Every learner's tensors are stacked (one row per learner) and the "

@@ -6,9 +6,9 @@ and IDDPG.
   ``switched_marl.algorithms`` entry-point group, ``module:Class``).
 - :mod:`~switched_marl.algorithms.ddpg`: the DDPG core and its three configurations.
 - :mod:`~switched_marl.algorithms.evaluation`: the evaluation protocol.
-- :mod:`~switched_marl.algorithms.runner`: ``train()`` (collector, evaluation, outputs).
-- :mod:`~switched_marl.algorithms.lockstep`: ``train_lockstep()`` (the seeds of one
-  configuration side by side in one process; same results per seed as ``train()``).
+
+Training (the loop, ``train()``, ``train_lockstep()``, ``train_rows()``) lives in
+:mod:`switched_marl.training`.
 
 Importing this package is cheap; torchrl is imported by the submodules that need it.
 """

@@ -1,9 +1,9 @@
-"""The plug-in interface: the :class:`Algorithm` protocol the runner drives.
+"""The plug-in interface: the :class:`Algorithm` protocol the training loop drives.
 
 Built-in algorithms (DDPG, SMADDPG, IDDPG) implement this protocol exactly as a third-party
-algorithm would; nothing in the runner, the evaluation or the CLI knows more about them.
+algorithm would; nothing in the training loop, the evaluation or the CLI knows more about them.
 
-How the runner drives an algorithm (``switched_marl.algorithms.runner``)::
+How the training loop drives an algorithm (``switched_marl.training``, plain engine)::
 
     config = Algo.config_class(**preset_overrides)        # a dataclass, defaults documented
     algo = Algo(system, config, seed=seed)                # torch is seeded before this call
@@ -27,7 +27,7 @@ use_mask=True, categorical_actions=False, group_map=...)``. With the default gro
 reward ``-L dt``, and root ``("next", "done")`` at the horizon. With
 ``group_map = "all_in_one_group"`` (TorchRL's ``MarlGroupMapType.ALL_IN_ONE_GROUP``, which
 the built-in algorithms ask for) the same entries live in one group with an agent
-dimension, agent i = region i (``switched_marl.algorithms.transitions.EnvLayout`` reads
+dimension, agent i = region i (``switched_marl.algorithms.ddpg.transitions.EnvLayout`` reads
 either).
 """
 

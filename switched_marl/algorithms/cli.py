@@ -38,7 +38,8 @@ def add_train_parser(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument(
         "--preset",
         default="auto",
-        help="preset TOML file; 'auto' = algorithms/<algo>.toml; 'none' = dataclass defaults",
+        help="preset TOML file; 'auto' = the algorithm's own (algorithms/<algo>.toml, or a "
+        "plug-in's <algo>.toml in its package); 'none' = dataclass defaults",
     )
     p.add_argument(
         "--set",
@@ -69,7 +70,7 @@ def run_train(args: argparse.Namespace) -> int:
 
     from switched_marl.algorithms.base import TrainConfig
     from switched_marl.algorithms.presets import PresetError
-    from switched_marl.algorithms.runner import train
+    from switched_marl.training.api import train
 
     try:
         overrides = dict(_assignment(a) for a in args.overrides)

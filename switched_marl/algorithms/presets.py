@@ -1,4 +1,5 @@
-"""Hyperparameter presets: ``algorithms/<name>.toml`` overriding the config dataclass.
+"""Hyperparameter presets: ``algorithms/<name>.toml`` (a plug-in's: ``<name>.toml`` in its
+own package, :func:`algorithm_file`) overriding the config dataclass.
 
 Defaults and their documentation live in the config dataclass only; a preset holds
 overrides, in four optional tables::
@@ -30,20 +31,48 @@ if sys.version_info >= (3, 11):
 else:  # pragma: no cover - Python 3.10
     import tomli as tomllib
 
-__all__ = ["PresetError", "build_config", "default_preset_path", "load_preset", "resolve"]
+__all__ = [
+    "PresetError",
+    "algorithm_file",
+    "build_config",
+    "default_preset_path",
+    "load_preset",
+    "resolve",
+    "restated_defaults",
+]
 
 
 class PresetError(ValueError):
     """A preset file (or override) that does not fit the config dataclass."""
 
 
-def default_preset_path(algo_name: str) -> Path | None:
-    """``algorithms/<algo_name>.toml`` if it exists (built-ins ship one each)."""
-    try:
-        path = data_dir("algorithms") / f"{algo_name.lower()}.toml"
-    except FileNotFoundError:
-        return None
+def algorithm_file(algo_name: str, relative: str) -> Path | None:
+    """The data file ``relative`` (e.g. ``"td3.toml"``) of algorithm ``algo_name``, or None:
+    for a built-in in the library's ``algorithms/`` folder, for a plug-in in its own
+    package (:func:`~switched_marl.algorithms.registry.algorithm_package`, found through
+    its entry point), so a plug-in ships presets and search spaces as package data."""
+    from switched_marl.algorithms.registry import algorithm_package
+
+    package = algorithm_package(algo_name)
+    if package is None:
+        try:
+            path = data_dir("algorithms") / relative
+        except FileNotFoundError:
+            return None
+    else:
+        import importlib.resources
+
+        try:
+            path = Path(str(importlib.resources.files(package) / relative))
+        except (ModuleNotFoundError, TypeError):
+            return None
     return path if path.is_file() else None
+
+
+def default_preset_path(algo_name: str) -> Path | None:
+    """The preset ``<algo_name>.toml`` (:func:`algorithm_file`) if it exists (built-ins ship
+    one each)."""
+    return algorithm_file(algo_name, f"{algo_name.lower()}.toml")
 
 
 def load_preset(path: str | Path) -> dict[str, Any]:
@@ -97,6 +126,7 @@ def _coerce(where: str, name: str, value: Any, default: Any) -> Any:
 def build_config(cls: type, values: dict[str, Any], where: str) -> Any:
     """``cls(**values)`` after checking every name and type; errors name ``where``."""
     fields = {f.name: f for f in dataclasses.fields(cls)}
+    defaults = _field_defaults(cls)
     kwargs = {}
     for name, value in values.items():
         if name not in fields:
@@ -104,11 +134,7 @@ def build_config(cls: type, values: dict[str, Any], where: str) -> Any:
                 f"{where}: unknown field {name!r} = {value!r} for {cls.__name__} "
                 f"(known fields: {', '.join(fields)})"
             )
-        field = fields[name]
-        default = (
-            field.default if field.default is not dataclasses.MISSING else field.default_factory()  # type: ignore[misc]
-        )
-        kwargs[name] = _coerce(where, name, value, default)
+        kwargs[name] = _coerce(where, name, value, defaults[name])
     try:
         return cls(**kwargs)
     except (TypeError, ValueError) as exc:
@@ -157,3 +183,34 @@ def resolve(
         except ValueError as exc:
             raise PresetError(f"{where}: {exc}") from None
     return config, train_cfg
+
+
+def _field_defaults(cls: type) -> dict[str, Any]:
+    return {
+        f.name: f.default if f.default is not dataclasses.MISSING else f.default_factory()  # type: ignore[misc]
+        for f in dataclasses.fields(cls)
+    }
+
+
+def restated_defaults(preset: str | Path, config_class: type[AlgorithmConfig]) -> list[str]:
+    """The entries of ``preset`` that only restate a default (``"[table] field"``): a field
+    of ``[defaults]`` / ``[train]`` equal to the dataclass default, or of an env table equal
+    to it where ``[defaults]`` / ``[train]`` does not set the field. Presets should hold
+    differences only (the dataclass is the one source of defaults)."""
+    data = load_preset(preset)
+    algo, train = _field_defaults(config_class), _field_defaults(TrainConfig)
+
+    def same(value: Any, default: Any) -> bool:
+        return (tuple(value) if isinstance(value, list) else value) == default
+
+    out = [f"[defaults] {k}" for k, v in data.get("defaults", {}).items() if same(v, algo.get(k))]
+    out += [f"[train] {k}" for k, v in data.get("train", {}).items() if same(v, train.get(k))]
+    for env, table in data.get("envs", {}).items():
+        table = dict(table)
+        for k, v in table.pop("train", {}).items():
+            if k not in data.get("train", {}) and same(v, train.get(k)):
+                out.append(f"[envs.{env!r}.train] {k}")
+        for k, v in table.items():
+            if k not in data.get("defaults", {}) and same(v, algo.get(k)):
+                out.append(f"[envs.{env!r}] {k}")
+    return out

@@ -19,7 +19,7 @@ from typing import Any
 
 from switched_marl.algorithms.base import Algorithm, AlgorithmConfig
 
-__all__ = ["ENTRY_POINT_GROUP", "algorithm_names", "get_algorithm"]
+__all__ = ["ENTRY_POINT_GROUP", "algorithm_names", "algorithm_package", "get_algorithm"]
 
 ENTRY_POINT_GROUP = "switched_marl.algorithms"
 
@@ -69,6 +69,20 @@ def _check(cls: Any, name: str) -> type:
     if missing:
         raise TypeError(f"algorithm {name!r} lacks the Algorithm methods {missing}")
     return cls
+
+
+def algorithm_package(name: str) -> str | None:
+    """The top-level package that ships algorithm ``name``: None for a built-in, else the
+    package of its entry point's module (or of ``module`` in ``module:Class``); None
+    for an unknown name. Plug-ins keep their presets and search spaces there."""
+    if ":" in name:
+        return name.partition(":")[0].split(".")[0]
+    key = name.lower()
+    if key in _BUILTINS:
+        return None
+    eps = _entry_points()
+    ep = eps.get(key, eps.get(name))
+    return None if ep is None else ep.value.partition(":")[0].split(".")[0]
 
 
 def get_algorithm(name: str) -> type[Algorithm]:

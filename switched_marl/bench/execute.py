@@ -2,7 +2,7 @@
 
 :func:`execute_run` turns a :class:`~switched_marl.bench.spec.RunSpec` into a
 :class:`~switched_marl.bench.spec.RunOutcome` by calling
-:func:`switched_marl.algorithms.runner.train` (the same entry point as
+:func:`switched_marl.training.train` (the same entry point as
 ``switched-marl train``), so every algorithm, built-in or plug-in, is trained and evaluated
 by the same protocol. :func:`check_algorithm` and :func:`check_config` validate a suite's
 algorithm names and overrides against the registry and the presets before anything runs.
@@ -107,7 +107,7 @@ def execute_run(spec: RunSpec) -> RunOutcome:
 
     Exceptions propagate: the runner records them as failed runs with a traceback.
     """
-    from switched_marl.algorithms.runner import train
+    from switched_marl.training.api import train
 
     start = time.perf_counter()
     result = train(
@@ -128,8 +128,8 @@ def execute_run(spec: RunSpec) -> RunOutcome:
 def lockstep_group_key(spec: RunSpec) -> tuple[Any, ...] | None:
     """The key grouping ``spec`` with the other seeds of its (env, algorithm, config) for
     one lockstep task (:func:`execute_runs`), or None if its configuration trains only on
-    the plain path (:func:`switched_marl.algorithms.lockstep.lockstep_unsupported`)."""
-    from switched_marl.algorithms.lockstep import supports_lockstep
+    the plain engine (:func:`switched_marl.training.lockstep.lockstep_unsupported`)."""
+    from switched_marl.training.api import supports_lockstep
 
     try:
         ok = supports_lockstep(
@@ -161,14 +161,14 @@ def _group_key(spec: RunSpec) -> tuple[Any, ...]:
 
 def execute_runs(specs: list[RunSpec]) -> list[RunOutcome]:
     """Train the seeds of ``specs`` (one env, algorithm and config) in lockstep, in one
-    process (:func:`switched_marl.algorithms.lockstep.train_lockstep`); one outcome per
+    process (:func:`switched_marl.training.train_lockstep`); one outcome per
     spec, in order, as :func:`execute_run` maps a plain run. ``wall_time_s`` of each is
     its share of the group's wall time (the group's wall time over its seeds).
 
     Raises ``ValueError`` if the specs differ in anything but the seed. Exceptions
     propagate: the runner records them as failed runs of the whole group.
     """
-    from switched_marl.algorithms.lockstep import train_lockstep
+    from switched_marl.training.api import train_lockstep
 
     if not specs:
         return []

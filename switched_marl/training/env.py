@@ -1,0 +1,97 @@
+"""The training env of a run: the native batched env or the PettingZoo AEC env, with the
+algorithm's transforms; and reading a collected batch's next observations."""
+
+from __future__ import annotations
+
+import warnings
+from typing import Any
+
+import torch
+from tensordict import TensorDictBase
+
+from switched_marl.algorithms.ddpg.transitions import EnvLayout
+from switched_marl.systems.system import SwitchedSystem
+
+__all__ = ["make_env", "next_observations", "with_env_transforms"]
+
+
+def make_env(
+    env_id: str | SwitchedSystem,
+    backend: str = "native",
+    *,
+    random_x0: bool = False,
+    batch_size: tuple[int, ...] = (),
+    seed: int | None = None,
+    group_map: Any = "one_group_per_agent",
+) -> Any:
+    """The TorchRL env of ``env_id``: the fast native env or the PettingZoo AEC env.
+
+    ``backend="pettingzoo"`` wraps the real AEC env in ``torchrl.envs.PettingZooWrapper``
+    (same key layout, ~400 steps/s, unbatched only). ``"native"`` falls back to it, with a
+    warning, while the native env module is not available.
+
+    ``group_map`` picks the key layout of either backend: ``"one_group_per_agent"``
+    (default: one group per region) or ``"all_in_one_group"`` (one group ``"agents"`` with
+    an agent dimension, agent i = region i), or the ``torchrl.envs.utils.MarlGroupMapType``
+    member of that name (passed to the wrapper as that member). Anything else raises
+    ``ValueError``. ``EnvLayout.of(env, region_names)`` reads the layout back.
+    """
+    if backend not in ("native", "pettingzoo"):
+        raise ValueError(f"backend must be 'native' or 'pettingzoo', got {backend!r}")
+    from torchrl.envs.utils import MarlGroupMapType
+
+    if isinstance(group_map, MarlGroupMapType):
+        group_map = group_map.name.lower()
+    if group_map not in ("one_group_per_agent", "all_in_one_group"):
+        raise ValueError(
+            f"{getattr(env_id, 'id', env_id)}: group_map must be 'one_group_per_agent', "
+            f"'all_in_one_group' or a MarlGroupMapType member, got {group_map!r}"
+        )
+    env: Any = None
+    if backend == "native":
+        try:
+            from switched_marl.envs.torchrl_env import SwitchedTorchEnv
+        except ImportError as exc:
+            warnings.warn(
+                f"native TorchRL env unavailable ({exc}); using the PettingZoo backend",
+                stacklevel=2,
+            )
+        else:
+            env = SwitchedTorchEnv(
+                env_id, batch_size=batch_size, random_x0=random_x0, group_map=group_map
+            )
+    if env is None:
+        if batch_size:
+            raise ValueError("the PettingZoo backend is unbatched; use batch_size=()")
+        from torchrl.envs import PettingZooWrapper
+
+        from switched_marl.envs import aec_env
+
+        env = PettingZooWrapper(
+            aec_env(env_id, random_x0=random_x0),
+            use_mask=True,
+            categorical_actions=False,
+            group_map=MarlGroupMapType[group_map.upper()],
+        )
+    if seed is not None:
+        env.set_seed(seed)
+    return env
+
+
+def with_env_transforms(env: Any, algorithm: Any) -> Any:
+    """``env`` with the algorithm's ``env_transforms()`` appended (an optional protocol
+    method, e.g. TorchRL's ``InitTracker`` for OU noise), or ``env`` itself if none."""
+    transforms = algorithm.env_transforms() if hasattr(algorithm, "env_transforms") else []
+    if not transforms:
+        return env
+    from torchrl.envs import Compose, TransformedEnv
+
+    return TransformedEnv(env, Compose(*transforms))
+
+
+def next_observations(batch: TensorDictBase, layout: EnvLayout) -> torch.Tensor:
+    """The next observations of every group (one per region) or agent (stacked) of a
+    collected batch, stacked (the divergence check reads them all)."""
+    if layout.is_stacked:
+        return batch["next", layout.groups[0], "observation"]
+    return torch.stack([batch["next", g, "observation"] for g in layout.groups], 1)

@@ -1,0 +1,601 @@
+"""The lockstep engine: S rows (seeds, and per-row hyperparameters) of one DDPG-family
+(env, algorithm) trained side by side in one process, each row the run it would be alone.
+
+What is shared, and what is kept per row:
+
+- **Env**: one native batched env with S x ``num_envs`` copies (:class:`SeedCopiesEnv`);
+  with ``random_x0`` each row's copies draw their starts from their own generator.
+- **Learners**: one :class:`~switched_marl.algorithms.ddpg.DDPGCore` per row, built with
+  the row's own config exactly as the plain engine builds it (torch seeded, then the
+  constructor, then its env and collector), so initialisation is the plain run's.
+- **Acting**: each row's own exploration policy (its own noise scale and schedule), or all
+  rows' actors in one stacked call (:class:`~switched_marl.training.acting.BatchedActing`)
+  with each row's noise drawn as its policy would; each row's torch generator state is
+  swapped in around its draws, in the plain order.
+- **Parameters**: every learner's tensors are stacked into one TensorDict and each row's
+  modules are made views of their rows, so acting, evaluation and the returned state
+  dicts see every update without a copy.
+- **Update**: one stacked ``DDPGLoss`` forward and backward over the rows
+  (:func:`~switched_marl.training.rowwise.stacked_loss`), then torch's Adam on the rows,
+  each with its own learning rates (:class:`~switched_marl.training.rowwise.RowAdam`
+  where rows differ), and soft targets with each row's ``tau``. Per-region learners
+  (SMADDPG, IDDPG) update in rounds of at most one learner per row
+  (:class:`PerLearnerEngine`); a single learner per row updates every row at once
+  (:class:`StackedEngine`).
+
+Same results: acting, storing and sampling are bitwise the plain engine's; batched matrix
+products and fused Adam round differently (~1e-7 relative in float32), so each row equals
+its own plain run to floating-point tolerance (``tests/test_train_throughput.py`` checks it
+in float64). Rows may differ only in :data:`ROW_FIELDS`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import random
+import time
+from collections.abc import Sequence
+from typing import Any
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from torch import nn
+
+from switched_marl.algorithms.ddpg import DDPGConfig, DDPGCore, adam_flags
+from switched_marl.algorithms.ddpg.transitions import TransitionBuilder, read_steps, step_keys
+from switched_marl.envs.torchrl_env import SwitchedTorchEnv
+from switched_marl.training.acting import BatchedActing, LockstepPolicy
+from switched_marl.training.env import with_env_transforms
+from switched_marl.training.loop import StopSlot
+from switched_marl.training.plain import PlainEngine
+from switched_marl.training.replay import StackedReplay
+from switched_marl.training.rowwise import (
+    RowAdam,
+    adam_hyper,
+    alias_rows,
+    lerp_rows,
+    own_rows,
+    soft_pairs,
+    stacked_loss,
+)
+
+__all__ = [
+    "ROW_FIELDS",
+    "LockstepEngine",
+    "PerLearnerEngine",
+    "SeedCopiesEnv",
+    "StackedEngine",
+    "engine_class",
+    "lockstep_unsupported",
+    "row_mismatch",
+]
+
+#: DDPGConfig fields in which the rows of one lockstep group may differ (besides the seed).
+ROW_FIELDS = (
+    "actor_lr",
+    "critic_lr",
+    "lr_schedule",
+    "lr_final",
+    "tau",
+    "noise",
+    "noise_schedule",
+    "noise_final",
+    "ou_theta",
+)
+
+#: DDPGCore methods a lockstep-trained class must not override (the lockstep trainer
+#: replaces them by their batched equivalents).
+_CORE_METHODS = (
+    "store",
+    "make_loss",
+    "make_optimizers",
+    "exploration_policy",
+    "observe",
+    "update",
+    "planned_updates",
+    "record_update",
+    "act",
+)
+
+
+def lockstep_unsupported(
+    cls: Any, config: Any, train_cfg: Any, backend: str = "native"
+) -> str | None:
+    """Why ``cls`` with ``config`` cannot train in lockstep, or None if it can."""
+    if not (isinstance(cls, type) and issubclass(cls, DDPGCore)):
+        return f"{getattr(cls, '__name__', cls)!r} is not a DDPGCore algorithm"
+    for method in _CORE_METHODS:
+        if getattr(cls, method) is not getattr(DDPGCore, method):
+            return f"{cls.__name__} overrides DDPGCore.{method}"
+    if not isinstance(config, DDPGConfig):
+        return f"config is a {type(config).__name__}, not a DDPGConfig"
+    if backend != "native":
+        return f"backend={backend!r}: lockstep needs the native batched env"
+    return None
+
+
+def row_mismatch(configs: Sequence[DDPGConfig]) -> str | None:
+    """Why the row configs ``configs`` cannot share one lockstep group, or None if they
+    can: they may differ only in :data:`ROW_FIELDS` (and must be of one class)."""
+    first = configs[0]
+    for config in configs[1:]:
+        if type(config) is not type(first):
+            return f"rows mix {type(first).__name__} and {type(config).__name__} configs"
+    for f in dataclasses.fields(first):
+        if f.name in ROW_FIELDS:
+            continue
+        values = {repr(getattr(c, f.name)) for c in configs}
+        if len(values) > 1:
+            return (
+                f"rows differ in {f.name!r} ({', '.join(sorted(values))}); rows of one "
+                f"lockstep group may differ only in {', '.join(ROW_FIELDS)}"
+            )
+    return None
+
+
+class SeedCopiesEnv(SwitchedTorchEnv):
+    """The native env with ``copies`` env copies per seed (copies ``s * copies`` to
+    ``(s + 1) * copies - 1`` are seed ``s``'s), each seed's with its own start-state stream.
+
+    With ``random_x0`` the copies of seed ``s`` draw their start states from a generator
+    seeded with ``s``, one ``(copies, n)`` draw per reset, exactly as the seed's own env
+    (``make_env(..., batch_size=(copies,), seed=s)``, unbatched for one copy) draws them;
+    otherwise it is the plain batched env.
+    """
+
+    def __init__(
+        self,
+        env: Any,
+        seeds: Sequence[int],
+        random_x0: bool = False,
+        copies: int = 1,
+        group_map: str = "one_group_per_agent",
+    ) -> None:
+        if copies < 1:
+            raise ValueError(f"copies must be >= 1, got {copies!r}")
+        super().__init__(
+            env, batch_size=(len(seeds) * copies,), random_x0=random_x0, group_map=group_map
+        )
+        self.copies = copies
+        self.copy_rngs = [torch.Generator().manual_seed(int(s)) for s in seeds]
+
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs: Any) -> TensorDictBase:
+        given = tensordict is not None and kwargs.get("set_state")
+        if not self.random_x0 or (given and tensordict.get("state", None) is not None):
+            return super()._reset(tensordict, **kwargs)
+        mask = None if tensordict is None else tensordict.get("_reset", None)
+        n_seeds, c = len(self.copy_rngs), self.copies
+        flags = [True] * n_seeds if mask is None else mask.reshape(n_seeds, c).any(1).tolist()
+        n = self.system.state_dim
+        rows = [
+            torch.rand((c, n), generator=rng, dtype=torch.float64)
+            if flag
+            else torch.zeros((c, n), dtype=torch.float64)  # not reset: TorchRL keeps it
+            for rng, flag in zip(self.copy_rngs, flags, strict=True)
+        ]
+        x = self._x0_low + self._x0_span * torch.cat(rows).to(self.device)
+        k = torch.zeros(x.shape[0], dtype=torch.int64, device=self.device)
+        done = torch.zeros((*self.batch_size, 1), dtype=torch.bool, device=self.device)
+        return self._build(x, k, self.sim.region(x), done, None)
+
+
+class LockstepEngine:
+    """The lockstep engine of one (env, algorithm) over S rows (module docstring).
+
+    The base builds the rows' cores, policies and generator states, the env over all rows
+    and its collector; :class:`StackedEngine` (one learner per row) and
+    :class:`PerLearnerEngine` (per-region learners) implement :meth:`observe`.
+    """
+
+    def __init__(
+        self,
+        system: Any,
+        cls: type,
+        configs: Sequence[DDPGConfig],
+        train_cfg: Any,
+        seeds: Sequence[int],
+        adam: str = "fused",
+        loss: str = "rowwise",
+    ) -> None:
+        config = configs[0]
+        #: how the stacked loss runs (``train_lockstep``'s ``loss``, validated there)
+        self.loss_impl = loss
+        self.system, self.cls, self.config, self.train_cfg = system, cls, config, train_cfg
+        #: torch's Adam implementation for the stacked steps (``train_lockstep``'s ``adam``)
+        self.adam_impl = config.adam_impl if adam == "config" else adam
+        self.groups = list(system.region_names)
+        #: the env layout of every row's env (the class's ``group_map``, as the plain engine)
+        self.group_map = getattr(cls, "group_map", "one_group_per_agent")
+        self.seeds = [int(s) for s in seeds]
+        self.live = [True] * len(self.seeds)
+        self.cores: list[DDPGCore] = []
+        self.policies: list[TensorDictModuleBase] = []
+        self.rng: list[torch.Tensor] = []
+        for seed, row_config in zip(self.seeds, configs, strict=True):
+            # The plain engine: seed, build, then its env and Collector (which draws from
+            # torch's generator while it is built); the state after that is the row's.
+            random.seed(seed)
+            torch.manual_seed(seed)
+            core = cls(system, row_config, seed=seed)
+            plain = PlainEngine(system, core, row_config, train_cfg, seed, "native")
+            plain.collector().shutdown()
+            self.layout = plain.layout
+            self.cores.append(core)
+            self.policies.append(plain.policy)
+            self.rng.append(torch.get_rng_state())
+        #: env copies per row (``num_envs``), frames per row and collected batch, and the
+        #: run's frame budget per row: the plain engine's
+        self.copies, self.frames, self.total_frames = plain.copies, plain.frames, plain.total_frames
+        #: the stacked loss over rows (each subclass builds it: :func:`stacked_loss`)
+        self._loss: Any = None
+        #: the collection policy over all rows at once, where it applies (the subclasses
+        #: set it once their parameter rows exist)
+        self.batched_policy: BatchedActing | None = None
+        #: per row, its soft-update weight ``1 - eps`` (``tau``, one per row's learners)
+        self.lerp_weights = [1 - core.updaters[0].eps for core in self.cores]
+        self._stop: StopSlot | None = None
+        self._start = time.perf_counter()
+
+    def running(self) -> list[int]:
+        """Indices of the rows still training."""
+        return [i for i, live in enumerate(self.live) if live]
+
+    def stop(self, s: int, status: str, message: str) -> None:
+        """End row ``s`` through the loop (which calls :meth:`release`)."""
+        if self._stop is None:
+            raise RuntimeError("lockstep: stop() outside observe()")
+        self._stop(s, status, message)
+
+    def release(self, slot: int) -> None:
+        """Row ``slot`` stopped: its modules get their own copies of their rows (the stacked
+        rows may still move) and its slot idles (zero actions, ignored updates)."""
+        self.live[slot] = False
+        for loss in self.cores[slot].losses:
+            own_rows(loss)
+
+    def summary_extra(self, slot: int) -> dict[str, Any]:
+        """``"lockstep"``: the group's seeds and the row's share of the group's wall time."""
+        wall = time.perf_counter() - self._start
+        share = round(wall / len(self.seeds), 3)
+        return {"lockstep": {"seeds": list(self.seeds), "wall_time_s_share": share}}
+
+    def collector(self) -> Any:
+        """One TorchRL ``Collector`` over every row's env copies (:class:`SeedCopiesEnv`)."""
+        from torchrl.collectors import Collector
+
+        env = SeedCopiesEnv(
+            self.system,
+            self.seeds,
+            random_x0=self.train_cfg.random_x0,
+            copies=self.copies,
+            group_map=self.group_map,
+        )
+        env = with_env_transforms(env, self.cores[0])
+        policy = LockstepPolicy(self)
+        saved = torch.get_rng_state()
+        collector = Collector(
+            env,
+            policy,
+            frames_per_batch=self.frames * len(self.seeds),
+            total_frames=self.total_frames * len(self.seeds),
+            auto_register_policy_transforms=False,
+        )
+        torch.set_rng_state(saved)
+        policy.armed = True
+        self._start = time.perf_counter()
+        return collector
+
+    def observe(self, batch: TensorDictBase, stop: StopSlot) -> dict[str, float]:
+        """The rows' schedules (as ``DDPGCore.observe``, before the batch's updates), then
+        :meth:`learn`."""
+        self._stop = stop
+        for s in self.running():
+            self.cores[s].apply_lr_schedule()
+            self.cores[s].frames_seen += self.frames
+            self.cores[s].apply_noise_schedule()
+        self.learn(batch)
+        return {}
+
+    def learn(self, batch: TensorDictBase) -> None:
+        """Store every running row's transitions and run its planned updates."""
+        raise NotImplementedError
+
+
+class StackedEngine(LockstepEngine):
+    """One learner per row: parameters, Adam and replay stacked over the rows.
+
+    Rows with the same Adam settings (every row, unless their learning rates or lr
+    schedules differ) step as one ``torch.optim.Adam`` per network over the stacked
+    tensors; otherwise each row steps with its own settings (:class:`RowAdam`). Soft
+    targets: one foreach lerp over the stacked tensors, or per distinct ``tau``.
+    """
+
+    def __init__(self, *args: Any) -> None:
+        super().__init__(*args)
+        config = self.config
+        self.stacked = TensorDict.from_modules(*[c.losses[0] for c in self.cores], as_module=True)
+        self._nets = ("actor_network_params", "value_network_params")
+        uniform = len({_adam_settings(c.config) for c in self.cores}) == 1
+        self.optimizers: tuple[torch.optim.Optimizer, ...] = ()
+        self.row_adam: list[RowAdam] = []
+        if uniform:
+            flags = adam_flags(self.adam_impl)
+            self.optimizers = tuple(
+                torch.optim.Adam(self.stacked[net].values(True, True), lr=lr, **flags)
+                for net, lr in zip(self._nets, (config.actor_lr, config.critic_lr), strict=True)
+            )
+        else:
+            # the trainable entries (the networks' input maps are buffers, as Adam skips them)
+            self.row_adam = [
+                RowAdam(
+                    [t for t in self.stacked[net].values(True, True) if t.requires_grad],
+                    len(self.seeds),
+                )
+                for net in self._nets
+            ]
+        self._sources: list[torch.Tensor] = []
+        self._targets: list[torch.Tensor] = []
+        pairs: list[tuple[Any, Any]] = []
+        for name in self._nets:
+            src, tgt = self.stacked[name], self.stacked[f"target_{name}"]
+            for key in src.keys(True, True):
+                self._sources.append(src.get(key).data)
+                self._targets.append(tgt.get(key).data)
+                pairs.append(((name, *_key(key)), (f"target_{name}", *_key(key))))
+        self._soft = soft_pairs(self.stacked, pairs, len(self.seeds))
+        # each row's own modules view its slice: acting, evaluation and the returned
+        # state dicts see every update without a copy
+        alias_rows([c.losses[0] for c in self.cores], self.stacked)
+        if BatchedActing.applies(self):
+            rows = self.stacked["actor_network_params"].detach()
+            self.batched_policy = BatchedActing(self, rows, per_region=False)
+        capacity = min(int(config.buffer_size), self.total_frames)
+        self.replay = StackedReplay(len(self.seeds), capacity)
+        core = self.cores[0]
+        self._loss = stacked_loss(core.losses[0], core.loss_terms, self.loss_impl)
+
+    def learn(self, batch: TensorDictBase) -> None:
+        """Store every copy's transitions, then run the planned updates of all rows."""
+        if self.optimizers:
+            # the learning rates the rows' own optimisers were given
+            # (DDPGCore.apply_lr_schedule; the rows are in step, so one rate per network)
+            rates = self.cores[self.running()[0]].optimizers[0]
+            for opt, own in zip(self.optimizers, rates, strict=True):
+                for group in opt.param_groups:
+                    group["lr"] = own.param_groups[0]["lr"]
+        steps = read_steps(batch, self.layout)
+        n_seeds, frames = len(self.seeds), self.frames
+        # "step" transitions, copy-major, so row s's are a block, in its own batched env's
+        # order: one per step and copy, or with n_steps > 1 the same number per copy (the
+        # copies step in time together), once n - 1 later steps are in
+        td, _, copy = self.cores[0].builder.build(steps)
+        per_seed = 0 if td is None else td.shape[0] // n_seeds
+        if td is not None:
+            seed_of = copy.reshape(n_seeds, -1) // self.copies
+            if per_seed * n_seeds != td.shape[0] or not bool(
+                (seed_of == torch.arange(n_seeds)[:, None]).all()
+            ):
+                raise RuntimeError("lockstep: expected the same transitions per copy")
+            self.replay.extend(td.reshape(n_seeds, per_seed))
+        counts = set()
+        for s in self.running():
+            self.cores[s].record_stored(0, frames, per_seed)
+            counts.add(self.cores[s].planned_updates(0, frames, self.replay.length(s)))
+        if len(counts) > 1:
+            raise RuntimeError(f"lockstep: the rows planned different updates {counts}")
+        for _ in range(counts.pop() if counts else 0):
+            self.update()
+            if not self.running():
+                return
+
+    def update(self) -> None:
+        """One update of every running row: stacked DDPGLoss, Adam, soft targets."""
+        batch_size = int(self.config.batch_size)
+        index = torch.zeros(len(self.seeds), batch_size, dtype=torch.int64)
+        live = self.running()
+        for s in live:
+            torch.set_rng_state(self.rng[s])
+            index[s] = self.replay.draw(s, batch_size)
+            self.rng[s] = torch.get_rng_state()
+        sample = self.replay.gather(index)
+        total = self._loss(self.stacked, sample)
+        finite = torch.isfinite(total).tolist()
+        for s in live:
+            if not finite[s]:
+                agent = self.cores[s].agent_names[0]
+                message = f"agent {agent}: non-finite loss {float(total[s])}"
+                self.stop(s, "nan_loss", message)
+        for opt in self.optimizers:
+            opt.zero_grad(set_to_none=True)
+        for adam in self.row_adam:
+            for tensor in adam.tensors:
+                tensor.grad = None
+        total.sum().backward()
+        live = self.running()
+        if self.optimizers:
+            for opt in self.optimizers:
+                opt.step()
+        else:
+            with torch.no_grad():
+                for g, adam in enumerate(self.row_adam):
+                    hypers = [
+                        adam_hyper(self.cores[s].optimizers[0][g].param_groups[0], self.adam_impl)
+                        for s in live
+                    ]
+                    adam.step(live, [adam.grads(s) for s in live], hypers)
+        if len(set(self.lerp_weights)) == 1:
+            torch._foreach_lerp_(self._targets, self._sources, self.lerp_weights[0])
+        else:
+            lerp_rows(self._soft, self.lerp_weights, live)
+        for s in self.running():
+            self.cores[s].record_update(0)
+
+
+def _key(key: Any) -> tuple[Any, ...]:
+    return key if isinstance(key, tuple) else (key,)
+
+
+def _adam_settings(config: DDPGConfig) -> tuple[Any, ...]:
+    """The config fields that set a learner's Adam steps (its rates and their schedule)."""
+    return (config.actor_lr, config.critic_lr, config.lr_schedule, config.lr_final)
+
+
+class PerLearnerEngine(LockstepEngine):
+    """Per-region learners (SMADDPG, IDDPG), all S x N of them stacked (module docstring).
+
+    Row ``j = s * N + i`` is learner ``i`` of seed ``s``. Its parameters (actor, critic,
+    both targets) live in one ``(S * N,)`` TensorDict; each seed's own core keeps its
+    modules, whose tensors are views of their rows (so acting, ``next_region`` targets,
+    evaluation and the returned state dicts see every update without a copy). Its Adam
+    state is the matching stack, stepped with torch's own Adam
+    (``torch.optim.adam.adam``) on the views of the round's rows only, with each learner's
+    own step count: the arithmetic of each learner's ``torch.optim.Adam`` step. Its
+    transitions go to row ``j`` of a :class:`StackedReplay`.
+    """
+
+    def __init__(self, *args: Any) -> None:
+        super().__init__(*args)
+        n = self.n_learners = len(self.cores[0].losses)
+        losses = [loss for core in self.cores for loss in core.losses]
+        self.master = TensorDict.from_modules(*losses).detach()
+        keys = list(self.master.keys(True, True))
+        alias_rows(losses, self.master)
+        if BatchedActing.applies(self) and n == len(self.groups):
+            rows = self.master["actor_network_params"]
+            self.batched_policy = BatchedActing(self, rows, per_region=True)
+        first = TensorDict.from_module(losses[0])
+        self._trainable = [k for k in keys if isinstance(first.get(k), nn.Parameter)]
+        # The two optimisers of every learner (actor, critic), as DDPGCore.make_optimizers.
+        self._opt_keys = [
+            [k for k in self._trainable if k[0] == "actor_network_params"],
+            [k for k in self._trainable if k[0] == "value_network_params"],
+        ]
+        if sum(map(len, self._opt_keys)) != len(self._trainable):
+            raise RuntimeError("lockstep: parameters outside the actor and critic")
+        self._adam = [
+            RowAdam([self.master.get(k) for k in opt_keys], len(losses))
+            for opt_keys in self._opt_keys
+        ]
+        # soft targets, as ListSoftUpdate: every leaf of the actor and critic
+        pairs = [
+            (k, ("target_" + k[0], *k[1:]))
+            for k in keys
+            if k[0] in ("actor_network_params", "value_network_params")
+        ]
+        self._soft = soft_pairs(self.master, pairs, len(losses))
+        #: per learner row, its row's soft-update weight
+        self._row_weights = [w for w in self.lerp_weights for _ in range(n)]
+        self._step_keys = step_keys(self.layout)
+        self._builder = TransitionBuilder(
+            n, self.config.transitions, self.config.gamma, n_steps=self.config.n_steps
+        )
+        capacity = min(int(self.config.buffer_size), self.total_frames)
+        self.replay = StackedReplay(len(losses), capacity)
+        # "next_region" targets read the networks of the seed's other learners: computed
+        # by each learner's own FiniteHorizonTarget (bitwise the plain targets), then given
+        # to the stacked loss with the sample.
+        self._given = self.config.bootstrap != "own"
+        core = self.cores[0]
+        self._loss = stacked_loss(
+            core.losses[0], core.loss_terms, self.loss_impl, given_target=self._given
+        )
+
+    def learn(self, batch: TensorDictBase) -> None:
+        """Store every running seed's transitions (one builder over the env copies, each
+        transition to its learner's row), then its updates in rounds: the r-th update of
+        every seed (in the plain order) in round r."""
+        n = self.n_learners
+        steps = read_steps(batch.select(*self._step_keys), self.layout)
+        td, agent, copy = self._builder.build(steps)
+        live = torch.zeros(len(self.seeds), dtype=torch.bool)
+        running = self.running()
+        live[running] = True
+        seed_of = torch.arange(len(self.seeds)).repeat_interleave(self.copies)  # per copy
+        owners = seed_of[:, None] * n + self._builder.agent_of(steps.active)
+        turns = torch.bincount(owners.reshape(-1), minlength=len(self.seeds) * n).tolist()
+        stored = [0] * (len(self.seeds) * n)
+        if td is not None and td.shape[0]:
+            keep = live[seed_of[copy]]
+            rows = (seed_of[copy] * n + agent)[keep]
+            if rows.numel():
+                self.replay.add(rows, td[keep])
+                stored = torch.bincount(rows, minlength=len(stored)).tolist()
+        plans: dict[int, Any] = {}
+        for s in running:
+            core = self.cores[s]
+            for i in range(n):
+                core.record_stored(i, turns[s * n + i], stored[s * n + i])
+            plans[s] = self._plan(core, turns[s * n : (s + 1) * n], self.replay, s * n)
+        while plans:
+            round_: list[tuple[int, int]] = []
+            for s in list(plans):
+                i = next(plans[s], None) if self.live[s] else None
+                if i is None:
+                    del plans[s]
+                else:
+                    round_.append((s, i))
+            if round_:
+                self.update_round(round_)
+
+    @staticmethod
+    def _plan(core: DDPGCore, turns: list[int], replay: StackedReplay, first_row: int) -> Any:
+        # Lazily, as DDPGCore.observe: learner i's count is planned after i - 1's updates.
+        for i, n_turns in enumerate(turns):
+            for _ in range(core.planned_updates(i, n_turns, replay.length(first_row + i))):
+                yield i
+
+    def update_round(self, round_: list[tuple[int, int]]) -> None:
+        """One update of each learner ``(row, index)`` of ``round_``."""
+        n, batch_size = self.n_learners, int(self.config.batch_size)
+        rows = [s * n + i for s, i in round_]
+        index = torch.empty(len(rows), batch_size, dtype=torch.int64)
+        for k, (s, row) in enumerate(zip((s for s, _ in round_), rows, strict=True)):
+            torch.set_rng_state(self.rng[s])
+            index[k] = self.replay.draw(row, batch_size)
+            self.rng[s] = torch.get_rng_state()
+        row_index = torch.tensor(rows)
+        sample = self.replay.gather(index, row_index)
+        params = self.master.apply(lambda t: t.index_select(0, row_index), batch_size=[len(rows)])
+        for key in self._trainable:
+            params.get(key).requires_grad_(True)
+        if self._given:
+            targets = [
+                self.cores[s].losses[i].value_estimator.value_estimate(sample[k])
+                for k, (s, i) in enumerate(round_)
+            ]
+            sample.set("given_target", torch.stack(targets))
+        total = self._loss(params, sample)
+        finite = torch.isfinite(total).tolist()
+        for k, (s, i) in enumerate(round_):
+            if not finite[k]:
+                agent = self.cores[s].agent_names[i]
+                message = f"agent {agent}: non-finite loss {float(total[k])}"
+                self.stop(s, "nan_loss", message)
+        # backward, not autograd.grad: AccumulateGrad gives every gradient its parameter's
+        # layout, and torch's fused CPU Adam misreads gradients of another layout (a
+        # transposed gradient of a contiguous parameter is stepped as if contiguous)
+        total.sum().backward()
+        live = [k for k, (s, _) in enumerate(round_) if self.live[s]]
+        with torch.no_grad():
+            for g, (opt_keys, adam) in enumerate(zip(self._opt_keys, self._adam, strict=True)):
+                grads = [params.get(key).grad.unbind(0) for key in opt_keys]
+                hypers = []
+                for k in live:
+                    s, i = round_[k]
+                    hp = self.cores[s].optimizers[i][g].param_groups[0]
+                    hypers.append(adam_hyper(hp, self.adam_impl))
+                adam.step(
+                    [rows[k] for k in live], [[grad[k] for grad in grads] for k in live], hypers
+                )
+            lerp_rows(self._soft, self._row_weights, [rows[k] for k in live])
+        for k in live:
+            s, i = round_[k]
+            self.cores[s].record_update(i)
+
+
+def engine_class(config: DDPGConfig) -> type[LockstepEngine]:
+    """The lockstep engine for ``config``: :class:`StackedEngine` for one learner with step
+    transitions, else :class:`PerLearnerEngine`."""
+    stacked = config.agents == "single" and config.transitions == "step"
+    return StackedEngine if stacked else PerLearnerEngine

@@ -1,0 +1,266 @@
+"""The one training loop: budget, collection, divergence check, returns, evaluation cadence
+and outputs, for 1..S seed slots trained side by side through an engine.
+
+An engine (:class:`Engine`) holds what differs between ways of learning: the plain engine
+(:mod:`~switched_marl.training.plain`) calls one algorithm's ``observe(batch)``, the
+lockstep engine (:mod:`~switched_marl.training.lockstep`) updates S stacked DDPG-family
+learners at once. Everything else a run does is here, written once.
+
+A slot ends early, with ``summary["status"]`` recording why, on a non-finite loss
+(``"nan_loss"``), a collected state beyond ``max_abs_state`` or non-finite
+(``"diverged"``), or an error raised by the env (``"env_error"``, every running slot).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Protocol
+
+import torch
+from tensordict import TensorDictBase
+
+from switched_marl.algorithms.base import TrainingStopped
+from switched_marl.algorithms.ddpg.transitions import EnvLayout
+from switched_marl.algorithms.evaluation import Evaluation, evaluate, evaluate_last_iterate
+from switched_marl.training.env import next_observations
+from switched_marl.training.outputs import (
+    ProgressBar,
+    TrainResult,
+    curve_row,
+    run_summary,
+    write_curve,
+    write_outputs,
+)
+
+__all__ = ["Callbacks", "Engine", "Slot", "StopSlot", "run_slots"]
+
+#: ``stop(slot, status, message)``: end one slot early (its final evaluation is taken now).
+StopSlot = Callable[[int, str, str], None]
+
+
+class Engine(Protocol):
+    """What the loop drives: the collection over every slot's env copies, and learning."""
+
+    #: the env layout of the collected batches
+    layout: EnvLayout
+    #: env copies per slot (the run's ``num_envs``)
+    copies: int
+
+    def collector(self) -> Any:
+        """The TorchRL collector over all slots' env copies (slot-major in batch dim 0)."""
+        ...
+
+    def observe(self, batch: TensorDictBase, stop: StopSlot) -> dict[str, float]:
+        """Learn from a collected batch; metrics to log. Raise ``TrainingStopped`` to end
+        every running slot, or call ``stop`` to end one."""
+        ...
+
+    def release(self, slot: int) -> None:
+        """Slot ``slot`` has stopped: from now on its algorithm must not change."""
+        ...
+
+    def summary_extra(self, slot: int) -> dict[str, Any]:
+        """Entries added to the slot's summary."""
+        ...
+
+
+class Callbacks:
+    """Hooks of the loop (no-ops here; subclass to measure or log): called after each
+    collected batch, after the engine observed it, and after each evaluation."""
+
+    def on_batch(self, batch: TensorDictBase) -> None:
+        """A batch was collected (before the divergence check and ``observe``)."""
+
+    def on_observed(self, metrics: dict[str, float]) -> None:
+        """The engine has learnt from the latest batch."""
+
+    def on_evaluated(self, slot: int, row: dict[str, Any]) -> None:
+        """Slot ``slot`` was evaluated (``row``: its curve row)."""
+
+
+@dataclass
+class Slot:
+    """One seed slot of a training group: its algorithm, outputs and bookkeeping."""
+
+    seed: int
+    algorithm: Any
+    config: Any
+    out: Path | None = None
+    log: Any = None
+    status: str = "running"
+    message: str = ""
+    curve: list[dict[str, Any]] = field(default_factory=list)
+    returns: list[float] = field(default_factory=list)
+    #: the last iterate's latest evaluation (averaged policies only)
+    last: Evaluation | None = None
+    result: TrainResult | None = None
+
+
+def run_slots(
+    engine: Engine,
+    slots: Sequence[Slot],
+    *,
+    system: Any,
+    train_cfg: Any,
+    meta: dict[str, Any],
+    progress: bool = False,
+    callbacks: Callbacks | None = None,
+) -> list[TrainResult]:
+    """Train every slot to its budget (or its early stop); one result per slot, in order.
+
+    ``meta``: the summary's ``name``, ``cls``, ``backend`` and ``preset``. ``progress``: a
+    progress bar showing the first slot's evaluations.
+    """
+    return _Loop(engine, list(slots), system, train_cfg, meta, progress, callbacks).run()
+
+
+class _Loop:
+    def __init__(
+        self,
+        engine: Engine,
+        slots: list[Slot],
+        system: Any,
+        train_cfg: Any,
+        meta: dict[str, Any],
+        progress: bool,
+        callbacks: Callbacks | None,
+    ) -> None:
+        self.engine, self.slots, self.system, self.cfg = engine, slots, system, train_cfg
+        self.meta = meta
+        self.callbacks = callbacks or Callbacks()
+        self.bar = ProgressBar(train_cfg.episodes) if progress else None
+        self.episodes = self.steps = 0
+        self.eval_time = 0.0
+        self.start = time.perf_counter()
+
+    def running(self) -> list[int]:
+        return [i for i, s in enumerate(self.slots) if s.status == "running"]
+
+    def record(self, i: int, final: bool = False) -> Evaluation:
+        """Evaluate slot ``i``, append its curve row, write and log it."""
+        slot, system = self.slots[i], self.system
+        t0 = time.perf_counter()
+        ev = evaluate(system, slot.algorithm, self.cfg.max_abs_state)
+        slot.last = evaluate_last_iterate(system, slot.algorithm, self.cfg.max_abs_state)
+        self.eval_time += time.perf_counter() - t0
+        stats = slot.algorithm.agent_stats()
+        wall_s = time.perf_counter() - self.start
+        row = curve_row(ev, stats, self.episodes, self.steps, wall_s, slot.returns, slot.last)
+        if not final or not slot.curve or slot.curve[-1]["episode"] != self.episodes:
+            slot.curve.append(row)
+        if slot.out is not None:  # rewritten at every evaluation, so long runs can be watched
+            write_curve(slot.out, slot.curve)
+        if slot.log is not None:
+            for key in ("J", "gap", "normalized_score", "train_return"):
+                if isinstance(row[key], float) and math.isfinite(row[key]):
+                    slot.log.log_scalar(f"eval/{key}", row[key], step=self.steps)
+            for agent, counts in stats.items():
+                updates = counts.get("updates", 0)
+                slot.log.log_scalar(f"agents/{agent}/updates", updates, step=self.steps)
+        if self.bar is not None and i == 0:
+            self.bar.show(self.episodes, ev)
+        slot.returns.clear()
+        self.callbacks.on_evaluated(i, row)
+        return ev
+
+    def finish(self, i: int, status: str, message: str) -> None:
+        """End slot ``i`` with ``status``: final evaluation, summary, outputs."""
+        slot = self.slots[i]
+        slot.status, slot.message = status, message
+        self.engine.release(i)
+        wall = time.perf_counter() - self.start
+        final = self.record(i, final=True)
+        summary = run_summary(
+            system=self.system,
+            seed=slot.seed,
+            config=slot.config,
+            train_cfg=self.cfg,
+            status=status,
+            message=message,
+            episodes=self.episodes,
+            steps=self.steps,
+            wall=wall,
+            train_wall=wall - self.eval_time,
+            final=final,
+            stats=slot.algorithm.agent_stats(),
+            final_last=slot.last,
+            **self.meta,
+        )
+        summary.update(self.engine.summary_extra(i))
+        slot.result = TrainResult(summary=summary, curve=slot.curve, algorithm=slot.algorithm)
+        if slot.out is not None:
+            write_outputs(slot.out, summary, slot.curve, slot.algorithm)
+        log = slot.log
+        if log is not None and hasattr(log, "experiment") and hasattr(log.experiment, "flush"):
+            log.experiment.flush()
+
+    def run(self) -> list[TrainResult]:
+        cfg, engine, n = self.cfg, self.engine, len(self.slots)
+        collector = engine.collector()
+        copies = int(engine.copies)
+        dim = self.system.state_dim + 1
+        next_eval = cfg.eval_every or cfg.episodes
+        self.start = time.perf_counter()
+        for i in range(n):  # the initial policy: the baseline every learning curve starts from
+            self.record(i)
+        running = torch.zeros(n, copies, dtype=torch.float64)
+        group = engine.layout.groups[0]
+        try:
+            for batch in collector:
+                self.callbacks.on_batch(batch)
+                x = next_observations(batch, engine.layout).reshape(n, -1, dim)
+                finite = torch.isfinite(x).flatten(1).all(1)
+                big = x[..., :-1].abs().flatten(1).amax(1) > cfg.max_abs_state
+                for i in self.running():
+                    if not bool(finite[i]) or bool(big[i]):
+                        self.finish(i, "diverged", f"state left |x| <= {cfg.max_abs_state}")
+                if not self.running():
+                    break
+                metrics = engine.observe(batch, self.finish)
+                self.callbacks.on_observed(metrics)
+                if not self.running():
+                    break
+                # per-episode training returns, one running sum per env copy: (slots, copies, T)
+                reward = batch["next", group, "reward"][..., 0, 0].reshape(n, copies, -1)
+                done = batch["next", "done"].reshape(n, copies, -1)
+                self.steps += reward.shape[1] * reward.shape[2]
+                for t in range(reward.shape[2]):
+                    running += reward[..., t].double()
+                    finished = done[..., t]
+                    if bool(finished.any()):
+                        if not bool(finished.all()):
+                            raise RuntimeError("the env copies left step")
+                        for i in self.running():
+                            self.slots[i].returns.extend(running[i].tolist())
+                        running.zero_()
+                        self.episodes += copies
+                if metrics and bool(done.any()):
+                    for i in self.running():
+                        if self.slots[i].log is not None:
+                            for key, value in metrics.items():
+                                self.slots[i].log.log_scalar(f"train/{key}", value, step=self.steps)
+                if self.bar is not None:
+                    self.bar.advance(self.episodes)
+                if self.episodes >= cfg.episodes:
+                    break
+                if self.episodes >= next_eval:
+                    for i in self.running():
+                        self.record(i)
+                    next_eval += cfg.eval_every or cfg.episodes
+        except TrainingStopped as exc:
+            for i in self.running():
+                self.finish(i, exc.reason, str(exc))
+        except (ValueError, RuntimeError) as exc:
+            for i in self.running():
+                self.finish(i, "env_error", f"{type(exc).__name__}: {exc}")
+        finally:
+            collector.shutdown()
+        for i in self.running():
+            self.finish(i, "completed", "")
+        if self.bar is not None:
+            self.bar.close()
+        return [s.result for s in self.slots if s.result is not None]
