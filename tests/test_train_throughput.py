@@ -375,6 +375,35 @@ def test_lockstep_rows_may_differ_only_in_row_fields() -> None:
         train_rows("FO-v0", "ddpg", [])
 
 
+def test_a_callback_prunes_one_row_and_the_others_go_on() -> None:
+    from switched_marl.training import Callbacks
+    from switched_marl.training.api import Row, train_rows
+
+    class PruneSecond(Callbacks):
+        def __init__(self) -> None:
+            self.seen: list[tuple[int, int]] = []
+
+        def on_evaluated(self, slot: int, row: dict[str, Any]) -> None:
+            self.seen.append((slot, row["episode"]))
+
+        def stop_slot(self, slot: int, row: dict[str, Any]) -> bool:
+            return slot == 1
+
+    kw: dict[str, Any] = {
+        "overrides": {"batch_size": 16},
+        "train_overrides": {"episodes": 3, "eval_every": 1},
+    }
+    hooks = PruneSecond()
+    res = train_rows(
+        "FO-v0", "smaddpg", [Row(0), Row(1, {"noise": 0.1}), Row(2)], callbacks=hooks, **kw
+    )
+    assert [r.summary["status"] for r in res] == ["completed", "pruned", "completed"]
+    assert res[1].summary["episodes"] == 1 and res[0].summary["episodes"] == 3
+    assert (1, 2) not in hooks.seen and (0, 2) in hooks.seen
+    plain = train("FO-v0", "smaddpg", seed=0, logger=None, callbacks=PruneSecond(), **kw)
+    assert plain.summary["status"] == "completed"  # slot 0 is never pruned
+
+
 def test_lockstep_scope() -> None:
     from switched_marl.training.api import supports_lockstep, train_lockstep
 

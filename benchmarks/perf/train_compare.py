@@ -23,23 +23,31 @@ from typing import Any
 
 #: Runs ``train`` (plain, one seed) or ``train_lockstep`` (S seeds) in either tree's layout.
 _SNIPPET = r"""
-import json, sys, time
+import json, resource, sys, time
 spec = json.loads(sys.argv[1])
+
+
+def cpu():
+    r = resource.getrusage(resource.RUSAGE_SELF)
+    return r.ru_utime + r.ru_stime
+
+
 try:
     from switched_marl.training import train, train_lockstep
 except ImportError:  # the layout before switched_marl.training
     from switched_marl.algorithms.runner import train
     from switched_marl.algorithms.lockstep import train_lockstep
 kw = {"train_overrides": {"episodes": spec["episodes"], "eval_every": 0}, "threads": 1}
-t0 = time.perf_counter()
+t0, c0 = time.perf_counter(), cpu()
 if spec["seeds"] == 0:
     res = [train(spec["env"], spec["algo"], seed=0, logger=None, **kw)]
 else:
     res = train_lockstep(spec["env"], spec["algo"], seeds=list(range(spec["seeds"])), **kw)
-wall = time.perf_counter() - t0
+wall, cpu_s = time.perf_counter() - t0, cpu() - c0
 s = [r.summary for r in res]
 print(json.dumps({
     "wall_s": wall,
+    "cpu_s": cpu_s,
     "train_wall_s": s[0]["wall_time_s"],
     "env_steps": sum(x["env_steps"] for x in s),
     "updates": sum(x["updates"] for x in s),
@@ -49,9 +57,17 @@ print(json.dumps({
 
 #: Trains K configs x S seeds: one ``train_rows`` group, or the K x S runs one by one.
 _ROWS_SNIPPET = r"""
-import json, sys, time
+import json, resource, sys, time
 from switched_marl.training import Row, train, train_rows
 spec = json.loads(sys.argv[1])
+
+
+def cpu():
+    r = resource.getrusage(resource.RUSAGE_SELF)
+    return r.ru_utime + r.ru_stime
+
+
+c0 = cpu()
 kw = {"train_overrides": {"episodes": spec["episodes"], "eval_every": 0}, "threads": 1}
 rows = [Row(seed, cfg) for cfg in spec["configs"] for seed in range(spec["seeds"])]
 t0 = time.perf_counter()
@@ -60,7 +76,7 @@ if spec["group"]:
 else:
     res = [train(spec["env"], spec["algo"], seed=r.seed, overrides=dict(r.overrides),
                  logger=None, **kw) for r in rows]
-print(json.dumps({"wall_s": time.perf_counter() - t0,
+print(json.dumps({"wall_s": time.perf_counter() - t0, "cpu_s": cpu() - c0,
                   "J": [r.summary["final"]["J"] for r in res],
                   "statuses": sorted({r.summary["status"] for r in res})}))
 """
@@ -96,8 +112,9 @@ def row_configs(k: int) -> list[dict[str, Any]]:
 def compare_trees(args: argparse.Namespace) -> list[str]:
     """Before/after: plain (seed 0) and lockstep (S seeds) per (env, algo), both trees."""
     lines = [
-        "| env | algo | variant | tree | env steps/s | updates/s | wall s | after / before |",
-        "|---|---|---|---|---|---|---|---|",
+        "| env | algo | variant | tree | env steps/s | env steps per CPU s | wall s | CPU s "
+        "| after / before (per CPU s) |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     trees = {"before": args.before, "after": None}
     for env_id in args.envs:
@@ -112,8 +129,9 @@ def compare_trees(args: argparse.Namespace) -> list[str]:
                 med = {
                     name: {
                         "steps": statistics.median(r["env_steps"] / r["train_wall_s"] for r in rs),
-                        "updates": statistics.median(r["updates"] / r["train_wall_s"] for r in rs),
+                        "per_cpu": statistics.median(r["env_steps"] / r["cpu_s"] for r in rs),
                         "wall": statistics.median(r["wall_s"] for r in rs),
+                        "cpu": statistics.median(r["cpu_s"] for r in rs),
                     }
                     for name, rs in runs.items()
                 }
@@ -121,13 +139,13 @@ def compare_trees(args: argparse.Namespace) -> list[str]:
                 for name in trees:
                     m = med[name]
                     ratio = (
-                        f"{m['steps'] / med['before']['steps']:.2f}x (J bitwise same: {same_j})"
+                        f"{m['per_cpu'] / med['before']['per_cpu']:.2f}x (J bitwise same: {same_j})"
                         if name == "after"
                         else ""
                     )
                     lines.append(
                         f"| {env_id} | {algo} | {variant} | {name} | {m['steps']:.0f} | "
-                        f"{m['updates']:.0f} | {m['wall']:.1f} | {ratio} |"
+                        f"{m['per_cpu']:.0f} | {m['wall']:.1f} | {m['cpu']:.1f} | {ratio} |"
                     )
                 print(lines[-2], lines[-1], sep="\n", flush=True)
     return lines
@@ -136,8 +154,9 @@ def compare_trees(args: argparse.Namespace) -> list[str]:
 def compare_rows(args: argparse.Namespace) -> list[str]:
     """One per-row lockstep group of K configs x S seeds against the K x S runs one by one."""
     lines = [
-        "| env | algo | K x S | group wall s | one-by-one wall s | speed-up |",
-        "|---|---|---|---|---|---|",
+        "| env | algo | K x S | group wall s | one-by-one wall s | speed-up (wall) "
+        "| group CPU s | one-by-one CPU s | speed-up (CPU) |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     configs = row_configs(args.rows)
     for env_id in args.envs:
@@ -150,14 +169,17 @@ def compare_rows(args: argparse.Namespace) -> list[str]:
                 "configs": configs,
             }
             walls: dict[bool, list[float]] = {True: [], False: []}
+            cpus: dict[bool, list[float]] = {True: [], False: []}
             for _ in range(args.repeats):
                 for group in (True, False):
                     r = _measure(_ROWS_SNIPPET, {**spec, "group": group}, None)
                     walls[group].append(r["wall_s"])
+                    cpus[group].append(r["cpu_s"])
             g, o = statistics.median(walls[True]), statistics.median(walls[False])
+            gc, oc = statistics.median(cpus[True]), statistics.median(cpus[False])
             lines.append(
                 f"| {env_id} | {algo} | {args.rows} x {args.seeds} | {g:.1f} | {o:.1f} | "
-                f"{o / g:.2f}x |"
+                f"{o / g:.2f}x | {gc:.1f} | {oc:.1f} | {oc / gc:.2f}x |"
             )
             print(lines[-1], flush=True)
     return lines

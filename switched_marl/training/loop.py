@@ -8,7 +8,8 @@ learners at once. Everything else a run does is here, written once.
 
 A slot ends early, with ``summary["status"]`` recording why, on a non-finite loss
 (``"nan_loss"``), a collected state beyond ``max_abs_state`` or non-finite
-(``"diverged"``), or an error raised by the env (``"env_error"``, every running slot).
+(``"diverged"``), an error raised by the env (``"env_error"``, every running slot), or a
+callback's :meth:`Callbacks.stop_slot` (``"pruned"``).
 """
 
 from __future__ import annotations
@@ -69,8 +70,9 @@ class Engine(Protocol):
 
 
 class Callbacks:
-    """Hooks of the loop (no-ops here; subclass to measure or log): called after each
-    collected batch, after the engine observed it, and after each evaluation."""
+    """Hooks of the loop (no-ops here; subclass to measure, log or prune): called after
+    each collected batch, after the engine observed it, after each evaluation, and
+    (:meth:`stop_slot`) after each evaluation on the cadence to end a slot early."""
 
     def on_batch(self, batch: TensorDictBase) -> None:
         """A batch was collected (before the divergence check and ``observe``)."""
@@ -80,6 +82,11 @@ class Callbacks:
 
     def on_evaluated(self, slot: int, row: dict[str, Any]) -> None:
         """Slot ``slot`` was evaluated (``row``: its curve row)."""
+
+    def stop_slot(self, slot: int, row: dict[str, Any]) -> bool:
+        """After a cadence evaluation of ``slot`` (``row``: its curve row): True ends the
+        slot now, with status ``"pruned"`` (e.g. a tuner's pruner)."""
+        return False
 
 
 @dataclass
@@ -250,6 +257,11 @@ class _Loop:
                 if self.episodes >= next_eval:
                     for i in self.running():
                         self.record(i)
+                        if self.callbacks.stop_slot(i, self.slots[i].curve[-1]):
+                            message = f"stopped by a callback after {self.episodes} episodes"
+                            self.finish(i, "pruned", message)
+                    if not self.running():
+                        break
                     next_eval += cfg.eval_every or cfg.episodes
         except TrainingStopped as exc:
             for i in self.running():
