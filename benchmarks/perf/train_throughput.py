@@ -571,41 +571,17 @@ def _notes_text(rows: list[dict[str, Any]]) -> list[str]:
             + " 2.5 ms)"
         )
     out = [
-        "- Lockstep (`switched_marl.training.train_lockstep`, the bench runner's "
-        "default for every (env, algorithm) whose config supports it): S seeds side by "
-        "side in one process, one batched env with the seeds' copies, each seed's own "
-        "random streams. Every learner's tensors are stacked (one row per learner) and the "
-        "seeds' own modules are views of their rows. DDPG (one learner per seed): one "
-        "stacked TorchRL `DDPGLoss` forward/backward (one call on a row-wise copy of the "
-        'loss module, batched linear layers; `loss="vmap"`: torch.vmap, bitwise the '
-        "same runs), one fused Adam step and one soft "
-        "update for the S learners. SMADDPG / IDDPG (S x N region learners): one "
-        "transition builder over the copies and a per-row replay ring; each round's "
-        "acting learners (one per seed) share one stacked `DDPGLoss` forward/backward, "
-        "then torch's Adam steps those rows only, each with its own step count, so agents "
-        "that do not act do not move. Same runs per seed as the plain path to "
-        "floating-point tolerance (tests/test_train_throughput.py compares every "
-        "parameter in float64, tolerance 1e-7). In float32 the runs are not bitwise "
-        "equal: batched and single matrix products round differently, fused and foreach "
-        "Adam by about an ulp, and the closed loop amplifies it.",
-        "- Where the lockstep time goes: `collect+loop` and `store` per learner-update "
-        "shrink with S (one Collector step and one env step for all copies; each seed's "
-        "own exploration policy still runs once per step, so actions and noise stay the "
-        "plain path's bitwise). The update's fixed cost (TorchRL/TensorDict dispatch "
-        "in `loss fwd` and `backward`) is shared by the S learners; the rest grows with S "
-        "(batched GEMMs, elementwise work). `loss fwd` is now the largest phase.",
+        "- Lockstep (`switched_marl.training.train_lockstep`, the bench runner's default "
+        "where the config supports it): S seeds side by side in one process through the "
+        "lockstep engine of the one training loop (docs/training.md); each row's run "
+        "equals its own plain run to floating-point tolerance (tests/test_train_throughput.py, "
+        "float64). Its phases are split by the loop's callbacks only: `store` is the "
+        "engine's whole observe (store and stacked updates), the finer phases are `nan`.",
         "- Against the issue-7 target (DDPG, batch 64, 256x256 actor and critic: <= 2.5 "
         f"ms per learner-update), lockstep S={big}: " + "; ".join(target) + ".",
-        "- SMADDPG rows use the preset's bootstrap, `own` (the paper's). With the option "
-        "`bootstrap = next_region` each learner's target is computed by its own "
-        "`FiniteHorizonTarget` outside the stacked loss.",
-        "- `foreach` (the plain path's default) is bitwise equal to `plain` (Adam "
-        "`for_loop`, TorchRL `SoftUpdate`); its gain is `ListSoftUpdate`. `fused` Adam "
-        "is faster on the 256-wide nets but rounds differently and stays opt-in on the "
-        'plain path (`adam_impl = "fused"`); lockstep uses it by default.',
-        "- The plain update is many times its FLOP limit: `loss fwd` (TorchRL `DDPGLoss` "
-        "with the finite-horizon target: three forwards through TensorDict modules) "
-        "dominates for 85 MFLOP of GEMM work per update.",
+        "- `foreach` (the default) is bitwise equal to `plain` (Adam `for_loop`, TorchRL "
+        "`SoftUpdate`); `fused` is faster on the 256-wide nets but rounds differently "
+        "(docs/performance.md).",
         "- Noise: the machine is shared (load average in the header); the paths were "
         "alternated in one process so drift hits them alike: compare ratios within one "
         "table, medians of the repeats.",

@@ -216,17 +216,19 @@ class _Loop:
             self.record(i)
         running = torch.zeros(n, copies, dtype=torch.float64)
         group = engine.layout.groups[0]
+        logged = any(slot.log is not None for slot in self.slots)
         try:
             for batch in collector:
                 self.callbacks.on_batch(batch)
                 x = next_observations(batch, engine.layout).reshape(n, -1, dim)
-                finite = torch.isfinite(x).flatten(1).all(1)
-                big = x[..., :-1].abs().flatten(1).amax(1) > cfg.max_abs_state
-                for i in self.running():
-                    if not bool(finite[i]) or bool(big[i]):
-                        self.finish(i, "diverged", f"state left |x| <= {cfg.max_abs_state}")
-                if not self.running():
-                    break
+                bad = ~torch.isfinite(x).flatten(1).all(1)
+                bad |= x[..., :-1].abs().flatten(1).amax(1) > cfg.max_abs_state
+                if bool(bad.any()):  # one check per batch; then slot by slot
+                    for i in self.running():
+                        if bool(bad[i]):
+                            self.finish(i, "diverged", f"state left |x| <= {cfg.max_abs_state}")
+                    if not self.running():
+                        break
                 metrics = engine.observe(batch, self.finish)
                 self.callbacks.on_observed(metrics)
                 if not self.running():
@@ -245,7 +247,7 @@ class _Loop:
                             self.slots[i].returns.extend(running[i].tolist())
                         running.zero_()
                         self.episodes += copies
-                if metrics and bool(done.any()):
+                if metrics and logged and bool(done.any()):
                     for i in self.running():
                         if self.slots[i].log is not None:
                             for key, value in metrics.items():

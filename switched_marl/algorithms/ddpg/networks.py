@@ -19,6 +19,7 @@ the network: ``Q = value_scale * f`` with Adam is the same learning problem as f
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import Any
 
 import torch
 from tensordict.nn import TensorDictModule
@@ -159,28 +160,11 @@ def make_actor(
     return TensorDictModule(net, in_keys=["observation"], out_keys=["action"])
 
 
-def make_critic(
-    obs_dim: int,
-    action_dim: int,
-    hidden: Sequence[int],
-    obs_norm: Affine | None = None,
-    action_norm: Affine | None = None,
-    value_scale: float = 1.0,
-    advantage_scale: float = 0.0,
-    activation: str = "relu",
-) -> TensorDictModule:
-    """Critic ``("observation", "action") -> "state_action_value"`` (linear output)."""
+def make_critic(*args: Any, **kwargs: Any) -> TensorDictModule:
+    """Critic ``("observation", "action") -> "state_action_value"`` (linear output); the
+    arguments are :class:`Critic`'s."""
     return TensorDictModule(
-        Critic(
-            obs_dim,
-            action_dim,
-            hidden,
-            obs_norm,
-            action_norm,
-            value_scale,
-            advantage_scale,
-            activation=activation,
-        ),
+        Critic(*args, **kwargs),
         in_keys=["observation", "action"],
         out_keys=["state_action_value"],
     )
