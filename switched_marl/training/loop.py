@@ -220,10 +220,14 @@ class _Loop:
         try:
             for batch in collector:
                 self.callbacks.on_batch(batch)
-                x = next_observations(batch, engine.layout).reshape(n, -1, dim)
-                bad = ~torch.isfinite(x).flatten(1).all(1)
-                bad |= x[..., :-1].abs().flatten(1).amax(1) > cfg.max_abs_state
-                if bool(bad.any()):  # one check per batch; then slot by slot
+                x = next_observations(batch, engine.layout)
+                # one check over all slots per batch; slot by slot only when it fails
+                if not bool(torch.isfinite(x).all()) or bool(
+                    x[..., :-1].abs().max() > cfg.max_abs_state
+                ):
+                    x = x.reshape(n, -1, dim)
+                    bad = ~torch.isfinite(x).flatten(1).all(1)
+                    bad |= x[..., :-1].abs().flatten(1).amax(1) > cfg.max_abs_state
                     for i in self.running():
                         if bool(bad[i]):
                             self.finish(i, "diverged", f"state left |x| <= {cfg.max_abs_state}")
