@@ -1,10 +1,10 @@
 """The one place where a tuning study trains: :func:`train_trials`.
 
-Today it trains each configuration's seeds side by side with the existing lockstep trainer
-(:func:`~switched_marl.algorithms.lockstep.train_lockstep`, one process, S seeds), or one
-by one with :func:`~switched_marl.algorithms.runner.train` where lockstep does not apply
-(plug-ins). When the per-row-hyperparameter lockstep engine lands (issue 20: K configs x S
-seeds in one process), this function is the only one to switch to it.
+Configurations that differ only in per-row hyperparameters
+(:data:`~switched_marl.training.lockstep.ROW_FIELDS`: learning rates, noise, their schedules,
+tau) train as one per-row lockstep group, K configs x S seeds in one process
+(:func:`~switched_marl.training.train_rows`); the rest (and plug-ins that lockstep does not
+support) train one run at a time with :func:`~switched_marl.training.train`.
 """
 
 from __future__ import annotations
@@ -55,6 +55,19 @@ def _run_of(seed: int, result: Any, wall_s: float) -> TrialRun:
     )
 
 
+def _groups(configs: Sequence[TrialConfig]) -> dict[str, list[int]]:
+    """Indices of ``configs`` by what a lockstep group must share (train settings and every
+    override that is not a per-row field)."""
+    from switched_marl.bench.spec import canonical_json
+    from switched_marl.training.lockstep import ROW_FIELDS
+
+    groups: dict[str, list[int]] = {}
+    for i, c in enumerate(configs):
+        shared = {k: v for k, v in c.overrides.items() if k not in ROW_FIELDS}
+        groups.setdefault(canonical_json([shared, c.train]), []).append(i)
+    return groups
+
+
 def train_trials(
     env_id: str,
     algo: str | type,
@@ -67,23 +80,35 @@ def train_trials(
     """Train every configuration of ``configs`` on every seed of ``seeds`` for ``episodes``
     episodes (from the config dataclass's defaults, no preset); one list of runs per
     configuration, in seed order."""
-    from switched_marl.algorithms.lockstep import supports_lockstep, train_lockstep
-    from switched_marl.algorithms.runner import train
+    from switched_marl.training import Row, supports_lockstep, train, train_rows
+    from switched_marl.training.lockstep import ROW_FIELDS
 
-    out: list[list[TrialRun]] = []
-    for config in configs:
-        train_overrides = {**config.train, "episodes": int(episodes), "eval_every": eval_every}
-        kw = {"preset": None, "overrides": config.overrides, "train_overrides": train_overrides}
-        start = time.perf_counter()
-        if supports_lockstep(algo, env_id, **kw):
-            results = train_lockstep(env_id, algo, seeds=list(seeds), **kw)
+    out: list[list[TrialRun] | None] = [None] * len(configs)
+    for members in _groups(configs).values():
+        first = configs[members[0]]
+        shared = {k: v for k, v in first.overrides.items() if k not in ROW_FIELDS}
+        train_overrides = {**first.train, "episodes": int(episodes), "eval_every": eval_every}
+        kw = {"preset": None, "train_overrides": train_overrides}
+        if supports_lockstep(algo, env_id, overrides=first.overrides, **kw):
+            rows = [
+                Row(int(seed), {k: v for k, v in configs[i].overrides.items() if k in ROW_FIELDS})
+                for i in members
+                for seed in seeds
+            ]
+            start = time.perf_counter()
+            results = train_rows(env_id, algo, rows, overrides=shared, **kw)
             share = (time.perf_counter() - start) / len(results)
-            out.append([_run_of(s, r, share) for s, r in zip(seeds, results, strict=True)])
+            for j, i in enumerate(members):
+                chunk = results[j * len(seeds) : (j + 1) * len(seeds)]
+                out[i] = [_run_of(int(s), r, share) for s, r in zip(seeds, chunk, strict=True)]
             continue
-        runs = []
-        for seed in seeds:
-            t0 = time.perf_counter()
-            result = train(env_id, algo, seed=int(seed), logger=None, **kw)
-            runs.append(_run_of(int(seed), result, time.perf_counter() - t0))
-        out.append(runs)
-    return out
+        for i in members:
+            runs = []
+            for seed in seeds:
+                t0 = time.perf_counter()
+                result = train(
+                    env_id, algo, seed=int(seed), logger=None, overrides=configs[i].overrides, **kw
+                )
+                runs.append(_run_of(int(seed), result, time.perf_counter() - t0))
+            out[i] = runs
+    return [runs for runs in out if runs is not None]
