@@ -228,3 +228,10 @@ def test_every_leaderboard_format_carries_the_protocol_block():
     board = Leaderboard(None, [], [], [], [], protocol=["protocol: track paper"])
     for fmt in ("md", "csv", "latex", "table"):
         assert "protocol: track paper" in render(board, fmt), fmt
+
+
+def test_protocol_block_without_a_suite_names_no_track():
+    from switched_marl.bench.protocol import protocol_block
+
+    text = "\n".join(protocol_block(_records("paper"), None))
+    assert "track unknown" in text and "preset:" not in text and "CPU: cpu A" in text

@@ -105,7 +105,7 @@ def protocol_block(runs: Sequence[Any], suite: str | None) -> list[str]:
     tracks: dict[str, str] = {}
     prov_lines: list[str] = []
     budgets: dict[str, set[str]] = {}
-    for algo in algos:
+    for algo in algos if loaded is not None else []:  # no suite: no presets to name
         for env_id in envs:
             track, provs = preset_track(_preset_of(loaded, algo, env_id))
             tracks[f"{algo}/{env_id}"] = track
@@ -114,7 +114,8 @@ def protocol_block(runs: Sequence[Any], suite: str | None) -> list[str]:
             if track == "tuned" and prov:
                 budgets.setdefault(env_id, set()).add(repr(sorted(prov["budget"].items())))
     kinds = sorted(set(tracks.values()))
-    lines.append(f"protocol: track {', '.join(kinds) or '?'} (docs/protocol.md)")
+    track_text = ", ".join(kinds) or "unknown (no suite: runs of any configuration)"
+    lines.append(f"protocol: track {track_text} (docs/protocol.md)")
     lines.append(f"evaluation seeds: {seed_ranges([r.seed for r in runs])}")
     lines += [f"preset: {p}" for p in prov_lines]
     unequal = [env for env, b in budgets.items() if len(b) > 1]
