@@ -171,7 +171,5 @@ def test_tune_cli_refuses_a_bad_budget(capsys):
     from switched_marl.cli import main
 
     with pytest.raises(SystemExit, match="episodes_per_trial"):
-        main(
-            ["tune", "--env", "FO-v0", "--algo", "ddpg", "--trials", "2"]
-            + ["--seeds-per-trial", "1", "--episodes", "0", "--storage", "/tmp/x.sqlite"]
-        )
+        args = "tune --env FO-v0 --algo ddpg --trials 2 --seeds-per-trial 1 --episodes 0"
+        main([*args.split(), "--storage", "/tmp/x.sqlite"])
