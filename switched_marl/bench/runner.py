@@ -425,7 +425,7 @@ def run_specs(
             for event in pool.wait():
                 task = tasks.pop(event.task_id)
                 if event.kind == "died" and len(task) > 1:
-                    # a lockstep group's process died: each seed again alone (plain path)
+                    # a lockstep group's process died: each seed again alone (one process per run)
                     for spec in task:
                         shown.retracted(spec)
                         queue.append([spec])

@@ -8,8 +8,9 @@ learners at once. Everything else a run does is here, written once.
 
 A slot ends early, with ``summary["status"]`` recording why, on a non-finite loss
 (``"nan_loss"``), a collected state beyond ``max_abs_state`` or non-finite
-(``"diverged"``), an error raised by the env (``"env_error"``, every running slot), or a
-callback's :meth:`Callbacks.stop_slot` (``"pruned"``).
+(``"diverged"``), an error raised by the env or the collector (``"env_error"``, every
+running slot), an error raised by the algorithm's update (``"algorithm_error"``, every
+running slot), or a callback's :meth:`Callbacks.stop_slot` (``"pruned"``).
 """
 
 from __future__ import annotations
@@ -67,6 +68,11 @@ class Engine(Protocol):
     def summary_extra(self, slot: int) -> dict[str, Any]:
         """Entries added to the slot's summary."""
         ...
+
+
+class _AlgorithmFailed(Exception):
+    """An exception raised inside the engine's ``observe`` (the algorithm), carried out of
+    the collection loop so that it is not recorded as the env's."""
 
 
 class Callbacks:
@@ -233,7 +239,12 @@ class _Loop:
                             self.finish(i, "diverged", f"state left |x| <= {cfg.max_abs_state}")
                     if not self.running():
                         break
-                metrics = engine.observe(batch, self.finish)
+                try:
+                    metrics = engine.observe(batch, self.finish)
+                except TrainingStopped:
+                    raise
+                except Exception as exc:  # the algorithm's fault, not the env's
+                    raise _AlgorithmFailed(f"{type(exc).__name__}: {exc}") from exc
                 self.callbacks.on_observed(metrics)
                 if not self.running():
                     break
@@ -272,6 +283,9 @@ class _Loop:
         except TrainingStopped as exc:
             for i in self.running():
                 self.finish(i, exc.reason, str(exc))
+        except _AlgorithmFailed as exc:
+            for i in self.running():
+                self.finish(i, "algorithm_error", str(exc))
         except (ValueError, RuntimeError) as exc:
             for i in self.running():
                 self.finish(i, "env_error", f"{type(exc).__name__}: {exc}")
