@@ -122,16 +122,6 @@ _PINNED: dict[str, Any] = {"value_scale": 0.0}
 _PINNED_TRAIN: dict[str, Any] = {"episodes": 4, "eval_every": 2, "random_x0": False}
 
 
-@pytest.fixture
-def float64() -> Any:
-    old = torch.get_default_dtype()
-    torch.set_default_dtype(torch.float64)
-    try:
-        yield
-    finally:
-        torch.set_default_dtype(old)
-
-
 def _compare(lock: Any, plain: Any) -> None:
     a, b = lock.summary, plain.summary
     for key in ("status", "episodes", "env_steps", "updates", "agents", "seed"):

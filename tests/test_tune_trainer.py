@@ -3,10 +3,7 @@ each trial run is the run its configuration gives alone."""
 
 from __future__ import annotations
 
-from collections.abc import Iterator
-
 import pytest
-import torch
 
 from switched_marl.training import train
 from switched_marl.tune.trainer import TrialConfig, _groups, train_trials
@@ -20,18 +17,6 @@ CONFIGS = [
 
 def test_configs_group_by_what_is_not_a_row_field() -> None:
     assert sorted(_groups(CONFIGS).values()) == [[0, 1], [2]]
-
-
-@pytest.fixture
-def float64() -> Iterator[None]:
-    # in float32 the closed loop amplifies batched-vs-single rounding to 1e-3..2e-2 in J
-    # (tests/test_train_throughput.py); float64 shows the runs are the same runs
-    old = torch.get_default_dtype()
-    torch.set_default_dtype(torch.float64)
-    try:
-        yield
-    finally:
-        torch.set_default_dtype(old)
 
 
 @pytest.mark.parametrize("algo", ["ddpg", "smaddpg"])
