@@ -188,7 +188,7 @@ def compute_reference(
         "search_box": [[float(v) for v in box_lo], [float(v) for v in box_hi]],
         "box_exit_bound": opt.exit_cost,
         "interior_margin": margin,
-        "interior_gap": J_star - opt.J_upper,
+        "interior_gap": max(0.0, J_star - opt.J_upper),  # >= 0 but for rounding
         "mode_sequence": seq_runs,
         "switching_times": [round(float(k) * system.dt, 12) for k in switch_steps],
         "method": method + "; " + domain_text(opt.exit_cost, opt.J_upper, box_lo, box_hi),

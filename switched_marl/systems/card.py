@@ -78,6 +78,8 @@ _REF_COSTS = (
     "box_exit_bound",
     "J_star_continuous",
 )
+# Lower bounds that may be +inf: no trajectory can leave the search box within the horizon.
+_REF_UNBOUNDED = ("box_exit_bound",)
 _REF_NONNEG = ("tolerance", "seconds", "time_limit", "interior_margin", "interior_gap")
 _REF_NUMBERS = ("switching_time_continuous",)
 _REF_STRINGS = (
@@ -414,7 +416,8 @@ def _check_reference(rd: _Reader, ref: Any) -> None:
         if key in _REF_COSTS + _REF_NONNEG + _REF_NUMBERS:
             if isinstance(value, bool) or not isinstance(value, (int, float)):
                 raise rd.error(field, f"expected a number, got {_fmt(value)}")
-            if not math.isfinite(value):
+            # a bound on every trajectory leaving the search box is +inf when none can
+            if not math.isfinite(value) and not (key in _REF_UNBOUNDED and value == math.inf):
                 raise rd.error(field, f"expected a finite number, got {_fmt(value)}")
             if key not in _REF_NUMBERS and value < 0:
                 raise rd.error(field, f"expected a number >= 0 (a cost), got {_fmt(value)}")
