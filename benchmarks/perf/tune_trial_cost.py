@@ -10,8 +10,8 @@ import json
 import sys
 import time
 
-from switched_marl.algorithms.lockstep import train_lockstep
 from switched_marl.machine import machine_summary
+from switched_marl.training import train_lockstep
 
 CASES = [
     ("FO-v0", "smaddpg", {}),
