@@ -3,12 +3,14 @@
 
 from __future__ import annotations
 
+import subprocess
 from dataclasses import replace
 from pathlib import Path
 
 import pytest
 from test_bench import REPO, fixture_execute
 
+from switched_marl.bench import runner
 from switched_marl.bench.runner import run_specs
 from switched_marl.bench.store import ResultsStore
 from switched_marl.bench.suite import load_suite
@@ -59,8 +61,14 @@ def test_merge_copies_a_piece_with_its_curves_and_keeps_what_is_there(
 
 
 def test_rekey_gives_unchanged_runs_the_current_key(
-    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
 ) -> None:
+    # The runs are recorded at this checkout's HEAD, whether the package is installed
+    # editable (where the runner finds the checkout) or not (as in CI, where it finds none).
+    head = subprocess.run(
+        ["git", "-C", str(REPO), "rev-parse", "HEAD"], capture_output=True, text=True, check=True
+    ).stdout.strip()
+    monkeypatch.setattr(runner, "_git_commit", lambda: head)
     specs = _quick_fo_ddpg()
     path = tmp_path / "s.sqlite"
     stale = [replace(s, config_hash=f"{i}" * 64) for i, s in enumerate(specs)]
