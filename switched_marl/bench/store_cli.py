@@ -214,10 +214,21 @@ def rekey_plan(
 
 
 def _relative(path: Path, repo: Path) -> str | None:
+    """``path`` relative to the checkout ``repo``; a card or preset of an installed package's
+    data folder maps to its place in the checkout (``envs/``, ``algorithms/``)."""
+    from switched_marl.catalogue import data_dir
+
+    path = path.resolve()
     try:
-        return path.resolve().relative_to(repo.resolve()).as_posix()
+        return path.relative_to(repo.resolve()).as_posix()
     except ValueError:
-        return None
+        pass
+    for kind in ("envs", "algorithms"):
+        try:
+            return f"{kind}/{path.relative_to(data_dir(kind).resolve()).as_posix()}"
+        except (ValueError, FileNotFoundError):
+            continue
+    return None
 
 
 # -- accounting ---------------------------------------------------------------------------
