@@ -12,7 +12,7 @@ from typing import Any
 import numpy as np
 from gymnasium.utils import seeding
 
-from switched_marl.envs.core import Episode, as_system
+from switched_marl.envs.core import adapter_episode
 from switched_marl.systems import SwitchedSystem
 
 __all__ = ["RegionAgents"]
@@ -31,13 +31,11 @@ class RegionAgents:
         x0: Any,
         horizon_signal: str,
     ) -> None:
-        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
-        self.system = as_system(env)
-        self.render_mode = render_mode
-        self._episode = Episode(
-            self.system, random_x0=random_x0, x0=x0, horizon_signal=horizon_signal
+        self._episode = adapter_episode(
+            self.metadata, env, render_mode, random_x0, x0, horizon_signal
         )
+        self.system = self._episode.system
+        self.render_mode = render_mode
         self.horizon_signal = self._episode.horizon_signal
         self.possible_agents = list(self.system.region_names)
         self.observation_spaces = dict.fromkeys(

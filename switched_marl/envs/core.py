@@ -32,6 +32,7 @@ from switched_marl.systems import SwitchedSystem
 __all__ = [
     "HORIZON_SIGNALS",
     "Episode",
+    "adapter_episode",
     "as_system",
     "check_horizon_signal",
     "observation_bounds",
@@ -228,3 +229,18 @@ class Episode:
 
             self.renderer = PartitionRenderer(self.system)
         return self.renderer.frame(self.trajectory)
+
+
+def adapter_episode(
+    metadata: dict[str, Any],
+    env: str | SwitchedSystem,
+    render_mode: str | None,
+    random_x0: bool,
+    x0: Any,
+    horizon_signal: str,
+) -> Episode:
+    """The :class:`Episode` an env adapter (AEC, parallel, Gymnasium) runs on, after checking
+    ``render_mode`` against the adapter's ``metadata``."""
+    if render_mode is not None and render_mode not in metadata["render_modes"]:
+        raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
+    return Episode(as_system(env), random_x0=random_x0, x0=x0, horizon_signal=horizon_signal)

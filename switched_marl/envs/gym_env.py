@@ -21,7 +21,7 @@ import gymnasium as gym
 import numpy as np
 
 from switched_marl.catalogue import env_ids
-from switched_marl.envs.core import Episode, as_system
+from switched_marl.envs.core import adapter_episode
 from switched_marl.systems import SwitchedSystem
 
 __all__ = ["SwitchedControlEnv", "register_envs"]
@@ -50,13 +50,11 @@ class SwitchedControlEnv(gym.Env):
         x0: Any = None,
         horizon_signal: str = "terminated",
     ) -> None:
-        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
-        self.system = as_system(env)
-        self.render_mode = render_mode
-        self._episode = Episode(
-            self.system, random_x0=random_x0, x0=x0, horizon_signal=horizon_signal
+        self._episode = adapter_episode(
+            self.metadata, env, render_mode, random_x0, x0, horizon_signal
         )
+        self.system = self._episode.system
+        self.render_mode = render_mode
         self.observation_space = self._episode.observation_space
         self.action_space = self._episode.action_space
 

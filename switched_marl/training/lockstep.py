@@ -3,8 +3,8 @@
 
 What is shared, and what is kept per row:
 
-- **Env**: one native batched env with S x ``num_envs`` copies (:class:`SeedCopiesEnv`);
-  with ``random_x0`` each row's copies draw their starts from their own generator.
+- **Env**: one native batched env with S x ``num_envs`` copies (:class:`SeedCopiesEnv`),
+  each row's random starts from its own generator.
 - **Learners**: one :class:`~switched_marl.algorithms.ddpg.DDPGCore` per row, built with
   the row's own config exactly as the plain engine builds it (torch seeded, then the
   constructor, then its env and collector), so initialisation is the plain run's.
@@ -12,9 +12,8 @@ What is shared, and what is kept per row:
   rows' actors in one stacked call (:class:`~switched_marl.training.acting.BatchedActing`)
   with each row's noise drawn as its policy would; each row's torch generator state is
   swapped in around its draws, in the plain order.
-- **Parameters**: every learner's tensors are stacked into one TensorDict and each row's
-  modules are made views of their rows, so acting, evaluation and the returned state
-  dicts see every update without a copy.
+- **Parameters**: one stacked TensorDict; each row's modules are views of their rows, so
+  acting, evaluation and the returned state dicts see every update without a copy.
 - **Update**: one stacked ``DDPGLoss`` forward and backward over the rows
   (:func:`~switched_marl.training.rowwise.stacked_loss`), then torch's Adam on the rows,
   each with its own learning rates (:class:`~switched_marl.training.rowwise.RowAdam`
