@@ -15,8 +15,8 @@ from typing import Any
 
 __all__ = ["main"]
 
-# (module, function adding the subparser, function running it); optional parts are skipped
-# when their module is absent, so the CLI never breaks on a partial install.
+# (module, function adding the subparser, function running it): each subcommand's module,
+# imported when the parser is built (optional dependencies are imported by the commands).
 _PLUGINS: list[tuple[str, str, str]] = [
     ("switched_marl.optimal.cli", "add_optimal_parser", "run_optimal"),
     ("switched_marl.algorithms.cli", "add_train_parser", "run_train"),
@@ -103,12 +103,7 @@ def build_parser() -> tuple[argparse.ArgumentParser, dict[str, Callable[[Any], i
     envs.add_argument("--format", choices=("table", "json"), default="table")
     runners: dict[str, Callable[[Any], int]] = {"envs": _run_envs}
     for module_name, add_name, run_name in _PLUGINS:
-        try:
-            module = importlib.import_module(module_name)
-        except ModuleNotFoundError as exc:
-            if exc.name is not None and module_name.startswith(exc.name):
-                continue  # that part of the suite is not built in this version
-            raise
+        module = importlib.import_module(module_name)
         before = set(sub.choices)
         getattr(module, add_name)(sub)
         for name in set(sub.choices) - before:

@@ -322,18 +322,21 @@ _ROWS: list[tuple[int, dict[str, Any]]] = [
             "noise_final": 0.25,
             "lr_schedule": "cosine",
             "lr_final": 0.5,
+            "gamma": 0.95,
+            "value_scale": 5.0,
         },
     ),
-    (3, {"tau": 0.01, "noise": 0.02, "actor_lr": 5e-5}),
+    (3, {"tau": 0.01, "noise": 0.02, "actor_lr": 5e-5, "value_scale": 12.5}),
 ]
 
 
-@pytest.mark.parametrize("algo", ["ddpg", "smaddpg"])
+@pytest.mark.parametrize("algo", ["ddpg", "smaddpg", "iddpg"])
 def test_lockstep_rows_with_their_own_hyperparameters_match_their_own_runs(
     algo: str, float64: Any
 ) -> None:
-    """A group whose rows differ in learning rates, their schedule, noise, its schedule and
-    tau (two rows share a seed): each row is the plain run of its own seed and config."""
+    """A group whose rows differ in learning rates, their schedule, noise, its schedule,
+    tau, gamma and value scale (two rows share a seed): each row is the plain run of its
+    own seed and config (IDDPG: own-turn transitions, whose returns depend on gamma)."""
     from switched_marl.training.api import Row, train_rows
 
     train_kw = {**_PINNED_TRAIN, "random_x0": algo != "ddpg"}  # both regions act
@@ -407,6 +410,40 @@ def test_lockstep_scope() -> None:
         train_lockstep("FO-v0", "ddpg", seeds=[1, 1])
     with pytest.raises(ValueError, match="adam must be"):
         train_lockstep("FO-v0", "ddpg", seeds=[0], adam="sgd")
+
+
+def test_lockstep_capability_is_declared_and_cleared_by_an_override() -> None:
+    """A core subclass overriding an engine-replaced hook, or a policy subclass with its
+    own forward, loses the capability unless it declares it again."""
+    from switched_marl.algorithms.ddpg import DDPG, ActiveGroupPolicy, DDPGConfig
+    from switched_marl.training.lockstep import lockstep_unsupported
+
+    class OwnUpdate(DDPG):
+        def update(self, *args, **kwargs):  # pragma: no cover - never called
+            return super().update(*args, **kwargs)
+
+    class Declared(OwnUpdate):
+        lockstep = True
+
+    class OwnLoss(DDPG):
+        loss_terms = ("loss_value",)  # not a hook: still lockstep
+
+    assert DDPG.lockstep and OwnLoss.lockstep and Declared.lockstep
+    assert not OwnUpdate.lockstep
+    assert (
+        lockstep_unsupported(OwnUpdate, DDPGConfig(), None) == "OwnUpdate overrides DDPGCore.update"
+    )
+    assert lockstep_unsupported(Declared, DDPGConfig(), None) is None
+
+    class Drawn(ActiveGroupPolicy):
+        def forward(self, tensordict):  # pragma: no cover - never called
+            return super().forward(tensordict)
+
+    class Same(ActiveGroupPolicy):
+        pass
+
+    assert ActiveGroupPolicy.batched_form == "groups" and Same.batched_form == "groups"
+    assert Drawn.batched_form is None
 
 
 @pytest.mark.parametrize(

@@ -193,26 +193,14 @@ def execute_runs(specs: list[RunSpec]) -> list[RunOutcome]:
 
 def _outcome(spec: RunSpec, result: Any, wall_time_s: float) -> RunOutcome:
     """The outcome of a finished ``train`` result (module docstring)."""
-    from switched_marl.algorithms.evaluation import evaluate
-    from switched_marl.catalogue import load_system
-
     summary = result.summary
     final = summary.get("final", {})
     status = summary.get("status", "completed")
     final_J = _finite_or_none(final.get("J"))
     ok = status == "completed" and final_J is not None and not final.get("diverged", False)
-    # The controls u(t) of the final policy (closed loop, float64): with the card's x0
-    # they reproduce the trajectory exactly, for the u(t) and partition plots. Taken from
-    # the final evaluation when the trainer keeps them there; else evaluated once more.
-    controls: list[list[float]] = []
-    if ok and final.get("controls") is not None:
-        controls = [[float(v) for v in row] for row in final["controls"]]
-    elif ok:
-        try:
-            ev = evaluate(load_system(spec.env_id), result.algorithm)
-            controls = [[float(v) for v in row] for row in ev.controls]
-        except Exception:  # the plots lose one run's controls; the result stands
-            controls = []
+    # the final policy's controls u(t) (closed loop, float64; the trainer's summary keeps
+    # them): with the card's x0 they reproduce the trajectory, for the u(t) and partition plots
+    controls = [[float(v) for v in row] for row in final.get("controls") or []] if ok else []
     extra = {
         key: summary.get(key)
         for key in (

@@ -11,7 +11,7 @@ from typing import TYPE_CHECKING, Any
 import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
-from torchrl.modules import AdditiveGaussianModule, OrnsteinUhlenbeckProcessModule
+from torchrl.modules import OrnsteinUhlenbeckProcessModule
 
 from switched_marl.algorithms.ddpg import ActiveGroupPolicy, StackedGroupPolicy
 from switched_marl.training.rowwise import to_rowwise
@@ -128,21 +128,9 @@ class BatchedActing:
 
     @staticmethod
     def applies(trainer: LockstepEngine) -> bool:
-        """Whether every seed's policy is one this class reproduces (class docstring)."""
-        for p in trainer.policies:
-            if type(p) is ActiveGroupPolicy:
-                continue
-            stacked_ok = (
-                type(p) is StackedGroupPolicy
-                and p.active_only
-                and (
-                    p.noise is None
-                    or type(p.noise) in (AdditiveGaussianModule, OrnsteinUhlenbeckProcessModule)
-                )
-            )
-            if not stacked_ok:
-                return False
-        return True
+        """Whether every row's policy declares a stacked form this class reproduces
+        (:class:`~switched_marl.algorithms.ddpg.policies.CollectionPolicy`)."""
+        return all(getattr(p, "batched", lambda: False)() for p in trainer.policies)
 
     def _inputs(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
         """Observations ``(S * E, G, 1, dim)`` and masks ``(S * E, G, 1)`` of any layout."""
@@ -176,7 +164,7 @@ class BatchedActing:
         for s in tr.running():
             policy = self.policies[s]
             torch.set_rng_state(tr.rng[s])
-            if type(policy) is StackedGroupPolicy:
+            if policy.batched_form == "stacked":
                 actions[s] = self._stacked_noise(policy, out[s], active[s], tensordict, s)
             else:
                 self._group_noise(policy, out[s], flags[s], actions[s])

@@ -81,20 +81,8 @@ ROW_FIELDS = (
     "noise_schedule",
     "noise_final",
     "ou_theta",
-)
-
-#: DDPGCore methods a lockstep-trained class must not override (the lockstep trainer
-#: replaces them by their batched equivalents).
-_CORE_METHODS = (
-    "store",
-    "make_loss",
-    "make_optimizers",
-    "exploration_policy",
-    "observe",
-    "update",
-    "planned_updates",
-    "record_update",
-    "act",
+    "gamma",
+    "value_scale",
 )
 
 
@@ -104,9 +92,8 @@ def lockstep_unsupported(
     """Why ``cls`` with ``config`` cannot train in lockstep, or None if it can."""
     if not (isinstance(cls, type) and issubclass(cls, DDPGCore)):
         return f"{getattr(cls, '__name__', cls)!r} is not a DDPGCore algorithm"
-    for method in _CORE_METHODS:
-        if getattr(cls, method) is not getattr(DDPGCore, method):
-            return f"{cls.__name__} overrides DDPGCore.{method}"
+    if not cls.lockstep:
+        return cls.lockstep_reason or f"{cls.__name__} sets lockstep = False"
     if not isinstance(config, DDPGConfig):
         return f"config is a {type(config).__name__}, not a DDPGConfig"
     if backend != "native":
@@ -353,6 +340,11 @@ class StackedEngine(LockstepEngine):
         self.replay = StackedReplay(len(self.seeds), capacity)
         core = self.cores[0]
         self._loss = stacked_loss(core.losses[0], core.loss_terms, self.loss_impl)
+        #: (rows, builder) per distinct gamma: the rows' transitions, built by the first
+        #: such row's own builder (every builder sees every batch)
+        self._builders = [
+            (rows, self.cores[rows[0]].builder) for rows in _rows_by(self.cores, "gamma")
+        ]
 
     def learn(self, batch: TensorDictBase) -> None:
         """Store every copy's transitions, then run the planned updates of all rows."""
@@ -368,15 +360,25 @@ class StackedEngine(LockstepEngine):
         # "step" transitions, copy-major, so row s's are a block, in its own batched env's
         # order: one per step and copy, or with n_steps > 1 the same number per copy (the
         # copies step in time together), once n - 1 later steps are in
-        td, _, copy = self.cores[0].builder.build(steps)
-        per_seed = 0 if td is None else td.shape[0] // n_seeds
-        if td is not None:
+        td, per_seed = None, 0
+        for rows, builder in self._builders:  # one builder per distinct gamma
+            built, _, copy = builder.build(steps)
+            if built is None:
+                continue
+            per_seed = built.shape[0] // n_seeds
             seed_of = copy.reshape(n_seeds, -1) // self.copies
-            if per_seed * n_seeds != td.shape[0] or not bool(
+            if per_seed * n_seeds != built.shape[0] or not bool(
                 (seed_of == torch.arange(n_seeds)[:, None]).all()
             ):
                 raise RuntimeError("lockstep: expected the same transitions per copy")
-            self.replay.extend(td.reshape(n_seeds, per_seed))
+            built = built.reshape(n_seeds, per_seed)
+            if td is None:
+                td = built
+            else:
+                index = torch.tensor(rows)
+                td[index] = built[index]
+        if td is not None:
+            self.replay.extend(td)
         counts = set()
         for s in self.running():
             self.cores[s].record_stored(0, frames, per_seed)
@@ -435,6 +437,14 @@ def _key(key: Any) -> tuple[Any, ...]:
     return key if isinstance(key, tuple) else (key,)
 
 
+def _rows_by(cores: Sequence[DDPGCore], field: str) -> list[list[int]]:
+    """The row indices of ``cores`` grouped by their config's ``field``, in first-seen order."""
+    groups: dict[Any, list[int]] = {}
+    for s, core in enumerate(cores):
+        groups.setdefault(getattr(core.config, field), []).append(s)
+    return list(groups.values())
+
+
 def _adam_settings(config: DDPGConfig) -> tuple[Any, ...]:
     """The config fields that set a learner's Adam steps (its rates and their schedule)."""
     return (config.actor_lr, config.critic_lr, config.lr_schedule, config.lr_final)
@@ -486,9 +496,16 @@ class PerLearnerEngine(LockstepEngine):
         #: per learner row, its row's soft-update weight
         self._row_weights = [w for w in self.lerp_weights for _ in range(n)]
         self._step_keys = step_keys(self.layout)
-        self._builder = TransitionBuilder(
-            n, self.config.transitions, self.config.gamma, n_steps=self.config.n_steps
-        )
+        #: (rows' mask, builder) per distinct gamma, over every row's env copies
+        self._builders = []
+        for rows in _rows_by(self.cores, "gamma"):
+            mask = torch.zeros(len(self.seeds), dtype=torch.bool)
+            mask[rows] = True
+            gamma = self.cores[rows[0]].config.gamma
+            builder = TransitionBuilder(
+                n, self.config.transitions, gamma, n_steps=self.config.n_steps
+            )
+            self._builders.append((mask, builder))
         capacity = min(int(self.config.buffer_size), self.total_frames)
         self.replay = StackedReplay(len(losses), capacity)
         # "next_region" targets read the networks of the seed's other learners: computed
@@ -506,20 +523,23 @@ class PerLearnerEngine(LockstepEngine):
         every seed (in the plain order) in round r."""
         n = self.n_learners
         steps = read_steps(batch.select(*self._step_keys), self.layout)
-        td, agent, copy = self._builder.build(steps)
         live = torch.zeros(len(self.seeds), dtype=torch.bool)
         running = self.running()
         live[running] = True
         seed_of = torch.arange(len(self.seeds)).repeat_interleave(self.copies)  # per copy
-        owners = seed_of[:, None] * n + self._builder.agent_of(steps.active)
+        owners = seed_of[:, None] * n + self._builders[0][1].agent_of(steps.active)
         turns = torch.bincount(owners.reshape(-1), minlength=len(self.seeds) * n).tolist()
         stored = [0] * (len(self.seeds) * n)
-        if td is not None and td.shape[0]:
-            keep = live[seed_of[copy]]
+        for mask, builder in self._builders:  # each row's transitions by its own gamma
+            td, agent, copy = builder.build(steps)
+            if td is None or not td.shape[0]:
+                continue
+            keep = (live & mask)[seed_of[copy]]
             rows = (seed_of[copy] * n + agent)[keep]
             if rows.numel():
                 self.replay.add(rows, td[keep])
-                stored = torch.bincount(rows, minlength=len(stored)).tolist()
+                added = torch.bincount(rows, minlength=len(stored)).tolist()
+                stored = [a + b for a, b in zip(stored, added, strict=True)]
         plans: dict[int, Any] = {}
         for s in running:
             core = self.cores[s]

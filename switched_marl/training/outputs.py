@@ -147,7 +147,9 @@ def run_summary(
         "eval_wall_time_s": round(wall - train_wall, 3),
         "updates_per_s": round(updates / train_wall, 2),
         "env_steps_per_s": round(steps / train_wall, 2),
-        "final": final.to_dict(),
+        # with the final policy's controls u(t) (closed loop, float64): with the card's x0
+        # they reproduce its trajectory (the bench stores them for its plots)
+        "final": {**final.to_dict(), "controls": final.controls},
         "agents": stats,
         "versions": _versions(),
     }

@@ -96,21 +96,23 @@ class RowLinear(nn.Module):
 
 
 class RowBuffers:
-    """Mixin for a buffer-only module (:class:`~switched_marl.algorithms.ddpg.networks.Affine`,
-    :class:`~switched_marl.algorithms.ddpg.networks.ScaledTanh`) over stacked rows: its
-    ``(R, d)`` buffers are broadcast over the batch of ``(R, B, d)`` inputs, by the
-    module's own ``forward`` (the buffer names, so the stacked keys, stay the same)."""
+    """Mixin for a module whose own buffers act elementwise on the last axis
+    (:class:`~switched_marl.algorithms.ddpg.networks.Affine`,
+    :class:`~switched_marl.algorithms.ddpg.networks.ScaledTanh`, the
+    :class:`~switched_marl.algorithms.ddpg.networks.Critic`'s output scale) over stacked
+    rows: its ``(R, d)`` buffers are broadcast over the batch of ``(R, B, d)`` inputs, by
+    the module's own ``forward`` (the buffer names, so the stacked keys, stay the same)."""
 
     _buffers: dict[str, torch.Tensor | None]
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def forward(self, *args: torch.Tensor) -> torch.Tensor:
         """The module's own ``forward`` with every buffer given a batch axis."""
         saved = dict(self._buffers)
         try:
             for name, value in saved.items():
                 if value is not None:
                     self._buffers[name] = value.unsqueeze(-2)
-            return super().forward(x)  # type: ignore[misc]
+            return super().forward(*args)  # type: ignore[misc]
         finally:
             self._buffers.update(saved)
 
@@ -139,7 +141,8 @@ def rowwise_copy(template: Any) -> Any | None:
 def to_rowwise(nets: Sequence[nn.Module]) -> bool:
     """Make the modules ``nets`` run on stacked rows, in place: each ``nn.Linear`` becomes a
     :class:`RowLinear`, each :class:`~switched_marl.algorithms.ddpg.networks.Affine` and
-    :class:`~switched_marl.algorithms.ddpg.networks.ScaledTanh` gets the :class:`RowBuffers`
+    :class:`~switched_marl.algorithms.ddpg.networks.ScaledTanh` and
+    :class:`~switched_marl.algorithms.ddpg.networks.Critic` gets the :class:`RowBuffers`
     mixin (the parameter and buffer names stay, so ``to_module`` of the stacked rows
     fits). False when some module is not one known to be row-safe."""
     from switched_marl.algorithms.ddpg.networks import Affine, Critic, ScaledTanh
@@ -149,11 +152,11 @@ def to_rowwise(nets: Sequence[nn.Module]) -> bool:
             for name, child in list(module._modules.items()):
                 if type(child) is nn.Linear:
                     module._modules[name] = RowLinear(child)
-                elif type(child) in (Affine, ScaledTanh):
+                elif type(child) in (Affine, ScaledTanh, Critic):
                     cls = type(child)
                     child.__class__ = type(f"Row{cls.__name__}", (RowBuffers, cls), {})
     # exact classes: a subclass may compute something else in its own forward
-    known = (RowLinear, Critic, nn.Sequential, nn.ModuleList, *_ROWWISE, *_wrappers())
+    known = (RowLinear, nn.Sequential, nn.ModuleList, *_ROWWISE, *_wrappers())
     for net in nets:
         for module in net.modules():
             if not (type(module) in known or isinstance(module, RowBuffers)):

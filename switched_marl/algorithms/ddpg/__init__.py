@@ -55,6 +55,7 @@ from switched_marl.algorithms.ddpg.core import (
 )
 from switched_marl.algorithms.ddpg.policies import (
     ActiveGroupPolicy,
+    CollectionPolicy,
     StackedGroupPolicy,
     noise_scale,
 )
@@ -69,6 +70,7 @@ __all__ = [
     "LR_SCHEDULES",
     "SMADDPG",
     "ActiveGroupPolicy",
+    "CollectionPolicy",
     "DDPGConfig",
     "DDPGCore",
     "FiniteHorizonTarget",

@@ -37,6 +37,7 @@ from switched_marl.systems import SwitchedSystem
 __all__ = [
     "DDPG",
     "IDDPG",
+    "LOCKSTEP_HOOKS",
     "SMADDPG",
     "DDPGCore",
     "input_maps",
@@ -76,6 +77,20 @@ def resolve_value_scale(system: SwitchedSystem, value_scale: float) -> float:
     return float(j_zero) if math.isfinite(j_zero) and j_zero > 1e-3 else 1.0
 
 
+#: The hooks the lockstep engine replaces by batched equivalents (``switched_marl.training``).
+LOCKSTEP_HOOKS = (
+    "store",
+    "make_loss",
+    "make_optimizers",
+    "exploration_policy",
+    "observe",
+    "update",
+    "planned_updates",
+    "record_update",
+    "act",
+)
+
+
 class DDPGCore:
     """The one DDPG implementation behind DDPG, SMADDPG and IDDPG (module docstring).
 
@@ -92,6 +107,20 @@ class DDPGCore:
     config_class: ClassVar[type[AlgorithmConfig]] = DDPGConfig
     #: Loss entries summed into the optimised objective.
     loss_terms: ClassVar[tuple[str, ...]] = ("loss_actor", "loss_value")
+    #: Capability: the lockstep engine reproduces this class's training. A subclass that
+    #: overrides one of :data:`LOCKSTEP_HOOKS` and does not set ``lockstep`` itself gets
+    #: False (the engine would skip its override); :attr:`lockstep_reason` says why.
+    lockstep: ClassVar[bool] = True
+    lockstep_reason: ClassVar[str | None] = None
+
+    def __init_subclass__(cls, **kwargs: Any) -> None:
+        super().__init_subclass__(**kwargs)
+        if "lockstep" in cls.__dict__:
+            return
+        hooks = [name for name in LOCKSTEP_HOOKS if name in cls.__dict__]
+        if hooks:
+            cls.lockstep = False
+            cls.lockstep_reason = f"{cls.__name__} overrides DDPGCore.{hooks[0]}"
 
     def __init__(self, system: SwitchedSystem, config: DDPGConfig, *, seed: int = 0) -> None:
         if not isinstance(config, DDPGConfig):

@@ -116,7 +116,10 @@ class Critic(nn.Module):
         )
         self.obs_norm = obs_norm if obs_norm is not None else nn.Identity()
         self.action_norm = action_norm if action_norm is not None else nn.Identity()
-        self.value_scale = float(value_scale)
+        # a buffer, not a float: it travels with the parameters, so stacked rows (the
+        # lockstep engine) may each have their own
+        scale = torch.full((1,), float(value_scale), dtype=torch.get_default_dtype())
+        self.register_buffer("output_scale", scale)
         self.advantage_scale = float(advantage_scale)
         self.value_net: nn.Module | None = None
         if advantage_scale > 0:
@@ -133,7 +136,12 @@ class Critic(nn.Module):
         z = self.net(torch.cat([o, self.action_norm(action)], dim=-1))
         if self.value_net is not None:
             z = self.value_net(o) + self.advantage_scale * z
-        return self.value_scale * z
+        return self.output_scale * z
+
+    @property
+    def value_scale(self) -> float:
+        """The constant the linear output is multiplied by."""
+        return float(self.output_scale)
 
 
 def make_actor(

@@ -3,7 +3,7 @@ exploration modules (:class:`ActiveGroupPolicy`, :class:`StackedGroupPolicy`).""
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, ClassVar
 
 import torch
 from tensordict import TensorDictBase
@@ -12,7 +12,10 @@ from torch import nn
 from torchrl.envs.utils import ExplorationType, exploration_type
 from torchrl.modules import AdditiveGaussianModule, OrnsteinUhlenbeckProcessModule
 
-__all__ = ["ActiveGroupPolicy", "StackedGroupPolicy", "noise_scale"]
+__all__ = ["ActiveGroupPolicy", "CollectionPolicy", "StackedGroupPolicy", "noise_scale"]
+
+#: The TorchRL exploration modules whose draws the lockstep engine reproduces row by row.
+BATCHED_NOISE = (AdditiveGaussianModule, OrnsteinUhlenbeckProcessModule)
 
 
 def noise_scale(module: nn.Module) -> torch.Tensor:
@@ -27,7 +30,29 @@ def noise_scale(module: nn.Module) -> torch.Tensor:
     raise TypeError(f"not a TorchRL exploration module: {type(module).__name__}")
 
 
-class ActiveGroupPolicy(TensorDictModuleBase):
+class CollectionPolicy(TensorDictModuleBase):
+    """Base of the core's collection policies; :attr:`batched_form` declares the capability
+    the lockstep engine reads (``switched_marl.training.acting.BatchedActing``).
+
+    ``batched_form`` names the stacked computation that reproduces :meth:`forward` draw for
+    draw (``"groups"``: one group per region; ``"stacked"``: one group of all regions), or
+    is None. A subclass that overrides ``forward`` without declaring its own
+    ``batched_form`` gets None: the engine then calls its ``forward`` per row.
+    """
+
+    batched_form: ClassVar[str | None] = None
+
+    def __init_subclass__(cls, **kwargs: Any) -> None:
+        super().__init_subclass__(**kwargs)
+        if "forward" in cls.__dict__ and "batched_form" not in cls.__dict__:
+            cls.batched_form = None
+
+    def batched(self) -> bool:
+        """Whether the lockstep engine may act for this policy in one stacked call."""
+        return self.batched_form is not None
+
+
+class ActiveGroupPolicy(CollectionPolicy):
     """Collection policy that runs only the groups active in some env copy.
 
     ``per_group[g]`` computes group ``g``'s action (its actor, then TorchRL's
@@ -40,6 +65,8 @@ class ActiveGroupPolicy(TensorDictModuleBase):
     on the same shapes as ``AdditiveGaussianModule``; the draw is discarded.
     ``tests/test_algorithms.py`` checks the equality against the stock policy.
     """
+
+    batched_form: ClassVar[str | None] = "groups"
 
     def __init__(
         self, groups: list[str], per_group: list[TensorDictSequential], control_dim: int
@@ -72,7 +99,7 @@ class ActiveGroupPolicy(TensorDictModuleBase):
         return tensordict
 
 
-class StackedGroupPolicy(TensorDictModuleBase):
+class StackedGroupPolicy(CollectionPolicy):
     """Collection policy for the stacked layout: one group of every region's agent.
 
     The env's group ``group`` holds agent ``i`` = region ``i`` on an agent dimension
@@ -88,6 +115,8 @@ class StackedGroupPolicy(TensorDictModuleBase):
     action) then perturbs the whole ``(*B, N, m)`` action in one draw, as it does for the
     stock policy, so both settings give the same random stream and the same run.
     """
+
+    batched_form: ClassVar[str | None] = "stacked"
 
     def __init__(
         self,
@@ -113,6 +142,12 @@ class StackedGroupPolicy(TensorDictModuleBase):
             self.out_keys += self.state_keys
             if isinstance(noise, OrnsteinUhlenbeckProcessModule):
                 self.in_keys.append(noise.is_init_key)
+
+    def batched(self) -> bool:
+        """Stacked acting reproduces this policy when it runs the active agents only and
+        its noise is one of :data:`BATCHED_NOISE` (exactly: a subclass may draw otherwise)."""
+        noise_ok = self.noise is None or type(self.noise) in BATCHED_NOISE
+        return super().batched() and self.active_only and noise_ok
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         """Write ``(group, "action")`` (and the noise module's state entries)."""
