@@ -2,7 +2,7 @@
 
 Configurations that differ only in per-row hyperparameters
 (:data:`~switched_marl.training.lockstep.ROW_FIELDS`: learning rates, noise, their schedules,
-tau) train as one per-row lockstep group, K configs x S seeds in one process
+tau, gamma, value scale) train as one per-row lockstep group, K configs x S seeds in one process
 (:func:`~switched_marl.training.train_rows`); the rest (and plug-ins that lockstep does not
 support) train one run at a time with :func:`~switched_marl.training.train`.
 """
