@@ -1,18 +1,21 @@
 """The training env of a run: the native batched env or the PettingZoo AEC env, with the
-algorithm's transforms; and reading a collected batch's next observations."""
+algorithm's transforms; the env of a lockstep group (:class:`SeedCopiesEnv`); and reading a
+collected batch's next observations."""
 
 from __future__ import annotations
 
 import warnings
+from collections.abc import Sequence
 from typing import Any
 
 import torch
 from tensordict import TensorDictBase
 
 from switched_marl.algorithms.ddpg.transitions import EnvLayout
+from switched_marl.envs.torchrl_env import SwitchedTorchEnv
 from switched_marl.systems.system import SwitchedSystem
 
-__all__ = ["make_env", "next_observations", "with_env_transforms"]
+__all__ = ["SeedCopiesEnv", "make_env", "next_observations", "with_env_transforms"]
 
 
 def make_env(
@@ -95,3 +98,49 @@ def next_observations(batch: TensorDictBase, layout: EnvLayout) -> torch.Tensor:
     if layout.is_stacked:
         return batch["next", layout.groups[0], "observation"]
     return torch.stack([batch["next", g, "observation"] for g in layout.groups], 1)
+
+
+class SeedCopiesEnv(SwitchedTorchEnv):
+    """The native env with ``copies`` env copies per seed (copies ``s * copies`` to
+    ``(s + 1) * copies - 1`` are seed ``s``'s), each seed's with its own start-state stream.
+
+    With ``random_x0`` the copies of seed ``s`` draw their start states from a generator
+    seeded with ``s``, one ``(copies, n)`` draw per reset, exactly as the seed's own env
+    (``make_env(..., batch_size=(copies,), seed=s)``, unbatched for one copy) draws them;
+    otherwise it is the plain batched env.
+    """
+
+    def __init__(
+        self,
+        env: Any,
+        seeds: Sequence[int],
+        random_x0: bool = False,
+        copies: int = 1,
+        group_map: str = "one_group_per_agent",
+    ) -> None:
+        if copies < 1:
+            raise ValueError(f"copies must be >= 1, got {copies!r}")
+        super().__init__(
+            env, batch_size=(len(seeds) * copies,), random_x0=random_x0, group_map=group_map
+        )
+        self.copies = copies
+        self.copy_rngs = [torch.Generator().manual_seed(int(s)) for s in seeds]
+
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs: Any) -> TensorDictBase:
+        given = tensordict is not None and kwargs.get("set_state")
+        if not self.random_x0 or (given and tensordict.get("state", None) is not None):
+            return super()._reset(tensordict, **kwargs)
+        mask = None if tensordict is None else tensordict.get("_reset", None)
+        n_seeds, c = len(self.copy_rngs), self.copies
+        flags = [True] * n_seeds if mask is None else mask.reshape(n_seeds, c).any(1).tolist()
+        n = self.system.state_dim
+        rows = [
+            torch.rand((c, n), generator=rng, dtype=torch.float64)
+            if flag
+            else torch.zeros((c, n), dtype=torch.float64)  # not reset: TorchRL keeps it
+            for rng, flag in zip(self.copy_rngs, flags, strict=True)
+        ]
+        x = self._x0_low + self._x0_span * torch.cat(rows).to(self.device)
+        k = torch.zeros(x.shape[0], dtype=torch.int64, device=self.device)
+        done = torch.zeros((*self.batch_size, 1), dtype=torch.bool, device=self.device)
+        return self._build(x, k, self.sim.region(x), done, None)
