@@ -471,6 +471,77 @@ def test_export_formats(filled_store: tuple[Path, dict]) -> None:
     json.dumps(data)
 
 
+def test_a_run_below_the_cards_reference_flags_its_row_until_the_card_is_updated(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Issue 21: a card loaded by path whose reference J* a run beats. The run's row is
+    flagged in every format and a note gives the polished J and the command; `bench`
+    prints them; that command (`optimal CARD --write --seed-store STORE`) is seeded by the
+    path card's runs, and the updated card leaves no row flagged."""
+    import csv
+    import io
+    import re
+
+    from switched_marl.bench.cli import main as bench_main
+    from switched_marl.optimal.cli import main as optimal_main
+
+    text = (REPO / "tests" / "cards" / "NEW-v0.toml").read_text(encoding="utf-8")
+    text = re.sub(r"^tf = 2\.0$", "tf = 0.1", text, count=1, flags=re.M)  # 10 steps
+    text = text[: text.index("\n[reference]\n")] + '\n[reference]\nstatus = "pending"\n'
+    card = tmp_path / "NEW-v0.toml"
+    card.write_text(text, encoding="utf-8")
+    body = f'envs = ["{card}"]\nalgorithms = ["alpha", "ddpg"]\nseeds = 2\nepisodes = 10\n'
+    body += "eval_every = 5\n[algorithm.alpha]\noverrides = { gain = 0.05 }\n"
+    body += "[algorithm.ddpg]\noverrides = { gain = 0.0 }\n"  # zero control
+    suite_file = write_suite(tmp_path, "nc", body)
+    store_path = tmp_path / "nc.sqlite"
+    with ResultsStore(store_path) as store:
+        kw = {"executor": fixture_execute, "workers": 1, "progress": False}
+        suite = load_suite(suite_file, algorithms=FAKE_ALGOS)
+        run_specs(suite.runs(), store, fresh_process_per_run=False, **kw)
+        J = {(r.algo, r.seed): r.final_J for r in store.runs()}
+    alpha, zero = max(J["alpha", 0], J["alpha", 1]), min(J["ddpg", 0], J["ddpg", 1])
+    assert alpha < zero
+    j_star = (alpha + zero) / 2  # a loose upper bound: both alpha runs beat it
+    card.write_text(
+        text.replace('status = "pending"', f'status = "upper_bound"\nJ_star = {j_star!r}'),
+        encoding="utf-8",
+    )
+    with ResultsStore(store_path) as store:
+        board = build_leaderboard(store, suite_file, reps=50)
+    rows = {r.label: r for r in board.sections[0].rows}
+    assert rows["alpha"].below_reference and not rows["ddpg"].below_reference
+    command = f"switched-marl optimal {card} --write --seed-store {store_path}"
+    polished = [n for n in board.notes if "polished sequence J = " in n]
+    assert len(polished) == 2 and all(command in n for n in polished)
+    md = render(board, "md")
+    assert re.search(r"\| alpha \|.*\| -\d+\.\d\d%† \|", md)
+    assert not re.search(r"\| ddpg \|.*†", md) and "- † on a gap" in md
+    table = render(board, "table")
+    assert re.search(r"alpha .*-\d+\.\d\d%†", table) and "note: † on a gap" in table
+    assert "\\%\\dag{}" in render(board, "latex")  # the mark on alpha's gap, in TeX
+    lines = list(csv.DictReader(io.StringIO(render(board, "csv"))))
+    flags = {r["row"]: r["below_reference"] for r in lines if r["section"] == "env"}
+    assert flags["alpha"] == "True" and flags["ddpg"] == "False"
+    assert any(r["section"] == "note" and command in r["row"] for r in lines)
+    # `bench` itself says so after a suite (here every run is already stored)
+    argv = ["bench", "--suite", str(suite_file), "--store", str(store_path), "--workers", "1"]
+    argv += ["--executor", "test_bench:fixture_execute", "--no-plots", "--no-progress"]
+    capsys.readouterr()
+    assert bench_main(argv) == 0
+    out = capsys.readouterr().out
+    assert "0 to do" in out and "%†" in out and out.count("polished sequence J") == 2
+    # the suggested command: the runs stored under the card's path seed its incumbent
+    argv = ["optimal", str(card), "--write", "--seed-store", str(store_path)]
+    assert optimal_main([*argv, "--time-limit", "10", "--out", str(tmp_path)]) == 0
+    assert "4 stored runs seed the incumbent" in capsys.readouterr().out
+    with ResultsStore(store_path) as store:
+        board = build_leaderboard(store, suite_file, reps=50)
+    assert load_system(card).reference["J_star"] <= alpha
+    assert not any(r.below_reference for r in board.sections[0].rows)
+    assert "†" not in render(board, "md")
+
+
 def test_plots(filled_store: tuple[Path, dict], tmp_path: Path) -> None:
     from switched_marl.bench.plots import plot_all
 

@@ -194,3 +194,33 @@ def test_runs_beating_reference_notes_every_negative_gap() -> None:
     assert "quick/ddpg seed 3 (run 7)" in note and "evaluation error" in note
     (note,) = runs_beating_reference(system, [rec(J_star * 0.99, None)])
     assert "not stored" in note and "--write" in note
+
+
+def test_runs_below_reference_are_those_the_notes_explain() -> None:
+    """The cheap test the leaderboard flags rows by picks the runs that get a note; runs of
+    a card loaded by path are stored under the path, which the note's command names."""
+    from types import SimpleNamespace
+
+    from switched_marl.optimal.incumbent import runs_beating_reference, runs_below_reference
+
+    system = load_system("MRSC-v0")
+    J_star = system.reference["J_star"]
+
+    def rec(final_J: float | None, env_id: str = "MRSC-v0", status: str = "ok") -> object:
+        return SimpleNamespace(
+            env_id=env_id, status=status, final_J=final_J, extra={},
+            suite="s", algo="ddpg", seed=0, id=1,
+        )  # fmt: skip
+
+    records = [
+        rec(J_star * 1.01),
+        rec(J_star * 0.99),
+        rec(None),
+        rec(J_star * 0.5, status="failed"),
+    ]
+    assert runs_below_reference(records, J_star) == [records[1]]
+    assert runs_below_reference(records, J_star, "other.toml") == []
+    by_path = [rec(J_star * 0.99, env_id="my/MRSC-v0.toml")]
+    assert runs_beating_reference(system, by_path) == []  # not stored under the card's id
+    (note,) = runs_beating_reference(system, by_path, env_id="my/MRSC-v0.toml")
+    assert "switched-marl optimal my/MRSC-v0.toml --write" in note

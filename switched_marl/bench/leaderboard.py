@@ -17,6 +17,10 @@ envs, algorithms or seeds the suite no longer has are left out, and a run of an 
 configuration stands only where its seed has no current run; both are said in the notes.
 A suite that cannot be loaded, or with no runs in the store, raises (the CLI exits 1).
 
+A run whose J is below the reference J* flags its row (``below_reference``, a
+:data:`BELOW_MARK` on the gap) and gets a note: polished, with the command that updates the
+card (:func:`~switched_marl.optimal.incumbent.runs_beating_reference`, issue 21).
+
 Scores come from :mod:`switched_marl.optimal.scores` (the suite's one definition); without
 that module the gap and score columns are empty and the leaderboard says why.
 """
@@ -40,6 +44,7 @@ from switched_marl.bench.suite import Suite
 SuiteArg = str | Path | Suite | None
 
 __all__ = [
+    "BELOW_MARK",
     "AggregateRow",
     "EmptyLeaderboardError",
     "EnvSection",
@@ -58,6 +63,8 @@ __all__ = [
 
 BASELINE = "ddpg"
 WITHIN = 0.05  # "episodes to reach within 5% of J*"
+#: the mark on the gap of a row with a run below the reference J* (explained in the notes)
+BELOW_MARK = "†"
 
 
 class LeaderboardError(ValueError):
@@ -85,6 +92,7 @@ class Row:
     episodes_to_5pct: float | None = None
     n_reached: int = 0
     wall_time_s: float | None = None
+    below_reference: bool = False  # a run of it is below the reference J* (issue 21): flagged
 
 
 @dataclass
@@ -397,18 +405,16 @@ def _build(
         j_star = usable_j_star(ref)
         j_stars[env_id] = j_star
         j_zero = float(ref["J_zero"])
-        # --- issue 21 hook: a run below the card's J* is polished and explained in the notes
-        if j_star is not None and not (references and env_id in references):
-            from switched_marl.catalogue import load_system
-            from switched_marl.optimal.incumbent import runs_beating_reference
-
-            notes.extend(runs_beating_reference(load_system(env_id), env_runs, str(store.path)))
+        # --- issue 21 hook: a run below J* flags its row and is polished and explained
+        below = _below_reference(env_id, env_runs, j_star, references, str(store.path), notes)
         # --- end of the issue 21 hook
         rows = [
             _algo_row(a, [r for r in env_runs if r.algo == a], j_star, j_zero, scores, reps)
             for a in algo_order
             if any(r.algo == a for r in env_runs)
         ]
+        for row in rows:
+            row.below_reference = row.label in below
         zero = Row(label="zero control", kind="zero", J_mean=j_zero, J_iqm=j_zero)
         if j_star is not None and scores is not None:
             zero.gap = float(scores.optimality_gap(j_zero, j_star))
@@ -442,6 +448,12 @@ def _build(
             notes.append(
                 f"{env_id}: runs used {len(sections[-1].card_hashes)} different card files."
             )
+    if any(row.below_reference for s in sections for row in s.rows):
+        notes.append(
+            f"{BELOW_MARK} on a gap: a run of that row has J below the reference J*, so the "
+            "reference is an upper bound that run beats (or the run's evaluation is off); the "
+            "notes above give each such run's polished J and the command that updates the card."
+        )
     aggregate = _aggregate(runs, env_order, algo_order, j_stars, refs, scores, reps, notes)
     return Leaderboard(
         suite=suite,
@@ -452,6 +464,34 @@ def _build(
         notes=notes,
         protocol=protocol_block(runs, suite),  # issue 19: the protocol block
     )
+
+
+def _below_reference(
+    env_id: str,
+    env_runs: list[RunRecord],
+    j_star: float | None,
+    references: Mapping[str, Mapping[str, Any]] | None,
+    store: str,
+    notes: list[str],
+) -> set[str]:
+    """The algorithms with a run below ``j_star``, each such run noted: against the card's
+    J*, polished (:func:`~switched_marl.optimal.incumbent.runs_beating_reference`)."""
+    from switched_marl.optimal.incumbent import runs_beating_reference, runs_below_reference
+
+    below = runs_below_reference(env_runs, j_star) if j_star is not None else []
+    if not below:
+        return set()
+    if references and env_id in references:
+        notes.append(
+            f"{env_id}: {len(below)} runs have J below the J* given ({j_star:.8g}, not the "
+            "card's): not polished."
+        )
+    else:
+        from switched_marl.catalogue import load_system
+
+        system = load_system(env_id)
+        notes.extend(runs_beating_reference(system, below, store, env_id=env_id))
+    return {r.algo for r in below}
 
 
 def _aggregate(

@@ -8,7 +8,7 @@ import csv
 import io
 import math
 
-from switched_marl.bench.leaderboard import Leaderboard, Row
+from switched_marl.bench.leaderboard import BELOW_MARK, Leaderboard, Row
 
 __all__ = ["FORMATS", "render"]
 
@@ -59,7 +59,7 @@ def _env_cells(row: Row) -> list[str]:
         str(row.n_failed),
         mean,
         _ci(row.J_iqm, row.J_ci),
-        _pct(row.gap),
+        _pct(row.gap) + (BELOW_MARK if row.below_reference else ""),  # issue 21: see the notes
         _g(row.score, 4),
         reach,
         _g(row.wall_time_s, 3),
@@ -159,6 +159,7 @@ def _render_csv(board: Leaderboard) -> str:
             "poi_vs_ddpg",
             "poi_ci_low",
             "poi_ci_high",
+            "below_reference",
         ]
     )
     for s in board.sections:
@@ -185,6 +186,7 @@ def _render_csv(board: Leaderboard) -> str:
                     "",
                     "",
                     "",
+                    r.below_reference if r.kind == "algo" else "",
                 ]
             )
     for a in board.aggregate:
@@ -211,10 +213,13 @@ def _render_csv(board: Leaderboard) -> str:
                 a.poi,
                 pci[0],
                 pci[1],
+                "",
             ]
         )
     for line in board.protocol:  # issue 19: the protocol block, one row per line
-        w.writerow(["protocol", "", line] + [""] * 16)
+        w.writerow(["protocol", "", line] + [""] * 17)
+    for note in board.notes:  # what a flagged row (below_reference) and the rest mean
+        w.writerow(["note", "", note] + [""] * 17)
     return buf.getvalue()
 
 
@@ -226,6 +231,7 @@ def _tex(s: str) -> str:
         ("&", "\\&"),
         ("#", "\\#"),
         ("±", "$\\pm$"),
+        (BELOW_MARK, "\\dag{}"),
     ):
         s = s.replace(a, b)
     return s
@@ -248,10 +254,12 @@ def _latex_table(caption: str, cols: list[str], rows: list[list[str]]) -> list[s
 def _render_latex(board: Leaderboard) -> str:
     lines = [f"% {h}" for h in _header(board)] + ["% requires \\usepackage{booktabs}", ""]
     for i, section in enumerate(board.sections):
-        lines += _latex_table(
-            _env_title(board, i), _ENV_COLS, [_env_cells(r) for r in section.rows]
-        )
+        caption = _env_title(board, i)
+        if any(r.below_reference for r in section.rows):
+            caption += f"; {BELOW_MARK}: a run below the reference J* (see the notes)"
+        lines += _latex_table(caption, _ENV_COLS, [_env_cells(r) for r in section.rows])
     lines += _latex_table("Aggregate across envs (rliable)", _AGG_COLS, _agg_cells(board))
+    lines += [f"% note: {n}" for n in board.notes]
     return "\n".join(lines)
 
 

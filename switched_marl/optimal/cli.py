@@ -77,6 +77,17 @@ def _show(ref: dict) -> None:
         print(f"  computed in {ref['seconds']:g} s{budget} on {ref.get('date', '?')}")
 
 
+def _same_card(stored: str, card: str) -> bool:
+    """Whether a stored run's env (an id or a card path) is the card ``card``: a card
+    loaded by path is stored under its path, not its id."""
+    from switched_marl.catalogue import card_path
+
+    try:
+        return card_path(stored).resolve() == card_path(card).resolve()
+    except KeyError:
+        return False
+
+
 def run_optimal(args: argparse.Namespace) -> int:
     """Print J*, status, mode sequence and switching times; write the plot; 0 on success."""
     from switched_marl.optimal.plot import plot_optimum
@@ -110,7 +121,10 @@ def run_optimal(args: argparse.Namespace) -> int:
             from switched_marl.optimal.incumbent import run_seeds
 
             with ResultsStore(store_path) as store:
-                seeds += run_seeds(store.runs(with_curves=False), name)
+                records = store.runs(with_curves=False)
+            for env_id in sorted({r.env_id for r in records}):
+                if _same_card(env_id, args.env_id):
+                    seeds += run_seeds(records, env_id)
         if args.seed_store:
             print(f"{name}: {len(seeds)} stored runs seed the incumbent")
         new, arrays = compute_reference(

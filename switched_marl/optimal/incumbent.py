@@ -34,6 +34,7 @@ __all__ = [
     "run_seeds",
     "runs",
     "runs_beating_reference",
+    "runs_below_reference",
 ]
 
 
@@ -335,48 +336,65 @@ def run_seeds(records: Iterable[Any], env_id: str) -> list[tuple[np.ndarray, str
     return out
 
 
+def runs_below_reference(
+    records: Iterable[Any], J_star: float, env_id: str | None = None
+) -> list[Any]:
+    """The ok runs (of ``env_id`` when given) whose evaluation J is below ``J_star``.
+
+    The cheap half of :func:`runs_beating_reference` (no polishing): what the leaderboard
+    flags its rows by, so a row and its note come from the same test.
+    """
+    return [
+        r
+        for r in records
+        if (env_id is None or r.env_id == env_id)
+        and r.status == "ok"
+        and r.final_J is not None
+        and float(r.final_J) < J_star * (1.0 - 1e-9)
+    ]
+
+
 def runs_beating_reference(
     system: SwitchedSystem,
     records: Iterable[Any],
     store: str | None = None,
     polish_time: float = 5.0,
+    env_id: str | None = None,
 ) -> list[str]:
     """One note per run of ``system`` whose evaluation J is below the card's J*.
 
     The bench's check: such a run is polished (:func:`check_run`) and the note gives the
     polished J, the provenance and the command that updates the card. Runs above J* cost
     nothing (no polishing), so a leaderboard can call this on every section. ``store``
-    (the results store's path) goes into the suggested command.
+    (the results store's path) goes into the suggested command; ``env_id`` is the id or
+    card path the runs were stored under (default ``system.id``; a card loaded by path is
+    stored under its path, which is also what the command needs).
     """
     ref = system.reference
     if ref.get("J_star") is None:
         return []
     J_star = float(ref["J_star"])
+    card = env_id or system.id
     notes = []
-    for r in records:
-        if r.env_id != system.id or r.status != "ok" or r.final_J is None:
-            continue
-        if not float(r.final_J) < J_star * (1.0 - 1e-9):
-            continue
+    for r in runs_below_reference(records, J_star, card):
         controls = (getattr(r, "extra", None) or {}).get("controls")
         what = _provenance(r)
         if not controls:
             notes.append(
-                f"{system.id}: {what} reached J = {float(r.final_J):.8g}, below the card's J* "
+                f"{card}: {what} reached J = {float(r.final_J):.8g}, below the card's J* "
                 f"= {J_star:.8g} ({ref.get('status')}); its controls are not stored, so it "
                 "cannot be polished: its gap is negative because the reference is an upper "
-                "bound to recompute (switched-marl optimal "
-                f"{system.id} --write)"
+                f"bound to recompute (switched-marl optimal {card} --write)"
             )
             continue
         u = np.asarray(controls, float)
         better = check_run(system, u, what, polish_time)
         if better is not None:
-            notes.append(better.message(system.id, store))
+            notes.append(better.message(card, store))
         else:
             replay = float(system.rollout(u.reshape(system.horizon, -1))["J"])
             notes.append(
-                f"{system.id}: {what} reports J = {float(r.final_J):.8g}, below the card's "
+                f"{card}: {what} reports J = {float(r.final_J):.8g}, below the card's "
                 f"J* = {J_star:.8g}, but its stored controls replay (float64) to J = "
                 f"{replay:.8g} and their polish does not beat J*: the negative gap is the "
                 "run's evaluation error, not a better trajectory"
