@@ -235,3 +235,24 @@ def test_protocol_block_without_a_suite_names_no_track():
 
     text = "\n".join(protocol_block(_records("paper"), None))
     assert "track unknown" in text and "preset:" not in text and "CPU: cpu A" in text
+
+
+def test_protocol_block_of_a_suite_given_by_path_names_its_track(tmp_path, monkeypatch):
+    """A suite file outside the suites folder, with a card given by path (issue 21's new
+    card): the leaderboard's protocol names the track of its presets, not "unknown"."""
+    from switched_marl.bench.protocol import protocol_block
+    from switched_marl.bench.suite import load_suite
+
+    monkeypatch.chdir(
+        Path(__file__).resolve().parents[1]
+    )  # the suite names its card relative to the repository root
+    path = tmp_path / "new_card.toml"
+    path.write_text(
+        'name = "new_card"\ndescription = "the new card"\nenvs = ["tests/cards/NEW-v0.toml"]\nalgorithms = ["ddpg"]\n'
+        "seeds = 2\nepisodes = 3\neval_every = 1\n"
+    )
+    suite = load_suite(str(path), algorithms=lambda name: None)
+    records = _records(str(path))
+    text = "\n".join(protocol_block(records, suite))
+    assert "protocol: track paper" in text, text
+    assert "unknown" not in "\n".join(protocol_block(records, str(path)))

@@ -462,7 +462,7 @@ def _build(
         sections=sections,
         aggregate=aggregate,
         notes=notes,
-        protocol=protocol_block(runs, suite),  # issue 19: the protocol block
+        protocol=protocol_block(runs, loaded),  # issue 19: the protocol block
     )
 
 

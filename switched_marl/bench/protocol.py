@@ -52,9 +52,12 @@ def preset_track(path: Path | None) -> tuple[str, dict[str, dict[str, Any]]]:
     return ("paper" if builtin else "custom"), {}
 
 
-def _suite(suite: str | None) -> Any:
+def _suite(suite: Any) -> Any:
+    """``suite`` loaded: a suite name or path (None if it does not load), or a loaded suite."""
     if suite is None:
         return None
+    if hasattr(suite, "settings"):  # already loaded (a suite given by path keeps its path)
+        return suite
     from switched_marl.bench.suite import SuiteError, load_suite
 
     try:
@@ -89,8 +92,9 @@ def _provenance_line(algo: str, env_id: str, track: str, prov: dict[str, Any]) -
     )
 
 
-def protocol_block(runs: Sequence[Any], suite: str | None) -> list[str]:
-    """The protocol lines of a leaderboard over ``runs`` (store records) of ``suite``."""
+def protocol_block(runs: Sequence[Any], suite: Any) -> list[str]:
+    """The protocol lines of a leaderboard over ``runs`` (store records) of ``suite`` (a
+    name, a path or a loaded :class:`~switched_marl.bench.suite.Suite`)."""
     loaded = _suite(suite)
     order = (list(loaded.envs), list(loaded.algorithms)) if loaded is not None else ([], [])
     envs = sorted(
