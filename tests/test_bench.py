@@ -529,7 +529,7 @@ def test_a_run_below_the_cards_reference_flags_its_row_until_the_card_is_updated
     argv += ["--executor", "test_bench:fixture_execute", "--no-plots", "--no-progress"]
     capsys.readouterr()
     assert bench_main(argv) == 0
-    out = capsys.readouterr().out
+    out = " ".join(capsys.readouterr().out.split())  # the terminal wraps notes at its width
     assert "0 to do" in out and "%†" in out and out.count("polished sequence J") == 2
     # the suggested command: the runs stored under the card's path seed its incumbent
     argv = ["optimal", str(card), "--write", "--seed-store", str(store_path)]
