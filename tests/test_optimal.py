@@ -193,3 +193,41 @@ def test_tiny_system_matches_brute_force(x0: list[float]) -> None:
         kept += 1
     assert kept >= 1
     assert sum(len(c) for c in reach.cuts) > 0  # the sweeps did cut
+
+
+@pytest.mark.parametrize("tight", [False, True])
+def test_inexact_relaxation_gives_a_valid_bound(tight: bool, monkeypatch) -> None:
+    """A hull relaxation stopped short of convergence (Clarabel's MaxIterations, like the
+    InsufficientProgress of YOYO-v0's nodes) still gives a lower bound, from its dual
+    iterate made feasible: never above the best sequence of the node (brute force), and
+    near the converged relaxation's value at the last iterations."""
+    from switched_marl.optimal import qp
+    from switched_marl.optimal.reach import reachable_polygons
+
+    system = _tiny_mr([-2.1, -2.6])
+    every = _brute_force(system)
+    N, M = system.horizon, len(system.regions)
+    reach = reachable_polygons(system, J_max=1.3 * min(r.J for r in every.values()))
+    lb, ub = np.zeros((N, M)), np.ones((N, M))
+    q0 = int(system.region_of(np.asarray([system.x0]))[0])
+    ub[0], lb[0, q0], ub[0, q0] = 0.0, 1.0, 1.0
+    lb_node, ub_node = lb.copy(), ub.copy()
+    ub_node[2, q0] = 0.0  # a node: step 2 off the start mode
+    best_root = min(r.J for r in every.values())
+    best_node = min(r.J for t, r in every.items() if t[1] != q0)
+    for lo_, hi_, best in ((lb, ub, best_root), (lb_node, ub_node, best_node)):
+        exact = qp.HullRelaxation(system, reach if tight else None).solve(lo_, hi_)
+        if not exact.ok:
+            pytest.fail(f"the converged relaxation did not solve ({exact.status})")
+        inexact = []
+        for iters in range(2, 40):
+            monkeypatch.setitem(qp.CLARABEL_SETTINGS, "max_iter", iters)
+            res = qp.HullRelaxation(system, reach if tight else None).solve(lo_, hi_)
+            if res.status in ("Solved", "AlmostSolved"):
+                break
+            assert res.ok, f"max_iter {iters}: {res.status} gave no bound"
+            assert res.lower <= best * (1 + 1e-9), (iters, res.lower, best)
+            inexact.append(res.lower)
+        monkeypatch.setitem(qp.CLARABEL_SETTINGS, "max_iter", 400)
+        assert len(inexact) >= 3
+        assert exact.J - 0.1 * (1.0 + abs(exact.J)) <= inexact[-1] <= exact.J + 1e-6

@@ -310,6 +310,12 @@ class HullRelaxation:
             ev, V = np.linalg.eigh(0.5 * (W + W.T))
             factors.append(np.sqrt(np.clip(ev, 0.0, None))[:, None] * V.T)  # L'L = W
         q = np.zeros(self.nv)
+        # implied bounds of every variable over the feasible set, for the safe dual bound
+        # of an inexact solve (:meth:`_safe_lower`); lambda's come from the node's bounds
+        col_lo, col_hi = np.zeros(self.nv), np.zeros(self.nv)
+        for k in range(1, N):
+            col_lo[xk(k) : xk(k) + n], col_hi[xk(k) : xk(k) + n] = self.boxes[k]
+        xN_lo, xN_hi = np.full(n, np.inf), np.full(n, -np.inf)
         eq, ineq, soc = _Triplets(), _Triplets(), _Triplets()
         b_eq: list[float] = []
         h_in: list[float] = []
@@ -364,6 +370,24 @@ class HullRelaxation:
                         h_in.append(0.0)
                 box_lo = np.concatenate([mlo, s.u_low])
                 box_hi = np.concatenate([mhi, s.u_high])
+                # x^i, u^i in lambda * box, lambda in [0, 1]; the epigraph t can be lowered
+                # to ||L z||^2 / (2 lambda) <= max over the box of ||L z||^2 / 2 (its
+                # objective and cap coefficients are >= 0), which bounds it at the optimum
+                col_lo[base : base + n + m] = np.minimum(box_lo, 0.0)
+                col_hi[base : base + n + m] = np.maximum(box_hi, 0.0)
+                amp = np.maximum(-box_lo, box_hi)  # ||L z|| <= sum_j ||L e_j|| |z_j|
+                col_hi[base + n + m + 1] = (
+                    0.5 * float(np.linalg.norm(factors[i], axis=0) @ amp) ** 2
+                )
+                if k == N - 1 and np.all(mlo <= mhi):  # x_N: convex combination of images
+                    reg = s.regions[md.region]
+                    F, Bd = np.eye(n) + dt * reg.A, dt * reg.B
+                    mid = F @ (0.5 * (mlo + mhi)) + Bd @ (0.5 * (s.u_low + s.u_high))
+                    rad = np.abs(F) @ (0.5 * (mhi - mlo)) + np.abs(Bd) @ (
+                        0.5 * (s.u_high - s.u_low)
+                    )
+                    xN_lo = np.minimum(xN_lo, mid + dt * reg.c - rad)
+                    xN_hi = np.maximum(xN_hi, mid + dt * reg.c + rad)
                 for e in range(n + m):
                     r = ineq.new_row()
                     ineq.add(r, base + e, 1.0)
@@ -390,6 +414,8 @@ class HullRelaxation:
                     for e in range(n + m):
                         soc.add(r, base + e, -L[a_, e])
         n_pairs = len(pairs)
+        col_lo[xk(N) : xk(N) + n], col_hi[xk(N) : xk(N) + n] = xN_lo, xN_hi
+        self._col_lo, self._col_hi = col_lo, col_hi
         self._ub_row0 = ineq.rows
         for p in range(n_pairs):
             ineq.add(ineq.new_row(), self._lam_cols[p], 1.0)
@@ -513,14 +539,22 @@ class HullRelaxation:
         if status != "Solved":
             res = run(self._settings, False)
             status = str(res.status)
-        if not status.endswith("Solved"):  # Solved or AlmostSolved
+        if status == "Solved":
+            J = float(res.obj_val)
+            lower = min(J, float(getattr(res, "obj_val_dual", J))) - _gap_slack(J)
+        elif "Infeasible" in status:
             return QPResult(False, np.inf, np.inf, status=status)
+        else:
+            # AlmostSolved, InsufficientProgress, MaxIterations, NumericalError...: the
+            # primal objective bounds nothing and the dual one only for a feasible dual,
+            # so the bound is the Lagrangian one of the dual iterate made feasible
+            lower = self._safe_lower(res, P, q, A, b, lam_lb, lam_ub)
+            if not np.isfinite(lower):
+                return QPResult(False, np.inf, np.inf, status=status)
+            J = float(res.obj_val)
+            if not np.isfinite(J):
+                J = lower
         z = np.asarray(res.x)
-        J = float(res.obj_val)
-        dual = float(getattr(res, "obj_val_dual", J))
-        # AlmostSolved meets only Clarabel's reduced tolerances: a wider slack
-        slack = _gap_slack(J) if status == "Solved" else 1e-4 * (1.0 + abs(J))
-        lower = min(J, dual) - slack
         N, M, m = s.horizon, self.n_modes, s.control_dim
         lam = np.zeros((N, M))
         lam[self._pairs[:, 0], self._pairs[:, 1]] = z[self._lam_cols]
@@ -528,6 +562,72 @@ class HullRelaxation:
         np.add.at(u, self._pairs[:, 0], z[self._u_cols[:, None] + np.arange(m)])
         x = np.vstack([self.x0, z[self._xk[:, None] + np.arange(s.state_dim)]])
         return QPResult(True, J, lower, u=u, x=x, lam=lam, status=status)
+
+    def _safe_lower(
+        self,
+        res: Any,
+        P: sp.csc_matrix,
+        q: np.ndarray,
+        A: sp.csc_matrix,
+        b: np.ndarray,
+        lam_lb: np.ndarray,
+        lam_ub: np.ndarray,
+    ) -> float:
+        """A lower bound valid whatever the quality of Clarabel's dual iterate ``res.z``.
+
+        For ``z`` in the dual cone and any feasible ``x`` (``s = b - A x`` in the cone,
+        so ``z's >= 0``), ``f(x) >= 1/2 x'Px + (q + A'z)'x - b'z``. ``z`` is projected onto
+        the cone (free, nonnegative, second-order; the cones are self-dual), and the
+        right-hand side is minimised over a box containing the feasible set (the implied
+        variable bounds), in closed form on the terminal block where ``P`` is definite
+        (``1/2 x'Px >= 0`` elsewhere). -inf when it cannot be bounded (no ``z``, an
+        unbounded direction with a nonzero reduced cost).
+        """
+        z = np.asarray(res.z, float)
+        if z.shape != b.shape or not np.all(np.isfinite(z)):
+            return -np.inf
+        z = z.copy()
+        n_nn = len(b) - self.n_eq - self._soc_rows
+        nn = slice(self.n_eq, self.n_eq + n_nn)
+        z[nn] = np.maximum(z[nn], 0.0)
+        socs = z[self.n_eq + n_nn :].reshape(self.n_soc, self.soc_dim)
+        z[self.n_eq + n_nn :] = _project_soc(socs).reshape(-1)
+        r = q + A.T @ z
+        lo, hi = self._col_lo.copy(), self._col_hi.copy()
+        k, i = self._pairs[:, 0], self._pairs[:, 1]
+        lo[self._lam_cols], hi[self._lam_cols] = lam_lb[k, i], lam_ub[k, i]
+        quad = np.zeros(len(r), dtype=bool)
+        value = -float(b @ z)
+        Pf = sp.triu(P, format="csc")
+        Pf = (Pf + Pf.T - sp.diags(Pf.diagonal())).toarray() if P.nnz else None
+        if Pf is not None:
+            cols = np.flatnonzero(np.abs(Pf).sum(axis=0) > 0.0)
+            blk = Pf[np.ix_(cols, cols)]
+            if np.linalg.eigvalsh(blk).min() > 1e-12 * max(1.0, np.abs(blk).max()):
+                quad[cols] = True  # min_x 1/2 x'Px + r'x = -1/2 r'P^-1 r
+                value -= 0.5 * float(r[cols] @ np.linalg.solve(blk, r[cols]))
+        lin = ~quad
+        with np.errstate(invalid="ignore"):
+            terms = np.minimum(r[lin] * lo[lin], r[lin] * hi[lin])
+        terms[r[lin] == 0.0] = 0.0
+        value += float(terms.sum())
+        if not np.isfinite(value):
+            return -np.inf
+        return value - _gap_slack(value)
+
+
+def _project_soc(z: np.ndarray) -> np.ndarray:
+    """Euclidean projection of the rows of ``z`` onto the second-order cone ``z0 >= |z1:|``."""
+    t, v = z[:, 0], z[:, 1:]
+    nv = np.linalg.norm(v, axis=1)
+    out = z.copy()
+    below = nv <= -t
+    out[below] = 0.0
+    mid = ~below & (nv > t)
+    a = 0.5 * (t[mid] + nv[mid])
+    out[mid, 0] = a
+    out[mid, 1:] = v[mid] * (a / nv[mid])[:, None]
+    return out
 
 
 class _Triplets:

@@ -330,6 +330,12 @@ def solve_discrete(
         frac = top < 1.0 - 1e-6
         if not frac.any():
             inc.evaluate(lam.argmax(axis=1))
+            if res.status != "Solved":
+                # an inexact solve (its bound from the dual, see HullRelaxation.solve) does
+                # not show that the integral point is the node's optimum: the node keeps
+                # its bound in the lower bound
+                uncertified += 1
+                failed_min = min(failed_min, bound)
             continue
         if nodes % 25 == 1 and res.u is not None:
             inc.from_controls(res.u, rounds=2)
