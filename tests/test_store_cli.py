@@ -94,8 +94,10 @@ def test_accounting_of_the_committed_paper_store(
     argv = ["store", "accounting", "--store", str(store), "--suite", "paper", "--output", str(out)]
     assert cli_main(argv) == 0
     text = out.read_text()
-    # the numbers of the replaced script's accounting.md: the same measured times
-    assert "Serial sum of the processes' wall times: **27173 s (7.55 h)**" in text
-    assert "2 workers, longest first: **13893 s (3.86 h)**" in text
+    # the committed store's measured times (benchmarks/results/paper/accounting.md): the
+    # MR-v0 processes as the replaced script counted them, the FO-v0 paper-track rerun
+    assert "Serial sum of the processes' wall times: **38241 s (10.62 h)**" in text
+    assert "2 workers, longest first: **19458 s (5.40 h)**" in text
+    assert "| paper | FO-v0 | ddpg | lockstep S=5 | 0-4 | 6086 | 1217 | 0 |" in text
     assert "| paper | MR-v0 | smaddpg | lockstep S=10 | 0-9 | 6858 | 686 | 0 |" in text
     assert cli_main(["store", "accounting", "--store", str(tmp_path / "none.sqlite")]) == 1
