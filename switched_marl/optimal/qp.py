@@ -25,6 +25,7 @@ from typing import Any
 import numpy as np
 import scipy.sparse as sp
 
+from switched_marl.optimal.dual_bound import lagrangian_lower_bound
 from switched_marl.optimal.model import (
     Mode,
     box_exit_cost,
@@ -573,61 +574,15 @@ class HullRelaxation:
         lam_lb: np.ndarray,
         lam_ub: np.ndarray,
     ) -> float:
-        """A lower bound valid whatever the quality of Clarabel's dual iterate ``res.z``.
-
-        For ``z`` in the dual cone and any feasible ``x`` (``s = b - A x`` in the cone,
-        so ``z's >= 0``), ``f(x) >= 1/2 x'Px + (q + A'z)'x - b'z``. ``z`` is projected onto
-        the cone (free, nonnegative, second-order; the cones are self-dual), and the
-        right-hand side is minimised over a box containing the feasible set (the implied
-        variable bounds), in closed form on the terminal block where ``P`` is definite
-        (``1/2 x'Px >= 0`` elsewhere). -inf when it cannot be bounded (no ``z``, an
-        unbounded direction with a nonzero reduced cost).
-        """
-        z = np.asarray(res.z, float)
-        if z.shape != b.shape or not np.all(np.isfinite(z)):
-            return -np.inf
-        z = z.copy()
-        n_nn = len(b) - self.n_eq - self._soc_rows
-        nn = slice(self.n_eq, self.n_eq + n_nn)
-        z[nn] = np.maximum(z[nn], 0.0)
-        socs = z[self.n_eq + n_nn :].reshape(self.n_soc, self.soc_dim)
-        z[self.n_eq + n_nn :] = _project_soc(socs).reshape(-1)
-        r = q + A.T @ z
+        """A lower bound valid whatever the quality of Clarabel's dual iterate ``res.z``
+        (:func:`~switched_marl.optimal.dual_bound.lagrangian_lower_bound` over the implied
+        variable box, lambda's from the node's bounds)."""
         lo, hi = self._col_lo.copy(), self._col_hi.copy()
         k, i = self._pairs[:, 0], self._pairs[:, 1]
         lo[self._lam_cols], hi[self._lam_cols] = lam_lb[k, i], lam_ub[k, i]
-        quad = np.zeros(len(r), dtype=bool)
-        value = -float(b @ z)
-        Pf = sp.triu(P, format="csc")
-        Pf = (Pf + Pf.T - sp.diags(Pf.diagonal())).toarray() if P.nnz else None
-        if Pf is not None:
-            cols = np.flatnonzero(np.abs(Pf).sum(axis=0) > 0.0)
-            blk = Pf[np.ix_(cols, cols)]
-            if np.linalg.eigvalsh(blk).min() > 1e-12 * max(1.0, np.abs(blk).max()):
-                quad[cols] = True  # min_x 1/2 x'Px + r'x = -1/2 r'P^-1 r
-                value -= 0.5 * float(r[cols] @ np.linalg.solve(blk, r[cols]))
-        lin = ~quad
-        with np.errstate(invalid="ignore"):
-            terms = np.minimum(r[lin] * lo[lin], r[lin] * hi[lin])
-        terms[r[lin] == 0.0] = 0.0
-        value += float(terms.sum())
-        if not np.isfinite(value):
-            return -np.inf
-        return value - _gap_slack(value)
-
-
-def _project_soc(z: np.ndarray) -> np.ndarray:
-    """Euclidean projection of the rows of ``z`` onto the second-order cone ``z0 >= |z1:|``."""
-    t, v = z[:, 0], z[:, 1:]
-    nv = np.linalg.norm(v, axis=1)
-    out = z.copy()
-    below = nv <= -t
-    out[below] = 0.0
-    mid = ~below & (nv > t)
-    a = 0.5 * (t[mid] + nv[mid])
-    out[mid, 0] = a
-    out[mid, 1:] = v[mid] * (a / nv[mid])[:, None]
-    return out
+        cones = (self.n_eq, len(b) - self.n_eq - self._soc_rows, self.n_soc, self.soc_dim)
+        value = lagrangian_lower_bound(res.z, P, q, A, b, lo, hi, cones)
+        return value - _gap_slack(value) if np.isfinite(value) else -np.inf
 
 
 class _Triplets:
