@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import statistics
+
 import pytest
 
 optuna = pytest.importorskip("optuna")
@@ -91,22 +93,35 @@ def test_objective_mean_and_iqm():
 
 
 class FakeTrainer:
-    """Stands in for the training adapter: a score from the config, no training."""
+    """Stands in for the training adapter: a score from the config (best at actor_lr 1e-4,
+    rising linearly over the episodes), no training; it drives the loop's callbacks as the
+    loop does (every seed evaluated at a checkpoint, then each asked whether to stop)."""
 
     def __init__(self) -> None:
         self.calls: list[tuple[dict, tuple[int, ...]]] = []
+        self.trained: list[int] = []  # episodes trained per trial
 
-    def __call__(self, env_id, algo, configs, seeds, episodes, *, eval_every=0):
+    def __call__(self, env_id, algo, configs, seeds, episodes, *, eval_every=0, callbacks=None):
         out = []
         for c in configs:
             self.calls.append((dict(c.overrides), tuple(seeds)))
             base = 1.0 - abs(c.overrides["actor_lr"] - 1e-4) * 1e3
-            runs = [
-                TrialRun(
-                    s, "completed", 7.0, base - 0.01 * (s - 1000), [(0, 0.0), (episodes, base)], 0.1
-                )
-                for s in seeds
-            ]
+
+            def score(s: int, ep: int, base: float = base) -> float:
+                return base * ep / episodes - 0.01 * (s - 1000)
+
+            ep, status = eval_every, "completed"
+            while callbacks is not None and eval_every and ep < episodes:
+                for k, s in enumerate(seeds):
+                    callbacks.on_evaluated(k, {"episode": ep, "normalized_score": score(s, ep)})
+                if any(callbacks.stop_slot(k, {"episode": ep}) for k in range(len(seeds))):
+                    status = "pruned"
+                    break
+                ep += eval_every
+            ep = min(ep, episodes)
+            self.trained.append(ep)
+            curve = [(0, 0.0), (ep, base * ep / episodes)]
+            runs = [TrialRun(s, status, 7.0, score(s, ep), curve, 0.1) for s in seeds]
             out.append(runs)
         return out
 
@@ -153,18 +168,46 @@ def test_study_runs_resumes_and_writes_a_tuned_preset(tmp_path, monkeypatch):
         run_study("FO-v0", "smaddpg", budget, storage, objective="iqm", **kw)
 
 
-def test_pruned_trials_skip_their_other_seeds(tmp_path, monkeypatch):
+def test_the_study_maximises_and_prunes_the_worse_trials_on_their_seeds_mean(tmp_path, monkeypatch):
     fake = FakeTrainer()
     monkeypatch.setattr(study_mod, "train_trials", fake)
-    budget = Budget(trials=12, seeds_per_trial=3, episodes_per_trial=10)
-    run_study("FO-v0", "ddpg", budget, tmp_path / "s.sqlite", prune=True)
+    budget = Budget(trials=16, seeds_per_trial=3, episodes_per_trial=30)
+    storage = tmp_path / "s.sqlite"
+    report = run_study("FO-v0", "ddpg", budget, storage, prune=True, evaluations=5)
     name = study_mod.study_name("ddpg", "FO-v0", budget)
-    trials = optuna.load_study(study_name=name, storage=f"sqlite:///{tmp_path / 's.sqlite'}")
-    states = [t.state.name for t in trials.get_trials()]
-    assert states.count("COMPLETE") + states.count("PRUNED") == 12 and "PRUNED" in states
-    # a pruned trial trained only its first seed; a complete one all three
-    assert sum(seeds == (1000,) for _, seeds in fake.calls) == 12
-    assert sum(seeds == (1001, 1002) for _, seeds in fake.calls) == states.count("COMPLETE")
+    study = optuna.load_study(study_name=name, storage=f"sqlite:///{storage}")
+    assert study.direction == optuna.study.StudyDirection.MAXIMIZE
+    trials = study.get_trials()
+    states = [t.state.name for t in trials]
+    assert states.count("COMPLETE") + states.count("PRUNED") == 16 and "PRUNED" in states
+    # every trial trains its seeds together; a pruned one stops at a checkpoint past the
+    # warm-up (a third of the episodes), never at the first
+    assert all(seeds == (1000, 1001, 1002) for _, seeds in fake.calls)
+    for t, trained in zip(trials, fake.trained, strict=True):
+        if t.state.name == "COMPLETE":
+            assert set(t.intermediate_values) == {6, 12, 18, 24} and trained == 30
+            continue
+        assert 10 <= trained < 30 and max(t.intermediate_values) == trained
+        # reported: the mean over the three seeds (not the first seed's score) ...
+        base = 1.0 - abs(t.params["actor_lr"] - 1e-4) * 1e3
+        want = study_mod.aggregate([base * trained / 30 - 0.01 * k for k in range(3)], "mean")
+        assert t.intermediate_values[trained] == pytest.approx(want)
+        # ... and pruned for being below (not above) the earlier complete trials' median
+        earlier = [u for u in trials[: t.number] if u.state.name == "COMPLETE"]
+        assert want < statistics.median(u.intermediate_values[trained] for u in earlier)
+    # the best trial is the highest score (a minimising study would pick the lowest)
+    complete = [t for t in trials if t.state.name == "COMPLETE"]
+    assert report.best_value == pytest.approx(max(t.value for t in complete))
+    assert report.best_value > min(t.value for t in complete)
+
+
+def test_a_minimising_study_is_refused(tmp_path):
+    budget = Budget(trials=2, seeds_per_trial=1, episodes_per_trial=10)
+    storage = tmp_path / "old.sqlite"
+    name = study_mod.study_name("ddpg", "FO-v0", budget)
+    optuna.create_study(study_name=name, storage=f"sqlite:///{storage}")  # minimise
+    with pytest.raises(TuneError, match="minimises its objective"):
+        run_study("FO-v0", "ddpg", budget, storage)
 
 
 def test_tune_cli_refuses_a_bad_budget(capsys):

@@ -38,3 +38,34 @@ def test_each_trial_run_is_its_own_single_run(algo: str, float64: None) -> None:
             )
             assert r.status == "completed"
             assert r.J == pytest.approx(alone.summary["final"]["J"], rel=1e-9)
+
+
+@pytest.mark.parametrize("lockstep", [True, False])
+def test_a_callback_sees_every_run_config_major_and_a_pruned_config_stops(
+    lockstep: bool, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import switched_marl.training as training
+    from switched_marl.training import Callbacks
+
+    if not lockstep:
+        monkeypatch.setattr(training, "supports_lockstep", lambda *a, **k: False)
+
+    class PruneConfig1Seed0(Callbacks):
+        def __init__(self) -> None:
+            self.seen: set[tuple[int, int]] = set()
+
+        def on_evaluated(self, slot: int, row: dict) -> None:
+            self.seen.add((slot, row["episode"]))
+
+        def stop_slot(self, slot: int, row: dict) -> bool:
+            return slot == 2  # config 1, seed 1000
+
+    hooks = PruneConfig1Seed0()
+    configs = [TrialConfig({"batch_size": 16, "actor_lr": lr}) for lr in (1e-4, 3e-4)]
+    runs = train_trials("FO-v0", "ddpg", configs, [1000, 1001], 3, eval_every=1, callbacks=hooks)
+    assert {slot for slot, _ in hooks.seen} == ({0, 1, 2, 3} if lockstep else {0, 1, 2})
+    assert [r.status for r in runs[0]] == ["completed", "completed"]
+    # lockstep: the group's other rows go on; one by one: the pruned config's next seed is
+    # not trained
+    want = ["pruned", "completed"] if lockstep else ["pruned"]
+    assert [r.status for r in runs[1]] == want

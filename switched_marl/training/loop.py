@@ -90,8 +90,9 @@ class Callbacks:
         """Slot ``slot`` was evaluated (``row``: its curve row)."""
 
     def stop_slot(self, slot: int, row: dict[str, Any]) -> bool:
-        """After a cadence evaluation of ``slot`` (``row``: its curve row): True ends the
-        slot now, with status ``"pruned"`` (e.g. a tuner's pruner)."""
+        """After a cadence evaluation (every running slot has been evaluated, and
+        :meth:`on_evaluated` called, before the first ``stop_slot`` of a checkpoint) of
+        ``slot`` (``row``: its curve row): True ends the slot now, status ``"pruned"``."""
         return False
 
 
@@ -272,8 +273,11 @@ class _Loop:
                 if self.episodes >= cfg.episodes:
                     break
                 if self.episodes >= next_eval:
+                    # every slot is evaluated before any is asked about, so a callback can
+                    # decide for a whole group (a tuner pruning a trial on its seeds' mean)
                     for i in self.running():
                         self.record(i)
+                    for i in self.running():
                         if self.callbacks.stop_slot(i, self.slots[i].curve[-1]):
                             message = f"stopped by a callback after {self.episodes} episodes"
                             self.finish(i, "pruned", message)

@@ -1,5 +1,6 @@
-"""One tuning study per (algorithm, env): Optuna's TPE sampler, a median pruner over the
-first tuning seed's evaluation checkpoints, and RDB storage on SQLite (resumable).
+"""One tuning study per (algorithm, env): Optuna's TPE sampler (maximising the objective),
+a median pruner over the evaluation checkpoints of a trial's seeds (trained side by side as
+one lockstep group), and RDB storage on SQLite (resumable).
 
 The budget (:class:`Budget`: trials, seeds per trial, episodes per trial) is fixed when a
 study is created and must be the same for every algorithm compared (docs/protocol.md).
@@ -45,6 +46,10 @@ TUNING_SEED_BASE = 1000
 OBJECTIVES = ("mean", "iqm")
 #: Lowest score a run counts with (a diverged run, or one far worse than zero control).
 SCORE_FLOOR = -1.0
+#: The fraction of a trial's episodes before which it is never pruned (rl-baselines3-zoo's
+#: rule: no pruning in the first third of the evaluations), so that a configuration that
+#: learns slowly but ends well is not cut on its first, noisiest checkpoint.
+PRUNE_WARMUP = 1 / 3
 
 
 class TuneError(ValueError):
@@ -166,6 +171,37 @@ def paper_start(
     return params
 
 
+class _CheckpointReporter:
+    """The loop's callback of one trial: at each evaluation checkpoint, the objective over
+    the trial's seeds (each seed's latest score; a seed stopped early keeps its last) is
+    reported to the trial, and, if ``prune``, Optuna's pruner decides for every seed."""
+
+    def __init__(self, trial: Any, objective: str, n_seeds: int, prune: bool) -> None:
+        from switched_marl.training import Callbacks
+
+        reporter = self
+
+        class Hooks(Callbacks):
+            def on_evaluated(self, slot: int, row: dict[str, Any]) -> None:
+                score = row.get("normalized_score")
+                reporter.latest[slot] = float(score) if isinstance(score, int | float) else None
+
+            def stop_slot(self, slot: int, row: dict[str, Any]) -> bool:
+                return reporter.decide(int(row["episode"]))
+
+        self.trial, self.objective, self.prune = trial, objective, prune
+        self.latest: list[float | None] = [None] * n_seeds
+        self.decided: dict[int, bool] = {}
+        self.callbacks = Hooks()
+
+    def decide(self, episode: int) -> bool:
+        """Report the checkpoint once (every seed has been evaluated at it), then prune?"""
+        if episode not in self.decided:
+            self.trial.report(aggregate(self.latest, self.objective), episode)
+            self.decided[episode] = self.prune and bool(self.trial.should_prune())
+        return self.decided[episode]
+
+
 def _requeue_stale(study: Any, storage: Any) -> int:
     """Mark trials left running by a killed process failed, and enqueue their params."""
     from optuna.trial import TrialState
@@ -218,6 +254,9 @@ def run_study(
     storage = Path(storage)
     storage.parent.mkdir(parents=True, exist_ok=True)
     name = study_name(algo, env_id, budget)
+    episodes = budget.episodes_per_trial
+    eval_every = max(1, episodes // evaluations)
+    warmup = math.ceil(episodes * PRUNE_WARMUP)
     attrs = {
         "env": env_id,
         "algorithm": algo,
@@ -226,18 +265,27 @@ def run_study(
         "objective": objective,
         "evaluations": evaluations,
         "prune": prune,
+        "pruner": f"MedianPruner(n_startup_trials=5, n_warmup_steps={warmup}) on the "
+        f"{objective} of the trial's seeds at each evaluation"
+        if prune
+        else "none",
         "search_space": space_path.name,
         "search_space_sha256": _sha256(search.path),
     }
-    episodes = budget.episodes_per_trial
-    eval_every = max(1, episodes // evaluations)
     finished_states = (TrialState.COMPLETE, TrialState.PRUNED)
     start = time.perf_counter()
     with _one_process(storage), warnings.catch_warnings():
         warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
         rdb = optuna.storages.RDBStorage(f"sqlite:///{storage.resolve()}")
         optuna.logging.set_verbosity(optuna.logging.WARNING)
-        study = optuna.create_study(study_name=name, storage=rdb, load_if_exists=True)
+        study = optuna.create_study(
+            study_name=name, storage=rdb, load_if_exists=True, direction="maximize"
+        )
+        if study.direction != optuna.study.StudyDirection.MAXIMIZE:
+            raise TuneError(
+                f"{storage}: study {name!r} minimises its objective (made by an older "
+                "switched-marl); a score is maximised: remove the study or use another storage"
+            )
         stored = study.user_attrs
         if not stored:
             for key, value in attrs.items():
@@ -251,7 +299,9 @@ def run_study(
             storage=rdb,
             # reseeded by the number of stored trials, so a resumed piece draws new points
             sampler=optuna.samplers.TPESampler(seed=sampler_seed + n_stored, multivariate=True),
-            pruner=optuna.pruners.MedianPruner(n_startup_trials=5) if prune else None,
+            pruner=optuna.pruners.MedianPruner(n_startup_trials=5, n_warmup_steps=warmup)
+            if prune
+            else optuna.pruners.NopPruner(),
         )
         _requeue_stale(study, rdb)
         if n_stored == 0:
@@ -264,22 +314,22 @@ def run_study(
             config = TrialConfig(overrides, train)
             trial.set_user_attr("overrides", _jsonable(overrides))
             trial.set_user_attr("train", _jsonable(train))
-            head, rest = (seeds[:1], seeds[1:]) if prune else (seeds, [])
-            runs = train_trials(env_id, algo, [config], head, episodes, eval_every=eval_every)[0]
-            for ep, score in runs[0].curve:
-                if score is not None and ep > 0:
-                    trial.report(max(SCORE_FLOOR, score), ep)
-            if prune and rest and trial.should_prune():
-                trial.set_user_attr("scores", [r.score for r in runs])
-                raise optuna.TrialPruned()
-            if rest:
-                runs += train_trials(env_id, algo, [config], rest, episodes, eval_every=eval_every)[
-                    0
-                ]
+            reporter = _CheckpointReporter(trial, objective, len(seeds), prune)
+            runs = train_trials(
+                env_id,
+                algo,
+                [config],
+                seeds,
+                episodes,
+                eval_every=eval_every,
+                callbacks=reporter.callbacks,
+            )[0]
             trial.set_user_attr("scores", [r.score for r in runs])
             trial.set_user_attr("J", [r.J for r in runs])
             trial.set_user_attr("status", [r.status for r in runs])
             trial.set_user_attr("wall_s", round(sum(r.wall_s for r in runs), 1))
+            if any(r.status == "pruned" for r in runs):
+                raise optuna.TrialPruned()
             return aggregate([r.score for r in runs], objective)
 
         done = len(study.get_trials(deepcopy=False, states=finished_states))
@@ -309,9 +359,7 @@ def run_study(
                 "search_space": space_path.name,
                 "search_space_sha256": attrs["search_space_sha256"],
                 "sampler": f"optuna TPESampler(multivariate, seed {sampler_seed} + trials stored)",
-                "pruner": "MedianPruner(n_startup_trials=5) on the first seed's evaluations"
-                if prune
-                else "none",
+                "pruner": attrs["pruner"],
                 "optuna": optuna.__version__,
             }
             written = write_tuned_preset(

@@ -4,7 +4,9 @@ Configurations that differ only in per-row hyperparameters
 (:data:`~switched_marl.training.lockstep.ROW_FIELDS`: learning rates, noise, their schedules,
 tau, gamma, value scale) train as one per-row lockstep group, K configs x S seeds in one process
 (:func:`~switched_marl.training.train_rows`); the rest (and plug-ins that lockstep does not
-support) train one run at a time with :func:`~switched_marl.training.train`.
+support) train one run at a time with :func:`~switched_marl.training.train`. A callback
+(a tuner's pruner) sees every run as one slot, numbered config-major (config i, seed k:
+slot ``i * len(seeds) + k``), whichever way it trains.
 """
 
 from __future__ import annotations
@@ -13,9 +15,12 @@ import math
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 __all__ = ["TrialConfig", "TrialRun", "train_trials"]
+
+if TYPE_CHECKING:
+    from switched_marl.training import Callbacks
 
 
 @dataclass(frozen=True)
@@ -55,6 +60,28 @@ def _run_of(seed: int, result: Any, wall_s: float) -> TrialRun:
     )
 
 
+def _slots_as(callbacks: Callbacks | None, slots: Sequence[int]) -> Callbacks | None:
+    """``callbacks`` seen through a group's slot numbers: local slot j is global ``slots[j]``."""
+    if callbacks is None:
+        return None
+    from switched_marl.training import Callbacks
+
+    class Renumbered(Callbacks):
+        def on_batch(self, batch: Any) -> None:
+            callbacks.on_batch(batch)
+
+        def on_observed(self, metrics: dict[str, float]) -> None:
+            callbacks.on_observed(metrics)
+
+        def on_evaluated(self, slot: int, row: dict[str, Any]) -> None:
+            callbacks.on_evaluated(slots[slot], row)
+
+        def stop_slot(self, slot: int, row: dict[str, Any]) -> bool:
+            return callbacks.stop_slot(slots[slot], row)
+
+    return Renumbered()
+
+
 def _groups(configs: Sequence[TrialConfig]) -> dict[str, list[int]]:
     """Indices of ``configs`` by what a lockstep group must share (train settings and every
     override that is not a per-row field)."""
@@ -76,10 +103,13 @@ def train_trials(
     episodes: int,
     *,
     eval_every: int = 0,
+    callbacks: Callbacks | None = None,
 ) -> list[list[TrialRun]]:
     """Train every configuration of ``configs`` on every seed of ``seeds`` for ``episodes``
     episodes (from the config dataclass's defaults, no preset); one list of runs per
-    configuration, in seed order."""
+    configuration, in seed order. ``callbacks``: the loop's hooks over every run (slots
+    numbered config-major); once a configuration's run is pruned, its seeds not yet
+    started are not trained (its list is shorter)."""
     from switched_marl.training import Row, supports_lockstep, train, train_rows
     from switched_marl.training.lockstep import ROW_FIELDS
 
@@ -95,8 +125,10 @@ def train_trials(
                 for i in members
                 for seed in seeds
             ]
+            slots = [i * len(seeds) + k for i in members for k in range(len(seeds))]
             start = time.perf_counter()
-            results = train_rows(env_id, algo, rows, overrides=shared, **kw)
+            hooks = _slots_as(callbacks, slots)
+            results = train_rows(env_id, algo, rows, overrides=shared, callbacks=hooks, **kw)
             share = (time.perf_counter() - start) / len(results)
             for j, i in enumerate(members):
                 chunk = results[j * len(seeds) : (j + 1) * len(seeds)]
@@ -104,11 +136,15 @@ def train_trials(
             continue
         for i in members:
             runs = []
-            for seed in seeds:
+            for k, seed in enumerate(seeds):
                 t0 = time.perf_counter()
+                hooks = _slots_as(callbacks, [i * len(seeds) + k])
+                over = configs[i].overrides
                 result = train(
-                    env_id, algo, seed=int(seed), logger=None, overrides=configs[i].overrides, **kw
+                    env_id, algo, seed=int(seed), logger=None, overrides=over, callbacks=hooks, **kw
                 )
                 runs.append(_run_of(int(seed), result, time.perf_counter() - t0))
+                if runs[-1].status == "pruned":
+                    break
             out[i] = runs
     return [runs for runs in out if runs is not None]
