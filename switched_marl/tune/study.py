@@ -241,6 +241,7 @@ def run_study(
     from switched_marl.algorithms.base import TrainConfig
     from switched_marl.algorithms.registry import get_algorithm
     from switched_marl.catalogue import load_system
+    from switched_marl.machine import machine_summary
 
     if objective not in OBJECTIVES:
         raise TuneError(f"objective must be one of {OBJECTIVES}, got {objective!r}")
@@ -313,6 +314,7 @@ def run_study(
             overrides, train = search.sample(trial, j_zero)
             config = TrialConfig(overrides, train)
             trial.set_user_attr("overrides", _jsonable(overrides))
+            trial.set_user_attr("machine", machine_summary())
             trial.set_user_attr("train", _jsonable(train))
             reporter = _CheckpointReporter(trial, objective, len(seeds), prune)
             runs = train_trials(
