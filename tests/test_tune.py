@@ -216,3 +216,37 @@ def test_tune_cli_refuses_a_bad_budget(capsys):
     with pytest.raises(SystemExit, match="episodes_per_trial"):
         args = "tune --env FO-v0 --algo ddpg --trials 2 --seeds-per-trial 1 --episodes 0"
         main([*args.split(), "--storage", "/tmp/x.sqlite"])
+
+
+def test_summary_reads_back_the_studies_and_refuses_other_files(tmp_path, monkeypatch, capsys):
+    import sqlite3
+
+    from switched_marl.cli import main
+    from switched_marl.tune.summary import format_summaries, study_summaries
+
+    monkeypatch.setattr(study_mod, "train_trials", FakeTrainer())
+    storage = tmp_path / "s.sqlite"
+    budget = Budget(trials=8, seeds_per_trial=2, episodes_per_trial=30)
+    report = run_study("FO-v0", "ddpg", budget, storage, preset_out=None)
+    (summary,) = study_summaries(storage)
+    assert summary["trials_run"] == 8 and summary["best_value"] == pytest.approx(report.best_value)
+    states = summary["states"]
+    assert states["COMPLETE"] + states["PRUNED"] == 8 and states["FAIL"] == 0
+    assert summary["machines"] and summary["seed_episodes"] == sum(
+        t["episodes"] * 2 for t in summary["trials"]
+    )
+    assert summary["trials"][0]["start"] == "paper preset"
+    text = format_summaries([summary])
+    assert "ddpg-FO-v0-t8-s2-e30" in text and f"{report.best_value:.4g}" in text
+    main(["tune-summary", str(storage)])
+    assert "## ddpg-FO-v0-t8-s2-e30" in capsys.readouterr().out
+    # a SQLite file that is not an Optuna storage (a bench store) is refused, untouched
+    other = tmp_path / "bench.sqlite"
+    with sqlite3.connect(other) as db:
+        db.execute("CREATE TABLE runs (key TEXT)")
+    before = other.read_bytes()
+    with pytest.raises(SystemExit, match=r"bench\.sqlite: not an Optuna storage"):
+        main(["tune-summary", str(other)])
+    with pytest.raises(TuneError, match=r"bench\.sqlite: not an Optuna storage.*own file"):
+        run_study("FO-v0", "ddpg", budget, other)
+    assert other.read_bytes() == before

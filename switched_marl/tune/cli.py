@@ -51,15 +51,27 @@ def add_tune_parser(subparsers: Any) -> argparse.ArgumentParser:
         help="tuned preset file to write ('auto': algorithms/tuned/<algo>.toml; 'none')",
     )
     p.set_defaults(func=run_tune)
+    summary = subparsers.add_parser(
+        "tune-summary",
+        help="summarise tuning studies (trials, best, CPU time, machines) from their storages",
+        description="Read Optuna storages written by `switched-marl tune` and print (or "
+        "write) a Markdown summary: per study the budget, trials by state, the best trial, the "
+        "CPU time and CPU models, then one row per trial.",
+    )
+    summary.add_argument("storages", nargs="+", help="SQLite files of `switched-marl tune`")
+    summary.add_argument("--format", choices=("md", "json"), default="md")
+    summary.add_argument("--out", default=None, help="write to this file instead of stdout")
     return p
 
 
 def run_tune(args: argparse.Namespace) -> int:
-    """Run the ``tune`` subcommand; prints the study's report as JSON."""
+    """Run the ``tune`` subcommand (prints the study's report as JSON) or ``tune-summary``."""
     import importlib.util
 
     if importlib.util.find_spec("optuna") is None:
         raise SystemExit(_INSTALL)
+    if args.command == "tune-summary":
+        return _run_summary(args)
     from switched_marl.catalogue import data_dir
     from switched_marl.tune.study import Budget, TuneError, run_study
 
@@ -88,4 +100,25 @@ def run_tune(args: argparse.Namespace) -> int:
         raise SystemExit(f"switched-marl tune: {exc}") from None
     out = {**report.__dict__, "budget": report.budget.__dict__, "preset": str(report.preset)}
     print(json.dumps(out, indent=2))
+    return 0
+
+
+def _run_summary(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from switched_marl.tune.summary import format_summaries, study_summaries
+
+    try:
+        summaries = [s for path in args.storages for s in study_summaries(path)]
+    except ValueError as exc:
+        raise SystemExit(f"switched-marl tune-summary: {exc}") from None
+    text = (
+        json.dumps(summaries, indent=2, default=str) + "\n"
+        if args.format == "json"
+        else format_summaries(summaries)
+    )
+    if args.out is None:
+        print(text, end="")
+    else:
+        Path(args.out).write_text(text)
     return 0

@@ -35,6 +35,7 @@ __all__ = [
     "StudyReport",
     "TuneError",
     "check_seeds_disjoint",
+    "check_storage",
     "run_study",
     "study_name",
     "tuning_seeds",
@@ -202,6 +203,21 @@ class _CheckpointReporter:
         return self.decided[episode]
 
 
+def check_storage(path: Path) -> None:
+    """Raise ``ValueError`` naming ``path`` if it is not an Optuna storage, before Optuna
+    opens it (Optuna creates its tables in any SQLite file, a bench store included)."""
+    import sqlite3
+
+    try:
+        with contextlib.closing(sqlite3.connect(f"file:{path.resolve()}?mode=ro", uri=True)) as db:
+            tables = {r[0] for r in db.execute("SELECT name FROM sqlite_master WHERE type='table'")}
+    except sqlite3.DatabaseError as exc:
+        raise ValueError(f"{path}: not an Optuna storage ({exc})") from None
+    missing = sorted({"studies", "trials", "version_info"} - tables)
+    if missing:
+        raise ValueError(f"{path}: not an Optuna storage (no table {', '.join(missing)})")
+
+
 def _requeue_stale(study: Any, storage: Any) -> int:
     """Mark trials left running by a killed process failed, and enqueue their params."""
     from optuna.trial import TrialState
@@ -253,6 +269,11 @@ def run_study(
     check_seeds_disjoint(seeds)
     j_zero = float(load_system(env_id).zero_control_cost())
     storage = Path(storage)
+    if storage.exists() and (not storage.is_file() or storage.stat().st_size > 0):
+        try:
+            check_storage(storage)
+        except ValueError as exc:
+            raise TuneError(f"{exc}; give the study its own file") from None
     storage.parent.mkdir(parents=True, exist_ok=True)
     name = study_name(algo, env_id, budget)
     episodes = budget.episodes_per_trial
