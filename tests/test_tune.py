@@ -250,3 +250,29 @@ def test_summary_reads_back_the_studies_and_refuses_other_files(tmp_path, monkey
     with pytest.raises(TuneError, match=r"bench\.sqlite: not an Optuna storage.*own file"):
         run_study("FO-v0", "ddpg", budget, other)
     assert other.read_bytes() == before
+
+
+def test_a_checkpoint_is_reported_over_the_seeds_evaluated_at_it():
+    class Trial:
+        def __init__(self) -> None:
+            self.reports: list[tuple[float, int]] = []
+
+        def report(self, value: float, step: int) -> None:
+            self.reports.append((value, step))
+
+        def should_prune(self) -> bool:
+            return True
+
+    trial = Trial()
+    hooks = study_mod._CheckpointReporter(trial, "mean", prune=False).callbacks
+    # one by one (no lockstep): seed 0 reaches episode 60 first; the others count later
+    hooks.on_evaluated(0, {"episode": 60, "normalized_score": 0.5})
+    assert hooks.stop_slot(0, {"episode": 60}) is False  # prune=False: report only
+    hooks.on_evaluated(1, {"episode": 60, "normalized_score": 0.9})
+    hooks.stop_slot(1, {"episode": 60})
+    # side by side: both seeds evaluated, then one report; a non-finite score is the floor
+    hooks.on_evaluated(0, {"episode": 120, "normalized_score": float("nan")})
+    hooks.on_evaluated(1, {"episode": 120, "normalized_score": 0.6})
+    hooks.stop_slot(0, {"episode": 120})
+    hooks.stop_slot(1, {"episode": 120})
+    assert trial.reports == [(0.5, 60), (pytest.approx(-0.2), 120)]

@@ -174,10 +174,13 @@ def paper_start(
 
 class _CheckpointReporter:
     """The loop's callback of one trial: at each evaluation checkpoint, the objective over
-    the trial's seeds (each seed's latest score; a seed stopped early keeps its last) is
-    reported to the trial, and, if ``prune``, Optuna's pruner decides for every seed."""
+    the trial's seeds evaluated so far (each seed's latest score; a seed stopped early keeps
+    its last) is reported to the trial, and, if ``prune``, Optuna's pruner decides for every
+    seed. Seeds trained side by side are all evaluated at a checkpoint before it is
+    reported; trained one by one (no lockstep), a checkpoint is decided on the seeds that
+    reached it first, and a pruned trial's later seeds do not train."""
 
-    def __init__(self, trial: Any, objective: str, n_seeds: int, prune: bool) -> None:
+    def __init__(self, trial: Any, objective: str, prune: bool) -> None:
         from switched_marl.training import Callbacks
 
         reporter = self
@@ -186,19 +189,20 @@ class _CheckpointReporter:
             def on_evaluated(self, slot: int, row: dict[str, Any]) -> None:
                 score = row.get("normalized_score")
                 reporter.latest[slot] = float(score) if isinstance(score, int | float) else None
+                # (None: a non-finite score, counted as the floor)
 
             def stop_slot(self, slot: int, row: dict[str, Any]) -> bool:
                 return reporter.decide(int(row["episode"]))
 
         self.trial, self.objective, self.prune = trial, objective, prune
-        self.latest: list[float | None] = [None] * n_seeds
+        self.latest: dict[int, float | None] = {}
         self.decided: dict[int, bool] = {}
         self.callbacks = Hooks()
 
     def decide(self, episode: int) -> bool:
         """Report the checkpoint once (every seed has been evaluated at it), then prune?"""
         if episode not in self.decided:
-            self.trial.report(aggregate(self.latest, self.objective), episode)
+            self.trial.report(aggregate(list(self.latest.values()), self.objective), episode)
             self.decided[episode] = self.prune and bool(self.trial.should_prune())
         return self.decided[episode]
 
@@ -337,7 +341,7 @@ def run_study(
             trial.set_user_attr("overrides", _jsonable(overrides))
             trial.set_user_attr("machine", machine_summary())
             trial.set_user_attr("train", _jsonable(train))
-            reporter = _CheckpointReporter(trial, objective, len(seeds), prune)
+            reporter = _CheckpointReporter(trial, objective, prune)
             runs = train_trials(
                 env_id,
                 algo,
