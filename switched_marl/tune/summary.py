@@ -111,6 +111,11 @@ def _fmt(value: Any) -> str:
 def format_summaries(summaries: list[dict[str, Any]]) -> str:
     """Markdown: a table of the studies, then each study's trials."""
     lines = [
+        "# Tuning studies",
+        "",
+        "Read back from their Optuna storages by `switched-marl tune-summary`; the protocol: "
+        "docs/protocol.md. CPU s: the sum of the trials' wall times.",
+        "",
         "| study | trials run / budget | complete | pruned | failed (requeued) | best trial | "
         "best value | CPU s | seed-episodes | CPU |",
         "|---|---:|---:|---:|---:|---:|---:|---:|---:|---|",
