@@ -369,8 +369,21 @@ def test_leaderboard_from_store(filled_store: tuple[Path, dict]) -> None:
     agg = {a.algo: a for a in board.aggregate}
     assert agg["alpha"].poi is not None and agg["ddpg"].poi is None
     assert agg["alpha"].poi_ci[0] <= agg["alpha"].poi <= agg["alpha"].poi_ci[1] <= 1.0
+    # per env: P(alpha improves over ddpg) on FO-v0's runs alone, all pairs of seeds
+    with ResultsStore(path) as store:
+        fo_j = {(r.algo, r.seed): r.final_J for r in store.runs() if r.env_id == "FO-v0"}
+    xs = [j for (algo, _), j in fo_j.items() if algo == "alpha"]
+    ys = [j for (algo, _), j in fo_j.items() if algo == "ddpg"]
+    pairs = [(x < y) + 0.5 * (x == y) for x in xs for y in ys]  # lower J is better
+    assert alpha.poi == pytest.approx(sum(pairs) / len(pairs))
+    assert alpha.poi_ci[0] <= alpha.poi <= alpha.poi_ci[1] and fo.rows[2].poi is None
+    assert alpha.J_mean_ci[0] <= alpha.J_mean <= alpha.J_mean_ci[1]
     if scores_module() is not None:
         assert alpha.gap is not None and fo.rows[3].score == pytest.approx(0.0)
+        gap = scores_module().optimality_gap
+        assert alpha.gap_ci[0] <= alpha.gap <= alpha.gap_ci[1]
+        assert alpha.gap_mean == pytest.approx(gap(alpha.J_mean, fo.J_star))
+        assert alpha.gap_mean_ci == pytest.approx([gap(j, fo.J_star) for j in alpha.J_mean_ci])
         assert fo.rows[0].score > fo.rows[2].score and fo.rows[4].score == pytest.approx(1.0)
         low, high = agg["alpha"].score_ci
         assert low <= agg["alpha"].score_iqm <= high and agg["alpha"].n_runs == 6
@@ -515,7 +528,7 @@ def test_a_run_below_the_cards_reference_flags_its_row_until_the_card_is_updated
     polished = [n for n in board.notes if "polished sequence J = " in n]
     assert len(polished) == 2 and all(command in n for n in polished)
     md = render(board, "md")
-    assert re.search(r"\| alpha \|.*\| -\d+\.\d\d%† \|", md)
+    assert re.search(r"\| alpha \|.*\| -\d+\.\d\d%† \[", md)
     assert not re.search(r"\| ddpg \|.*†", md) and "- † on a gap" in md
     table = render(board, "table")
     assert re.search(r"alpha .*-\d+\.\d\d%†", table) and "note: † on a gap" in table

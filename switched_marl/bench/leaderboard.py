@@ -2,9 +2,11 @@
 
 Per env: one row per algorithm plus the reference rows (zero control; the optimum J* with
 its status): final J mean +- std over seeds, IQM of final J with a 95% stratified-bootstrap
-CI (rliable), optimality gap and normalised score of that IQM (both are affine in J, so
-they equal the IQM of the per-run values), episodes until the evaluation curve first comes
-within 5% of J*, failed runs and mean wall time.
+CI (rliable), the optimality gap of the mean and of the IQM with their CIs and the
+normalised score of the IQM (gap and score are affine in J, so they equal the statistic of
+the per-run values and the CIs map over), the probability of improvement over DDPG on that
+env with its CI, episodes until the evaluation curve first comes within 5% of J*, failed
+runs and mean wall time.
 
 Across envs: the IQM of the normalised score with its CI (envs with a reference J*), and
 the probability of improvement of each algorithm over DDPG (rliable), computed on -J per
@@ -85,10 +87,16 @@ class Row:
     n_failed: int = 0
     J_mean: float | None = None
     J_std: float | None = None
+    J_mean_ci: tuple[float, float] | None = None  # 95% bootstrap CI of the mean
     J_iqm: float | None = None
     J_ci: tuple[float, float] | None = None
-    gap: float | None = None
+    gap: float | None = None  # of the IQM
+    gap_ci: tuple[float, float] | None = None
+    gap_mean: float | None = None
+    gap_mean_ci: tuple[float, float] | None = None
     score: float | None = None
+    poi: float | None = None  # P(improvement over ddpg) on this env (rliable)
+    poi_ci: tuple[float, float] | None = None
     episodes_to_5pct: float | None = None
     n_reached: int = 0
     wall_time_s: float | None = None
@@ -184,13 +192,17 @@ def bootstrap_seed(seed: int) -> Iterator[np.random.RandomState]:
         np.random.set_state(saved)
 
 
-def _iqm_ci(values: np.ndarray, reps: int, seed: int) -> tuple[float, tuple[float, float]]:
+def _iqm_ci(
+    values: np.ndarray, reps: int, seed: int, stat: str = "iqm"
+) -> tuple[float, tuple[float, float]]:
+    """The IQM (or the mean) of ``values`` with its 95% stratified-bootstrap CI (rliable)."""
     from rliable import library, metrics
 
+    aggregate = metrics.aggregate_iqm if stat == "iqm" else metrics.aggregate_mean
     with bootstrap_seed(seed) as random_state:
         point, interval = library.get_interval_estimates(
             {"x": values.reshape(-1, 1) if values.ndim == 1 else values},
-            lambda s: np.array([metrics.aggregate_iqm(s)]),
+            lambda s: np.array([aggregate(s)]),
             reps=reps,
             random_state=random_state,
         )
@@ -216,13 +228,53 @@ def _algo_row(
     js = np.array([r.final_J for r in ok], dtype=np.float64)
     row.J_mean, row.J_std = float(js.mean()), float(js.std(ddof=1)) if len(js) > 1 else 0.0
     row.J_iqm, row.J_ci = _iqm_ci(js, reps, seed=0)
+    _, row.J_mean_ci = _iqm_ci(js, reps, seed=0, stat="mean")
     if j_star is not None and scores is not None:
-        row.gap = float(scores.optimality_gap(row.J_iqm, j_star))
+
+        def gap(j: float) -> float:
+            return float(scores.optimality_gap(j, j_star))
+
+        row.gap, row.gap_mean = gap(row.J_iqm), gap(row.J_mean)
+        # the gap is increasing and affine in J: the CIs of J map to the gap's
+        row.gap_ci = (gap(row.J_ci[0]), gap(row.J_ci[1]))
+        row.gap_mean_ci = (gap(row.J_mean_ci[0]), gap(row.J_mean_ci[1]))
         row.score = float(scores.normalized_score(row.J_iqm, j_zero, j_star))
         reached = [e for e in (_first_within(r.curve, j_star, scores) for r in ok) if e is not None]
         row.n_reached = len(reached)
         row.episodes_to_5pct = float(np.median(reached)) if reached else None
     return row
+
+
+def _neg_j(runs: list[RunRecord]) -> dict[tuple[str, str], dict[int, float]]:
+    """-J of the final policy per (env, algorithm) and seed, of the runs that did not fail."""
+    neg_j: dict[tuple[str, str], dict[int, float]] = {}
+    for r in runs:
+        if r.status == "ok" and r.final_J is not None:
+            neg_j.setdefault((r.env_id, r.algo), {})[r.seed] = -float(r.final_J)
+    return neg_j
+
+
+def _poi(
+    neg_j: dict[tuple[str, str], dict[int, float]], algo: str, envs: list[str], reps: int
+) -> tuple[float, tuple[float, float]] | None:
+    """P(``algo`` improves over DDPG) on ``envs`` with its 95% CI (rliable), on the seeds
+    both have on every env; None without such seeds."""
+    from rliable import library, metrics
+
+    pair_seeds = _common_seeds(neg_j, [algo, BASELINE], envs)
+    if not pair_seeds:
+        return None
+    x = _matrix(neg_j, algo, envs, pair_seeds)
+    y = _matrix(neg_j, BASELINE, envs, pair_seeds)
+    with bootstrap_seed(2) as random_state:
+        point, interval = library.get_interval_estimates(
+            {"p": (x, y)},
+            metrics.probability_of_improvement,
+            reps=reps,
+            random_state=random_state,
+        )
+    low, high = np.ravel(interval["p"])
+    return float(point["p"]), (float(low), float(high))
 
 
 def _matrix(
@@ -413,8 +465,11 @@ def _build(
             for a in algo_order
             if any(r.algo == a for r in env_runs)
         ]
+        neg_j = _neg_j(env_runs)
         for row in rows:
             row.below_reference = row.label in below
+            if row.label != BASELINE and any(r.algo == BASELINE for r in env_runs):
+                row.poi, row.poi_ci = _poi(neg_j, row.label, [env_id], reps) or (None, None)
         zero = Row(label="zero control", kind="zero", J_mean=j_zero, J_iqm=j_zero)
         if j_star is not None and scores is not None:
             zero.gap = float(scores.optimality_gap(j_zero, j_star))
@@ -504,12 +559,7 @@ def _aggregate(
     reps: int,
     notes: list[str],
 ) -> list[AggregateRow]:
-    from rliable import library, metrics
-
-    neg_j: dict[tuple[str, str], dict[int, float]] = {}
-    for r in runs:
-        if r.status == "ok" and r.final_J is not None:
-            neg_j.setdefault((r.env_id, r.algo), {})[r.seed] = -float(r.final_J)
+    neg_j = _neg_j(runs)
     scored_envs = [e for e in envs if j_stars[e] is not None] if scores is not None else []
     if scores is not None and len(scored_envs) < len(envs):
         notes.append(
@@ -530,20 +580,7 @@ def _aggregate(
             row.n_envs, row.n_runs = len(scored_envs), sc.size
             row.score_iqm, row.score_ci = _iqm_ci(sc, reps, seed=1)
         if algo != BASELINE and (BASELINE in algos):
-            pair_seeds = _common_seeds(neg_j, [algo, BASELINE], envs)
-            if pair_seeds:
-                x = _matrix(neg_j, algo, envs, pair_seeds)
-                y = _matrix(neg_j, BASELINE, envs, pair_seeds)
-                with bootstrap_seed(2) as random_state:
-                    point, interval = library.get_interval_estimates(
-                        {"p": (x, y)},
-                        metrics.probability_of_improvement,
-                        reps=reps,
-                        random_state=random_state,
-                    )
-                row.poi = float(point["p"])
-                low, high = np.ravel(interval["p"])
-                row.poi_ci = (float(low), float(high))
+            row.poi, row.poi_ci = _poi(neg_j, algo, envs, reps) or (None, None)
         out.append(row)
     if BASELINE not in algos:
         notes.append(f"No {BASELINE} runs: no probability of improvement over {BASELINE}.")

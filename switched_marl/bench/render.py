@@ -19,8 +19,10 @@ _ENV_COLS = [
     "failed",
     "J mean ± std",
     "J IQM [95% CI]",
-    "gap",
+    "gap mean [95% CI]",
+    "gap IQM [95% CI]",
     "score",
+    "P(improve over ddpg) [95% CI]",
     "episodes to 5%",
     "wall s/run",
 ]
@@ -47,9 +49,16 @@ def _ci(point: float | None, ci: tuple[float, float] | None, digits: int = 5) ->
     return f"{_g(point, digits)} [{_g(ci[0], digits)}, {_g(ci[1], digits)}]"
 
 
+def _pct_ci(point: float | None, ci: tuple[float, float] | None, mark: str = "") -> str:
+    if point is None:
+        return "-"
+    return _pct(point) + mark + ("" if ci is None else f" [{_pct(ci[0])}, {_pct(ci[1])}]")
+
+
 def _env_cells(row: Row) -> list[str]:
     if row.kind != "algo":
-        return [row.label, "", "", _g(row.J_mean), "", _pct(row.gap), _g(row.score, 4), "", ""]
+        gap = _pct(row.gap)
+        return [row.label, "", "", _g(row.J_mean), "", gap, gap, _g(row.score, 4), "", "", ""]
     mean = "-" if row.J_mean is None else f"{_g(row.J_mean)} ± {_g(row.J_std, 3)}"
     total = row.n_ok + row.n_failed
     reach = "-" if row.n_ok == 0 else f"{_g(row.episodes_to_5pct, 4)} ({row.n_reached}/{row.n_ok})"
@@ -59,8 +68,11 @@ def _env_cells(row: Row) -> list[str]:
         str(row.n_failed),
         mean,
         _ci(row.J_iqm, row.J_ci),
-        _pct(row.gap) + (BELOW_MARK if row.below_reference else ""),  # issue 21: see the notes
+        _pct_ci(row.gap_mean, row.gap_mean_ci),
+        # issue 21: the mark of a run below the reference J* (see the notes)
+        _pct_ci(row.gap, row.gap_ci, BELOW_MARK if row.below_reference else ""),
         _g(row.score, 4),
+        "-" if row.poi is None else _ci(row.poi, row.poi_ci, 3),
         reach,
         _g(row.wall_time_s, 3),
     ]
@@ -129,8 +141,10 @@ def _render_md(board: Leaderboard) -> str:
     lines += [
         "- J: cost of the final deterministic policy from x0 (lower is better); IQM and "
         "CIs: 95% stratified bootstrap; gap = (J - J*) / |J*|; score = (J_zero - J) / "
-        "(J_zero - J*); episodes to 5%: median first evaluation within 5% of J* "
-        "(runs that got there / runs)."
+        "(J_zero - J*); gap mean / gap IQM: the gap of the mean / the IQM of J; P(improve "
+        "over ddpg): the probability that a run of the row's algorithm has a lower J than a "
+        "ddpg run (rliable), on that env, or averaged over the envs in the aggregate; "
+        "episodes to 5%: median first evaluation within 5% of J* (runs that got there / runs)."
     ]
     return "\n".join(lines) + "\n"
 
@@ -151,7 +165,14 @@ def _render_csv(board: Leaderboard) -> str:
             "J_iqm",
             "J_ci_low",
             "J_ci_high",
+            "J_mean_ci_low",
+            "J_mean_ci_high",
             "gap",
+            "gap_ci_low",
+            "gap_ci_high",
+            "gap_mean",
+            "gap_mean_ci_low",
+            "gap_mean_ci_high",
             "score",
             "episodes_to_5pct",
             "n_reached",
@@ -165,6 +186,10 @@ def _render_csv(board: Leaderboard) -> str:
     for s in board.sections:
         for r in s.rows:
             ci = r.J_ci or (None, None)
+            mci = r.J_mean_ci or (None, None)
+            gci = r.gap_ci or (None, None)
+            gmci = r.gap_mean_ci or (None, None)
+            pci = r.poi_ci or (None, None)
             w.writerow(
                 [
                     "env",
@@ -178,14 +203,21 @@ def _render_csv(board: Leaderboard) -> str:
                     r.J_iqm,
                     ci[0],
                     ci[1],
+                    mci[0],
+                    mci[1],
                     r.gap,
+                    gci[0],
+                    gci[1],
+                    r.gap_mean,
+                    gmci[0],
+                    gmci[1],
                     r.score,
                     r.episodes_to_5pct,
                     r.n_reached,
                     r.wall_time_s,
-                    "",
-                    "",
-                    "",
+                    r.poi,
+                    pci[0],
+                    pci[1],
                     r.below_reference if r.kind == "algo" else "",
                 ]
             )
@@ -206,6 +238,13 @@ def _render_csv(board: Leaderboard) -> str:
                 ci[0],
                 ci[1],
                 "",
+                "",
+                "",
+                "",
+                "",
+                "",
+                "",
+                "",
                 a.score_iqm,
                 "",
                 "",
@@ -217,9 +256,9 @@ def _render_csv(board: Leaderboard) -> str:
             ]
         )
     for line in board.protocol:  # issue 19: the protocol block, one row per line
-        w.writerow(["protocol", "", line] + [""] * 17)
+        w.writerow(["protocol", "", line] + [""] * 25)
     for note in board.notes:  # what a flagged row (below_reference) and the rest mean
-        w.writerow(["note", "", note] + [""] * 17)
+        w.writerow(["note", "", note] + [""] * 25)
     return buf.getvalue()
 
 
@@ -267,7 +306,7 @@ def _render_table(board: Leaderboard) -> str:
     from rich.console import Console
     from rich.table import Table
 
-    console = Console(record=True, width=160, file=io.StringIO())
+    console = Console(record=True, width=200, file=io.StringIO())
     for h in _header(board):
         console.print(h, markup=False, highlight=False)
     for i, section in enumerate(board.sections):
