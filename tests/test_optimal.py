@@ -201,7 +201,7 @@ def test_inexact_relaxation_gives_a_valid_bound(tight: bool, monkeypatch) -> Non
     InsufficientProgress of YOYO-v0's nodes) still gives a lower bound, from its dual
     iterate made feasible: never above the best sequence of the node (brute force), and
     near the converged relaxation's value at the last iterations."""
-    from switched_marl.optimal import qp
+    from switched_marl.optimal import hull, qp
     from switched_marl.optimal.reach import reachable_polygons
 
     system = _tiny_mr([-2.1, -2.6])
@@ -216,13 +216,13 @@ def test_inexact_relaxation_gives_a_valid_bound(tight: bool, monkeypatch) -> Non
     best_root = min(r.J for r in every.values())
     best_node = min(r.J for t, r in every.items() if t[1] != q0)
     for lo_, hi_, best in ((lb, ub, best_root), (lb_node, ub_node, best_node)):
-        exact = qp.HullRelaxation(system, reach if tight else None).solve(lo_, hi_)
+        exact = hull.HullRelaxation(system, reach if tight else None).solve(lo_, hi_)
         if not exact.ok:
             pytest.fail(f"the converged relaxation did not solve ({exact.status})")
         inexact = []
         for iters in range(2, 40):
             monkeypatch.setitem(qp.CLARABEL_SETTINGS, "max_iter", iters)
-            res = qp.HullRelaxation(system, reach if tight else None).solve(lo_, hi_)
+            res = hull.HullRelaxation(system, reach if tight else None).solve(lo_, hi_)
             if res.status in ("Solved", "AlmostSolved"):
                 break
             assert res.ok, f"max_iter {iters}: {res.status} gave no bound"

@@ -7,7 +7,7 @@ and mode i (one convex cell of one region) a binary ``delta_{k,i}`` and copies
 the controls scaled by ``delta_{k,i}``, and the Euler step
 ``x_{k+1} = sum_i [(I + dt A_i) x^i_k + dt B_i u^i_k + dt c_i delta_{k,i}]``. With the
 binaries integral this is exactly the card's discrete-time problem over closed cells (the
-same model as :class:`~switched_marl.optimal.qp.HullRelaxation`, whose relaxation is the
+same model as :class:`~switched_marl.optimal.hull.HullRelaxation`, whose relaxation is the
 perspective one). The stage cost is ``dt/2 (x_k' Q x_k + u_k' R u_k)`` on the sums when every
 mode has the same weights, else ``dt/2 sum_i (x^i' Q_i x^i + u^i' R_i u^i)`` on the copies
 (equal for integral binaries, since inactive copies are 0); epigraph variables carry it.

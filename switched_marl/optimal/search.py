@@ -2,7 +2,7 @@
 
 Every node of the tree fixes some entries of the mode indicators ``lambda_{k,i}`` (mode i
 at step k: forced on, or excluded); its bound is the sharp convex-hull relaxation
-(:class:`~switched_marl.optimal.qp.HullRelaxation`), a certified lower bound on J over
+(:class:`~switched_marl.optimal.hull.HullRelaxation`), a certified lower bound on J over
 every mode sequence compatible with the fixings. Nodes are explored best-bound first and
 branched on the most fractional step. Upper bounds come from rounding relaxations into
 mode sequences, solving their QP (:class:`~switched_marl.optimal.qp.SequenceQP`), and a
@@ -38,12 +38,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from switched_marl.optimal.hull import HullRelaxation
 from switched_marl.optimal.incumbent import Incumbents, improve, interior_solution, runs
-from switched_marl.optimal.qp import (
-    HullRelaxation,
-    QPResult,
-    box_exit_cost,
-)
+from switched_marl.optimal.qp import QPResult, box_exit_cost
 from switched_marl.optimal.reach import ReachPolygons, reachable_polygons
 from switched_marl.systems import SwitchedSystem
 
