@@ -240,6 +240,18 @@ def test_summary_reads_back_the_studies_and_refuses_other_files(tmp_path, monkey
     assert "ddpg-FO-v0-t8-s2-e30" in text and f"{report.best_value:.4g}" in text
     main(["tune-summary", str(storage)])
     assert "## ddpg-FO-v0-t8-s2-e30" in capsys.readouterr().out
+    assert "| CPU s | CPU |" not in text  # one CPU model: no per-trial CPU column
+    # trials that ran on two CPU models: each trial's row says which
+    import switched_marl.machine as machine_mod
+
+    cpus = iter(["CPU A", "CPU B"] * 8)
+    real = machine_mod.machine_summary
+    monkeypatch.setattr(machine_mod, "machine_summary", lambda: {**real(), "cpu": next(cpus)})
+    mixed = run_study("FO-v0", "ddpg", Budget(4, 2, 30), tmp_path / "m.sqlite", preset_out=None)
+    (summary,) = study_summaries(tmp_path / "m.sqlite")
+    assert mixed.trials_run == 4 and summary["machines"] == ["CPU A", "CPU B"]
+    rows = format_summaries([summary]).split("| CPU s | CPU |")[1].splitlines()[2:]
+    assert [r.split(" | ")[6] for r in rows] == ["CPU A", "CPU B", "CPU A", "CPU B"]
     # a SQLite file that is not an Optuna storage (a bench store) is refused, untouched
     other = tmp_path / "bench.sqlite"
     with sqlite3.connect(other) as db:

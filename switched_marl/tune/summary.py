@@ -64,6 +64,7 @@ def study_summaries(storage: str | Path) -> list[dict[str, Any]]:
                     "episodes": episodes,
                     "scores": t.user_attrs.get("scores"),
                     "wall_s": wall,
+                    "cpu": machine.get("cpu"),
                     "retry_of": t.user_attrs.get("retry_of"),
                     "start": t.user_attrs.get("start"),
                     "params": dict(t.params),
@@ -130,6 +131,8 @@ def format_summaries(summaries: list[dict[str, Any]]) -> str:
         )
     for s in summaries:
         params = sorted({k for t in s["trials"] for k in t["params"]})
+        # a study whose trials ran on more than one CPU model says which ran where
+        by_cpu = len(s["machines"]) > 1
         lines += [
             "",
             f"## {s['study']}",
@@ -138,8 +141,11 @@ def format_summaries(summaries: list[dict[str, Any]]) -> str:
             f"normalized score over tuning seeds {s['tuning_seeds']}; pruner: {s['pruner']}; "
             f"search space {s['search_space']}; storage `{s['storage']}`.",
             "",
-            "| # | state | value | episodes | scores | CPU s | " + " | ".join(params) + " |",
-            "|---:|---|---:|---:|---|---:|" + "---|" * len(params),
+            "| # | state | value | episodes | scores | CPU s | "
+            + ("CPU | " if by_cpu else "")
+            + " | ".join(params)
+            + " |",
+            "|---:|---|---:|---:|---|---:|" + "---|" * (len(params) + by_cpu),
         ]
         for t in s["trials"]:
             note = t["state"]
@@ -154,6 +160,7 @@ def format_summaries(summaries: list[dict[str, Any]]) -> str:
                 _fmt(t["episodes"]),
                 _fmt(t["scores"]),
                 _fmt(t["wall_s"]),
+                *([_fmt(t["cpu"]) or "not recorded"] if by_cpu else []),
                 *(_fmt(t["params"].get(k)) for k in params),
             ]
             lines.append("| " + " | ".join(cells) + " |")
