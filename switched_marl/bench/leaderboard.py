@@ -53,9 +53,11 @@ __all__ = [
     "Leaderboard",
     "LeaderboardError",
     "Row",
+    "aggregate_iqm",
     "bootstrap_seed",
     "build_leaderboard",
     "one_run_per_seed",
+    "probability_of_improvement",
     "reference_of",
     "resolve_suite",
     "scores_module",
@@ -192,13 +194,47 @@ def bootstrap_seed(seed: int) -> Iterator[np.random.RandomState]:
         np.random.set_state(saved)
 
 
+def aggregate_iqm(scores: np.ndarray) -> float:
+    """rliable's ``metrics.aggregate_iqm`` (scipy's 25 % ``trim_mean`` over all entries),
+    by the same operations without scipy's per-call overhead (the bootstrap calls it once
+    per resample; with the function below, the ``paper`` leaderboard builds 7x faster:
+    ``benchmarks/perf/leaderboard_stats.py``). Equal to rliable's value bit for bit
+    (``tests/test_leaderboard_stats.py``); rliable's own for empty or non-finite input."""
+    a = np.ravel(np.asarray(scores, dtype=np.float64))
+    if a.size == 0 or not np.isfinite(a).all():
+        from rliable import metrics
+
+        return metrics.aggregate_iqm(scores)
+    low = int(0.25 * a.shape[0])
+    high = a.shape[0] - low
+    return np.mean(np.partition(a, (low, high - 1))[low:high])
+
+
+def probability_of_improvement(scores_x: np.ndarray, scores_y: np.ndarray) -> float:
+    """rliable's ``metrics.probability_of_improvement``: per task (column) the Mann-Whitney
+    U of x over y divided by the number of pairs, i.e. P(x > y) + P(x = y) / 2, averaged
+    over tasks; counted over all pairs at once instead of one scipy ``mannwhitneyu`` call
+    per task and resample (about 5 ms each). Equal to rliable's value bit for bit (the
+    counts are exact); rliable's own for empty or non-finite input."""
+    x = np.asarray(scores_x, dtype=np.float64)
+    y = np.asarray(scores_y, dtype=np.float64)
+    if x.size == 0 or y.size == 0 or not (np.isfinite(x).all() and np.isfinite(y).all()):
+        from rliable import metrics
+
+        return metrics.probability_of_improvement(scores_x, scores_y)
+    greater = (x[:, None, :] > y[None, :, :]).sum(axis=(0, 1))
+    ties = (x[:, None, :] == y[None, :, :]).sum(axis=(0, 1))
+    per_task = (greater + 0.5 * ties) / (x.shape[0] * y.shape[0])
+    return np.mean(per_task)
+
+
 def _iqm_ci(
     values: np.ndarray, reps: int, seed: int, stat: str = "iqm"
 ) -> tuple[float, tuple[float, float]]:
     """The IQM (or the mean) of ``values`` with its 95% stratified-bootstrap CI (rliable)."""
     from rliable import library, metrics
 
-    aggregate = metrics.aggregate_iqm if stat == "iqm" else metrics.aggregate_mean
+    aggregate = aggregate_iqm if stat == "iqm" else metrics.aggregate_mean
     with bootstrap_seed(seed) as random_state:
         point, interval = library.get_interval_estimates(
             {"x": values.reshape(-1, 1) if values.ndim == 1 else values},
@@ -259,7 +295,7 @@ def _poi(
 ) -> tuple[float, tuple[float, float]] | None:
     """P(``algo`` improves over DDPG) on ``envs`` with its 95% CI (rliable), on the seeds
     both have on every env; None without such seeds."""
-    from rliable import library, metrics
+    from rliable import library
 
     pair_seeds = _common_seeds(neg_j, [algo, BASELINE], envs)
     if not pair_seeds:
@@ -269,7 +305,7 @@ def _poi(
     with bootstrap_seed(2) as random_state:
         point, interval = library.get_interval_estimates(
             {"p": (x, y)},
-            metrics.probability_of_improvement,
+            probability_of_improvement,
             reps=reps,
             random_state=random_state,
         )
