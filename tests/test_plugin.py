@@ -115,3 +115,18 @@ def test_td3_plugin_runs_through_the_cli_and_evaluation(td3_plugin, tmp_path, ca
     assert len(json.loads((out / "curve.json").read_text())) == 4
     policy = torch.load(out / "policy.pt", weights_only=True)
     assert "R1/actor" in policy
+
+
+def test_the_cli_parser_and_the_presets_load_without_torch() -> None:
+    """``switched-marl --help`` and preset reading import neither torch nor tensordict (the
+    algorithm configs need neither), so such commands start at once."""
+    code = (
+        "import sys\n"
+        "from switched_marl.cli import build_parser\n"
+        "from switched_marl.algorithms import presets, TrainConfig\n"
+        "build_parser()\n"
+        "TrainConfig()\n"
+        "print(sorted(m for m in ('torch', 'tensordict', 'torchrl') if m in sys.modules))\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "[]", out.stdout + out.stderr

@@ -36,12 +36,14 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass
-from typing import Any, ClassVar, Protocol, runtime_checkable
+from typing import TYPE_CHECKING, Any, ClassVar, Protocol, runtime_checkable
 
 import numpy as np
-import torch
-from tensordict import TensorDictBase
-from tensordict.nn import TensorDictModuleBase
+
+if TYPE_CHECKING:  # annotations only: the configs and presets load without torch
+    import torch
+    from tensordict import TensorDictBase
+    from tensordict.nn import TensorDictModuleBase
 
 __all__ = ["Algorithm", "AlgorithmConfig", "TrainConfig", "TrainingStopped"]
 
