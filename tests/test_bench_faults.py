@@ -206,6 +206,21 @@ def test_a_read_only_store_says_so(tmp_path: Path) -> None:
         tmp_path.chmod(0o755)
 
 
+def test_a_store_replaced_while_open_says_so(tmp_path: Path) -> None:
+    """A git checkout or stash of a tracked store swaps the file under a running bench:
+    the next write names that, not a read-only file."""
+    _, store = _filled(tmp_path)
+    with ResultsStore(store) as s:
+        copy = tmp_path / "checkout.tmp"
+        copy.write_bytes(store.read_bytes())
+        os.replace(copy, store)
+        with pytest.raises(StoreError, match="replaced or removed while it was open") as info:
+            s.delete_failed()
+    assert str(store) in str(info.value) and "read-only" not in str(info.value)
+    with ResultsStore(store) as s:  # the file now at the path is a usable store
+        assert s.count() > 0
+
+
 def test_two_benches_on_one_store_split_the_work(tmp_path: Path) -> None:
     body = 'envs = ["FO-v0", "MR-v0"]\nalgorithms = ["alpha", "ddpg"]\nseeds = 3\nepisodes = 20\n'
     body += "eval_every = 5\n[algorithm.alpha]\noverrides = { sleep = 0.4 }\n"

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import statistics
 
 import pytest
@@ -166,6 +167,32 @@ def test_study_runs_resumes_and_writes_a_tuned_preset(tmp_path, monkeypatch):
     # another budget is another study; the same study name with other settings is refused
     with pytest.raises(TuneError, match="objective"):
         run_study("FO-v0", "smaddpg", budget, storage, objective="iqm", **kw)
+
+
+def test_a_storage_replaced_mid_study_gets_a_clear_error_and_resumes(tmp_path, monkeypatch):
+    """A git checkout or stash of a tracked storage replaces the file under the open
+    connection; SQLite then refuses every write. The study says so in one error naming the
+    file, and the rerun goes on from the file now at the path."""
+    storage = tmp_path / "studies.sqlite"
+    fake = FakeTrainer()
+
+    def replacing(*args, **kwargs):
+        if len(fake.calls) == 1:  # the second trial: the file is swapped under the study
+            copy = tmp_path / "checkout.tmp"
+            copy.write_bytes(storage.read_bytes())
+            os.replace(copy, storage)
+        return fake(*args, **kwargs)
+
+    monkeypatch.setattr(study_mod, "train_trials", replacing)
+    budget = Budget(trials=3, seeds_per_trial=2, episodes_per_trial=10)
+    with pytest.raises(TuneError, match="replaced or removed while it was open") as info:
+        run_study("FO-v0", "smaddpg", budget, storage, preset_out=None)
+    assert str(storage) in str(info.value) and "\n" not in str(info.value)
+    lost = fake.calls[1][0]["actor_lr"]
+    monkeypatch.setattr(study_mod, "train_trials", fake)
+    again = run_study("FO-v0", "smaddpg", budget, storage, preset_out=None)
+    assert again.trials_run == 3
+    assert fake.calls[2][0]["actor_lr"] == lost  # the lost trial is tried again
 
 
 def test_the_study_maximises_and_prunes_the_worse_trials_on_their_seeds_mean(tmp_path, monkeypatch):

@@ -34,6 +34,7 @@ from switched_marl.bench.spec import RunOutcome, RunSpec, canonical_json
 
 __all__ = [
     "MIGRATIONS",
+    "REPLACED",
     "SCHEMA_VERSION",
     "DuplicateRunError",
     "ResultsStore",
@@ -41,6 +42,7 @@ __all__ = [
     "RunRecord",
     "StoreError",
     "delete_superseded",
+    "file_identity",
 ]
 
 SCHEMA_VERSION = 1
@@ -150,6 +152,7 @@ class ResultsStore:
             self._conn = sqlite3.connect(self.path, timeout=60.0, isolation_level=None)
         except sqlite3.Error as exc:
             raise StoreError(f"{self.path}: cannot open the results store ({exc})") from exc
+        self._identity = file_identity(self.path)
         try:
             self._conn.execute("PRAGMA foreign_keys = ON")
             self._conn.execute("PRAGMA journal_mode = WAL")
@@ -188,7 +191,7 @@ class ResultsStore:
         self.close()
 
     def _transaction(self) -> _Transaction:
-        return _Transaction(self._conn, self.path)
+        return _Transaction(self._conn, self.path, self._identity)
 
     def _init_schema(self) -> None:
         with self._transaction() as conn:
@@ -503,14 +506,29 @@ class _Transaction:
     """``BEGIN IMMEDIATE`` ... ``COMMIT`` (``ROLLBACK`` on any exception); an SQLite error
     becomes a :class:`StoreError` naming the file."""
 
-    def __init__(self, conn: sqlite3.Connection, path: Path) -> None:
-        self._conn, self._path = conn, path
+    def __init__(
+        self, conn: sqlite3.Connection, path: Path, identity: tuple[int, int] | None
+    ) -> None:
+        self._conn, self._path, self._identity = conn, path, identity
+
+    def _replaced(self) -> bool:
+        return self._identity is not None and file_identity(self._path) != self._identity
+
+    def _error(self, exc: BaseException | None) -> StoreError:
+        if exc is None or self._replaced():
+            why = f"{REPLACED}; rerun the command to go on from the file now there"
+        else:
+            why = _why(exc)
+        return StoreError(f"{self._path}: cannot write the store ({why})")
 
     def __enter__(self) -> _TxConnection:
+        # in WAL mode SQLite would take the write and lose it with the old file: refuse first
+        if self._replaced():
+            raise self._error(None)
         try:
             self._conn.execute("BEGIN IMMEDIATE")
         except sqlite3.Error as exc:
-            raise StoreError(f"{self._path}: cannot write the store ({_why(exc)})") from exc
+            raise self._error(exc) from exc
         return _TxConnection(self._conn)
 
     def __exit__(self, exc_type: object, exc: object, tb: object) -> bool:
@@ -520,10 +538,29 @@ class _Transaction:
                 return False
             self._conn.execute("ROLLBACK")
         except sqlite3.Error as err:
-            raise StoreError(f"{self._path}: cannot write the store ({_why(err)})") from err
+            raise self._error(err) from err
         if isinstance(exc, sqlite3.Error):
-            raise StoreError(f"{self._path}: cannot write the store ({_why(exc)})") from exc
+            raise self._error(exc) from exc
         return False
+
+
+def file_identity(path: Path) -> tuple[int, int] | None:
+    """(device, inode) of ``path``, None when it is gone: a file replaced under an open
+    SQLite connection (a git checkout or stash of a tracked store) has a new inode; the
+    connection's later writes go to the old, unlinked file (refused as "readonly" in
+    rollback-journal mode, taken and lost in WAL mode)."""
+    try:
+        st = path.stat()
+    except OSError:
+        return None
+    return st.st_dev, st.st_ino
+
+
+#: the reason given when the file was replaced or removed while it was open
+REPLACED = (
+    "the file was replaced or removed while it was open (a git checkout, stash or copy "
+    "over a tracked store does that), so writes through the open connection would be lost"
+)
 
 
 def _why(exc: BaseException) -> str:

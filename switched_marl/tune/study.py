@@ -222,6 +222,17 @@ def check_storage(path: Path) -> None:
         raise ValueError(f"{path}: not an Optuna storage (no table {', '.join(missing)})")
 
 
+def _replaced_message(storage: Path) -> str:
+    """The error when the storage file was replaced or removed while the study ran."""
+    from switched_marl.bench.store import REPLACED
+
+    return (
+        f"{storage}: {REPLACED}, and the running trial stopped unrecorded. The trials "
+        "finished before are in whatever file is at that path now: rerun the same command "
+        "to go on (a trial left running is tried again with its parameters)"
+    )
+
+
 def _requeue_stale(study: Any, storage: Any) -> int:
     """Mark trials left running by a killed process failed, and enqueue their params."""
     from optuna.trial import TrialState
@@ -260,6 +271,7 @@ def run_study(
 
     from switched_marl.algorithms.base import TrainConfig
     from switched_marl.algorithms.registry import get_algorithm
+    from switched_marl.bench.store import file_identity
     from switched_marl.catalogue import load_system
     from switched_marl.machine import machine_summary
 
@@ -365,7 +377,13 @@ def run_study(
             todo = min(todo, max_trials)
         if todo:
             timeout = None if max_hours is None else max_hours * 3600.0
-            study.optimize(run_trial, n_trials=todo, timeout=timeout)
+            opened = file_identity(storage)
+            try:
+                study.optimize(run_trial, n_trials=todo, timeout=timeout)
+            except Exception as exc:
+                if file_identity(storage) != opened:
+                    raise TuneError(_replaced_message(storage)) from exc
+                raise
         trials_run = len(study.get_trials(deepcopy=False, states=finished_states))
         complete = study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,))
         best = max(complete, key=lambda t: t.value) if complete else None
