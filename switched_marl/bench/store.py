@@ -522,7 +522,7 @@ class _Transaction:
         return StoreError(f"{self._path}: cannot write the store ({why})")
 
     def __enter__(self) -> _TxConnection:
-        # in WAL mode SQLite would take the write and lose it with the old file: refuse first
+        # in WAL mode SQLite would take the write, for the old file or the new: refuse first
         if self._replaced():
             raise self._error(None)
         try:
@@ -547,8 +547,8 @@ class _Transaction:
 def file_identity(path: Path) -> tuple[int, int] | None:
     """(device, inode) of ``path``, None when it is gone: a file replaced under an open
     SQLite connection (a git checkout or stash of a tracked store) has a new inode; the
-    connection's later writes go to the old, unlinked file (refused as "readonly" in
-    rollback-journal mode, taken and lost in WAL mode)."""
+    connection's later writes are refused as "readonly" (rollback journal) or go through
+    the old file's write-ahead log (WAL: into the unlinked file or onto the new one)."""
     try:
         st = path.stat()
     except OSError:
