@@ -245,6 +245,20 @@ def test_tune_cli_refuses_a_bad_budget(capsys):
         main([*args.split(), "--storage", "/tmp/x.sqlite"])
 
 
+@pytest.mark.parametrize(
+    ("flag", "value", "words"),
+    [("--max-trials", "-1", "max_trials must be >= 0"), ("--max-hours", "nan", "max_hours")],
+)
+def test_tune_cli_refuses_a_bad_piece_size(tmp_path, flag, value, words):
+    from switched_marl.cli import main
+
+    storage = tmp_path / "x.sqlite"
+    args = "tune --env FO-v0 --algo ddpg --trials 2 --seeds-per-trial 1 --episodes 4"
+    with pytest.raises(SystemExit, match=words):
+        main([*args.split(), "--storage", str(storage), flag, value])
+    assert not storage.exists()  # refused before the storage is made
+
+
 def test_summary_reads_back_the_studies_and_refuses_other_files(tmp_path, monkeypatch, capsys):
     import sqlite3
 

@@ -277,6 +277,12 @@ def run_study(
 
     if objective not in OBJECTIVES:
         raise TuneError(f"objective must be one of {OBJECTIVES}, got {objective!r}")
+    if max_trials is not None and max_trials < 0:
+        raise TuneError(
+            f"max_trials must be >= 0 (0: only resume and write the preset), got {max_trials}"
+        )
+    if max_hours is not None and not (max_hours >= 0 and math.isfinite(max_hours)):
+        raise TuneError(f"max_hours must be a finite number >= 0, got {max_hours}")
     space_path = Path(space) if space is not None else search_space_path(algo)
     search = load_search_space(space_path)
     cls = get_algorithm(algo)
