@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from rliable import library, metrics
 
-from switched_marl.bench.leaderboard import (
+from switched_marl.bench.stats import (
     aggregate_iqm,
     bootstrap_seed,
     probability_of_improvement,

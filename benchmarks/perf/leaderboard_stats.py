@@ -3,8 +3,8 @@
 The bootstrap CIs call the statistic once per resample (2000 by default), and rliable's
 ``aggregate_iqm`` / ``probability_of_improvement`` spend most of each call in scipy's
 input handling (``trim_mean``, one ``mannwhitneyu`` per task). The leaderboard computes the
-same numbers with :func:`switched_marl.bench.leaderboard.aggregate_iqm` and
-:func:`~switched_marl.bench.leaderboard.probability_of_improvement`. This builds one
+same numbers with :func:`switched_marl.bench.stats.aggregate_iqm` and
+:func:`~switched_marl.bench.stats.probability_of_improvement`. This builds one
 stored leaderboard both ways, alternating, and reports the median seconds of each, their
 ratio, and whether the rendered markdown is identical::
 
@@ -23,7 +23,7 @@ from pathlib import Path
 
 from rliable import metrics
 
-from switched_marl.bench import leaderboard
+from switched_marl.bench import leaderboard, stats
 from switched_marl.bench.render import render
 from switched_marl.bench.store import ResultsStore
 from switched_marl.machine import machine_line, machine_summary
@@ -31,17 +31,17 @@ from switched_marl.machine import machine_line, machine_summary
 
 def build_md(store_path: Path, suite: str, rliable_metrics: bool) -> tuple[float, str]:
     """Seconds to build the leaderboard (rliable's metrics or the suite's), and its markdown."""
-    saved = leaderboard.aggregate_iqm, leaderboard.probability_of_improvement
+    saved = stats.aggregate_iqm, stats.probability_of_improvement
     if rliable_metrics:
-        leaderboard.aggregate_iqm = metrics.aggregate_iqm
-        leaderboard.probability_of_improvement = metrics.probability_of_improvement
+        stats.aggregate_iqm = metrics.aggregate_iqm
+        stats.probability_of_improvement = metrics.probability_of_improvement
     try:
         with ResultsStore(store_path) as store:
             t = time.perf_counter()
             board = leaderboard.build_leaderboard(store, suite)
             seconds = time.perf_counter() - t
     finally:
-        leaderboard.aggregate_iqm, leaderboard.probability_of_improvement = saved
+        stats.aggregate_iqm, stats.probability_of_improvement = saved
     return seconds, render(board, "md")
 
 

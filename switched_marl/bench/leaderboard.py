@@ -31,8 +31,7 @@ from __future__ import annotations
 
 import math
 import warnings
-from collections.abc import Iterator, Mapping
-from contextlib import contextmanager
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -40,6 +39,7 @@ from typing import Any
 import numpy as np
 
 from switched_marl.bench.protocol import protocol_block  # issue 19
+from switched_marl.bench.stats import bootstrap_seed, iqm_ci, poi_ci
 from switched_marl.bench.store import ResultsStore, RunRecord
 from switched_marl.bench.suite import Suite
 
@@ -53,11 +53,9 @@ __all__ = [
     "Leaderboard",
     "LeaderboardError",
     "Row",
-    "aggregate_iqm",
     "bootstrap_seed",
     "build_leaderboard",
     "one_run_per_seed",
-    "probability_of_improvement",
     "reference_of",
     "resolve_suite",
     "scores_module",
@@ -177,74 +175,6 @@ def usable_j_star(ref: Mapping[str, Any]) -> float | None:
     return None
 
 
-@contextmanager
-def bootstrap_seed(seed: int) -> Iterator[np.random.RandomState]:
-    """A fixed random state for one rliable bootstrap.
-
-    rliable 1.2's ``StratifiedBootstrap.update_indices`` draws its resamples from numpy's
-    global generator (``np.random.choice``), not from the ``random_state`` it is given, so
-    that argument alone left the CIs random from one call to the next. This seeds the global
-    generator as well, and restores its state afterwards, so nothing else is disturbed.
-    """
-    saved = np.random.get_state()
-    np.random.seed(seed)
-    try:
-        yield np.random.RandomState(seed)
-    finally:
-        np.random.set_state(saved)
-
-
-def aggregate_iqm(scores: np.ndarray) -> float:
-    """rliable's ``metrics.aggregate_iqm`` (scipy's 25 % ``trim_mean`` over all entries),
-    by the same operations without scipy's per-call overhead (the bootstrap calls it once
-    per resample; with the function below, the ``paper`` leaderboard builds 7x faster:
-    ``benchmarks/perf/leaderboard_stats.py``). Equal to rliable's value bit for bit
-    (``tests/test_leaderboard_stats.py``); rliable's own for empty or non-finite input."""
-    a = np.ravel(np.asarray(scores, dtype=np.float64))
-    if a.size == 0 or not np.isfinite(a).all():
-        from rliable import metrics
-
-        return metrics.aggregate_iqm(scores)
-    low = int(0.25 * a.shape[0])
-    high = a.shape[0] - low
-    return np.mean(np.partition(a, (low, high - 1))[low:high])
-
-
-def probability_of_improvement(scores_x: np.ndarray, scores_y: np.ndarray) -> float:
-    """rliable's ``metrics.probability_of_improvement``: per task (column) the Mann-Whitney
-    U of x over y divided by the number of pairs, i.e. P(x > y) + P(x = y) / 2, averaged
-    over tasks; counted over all pairs at once instead of one scipy ``mannwhitneyu`` call
-    per task and resample (about 5 ms each). Equal to rliable's value bit for bit (the
-    counts are exact); rliable's own for empty or non-finite input."""
-    x = np.asarray(scores_x, dtype=np.float64)
-    y = np.asarray(scores_y, dtype=np.float64)
-    if x.size == 0 or y.size == 0 or not (np.isfinite(x).all() and np.isfinite(y).all()):
-        from rliable import metrics
-
-        return metrics.probability_of_improvement(scores_x, scores_y)
-    greater = (x[:, None, :] > y[None, :, :]).sum(axis=(0, 1))
-    ties = (x[:, None, :] == y[None, :, :]).sum(axis=(0, 1))
-    per_task = (greater + 0.5 * ties) / (x.shape[0] * y.shape[0])
-    return np.mean(per_task)
-
-
-def _iqm_ci(
-    values: np.ndarray, reps: int, seed: int, stat: str = "iqm"
-) -> tuple[float, tuple[float, float]]:
-    """The IQM (or the mean) of ``values`` with its 95% stratified-bootstrap CI (rliable)."""
-    from rliable import library, metrics
-
-    aggregate = aggregate_iqm if stat == "iqm" else metrics.aggregate_mean
-    with bootstrap_seed(seed) as random_state:
-        point, interval = library.get_interval_estimates(
-            {"x": values.reshape(-1, 1) if values.ndim == 1 else values},
-            lambda s: np.array([aggregate(s)]),
-            reps=reps,
-            random_state=random_state,
-        )
-    return float(point["x"][0]), (float(interval["x"][0][0]), float(interval["x"][1][0]))
-
-
 def _first_within(curve: list[tuple[int, float]], j_star: float, scores: Any) -> int | None:
     for episode, j in curve:
         if j is not None and math.isfinite(j) and scores.optimality_gap(j, j_star) <= WITHIN:
@@ -263,8 +193,8 @@ def _algo_row(
         return row
     js = np.array([r.final_J for r in ok], dtype=np.float64)
     row.J_mean, row.J_std = float(js.mean()), float(js.std(ddof=1)) if len(js) > 1 else 0.0
-    row.J_iqm, row.J_ci = _iqm_ci(js, reps, seed=0)
-    _, row.J_mean_ci = _iqm_ci(js, reps, seed=0, stat="mean")
+    row.J_iqm, row.J_ci = iqm_ci(js, reps, seed=0)
+    _, row.J_mean_ci = iqm_ci(js, reps, seed=0, stat="mean")
     if j_star is not None and scores is not None:
 
         def gap(j: float) -> float:
@@ -295,22 +225,12 @@ def _poi(
 ) -> tuple[float, tuple[float, float]] | None:
     """P(``algo`` improves over DDPG) on ``envs`` with its 95% CI (rliable), on the seeds
     both have on every env; None without such seeds."""
-    from rliable import library
-
     pair_seeds = _common_seeds(neg_j, [algo, BASELINE], envs)
     if not pair_seeds:
         return None
     x = _matrix(neg_j, algo, envs, pair_seeds)
     y = _matrix(neg_j, BASELINE, envs, pair_seeds)
-    with bootstrap_seed(2) as random_state:
-        point, interval = library.get_interval_estimates(
-            {"p": (x, y)},
-            probability_of_improvement,
-            reps=reps,
-            random_state=random_state,
-        )
-    low, high = np.ravel(interval["p"])
-    return float(point["p"]), (float(low), float(high))
+    return poi_ci(x, y, reps, seed=2)
 
 
 def _matrix(
@@ -614,7 +534,7 @@ def _aggregate(
                 j_zero, j_star = float(refs[env]["J_zero"]), j_stars[env]
                 sc[:, j] = [scores.normalized_score(-v, j_zero, j_star) for v in m[:, j]]
             row.n_envs, row.n_runs = len(scored_envs), sc.size
-            row.score_iqm, row.score_ci = _iqm_ci(sc, reps, seed=1)
+            row.score_iqm, row.score_ci = iqm_ci(sc, reps, seed=1)
         if algo != BASELINE and (BASELINE in algos):
             row.poi, row.poi_ci = _poi(neg_j, algo, envs, reps) or (None, None)
         out.append(row)

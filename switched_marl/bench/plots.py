@@ -22,12 +22,12 @@ from typing import Any
 import numpy as np
 
 from switched_marl.bench.leaderboard import (
-    bootstrap_seed,
     reference_of,
     scores_module,
     suite_runs,
     usable_j_star,
 )
+from switched_marl.bench.stats import bootstrap_seed
 from switched_marl.bench.store import ResultsStore, RunRecord
 from switched_marl.catalogue import env_label
 
