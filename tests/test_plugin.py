@@ -10,6 +10,7 @@ from __future__ import annotations
 import importlib
 import importlib.metadata
 import json
+import shutil
 import site
 import subprocess
 import sys
@@ -130,3 +131,41 @@ def test_the_cli_parser_and_the_presets_load_without_torch() -> None:
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]", out.stdout + out.stderr
+
+
+def test_a_leaderboard_loads_without_torch(tmp_path: Path) -> None:
+    """A leaderboard hashes every run's resolved preset: the built-ins' config classes, and
+    so a whole leaderboard of the ``paper`` suite, load with neither torch nor torchrl."""
+    store = tmp_path / "paper.sqlite"
+    shutil.copyfile(Path(__file__).parents[1] / "benchmarks/results/paper/bench.sqlite", store)
+    code = (
+        "import sys\n"
+        "from switched_marl.algorithms.registry import get_config_class\n"
+        "from switched_marl.bench.leaderboard import build_leaderboard\n"
+        "from switched_marl.bench.render import render\n"
+        "from switched_marl.bench.store import ResultsStore\n"
+        f"board = build_leaderboard(ResultsStore({str(store)!r}), 'paper', reps=50)\n"
+        "assert [s.env_id for s in board.sections] == ['FO-v0', 'MR-v0'], board.sections\n"
+        "assert len(board.aggregate) == 3 and 'FO-v0' in render(board, 'md')\n"
+        "print([get_config_class(n).__name__ for n in ('ddpg', 'smaddpg', 'iddpg')])\n"
+        "print(sorted(m for m in ('torch', 'tensordict', 'torchrl') if m in sys.modules))\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    lines = out.stdout.strip().splitlines()
+    assert lines == ["['DDPGConfig', 'SMADDPGConfig', 'IDDPGConfig']", "[]"], (
+        out.stdout + out.stderr
+    )
+
+
+def test_the_builtin_config_classes_are_their_algorithms() -> None:
+    """``get_config_class`` (torch-free) and ``get_algorithm(...).config_class`` agree, and
+    the critic activations named in the config are exactly those the networks build."""
+    from switched_marl.algorithms.ddpg.config import CRITIC_ACTIVATIONS
+    from switched_marl.algorithms.ddpg.networks import ACTIVATIONS
+    from switched_marl.algorithms.registry import get_algorithm, get_config_class
+
+    for name in ("ddpg", "SMADDPG", "iddpg"):
+        assert get_config_class(name) is get_algorithm(name).config_class
+    assert tuple(ACTIVATIONS) == CRITIC_ACTIVATIONS
+    with pytest.raises(KeyError, match="unknown algorithm"):
+        get_config_class("nope")

@@ -19,7 +19,13 @@ from typing import Any
 
 from switched_marl.algorithms.base import Algorithm, AlgorithmConfig
 
-__all__ = ["ENTRY_POINT_GROUP", "algorithm_names", "algorithm_package", "get_algorithm"]
+__all__ = [
+    "ENTRY_POINT_GROUP",
+    "algorithm_names",
+    "algorithm_package",
+    "get_algorithm",
+    "get_config_class",
+]
 
 ENTRY_POINT_GROUP = "switched_marl.algorithms"
 
@@ -27,6 +33,13 @@ _BUILTINS = {
     "ddpg": "switched_marl.algorithms.ddpg:DDPG",
     "smaddpg": "switched_marl.algorithms.ddpg:SMADDPG",
     "iddpg": "switched_marl.algorithms.ddpg:IDDPG",
+}
+#: The built-ins' config classes, importable without torch (a test checks each equals its
+#: algorithm's ``config_class``).
+_BUILTIN_CONFIGS = {
+    "ddpg": "switched_marl.algorithms.ddpg.config:DDPGConfig",
+    "smaddpg": "switched_marl.algorithms.ddpg.config:SMADDPGConfig",
+    "iddpg": "switched_marl.algorithms.ddpg.config:IDDPGConfig",
 }
 
 
@@ -104,3 +117,12 @@ def get_algorithm(name: str) -> type[Algorithm]:
     raise KeyError(
         f"unknown algorithm {name!r}{hint} (known: {', '.join(known)}; or give module:Class)"
     )
+
+
+def get_config_class(name: str) -> type[AlgorithmConfig]:
+    """The config dataclass of algorithm ``name``; for a built-in without importing torch
+    (what reading presets and suites needs), for a plug-in via its algorithm class."""
+    key = name.lower()
+    if ":" not in name and key in _BUILTIN_CONFIGS:
+        return _load_target(_BUILTIN_CONFIGS[key])
+    return get_algorithm(name).config_class

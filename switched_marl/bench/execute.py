@@ -82,14 +82,14 @@ def check_config(
     """Raise ``ValueError`` (the presets' ``PresetError``) unless the preset, overrides and
     run settings build a valid config of ``algo`` for ``env_id``."""
     from switched_marl.algorithms.presets import default_preset_path, resolve
-    from switched_marl.algorithms.registry import get_algorithm
+    from switched_marl.algorithms.registry import get_config_class
 
-    cls = get_algorithm(algo)
+    config_class = get_config_class(algo)
     if preset is None and ":" not in algo:
         path: str | Path | None = default_preset_path(algo)
     else:
         path = preset
-    resolve(cls.config_class, env_id, path, overrides or {}, train or None)
+    resolve(config_class, env_id, path, overrides or {}, train or None)
 
 
 def _finite_or_none(value: Any) -> float | None:

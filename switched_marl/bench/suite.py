@@ -175,10 +175,10 @@ def preset_run_content(path: Path, algo: str, env_id: str) -> dict[str, Any]:
     moving a value between tables changes nothing, while changing a default does. For an
     algorithm whose config class cannot be loaded, its parsed tables for the env."""
     from switched_marl.algorithms.presets import PresetError, resolve
-    from switched_marl.algorithms.registry import get_algorithm
+    from switched_marl.algorithms.registry import get_config_class
 
     try:
-        cls = get_algorithm(algo).config_class
+        cls = get_config_class(algo)
     except (KeyError, ValueError, TypeError, ImportError, AttributeError):
         cls = None
     if cls is None:

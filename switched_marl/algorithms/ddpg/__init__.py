@@ -33,6 +33,8 @@ backup, which ``DDPGLoss`` cannot do by itself).
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING, Any
+
 from switched_marl.algorithms.ddpg.config import (
     ADAM_IMPLS,
     CRITIC_ACTIVATIONS,
@@ -44,22 +46,58 @@ from switched_marl.algorithms.ddpg.config import (
     adam_flags,
     lr_factor,
 )
-from switched_marl.algorithms.ddpg.core import (
-    DDPG,
-    IDDPG,
-    SMADDPG,
-    DDPGCore,
-    input_maps,
-    resolve_value_scale,
-    warm_ema_multi_avg_fn,
-)
-from switched_marl.algorithms.ddpg.policies import (
-    ActiveGroupPolicy,
-    CollectionPolicy,
-    StackedGroupPolicy,
-    noise_scale,
-)
-from switched_marl.algorithms.ddpg.targets import FiniteHorizonTarget, ListSoftUpdate
+
+if TYPE_CHECKING:
+    from switched_marl.algorithms.ddpg.core import (
+        DDPG,
+        IDDPG,
+        SMADDPG,
+        DDPGCore,
+        input_maps,
+        resolve_value_scale,
+        warm_ema_multi_avg_fn,
+    )
+    from switched_marl.algorithms.ddpg.policies import (
+        ActiveGroupPolicy,
+        CollectionPolicy,
+        StackedGroupPolicy,
+        noise_scale,
+    )
+    from switched_marl.algorithms.ddpg.targets import FiniteHorizonTarget, ListSoftUpdate
+
+#: The torch-backed names and their modules, imported on first use (PEP 562) so that
+#: reading a configuration (presets, suites, leaderboards) does not load torch.
+_LAZY = {
+    **dict.fromkeys(
+        (
+            "DDPG",
+            "IDDPG",
+            "SMADDPG",
+            "DDPGCore",
+            "input_maps",
+            "resolve_value_scale",
+            "warm_ema_multi_avg_fn",
+        ),
+        "core",
+    ),
+    **dict.fromkeys(
+        ("ActiveGroupPolicy", "CollectionPolicy", "StackedGroupPolicy", "noise_scale"),
+        "policies",
+    ),
+    **dict.fromkeys(("FiniteHorizonTarget", "ListSoftUpdate"), "targets"),
+}
+
+
+def __getattr__(name: str) -> Any:
+    module = _LAZY.get(name)
+    if module is None:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    import importlib
+
+    value = getattr(importlib.import_module(f"{__name__}.{module}"), name)
+    globals()[name] = value
+    return value
+
 
 __all__ = [
     "ADAM_IMPLS",

@@ -7,7 +7,6 @@ import math
 from dataclasses import dataclass, field
 
 from switched_marl.algorithms.base import AlgorithmConfig
-from switched_marl.algorithms.ddpg.networks import ACTIVATIONS
 
 __all__ = [
     "ADAM_IMPLS",
@@ -25,8 +24,9 @@ __all__ = [
 ADAM_IMPLS = ("for_loop", "foreach", "fused")
 #: Values of ``DDPGConfig.lr_schedule`` and ``DDPGConfig.noise_schedule``.
 LR_SCHEDULES = ("constant", "linear", "cosine")
-#: Values of ``DDPGConfig.critic_activation``.
-CRITIC_ACTIVATIONS = tuple(ACTIVATIONS)
+#: Values of ``DDPGConfig.critic_activation`` (``networks.ACTIVATIONS`` maps each to its
+#: module; named here so that reading a config needs no torch). ReLU is Table I.
+CRITIC_ACTIVATIONS = ("relu", "elu", "silu", "tanh", "softplus")
 #: Values of ``DDPGConfig.exploration``.
 EXPLORATIONS = ("gaussian", "ou")
 

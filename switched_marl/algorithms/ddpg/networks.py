@@ -28,7 +28,8 @@ from torchrl.modules import MLP
 
 __all__ = ["ACTIVATIONS", "Affine", "Critic", "ScaledTanh", "make_actor", "make_critic"]
 
-#: Hidden activations a critic may use (``DDPGConfig.critic_activation``); ReLU is Table I.
+#: The module of each hidden activation a critic may use: one per name in
+#: ``config.CRITIC_ACTIVATIONS`` (a test keeps the two equal).
 ACTIVATIONS: dict[str, type[nn.Module]] = {
     "relu": nn.ReLU,
     "elu": nn.ELU,
