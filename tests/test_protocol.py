@@ -221,6 +221,49 @@ def test_protocol_block_of_the_tuned_track_prints_each_budget(tmp_path, monkeypa
     assert "WARNING: the algorithms' tuning budgets differ on FO-v0, MR-v0" in text
 
 
+def test_bench_refuses_an_unfinished_or_unequal_tuned_comparison(tmp_path, capsys):
+    """A tuned-track bench whose studies are unfinished, or whose algorithms had different
+    tuning budgets, is refused before anything trains (one line per problem, naming the
+    preset file, field and value), unless --allow-unfinished-tuning is given."""
+    pytest.importorskip("optuna")
+    from switched_marl.cli import main
+    from switched_marl.tune.preset import write_tuned_preset
+
+    def prov(trials, run):
+        budget = {"trials": trials, "seeds_per_trial": 3, "episodes_per_trial": 300}
+        return {
+            "study": f"s{trials}",
+            "trials_run": run,
+            "complete": run == trials,
+            "best_value": 0.9,
+            "budget": budget,
+        }
+
+    files = {}
+    for algo, (trials, run) in (("ddpg", (20, 20)), ("smaddpg", (20, 7)), ("iddpg", (30, 30))):
+        files[algo] = tmp_path / f"{algo}.toml"
+        write_tuned_preset(files[algo], algo, "FO-v0", {"noise": 0.1}, {}, prov(20, 20))
+        write_tuned_preset(files[algo], algo, "MR-v0", {"noise": 0.1}, {}, prov(trials, run))
+    suite = tmp_path / "t.toml"
+    body = 'name = "t"\ndescription = "d"\nenvs = ["FO-v0", "MR-v0"]\n'
+    body += 'algorithms = ["ddpg", "smaddpg", "iddpg"]\nseeds = 2\nepisodes = 5\neval_every = 5\n'
+    for algo, path in files.items():
+        body += f'[algorithm.{algo}]\npreset = "{path}"\n'
+    suite.write_text(body)
+    store = tmp_path / "bench.sqlite"
+    args = ["bench", "--suite", str(suite), "--store", str(store), "--dry-run"]
+    assert main(args) == 2
+    err = capsys.readouterr().err
+    assert f"{files['smaddpg']}: envs.MR-v0.provenance.complete = false (7 of 20" in err
+    assert "envs.MR-v0: the algorithms' tuning budgets differ (ddpg: 20 trials" in err
+    assert "iddpg: 30 trials x 3 seeds x 300 episodes" in err and "FO-v0" not in err
+    assert not store.exists()
+    assert main([*args, "--envs", "FO-v0"]) == 0  # FO-v0's studies are finished and equal
+    assert "6 to do" in capsys.readouterr().out
+    assert main([*args, "--allow-unfinished-tuning"]) == 0
+    assert "12 to do" in capsys.readouterr().out
+
+
 def test_every_leaderboard_format_carries_the_protocol_block():
     from switched_marl.bench.leaderboard import Leaderboard
     from switched_marl.bench.render import render

@@ -88,6 +88,12 @@ def add_bench_parsers(subparsers: Any) -> None:
     )
     b.add_argument("--retry-failed", action="store_true", help="redo runs stored as failed")
     b.add_argument("--dry-run", action="store_true", help="list the runs to do and stop")
+    b.add_argument(
+        "--allow-unfinished-tuning",
+        action="store_true",
+        help="run a tuned-track suite although a study is unfinished or the algorithms' "
+        "tuning budgets differ (its leaderboard then says so); default: refuse",
+    )
     b.add_argument("--no-plots", action="store_true", help="skip the plots after the run")
     b.add_argument(
         "--plots",
@@ -293,6 +299,7 @@ def _plots_dir(store: Path, suite: str | None, given: Path | None) -> Path:
 
 def _run_bench(args: argparse.Namespace) -> int:
     from switched_marl.bench.leaderboard import build_leaderboard
+    from switched_marl.bench.protocol import tuning_problems
     from switched_marl.bench.render import render
     from switched_marl.bench.runner import run_specs
     from switched_marl.bench.suite import SuiteError, load_suite
@@ -313,6 +320,16 @@ def _run_bench(args: argparse.Namespace) -> int:
         specs = suite.select(args.envs, args.algos, args.seeds)
     except (SuiteError, ImportError) as exc:
         print(f"error: {exc}", file=sys.stderr)
+        return 2
+    problems = tuning_problems(suite, sorted({s.env_id for s in specs}), list(suite.algorithms))
+    if problems and not args.allow_unfinished_tuning:
+        for line in problems:
+            print(f"error: {line}", file=sys.stderr)
+        print(
+            f"error: suite {suite.name} is not a fair tuned-track comparison yet: finish the "
+            "studies (switched-marl tune, docs/protocol.md) or pass --allow-unfinished-tuning",
+            file=sys.stderr,
+        )
         return 2
     timeout_s = args.timeout if args.timeout is not None else suite.timeout_s
     with _open_store(args.store, must_exist=False) as store:

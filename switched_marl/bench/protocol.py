@@ -21,7 +21,7 @@ if sys.version_info >= (3, 11):
 else:  # pragma: no cover
     import tomli as tomllib
 
-__all__ = ["preset_track", "protocol_block", "seed_ranges"]
+__all__ = ["preset_track", "protocol_block", "seed_ranges", "tuning_problems"]
 
 _LIBRARIES = ("python", "torch", "torchrl", "tensordict", "numpy")
 
@@ -90,6 +90,43 @@ def _provenance_line(algo: str, env_id: str, track: str, prov: dict[str, Any]) -
         f"{seed_ranges(prov.get('tuning_seeds', []))}, switched-marl "
         f"{prov.get('package_version')}, {prov.get('date')}"
     )
+
+
+def tuning_problems(suite: Any, envs: Sequence[str], algos: Sequence[str]) -> list[str]:
+    """Why ``envs`` x ``algos`` of ``suite`` (loaded) are not a fair tuned-track comparison
+    yet, one line each naming the preset file, the field and its value: a tuned preset whose
+    study is unfinished (``complete = false``) or whose env no study has tuned, and an env on
+    which the algorithms' tuning budgets differ. Empty for other tracks, or when fair."""
+    problems: list[str] = []
+    for env_id in envs:
+        budgets: dict[str, str] = {}
+        for algo in algos:
+            path = _preset_of(suite, algo, env_id)
+            track, provs = preset_track(path)
+            if track != "tuned":
+                continue
+            prov = provs.get(env_id)
+            if not prov:
+                problems.append(f"{path}: no envs.{env_id}.provenance: no study has tuned it")
+                continue
+            if not prov.get("complete", True):
+                b = prov.get("budget", {})
+                problems.append(
+                    f"{path}: envs.{env_id}.provenance.complete = false ({prov.get('trials_run')}"
+                    f" of {b.get('trials')} trials run): the study is unfinished"
+                )
+            budget = prov.get("budget", {})
+            budgets[algo] = (
+                f"{budget.get('trials')} trials x {budget.get('seeds_per_trial')} seeds x "
+                f"{budget.get('episodes_per_trial')} episodes"
+            )
+        if len(set(budgets.values())) > 1:
+            problems.append(
+                f"envs.{env_id}: the algorithms' tuning budgets differ ("
+                + "; ".join(f"{a}: {b}" for a, b in budgets.items())
+                + ")"
+            )
+    return problems
 
 
 def protocol_block(runs: Sequence[Any], suite: Any) -> list[str]:
