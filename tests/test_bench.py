@@ -396,6 +396,65 @@ def test_leaderboard_from_store(filled_store: tuple[Path, dict]) -> None:
     assert "| alpha | 3 | 0 |" in md and "switched-marl 0." in md and "FO-v0 v0" in md
 
 
+def test_compare_puts_each_boards_own_leaderboard_side_by_side(
+    filled_store: tuple[Path, dict], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """``switched-marl compare SUITE=STORE ...``: per env, algorithm x board rows whose
+    numbers are each board's own leaderboard's; the boards' protocol lines head it; a
+    malformed board or a missing store is a one-line error."""
+    from switched_marl.bench.compare import Board, render_comparison
+    from switched_marl.bench.leaderboard import Leaderboard
+    from switched_marl.cli import main
+
+    path, _ = filled_store
+    body = BASE + "[algorithm.alpha]\noverrides = { gain = 0.3 }\n"
+    other = write_suite(tmp_path, "lb2", body)
+    other_store = tmp_path / "lb2.sqlite"
+    with ResultsStore(other_store) as store:
+        run_specs(
+            load_suite(other, algorithms=FAKE_ALGOS).runs(),
+            store,
+            executor=fixture_execute,
+            workers=1,
+            progress=False,
+            fresh_process_per_run=False,
+        )
+    boards = [f"{path.with_suffix('.toml')}={path}", f"{other}={other_store}"]
+    assert main(["compare", *boards, "--format", "md"]) == 0
+    md = capsys.readouterr().out
+    with ResultsStore(path) as store:
+        own = build_leaderboard(store, path.with_suffix(".toml"))
+    alpha = next(r for r in own.sections[1].rows if r.label == "alpha")  # MR-v0
+    poi = f"{alpha.poi:.3g} [{alpha.poi_ci[0]:.3g}, {alpha.poi_ci[1]:.3g}]"
+    mr = md.split("## MR-v0")[1].split("##")[0]
+    assert "| alpha | lb | 3 | 0 | " in mr and mr.count("| alpha | lb2 | 2 | 0 |") == 1
+    assert poi in next(line for line in mr.splitlines() if "| alpha | lb |" in line)
+    assert "| beta | lb | 3 |" in mr and "| beta | lb2" not in mr  # lb2 has no beta
+    rows = [line.split(" | ")[:2] for line in mr.splitlines() if line.startswith("| ")][1:]
+    assert rows == [["| alpha", "lb"], ["| alpha", "lb2"], ["| beta", "lb"], ["| ddpg", "lb"],
+                    ["| ddpg", "lb2"]]  # fmt: skip
+    assert f"board `lb` ({path}): protocol: track" in md and "evaluation seeds: 0-2" in md
+    assert "evaluation seeds: 0-1" in md and "WARNING" not in md
+    with ResultsStore(other_store) as store:
+        both = [Board("lb", path, own), Board("lb2", other_store, build_leaderboard(store, other))]
+    assert "lb2" in render_comparison(both, "table") and poi in render_comparison(both, "table")
+    csv_rows = [line.split(",") for line in render_comparison(both, "csv").splitlines()]
+    mr_alpha = next(r for r in csv_rows if r[:4] == ["env", "MR-v0", "alpha", "lb"])
+    assert [float(x) for x in mr_alpha[-3:]] == [alpha.poi, *alpha.poi_ci]
+    assert main(["compare", str(path)]) == 2
+    assert "expected SUITE=STORE" in capsys.readouterr().err
+    missing = tmp_path / "none.sqlite"
+    assert main(["compare", f"{other}={missing}"]) == 1
+    assert f"error: {missing}: no results store there" in capsys.readouterr().err
+    two = [
+        Board(n, Path(n), Leaderboard(n, [], [], [], [], protocol=[f"CPU: cpu {n} (4 runs)"]))
+        for n in ("A", "B")
+    ]
+    assert "WARNING: the boards' runs came from 2 CPU models (cpu A; cpu B)" in (
+        render_comparison(two, "md")
+    )
+
+
 def test_leaderboard_is_reproducible_from_its_store(filled_store: tuple[Path, dict]) -> None:
     path, refs = filled_store
 

@@ -1,5 +1,5 @@
-"""``switched-marl bench | leaderboard | export | plot | prune | store``: the benchmark
-commands (``store`` and ``prune``: :mod:`switched_marl.bench.store_cli`).
+"""``switched-marl bench | leaderboard | compare | export | plot | prune | store``: the
+benchmark commands (``store`` and ``prune``: :mod:`switched_marl.bench.store_cli`).
 
 Wired into the main CLI through :func:`add_bench_parsers` and :func:`run_bench_command`;
 also runnable alone as ``python -m switched_marl.bench.cli COMMAND ...``. A store, suite or
@@ -18,7 +18,7 @@ from typing import Any
 __all__ = ["DEFAULT_STORE", "add_bench_parsers", "main", "run_bench_command"]
 
 DEFAULT_STORE = Path("results") / "bench.sqlite"
-COMMANDS = ("bench", "leaderboard", "export", "prune", "store", "plot")
+COMMANDS = ("bench", "leaderboard", "compare", "export", "prune", "store", "plot")
 BACKENDS = ("local", "ray")
 
 
@@ -179,6 +179,28 @@ def add_bench_parsers(subparsers: Any) -> None:
     _store_arg(lb)
     lb.add_argument("--format", choices=FORMATS, default="table")
     lb.add_argument("--output", type=Path, default=None, help="write to a file, not stdout")
+
+    from switched_marl.bench.compare import COMPARE_FORMATS
+
+    cp = subparsers.add_parser(
+        "compare",
+        help="several suites' leaderboards side by side (the protocol's tracks)",
+        description=(
+            "Per env, one table of algorithm x board: the gap of the mean and of the IQM "
+            "with their CIs and the probability of improvement over DDPG within each board "
+            "(each board's own leaderboard; nothing pooled), headed by each board's "
+            "protocol lines (track, seeds, budget, CPU)."
+        ),
+    )
+    cp.add_argument(
+        "boards",
+        nargs="+",
+        metavar="SUITE=STORE",
+        help="a suite (name or path) and its results store, e.g. "
+        "paper=benchmarks/results/paper/bench.sqlite",
+    )
+    cp.add_argument("--format", choices=COMPARE_FORMATS, default="table")
+    cp.add_argument("--output", type=Path, default=None, help="write to a file, not stdout")
 
     ex = subparsers.add_parser("export", help="export the results store (csv, marl-eval json)")
     ex.add_argument("--suite", default=None)
@@ -417,11 +439,35 @@ def run_bench_command(args: argparse.Namespace) -> int:
         return 1
 
 
+def _run_compare(args: argparse.Namespace) -> int:
+    from switched_marl.bench.compare import Board, parse_board, render_comparison
+    from switched_marl.bench.leaderboard import build_leaderboard, resolve_suite
+
+    boards = []
+    for text in args.boards:
+        try:
+            name, path = parse_board(text)
+        except ValueError as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return 2
+        args.store = path  # named by an error of this board's store
+        suite = resolve_suite(name)
+        with _open_store(path, must_exist=True) as store:
+            board = build_leaderboard(store, suite)
+        boards.append(
+            Board(name=suite.name if suite is not None else name, store=path, leaderboard=board)
+        )
+    _emit(render_comparison(boards, args.format), args.output)
+    return 0
+
+
 def _run_command(args: argparse.Namespace) -> int:
     from switched_marl.bench.suite import SuiteError
 
     if args.command == "bench":
         return _run_bench(args)
+    if args.command == "compare":
+        return _run_compare(args)
     if args.command in ("store", "prune"):
         from switched_marl.bench.store_cli import run_store_command
 

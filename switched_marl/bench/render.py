@@ -10,7 +10,7 @@ import math
 
 from switched_marl.bench.leaderboard import BELOW_MARK, Leaderboard, Row
 
-__all__ = ["FORMATS", "render"]
+__all__ = ["FORMATS", "ci_text", "md_table", "pct_ci_text", "render"]
 
 FORMATS = ("table", "md", "csv", "latex")
 _ENV_COLS = [
@@ -41,7 +41,8 @@ def _pct(x: float | None) -> str:
     return "-" if x is None else f"{100 * x:.2f}%"
 
 
-def _ci(point: float | None, ci: tuple[float, float] | None, digits: int = 5) -> str:
+def ci_text(point: float | None, ci: tuple[float, float] | None, digits: int = 5) -> str:
+    """``point [low, high]`` to ``digits`` significant digits (``-`` for no value)."""
     if point is None:
         return "-"
     if ci is None:
@@ -49,7 +50,8 @@ def _ci(point: float | None, ci: tuple[float, float] | None, digits: int = 5) ->
     return f"{_g(point, digits)} [{_g(ci[0], digits)}, {_g(ci[1], digits)}]"
 
 
-def _pct_ci(point: float | None, ci: tuple[float, float] | None, mark: str = "") -> str:
+def pct_ci_text(point: float | None, ci: tuple[float, float] | None, mark: str = "") -> str:
+    """``point% [low%, high%]``, ``mark`` after the point (``-`` for no value)."""
     if point is None:
         return "-"
     return _pct(point) + mark + ("" if ci is None else f" [{_pct(ci[0])}, {_pct(ci[1])}]")
@@ -67,12 +69,12 @@ def _env_cells(row: Row) -> list[str]:
         str(total),
         str(row.n_failed),
         mean,
-        _ci(row.J_iqm, row.J_ci),
-        _pct_ci(row.gap_mean, row.gap_mean_ci),
+        ci_text(row.J_iqm, row.J_ci),
+        pct_ci_text(row.gap_mean, row.gap_mean_ci),
         # issue 21: the mark of a run below the reference J* (see the notes)
-        _pct_ci(row.gap, row.gap_ci, BELOW_MARK if row.below_reference else ""),
+        pct_ci_text(row.gap, row.gap_ci, BELOW_MARK if row.below_reference else ""),
         _g(row.score, 4),
-        "-" if row.poi is None else _ci(row.poi, row.poi_ci, 3),
+        "-" if row.poi is None else ci_text(row.poi, row.poi_ci, 3),
         reach,
         _g(row.wall_time_s, 3),
     ]
@@ -84,8 +86,8 @@ def _agg_cells(board: Leaderboard) -> list[list[str]]:
             a.algo,
             str(a.n_envs),
             str(a.n_runs),
-            _ci(a.score_iqm, a.score_ci, 3),
-            "-" if a.poi is None else _ci(a.poi, a.poi_ci, 3),
+            ci_text(a.score_iqm, a.score_ci, 3),
+            "-" if a.poi is None else ci_text(a.poi, a.poi_ci, 3),
         ]
         for a in board.aggregate
     ]
@@ -116,7 +118,8 @@ def _env_title(board: Leaderboard, i: int) -> str:
     )
 
 
-def _md_table(cols: list[str], rows: list[list[str]]) -> list[str]:
+def md_table(cols: list[str], rows: list[list[str]]) -> list[str]:
+    """The lines of a markdown table (``|`` in cells escaped)."""
     out = ["| " + " | ".join(cols) + " |", "|" + "|".join("---" for _ in cols) + "|"]
     out += ["| " + " | ".join(c.replace("|", "\\|") for c in r) + " |" for r in rows]
     return out
@@ -134,9 +137,9 @@ def _render_md(board: Leaderboard) -> str:
     lines += [f"- {h}" for h in _header(board)] + [""]
     for i, section in enumerate(board.sections):
         lines += [f"## {_env_title(board, i)}", ""]
-        lines += [*_md_table(_ENV_COLS, [_env_cells(r) for r in section.rows]), ""]
+        lines += [*md_table(_ENV_COLS, [_env_cells(r) for r in section.rows]), ""]
     lines += ["## Aggregate across envs (rliable)", ""]
-    lines += [*_md_table(_AGG_COLS, _agg_cells(board)), ""]
+    lines += [*md_table(_AGG_COLS, _agg_cells(board)), ""]
     lines += [f"- {n}" for n in board.notes]
     lines += [
         "- J: cost of the final deterministic policy from x0 (lower is better); IQM and "
