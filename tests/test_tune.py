@@ -102,7 +102,18 @@ class FakeTrainer:
         self.calls: list[tuple[dict, tuple[int, ...]]] = []
         self.trained: list[int] = []  # episodes trained per trial
 
-    def __call__(self, env_id, algo, configs, seeds, episodes, *, eval_every=0, callbacks=None):
+    def __call__(
+        self,
+        env_id,
+        algo,
+        configs,
+        seeds,
+        episodes,
+        *,
+        eval_every=0,
+        callbacks=None,
+        checkpoint=None,
+    ):
         out = []
         for c in configs:
             self.calls.append((dict(c.overrides), tuple(seeds)))

@@ -31,6 +31,7 @@ final evaluation's modes, switching times, visits and controls u(t) go to ``extr
 
 from __future__ import annotations
 
+import hashlib
 import math
 import time
 from pathlib import Path
@@ -160,11 +161,15 @@ def _group_key(spec: RunSpec) -> tuple[Any, ...]:
     )
 
 
-def execute_runs(specs: list[RunSpec]) -> list[RunOutcome]:
+def execute_runs(specs: list[RunSpec], checkpoints: Path | None = None) -> list[RunOutcome]:
     """Train the seeds of ``specs`` (one env, algorithm and config) in lockstep, in one
     process (:func:`switched_marl.training.train_lockstep`); one outcome per
     spec, in order, as :func:`execute_run` maps a plain run. ``wall_time_s`` of each is
     its share of the group's wall time (the group's wall time over its seeds).
+
+    ``checkpoints``: a folder for the group's training checkpoint (named by its runs'
+    keys), so a group killed mid-run resumes from its last evaluation when the same
+    runs are grouped again (:mod:`switched_marl.training.checkpoint`).
 
     Raises ``ValueError`` if the specs differ in anything but the seed. Exceptions
     propagate: the runner records them as failed runs of the whole group.
@@ -177,6 +182,10 @@ def execute_runs(specs: list[RunSpec]) -> list[RunOutcome]:
     for spec in specs:
         if _group_key(spec) != _group_key(first):
             raise ValueError(f"execute_runs: {spec.label} is not a seed of {first.label}'s group")
+    checkpoint = None
+    if checkpoints is not None:
+        keys = canonical_json([list(map(str, spec.key)) for spec in specs])
+        checkpoint = checkpoints / f"{hashlib.sha256(keys.encode()).hexdigest()[:16]}.pt"
     start = time.perf_counter()
     results = train_lockstep(
         first.env_id,
@@ -186,8 +195,11 @@ def execute_runs(specs: list[RunSpec]) -> list[RunOutcome]:
         overrides=dict(first.overrides),
         train_overrides=_train_overrides(first),
         threads=1,
+        checkpoint=checkpoint,
     )
-    share = (time.perf_counter() - start) / len(specs)
+    # the group's wall time, with the part before a checkpoint it resumed from
+    wall = max(float(r.summary.get("wall_time_s", 0.0)) for r in results)
+    share = max(time.perf_counter() - start, wall) / len(specs)
     return [_outcome(spec, res, share) for spec, res in zip(specs, results, strict=True)]
 
 

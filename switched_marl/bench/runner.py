@@ -55,6 +55,7 @@ __all__ = [
     "Progress",
     "Recorder",
     "SuiteReport",
+    "checkpoint_dir",
     "default_timeout",
     "longest_first",
     "lost_outcomes",
@@ -130,20 +131,23 @@ def provenance() -> RunProvenance:
 
 
 # -- the worker side ----------------------------------------------------------------------
-def run_task(executor: Executor, specs: list[RunSpec]) -> list[RunOutcome]:
-    """A task in a worker: one run through ``executor``, or a lockstep group of seeds."""
+def run_task(
+    executor: Executor, specs: list[RunSpec], checkpoints: Path | None = None
+) -> list[RunOutcome]:
+    """A task in a worker: one run through ``executor``, or a lockstep group of seeds
+    (with its training checkpoint in the folder ``checkpoints``, if given)."""
     if len(specs) == 1:
         return [run_one(executor, specs[0])]
-    return _run_group(specs)
+    return _run_group(specs, checkpoints)
 
 
-def _run_group(specs: list[RunSpec]) -> list[RunOutcome]:
+def _run_group(specs: list[RunSpec], checkpoints: Path | None = None) -> list[RunOutcome]:
     """Train ``specs`` in lockstep; any exception fails every run of the group."""
     from switched_marl.bench.execute import execute_runs
 
     start = time.perf_counter()
     try:
-        outcomes = execute_runs(specs)
+        outcomes = execute_runs(specs, checkpoints=checkpoints)
         if len(outcomes) != len(specs) or not all(isinstance(o, RunOutcome) for o in outcomes):
             raise TypeError("execute_runs did not return one RunOutcome per spec")
     except Exception as exc:
@@ -329,6 +333,12 @@ class Recorder:
         self.shown.finished(spec, report.failed)
 
 
+def checkpoint_dir(store: Path) -> Path:
+    """Where the lockstep groups of ``store``'s runs keep their training checkpoints
+    (``<store>.checkpoints/``; each file is deleted when its group ends)."""
+    return store.with_name(f"{store.name}.checkpoints")
+
+
 def default_timeout(spec: RunSpec) -> float:
     """The wall-clock limit of a run when none is given: :data:`TIMEOUT_BASE_S` plus
     :data:`TIMEOUT_S_PER_STEP` per env step of its budget (episodes x the env's horizon)."""
@@ -401,6 +411,8 @@ def run_specs(
         raise ValueError(f"lockstep must be a bool or a group size >= 1, got {lockstep!r}")
     max_group = None if isinstance(lockstep, bool) else int(lockstep)
     workers = max(1, workers or os.cpu_count() or 1)
+    # a lockstep group's training state, so a killed benchmark resumes it mid-run
+    checkpoints = checkpoint_dir(store.path)
     pending, report = plan_runs(store, specs, retry_failed)
     if not pending:
         return report
@@ -419,7 +431,8 @@ def run_specs(
                     continue
                 task_id = next(ids)
                 tasks[task_id] = task
-                pool.submit(task_id, run_task, (executor, task), task_timeout(task, timeout_s))
+                args = (executor, task, checkpoints)
+                pool.submit(task_id, run_task, args, task_timeout(task, timeout_s))
                 for spec in task:
                     shown.started(spec)
             for event in pool.wait():

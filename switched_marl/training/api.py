@@ -157,6 +157,7 @@ def train_rows(
     flush_denormal: bool = True,
     loss: str = "rowwise",
     callbacks: Callbacks | None = None,
+    checkpoint: str | Path | None = None,
 ) -> list[TrainResult]:
     """Train every row of ``rows`` (a seed and its own config overrides) side by side in one
     process; one :class:`TrainResult` per row, in order, each the run :func:`train` gives
@@ -171,6 +172,11 @@ def train_rows(
     ``"foreach"``, ``"for_loop"`` or ``"config"`` (the run's ``adam_impl``). ``loss``:
     ``"rowwise"`` (default: batched products over the rows) or ``"vmap"``. Each summary
     also has ``"lockstep"``: the group's seeds and the row's share of the group's wall time.
+
+    ``checkpoint``: a file the group's whole training state is written to at every
+    evaluation on the cadence, and resumed from if it exists (a run killed in between
+    ends as the uninterrupted one; :mod:`~switched_marl.training.checkpoint`). Deleted
+    when the group ends.
     """
     from switched_marl.training.lockstep import engine_class, lockstep_unsupported, row_mismatch
 
@@ -220,7 +226,13 @@ def train_rows(
                     slot.out.mkdir(parents=True, exist_ok=True)
             meta = {"name": name, "cls": cls, "backend": backend, "preset": preset}
             return run_slots(
-                engine, slots, system=system, train_cfg=train_cfg, meta=meta, callbacks=callbacks
+                engine,
+                slots,
+                system=system,
+                train_cfg=train_cfg,
+                meta=meta,
+                callbacks=callbacks,
+                checkpoint=None if checkpoint is None else Path(checkpoint),
             )
     finally:
         torch.set_rng_state(old_rng)

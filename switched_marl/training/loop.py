@@ -6,6 +6,10 @@ An engine (:class:`Engine`) holds what differs between ways of learning: the pla
 lockstep engine (:mod:`~switched_marl.training.lockstep`) updates S stacked DDPG-family
 learners at once. Everything else a run does is here, written once.
 
+With ``checkpoint`` (engines that support it: the lockstep engines), the loop writes the
+whole training state at every evaluation on the cadence and resumes from that file when it
+exists (:mod:`~switched_marl.training.checkpoint`).
+
 A slot ends early, with ``summary["status"]`` recording why, on a non-finite loss
 (``"nan_loss"``), a collected state beyond ``max_abs_state`` or non-finite
 (``"diverged"``), an error raised by the env or the collector (``"env_error"``, every
@@ -16,7 +20,9 @@ running slot), or a callback's :meth:`Callbacks.stop_slot` (``"pruned"``).
 from __future__ import annotations
 
 import math
+import random
 import time
+import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -95,6 +101,13 @@ class Callbacks:
         ``slot`` (``row``: its curve row): True ends the slot now, status ``"pruned"``."""
         return False
 
+    def state(self) -> Any:
+        """What these hooks must carry over a checkpoint (saved with it; None: nothing)."""
+        return None
+
+    def load_state(self, state: Any) -> None:
+        """The run resumed from a checkpoint: :meth:`state` as it was saved there."""
+
 
 @dataclass
 class Slot:
@@ -123,13 +136,28 @@ def run_slots(
     meta: dict[str, Any],
     progress: bool = False,
     callbacks: Callbacks | None = None,
+    checkpoint: Path | None = None,
 ) -> list[TrainResult]:
     """Train every slot to its budget (or its early stop); one result per slot, in order.
 
     ``meta``: the summary's ``name``, ``cls``, ``backend`` and ``preset``. ``progress``: a
-    progress bar showing the first slot's evaluations.
+    progress bar showing the first slot's evaluations. ``checkpoint``: a file to save the
+    training state to at every cadence evaluation and to resume from (deleted when the
+    run ends); an engine that cannot (its ``checkpoint_unsupported`` says why) trains
+    without one, with a warning.
     """
-    return _Loop(engine, list(slots), system, train_cfg, meta, progress, callbacks).run()
+    loop = _Loop(engine, list(slots), system, train_cfg, meta, progress, callbacks)
+    if checkpoint is not None:
+        reason = (
+            engine.checkpoint_unsupported()
+            if hasattr(engine, "checkpoint_unsupported")
+            else f"the {type(engine).__name__} has no checkpoints"
+        )
+        if reason is None:
+            loop.checkpoint = Path(checkpoint)
+        else:  # the run trains as it would without one
+            warnings.warn(f"{checkpoint}: not written: {reason}", stacklevel=2)
+    return loop.run()
 
 
 class _Loop:
@@ -150,6 +178,7 @@ class _Loop:
         self.episodes = self.steps = 0
         self.eval_time = 0.0
         self.start = time.perf_counter()
+        self.checkpoint: Path | None = None
 
     def running(self) -> list[int]:
         return [i for i, s in enumerate(self.slots) if s.status == "running"]
@@ -212,6 +241,76 @@ class _Loop:
         if log is not None and hasattr(log, "experiment") and hasattr(log.experiment, "flush"):
             log.experiment.flush()
 
+    def save(self, collector: Any, running: torch.Tensor, next_eval: int) -> None:
+        """Write the training state to :attr:`checkpoint` (module docstring)."""
+        from switched_marl.training.checkpoint import FORMAT, save_checkpoint
+
+        slots = [
+            {
+                "status": s.status,
+                "message": s.message,
+                "curve": s.curve,
+                "returns": s.returns,
+                "last": s.last,
+                "summary": None if s.result is None else s.result.summary,
+            }
+            for s in self.slots
+        ]
+        carrier = collector._carrier  # TorchRL's collector: the next step's input
+        state = {
+            "format": FORMAT,
+            "fingerprint": self.engine.fingerprint(),
+            "loop": {
+                "episodes": self.episodes,
+                "steps": self.steps,
+                "next_eval": next_eval,
+                "eval_time": self.eval_time,
+                "elapsed": time.perf_counter() - self.start,
+                "running": running.clone(),
+                "slots": slots,
+            },
+            "engine": self.engine.checkpoint_state(),
+            "collector": {
+                "carrier": carrier.clone(),
+                "frames": collector._frames,
+                "iter": collector._iter,
+            },
+            "rng": {"torch": torch.get_rng_state(), "python": random.getstate()},
+            "callbacks": self.callbacks.state(),
+        }
+        if self.checkpoint is not None:
+            save_checkpoint(self.checkpoint, state)
+
+    def restore(self, collector: Any) -> tuple[torch.Tensor, int] | None:
+        """Resume from :attr:`checkpoint` if it holds this run: ``(running returns, next
+        evaluation)``, else None (a fresh run)."""
+        from switched_marl.training.checkpoint import load_checkpoint
+
+        if self.checkpoint is None:
+            return None
+        state = load_checkpoint(self.checkpoint, self.engine.fingerprint())
+        if state is None:
+            return None
+        loop = state["loop"]
+        self.episodes, self.steps = loop["episodes"], loop["steps"]
+        self.eval_time = loop["eval_time"]
+        self.start = time.perf_counter() - loop["elapsed"]
+        self.engine.restore_state(state["engine"])
+        for i, (slot, saved) in enumerate(zip(self.slots, loop["slots"], strict=True)):
+            slot.status, slot.message = saved["status"], saved["message"]
+            slot.curve, slot.returns, slot.last = saved["curve"], saved["returns"], saved["last"]
+            if saved["summary"] is not None:
+                slot.result = TrainResult(saved["summary"], slot.curve, slot.algorithm)
+            elif slot.status != "running":  # pragma: no cover - finish() sets the result
+                raise RuntimeError(f"{self.checkpoint}: slot {i} stopped without a result")
+        saved = state["collector"]
+        collector._carrier.update(saved["carrier"])
+        collector._frames, collector._iter = saved["frames"], saved["iter"]
+        torch.set_rng_state(state["rng"]["torch"])
+        random.setstate(state["rng"]["python"])
+        self.callbacks.load_state(state["callbacks"])
+        return loop["running"], loop["next_eval"]
+
     def run(self) -> list[TrainResult]:
         cfg, engine, n = self.cfg, self.engine, len(self.slots)
         collector = engine.collector()
@@ -219,9 +318,13 @@ class _Loop:
         dim = self.system.state_dim + 1
         next_eval = cfg.eval_every or cfg.episodes
         self.start = time.perf_counter()
-        for i in range(n):  # the initial policy: the baseline every learning curve starts from
-            self.record(i)
-        running = torch.zeros(n, copies, dtype=torch.float64)
+        resumed = self.restore(collector)
+        if resumed is not None:
+            running, next_eval = resumed
+        else:
+            for i in range(n):  # the initial policy: the baseline every curve starts from
+                self.record(i)
+            running = torch.zeros(n, copies, dtype=torch.float64)
         group = engine.layout.groups[0]
         logged = any(slot.log is not None for slot in self.slots)
         try:
@@ -284,6 +387,8 @@ class _Loop:
                     if not self.running():
                         break
                     next_eval += cfg.eval_every or cfg.episodes
+                    if self.checkpoint is not None:
+                        self.save(collector, running, next_eval)
         except TrainingStopped as exc:
             for i in self.running():
                 self.finish(i, exc.reason, str(exc))
@@ -297,6 +402,8 @@ class _Loop:
             collector.shutdown()
         for i in self.running():
             self.finish(i, "completed", "")
+        if self.checkpoint is not None:
+            self.checkpoint.unlink(missing_ok=True)
         if self.bar is not None:
             self.bar.close()
         return [s.result for s in self.slots if s.result is not None]

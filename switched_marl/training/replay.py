@@ -3,6 +3,8 @@ together with TorchRL's ``LazyTensorStorage`` + ``RandomSampler`` semantics per 
 
 from __future__ import annotations
 
+from typing import Any
+
 import torch
 from tensordict import TensorDictBase
 
@@ -61,6 +63,24 @@ class StackedReplay:
         for row, c in enumerate(counts.tolist()):
             if c:
                 self.lengths[row] = min(self.lengths[row] + c, self.capacity)
+
+    def state_dict(self) -> dict[str, Any]:
+        """The written transitions, cursors and lengths (for a checkpoint)."""
+        n = max(self.lengths)
+        data = None if self.data is None else self.data[:, :n].clone()
+        return {"data": data, "cursor": self.cursor.clone(), "lengths": list(self.lengths)}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Load :meth:`state_dict`'s ``state`` into this (empty) buffer."""
+        data = state["data"]
+        if data is not None:
+            cap, n = self.capacity, self.n_rows
+            self.data = data[0, 0].apply(
+                lambda t: t.new_empty((n, cap, *t.shape)), batch_size=[n, cap]
+            )
+            self.data[:, : data.shape[1]] = data
+        self.cursor = state["cursor"].clone()
+        self.lengths = list(state["lengths"])
 
     def draw(self, row: int, batch_size: int) -> torch.Tensor:
         """Sample indices for row ``row``, from torch's (swapped-in) generator."""

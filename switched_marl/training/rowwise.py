@@ -321,6 +321,21 @@ class RowAdam:
             for j in range(n_rows)
         ]
 
+    def state_dict(self) -> list[dict[str, list[torch.Tensor]]]:
+        """Per row, copies of its moments and step counts (for a checkpoint)."""
+        return [
+            {k: [t.clone() for t in v] for k, v in row.items() if k != "params"}
+            for row in self.state
+        ]
+
+    @torch.no_grad()
+    def load_state_dict(self, state: list[dict[str, list[torch.Tensor]]]) -> None:
+        """Copy :meth:`state_dict`'s ``state`` into the moments and step counts, in place."""
+        for row, saved in zip(self.state, state, strict=True):
+            for key, values in saved.items():
+                for dst, src in zip(row[key], values, strict=True):
+                    dst.copy_(src)
+
     def grads(self, row: int) -> list[torch.Tensor]:
         """Row ``row`` of the gradients accumulated on ``tensors``."""
         return [t.grad[row] for t in self.tensors]

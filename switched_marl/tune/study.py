@@ -194,17 +194,50 @@ class _CheckpointReporter:
             def stop_slot(self, slot: int, row: dict[str, Any]) -> bool:
                 return reporter.decide(int(row["episode"]))
 
+            def state(self) -> Any:
+                return {
+                    "latest": reporter.latest,
+                    "decided": reporter.decided,
+                    "reported": reporter.reported,
+                }
+
+            def load_state(self, state: Any) -> None:
+                reporter.restore(state)
+
         self.trial, self.objective, self.prune = trial, objective, prune
         self.latest: dict[int, float | None] = {}
         self.decided: dict[int, bool] = {}
+        #: the value reported at each checkpoint (episode -> objective)
+        self.reported: dict[int, float] = {}
         self.callbacks = Hooks()
 
     def decide(self, episode: int) -> bool:
         """Report the checkpoint once (every seed has been evaluated at it), then prune?"""
         if episode not in self.decided:
-            self.trial.report(aggregate(list(self.latest.values()), self.objective), episode)
+            value = aggregate(list(self.latest.values()), self.objective)
+            self.trial.report(value, episode)
+            self.reported[episode] = value
             self.decided[episode] = self.prune and bool(self.trial.should_prune())
         return self.decided[episode]
+
+    def restore(self, state: dict[str, Any]) -> None:
+        """The trial resumed from a training checkpoint (a rerun of a killed trial, with its
+        parameters): its earlier checkpoints are reported to this trial as they were."""
+        self.latest, self.decided = dict(state["latest"]), dict(state["decided"])
+        self.reported = dict(state["reported"])
+        for episode, value in sorted(self.reported.items()):
+            self.trial.report(value, episode)
+
+
+def trial_checkpoint(storage: Path, study: str, overrides: Any, train: Any) -> Path:
+    """The training checkpoint of a trial with these parameters: a killed trial, tried
+    again with its parameters, resumes from it (``<storage>.checkpoints/``)."""
+    from switched_marl.bench.spec import canonical_json
+
+    digest = hashlib.sha256(
+        canonical_json([study, _jsonable(overrides), _jsonable(train)]).encode()
+    ).hexdigest()[:16]
+    return storage.with_name(f"{storage.name}.checkpoints") / f"{digest}.pt"
 
 
 def check_storage(path: Path) -> None:
@@ -368,6 +401,7 @@ def run_study(
                 episodes,
                 eval_every=eval_every,
                 callbacks=reporter.callbacks,
+                checkpoint=trial_checkpoint(Path(storage), name, overrides, train),
             )[0]
             trial.set_user_attr("scores", [r.score for r in runs])
             trial.set_user_attr("J", [r.J for r in runs])

@@ -15,6 +15,7 @@ import math
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 __all__ = ["TrialConfig", "TrialRun", "train_trials"]
@@ -79,6 +80,12 @@ def _slots_as(callbacks: Callbacks | None, slots: Sequence[int]) -> Callbacks | 
         def stop_slot(self, slot: int, row: dict[str, Any]) -> bool:
             return callbacks.stop_slot(slots[slot], row)
 
+        def state(self) -> Any:
+            return callbacks.state()
+
+        def load_state(self, state: Any) -> None:
+            callbacks.load_state(state)
+
     return Renumbered()
 
 
@@ -104,17 +111,20 @@ def train_trials(
     *,
     eval_every: int = 0,
     callbacks: Callbacks | None = None,
+    checkpoint: Path | None = None,
 ) -> list[list[TrialRun]]:
     """Train every configuration of ``configs`` on every seed of ``seeds`` for ``episodes``
     episodes (from the config dataclass's defaults, no preset); one list of runs per
     configuration, in seed order. ``callbacks``: the loop's hooks over every run (slots
     numbered config-major); once a configuration's run is pruned, its seeds not yet
-    started are not trained (its list is shorter)."""
+    started are not trained (its list is shorter). ``checkpoint``: a file for the training
+    state of the lockstep groups (``<stem>-<group>.pt`` beside it for the second group on),
+    which a killed trial resumes from (:mod:`~switched_marl.training.checkpoint`)."""
     from switched_marl.training import Row, supports_lockstep, train, train_rows
     from switched_marl.training.lockstep import ROW_FIELDS
 
     out: list[list[TrialRun] | None] = [None] * len(configs)
-    for members in _groups(configs).values():
+    for g, members in enumerate(_groups(configs).values()):
         first = configs[members[0]]
         shared = {k: v for k, v in first.overrides.items() if k not in ROW_FIELDS}
         train_overrides = {**first.train, "episodes": int(episodes), "eval_every": eval_every}
@@ -128,8 +138,15 @@ def train_trials(
             slots = [i * len(seeds) + k for i in members for k in range(len(seeds))]
             start = time.perf_counter()
             hooks = _slots_as(callbacks, slots)
-            results = train_rows(env_id, algo, rows, overrides=shared, callbacks=hooks, **kw)
-            share = (time.perf_counter() - start) / len(results)
+            ckpt = None
+            if checkpoint is not None:
+                ckpt = checkpoint if g == 0 else checkpoint.with_stem(f"{checkpoint.stem}-{g}")
+            results = train_rows(
+                env_id, algo, rows, overrides=shared, callbacks=hooks, checkpoint=ckpt, **kw
+            )
+            # the group's wall time, with the part before a checkpoint it resumed from
+            wall = max(float(r.summary.get("wall_time_s", 0.0)) for r in results)
+            share = max(time.perf_counter() - start, wall) / len(results)
             for j, i in enumerate(members):
                 chunk = results[j * len(seeds) : (j + 1) * len(seeds)]
                 out[i] = [_run_of(int(s), r, share) for s, r in zip(seeds, chunk, strict=True)]

@@ -1,0 +1,97 @@
+"""Resumable training: the whole state of a lockstep group at its evaluation checkpoints.
+
+At every evaluation on the cadence the loop (:func:`~switched_marl.training.loop.run_slots`)
+writes one file holding everything the rest of the run depends on: the loop's counters and
+curves, the engine's parameters, Adam moments and step counts, replay buffers, learners'
+counters and schedules, every row's random-generator state, the env copies' start-state
+generators, and the collector's carrier (the env state and the policy's carried noise
+state). A run killed between checkpoints resumes from the last one and ends exactly as the
+uninterrupted run (``tests/test_checkpoint.py`` checks it bitwise), so a killed tuning
+trial or benchmark group loses at most the episodes since its last evaluation.
+
+The file is written atomically (a temporary file, then ``os.replace``); it carries a
+fingerprint of the run (env, algorithm, configs, training config, seeds, engine options,
+torch version), and a file of another run is ignored with a warning. It is deleted when
+the run ends. The plain engine is not checkpointed (``checkpoint_unsupported``).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import warnings
+from pathlib import Path
+from typing import Any
+
+import torch
+
+__all__ = ["CheckpointError", "fingerprint", "load_checkpoint", "save_checkpoint"]
+
+#: bump when the saved state's layout changes (an older file is then ignored)
+FORMAT = 1
+
+
+class CheckpointError(ValueError):
+    """A checkpoint file that cannot be read (the message names it and says what to do)."""
+
+
+def fingerprint(
+    system: Any,
+    cls: type,
+    configs: Any,
+    train_cfg: Any,
+    seeds: Any,
+    options: Any,
+) -> str:
+    """A digest of what determines a run group's training, to match a checkpoint to it."""
+    parts = [
+        FORMAT,
+        getattr(system, "id", None),
+        int(system.horizon),
+        float(system.dt),
+        [float(v) for v in system.x0],
+        f"{cls.__module__}.{cls.__qualname__}",
+        [repr(c) for c in configs],
+        repr(train_cfg),
+        [int(s) for s in seeds],
+        repr(options),
+        torch.__version__,
+    ]
+    return hashlib.sha256(repr(parts).encode()).hexdigest()
+
+
+def save_checkpoint(path: Path, state: dict[str, Any]) -> None:
+    """Write ``state`` to ``path`` atomically (a reader sees the old file or the new one)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f"{path.name}.tmp{os.getpid()}")
+    torch.save(state, tmp)
+    os.replace(tmp, path)
+
+
+def load_checkpoint(path: Path, digest: str) -> dict[str, Any] | None:
+    """The state saved at ``path`` for the run of fingerprint ``digest``; None if there is
+    no file, or (with a warning) if it is another run's or an older format's.
+
+    Raises :class:`CheckpointError` for a file that is not a readable checkpoint.
+    """
+    if not path.is_file():
+        return None
+    try:
+        # our own file, with Python objects (curves, summaries): not weights only
+        state = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as exc:  # torch raises several kinds for a damaged file
+        raise CheckpointError(
+            f"{path}: not a readable training checkpoint ({type(exc).__name__}: {exc}); "
+            "delete it to train the run from the start"
+        ) from None
+    if not isinstance(state, dict) or state.get("format") != FORMAT:
+        warnings.warn(f"{path}: a checkpoint of another format, ignored", stacklevel=2)
+        return None
+    if state.get("fingerprint") != digest:
+        warnings.warn(
+            f"{path}: a checkpoint of another run (its configuration or seeds differ), "
+            "ignored; the run starts from the beginning and replaces it",
+            stacklevel=2,
+        )
+        return None
+    return state
