@@ -441,6 +441,8 @@ def test_compare_puts_each_boards_own_leaderboard_side_by_side(
     csv_rows = [line.split(",") for line in render_comparison(both, "csv").splitlines()]
     mr_alpha = next(r for r in csv_rows if r[:4] == ["env", "MR-v0", "alpha", "lb"])
     assert [float(x) for x in mr_alpha[-3:]] == [alpha.poi, *alpha.poi_ci]
+    assert main(["compare", boards[1], boards[1], "--format", "md"]) == 0  # told apart
+    assert f"| alpha | lb2@{other_store} |" in capsys.readouterr().out
     assert main(["compare", str(path)]) == 2
     assert "expected SUITE=STORE" in capsys.readouterr().err
     missing = tmp_path / "none.sqlite"

@@ -454,9 +454,10 @@ def _run_compare(args: argparse.Namespace) -> int:
         suite = resolve_suite(name)
         with _open_store(path, must_exist=True) as store:
             board = build_leaderboard(store, suite)
-        boards.append(
-            Board(name=suite.name if suite is not None else name, store=path, leaderboard=board)
-        )
+        label = suite.name if suite is not None else name
+        if any(b.name == label for b in boards):  # the same suite from another store
+            label = f"{label}@{path}"
+        boards.append(Board(name=label, store=path, leaderboard=board))
     _emit(render_comparison(boards, args.format), args.output)
     return 0
 
