@@ -117,38 +117,6 @@ def test_a_run_that_cannot_be_checkpointed_trains_without_one(tmp_path):
     _assert_same(train_rows("FO-v0", "ddpg", [Row(0)], **kw), resumed)
 
 
-def test_the_tuners_reporter_carries_its_reports_over_a_checkpoint():
-    from switched_marl.tune import study as study_mod
-
-    class Trial:
-        def __init__(self) -> None:
-            self.reports: list[tuple[float, int]] = []
-
-        def report(self, value: float, step: int) -> None:
-            self.reports.append((value, step))
-
-        def should_prune(self) -> bool:
-            return False
-
-    first = study_mod._CheckpointReporter(Trial(), "mean", prune=True)
-    for episode, scores in ((60, (0.5, 0.7)), (120, (0.6, 0.8))):
-        for slot, score in enumerate(scores):
-            first.callbacks.on_evaluated(slot, {"episode": episode, "normalized_score": score})
-        first.callbacks.stop_slot(0, {"episode": episode})
-    saved = first.callbacks.state()
-    again = study_mod._CheckpointReporter(Trial(), "mean", prune=True)
-    again.callbacks.load_state(saved)
-    assert (
-        again.trial.reports
-        == first.trial.reports
-        == [
-            (pytest.approx(0.6), 60),
-            (pytest.approx(0.7), 120),
-        ]
-    )
-    assert again.latest == {0: 0.6, 1: 0.8} and again.decided == {60: False, 120: False}
-
-
 def _kill_when(cmd: list[str], folder: Path, cwd: Path, limit_s: float = 240) -> None:
     """Run ``cmd``; SIGKILL it (its process group) once a checkpoint appears in ``folder``."""
     proc = subprocess.Popen(

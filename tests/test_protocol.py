@@ -194,6 +194,17 @@ def test_protocol_block_names_track_seeds_budget_cpu_and_j_star():
     assert "not paper-track runs" in stale
 
 
+def _tuned_suite(tmp_path, files):
+    """A suite of FO-v0 and MR-v0 x the three algorithms, each with its preset ``files[algo]``."""
+    suite = tmp_path / "t.toml"
+    body = 'name = "t"\ndescription = "d"\nenvs = ["FO-v0", "MR-v0"]\n'
+    body += 'algorithms = ["ddpg", "smaddpg", "iddpg"]\nseeds = 2\nepisodes = 5\neval_every = 5\n'
+    for algo, path in files.items():
+        body += f'[algorithm.{algo}]\npreset = "{path}"\n'
+    suite.write_text(body)
+    return suite
+
+
 def test_protocol_block_of_the_tuned_track_prints_each_budget(tmp_path, monkeypatch):
     pytest.importorskip("optuna")
     from switched_marl.bench.protocol import protocol_block
@@ -208,12 +219,7 @@ def test_protocol_block_of_the_tuned_track_prints_each_budget(tmp_path, monkeypa
         files[algo] = tmp_path / f"{algo}.toml"
         for env_id in ("FO-v0", "MR-v0"):
             write_tuned_preset(files[algo], algo, env_id, {"noise": 0.1}, {}, prov(trials))
-    suite = tmp_path / "t.toml"
-    body = 'name = "t"\ndescription = "d"\nenvs = ["FO-v0", "MR-v0"]\n'
-    body += 'algorithms = ["ddpg", "smaddpg", "iddpg"]\nseeds = 2\nepisodes = 5\neval_every = 5\n'
-    for algo, path in files.items():
-        body += f'[algorithm.{algo}]\npreset = "{path}"\n'
-    suite.write_text(body)
+    suite = _tuned_suite(tmp_path, files)
     text = "\n".join(protocol_block(_records(str(suite)), str(suite)))
     assert "track tuned" in text
     assert "smaddpg on FO-v0: study s40, 40 of 40 trials run" in text
@@ -244,12 +250,7 @@ def test_bench_refuses_an_unfinished_or_unequal_tuned_comparison(tmp_path, capsy
         files[algo] = tmp_path / f"{algo}.toml"
         write_tuned_preset(files[algo], algo, "FO-v0", {"noise": 0.1}, {}, prov(20, 20))
         write_tuned_preset(files[algo], algo, "MR-v0", {"noise": 0.1}, {}, prov(trials, run))
-    suite = tmp_path / "t.toml"
-    body = 'name = "t"\ndescription = "d"\nenvs = ["FO-v0", "MR-v0"]\n'
-    body += 'algorithms = ["ddpg", "smaddpg", "iddpg"]\nseeds = 2\nepisodes = 5\neval_every = 5\n'
-    for algo, path in files.items():
-        body += f'[algorithm.{algo}]\npreset = "{path}"\n'
-    suite.write_text(body)
+    suite = _tuned_suite(tmp_path, files)
     store = tmp_path / "bench.sqlite"
     args = ["bench", "--suite", str(suite), "--store", str(store), "--dry-run"]
     assert main(args) == 2

@@ -316,18 +316,22 @@ def test_summary_reads_back_the_studies_and_refuses_other_files(tmp_path, monkey
     assert other.read_bytes() == before
 
 
+class RecordingTrial:
+    """An Optuna trial that records its reports and answers ``should_prune`` with ``prune``."""
+
+    def __init__(self, prune: bool = True) -> None:
+        self.reports: list[tuple[float, int]] = []
+        self.prune = prune
+
+    def report(self, value: float, step: int) -> None:
+        self.reports.append((value, step))
+
+    def should_prune(self) -> bool:
+        return self.prune
+
+
 def test_a_checkpoint_is_reported_over_the_seeds_evaluated_at_it():
-    class Trial:
-        def __init__(self) -> None:
-            self.reports: list[tuple[float, int]] = []
-
-        def report(self, value: float, step: int) -> None:
-            self.reports.append((value, step))
-
-        def should_prune(self) -> bool:
-            return True
-
-    trial = Trial()
+    trial = RecordingTrial()
     hooks = study_mod._CheckpointReporter(trial, "mean", prune=False).callbacks
     # one by one (no lockstep): seed 0 reaches episode 60 first; the others count later
     hooks.on_evaluated(0, {"episode": 60, "normalized_score": 0.5})
@@ -340,3 +344,23 @@ def test_a_checkpoint_is_reported_over_the_seeds_evaluated_at_it():
     hooks.stop_slot(0, {"episode": 120})
     hooks.stop_slot(1, {"episode": 120})
     assert trial.reports == [(0.5, 60), (pytest.approx(-0.2), 120)]
+
+
+def test_the_tuners_reporter_carries_its_reports_over_a_checkpoint():
+    first = study_mod._CheckpointReporter(RecordingTrial(prune=False), "mean", prune=True)
+    for episode, scores in ((60, (0.5, 0.7)), (120, (0.6, 0.8))):
+        for slot, score in enumerate(scores):
+            first.callbacks.on_evaluated(slot, {"episode": episode, "normalized_score": score})
+        first.callbacks.stop_slot(0, {"episode": episode})
+    saved = first.callbacks.state()
+    again = study_mod._CheckpointReporter(RecordingTrial(prune=False), "mean", prune=True)
+    again.callbacks.load_state(saved)
+    assert (
+        again.trial.reports
+        == first.trial.reports
+        == [
+            (pytest.approx(0.6), 60),
+            (pytest.approx(0.7), 120),
+        ]
+    )
+    assert again.latest == {0: 0.6, 1: 0.8} and again.decided == {60: False, 120: False}

@@ -44,6 +44,13 @@ from torch import nn
 from switched_marl.algorithms.ddpg import DDPGConfig, DDPGCore, adam_flags
 from switched_marl.algorithms.ddpg.transitions import TransitionBuilder, read_steps, step_keys
 from switched_marl.training.acting import BatchedActing, LockstepPolicy
+from switched_marl.training.checkpoint import (
+    clone_pending,
+    core_state,
+    load_core_state,
+    load_module_values,
+    module_values,
+)
 from switched_marl.training.env import SeedCopiesEnv, with_env_transforms
 from switched_marl.training.loop import StopSlot
 from switched_marl.training.plain import PlainEngine
@@ -249,9 +256,9 @@ class LockstepEngine:
         return {
             "rng": [r.clone() for r in self.rng],
             "live": list(self.live),
-            "cores": [_core_state(core) for core in self.cores],
+            "cores": [core_state(core) for core in self.cores],
             "own": {
-                s: [_values(loss) for loss in self.cores[s].losses]
+                s: [module_values(loss) for loss in self.cores[s].losses]
                 for s, live in enumerate(self.live)
                 if not live
             },
@@ -269,13 +276,13 @@ class LockstepEngine:
         self.rng = [r.clone() for r in state["rng"]]
         self._start = time.perf_counter() - state["elapsed"]
         for core, saved in zip(self.cores, state["cores"], strict=True):
-            _load_core_state(core, saved)
+            load_core_state(core, saved)
         for g, saved in zip(self._env.copy_rngs, state["env_rngs"], strict=True):
             g.set_state(saved)
         for s, values in state["own"].items():
             self.release(s)  # the stopped row's own copies, then its saved values
             for loss, saved in zip(self.cores[s].losses, values, strict=True):
-                _load_values(loss, saved)
+                load_module_values(loss, saved)
 
     def learner_state(self) -> dict[str, Any]:
         """The stacked parameters and optimiser states (each subclass's own)."""
@@ -362,14 +369,14 @@ class StackedEngine(LockstepEngine):
     def learner_state(self) -> dict[str, Any]:
         """The stacked parameters (targets and buffers too) and the Adam states."""
         return {
-            "params": _values(self.stacked),
+            "params": module_values(self.stacked),
             "optimizers": [opt.state_dict() for opt in self.optimizers],
             "row_adam": [adam.state_dict() for adam in self.row_adam],
         }
 
     def load_learner_state(self, state: dict[str, Any]) -> None:
         """Load :meth:`learner_state`'s ``state`` in place (the rows' modules view it)."""
-        _load_values(self.stacked, state["params"])
+        load_module_values(self.stacked, state["params"])
         for opt, saved in zip(self.optimizers, state["optimizers"], strict=True):
             opt.load_state_dict(saved)
         for adam, saved in zip(self.row_adam, state["row_adam"], strict=True):
@@ -462,65 +469,6 @@ class StackedEngine(LockstepEngine):
             self.cores[s].record_update(0)
 
 
-def _values(module_or_td: Any) -> dict[Any, torch.Tensor]:
-    """Copies of every tensor (parameters, buffers) of a module or TensorDict, by key."""
-    td = module_or_td if isinstance(module_or_td, TensorDictBase) else None
-    if td is None:
-        td = TensorDict.from_module(module_or_td)
-    return {k: v.detach().clone() for k, v in td.items(True, True)}
-
-
-@torch.no_grad()
-def _load_values(module_or_td: Any, values: dict[Any, torch.Tensor]) -> None:
-    """Copy ``values`` (:func:`_values`) into the tensors of a module or TensorDict, in place
-    (so every view of them, the rows' modules included, sees them)."""
-    td = module_or_td if isinstance(module_or_td, TensorDictBase) else None
-    if td is None:
-        td = TensorDict.from_module(module_or_td)
-    keys = set(td.keys(True, True))
-    if keys != set(values):
-        raise ValueError(f"checkpoint: tensors {sorted(map(str, set(values) ^ keys))} differ")
-    for key, value in values.items():
-        td.get(key).data.copy_(value)
-    if not isinstance(module_or_td, TensorDictBase):
-        module_or_td.__dict__.pop("_cache", None)  # DDPGLoss's cached views
-
-
-def _clone_pending(pending: dict[str, torch.Tensor] | None) -> dict[str, torch.Tensor] | None:
-    return None if pending is None else {k: v.clone() for k, v in pending.items()}
-
-
-def _core_state(core: DDPGCore) -> dict[str, Any]:
-    """A learner core's counters, schedule state, averaged actors and open turns."""
-    return {
-        "counts": {k: list(v) for k, v in core._counts.items()},
-        "carry": list(core._carry),
-        "frames_seen": core.frames_seen,
-        "lr": [
-            [[(g["lr"], g.get("initial_lr")) for g in opt.param_groups] for opt in opts]
-            for opts in core.optimizers
-        ],
-        "averages": [avg.state_dict() for avg in core.averages],
-        "pending": _clone_pending(core.builder._pending),
-    }
-
-
-def _load_core_state(core: DDPGCore, state: dict[str, Any]) -> None:
-    core._counts = {k: list(v) for k, v in state["counts"].items()}
-    core._carry = list(state["carry"])
-    core.frames_seen = state["frames_seen"]
-    for opts, saved_opts in zip(core.optimizers, state["lr"], strict=True):
-        for opt, groups in zip(opts, saved_opts, strict=True):
-            for group, (lr, initial) in zip(opt.param_groups, groups, strict=True):
-                group["lr"] = lr
-                if initial is not None:
-                    group["initial_lr"] = initial
-    for avg, saved in zip(core.averages, state["averages"], strict=True):
-        avg.load_state_dict(saved)
-    core.builder._pending = _clone_pending(state["pending"])
-    core.apply_noise_schedule()  # the noise of the next batch, from frames_seen
-
-
 def _key(key: Any) -> tuple[Any, ...]:
     return key if isinstance(key, tuple) else (key,)
 
@@ -609,18 +557,18 @@ class PerLearnerEngine(LockstepEngine):
         """Every learner's parameters (targets and buffers too), Adam states, and the
         transition builders' open turns."""
         return {
-            "params": _values(self.master),
+            "params": module_values(self.master),
             "row_adam": [adam.state_dict() for adam in self._adam],
-            "pending": [_clone_pending(b._pending) for _, b in self._builders],
+            "pending": [clone_pending(b._pending) for _, b in self._builders],
         }
 
     def load_learner_state(self, state: dict[str, Any]) -> None:
         """Load :meth:`learner_state`'s ``state`` in place (the learners' modules view it)."""
-        _load_values(self.master, state["params"])
+        load_module_values(self.master, state["params"])
         for adam, saved in zip(self._adam, state["row_adam"], strict=True):
             adam.load_state_dict(saved)
         for (_, builder), pending in zip(self._builders, state["pending"], strict=True):
-            builder._pending = _clone_pending(pending)
+            builder._pending = clone_pending(pending)
 
     def learn(self, batch: TensorDictBase) -> None:
         """Store every running seed's transitions (one builder over the env copies, each
