@@ -263,6 +263,17 @@ def test_bench_refuses_an_unfinished_or_unequal_tuned_comparison(tmp_path, capsy
     assert "6 to do" in capsys.readouterr().out
     assert main([*args, "--allow-unfinished-tuning"]) == 0
     assert "12 to do" in capsys.readouterr().out
+    # the runs of a finished study may start while another algorithm's study goes on, but
+    # only when the budgets are equal: here iddpg's differs, so MR-v0 stays refused
+    assert main([*args, "--envs", "MR-v0", "--algos", "ddpg"]) == 2
+    err = capsys.readouterr().err
+    assert "budgets differ" in err and "complete = false" not in err
+    write_tuned_preset(files["iddpg"], "iddpg", "MR-v0", {"noise": 0.1}, {}, prov(20, 20))
+    assert main([*args, "--envs", "MR-v0", "--algos", "ddpg", "iddpg"]) == 0
+    assert "4 to do" in capsys.readouterr().out
+    assert main([*args, "--envs", "MR-v0", "--algos", "ddpg", "smaddpg"]) == 2
+    err = capsys.readouterr().err
+    assert f"{files['smaddpg']}: envs.MR-v0.provenance.complete = false (7 of 20" in err
 
 
 def test_every_leaderboard_format_carries_the_protocol_block():

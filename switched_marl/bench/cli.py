@@ -343,7 +343,12 @@ def _run_bench(args: argparse.Namespace) -> int:
     except (SuiteError, ImportError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    problems = tuning_problems(suite, sorted({s.env_id for s in specs}), list(suite.algorithms))
+    problems = tuning_problems(
+        suite,
+        sorted({s.env_id for s in specs}),
+        list(suite.algorithms),
+        running=sorted({s.algo for s in specs}),
+    )
     if problems and not args.allow_unfinished_tuning:
         for line in problems:
             print(f"error: {line}", file=sys.stderr)

@@ -92,12 +92,20 @@ def _provenance_line(algo: str, env_id: str, track: str, prov: dict[str, Any]) -
     )
 
 
-def tuning_problems(suite: Any, envs: Sequence[str], algos: Sequence[str]) -> list[str]:
+def tuning_problems(
+    suite: Any, envs: Sequence[str], algos: Sequence[str], running: Sequence[str] | None = None
+) -> list[str]:
     """Why ``envs`` x ``algos`` of ``suite`` (loaded) are not a fair tuned-track comparison
     yet, one line each naming the preset file, the field and its value: a tuned preset whose
     study is unfinished (``complete = false``) or whose env no study has tuned, and an env on
-    which the algorithms' tuning budgets differ. Empty for other tracks, or when fair."""
+    which the algorithms' tuning budgets differ. Empty for other tracks, or when fair.
+
+    ``running``: the algorithms whose runs are asked for (default: all of ``algos``). Only
+    their presets must be final; the budgets are compared over all of ``algos``, so a
+    finished study's runs can start while another algorithm's equal-budget study goes on.
+    """
     problems: list[str] = []
+    running = list(algos) if running is None else list(running)
     for env_id in envs:
         budgets: dict[str, str] = {}
         for algo in algos:
@@ -107,9 +115,10 @@ def tuning_problems(suite: Any, envs: Sequence[str], algos: Sequence[str]) -> li
                 continue
             prov = provs.get(env_id)
             if not prov:
-                problems.append(f"{path}: no envs.{env_id}.provenance: no study has tuned it")
+                if algo in running:
+                    problems.append(f"{path}: no envs.{env_id}.provenance: no study has tuned it")
                 continue
-            if not prov.get("complete", True):
+            if algo in running and not prov.get("complete", True):
                 b = prov.get("budget", {})
                 problems.append(
                     f"{path}: envs.{env_id}.provenance.complete = false ({prov.get('trials_run')}"
