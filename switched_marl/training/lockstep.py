@@ -19,8 +19,8 @@ What is shared, and what is kept per row:
   each with its own learning rates (:class:`~switched_marl.training.rowwise.RowAdam`
   where rows differ), and soft targets with each row's ``tau``. Per-region learners
   (SMADDPG, IDDPG) update in rounds of at most one learner per row
-  (:class:`~switched_marl.training.per_learner.PerLearnerEngine`); a single learner per row updates every row at once
-  (:class:`StackedEngine`).
+  (:class:`~switched_marl.training.per_learner.PerLearnerEngine`); a single learner per
+  row updates every row at once (:class:`StackedEngine`).
 
 Same results: acting, storing and sampling are bitwise the plain engine's; batched matrix
 products and fused Adam round differently (~1e-7 relative in float32), so each row equals
