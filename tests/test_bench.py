@@ -221,6 +221,34 @@ def test_store_schema_transactions_uniqueness(tmp_path: Path) -> None:
         ResultsStore(path)
 
 
+def test_git_commit_is_dirty_for_changed_code_not_for_a_store_being_filled(
+    tmp_path: Path,
+) -> None:
+    from switched_marl.bench.runner import _git_commit
+
+    def git(*args: str) -> str:
+        return subprocess.run(
+            ["git", "-C", str(tmp_path), *args], capture_output=True, text=True, check=True
+        ).stdout.strip()
+
+    git("init", "-q")
+    (tmp_path / "code.py").write_text("x = 1\n")
+    results = tmp_path / "benchmarks" / "results" / "tuned"
+    results.mkdir(parents=True)
+    (results / "bench.sqlite").write_bytes(b"v1")
+    (tmp_path / "tuning.sqlite").write_bytes(b"v1")
+    git("add", ".")
+    git("-c", "user.name=t", "-c", "user.email=t@t", "commit", "-q", "-m", "c")
+    head = git("rev-parse", "HEAD")
+    assert _git_commit(tmp_path) == head
+    (results / "bench.sqlite").write_bytes(b"v2")  # runs being stored
+    (tmp_path / "tuning.sqlite").write_bytes(b"v2")
+    (tmp_path / "new.py").write_text("untracked\n")
+    assert _git_commit(tmp_path) == head
+    (tmp_path / "code.py").write_text("x = 2\n")
+    assert _git_commit(tmp_path) == f"{head}-dirty"
+
+
 # -- runner -------------------------------------------------------------------------------
 def test_runner_records_failures_and_resumes(tmp_path: Path) -> None:
     body = (
@@ -455,6 +483,14 @@ def test_compare_puts_each_boards_own_leaderboard_side_by_side(
     assert "WARNING: the boards' runs came from 2 CPU models (cpu A; cpu B)" in (
         render_comparison(two, "md")
     )
+
+
+def test_leaderboard_header_keeps_a_commits_dirty_mark() -> None:
+    from switched_marl.bench.leaderboard import Leaderboard
+
+    board = Leaderboard("s", ["0.1.0"], ["a" * 40 + "-dirty", "b" * 40], [], [])
+    for fmt in ("md", "table"):
+        assert "git aaaaaaaaaaaa-dirty, bbbbbbbbbbbb" in render(board, fmt)
 
 
 def test_leaderboard_is_reproducible_from_its_store(filled_store: tuple[Path, dict]) -> None:

@@ -93,10 +93,18 @@ def _agg_cells(board: Leaderboard) -> list[list[str]]:
     ]
 
 
+def _short_commit(commit: str) -> str:
+    """A commit shortened to 12 hex digits, keeping its ``-dirty`` mark."""
+    sha, dirty, _ = commit.partition("-dirty")
+    return sha[:12] + dirty
+
+
 def _header(board: Leaderboard) -> list[str]:
     lines = [
         f"switched-marl {', '.join(board.package_versions) or '?'}"
-        + (f", git {', '.join(c[:12] for c in board.git_commits)}" if board.git_commits else ""),
+        + (
+            f", git {', '.join(map(_short_commit, board.git_commits))}" if board.git_commits else ""
+        ),
         "env cards: "
         + ", ".join(
             f"{s.env_id} v{'/'.join(map(str, s.env_versions)) or '?'} "

@@ -99,8 +99,14 @@ class SuiteReport:
         return self.ok + self.failed
 
 
-def _git_commit() -> str | None:
-    root = Path(__file__).resolve().parents[2]
+# Tracked data that runs themselves write: a store being filled must not mark its runs dirty.
+_DATA_PATHSPEC = (":(exclude)benchmarks/results", ":(exclude,glob)**/*.sqlite")
+
+
+def _git_commit(root: Path | None = None) -> str | None:
+    """HEAD of the checkout the package runs from, ``-dirty`` when a tracked file other than
+    the stored results (``benchmarks/results/``, ``*.sqlite``) differs from it."""
+    root = root or Path(__file__).resolve().parents[2]
     if not (root / ".git").exists():
         return None
     try:
@@ -112,19 +118,20 @@ def _git_commit() -> str | None:
             check=True,
         ).stdout.strip()
         dirty = subprocess.run(
-            ["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
+            ["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no",
+             "--", ".", *_DATA_PATHSPEC],
             capture_output=True,
             text=True,
             timeout=10,
             check=True,
-        ).stdout.strip()
+        ).stdout.strip()  # fmt: skip
     except (OSError, subprocess.SubprocessError):
         return None
     return f"{sha}-dirty" if dirty else sha
 
 
 def provenance() -> RunProvenance:
-    """Package version, git commit (``-dirty`` when tracked files changed) and machine."""
+    """Package version, git commit (``-dirty`` when tracked code or config changed) and machine."""
     from switched_marl import __version__
 
     return RunProvenance(__version__, _git_commit(), machine_summary())
