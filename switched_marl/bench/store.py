@@ -23,14 +23,26 @@ from __future__ import annotations
 
 import json
 import math
+import random
 import sqlite3
 import time
+import urllib.parse
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from switched_marl.bench.spec import RunOutcome, RunSpec, canonical_json
+from switched_marl.bench.store_file import (
+    REPLACED,
+    file_identity,
+    header_mismatch,
+    held_elsewhere,
+    move_wal_aside,
+    register_open,
+    unregister_open,
+    wal_mismatch,
+)
 
 __all__ = [
     "MIGRATIONS",
@@ -139,33 +151,60 @@ class ResultsStore:
     runner's parent); any number may read.
     """
 
-    def __init__(self, path: str | Path, *, check: bool = True) -> None:
+    def __init__(self, path: str | Path, *, check: bool = True, readonly: bool = False) -> None:
         self.path = Path(path)
+        self.readonly = readonly
+        #: the random identity in the file's header (``application_id``; 0: none yet)
+        self.identity = 0
+        self._stale = False
         if self.path.is_dir():
             raise StoreError(f"{self.path}: is a folder, not a results store file")
+        if readonly and not self.path.is_file():
+            raise StoreError(f"{self.path}: no results store there")
         try:
             self.path.parent.mkdir(parents=True, exist_ok=True)
         except OSError as exc:
             raise StoreError(f"{self.path}: cannot create its folder ({_why(exc)})") from exc
+        self._guard_wal()
         try:
-            # isolation_level=None: transactions are explicit (BEGIN IMMEDIATE ... COMMIT).
-            self._conn = sqlite3.connect(self.path, timeout=60.0, isolation_level=None)
+            # isolation_level=None: transactions are explicit (BEGIN IMMEDIATE ... COMMIT);
+            # read-only: mode=ro, so a foreign file is never switched to WAL mode
+            target = f"file:{urllib.parse.quote(str(self.path))}?mode=ro" if readonly else None
+            self._conn = sqlite3.connect(
+                target or self.path, timeout=60.0, isolation_level=None, uri=readonly
+            )
         except sqlite3.Error as exc:
             raise StoreError(f"{self.path}: cannot open the results store ({exc})") from exc
+        register_open(self.path)
         self._identity = file_identity(self.path)
         try:
             self._conn.execute("PRAGMA foreign_keys = ON")
-            self._conn.execute("PRAGMA journal_mode = WAL")
-            self._conn.execute("PRAGMA synchronous = NORMAL")
+            if not readonly:
+                self._conn.execute("PRAGMA journal_mode = WAL")
+                self._conn.execute("PRAGMA synchronous = NORMAL")
             if check:
                 self.check_integrity()
             self._init_schema()
         except StoreError:
-            self._conn.close()
+            self._close_connection()
             raise
         except sqlite3.DatabaseError as exc:
-            self._conn.close()
+            self._close_connection()
             raise StoreError(f"{self.path}: not a usable SQLite results store ({exc})") from exc
+
+    def _guard_wal(self) -> None:
+        """Move a write-ahead log that belongs to another file aside before SQLite opens
+        the store and replays it (:mod:`~switched_marl.bench.store_file`)."""
+        why = wal_mismatch(self.path)
+        if why is None:
+            return
+        holder = held_elsewhere(self.path)
+        if holder is not None:
+            raise StoreError(
+                f"{self.path}: its write-ahead log {self.path.name}-wal belongs to another "
+                f"file ({why}) and is still open ({holder}); end that and rerun"
+            )
+        move_wal_aside(self.path, why)
 
     def check_integrity(self) -> None:
         """Raise :class:`StoreError` unless SQLite's ``PRAGMA quick_check`` passes."""
@@ -181,8 +220,60 @@ class ResultsStore:
 
     # -- lifecycle ------------------------------------------------------------------------
     def close(self) -> None:
-        """Close the connection."""
+        """Close the connection; if the file was replaced meanwhile, without letting SQLite
+        checkpoint this connection's log into the file now there."""
+        if not self.readonly and not self._stale and self.replaced_why() is not None:
+            self._stale = True
+        self._close_connection()
+
+    def _close_connection(self) -> None:
+        unregister_open(self.path)
+        if not self._stale:
+            self._conn.close()
+            return
+        # SQLite checkpoints the log into the file on the last close: a read-only
+        # connection of this process holding the file keeps it from doing so
+        blocker = None
+        try:
+            blocker = sqlite3.connect(f"file:{urllib.parse.quote(str(self.path))}?mode=ro", uri=True)
+            blocker.execute("SELECT count(*) FROM sqlite_master").fetchone()
+        except sqlite3.Error:
+            pass
         self._conn.close()
+        if blocker is not None:
+            blocker.close()
+        why = wal_mismatch(self.path)
+        if why is not None and held_elsewhere(self.path) is None:
+            move_wal_aside(self.path, why)
+
+    def replaced_why(self) -> str | None:
+        """Why the file at :attr:`path` is no longer the one this store opened (moved
+        over, removed, or another content copied in), or None."""
+        if file_identity(self.path) != self._identity:
+            return "another file is at its path, or none"
+        if not self.identity:
+            return None
+        try:
+            counter = int(self._conn.execute("PRAGMA user_version").fetchone()[0])
+        except sqlite3.Error:
+            return None
+        return header_mismatch(self.path, self.identity, counter)
+
+    def _on_replaced(self, why: str) -> str:
+        """Stop writing for good; keep the replaced file's runs if this connection can
+        still read them (a file moved over the store leaves the old one open here)."""
+        self._stale = True
+        if file_identity(self.path) == self._identity:
+            return why  # the content was overwritten in place: nothing left to read
+        stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
+        kept = self.path.with_name(f"{self.path.name}.replaced-{stamp}.sqlite")
+        try:
+            with sqlite3.connect(kept) as dst:
+                self._conn.backup(dst)
+            dst.close()
+        except (sqlite3.Error, OSError) as exc:
+            return f"{why}; its runs could not be kept ({exc})"
+        return f"{why}; the runs of the file that was there are kept in {kept.name}"
 
     def __enter__(self) -> ResultsStore:
         return self
@@ -191,9 +282,22 @@ class ResultsStore:
         self.close()
 
     def _transaction(self) -> _Transaction:
-        return _Transaction(self._conn, self.path, self._identity)
+        if self.readonly:
+            raise StoreError(f"{self.path}: opened read-only, not written")
+        return _Transaction(self)
 
     def _init_schema(self) -> None:
+        if self.readonly:
+            self.identity = int(self._conn.execute("PRAGMA application_id").fetchone()[0])
+            self._check_version(self._conn)
+            return
+        self.identity = int(self._conn.execute("PRAGMA application_id").fetchone()[0])
+        if not self.identity:  # a new store, or one from before identities
+            with self._transaction() as conn:
+                self.identity = random.SystemRandom().randint(1, 2**31 - 1)
+                conn.execute(f"PRAGMA application_id = {self.identity}")
+            # into the file's header now, so a file without the identity is never this one
+            self._conn.execute("PRAGMA wal_checkpoint(PASSIVE)")
         with self._transaction() as conn:
             has_meta = conn.execute(
                 "SELECT 1 FROM sqlite_master WHERE type='table' AND name='meta'"
@@ -205,21 +309,35 @@ class ResultsStore:
                     (str(SCHEMA_VERSION), _package_version()),
                 )
                 return
-            row = conn.execute("SELECT value FROM meta WHERE key='schema_version'").fetchone()
-            if row is None:
-                raise StoreError(f"{self.path}: 'meta' table has no schema_version")
-            version = int(row[0])
-            if version > SCHEMA_VERSION:
-                raise StoreError(
-                    f"{self.path}: schema version {version} is newer than this package's "
-                    f"{SCHEMA_VERSION}; upgrade switched-marl to read it"
-                )
+            version = self._check_version(conn)
             while version < SCHEMA_VERSION:
                 if version not in MIGRATIONS:
                     raise StoreError(f"{self.path}: no migration from schema version {version}")
                 MIGRATIONS[version](conn.raw)
                 version += 1
                 conn.execute("UPDATE meta SET value=? WHERE key='schema_version'", (str(version),))
+
+    def _check_version(self, conn: Any) -> int:
+        """The file's schema version; :class:`StoreError` if it is missing, not an
+        integer, or newer than this package's."""
+        try:
+            row = conn.execute("SELECT value FROM meta WHERE key='schema_version'").fetchone()
+        except sqlite3.OperationalError as exc:
+            raise StoreError(f"{self.path}: not a results store ({exc})") from exc
+        if row is None:
+            raise StoreError(f"{self.path}: 'meta' table has no schema_version")
+        try:
+            version = int(row[0])
+        except (TypeError, ValueError):
+            raise StoreError(
+                f"{self.path}: field 'meta.schema_version' = {row[0]!r} is not an integer"
+            ) from None
+        if version > SCHEMA_VERSION:
+            raise StoreError(
+                f"{self.path}: schema version {version} is newer than this package's "
+                f"{SCHEMA_VERSION}; upgrade switched-marl to read it"
+            )
+        return version
 
     @property
     def schema_version(self) -> int:
@@ -504,30 +622,44 @@ class _TxConnection:
 
 class _Transaction:
     """``BEGIN IMMEDIATE`` ... ``COMMIT`` (``ROLLBACK`` on any exception); an SQLite error
-    becomes a :class:`StoreError` naming the file."""
+    becomes a :class:`StoreError` naming the file. Refused before anything is written if
+    the file was replaced (:meth:`ResultsStore.replaced_why`); each transaction bumps the
+    header's commit counter (:mod:`~switched_marl.bench.store_file`)."""
 
-    def __init__(
-        self, conn: sqlite3.Connection, path: Path, identity: tuple[int, int] | None
-    ) -> None:
-        self._conn, self._path, self._identity = conn, path, identity
+    def __init__(self, store: ResultsStore) -> None:
+        self._store = store
+        self._conn, self._path = store._conn, store.path
 
-    def _replaced(self) -> bool:
-        return self._identity is not None and file_identity(self._path) != self._identity
+    def _refuse(self, why: str) -> StoreError:
+        """The error for a file replaced under this connection (which stops writing)."""
+        detail = why if self._store._stale else self._store._on_replaced(why)
+        return StoreError(
+            f"{self._path}: cannot write the store ({REPLACED} ({detail}); rerun the command "
+            "to go on from the file now there)"
+        )
 
-    def _error(self, exc: BaseException | None) -> StoreError:
-        if exc is None or self._replaced():
-            why = f"{REPLACED}; rerun the command to go on from the file now there"
-        else:
-            why = _why(exc)
-        return StoreError(f"{self._path}: cannot write the store ({why})")
+    def _error(self, exc: BaseException) -> StoreError:
+        why = None if self._store._stale else self._store.replaced_why()
+        if why is not None:
+            return self._refuse(why)
+        return StoreError(f"{self._path}: cannot write the store ({_why(exc)})")
 
     def __enter__(self) -> _TxConnection:
+        store = self._store
         # in WAL mode SQLite would take the write, for the old file or the new: refuse first
-        if self._replaced():
-            raise self._error(None)
+        if store._stale or file_identity(self._path) != store._identity:
+            raise self._refuse("another file is at its path, or none")
         try:
             self._conn.execute("BEGIN IMMEDIATE")
+            counter = int(self._conn.execute("PRAGMA user_version").fetchone()[0])
+            why = header_mismatch(self._path, store.identity, counter) if store.identity else None
+            if why is not None:
+                self._conn.execute("ROLLBACK")
+                raise self._refuse(why)
+            self._conn.execute(f"PRAGMA user_version = {(counter + 1) % 2**31}")
         except sqlite3.Error as exc:
+            if self._conn.in_transaction:
+                self._conn.execute("ROLLBACK")
             raise self._error(exc) from exc
         return _TxConnection(self._conn)
 
@@ -542,25 +674,6 @@ class _Transaction:
         if isinstance(exc, sqlite3.Error):
             raise self._error(exc) from exc
         return False
-
-
-def file_identity(path: Path) -> tuple[int, int] | None:
-    """(device, inode) of ``path``, None when it is gone: a file replaced under an open
-    SQLite connection (a git checkout or stash of a tracked store) has a new inode; the
-    connection's later writes are refused as "readonly" (rollback journal) or go through
-    the old file's write-ahead log (WAL: into the unlinked file or onto the new one)."""
-    try:
-        st = path.stat()
-    except OSError:
-        return None
-    return st.st_dev, st.st_ino
-
-
-#: the reason given when the file was replaced or removed while it was open
-REPLACED = (
-    "the file was replaced or removed while it was open (a git checkout, stash or copy "
-    "over a tracked store does that), so writes through the open connection would be lost"
-)
 
 
 def _why(exc: BaseException) -> str:

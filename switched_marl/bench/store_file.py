@@ -1,0 +1,295 @@
+"""The results store file's identity, and its write-ahead log checked against it.
+
+A store replaced while a connection has it open (a ``git checkout`` moves a new file over
+it; ``cp OTHER store`` writes new content into the same inode) leaves that connection's
+write-ahead log (``<store>-wal``) beside a file it does not belong to. SQLite would replay
+it onto that file at the next open (its runs gone, the old ones back, ``integrity_check``
+ok), and an open connection would write through it. SQLite records nothing in the WAL that
+ties it to its database, so the store does:
+
+- the header's ``application_id`` holds a random identity, set when the store is created;
+- the header's ``user_version`` is a commit counter, bumped by every write transaction,
+  so each transaction's WAL frames carry page 1 with the counter (and the identity).
+
+:func:`wal_mismatch` reads the main file's header and the WAL's committed page-1 frames
+(salts and checksums as SQLite checks them) without SQLite: a WAL whose identity differs
+from the file's, or whose counters cannot follow the file's, belongs to another file.
+:func:`header_mismatch` is the cheaper check made inside every write transaction.
+"""
+
+from __future__ import annotations
+
+import os
+import struct
+import threading
+import time
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+
+__all__ = [
+    "REPLACED",
+    "StoreWarning",
+    "WalPage1",
+    "file_identity",
+    "header_mismatch",
+    "held_elsewhere",
+    "move_wal_aside",
+    "read_header",
+    "register_open",
+    "unregister_open",
+    "wal_mismatch",
+    "wal_page1_frames",
+]
+
+#: the reason given when the file was replaced or removed while it was open
+REPLACED = (
+    "the file was replaced or removed while it was open (a git checkout, stash or copy "
+    "over a tracked store does that), so writes through the open connection would be lost"
+)
+
+_WAL_MAGIC = (0x377F0682, 0x377F0683)
+_WAL_HEADER = 32
+_FRAME_HEADER = 24
+_USER_VERSION_AT, _APP_ID_AT = 60, 68
+
+
+class StoreWarning(UserWarning):
+    """Something was done to keep a store's runs (a stale write-ahead log moved aside)."""
+
+
+@dataclass(frozen=True)
+class WalPage1:
+    """Page 1 as a WAL frame holds it: the store identity and the commit counter."""
+
+    app_id: int
+    counter: int
+
+
+def file_identity(path: Path) -> tuple[int, int] | None:
+    """(device, inode) of ``path``, None when it is gone: a file moved over an open store
+    has a new inode."""
+    try:
+        st = path.stat()
+    except OSError:
+        return None
+    return st.st_dev, st.st_ino
+
+
+def read_header(path: Path) -> WalPage1 | None:
+    """The identity and commit counter in the main file's header, read without SQLite;
+    None when the file is missing or shorter than a header."""
+    try:
+        with open(path, "rb") as fh:
+            head = fh.read(100)
+    except OSError:
+        return None
+    if len(head) < 100 or not head.startswith(b"SQLite format 3\x00"):
+        return None
+    return _page1(head)
+
+
+def _page1(page: bytes) -> WalPage1:
+    (counter,) = struct.unpack_from(">I", page, _USER_VERSION_AT)
+    (app_id,) = struct.unpack_from(">I", page, _APP_ID_AT)
+    return WalPage1(app_id=_signed(app_id), counter=_signed(counter))
+
+
+def _signed(value: int) -> int:
+    """SQLite's PRAGMAs report these header fields as signed 32-bit integers."""
+    return value - (1 << 32) if value >= 1 << 31 else value
+
+
+def _checksum(data: bytes, big_endian: bool, s0: int, s1: int) -> tuple[int, int]:
+    """SQLite's WAL checksum of ``data`` (a multiple of 8 bytes) from ``(s0, s1)``."""
+    words = struct.unpack(f"{'>' if big_endian else '<'}{len(data) // 4}I", data)
+    mask = 0xFFFFFFFF
+    for i in range(0, len(words), 2):
+        s0 = (s0 + words[i] + s1) & mask
+        s1 = (s1 + words[i + 1] + s0) & mask
+    return s0, s1
+
+
+def wal_page1_frames(wal: Path, *, verify: bool = True) -> list[WalPage1] | None:
+    """Page 1 in each committed frame of the WAL at ``wal`` (in log order), as SQLite
+    would replay it: frames of the header's salts, checksums chained (``verify``), up to
+    the last commit frame. None when there is no usable WAL (missing, empty, not a WAL).
+
+    ``verify=False`` checks only the salts (no checksums): fast enough to run inside
+    every write transaction, where the lock is held and nothing is half written."""
+    try:
+        with open(wal, "rb") as fh:
+            data = fh.read() if verify else None
+            if data is None:
+                return _page1_frames_unverified(fh)
+    except OSError:
+        return None
+    if len(data) < _WAL_HEADER:
+        return None
+    magic, _version, page_size, _seq, salt1, salt2, c0, c1 = struct.unpack_from(">8I", data, 0)
+    if magic not in _WAL_MAGIC or page_size < 512 or page_size & (page_size - 1):
+        return None
+    big = magic & 1 == 1
+    s = _checksum(data[:24], big, 0, 0)
+    if s != (c0, c1):
+        return None
+    frames: list[WalPage1] = []
+    pending: list[WalPage1] = []
+    at = _WAL_HEADER
+    while at + _FRAME_HEADER + page_size <= len(data):
+        pgno, commit, fsalt1, fsalt2, f0, f1 = struct.unpack_from(">6I", data, at)
+        if (fsalt1, fsalt2) != (salt1, salt2) or pgno == 0:
+            break
+        page = data[at + _FRAME_HEADER : at + _FRAME_HEADER + page_size]
+        s = _checksum(data[at : at + 8], big, *s)
+        s = _checksum(page, big, *s)
+        if s != (f0, f1):
+            break
+        if pgno == 1:
+            pending.append(_page1(page))
+        if commit:
+            frames.extend(pending)
+            pending = []
+        at += _FRAME_HEADER + page_size
+    return frames
+
+
+def _page1_frames_unverified(fh: object) -> list[WalPage1] | None:
+    read, seek = fh.read, fh.seek  # type: ignore[attr-defined]
+    head = read(_WAL_HEADER)
+    if len(head) < _WAL_HEADER:
+        return None
+    magic, _v, page_size, _seq, salt1, salt2, _c0, _c1 = struct.unpack(">8I", head)
+    if magic not in _WAL_MAGIC or page_size < 512 or page_size & (page_size - 1):
+        return None
+    frames = []
+    at = _WAL_HEADER
+    while True:
+        seek(at)
+        frame = read(_FRAME_HEADER + 100)
+        if len(frame) < _FRAME_HEADER + 100:
+            break
+        pgno, _commit, fsalt1, fsalt2 = struct.unpack_from(">4I", frame, 0)
+        if (fsalt1, fsalt2) != (salt1, salt2) or pgno == 0:
+            break
+        if pgno == 1:
+            frames.append(_page1(frame[_FRAME_HEADER:]))
+        at += _FRAME_HEADER + page_size
+    return frames
+
+
+def _follows(main: WalPage1, frames: list[WalPage1]) -> bool:
+    """Whether a WAL holding ``frames`` can belong to a file whose header is ``main``: the
+    file holds the counter of a checkpointed frame, or the one before the first."""
+    counters = [f.counter for f in frames]
+    return min(counters) - 1 <= main.counter <= max(counters)
+
+
+def wal_mismatch(path: Path) -> str | None:
+    """Why the WAL beside the store file ``path`` belongs to another file, or None (no
+    WAL, one without page 1, or one that fits)."""
+    frames = wal_page1_frames(Path(f"{path}-wal"))
+    if not frames:
+        return None
+    main = read_header(path)
+    last = frames[-1]
+    if main is None:
+        return "the file has no SQLite header, but the log holds a database's first page"
+    if main.app_id != last.app_id and not (main.app_id == 0 and _follows(main, frames)):
+        return f"the log is of store {last.app_id}, the file is store {main.app_id}"
+    if not _follows(main, frames):
+        return (
+            f"the file's commit counter {main.counter} cannot precede the log's "
+            f"{frames[0].counter}..{last.counter} (an older copy was put there)"
+        )
+    return None
+
+
+def header_mismatch(path: Path, identity: int, counter: int) -> str | None:
+    """Inside a write transaction of the store ``identity`` whose latest committed counter
+    is ``counter``: why the file at ``path`` is no longer the one this connection opened
+    (another store's header, or an older copy of this store), or None."""
+    main = read_header(path)
+    if main is None:
+        return "the file has no SQLite header"
+    frames = wal_page1_frames(Path(f"{path}-wal"), verify=False) or []
+    low = min([f.counter for f in frames], default=counter + 1) - 1
+    in_range = low <= main.counter <= counter
+    # 0: the identity was given in a transaction not yet checkpointed into the file
+    if main.app_id != identity and not (main.app_id == 0 and in_range and frames):
+        return f"the file is now store {main.app_id}, not {identity}"
+    if not in_range:
+        return f"its commit counter {main.counter} is outside {low}..{counter}"
+    return None
+
+
+# -- who holds a WAL ------------------------------------------------------------------------
+_OPEN: dict[str, int] = {}
+_OPEN_LOCK = threading.Lock()
+
+
+def register_open(path: Path) -> None:
+    """Note that this process has a connection on ``path`` (closed: :func:`unregister_open`)."""
+    key = os.path.realpath(path)
+    with _OPEN_LOCK:
+        _OPEN[key] = _OPEN.get(key, 0) + 1
+
+
+def unregister_open(path: Path) -> None:
+    """The connection :func:`register_open` noted is closed."""
+    key = os.path.realpath(path)
+    with _OPEN_LOCK:
+        if _OPEN.get(key, 0) <= 1:
+            _OPEN.pop(key, None)
+        else:
+            _OPEN[key] -= 1
+
+
+def held_elsewhere(path: Path) -> str | None:
+    """Who else may be using the WAL of the store ``path``: this process (a connection
+    still open), another process (a POSIX lock on ``<store>-shm`` in ``/proc/locks``), or
+    "unknown" where the system cannot say; None when nobody."""
+    if os.path.realpath(path) in _OPEN:
+        return "a connection of this process"
+    shm = Path(f"{path}-shm")
+    try:
+        inode = shm.stat().st_ino
+    except OSError:
+        return None
+    try:
+        table = Path("/proc/locks").read_text()
+    except OSError:
+        return "unknown (this system has no /proc/locks to ask)"
+    me = os.getpid()
+    for line in table.splitlines():
+        fields = line.split()
+        if "->" in fields:  # a blocked request, shown under the lock it waits for
+            fields.remove("->")
+        if len(fields) < 6:
+            continue
+        pid, where = fields[4], fields[5].split(":")
+        if len(where) == 3 and where[2] == str(inode) and pid.isdigit() and int(pid) != me:
+            return f"process {pid}"
+    return None
+
+
+def move_wal_aside(path: Path, why: str) -> Path:
+    """Rename the WAL of ``path`` to ``<store>-wal.stale-<UTC time>`` (and drop its index,
+    ``-shm``), with a :class:`StoreWarning` naming both; returns the new name."""
+    wal = Path(f"{path}-wal")
+    stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
+    target = wal.with_name(f"{wal.name}.stale-{stamp}")
+    n = 1
+    while target.exists():
+        n += 1
+        target = wal.with_name(f"{wal.name}.stale-{stamp}-{n}")
+    os.replace(wal, target)
+    Path(f"{path}-shm").unlink(missing_ok=True)
+    warnings.warn(
+        StoreWarning(
+            f"{path}: its write-ahead log belongs to another file ({why}); moved aside to "
+            f"{target.name}, so it is not replayed onto this store"
+        ),
+        stacklevel=3,
+    )
+    return target
