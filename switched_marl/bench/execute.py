@@ -161,7 +161,9 @@ def _group_key(spec: RunSpec) -> tuple[Any, ...]:
     )
 
 
-def execute_runs(specs: list[RunSpec], checkpoints: Path | None = None) -> list[RunOutcome]:
+def execute_runs(
+    specs: list[RunSpec], checkpoints: Path | None = None, seal_key: str | None = None
+) -> list[RunOutcome]:
     """Train the seeds of ``specs`` (one env, algorithm and config) in lockstep, in one
     process (:func:`switched_marl.training.train_lockstep`); one outcome per
     spec, in order, as :func:`execute_run` maps a plain run. ``wall_time_s`` of each is
@@ -182,10 +184,15 @@ def execute_runs(specs: list[RunSpec], checkpoints: Path | None = None) -> list[
     for spec in specs:
         if _group_key(spec) != _group_key(first):
             raise ValueError(f"execute_runs: {spec.label} is not a seed of {first.label}'s group")
-    checkpoint = None
+    checkpoint, callbacks = None, None
     if checkpoints is not None:
         keys = canonical_json([list(map(str, spec.key)) for spec in specs])
         checkpoint = checkpoints / f"{hashlib.sha256(keys.encode()).hexdigest()[:16]}.pt"
+        if seal_key is not None:
+            from switched_marl.bench.seal import SealingCallbacks, admit
+
+            admit(checkpoint, keys, seal_key)
+            callbacks = SealingCallbacks(None, checkpoint, keys, seal_key)
     start = time.perf_counter()
     results = train_lockstep(
         first.env_id,
@@ -196,7 +203,12 @@ def execute_runs(specs: list[RunSpec], checkpoints: Path | None = None) -> list[
         train_overrides=_train_overrides(first),
         threads=1,
         checkpoint=checkpoint,
+        callbacks=callbacks,
     )
+    if callbacks is not None and not checkpoint.exists():
+        from switched_marl.bench.seal import seal_path
+
+        seal_path(checkpoint).unlink(missing_ok=True)
     # the group's wall time, with the part before a checkpoint it resumed from
     wall = max(float(r.summary.get("wall_time_s", 0.0)) for r in results)
     share = max(time.perf_counter() - start, wall) / len(specs)

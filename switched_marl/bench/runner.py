@@ -139,22 +139,28 @@ def provenance() -> RunProvenance:
 
 # -- the worker side ----------------------------------------------------------------------
 def run_task(
-    executor: Executor, specs: list[RunSpec], checkpoints: Path | None = None
+    executor: Executor,
+    specs: list[RunSpec],
+    checkpoints: Path | None = None,
+    seal_key: str | None = None,
 ) -> list[RunOutcome]:
     """A task in a worker: one run through ``executor``, or a lockstep group of seeds
-    (with its training checkpoint in the folder ``checkpoints``, if given)."""
+    (with its training checkpoint in the folder ``checkpoints``, if given, sealed with
+    the store's ``seal_key``: :mod:`~switched_marl.bench.seal`)."""
     if len(specs) == 1:
         return [run_one(executor, specs[0])]
-    return _run_group(specs, checkpoints)
+    return _run_group(specs, checkpoints, seal_key)
 
 
-def _run_group(specs: list[RunSpec], checkpoints: Path | None = None) -> list[RunOutcome]:
+def _run_group(
+    specs: list[RunSpec], checkpoints: Path | None = None, seal_key: str | None = None
+) -> list[RunOutcome]:
     """Train ``specs`` in lockstep; any exception fails every run of the group."""
     from switched_marl.bench.execute import execute_runs
 
     start = time.perf_counter()
     try:
-        outcomes = execute_runs(specs, checkpoints=checkpoints)
+        outcomes = execute_runs(specs, checkpoints=checkpoints, seal_key=seal_key)
         if len(outcomes) != len(specs) or not all(isinstance(o, RunOutcome) for o in outcomes):
             raise TypeError("execute_runs did not return one RunOutcome per spec")
     except Exception as exc:
@@ -423,6 +429,7 @@ def run_specs(
     pending, report = plan_runs(store, specs, retry_failed)
     if not pending:
         return report
+    seal_key = store.checkpoint_key()
     shown = Progress(progress, total=len(specs), skipped=report.skipped)
     record = Recorder(store, pending, report, shown, retry_failed=retry_failed)
     start = time.perf_counter()
@@ -438,7 +445,7 @@ def run_specs(
                     continue
                 task_id = next(ids)
                 tasks[task_id] = task
-                args = (executor, task, checkpoints)
+                args = (executor, task, checkpoints, seal_key)
                 pool.submit(task_id, run_task, args, task_timeout(task, timeout_s))
                 for spec in task:
                     shown.started(spec)

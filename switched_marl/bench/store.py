@@ -24,6 +24,7 @@ from __future__ import annotations
 import json
 import math
 import random
+import secrets
 import sqlite3
 import time
 import urllib.parse
@@ -235,7 +236,9 @@ class ResultsStore:
         # connection of this process holding the file keeps it from doing so
         blocker = None
         try:
-            blocker = sqlite3.connect(f"file:{urllib.parse.quote(str(self.path))}?mode=ro", uri=True)
+            blocker = sqlite3.connect(
+                f"file:{urllib.parse.quote(str(self.path))}?mode=ro", uri=True
+            )
             blocker.execute("SELECT count(*) FROM sqlite_master").fetchone()
         except sqlite3.Error:
             pass
@@ -338,6 +341,18 @@ class ResultsStore:
                 f"{SCHEMA_VERSION}; upgrade switched-marl to read it"
             )
         return version
+
+    def checkpoint_key(self) -> str | None:
+        """The secret that seals this store's training checkpoints
+        (:mod:`~switched_marl.bench.seal`), made on first use; None when read-only."""
+        row = self._conn.execute("SELECT value FROM meta WHERE key='checkpoint_key'").fetchone()
+        if row is not None or self.readonly:
+            return None if row is None else str(row[0])
+        key = secrets.token_hex(32)
+        with self._transaction() as conn:
+            conn.execute("INSERT OR IGNORE INTO meta VALUES ('checkpoint_key', ?)", (key,))
+            row = conn.execute("SELECT value FROM meta WHERE key='checkpoint_key'").fetchone()
+        return str(row[0])
 
     @property
     def schema_version(self) -> int:

@@ -91,8 +91,10 @@ def load_checkpoint(path: Path, digest: str) -> dict[str, Any] | None:
     if not path.is_file():
         return None
     try:
-        # our own file, with Python objects (curves, summaries): not weights only
-        state = torch.load(path, map_location="cpu", weights_only=False)
+        # weights only: a planted file cannot run code (tensordict allowlists its own
+        # reductions; TorchVersion is a str the saved state holds)
+        with torch.serialization.safe_globals([torch.torch_version.TorchVersion]):
+            state = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:  # torch raises several kinds for a damaged file
         raise CheckpointError(
             f"{path}: not a readable training checkpoint ({type(exc).__name__}: {exc}); "

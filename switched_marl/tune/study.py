@@ -240,6 +240,19 @@ def trial_checkpoint(storage: Path, study: str, overrides: Any, train: Any) -> P
     return storage.with_name(f"{storage.name}.checkpoints") / f"{digest}.pt"
 
 
+def _seal_key(rdb: Any, name: str) -> str:
+    """The study's secret sealing its trials' checkpoints (:mod:`switched_marl.bench.seal`),
+    kept as a system attribute (not in the user attributes a summary publishes)."""
+    from switched_marl.bench.seal import new_key
+
+    study_id = rdb.get_study_id_from_name(name)
+    key = rdb.get_study_system_attrs(study_id).get("checkpoint_key")
+    if not isinstance(key, str):
+        key = new_key()
+        rdb.set_study_system_attr(study_id, "checkpoint_key", key)
+    return key
+
+
 def check_storage(path: Path) -> None:
     """Raise ``ValueError`` naming ``path`` if it is not an Optuna storage, before Optuna
     opens it (Optuna creates its tables in any SQLite file, a bench store included)."""
@@ -370,6 +383,7 @@ def run_study(
         elif {k: stored.get(k) for k in attrs} != _jsonable(attrs):
             diff = sorted(k for k in attrs if stored.get(k) != _jsonable(attrs)[k])
             raise TuneError(f"{storage}: study {name!r} was created with other {', '.join(diff)}")
+        seal_key = _seal_key(rdb, name)
         n_stored = len(study.get_trials(deepcopy=False))
         study = optuna.load_study(
             study_name=name,
@@ -402,6 +416,7 @@ def run_study(
                 eval_every=eval_every,
                 callbacks=reporter.callbacks,
                 checkpoint=trial_checkpoint(Path(storage), name, overrides, train),
+                seal_key=seal_key,
             )[0]
             trial.set_user_attr("scores", [r.score for r in runs])
             trial.set_user_attr("J", [r.J for r in runs])

@@ -112,6 +112,7 @@ def train_trials(
     eval_every: int = 0,
     callbacks: Callbacks | None = None,
     checkpoint: Path | None = None,
+    seal_key: str | None = None,
 ) -> list[list[TrialRun]]:
     """Train every configuration of ``configs`` on every seed of ``seeds`` for ``episodes``
     episodes (from the config dataclass's defaults, no preset); one list of runs per
@@ -119,7 +120,8 @@ def train_trials(
     numbered config-major); once a configuration's run is pruned, its seeds not yet
     started are not trained (its list is shorter). ``checkpoint``: a file for the training
     state of the lockstep groups (``<stem>-<group>.pt`` beside it for the second group on),
-    which a killed trial resumes from (:mod:`~switched_marl.training.checkpoint`)."""
+    which a killed trial resumes from (:mod:`~switched_marl.training.checkpoint`); with
+    ``seal_key`` only if the study sealed it (:mod:`switched_marl.bench.seal`)."""
     from switched_marl.training import Row, supports_lockstep, train, train_rows
     from switched_marl.training.lockstep import ROW_FIELDS
 
@@ -141,9 +143,18 @@ def train_trials(
             ckpt = None
             if checkpoint is not None:
                 ckpt = checkpoint if g == 0 else checkpoint.with_stem(f"{checkpoint.stem}-{g}")
+                if seal_key is not None:
+                    from switched_marl.bench.seal import SealingCallbacks, admit
+
+                    admit(ckpt, ckpt.name, seal_key)
+                    hooks = SealingCallbacks(hooks, ckpt, ckpt.name, seal_key)
             results = train_rows(
                 env_id, algo, rows, overrides=shared, callbacks=hooks, checkpoint=ckpt, **kw
             )
+            if seal_key is not None and ckpt is not None and not ckpt.exists():
+                from switched_marl.bench.seal import seal_path
+
+                seal_path(ckpt).unlink(missing_ok=True)
             # the group's wall time, with the part before a checkpoint it resumed from
             wall = max(float(r.summary.get("wall_time_s", 0.0)) for r in results)
             share = max(time.perf_counter() - start, wall) / len(results)
