@@ -14,6 +14,7 @@ from __future__ import annotations
 import difflib
 import functools
 import os
+import re
 from pathlib import Path
 
 from switched_marl.systems import SwitchedSystem, load_card
@@ -53,6 +54,10 @@ def env_ids() -> list[str]:
     return sorted(ids, key=lambda i: (_sort_key(i)[0], len(i), i))
 
 
+#: what a catalogue id may hold: it becomes a file name (``envs/<id>.toml``, ``runs/<id>-...``)
+_ID = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,99}")
+
+
 def is_card_path(env: str | os.PathLike[str]) -> bool:
     """Whether ``env`` names a card file (a ``Path``, or a string ending in ``.toml``)."""
     return isinstance(env, os.PathLike) or (isinstance(env, str) and env.lower().endswith(".toml"))
@@ -73,6 +78,11 @@ def card_path(env_id: str | os.PathLike[str]) -> Path:
         if not path.is_file():
             raise KeyError(f"no card file {str(env_id)!r} (resolved to {path.resolve()})")
         return path.resolve()
+    if not isinstance(env_id, str) or not _ID.fullmatch(env_id) or ".." in env_id:
+        raise KeyError(
+            f"{env_id!r} is not an environment id (letters, digits, '-', '_' and '.', no "
+            "'..' or path separators; a card file outside the catalogue is a path ending in .toml)"
+        )
     path = data_dir("envs") / f"{env_id}.toml"
     if not path.is_file():
         close = difflib.get_close_matches(env_id, env_ids(), n=3)

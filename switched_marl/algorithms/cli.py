@@ -32,6 +32,9 @@ def add_train_parser(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument(
         "--algo", default="smaddpg", help="smaddpg, ddpg, iddpg, a plug-in name, or module:Class"
     )
+    from switched_marl.algorithms.registry import add_plugin_argument
+
+    add_plugin_argument(p)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--episodes", type=int, default=None, help="training episodes (preset: 1000)")
     p.add_argument("--eval-every", type=int, default=None, help="evaluate every N episodes")
@@ -70,9 +73,12 @@ def run_train(args: argparse.Namespace) -> int:
 
     from switched_marl.algorithms.base import TrainConfig
     from switched_marl.algorithms.presets import PresetError
+    from switched_marl.algorithms.registry import allow_plugins
     from switched_marl.training.api import train
 
     try:
+        # --algo module:Class on the command line is the user's choice of module
+        allow_plugins([*args.plugins, *([args.algo] if ":" in args.algo else [])])
         overrides = dict(_assignment(a) for a in args.overrides)
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)

@@ -7,6 +7,12 @@ A third-party package registers an algorithm with, in its ``pyproject.toml``::
     td3 = "td3_plugin:TD3"
 
 and is then available as ``switched-marl train --algo td3`` with no edit to this library.
+
+A ``module:Class`` name imports ``module``, so it is loaded only when the user chose it:
+named on the command line (``--plugin module:Class``, or ``train --algo module:Class``,
+which call :func:`allow_plugins`), the value of an installed entry point, or a class whose
+module is already imported. A suite, store or preset file that names ``module:Class``
+otherwise gets an error naming the flag: a data file never imports a module.
 """
 
 from __future__ import annotations
@@ -14,6 +20,9 @@ from __future__ import annotations
 import dataclasses
 import difflib
 import importlib
+import os
+import re
+import sys
 from importlib.metadata import entry_points
 from typing import Any
 
@@ -21,8 +30,11 @@ from switched_marl.algorithms.base import Algorithm, AlgorithmConfig
 
 __all__ = [
     "ENTRY_POINT_GROUP",
+    "PLUGINS_VARIABLE",
+    "add_plugin_argument",
     "algorithm_names",
     "algorithm_package",
+    "allow_plugins",
     "get_algorithm",
     "get_config_class",
 ]
@@ -41,6 +53,50 @@ _BUILTIN_CONFIGS = {
     "smaddpg": "switched_marl.algorithms.ddpg.config:SMADDPGConfig",
     "iddpg": "switched_marl.algorithms.ddpg.config:IDDPGConfig",
 }
+
+
+#: the ``module:Class`` plug-ins the command line allowed (inherited by worker processes)
+PLUGINS_VARIABLE = "SWITCHED_MARL_PLUGINS"
+_TARGET = re.compile(r"[A-Za-z_]\w*(\.[A-Za-z_]\w*)*:[A-Za-z_]\w*(\.[A-Za-z_]\w*)*")
+
+
+def allow_plugins(targets: list[str] | tuple[str, ...]) -> None:
+    """Let the ``module:Class`` plug-ins ``targets`` (given on the command line) be imported,
+    here and in the worker processes this one starts. Raises ``ValueError`` for a target
+    that is not ``module:Class``."""
+    allowed = _allowed()
+    for target in targets:
+        if not _TARGET.fullmatch(target):
+            raise ValueError(f"--plugin {target!r}: expected MODULE:CLASS (a dotted path)")
+        allowed.add(target)
+    os.environ[PLUGINS_VARIABLE] = ",".join(sorted(allowed))
+
+
+def add_plugin_argument(parser: Any) -> None:
+    """The ``--plugin MODULE:CLASS`` option (repeatable) of a command that loads algorithms."""
+    parser.add_argument(
+        "--plugin",
+        dest="plugins",
+        action="append",
+        default=[],
+        metavar="MODULE:CLASS",
+        help="allow this module:Class algorithm (imports MODULE); repeatable. Suites name "
+        "algorithms, they never import modules themselves",
+    )
+
+
+def _allowed() -> set[str]:
+    return {t for t in os.environ.get(PLUGINS_VARIABLE, "").split(",") if t}
+
+
+def _may_import(target: str) -> bool:
+    """Whether loading ``target`` runs only code the user chose (module:Class docs above)."""
+    module = target.partition(":")[0]
+    return (
+        target in _allowed()
+        or module in sys.modules
+        or any(ep.value.replace(" ", "") == target for ep in _entry_points().values())
+    )
 
 
 def _entry_points() -> dict[str, Any]:
@@ -104,6 +160,12 @@ def get_algorithm(name: str) -> type[Algorithm]:
     Raises ``KeyError`` with the known names (and close matches) when nothing matches.
     """
     if ":" in name:
+        if not _may_import(name):
+            raise KeyError(
+                f"{name!r} names a module to import: give it on the command line "
+                f"(--plugin {name}) or install it as an entry point; a suite or store "
+                "names algorithms, it does not import modules"
+            )
         return _check(_load_target(name), name)
     key = name.lower()
     if key in _BUILTINS:

@@ -117,6 +117,9 @@ def add_bench_parsers(subparsers: Any) -> None:
         "floating-point tolerance); N: at most N seeds per group (smaller groups store "
         "their results sooner); off: one process per run. Local backend only",
     )
+    from switched_marl.algorithms.registry import add_plugin_argument
+
+    add_plugin_argument(b)
     b.add_argument(
         "--executor",
         default=None,
@@ -299,11 +302,24 @@ def _ray_options(args: argparse.Namespace) -> Any:
 
 
 def _open_store(path: Path, must_exist: bool) -> Any:
+    """The store at ``path``: an existing one read-only (``must_exist``: the reading
+    commands, which never switch a foreign file to WAL mode), else opened for writing."""
     from switched_marl.bench.store import ResultsStore, StoreError
 
     if must_exist and not path.is_file():
         raise StoreError(f"{path}: no results store there (run `switched-marl bench` first)")
-    return ResultsStore(path)
+    return ResultsStore(path, readonly=must_exist)
+
+
+def _print_todo(name: str, specs: list[Any], done: set[Any], store: Path, listed: bool) -> None:
+    todo = [s for s in specs if s.key not in done]
+    print(
+        f"suite {name}: {len(specs)} runs, {len(specs) - len(todo)} already in "
+        f"{store}, {len(todo)} to do"
+    )
+    if listed:
+        for s in todo:
+            print(f"  {s.label} ({s.episodes} episodes, eval every {s.eval_every})")
 
 
 def _emit(text: str, output: Path | None) -> None:
@@ -320,12 +336,18 @@ def _plots_dir(store: Path, suite: str | None, given: Path | None) -> Path:
 
 
 def _run_bench(args: argparse.Namespace) -> int:
+    from switched_marl.algorithms.registry import allow_plugins
     from switched_marl.bench.leaderboard import build_leaderboard
     from switched_marl.bench.protocol import tuning_problems
     from switched_marl.bench.render import render
     from switched_marl.bench.runner import run_specs
     from switched_marl.bench.suite import SuiteError, load_suite
 
+    try:
+        allow_plugins(args.plugins)
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
     backend, executor = _backend_and_executor(args)
     options = None
     if backend == "ray":
@@ -359,17 +381,16 @@ def _run_bench(args: argparse.Namespace) -> int:
         )
         return 2
     timeout_s = args.timeout if args.timeout is not None else suite.timeout_s
+    if args.dry_run:  # reads the store if there is one; creates and writes nothing
+        done = set()
+        if Path(args.store).is_file():
+            with _open_store(args.store, must_exist=True) as store:
+                done = store.finished_keys(include_failed=not args.retry_failed)
+        _print_todo(suite.name, specs, done, args.store, listed=True)
+        return 0
     with _open_store(args.store, must_exist=False) as store:
         done = store.finished_keys(include_failed=not args.retry_failed)
-        todo = [s for s in specs if s.key not in done]
-        print(
-            f"suite {suite.name}: {len(specs)} runs, {len(specs) - len(todo)} already in "
-            f"{args.store}, {len(todo)} to do"
-        )
-        if args.dry_run:
-            for s in todo:
-                print(f"  {s.label} ({s.episodes} episodes, eval every {s.eval_every})")
-            return 0
+        _print_todo(suite.name, specs, done, args.store, listed=False)
         if options is not None:
             from switched_marl.bench.ray_backend import run_specs_ray
 

@@ -72,9 +72,15 @@ def run_tune(args: argparse.Namespace) -> int:
         raise SystemExit(_INSTALL)
     if args.command == "tune-summary":
         return _run_summary(args)
+    from switched_marl.algorithms.registry import allow_plugins
     from switched_marl.catalogue import data_dir
     from switched_marl.tune.study import Budget, TuneError, run_study
 
+    if ":" in args.algo:  # --algo module:Class on the command line: the user's choice
+        try:
+            allow_plugins([args.algo])
+        except ValueError as exc:
+            raise SystemExit(f"switched-marl tune: {exc}") from None
     preset_out = args.preset_out
     if preset_out == "auto":
         preset_out = data_dir("algorithms") / "tuned" / f"{args.algo.lower()}.toml"
