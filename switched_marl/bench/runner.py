@@ -354,8 +354,12 @@ def checkpoint_dir(store: Path) -> Path:
 
 def default_timeout(spec: RunSpec) -> float:
     """The wall-clock limit of a run when none is given: :data:`TIMEOUT_BASE_S` plus
-    :data:`TIMEOUT_S_PER_STEP` per env step of its budget (episodes x the env's horizon)."""
-    return TIMEOUT_BASE_S + TIMEOUT_S_PER_STEP * spec.episodes * _horizon(spec.env_id)
+    :data:`TIMEOUT_S_PER_STEP` per env step of its budget (episodes x the env's horizon),
+    at most ``MAX_TIMEOUT_S`` (:mod:`switched_marl.limits`)."""
+    from switched_marl.limits import limit
+
+    by_budget = TIMEOUT_BASE_S + TIMEOUT_S_PER_STEP * spec.episodes * _horizon(spec.env_id)
+    return min(by_budget, float(limit("MAX_TIMEOUT_S")))
 
 
 def task_timeout(task: list[RunSpec], timeout_s: float | None) -> float | None:

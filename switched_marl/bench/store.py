@@ -36,14 +36,21 @@ from typing import Any
 from switched_marl.bench.spec import RunOutcome, RunSpec, canonical_json
 from switched_marl.bench.store_file import (
     REPLACED,
+    DuplicateRunError,
+    StoreError,
+    _Transaction,
+    _why,
+    close_stale,
     file_identity,
     header_mismatch,
     held_elsewhere,
+    keep_replaced,
     move_wal_aside,
     register_open,
     unregister_open,
     wal_mismatch,
 )
+from switched_marl.bench.store_rows import _insert_record, delete_superseded
 
 __all__ = [
     "MIGRATIONS",
@@ -98,14 +105,6 @@ CREATE INDEX IF NOT EXISTS runs_by_suite ON runs (suite, env_id, algo);
 # MIGRATIONS[v] upgrades a store from schema version v to v + 1 (inside one transaction).
 # Add an entry and bump SCHEMA_VERSION whenever the schema changes; never edit old entries.
 MIGRATIONS: dict[int, Callable[[sqlite3.Connection], None]] = {}
-
-
-class StoreError(RuntimeError):
-    """The store file cannot be used (newer schema, not a store, ...)."""
-
-
-class DuplicateRunError(StoreError):
-    """A finished (ok) run with the same key is already in the store."""
 
 
 @dataclass(frozen=True)
@@ -229,25 +228,10 @@ class ResultsStore:
 
     def _close_connection(self) -> None:
         unregister_open(self.path)
-        if not self._stale:
+        if self._stale:
+            close_stale(self._conn, self.path)
+        else:
             self._conn.close()
-            return
-        # SQLite checkpoints the log into the file on the last close: a read-only
-        # connection of this process holding the file keeps it from doing so
-        blocker = None
-        try:
-            blocker = sqlite3.connect(
-                f"file:{urllib.parse.quote(str(self.path))}?mode=ro", uri=True
-            )
-            blocker.execute("SELECT count(*) FROM sqlite_master").fetchone()
-        except sqlite3.Error:
-            pass
-        self._conn.close()
-        if blocker is not None:
-            blocker.close()
-        why = wal_mismatch(self.path)
-        if why is not None and held_elsewhere(self.path) is None:
-            move_wal_aside(self.path, why)
 
     def replaced_why(self) -> str | None:
         """Why the file at :attr:`path` is no longer the one this store opened (moved
@@ -268,15 +252,7 @@ class ResultsStore:
         self._stale = True
         if file_identity(self.path) == self._identity:
             return why  # the content was overwritten in place: nothing left to read
-        stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
-        kept = self.path.with_name(f"{self.path.name}.replaced-{stamp}.sqlite")
-        try:
-            with sqlite3.connect(kept) as dst:
-                self._conn.backup(dst)
-            dst.close()
-        except (sqlite3.Error, OSError) as exc:
-            return f"{why}; its runs could not be kept ({exc})"
-        return f"{why}; the runs of the file that was there are kept in {kept.name}"
+        return f"{why}; {keep_replaced(self._conn, self.path)}"
 
     def __enter__(self) -> ResultsStore:
         return self
@@ -551,152 +527,6 @@ class ResultsStore:
     def count(self) -> int:
         """Number of stored runs."""
         return int(self._conn.execute("SELECT COUNT(*) FROM runs").fetchone()[0])
-
-
-def delete_superseded(
-    conn: Any,
-    suite: str,
-    current_keys: set[tuple[str, str, str, int, str]],
-    write: bool = True,
-) -> list[tuple[str, str, str, int, str]]:
-    """:meth:`ResultsStore.drop_superseded` on an open connection (``sqlite3`` or the
-    store's, inside the caller's transaction); deletes the curves too, so it does not
-    rely on ``PRAGMA foreign_keys``."""
-    stored = conn.execute(
-        "SELECT id, suite, env_id, algo, seed, config_hash, status FROM runs WHERE suite = ?",
-        (suite,),
-    ).fetchall()
-    current = {
-        (env, algo, seed)
-        for _, su, env, algo, seed, h, status in stored
-        if (su, env, algo, seed, h) in current_keys and status == "ok"
-    }
-    dropped = []
-    for run_id, su, env, algo, seed, h, _ in stored:
-        if (su, env, algo, seed, h) not in current_keys and (env, algo, seed) in current:
-            if write:
-                conn.execute("DELETE FROM curves WHERE run_id = ?", (run_id,))
-                conn.execute("DELETE FROM runs WHERE id = ?", (run_id,))
-            dropped.append((su, env, algo, seed, h))
-    return dropped
-
-
-def _insert_record(conn: Any, rec: RunRecord) -> None:
-    """Insert ``rec`` (from another store) with its curve, keeping every stored field."""
-    cur = conn.execute(
-        "INSERT INTO runs (suite, env_id, algo, seed, config_hash, config_json, status, "
-        "reason, message, final_J, wall_time_s, episodes, agent_stats_json, extra_json, "
-        "package_version, env_version, env_card_hash, git_commit, machine_json, "
-        "finished_at) VALUES (?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?)",
-        (
-            rec.suite,
-            rec.env_id,
-            rec.algo,
-            rec.seed,
-            rec.config_hash,
-            canonical_json(rec.config),
-            rec.status,
-            rec.reason,
-            rec.message,
-            rec.final_J,
-            rec.wall_time_s,
-            rec.episodes,
-            canonical_json(rec.agent_stats),
-            canonical_json(rec.extra),
-            rec.package_version,
-            rec.env_version,
-            rec.env_card_hash,
-            rec.git_commit,
-            canonical_json(rec.machine),
-            rec.finished_at,
-        ),
-    )
-    conn.executemany(
-        "INSERT INTO curves (run_id, episode, J) VALUES (?, ?, ?)",
-        [(cur.lastrowid, int(ep), j) for ep, j in rec.curve],
-    )
-
-
-class _TxConnection:
-    """The connection as seen inside a transaction (``executescript`` would commit)."""
-
-    def __init__(self, conn: sqlite3.Connection) -> None:
-        self.raw = conn
-
-    def execute(self, sql: str, params: Any = ()) -> sqlite3.Cursor:
-        return self.raw.execute(sql, params)
-
-    def executemany(self, sql: str, rows: Any) -> sqlite3.Cursor:
-        return self.raw.executemany(sql, rows)
-
-    def executescript_in_tx(self, script: str) -> None:
-        for statement in script.split(";"):
-            if statement.strip():
-                self.raw.execute(statement)
-
-
-class _Transaction:
-    """``BEGIN IMMEDIATE`` ... ``COMMIT`` (``ROLLBACK`` on any exception); an SQLite error
-    becomes a :class:`StoreError` naming the file. Refused before anything is written if
-    the file was replaced (:meth:`ResultsStore.replaced_why`); each transaction bumps the
-    header's commit counter (:mod:`~switched_marl.bench.store_file`)."""
-
-    def __init__(self, store: ResultsStore) -> None:
-        self._store = store
-        self._conn, self._path = store._conn, store.path
-
-    def _refuse(self, why: str) -> StoreError:
-        """The error for a file replaced under this connection (which stops writing)."""
-        detail = why if self._store._stale else self._store._on_replaced(why)
-        return StoreError(
-            f"{self._path}: cannot write the store ({REPLACED} ({detail}); rerun the command "
-            "to go on from the file now there)"
-        )
-
-    def _error(self, exc: BaseException) -> StoreError:
-        why = None if self._store._stale else self._store.replaced_why()
-        if why is not None:
-            return self._refuse(why)
-        return StoreError(f"{self._path}: cannot write the store ({_why(exc)})")
-
-    def __enter__(self) -> _TxConnection:
-        store = self._store
-        # in WAL mode SQLite would take the write, for the old file or the new: refuse first
-        if store._stale or file_identity(self._path) != store._identity:
-            raise self._refuse("another file is at its path, or none")
-        try:
-            self._conn.execute("BEGIN IMMEDIATE")
-            counter = int(self._conn.execute("PRAGMA user_version").fetchone()[0])
-            why = header_mismatch(self._path, store.identity, counter) if store.identity else None
-            if why is not None:
-                self._conn.execute("ROLLBACK")
-                raise self._refuse(why)
-            self._conn.execute(f"PRAGMA user_version = {(counter + 1) % 2**31}")
-        except sqlite3.Error as exc:
-            if self._conn.in_transaction:
-                self._conn.execute("ROLLBACK")
-            raise self._error(exc) from exc
-        return _TxConnection(self._conn)
-
-    def __exit__(self, exc_type: object, exc: object, tb: object) -> bool:
-        try:
-            if exc_type is None:
-                self._conn.execute("COMMIT")
-                return False
-            self._conn.execute("ROLLBACK")
-        except sqlite3.Error as err:
-            raise self._error(err) from err
-        if isinstance(exc, sqlite3.Error):
-            raise self._error(exc) from exc
-        return False
-
-
-def _why(exc: BaseException) -> str:
-    """A short reason for an SQLite or OS error (read-only files are the common case)."""
-    text = str(exc) or type(exc).__name__
-    if isinstance(exc, PermissionError) or "readonly" in text or "read-only" in text:
-        return f"{text}; the file or its folder is read-only"
-    return text
 
 
 def _real(value: float | None) -> float | None:

@@ -20,20 +20,30 @@ from the file's, or whose counters cannot follow the file's, belongs to another 
 from __future__ import annotations
 
 import os
+import sqlite3
 import struct
 import threading
 import time
+import urllib.parse
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from switched_marl.bench.store import ResultsStore
 
 __all__ = [
     "REPLACED",
+    "DuplicateRunError",
+    "StoreError",
     "StoreWarning",
     "WalPage1",
+    "close_stale",
     "file_identity",
     "header_mismatch",
     "held_elsewhere",
+    "keep_replaced",
     "move_wal_aside",
     "read_header",
     "register_open",
@@ -52,6 +62,14 @@ _WAL_MAGIC = (0x377F0682, 0x377F0683)
 _WAL_HEADER = 32
 _FRAME_HEADER = 24
 _USER_VERSION_AT, _APP_ID_AT = 60, 68
+
+
+class StoreError(RuntimeError):
+    """The store file cannot be used (newer schema, not a store, ...)."""
+
+
+class DuplicateRunError(StoreError):
+    """A finished (ok) run with the same key is already in the store."""
 
 
 class StoreWarning(UserWarning):
@@ -293,3 +311,118 @@ def move_wal_aside(path: Path, why: str) -> Path:
         stacklevel=3,
     )
     return target
+
+
+def keep_replaced(conn: sqlite3.Connection, path: Path) -> str:
+    """Copy what ``conn`` still reads of a store moved away from ``path`` (the old file,
+    open here) to ``<store>.replaced-<UTC time>.sqlite``; says where, or why not."""
+    stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
+    kept = path.with_name(f"{path.name}.replaced-{stamp}.sqlite")
+    try:
+        with sqlite3.connect(kept) as dst:
+            conn.backup(dst)
+        dst.close()
+    except (sqlite3.Error, OSError) as exc:
+        return f"its runs could not be kept ({exc})"
+    return f"the runs of the file that was there are kept in {kept.name}"
+
+
+def close_stale(conn: sqlite3.Connection, path: Path) -> None:
+    """Close ``conn`` on a file replaced under it without SQLite checkpointing its log into
+    the file now at ``path``, then move that log aside (if nobody else holds it)."""
+    # SQLite checkpoints on the last close of a file: a read-only connection of this
+    # process holding it keeps that from happening (and never checkpoints itself)
+    blocker = None
+    try:
+        blocker = sqlite3.connect(f"file:{urllib.parse.quote(str(path))}?mode=ro", uri=True)
+        blocker.execute("SELECT count(*) FROM sqlite_master").fetchone()
+    except sqlite3.Error:
+        pass
+    conn.close()
+    if blocker is not None:
+        blocker.close()
+    why = wal_mismatch(path)
+    if why is not None and held_elsewhere(path) is None:
+        move_wal_aside(path, why)
+
+
+class _TxConnection:
+    """The connection as seen inside a transaction (``executescript`` would commit)."""
+
+    def __init__(self, conn: sqlite3.Connection) -> None:
+        self.raw = conn
+
+    def execute(self, sql: str, params: Any = ()) -> sqlite3.Cursor:
+        return self.raw.execute(sql, params)
+
+    def executemany(self, sql: str, rows: Any) -> sqlite3.Cursor:
+        return self.raw.executemany(sql, rows)
+
+    def executescript_in_tx(self, script: str) -> None:
+        for statement in script.split(";"):
+            if statement.strip():
+                self.raw.execute(statement)
+
+
+class _Transaction:
+    """``BEGIN IMMEDIATE`` ... ``COMMIT`` (``ROLLBACK`` on any exception); an SQLite error
+    becomes a :class:`StoreError` naming the file. Refused before anything is written if
+    the file was replaced (:meth:`ResultsStore.replaced_why`); each transaction bumps the
+    header's commit counter (:mod:`~switched_marl.bench.store_file`)."""
+
+    def __init__(self, store: ResultsStore) -> None:
+        self._store = store
+        self._conn, self._path = store._conn, store.path
+
+    def _refuse(self, why: str) -> StoreError:
+        """The error for a file replaced under this connection (which stops writing)."""
+        detail = why if self._store._stale else self._store._on_replaced(why)
+        return StoreError(
+            f"{self._path}: cannot write the store ({REPLACED} ({detail}); rerun the command "
+            "to go on from the file now there)"
+        )
+
+    def _error(self, exc: BaseException) -> StoreError:
+        why = None if self._store._stale else self._store.replaced_why()
+        if why is not None:
+            return self._refuse(why)
+        return StoreError(f"{self._path}: cannot write the store ({_why(exc)})")
+
+    def __enter__(self) -> _TxConnection:
+        store = self._store
+        # in WAL mode SQLite would take the write, for the old file or the new: refuse first
+        if store._stale or file_identity(self._path) != store._identity:
+            raise self._refuse("another file is at its path, or none")
+        try:
+            self._conn.execute("BEGIN IMMEDIATE")
+            counter = int(self._conn.execute("PRAGMA user_version").fetchone()[0])
+            why = header_mismatch(self._path, store.identity, counter) if store.identity else None
+            if why is not None:
+                self._conn.execute("ROLLBACK")
+                raise self._refuse(why)
+            self._conn.execute(f"PRAGMA user_version = {(counter + 1) % 2**31}")
+        except sqlite3.Error as exc:
+            if self._conn.in_transaction:
+                self._conn.execute("ROLLBACK")
+            raise self._error(exc) from exc
+        return _TxConnection(self._conn)
+
+    def __exit__(self, exc_type: object, exc: object, tb: object) -> bool:
+        try:
+            if exc_type is None:
+                self._conn.execute("COMMIT")
+                return False
+            self._conn.execute("ROLLBACK")
+        except sqlite3.Error as err:
+            raise self._error(err) from err
+        if isinstance(exc, sqlite3.Error):
+            raise self._error(exc) from exc
+        return False
+
+
+def _why(exc: BaseException) -> str:
+    """A short reason for an SQLite or OS error (read-only files are the common case)."""
+    text = str(exc) or type(exc).__name__
+    if isinstance(exc, PermissionError) or "readonly" in text or "read-only" in text:
+        return f"{text}; the file or its folder is read-only"
+    return text

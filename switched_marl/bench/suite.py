@@ -559,6 +559,9 @@ def load_suite(
     per_env = _tables(path, data.get("env", {}), "env", envs, "envs", _ENV_KEYS)
     if algorithms is None:
         _check_configs(path, envs, algos, per_algorithm, per_env)
+    from switched_marl.bench.budget import check_budgets
+
+    check_budgets(path, envs, algos, len(seeds), data, per_algorithm, per_env)
     return Suite(
         name=name,
         description=data["description"].strip(),
