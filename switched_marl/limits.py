@@ -7,7 +7,7 @@
 | seeds of a suite | 1000 | ``SWITCHED_MARL_MAX_SEEDS`` | suites |
 | runs of a suite (envs x algorithms x seeds) | 20 000 | ``SWITCHED_MARL_MAX_RUNS`` | suites |
 | episodes of a run | 1 000 000 | ``SWITCHED_MARL_MAX_EPISODES`` | suites, ``train`` |
-| env steps of a run (episodes x horizon) | 10^9 | ``SWITCHED_MARL_MAX_RUN_STEPS`` | suites, ``train`` |
+| env steps of a run (episodes x horizon) | 10^9 | ``SWITCHED_MARL_MAX_RUN_STEPS`` | suites |
 | env steps of a suite (all its runs) | 10^10 | ``SWITCHED_MARL_MAX_SUITE_STEPS`` | suites |
 | default timeout of a run, seconds | 604 800 (7 days) | ``SWITCHED_MARL_MAX_TIMEOUT_S`` | ``bench`` |
 

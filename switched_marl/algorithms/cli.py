@@ -83,6 +83,10 @@ def run_train(args: argparse.Namespace) -> int:
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    problem = _argument_problem(args)
+    if problem is not None:
+        print(f"error: {problem}", file=sys.stderr)
+        return 2
     train_fields = {f for f in TrainConfig.__dataclass_fields__}
     train_overrides = {k: overrides.pop(k) for k in list(overrides) if k in train_fields}
     if args.episodes is not None:
@@ -123,6 +127,21 @@ def run_train(args: argparse.Namespace) -> int:
         print(f"run stopped: {s['status']}: {s['message']}", file=sys.stderr)
         return 1
     return 0
+
+
+def _argument_problem(args: argparse.Namespace) -> str | None:
+    """What is wrong with ``--seed``, ``--episodes`` or ``--eval-every``, or None."""
+    from switched_marl.limits import hint, limit
+
+    if not 0 <= args.seed < 2**63:
+        return f"--seed {args.seed}: must be an integer in 0 .. 2**63 - 1"
+    if args.episodes is not None:
+        most = limit("MAX_EPISODES")
+        if not 1 <= args.episodes <= most:
+            return f"--episodes {args.episodes}: must be 1 .. {most} " + hint("MAX_EPISODES")
+    if args.eval_every is not None and args.eval_every < 0:
+        return f"--eval-every {args.eval_every}: must be >= 0 (0: only at the end)"
+    return None
 
 
 def _assignment(text: str) -> tuple[str, Any]:

@@ -21,6 +21,7 @@ parent, which is the only writer, so concurrent workers cannot corrupt it.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import random
@@ -39,6 +40,7 @@ from switched_marl.bench.store_file import (
     DuplicateRunError,
     StoreError,
     _Transaction,
+    _TxConnection,
     _why,
     close_stale,
     file_identity,
@@ -265,6 +267,10 @@ class ResultsStore:
             raise StoreError(f"{self.path}: opened read-only, not written")
         return _Transaction(self)
 
+    def _transaction_if(self, write: bool) -> Any:
+        """A write transaction, or (``write=False``, a listing) the connection as it is."""
+        return self._transaction() if write else contextlib.nullcontext(_TxConnection(self._conn))
+
     def _init_schema(self) -> None:
         if self.readonly:
             self.identity = int(self._conn.execute("PRAGMA application_id").fetchone()[0])
@@ -399,7 +405,7 @@ class ResultsStore:
         ``current_keys`` (e.g. ``{s.key for s in load_suite(suite).runs()}``) whose
         (env, algorithm, seed) has an ok run with a current key. Returns their keys;
         ``write=False`` only lists them. Runs without a current replacement stay."""
-        with self._transaction() as conn:
+        with self._transaction_if(write) as conn:
             return delete_superseded(conn, suite, current_keys, write=write)
 
     def merge_from(
@@ -416,7 +422,7 @@ class ResultsStore:
         per source run, action ``copy`` | ``replace`` | ``keep`` | ``skip`` (not in
         ``keys``); ``write=False`` only lists them."""
         actions: list[tuple[str, tuple[str, str, str, int, str]]] = []
-        with self._transaction() as conn:
+        with self._transaction_if(write) as conn:
             for rec in source.runs():
                 if rec.status != "ok":
                     continue

@@ -87,7 +87,7 @@ def run_store_command(args: argparse.Namespace) -> int:
         raise StoreError(f"{args.store}: no results store there")
     action = args.store_command
     if action == "accounting":
-        with ResultsStore(args.store) as store:
+        with ResultsStore(args.store, readonly=True) as store:
             text = accounting_markdown(store, args.suite, args.workers)
         if args.output is None:
             sys.stdout.write(text)
@@ -98,11 +98,12 @@ def run_store_command(args: argparse.Namespace) -> int:
     suite = load_suite(args.suite, algorithms=lambda name: None)
     keys = {spec.key for spec in suite.runs()}
     mode = "written" if args.write else "dry run, nothing written: add --write"
-    with ResultsStore(args.store) as store:
+    # a dry run only reads: the store is opened read-only (never switched to WAL mode)
+    with ResultsStore(args.store, readonly=not args.write) as store:
         if action == "merge":
             if not Path(args.source).is_file():
                 raise StoreError(f"{args.source}: no results store there")
-            with ResultsStore(args.source) as source:
+            with ResultsStore(args.source, readonly=True) as source:
                 actions = store.merge_from(source, keys, replace=args.replace, write=args.write)
             for what, (_, env, algo, seed, h) in actions:
                 print(f"{what} {env}/{algo}/s{seed} ({h[:12]})")
