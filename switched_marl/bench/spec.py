@@ -84,7 +84,7 @@ class RunOutcome:
     Attributes:
         status: ``"ok"`` or ``"failed"``.
         final_J: cost J of the final deterministic policy from the card's x0 (float64);
-            ``None`` when the run failed before any evaluation.
+            ``None`` on every failed run (a J it reached goes to ``extra["J_at_failure"]``).
         curve: the evaluation curve ``[(episode, J), ...]`` (episode = training episodes done).
         wall_time_s: seconds the run took inside its worker.
         reason: short machine-readable failure word (``"diverged"``, ``"nan_loss"``,
@@ -112,6 +112,13 @@ class RunOutcome:
             # A non-finite cost is a divergence, never a result.
             self.status, self.reason = "failed", self.reason or "diverged"
             self.message = self.message or f"final J is {self.final_J!r}"
+        if self.status == "failed" and self.final_J is not None:
+            # a failed row has no final J (whoever made it): the J reached is kept apart
+            self.extra = {
+                **self.extra,
+                "J_at_failure": self.extra.get("J_at_failure", self.final_J),
+            }
+            self.final_J = None
 
     @classmethod
     def failed(cls, reason: str, message: str, wall_time_s: float = 0.0) -> RunOutcome:

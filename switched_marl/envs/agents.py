@@ -47,11 +47,19 @@ class RegionAgents:
 
     def observation_space(self, agent: str) -> Any:
         """The observation space of ``agent`` (the same object for every agent)."""
-        return self.observation_spaces[agent]
+        return self.observation_spaces[self._known(agent)]
 
     def action_space(self, agent: str) -> Any:
         """The action space of ``agent`` (the same object for every agent)."""
-        return self.action_spaces[agent]
+        return self.action_spaces[self._known(agent)]
+
+    def _known(self, agent: Any) -> str:
+        """``agent`` if it is one of this env's agents, else ``ValueError`` naming them."""
+        if not isinstance(agent, str) or agent not in self.observation_spaces:
+            raise ValueError(
+                f"{self.system.id}: no agent {agent!r} (agents: {', '.join(self.possible_agents)})"
+            )
+        return agent
 
     @property
     def state_vector(self) -> np.ndarray:

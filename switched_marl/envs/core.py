@@ -128,6 +128,8 @@ class Episode:
     def reset(self, rng: np.random.Generator, options: dict[str, Any] | None = None) -> None:
         """Start from ``options["x0"]``, else a random draw, else the fixed x0."""
         system = self.system
+        if options is not None and not isinstance(options, dict):
+            raise ValueError(f"{system.id}: options must be a dict or None, got {options!r}")
         if options and options.get("x0") is not None:
             x0 = self._check_x0(options["x0"], "options['x0']")
             if np.linalg.norm(x0) > self.start_radius:
@@ -147,8 +149,12 @@ class Episode:
         self.trajectory = [self.x[0].copy()]
 
     def _check_x0(self, value: Any, name: str) -> np.ndarray:
-        x0 = np.asarray(value, dtype=np.float64)
-        if x0.shape != (self.system.state_dim,) or not np.all(np.isfinite(x0)):
+        try:
+            raw = np.asarray(value)
+            x0 = raw.astype(np.float64) if raw.dtype.kind in "iuf" else None
+        except (TypeError, ValueError):
+            x0 = None
+        if x0 is None or x0.shape != (self.system.state_dim,) or not np.all(np.isfinite(x0)):
             raise ValueError(
                 f"{self.system.id}: {name} must be {self.system.state_dim} finite numbers, "
                 f"got {value!r}"
@@ -191,15 +197,21 @@ class Episode:
     def validate(self, action: Any, who: str) -> np.ndarray:
         """Check an action; return it as a clipped float64 ``(1, m)`` array.
 
-        Raises ``ValueError`` naming ``who`` for a wrong shape or a NaN/infinite entry.
+        Raises ``ValueError`` naming ``who`` for a wrong shape, a NaN/infinite entry, or
+        anything but real numbers (strings, bools and complex numbers are refused).
         Entries outside the bounds are clipped (documented in every card).
         """
         m = self.system.control_dim
         try:
-            u = np.asarray(action, dtype=np.float64)
+            raw = np.asarray(action)
+            # real numbers only: a string, bool or complex would be converted silently
+            if raw.dtype.kind not in "iuf":
+                raise TypeError(raw.dtype)
+            u = raw.astype(np.float64)
         except (TypeError, ValueError):
             raise ValueError(
-                f"{self.system.id}: action of {who} must be {m} numbers, got {action!r}"
+                f"{self.system.id}: action of {who} must be {m} real numbers (int or float), "
+                f"got {action!r}"
             ) from None
         if u.size != m or u.ndim > 1:
             raise ValueError(

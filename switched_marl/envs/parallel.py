@@ -92,6 +92,10 @@ class SwitchedParallelEnv(RegionAgents, ParallelEnv):
         if not self.agents:
             raise RuntimeError(f"{self.system.id}: step() after the horizon; call reset()")
         acting = self.acting_agent
+        if not isinstance(actions, dict):
+            raise ValueError(
+                f"{self.system.id}: actions must be a dict of agent -> action, got {actions!r}"
+            )
         if acting not in actions or actions[acting] is None:
             raise ValueError(
                 f"{self.system.id}: agent {acting!r} is active and must submit an action; "

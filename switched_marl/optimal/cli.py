@@ -143,11 +143,24 @@ def run_optimal(args: argparse.Namespace) -> int:
             )
             rc = 0 if same or args.write else 2
         if args.write:
-            path = write_reference(system, new, arrays)
+            try:
+                path = write_reference(system, new, arrays)
+            except (ValueError, OSError) as exc:
+                print(f"error: {exc}")
+                return 1
             print(f"  wrote the reference to {path} and {path.parent / new['trajectory']}")
         ref, u, x = new, arrays["u"], arrays["x"]
     else:
-        traj = load_trajectory(system)
+        try:
+            traj = load_trajectory(system)
+        except (KeyError, OSError, ValueError) as exc:
+            where = Path(system.card_path).parent / str(ref.get("trajectory", "reference/"))
+            why = exc.args[0] if isinstance(exc, KeyError) and exc.args else type(exc).__name__
+            print(
+                f"error: {name}: its reference trajectory {where} cannot be read ({why}): "
+                "copy it with the card, or recompute it with --write"
+            )
+            return 1
         u, x = traj["u"], traj["x"]
     print(f"{name}:")
     _show(ref)

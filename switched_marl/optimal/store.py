@@ -9,7 +9,7 @@ card anywhere.
 from __future__ import annotations
 
 import datetime
-import re
+import os
 import time
 from pathlib import Path
 from typing import Any
@@ -230,23 +230,37 @@ def compute_reference(
     return ref, arrays
 
 
-_REF_RE = re.compile(r"^\[reference\]\n.*?(?=^\[(?!reference)|\Z)", re.S | re.M)
-
-
 def write_reference(
     env: str | Path | SwitchedSystem, ref: dict[str, Any], arrays: dict[str, np.ndarray]
 ) -> Path:
-    """Replace the card's ``[reference]`` table and write the trajectory file beside it."""
+    """Replace the card's ``[reference]`` table and write the trajectory file beside it:
+    the table found as TOML reads it, both files moved into place only once both are ready
+    (:mod:`~switched_marl.optimal.card_write`), so a failure replaces nothing."""
+    import io
+
+    from switched_marl.optimal.card_write import replace_table, write_atomically
+
     system = as_card(env)
     env_id, path = system.id, Path(system.card_path)
     out = path.parent / ref["trajectory"]
-    out.parent.mkdir(parents=True, exist_ok=True)
-    np.savez_compressed(out, **arrays)
     text = path.read_text(encoding="utf-8")
     table = tomli_w.dumps({"reference": ref}, multiline_strings=True)
-    if _REF_RE.search(text) is None:
-        raise ValueError(f"{env_id}: card {path} has no [reference] table to replace")
-    new = _REF_RE.sub(lambda _: table, text, count=1)
-    tomllib.loads(new)  # still valid TOML
-    path.write_text(new, encoding="utf-8")
+    expected = tomllib.loads(table)["reference"]
+    try:
+        new = replace_table(text, "reference", table, expected)
+    except ValueError as exc:
+        raise ValueError(f"{env_id}: card {path}: {exc}; nothing was written") from None
+    buf = io.BytesIO()
+    np.savez_compressed(buf, **arrays)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    staged: list[tuple[Path, Path]] = []
+    try:
+        staged.append((write_atomically(out, buf.getvalue()), out))
+        staged.append((write_atomically(path, new.encode("utf-8")), path))
+    except OSError:
+        for tmp, _ in staged:
+            tmp.unlink(missing_ok=True)
+        raise
+    for tmp, target in staged:
+        os.replace(tmp, target)
     return path

@@ -386,7 +386,33 @@ def parse_card(data: dict[str, Any], path: str | Path = "<card>") -> Any:
         card_path=Path(path),
     )
     check_partition(system, rd.error)
+    _check_zero_control(system, rd)
     return system
+
+
+def _check_zero_control(system: Any, rd: _Reader) -> None:
+    """The zero-control trajectory from x0 (J_zero, the score's zero point) must stay finite:
+    dynamics that overflow float64 within the horizon are refused here, at load, naming the
+    region whose dynamics ran away, not later as a NaN score or a traceback."""
+    n_steps = system.horizon
+    try:
+        with np.errstate(all="ignore"):
+            roll = system.rollout(np.zeros((n_steps, system.control_dim)))
+    except (ValueError, IndexError, FloatingPointError, OverflowError) as exc:
+        raise rd.error("regions", f"the zero-control trajectory from x0 fails: {exc}") from None
+    x, costs, regions = roll["x"], roll["stage_cost"], roll["region"]
+    bad = ~np.isfinite(x).all(axis=1)
+    bad[1:] |= ~np.isfinite(costs)
+    if not bad.any() and np.isfinite(roll["J"]):
+        return
+    k = int(np.argmax(bad)) if bad.any() else n_steps
+    region = int(regions[max(k - 1, 0)])
+    raise rd.error(
+        f"regions[{region}].A",
+        f"the zero-control trajectory from x0 overflows float64 at step {k} of {n_steps} "
+        f"(t = {k * system.dt:g}; J_zero would be {float(roll['J'])!r}): the dynamics grow "
+        "too fast for this horizon",
+    )
 
 
 def _check_docs(rd: _Reader, data: dict[str, Any]) -> None:
