@@ -204,3 +204,48 @@ def test_a_schema_version_that_is_not_a_number_is_one_line(tmp_path: Path) -> No
     proc = _cli("leaderboard", "--store", str(store), cwd=tmp_path)
     assert proc.returncode == 1 and "Traceback" not in proc.stderr
     assert "'abc' is not an integer" in proc.stderr
+
+
+# -- a full disk -----------------------------------------------------------------------------
+@pytest.fixture
+def full_disk(tmp_path: Path):
+    """A 64 KiB tmpfs filled up (needs root and mount; skipped elsewhere)."""
+    mnt = tmp_path / "full"
+    mnt.mkdir()
+    proc = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=64k", "tmpfs", str(mnt)],
+                          capture_output=True, check=False)  # fmt: skip
+    if proc.returncode != 0:
+        pytest.skip("cannot mount a small tmpfs here (needs root)")
+    try:
+        (mnt / "filler").write_bytes(b"\0" * 60_000)
+        yield mnt
+    finally:
+        subprocess.run(["umount", str(mnt)], check=False)
+
+
+def test_a_full_disk_is_a_one_line_error(full_disk: Path, tmp_path: Path) -> None:
+    suite = _suite(tmp_path, "q", 'envs = ["FO-v0"]\nalgorithms = ["ddpg"]\nseeds = 1\n'
+                   "episodes = 2\neval_every = 1\n")  # fmt: skip
+    store = full_disk / "s.sqlite"
+    bench = _cli("bench", "--suite", str(suite), "--store", str(store), "--no-plots",
+                 "--no-progress", cwd=tmp_path)  # fmt: skip
+    train = _cli("train", "--env", "FO-v0", "--algo", "ddpg", "--episodes", "2", "--out",
+                 str(full_disk / "run"), "--no-progress", cwd=tmp_path)  # fmt: skip
+    for proc in (bench, train):  # before: a traceback (train: OSError in write_curve)
+        assert proc.returncode == 1 and "Traceback" not in proc.stderr, proc.stderr
+        (line,) = proc.stderr.strip().splitlines()
+        assert "full" in line or "No space left" in line, line
+
+
+def test_an_os_error_while_training_is_one_line(monkeypatch, capsys) -> None:
+    """Where no small disk can be mounted: the train command's handler of the same error."""
+    import switched_marl.training.api as api
+    from switched_marl.algorithms.cli import main
+
+    def full(*args: object, **kwargs: object) -> None:
+        raise OSError(28, "No space left on device", "runs/x/curve.csv")
+
+    monkeypatch.setattr(api, "train", full)
+    assert main(["train", "--env", "FO-v0", "--algo", "ddpg", "--no-progress"]) == 1
+    err = capsys.readouterr().err
+    assert err == "error: runs/x/curve.csv: No space left on device\n"

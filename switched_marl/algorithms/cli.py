@@ -114,6 +114,9 @@ def run_train(args: argparse.Namespace) -> int:
     except (KeyError, PresetError, ImportError, TypeError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    except OSError as exc:  # a full disk, a read-only folder: the file and why, one line
+        print(f"error: {exc.filename or out}: {exc.strerror or exc}", file=sys.stderr)
+        return 1
     s = result.summary
     final = s["final"]
     keys = ("J", "J_star", "gap", "normalized_score", "modes", "switching_times")

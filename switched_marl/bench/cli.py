@@ -455,12 +455,14 @@ def run_bench_command(args: argparse.Namespace) -> int:
 
     try:
         return _run_command(args)
-    except (StoreError, SuiteError, LeaderboardError, sqlite3.Error) as exc:
+    except (StoreError, SuiteError, LeaderboardError, sqlite3.Error, OSError) as exc:
         if getattr(args, "debug", False):
             raise
         message = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
         if isinstance(exc, sqlite3.Error):
             message = f"{getattr(args, 'store', '?')}: {message}"
+        elif isinstance(exc, OSError):  # a full disk, a read-only folder: the file and why
+            message = f"{exc.filename or getattr(args, 'store', '?')}: {exc.strerror or exc}"
         print(f"error: {message}", file=sys.stderr)
         return 1
 

@@ -190,6 +190,9 @@ class ResultsStore:
         except StoreError:
             self._close_connection()
             raise
+        except sqlite3.OperationalError as exc:  # a full disk, a read-only file
+            self._close_connection()
+            raise StoreError(f"{self.path}: cannot write the store ({_why(exc)})") from exc
         except sqlite3.DatabaseError as exc:
             self._close_connection()
             raise StoreError(f"{self.path}: not a usable SQLite results store ({exc})") from exc
@@ -278,11 +281,12 @@ class ResultsStore:
             return
         self.identity = int(self._conn.execute("PRAGMA application_id").fetchone()[0])
         if not self.identity:  # a new store, or one from before identities
+            identity = random.SystemRandom().randint(1, 2**31 - 1)
             with self._transaction() as conn:
-                self.identity = random.SystemRandom().randint(1, 2**31 - 1)
-                conn.execute(f"PRAGMA application_id = {self.identity}")
+                conn.execute(f"PRAGMA application_id = {identity}")
             # into the file's header now, so a file without the identity is never this one
             self._conn.execute("PRAGMA wal_checkpoint(PASSIVE)")
+            self.identity = identity  # checked from now on (a failed write above is no swap)
         with self._transaction() as conn:
             has_meta = conn.execute(
                 "SELECT 1 FROM sqlite_master WHERE type='table' AND name='meta'"
