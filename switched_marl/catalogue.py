@@ -78,17 +78,30 @@ def card_path(env_id: str | os.PathLike[str]) -> Path:
         if not path.is_file():
             raise KeyError(f"no card file {str(env_id)!r} (resolved to {path.resolve()})")
         return path.resolve()
-    if not isinstance(env_id, str) or not _ID.fullmatch(env_id) or ".." in env_id:
-        raise KeyError(
-            f"{env_id!r} is not an environment id (letters, digits, '-', '_' and '.', no "
-            "'..' or path separators; a card file outside the catalogue is a path ending in .toml)"
-        )
+    check_env_id(env_id)
     path = data_dir("envs") / f"{env_id}.toml"
     if not path.is_file():
         close = difflib.get_close_matches(env_id, env_ids(), n=3)
         hint = f"; did you mean {', '.join(close)}?" if close else ""
         raise KeyError(f"unknown environment id {env_id!r}{hint} (known: {', '.join(env_ids())})")
     return path
+
+
+class EnvIdError(KeyError):
+    """A string that cannot be a catalogue id (it would become a path outside the catalogue)."""
+
+    def __str__(self) -> str:
+        return str(self.args[0]) if self.args else ""
+
+
+def check_env_id(env_id: object) -> None:
+    """Raise :class:`EnvIdError` unless ``env_id`` can be a catalogue id: it becomes a file
+    name (``envs/<id>.toml``, ``runs/<id>-...``), so no ``..`` and no path separators."""
+    if not isinstance(env_id, str) or not _ID.fullmatch(env_id) or ".." in env_id:
+        raise EnvIdError(
+            f"{env_id!r} is not an environment id (letters, digits, '-', '_' and '.', no "
+            "'..' or path separators; a card file outside the catalogue is a path ending in .toml)"
+        )
 
 
 @functools.cache

@@ -249,3 +249,27 @@ def test_an_os_error_while_training_is_one_line(monkeypatch, capsys) -> None:
     assert main(["train", "--env", "FO-v0", "--algo", "ddpg", "--no-progress"]) == 1
     err = capsys.readouterr().err
     assert err == "error: runs/x/curve.csv: No space left on device\n"
+
+
+def test_a_store_refuses_and_names_a_run_env_id_holding_a_path(tmp_path: Path) -> None:
+    """Env ids enter stores too: a run is not written under one, and a store made
+    elsewhere holding one gets a one-line error from the leaderboard (not a traceback)."""
+    from test_store_identity import PROV
+
+    from switched_marl.bench.spec import RunOutcome
+
+    spec = RunSpec("x", "../envs/FO-v0", "ddpg", 0, 10, 5, config_hash="h")
+    outcome = RunOutcome(status="ok", final_J=1.0, curve=[(0, 1.0)])
+    store = tmp_path / "s.sqlite"
+    with ResultsStore(store) as s, pytest.raises(StoreError, match="'env_id'.*not an environment"):
+        s.record(spec, outcome, PROV, env_card_hash="c", env_version=0)
+    with sqlite3.connect(store) as con:  # as another tool would write it
+        con.execute(
+            "INSERT INTO runs (suite, env_id, algo, seed, config_hash, config_json, status, "
+            "final_J, wall_time_s, episodes, package_version, env_card_hash, finished_at) "
+            "VALUES ('x', '../envs/FO-v0', 'ddpg', 0, 'h', '{}', 'ok', 1.0, 1.0, 10, '0', 'c', 0)"
+        )
+    con.close()
+    proc = _cli("leaderboard", "--store", str(store), cwd=tmp_path)
+    assert proc.returncode == 1 and "Traceback" not in proc.stderr, proc.stderr
+    assert "is not an environment id" in proc.stderr

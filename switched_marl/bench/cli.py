@@ -452,15 +452,19 @@ def run_bench_command(args: argparse.Namespace) -> int:
     from switched_marl.bench.leaderboard import LeaderboardError
     from switched_marl.bench.store import StoreError
     from switched_marl.bench.suite import SuiteError
+    from switched_marl.catalogue import EnvIdError
 
+    errors = (StoreError, SuiteError, LeaderboardError, EnvIdError, sqlite3.Error, OSError)
     try:
         return _run_command(args)
-    except (StoreError, SuiteError, LeaderboardError, sqlite3.Error, OSError) as exc:
+    except errors as exc:
         if getattr(args, "debug", False):
             raise
         message = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
         if isinstance(exc, sqlite3.Error):
             message = f"{getattr(args, 'store', '?')}: {message}"
+        elif isinstance(exc, EnvIdError):  # a stored run's env id (a store made elsewhere)
+            message = f"{getattr(args, 'store', '?')}: a stored run's env: {message}"
         elif isinstance(exc, OSError):  # a full disk, a read-only folder: the file and why
             message = f"{exc.filename or getattr(args, 'store', '?')}: {exc.strerror or exc}"
         print(f"error: {message}", file=sys.stderr)

@@ -361,6 +361,7 @@ class ResultsStore:
         A failed run with the same key is replaced (a retry); an ok one raises
         :class:`DuplicateRunError`, so a result is never stored twice.
         """
+        _check_env(self.path, spec.env_id)
         with self._transaction() as conn:
             row = conn.execute(
                 "SELECT id, status FROM runs WHERE suite=? AND env_id=? AND algo=? AND seed=? "
@@ -431,6 +432,7 @@ class ResultsStore:
                 if rec.status != "ok":
                     continue
                 key = (rec.suite, rec.env_id, rec.algo, rec.seed, rec.config_hash)
+                _check_env(source.path, rec.env_id)
                 if keys is not None and key not in keys:
                     actions.append(("skip", key))
                     continue
@@ -537,6 +539,17 @@ class ResultsStore:
     def count(self) -> int:
         """Number of stored runs."""
         return int(self._conn.execute("SELECT COUNT(*) FROM runs").fetchone()[0])
+
+
+def _check_env(path: Path, env_id: str) -> None:
+    """A run's env must be a catalogue id or a card path (ids become file names)."""
+    from switched_marl.catalogue import EnvIdError, check_env_id, is_card_path
+
+    if not is_card_path(env_id):
+        try:
+            check_env_id(env_id)
+        except EnvIdError as exc:
+            raise StoreError(f"{path}: a run's field 'env_id': {exc}") from None
 
 
 def _real(value: float | None) -> float | None:
