@@ -311,6 +311,18 @@ def _open_store(path: Path, must_exist: bool) -> Any:
     return ResultsStore(path, readonly=must_exist)
 
 
+def _allow_plugins(targets: list[str]) -> bool:
+    """``--plugin``: allow these ``module:Class`` algorithms; False after a one-line error."""
+    from switched_marl.algorithms.registry import allow_plugins
+
+    try:
+        allow_plugins(targets)
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return False
+    return True
+
+
 def _print_todo(name: str, specs: list[Any], done: set[Any], store: Path, listed: bool) -> None:
     todo = [s for s in specs if s.key not in done]
     print(
@@ -336,17 +348,13 @@ def _plots_dir(store: Path, suite: str | None, given: Path | None) -> Path:
 
 
 def _run_bench(args: argparse.Namespace) -> int:
-    from switched_marl.algorithms.registry import allow_plugins
     from switched_marl.bench.leaderboard import build_leaderboard
     from switched_marl.bench.protocol import tuning_problems
     from switched_marl.bench.render import render
     from switched_marl.bench.runner import run_specs
     from switched_marl.bench.suite import SuiteError, load_suite
 
-    try:
-        allow_plugins(args.plugins)
-    except ValueError as exc:
-        print(f"error: {exc}", file=sys.stderr)
+    if not _allow_plugins(args.plugins):
         return 2
     backend, executor = _backend_and_executor(args)
     options = None

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
+from typing import Any
 
 __all__ = ["add_optimal_parser", "run_optimal"]
 
@@ -88,6 +89,33 @@ def _same_card(stored: str, card: str) -> bool:
         return False
 
 
+def _write(write_reference: Any, system: Any, new: dict[str, Any], arrays: Any) -> bool:
+    """Store the recomputed reference; False after a one-line error (nothing replaced)."""
+    try:
+        path = write_reference(system, new, arrays)
+    except (ValueError, OSError) as exc:
+        print(f"error: {exc}")
+        return False
+    print(f"  wrote the reference to {path} and {path.parent / new['trajectory']}")
+    return True
+
+
+def _stored_trajectory(system: Any, load: Any) -> dict[str, Any] | None:
+    """The card's stored optimal trajectory, or None after a one-line error saying which
+    file is missing or unreadable (a card copied without its ``reference/`` folder)."""
+    try:
+        return load(system)
+    except (KeyError, OSError, ValueError) as exc:
+        rel = str(system.reference.get("trajectory", "reference/"))
+        where = Path(system.card_path).parent / rel
+        why = exc.args[0] if isinstance(exc, KeyError) and exc.args else type(exc).__name__
+        print(
+            f"error: {system.id}: its reference trajectory {where} cannot be read ({why}): "
+            "copy it with the card, or recompute it with --write"
+        )
+        return None
+
+
 def run_optimal(args: argparse.Namespace) -> int:
     """Print J*, status, mode sequence and switching times; write the plot; 0 on success."""
     from switched_marl.optimal.plot import plot_optimum
@@ -142,24 +170,12 @@ def run_optimal(args: argparse.Namespace) -> int:
                 f"{'OK' if same else 'DIFFERS'}"
             )
             rc = 0 if same or args.write else 2
-        if args.write:
-            try:
-                path = write_reference(system, new, arrays)
-            except (ValueError, OSError) as exc:
-                print(f"error: {exc}")
-                return 1
-            print(f"  wrote the reference to {path} and {path.parent / new['trajectory']}")
+        if args.write and not _write(write_reference, system, new, arrays):
+            return 1
         ref, u, x = new, arrays["u"], arrays["x"]
     else:
-        try:
-            traj = load_trajectory(system)
-        except (KeyError, OSError, ValueError) as exc:
-            where = Path(system.card_path).parent / str(ref.get("trajectory", "reference/"))
-            why = exc.args[0] if isinstance(exc, KeyError) and exc.args else type(exc).__name__
-            print(
-                f"error: {name}: its reference trajectory {where} cannot be read ({why}): "
-                "copy it with the card, or recompute it with --write"
-            )
+        traj = _stored_trajectory(system, load_trajectory)
+        if traj is None:
             return 1
         u, x = traj["u"], traj["x"]
     print(f"{name}:")
