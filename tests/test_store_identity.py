@@ -181,3 +181,37 @@ def test_the_raw_header_carries_the_store_identity(tmp_path: Path) -> None:
     con.close()
     with ResultsStore(path) as s:
         assert s.identity == ident
+
+
+def test_the_wal_reader_follows_sqlites_checksums(tmp_path: Path) -> None:
+    """The vectorised checksum gives the frames the plain one does (SQLite's step, word by
+    word), and a frame whose bytes are damaged ends the log there, as SQLite ends it."""
+    import struct
+
+    from switched_marl.bench.store_file import _checksum, _page1, wal_page1_frames
+
+    path = tmp_path / "w.sqlite"
+    script = (
+        "import os, sys\nfrom test_store_identity import fill\n"
+        "from switched_marl.bench.store import ResultsStore\n"
+        "s = ResultsStore(sys.argv[1])\nfill(s, 'w', range(40))\nos._exit(0)\n"
+    )
+    subprocess.run([sys.executable, "-c", script, str(path)], env=ENV, timeout=60, check=True)
+    wal = Path(f"{path}-wal")
+    data = wal.read_bytes()
+    magic, _, size, _, salt1, salt2, _, _ = struct.unpack_from(">8I", data, 0)
+    s, at, plain, pending = _checksum(data[:24], magic & 1 == 1, 0, 0), 32, [], []
+    while at + 24 + size <= len(data):
+        pgno, commit, f1, f2, c0, c1 = struct.unpack_from(">6I", data, at)
+        s = _checksum(data[at : at + 8] + data[at + 24 : at + 24 + size], magic & 1 == 1, *s)
+        if (f1, f2) != (salt1, salt2) or s != (c0, c1):
+            break
+        pending += [_page1(data[at + 24 : at + 124])] if pgno == 1 else []
+        plain, pending = (plain + pending, []) if commit else (plain, pending)
+        at += 24 + size
+    frames = wal_page1_frames(wal)
+    assert frames == plain and len(frames) == 41  # the schema's transaction and 40 runs
+    damaged = bytearray(data)
+    damaged[32 + 20 * (24 + size) + 500] ^= 0xFF  # a byte of the 21st frame's page
+    wal.write_bytes(bytes(damaged))
+    assert len(wal_page1_frames(wal)) < len(frames)

@@ -30,6 +30,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+import numpy as np
+
 if TYPE_CHECKING:
     from switched_marl.bench.store import ResultsStore
 
@@ -128,13 +130,37 @@ def _checksum(data: bytes, big_endian: bool, s0: int, s1: int) -> tuple[int, int
     return s0, s1
 
 
+def _frame_sums(words: np.ndarray) -> tuple[list[list[int]], list[int], list[int]]:
+    """The checksum of every frame at once: ``words`` (frames x pairs x 2, uint64) are the
+    words each frame's checksum covers. SQLite's step ``s0 += x0 + s1; s1 += x1 + s0`` is
+    linear mod 2**32: ``s' = M s + (x0, x0 + x1)`` with ``M = [[1, 1], [1, 2]]``, so a
+    frame maps ``s`` to ``M**n s + c`` with ``c`` a dot product with powers of ``M``
+    (uint64 arithmetic wraps mod 2**64, which keeps every value right mod 2**32).
+    Returns ``M**n`` and each frame's ``c`` (its two components)."""
+    n = words.shape[1]
+    mask = 0xFFFFFFFF
+    powers = np.empty((n, 4), dtype=np.uint64)  # row j: M**j as (a, b, c, d)
+    a, b, c, d = 1, 0, 0, 1
+    for j in range(n):
+        powers[j] = (a, b, c, d)
+        a, b, c, d = (a + c) & mask, (b + d) & mask, (a + 2 * c) & mask, (b + 2 * d) & mask
+    full = [[a, b], [c, d]]  # M**n
+    weights = powers[::-1]  # pair k is multiplied by M**(n - 1 - k)
+    x0, x1 = words[:, :, 0], words[:, :, 1]
+    v1 = (x0 + x1) & np.uint64(mask)
+    c0 = (x0 @ weights[:, 0] + v1 @ weights[:, 1]) & np.uint64(mask)
+    c1 = (x0 @ weights[:, 2] + v1 @ weights[:, 3]) & np.uint64(mask)
+    return full, [int(v) for v in c0], [int(v) for v in c1]
+
+
 def wal_page1_frames(wal: Path, *, verify: bool = True) -> list[WalPage1] | None:
     """Page 1 in each committed frame of the WAL at ``wal`` (in log order), as SQLite
     would replay it: frames of the header's salts, checksums chained (``verify``), up to
     the last commit frame. None when there is no usable WAL (missing, empty, not a WAL).
 
-    ``verify=False`` checks only the salts (no checksums): fast enough to run inside
-    every write transaction, where the lock is held and nothing is half written."""
+    ``verify=False`` reads only up to the first page-1 frame of the header's salts (no
+    checksums): the lowest counter of the log, which the check inside every write
+    transaction needs (the lock is held there, nothing is half written)."""
     try:
         with open(wal, "rb") as fh:
             data = fh.read() if verify else None
@@ -151,24 +177,33 @@ def wal_page1_frames(wal: Path, *, verify: bool = True) -> list[WalPage1] | None
     s = _checksum(data[:24], big, 0, 0)
     if s != (c0, c1):
         return None
+    stride = _FRAME_HEADER + page_size
+    count = (len(data) - _WAL_HEADER) // stride
+    if count == 0:
+        return []
+    body = np.frombuffer(data, dtype=">u4" if big else "<u4", count=count * stride // 4,
+                         offset=_WAL_HEADER).reshape(count, stride // 4)  # fmt: skip
+    covered = np.concatenate([body[:, :2], body[:, _FRAME_HEADER // 4 :]], axis=1)
+    full, sum0, sum1 = _frame_sums(covered.astype(np.uint64).reshape(count, -1, 2))
     frames: list[WalPage1] = []
     pending: list[WalPage1] = []
-    at = _WAL_HEADER
-    while at + _FRAME_HEADER + page_size <= len(data):
+    mask = 0xFFFFFFFF
+    for i in range(count):
+        at = _WAL_HEADER + i * stride
         pgno, commit, fsalt1, fsalt2, f0, f1 = struct.unpack_from(">6I", data, at)
         if (fsalt1, fsalt2) != (salt1, salt2) or pgno == 0:
             break
-        page = data[at + _FRAME_HEADER : at + _FRAME_HEADER + page_size]
-        s = _checksum(data[at : at + 8], big, *s)
-        s = _checksum(page, big, *s)
+        s = (
+            (full[0][0] * s[0] + full[0][1] * s[1] + sum0[i]) & mask,
+            (full[1][0] * s[0] + full[1][1] * s[1] + sum1[i]) & mask,
+        )
         if s != (f0, f1):
             break
         if pgno == 1:
-            pending.append(_page1(page))
+            pending.append(_page1(data[at + _FRAME_HEADER : at + _FRAME_HEADER + 100]))
         if commit:
             frames.extend(pending)
             pending = []
-        at += _FRAME_HEADER + page_size
     return frames
 
 
@@ -180,20 +215,18 @@ def _page1_frames_unverified(fh: object) -> list[WalPage1] | None:
     magic, _v, page_size, _seq, salt1, salt2, _c0, _c1 = struct.unpack(">8I", head)
     if magic not in _WAL_MAGIC or page_size < 512 or page_size & (page_size - 1):
         return None
-    frames = []
     at = _WAL_HEADER
-    while True:
+    while True:  # counters grow along the log: the first page-1 frame has the lowest
         seek(at)
         frame = read(_FRAME_HEADER + 100)
         if len(frame) < _FRAME_HEADER + 100:
-            break
+            return []
         pgno, _commit, fsalt1, fsalt2 = struct.unpack_from(">4I", frame, 0)
         if (fsalt1, fsalt2) != (salt1, salt2) or pgno == 0:
-            break
+            return []
         if pgno == 1:
-            frames.append(_page1(frame[_FRAME_HEADER:]))
+            return [_page1(frame[_FRAME_HEADER:])]
         at += _FRAME_HEADER + page_size
-    return frames
 
 
 def _follows(main: WalPage1, frames: list[WalPage1]) -> bool:
