@@ -113,6 +113,7 @@ class FakeTrainer:
         eval_every=0,
         callbacks=None,
         checkpoint=None,
+        seal_key=None,
     ):
         out = []
         for c in configs:
