@@ -215,3 +215,34 @@ def test_the_wal_reader_follows_sqlites_checksums(tmp_path: Path) -> None:
     damaged[32 + 20 * (24 + size) + 500] ^= 0xFF  # a byte of the 21st frame's page
     wal.write_bytes(bytes(damaged))
     assert len(wal_page1_frames(wal)) < len(frames)
+
+
+@pytest.mark.parametrize("how", ["mv", "cp"])
+def test_a_holder_that_exits_without_closing_loses_no_run(tmp_path: Path, how: str) -> None:
+    """A process that never writes again and ends without ``close()``: SQLite's own close
+    at exit would checkpoint its log into the file now there (cp); it must not."""
+    path, other = tmp_path / "s.sqlite", tmp_path / "other.sqlite"
+    with ResultsStore(other) as s:
+        fill(s, "new", range(2))
+    script = (
+        "import sys\nfrom test_store_identity import fill\n"
+        "from switched_marl.bench.store import ResultsStore\n"
+        "store = ResultsStore(sys.argv[1])\nfill(store, 'old', range(3))\n"
+        "print('ready', flush=True)\nsys.stdin.readline()\n"  # exits with the store open
+    )
+    proc = subprocess.Popen(
+        [sys.executable, "-c", script, str(path)],
+        env=ENV,
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    assert proc.stdout is not None and proc.stdout.readline().strip() == "ready"
+    if how == "mv":
+        os.replace(other, path)
+    else:
+        shutil.copyfile(other, path)
+    _, err = proc.communicate("go\n", timeout=60)
+    assert proc.returncode == 0, err
+    assert runs_of(path) == {"new": 2}  # before this fix (cp): {"old": 3}

@@ -21,6 +21,7 @@ parent, which is the only writer, so concurrent workers cannot corrupt it.
 
 from __future__ import annotations
 
+import atexit
 import contextlib
 import json
 import math
@@ -29,6 +30,7 @@ import secrets
 import sqlite3
 import time
 import urllib.parse
+import weakref
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -177,6 +179,8 @@ class ResultsStore:
             )
         except sqlite3.Error as exc:
             raise StoreError(f"{self.path}: cannot open the results store ({exc})") from exc
+        self._closed = False
+        _LIVE.add(self)
         register_open(self.path)
         self._identity = file_identity(self.path)
         try:
@@ -226,12 +230,22 @@ class ResultsStore:
     # -- lifecycle ------------------------------------------------------------------------
     def close(self) -> None:
         """Close the connection; if the file was replaced meanwhile, without letting SQLite
-        checkpoint this connection's log into the file now there."""
+        checkpoint this connection's log into the file now there. A store never closed is
+        closed so at exit or when collected (SQLite's own close would checkpoint)."""
+        if self._closed:
+            return
         if not self.readonly and not self._stale and self.replaced_why() is not None:
             self._stale = True
         self._close_connection()
 
+    def __del__(self) -> None:
+        if not getattr(self, "_closed", True):
+            with contextlib.suppress(Exception):
+                self.close()
+
     def _close_connection(self) -> None:
+        self._closed = True
+        _LIVE.discard(self)
         unregister_open(self.path)
         if self._stale:
             close_stale(self._conn, self.path)
@@ -539,6 +553,18 @@ class ResultsStore:
     def count(self) -> int:
         """Number of stored runs."""
         return int(self._conn.execute("SELECT COUNT(*) FROM runs").fetchone()[0])
+
+
+#: stores not yet closed: closed by :meth:`ResultsStore.close` at exit (before the module
+#: teardown, when SQLite's own close would checkpoint a replaced file's log into it)
+_LIVE: weakref.WeakSet[ResultsStore] = weakref.WeakSet()
+
+
+@atexit.register
+def _close_live_stores() -> None:
+    for store in list(_LIVE):
+        with contextlib.suppress(Exception):
+            store.close()
 
 
 def _check_env(path: Path, env_id: str) -> None:
