@@ -17,7 +17,8 @@ import scipy.sparse as sp
 from switched_marl.optimal.dual_bound import lagrangian_lower_bound
 from switched_marl.optimal.model import modes_of, reachable_boxes
 from switched_marl.optimal.qp import QPResult, _gap_slack, _settings
-from switched_marl.optimal.reach import ReachPolygons, template_directions
+from switched_marl.optimal.reach import ReachPolygons
+from switched_marl.optimal.template import ReachTemplates
 from switched_marl.systems import SwitchedSystem
 
 __all__ = ["HullRelaxation"]
@@ -45,7 +46,7 @@ class HullRelaxation:
     def __init__(
         self,
         system: SwitchedSystem,
-        reach: ReachPolygons | None = None,
+        reach: ReachPolygons | ReachTemplates | None = None,
         directions: int = 16,
         reach_pad: float = 1e-6,
     ) -> None:
@@ -64,9 +65,7 @@ class HullRelaxation:
         n, m, N, dt = s.state_dim, s.control_dim, s.horizon, s.dt
         self.boxes = reachable_boxes(system)
         self.active = np.ones((N, M), dtype=bool)
-        dirs = None
         if reach is not None:
-            dirs = template_directions(directions)
             for k in range(N):
                 for i in range(M):
                     self.active[k, i] = reach.active(k, i)
@@ -155,12 +154,13 @@ class HullRelaxation:
                     ineq.add(r, lam(k, i), -hr)
                     h_in.append(0.0)
                 mlo, mhi = lo, hi
-                if dirs is not None:
-                    poly = reach.polys[k][i]
-                    pad = reach_pad * (1.0 + np.abs(poly).max())
-                    mlo = np.maximum(lo, poly.min(axis=0) - pad)
-                    mhi = np.minimum(hi, poly.max(axis=0) + pad)
-                    for dvec, sval in zip(dirs, reach.supports(k, i, dirs) + pad, strict=True):
+                if reach is not None:
+                    plo, phi, scale = reach.mode_bounds(k, i)
+                    pad = reach_pad * (1.0 + scale)
+                    mlo = np.maximum(lo, plo - pad)
+                    mhi = np.minimum(hi, phi + pad)
+                    dirs, svals = reach.support_rows(k, i, directions)
+                    for dvec, sval in zip(dirs, svals + pad, strict=True):
                         r = ineq.new_row()
                         for e in range(n):
                             ineq.add(r, base + e, dvec[e])

@@ -30,7 +30,8 @@ import numpy as np
 
 from switched_marl.optimal.model import box_exit_cost, modes_of, reachable_boxes
 from switched_marl.optimal.qp import SequenceQP
-from switched_marl.optimal.reach import ReachPolygons, template_directions
+from switched_marl.optimal.reach import ReachPolygons
+from switched_marl.optimal.template import ReachTemplates
 from switched_marl.systems import SwitchedSystem
 
 __all__ = ["MIQPResult", "scip_version", "solve_miqp"]
@@ -96,7 +97,7 @@ def solve_miqp(
     system: SwitchedSystem,
     time_limit: float = 60.0,
     rel_tol: float = 1e-6,
-    reach: ReachPolygons | None = None,
+    reach: ReachPolygons | ReachTemplates | None = None,
     exclude: np.ndarray | None = None,
     J_max: float = np.inf,
     start: np.ndarray | None = None,
@@ -142,7 +143,6 @@ def solve_miqp(
             exit_cost,
         )  # fmt: skip
     W, shared = _weights(s)
-    dirs = template_directions(directions) if reach is not None else None
     model = Model(f"{s.id}-miqp")
     if not verbose:
         model.hideOutput()
@@ -169,18 +169,19 @@ def solve_miqp(
             else:
                 mlo, mhi = lo, hi
                 if reach is not None:
-                    poly = reach.polys[k][i]
-                    pad = 1e-6 * (1.0 + np.abs(poly).max())
-                    mlo = np.maximum(lo, poly.min(axis=0) - pad)
-                    mhi = np.minimum(hi, poly.max(axis=0) + pad)
+                    plo, phi, scale = reach.mode_bounds(k, i)
+                    pad = 1e-6 * (1.0 + scale)
+                    mlo = np.maximum(lo, plo - pad)
+                    mhi = np.minimum(hi, phi + pad)
                 xi = [model.addVar(lb=min(0.0, mlo[e]), ub=max(0.0, mhi[e])) for e in range(n)]
                 for e in range(n):
                     model.addCons(xi[e] <= float(mhi[e]) * d)
                     model.addCons(xi[e] >= float(mlo[e]) * d)
                 for gr, hr in zip(md.G, md.h, strict=True):
                     model.addCons(quicksum(float(gr[e]) * xi[e] for e in range(n)) <= float(hr) * d)
-                if dirs is not None:
-                    for dv, sv in zip(dirs, reach.supports(k, i, dirs) + 1e-6, strict=True):
+                if reach is not None:
+                    dirs, svals = reach.support_rows(k, i, directions)
+                    for dv, sv in zip(dirs, svals + 1e-6, strict=True):
                         model.addCons(quicksum(float(dv[e]) * xi[e] for e in range(n)) <= sv * d)
             ui = [
                 model.addVar(lb=min(0.0, float(s.u_low[e])), ub=max(0.0, float(s.u_high[e])))

@@ -173,6 +173,16 @@ class ReachPolygons:
         s = v.max(axis=0)
         return s + PAD * (1.0 + np.abs(s))
 
+    def mode_bounds(self, k: int, i: int) -> tuple[np.ndarray, np.ndarray, float]:
+        """``(lo, hi, scale)``: the bounding box of ``polys[k][i]`` and its magnitude."""
+        poly = self.polys[k][i]
+        return poly.min(axis=0), poly.max(axis=0), float(np.abs(poly).max())
+
+    def support_rows(self, k: int, i: int, directions: int = 16) -> tuple[np.ndarray, np.ndarray]:
+        """``(dirs, values)``: ``directions`` template directions and the padded supports."""
+        dirs = template_directions(directions)
+        return dirs, self.supports(k, i, dirs)
+
     def add_cut(self, k: int, g: np.ndarray, value: float) -> None:
         """Add ``g' x_k >= value`` for every trajectory with J <= J_max (caller's proof)."""
         self.cuts[k].append((np.asarray(g, float), float(value)))

@@ -42,6 +42,7 @@ from switched_marl.optimal.hull import HullRelaxation
 from switched_marl.optimal.incumbent import Incumbents, improve, interior_solution, runs
 from switched_marl.optimal.qp import QPResult, box_exit_cost
 from switched_marl.optimal.reach import ReachPolygons, reachable_polygons
+from switched_marl.optimal.template import ReachTemplates, reachable_templates
 from switched_marl.systems import SwitchedSystem
 
 __all__ = [
@@ -79,9 +80,18 @@ class DiscreteOptimum:
     exit_cost: float = np.nan
 
 
+def reachable_sets(system: SwitchedSystem, J_max: float) -> ReachPolygons | ReachTemplates:
+    """The reachable sets of the trajectories with J <= ``J_max``: exact polygons for 2-D
+    states (:mod:`~switched_marl.optimal.reach`), template polyhedra in any other dimension
+    (:mod:`~switched_marl.optimal.template`)."""
+    if system.state_dim == 2:
+        return reachable_polygons(system, J_max=J_max)
+    return reachable_templates(system, J_max=J_max)
+
+
 def _sweep_cuts(
     system: SwitchedSystem,
-    reach: ReachPolygons,
+    reach: ReachPolygons | ReachTemplates,
     hull: HullRelaxation,
     root: QPResult,
     lb: np.ndarray,
@@ -158,7 +168,9 @@ def tightened_relaxation(
     deadline: float = np.inf,
     log: list[str] | None = None,
     on_root: Callable[[QPResult], None] | None = None,
-) -> tuple[ReachPolygons, HullRelaxation | None, QPResult | None, np.ndarray]:
+) -> tuple[
+    ReachPolygons | ReachTemplates, HullRelaxation | None, QPResult | None, np.ndarray
+]:
     """Bound tightening for the trajectories with J <= ``J_max`` (2-D states).
 
     Reachable polygons (:func:`~switched_marl.optimal.reach.reachable_polygons`), then
@@ -174,7 +186,7 @@ def tightened_relaxation(
     s = system
     t0 = time.perf_counter()
     N = s.horizon
-    reach = reachable_polygons(s, J_max=J_max)
+    reach = reachable_sets(s, J_max)
     M = len(reach.modes)
     used = np.zeros((N, M), dtype=bool) if used is None else used
     log = [] if log is None else log
@@ -272,7 +284,7 @@ def solve_discrete(
     improve(inc, min(0.05 * time_limit, max(0.0, deadline - time.perf_counter())))
     log.append(f"root bound {root.lower:.10g}, first incumbent {inc.J:.10g}")
     tightening = None
-    if s.state_dim == 2 and tighten:
+    if s.state_dim >= 2 and tighten:
         # bound tightening: per-step, per-mode reachable polygons of the trajectories with
         # J <= incumbent (the others cannot improve on it; the final lower bound is
         # min(tree bound, incumbent), so it stays valid for every trajectory)
