@@ -3,8 +3,8 @@
     python benchmarks/perf/optimum.py [--time-limit S] [--miqp-time-limit S] [--write]
         [--merge] [--out FILE] [--seed-store STORE ...] [ENV_ID_OR_CARD_PATH ...]
 
-Writes ``benchmarks/results/perf/optimum.md`` (per card: J*, lower bound, status, seconds,
-the method that certified it, the incumbent's provenance); ``--write`` also stores the
+Writes ``benchmarks/results/perf/optimum.md`` (per card: J*, lower bound, gap, status,
+seconds, B&B nodes, the method that ran and what certified it, the incumbent's provenance); ``--write`` also stores the
 results in the cards' ``[reference]`` tables. ``--merge`` keeps the rows of the systems not
 rerun from the existing file (marked as such). ``--miqp-time-limit`` gives SCIP's MIQP that
 budget on every card the branch and bound leaves uncertified.
@@ -28,6 +28,15 @@ from switched_marl.optimal.qp import solver_version
 from switched_marl.optimal.store import as_card, compute_reference, write_reference
 
 OUT = Path(__file__).resolve().parents[1] / "results" / "perf" / "optimum.md"
+
+
+def method_of(system: object, miqp_time_limit: float, ref: dict) -> str:
+    """The short name of what ran on ``system``: the tree's relaxation, then SCIP if used."""
+    tight = {1: "", 2: " + reachable polygons and cuts"}.get(
+        system.state_dim, " + reachable templates and cuts"
+    )
+    scip = " then SCIP MIQP" if miqp_time_limit > 0.0 and "SCIP" in ref.get("solver", "") else ""
+    return f"B&B (hull{tight}){scip}"
 
 
 def before_after(cards: list[str], commit: str) -> None:
@@ -157,11 +166,13 @@ def main() -> None:
             j_dp = grid_dp_1d(system, float(xs.min()) - 1.0, float(xs.max()) + 1.0)
             dp = f"{j_dp:.8g} ({j_dp / ref['J_star'] - 1:+.1e})"
         cont = ref.get("J_star_continuous")
+        gap = (ref["J_star"] - ref["lower_bound"]) / ref["J_star"]
         rows.append(
-            f"| {env_id} | {ref['J_star']:.10g} | {ref['lower_bound']:.10g} | "
+            f"| {env_id} | {ref['J_star']:.10g} | {ref['lower_bound']:.10g} | {gap:.2e} | "
             f"{ref['lower_bound_in_box']:.10g} | {ref['box_exit_bound']:.6g} | "
             f"{'' if cont is None else f'{cont:.6f}'} | {ref['J_zero']:.8g} | "
-            f"{ref['status']} | {ref['certified_by']} | {ref['incumbent_source']} | "
+            f"{ref['status']} | {method_of(system, args.miqp_time_limit, ref)} | "
+            f"{ref['certified_by']} | {ref['incumbent_source']} | "
             f"{ref['nodes']} | {ref['time_limit']:.0f} | {seconds:.1f} | {dp} |"
         )
         print(rows[-1], flush=True)
@@ -180,10 +191,10 @@ def main() -> None:
         "Status `optimal` only where the unrestricted bound closes the gap (rel. 1e-6); "
         "`upper_bound` rows give the best trajectory found.",
         "",
-        "| env | J* (discrete) | certified lower bound | lower bound in box | box exit bound "
-        "| J* continuous | J_zero | status | certified by | best incumbent from | B&B nodes "
-        "| budget s | seconds | grid DP cross-check (rel.) |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| env | J* (discrete) | certified lower bound | gap | lower bound in box "
+        "| box exit bound | J* continuous | J_zero | status | method | certified by "
+        "| best incumbent from | B&B nodes | budget s | seconds | grid DP cross-check (rel.) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     out = Path(args.out)
     if args.merge and out.exists():

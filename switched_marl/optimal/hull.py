@@ -52,10 +52,11 @@ class HullRelaxation:
     ) -> None:
         """Build the relaxation.
 
-        ``reach`` (a :class:`~switched_marl.optimal.reach.ReachPolygons`) adds, per step and
-        mode, the reachable polygon's support rows ``d' x^i_k <= s_{k,i}(d) lambda_{k,i}``
-        in ``directions`` template directions and takes the copies' boxes from the
-        polygons; pairs whose polygon is empty, or whose cell misses the step's reachable
+        ``reach`` (a :class:`~switched_marl.optimal.reach.ReachPolygons`, or in any
+        dimension a :class:`~switched_marl.optimal.template.ReachTemplates`) adds, per step
+        and mode, the reachable set's support rows ``d' x^i_k <= s_{k,i}(d) lambda_{k,i}``
+        (polygons: in ``directions`` template directions) and takes the copies' boxes from
+        the sets; pairs whose polygon is empty, or whose cell misses the step's reachable
         box, are inactive. Inactive pairs get no variables: their ``lambda`` is 0 (a node
         asking for ``lambda = 1`` there is infeasible).
         """

@@ -10,8 +10,9 @@ local search that moves each switch and changes single steps near switches. The 
 ends when the best bound is within ``rel_tol`` of the incumbent or when the node or time
 budget is spent.
 
-For 2-D states the tree runs on a tightened relaxation (:func:`tightened_relaxation`):
-reachable polygons of the trajectories with J <= the first incumbent, sharpened by
+For states of two or more dimensions the tree runs on a tightened relaxation
+(:func:`tightened_relaxation`): reachable sets of the trajectories with J <= the first
+incumbent (exact polygons in 2-D, template polyhedra in higher dimensions), sharpened by
 optimisation-based cell-facet cuts (:func:`_sweep_cuts`: minimise ``g' x_k`` over the
 relaxation with the cost capped at the incumbent; the bound is a cut ``g' x_k >= v`` valid
 for every such trajectory, and it excludes mode i at step k when ``v`` exceeds the facet's
@@ -100,7 +101,7 @@ def _sweep_cuts(
     deadline: float,
     window: int = 8,
 ) -> tuple[int, int, int]:
-    """Optimisation-based bound tightening of ``reach`` by cell-facet cuts (2-D states).
+    """Optimisation-based bound tightening of ``reach`` by cell-facet cuts.
 
     For a step-mode pair (k, i) that the incumbent does not use and whose cell does not
     contain the root relaxation's state ``x_k``, the facet ``g' x <= h`` of mode i's cell
@@ -168,12 +169,10 @@ def tightened_relaxation(
     deadline: float = np.inf,
     log: list[str] | None = None,
     on_root: Callable[[QPResult], None] | None = None,
-) -> tuple[
-    ReachPolygons | ReachTemplates, HullRelaxation | None, QPResult | None, np.ndarray
-]:
-    """Bound tightening for the trajectories with J <= ``J_max`` (2-D states).
+) -> tuple[ReachPolygons | ReachTemplates, HullRelaxation | None, QPResult | None, np.ndarray]:
+    """Bound tightening for the trajectories with J <= ``J_max`` (states of 2-D and up).
 
-    Reachable polygons (:func:`~switched_marl.optimal.reach.reachable_polygons`), then
+    Reachable sets (:func:`reachable_sets`), then
     ``sweeps`` rounds of cell-facet cuts (:func:`_sweep_cuts`), each followed by a full
     propagation and a rebuilt relaxation. Every cut and every excluded pair holds for each
     trajectory with J <= J_max, so a lower bound over the tightened relaxation, taken
@@ -242,9 +241,9 @@ def solve_discrete(
 ) -> DiscreteOptimum:
     """Branch and bound for the global discrete-time optimum of ``system`` (closed cells).
 
-    With ``tighten`` (2-D states), the tree runs on the relaxation tightened by
+    With ``tighten`` (states of 2-D and up), the tree runs on the relaxation tightened by
     :func:`tightened_relaxation` for trajectories with J at most the first incumbent's:
-    reachable polygons and ``sweeps`` rounds of cell-facet cuts, which stop at
+    reachable sets and ``sweeps`` rounds of cell-facet cuts, which stop at
     ``sweep_share`` of ``time_limit`` (the rest is left to the tree). ``seeds`` are
     ``(controls, provenance)`` pairs (e.g. learned runs' evaluations) that seed the
     incumbent (:class:`~switched_marl.optimal.incumbent.Incumbents`).

@@ -147,10 +147,8 @@ def _certified_max(
 ) -> float:
     """``b'w + max_{lo<=x<=hi} (c - A'w)'x``, an upper bound on ``c'x`` over ``{Ax <= b}``
     within the box for any ``w >= 0`` (``c'x = w'Ax + r'x <= w'b + r'x``), padded outward."""
-    r = c - A.T @ w if len(w) else np.asarray(c, float)
-    value = float(b @ w) + float(np.maximum(r * lo, r * hi).sum()) if len(w) else float(
-        np.maximum(r * lo, r * hi).sum()
-    )
+    r = np.asarray(c, float) - A.T @ w
+    value = float(b @ w) + float(np.maximum(r * lo, r * hi).sum())
     return value + PAD * (1.0 + abs(value))
 
 
@@ -180,7 +178,9 @@ class ReachTemplates:
         self._shift = []
         for r in regs:
             w = D @ (dt * np.atleast_2d(np.asarray(r.B, float)))  # (L, m): Bd' d
-            self._shift.append(D @ (dt * np.asarray(r.c, float)) + np.maximum(w * ulo, w * uhi).sum(1))
+            self._shift.append(
+                D @ (dt * np.asarray(r.c, float)) + np.maximum(w * ulo, w * uhi).sum(1)
+            )
         self._floor = _cost_floor(s) if np.isfinite(J_max) else None
         x0 = np.asarray(s.x0, float)
         q0 = int(s.region_of(x0[None])[0])
@@ -261,7 +261,9 @@ class ReachTemplates:
         sup = self.support[k]
         # |x| >= d'x >= -s(-d) for a unit d: the least norm over P_k, from below
         opp = -sup.reshape(-1, 2)[:, ::-1].reshape(-1)
-        self.min_norm[k] = max(0.0, float(np.max(opp)) * (1.0 - 1e-9)) if self.ok[k].any() else np.inf
+        self.min_norm[k] = (
+            max(0.0, float(np.max(opp)) * (1.0 - 1e-9)) if self.ok[k].any() else np.inf
+        )
 
     def add_cut(self, k: int, g: np.ndarray, value: float) -> None:
         """Add ``g' x_k >= value`` for every trajectory with J <= J_max (caller's proof)."""
