@@ -85,13 +85,13 @@ def test_templates_contain_cheap_rollouts(path: Path, tf: float) -> None:
             continue
         for k in range(N + 1):
             x = roll["x"][k]
-            dirs, sup = reach.support_rows(k, 0)
+            q = int(system.region_of(x[None])[0])
+            i = next(j for j, md in enumerate(modes) if md.region == q)
+            assert reach.active(k, i), (k, i)
+            dirs, sup = reach.support_rows(k, i)
             assert np.all(dirs @ x <= sup + 1e-7), k
-            if k < N:
-                i = next(j for j, md in enumerate(modes) if md.region == roll["region"][k])
-                assert reach.active(k, i), (k, i)
-                lo, hi, _ = reach.mode_bounds(k, i)
-                assert np.all(lo - 1e-7 <= x) and np.all(x <= hi + 1e-7)
+            lo, hi, _ = reach.mode_bounds(k, i)
+            assert np.all(lo - 1e-7 <= x) and np.all(x <= hi + 1e-7)
         checked += 1
     assert checked > 0
 
@@ -150,7 +150,7 @@ def test_miqp_and_branch_and_bound_agree_in_3d_and_4d(path: Path, tf: float, fie
     assert bnb.J_lower <= mi.J_upper * (1 + 1e-9)
 
 
-@pytest.mark.parametrize(("path", "tf"), [(MR3, 0.4), (QUAD4, 0.5)])
+@pytest.mark.parametrize(("path", "tf"), [(MR3, 0.6), (QUAD4, 0.5)])
 def test_3d_and_4d_cards_are_certified(path: Path, tf: float) -> None:
     """A 3-D and a 4-D card, cut to short horizons that switch, are certified, and the
     templates did the work: the plain relaxation's root bound leaves a gap."""

@@ -153,12 +153,14 @@ def _certified_max(
 
 
 class ReachTemplates:
-    """Template polyhedra ``P_k`` (k = 0..N) of the trajectories with J <= ``J_max``.
+    """Per-mode template polyhedra ``P_{k,i}`` (k = 0..N) of the trajectories with J <= J_max.
 
-    ``support[k]`` holds ``s_k(d)`` for the rows of :attr:`dirs`; ``ok[k, i]`` whether mode
-    i's cell meets ``P_k`` (step 0: x0's mode only) and ``lo[k, i], hi[k, i]`` the bounding
-    box of ``P_k`` within that cell. The same interface as
-    :class:`~switched_marl.optimal.reach.ReachPolygons` for the relaxations
+    ``support[k, i]`` holds ``s_{k,i}(d)`` for the rows of :attr:`dirs` (``-inf``: mode i
+    is not reachable at step k). Mode j's set at step k is the template hull of the images
+    of every ``P_{k-1,i}`` under mode i's Euler map (controls in bounds) intersected with
+    mode j's cell, the search box, the cost ball and step k's cuts: one linear program in
+    ``(x_{k-1}, u_{k-1})`` per source mode, target mode and direction. The same interface
+    as :class:`~switched_marl.optimal.reach.ReachPolygons` for the relaxations
     (:meth:`active`, :meth:`mode_bounds`, :meth:`support_rows`, :meth:`add_cut`,
     :meth:`propagate`).
     """
@@ -169,139 +171,150 @@ class ReachTemplates:
         self.modes = modes = modes_of(s)
         M, N, n, dt = len(modes), s.horizon, s.state_dim, s.dt
         self.J_max = float(J_max)
-        facets = np.vstack([md.G for md in modes]) if modes else None
-        self.dirs = D = template_directions_nd(n, facets)
+        self.dirs = D = template_directions_nd(n, np.vstack([md.G for md in modes]))
         self._slo, self._shi = search_box(s)
+        self._ulo, self._uhi = np.asarray(s.u_low, float), np.asarray(s.u_high, float)
         regs = [s.regions[md.region] for md in modes]
-        ulo, uhi = np.asarray(s.u_low, float), np.asarray(s.u_high, float)
-        self._img = [D @ (np.eye(n) + dt * np.asarray(r.A, float)) for r in regs]  # rows F'd
-        self._shift = []
-        for r in regs:
-            w = D @ (dt * np.atleast_2d(np.asarray(r.B, float)))  # (L, m): Bd' d
-            self._shift.append(
-                D @ (dt * np.asarray(r.c, float)) + np.maximum(w * ulo, w * uhi).sum(1)
+        # mode i's Euler map y = [F_i, Bd_i] (x, u) + c_i
+        self._map = [
+            np.hstack(
+                [
+                    np.eye(n) + dt * np.asarray(r.A, float),
+                    dt * np.atleast_2d(np.asarray(r.B, float)),
+                ]
             )
+            for r in regs
+        ]
+        self._c = [dt * np.asarray(r.c, float) for r in regs]
         self._floor = _cost_floor(s) if np.isfinite(J_max) else None
         x0 = np.asarray(s.x0, float)
         q0 = int(s.region_of(x0[None])[0])
         cands = [j for j, md in enumerate(modes) if md.region == q0]
         i0 = cands[int(np.argmin([float(np.max(modes[j].G @ x0 - modes[j].h)) for j in cands]))]
-        self.support = np.full((N + 1, len(D)), -np.inf)
-        self.support[0] = D @ x0 + PAD * (1.0 + np.abs(D @ x0))
-        self.ok = np.zeros((N + 1, M), dtype=bool)
-        self.ok[0, i0] = True
-        self.lo = np.zeros((N + 1, M, n))
-        self.hi = np.zeros((N + 1, M, n))
-        self.lo[0, i0], self.hi[0, i0] = x0, x0
+        self.support = np.full((N + 1, M, len(D)), -np.inf)
+        self.support[0, i0] = D @ x0 + PAD * (1.0 + np.abs(D @ x0))
         self.radius = np.full(N + 1, np.inf)
         self.min_norm = np.zeros(N + 1)
         self.min_norm[0] = float(np.linalg.norm(x0))
         self.cuts: list[list[tuple[np.ndarray, float]]] = [[] for _ in range(N + 1)]
-        #: linear programs solved (propagation and mode refreshes)
+        #: linear programs solved
         self.lps = 0
+
+    @property
+    def ok(self) -> np.ndarray:
+        """``(N + 1, modes)``: whether mode i can be the mode of step k."""
+        return np.isfinite(self.support[:, :, 0])
 
     def active(self, k: int, i: int) -> bool:
         """Whether mode i can be the mode of step k."""
-        return bool(self.ok[k, i])
+        return bool(np.isfinite(self.support[k, i, 0]))
 
     def mode_bounds(self, k: int, i: int) -> tuple[np.ndarray, np.ndarray, float]:
         """``(lo, hi, scale)``: the box of step k's set in mode i and its magnitude."""
-        lo, hi = self.lo[k, i], self.hi[k, i]
+        n = self.system.state_dim
+        ax = self.support[k, i, : 2 * n].reshape(n, 2)  # rows +e_a, -e_a
+        lo = np.maximum(-ax[:, 1], self._slo)
+        hi = np.minimum(ax[:, 0], self._shi)
         return lo, hi, float(max(np.abs(lo).max(), np.abs(hi).max()))
 
     def support_rows(self, k: int, i: int, directions: int = 0) -> tuple[np.ndarray, np.ndarray]:
-        """``(dirs, values)`` with ``d' x_k <= value`` on step k's set (finite rows only);
-        ``directions`` is ignored (the template is fixed)."""
-        sup = self.support[k]
-        keep = np.isfinite(sup)
-        return self.dirs[keep], sup[keep]
+        """``(dirs, values)`` with ``d' x_k <= value`` on mode i's set at step k; ``directions``
+        is ignored (the template is fixed)."""
+        return self.dirs, self.support[k, i]
 
-    def _lp(self, k: int, i: int) -> _PolyLP:
-        """The linear program over ``P_k`` within mode i's cell."""
-        md = self.modes[i]
-        rows = [self.dirs, md.G]
-        rhs = [self.support[k], md.h]
-        if self.cuts[k]:
-            rows.append(-np.array([g for g, _ in self.cuts[k]]))
-            rhs.append(-np.array([v for _, v in self.cuts[k]]))
-        return _PolyLP(np.vstack(rows), np.concatenate(rhs), self._slo, self._shi)
-
-    def _axis_box(self, k: int) -> tuple[np.ndarray, np.ndarray]:
-        """The bounding box of ``P_k`` from its support in the axis directions (rows 0..2n-1)."""
+    def _lp(self, k: int, i: int, j: int, rad: float) -> _PolyLP:
+        """The program over ``(x_{k-1}, u_{k-1})`` of mode i's set at step k - 1 whose image
+        lies in mode j's cell at step k (with that step's cuts and cost ball)."""
         n = self.system.state_dim
-        sup = self.support[k][: 2 * n].reshape(n, 2)
-        return np.maximum(-sup[:, 1], self._slo), np.minimum(sup[:, 0], self._shi)
-
-    def _refresh(self, k: int) -> None:
-        """Mode activity and per-mode boxes of step k from its support and cuts."""
-        n = self.system.state_dim
+        T, c = self._map[i], self._c[i]
+        md_i, md_j = self.modes[i], self.modes[j]
+        rows = [np.hstack([self.dirs, np.zeros((len(self.dirs), T.shape[1] - n))])]
+        rhs = [self.support[k - 1, i]]
+        rows.append(np.hstack([md_i.G, np.zeros((len(md_i.G), T.shape[1] - n))]))
+        rhs.append(md_i.h)
+        for g, v in self.cuts[k - 1]:
+            rows.append(np.r_[-g, np.zeros(T.shape[1] - n)][None])
+            rhs.append(np.array([-v]))
+        rows.append(md_j.G @ T)
+        rhs.append(md_j.h - md_j.G @ c)
+        for g, v in self.cuts[k]:
+            rows.append(-(g @ T)[None])
+            rhs.append(np.array([-v + g @ c]))
         eye = np.eye(n)
-        for i in range(len(self.modes)):
-            if np.all(self.support[k] == -np.inf):
-                self.ok[k, i] = False
-                continue
-            md = self.modes[i]
-            blo, bhi = self._axis_box(k)
-            if np.any(np.minimum(md.G * blo, md.G * bhi).sum(axis=1) > md.h + 1e-12):
-                self.ok[k, i] = False  # the cell misses the step's bounding box
-                continue
-            lp = self._lp(k, i)
-            hi = np.array([lp.max(eye[e]) for e in range(n)])
-            self.lps += n
-            if np.any(hi == -np.inf):
-                self.ok[k, i] = False
-                continue
-            lo = -np.array([lp.max(-eye[e]) for e in range(n)])
-            self.lps += n
-            if np.any(lo == np.inf) or np.any(lo > hi):
-                self.ok[k, i] = False
-                continue
-            self.ok[k, i] = True
-            self.lo[k, i], self.hi[k, i] = lo, hi
-        sup = self.support[k]
-        # |x| >= d'x >= -s(-d) for a unit d: the least norm over P_k, from below
-        opp = -sup.reshape(-1, 2)[:, ::-1].reshape(-1)
+        rows += [eye @ T, -eye @ T]
+        rhs += [self._shi - c, -(self._slo - c)]
+        if np.isfinite(rad):
+            rows.append(self.dirs @ T)
+            rhs.append(np.full(len(self.dirs), rad) - self.dirs @ c)
+        A, b = np.vstack(rows), np.concatenate(rhs)
+        lo = np.concatenate([self._slo, self._ulo])
+        hi = np.concatenate([self._shi, self._uhi])
+        return _PolyLP(A, b, lo, hi)
+
+    def _step(self, k: int) -> None:
+        """Step k's per-mode supports from step k - 1's sets."""
+        dt, N = self.system.dt, self.system.horizon
+        M = len(self.modes)
+        rad = np.inf
+        if self._floor is not None:
+            lam, sigma, beta = self._floor
+            past = 0.5 * dt * lam * float(np.sum(self.min_norm[:k] ** 2))
+            rad = _disc_radius(self.J_max - past, N - k, lam, sigma, dt, beta, self._slo, self._shi)
+            self.radius[k] = rad
+            if k == N:  # the ball bounds stage costs; x_N carries only the terminal cost
+                rad = np.inf
+        out = np.full((M, len(self.dirs)), -np.inf)
+        if rad >= 0.0:
+            for i in range(M):
+                if not self.active(k - 1, i):
+                    continue
+                ilo, ihi, _ = self.mode_bounds(k - 1, i)
+                T, c = self._map[i], self._c[i]
+                # interval image of mode i's box, to skip targets it cannot meet
+                mid = T @ np.concatenate([0.5 * (ilo + ihi), 0.5 * (self._ulo + self._uhi)]) + c
+                half = np.abs(T) @ np.concatenate(
+                    [0.5 * (ihi - ilo), 0.5 * (self._uhi - self._ulo)]
+                )
+                for j in range(M):
+                    md = self.modes[j]
+                    low = np.minimum(md.G * (mid - half), md.G * (mid + half)).sum(1)
+                    if np.any(low > md.h + 1e-9 * (1.0 + np.abs(md.h))):
+                        continue
+                    lp = self._lp(k, i, j, rad)
+                    first = lp.max(self.dirs[0] @ T)
+                    self.lps += 1
+                    if first == -np.inf:
+                        continue  # no image of mode i lies in mode j's cell
+                    vals = np.array([first] + [lp.max(d @ T) for d in self.dirs[1:]])
+                    self.lps += len(vals) - 1
+                    vals = vals + self.dirs @ c
+                    out[j] = np.maximum(out[j], vals + PAD * (1.0 + np.abs(vals)))
+        self.support[k] = out
+        opp = -out[:, :].reshape(M, -1, 2)[:, :, ::-1].reshape(M, -1)  # -s(-d) at row d
+        live = np.isfinite(out[:, 0])
+        # |x| >= d'x >= -s(-d) for a unit d: the least norm over the step's sets, from below
         self.min_norm[k] = (
-            max(0.0, float(np.max(opp)) * (1.0 - 1e-9)) if self.ok[k].any() else np.inf
+            max(0.0, float(np.min(np.max(opp[live], axis=1))) * (1.0 - 1e-9))
+            if live.any()
+            else np.inf
         )
 
     def add_cut(self, k: int, g: np.ndarray, value: float) -> None:
         """Add ``g' x_k >= value`` for every trajectory with J <= J_max (caller's proof)."""
         self.cuts[k].append((np.asarray(g, float), float(value)))
-        self._refresh(k)
+        if k >= 1:
+            self._step(k)
 
     def propagate(self, start: int = 1, stop: int | None = None) -> None:
         """Recompute the sets of steps ``start .. stop - 1`` from step ``start - 1``."""
-        s, dt = self.system, self.system.dt
-        N = s.horizon
+        N = self.system.horizon
         stop = N + 1 if stop is None else min(stop, N + 1)
-        M = len(self.modes)
         for k in range(max(start, 1), stop):
-            sup = np.full(len(self.dirs), -np.inf)
-            for i in range(M):
-                if not self.ok[k - 1, i]:
-                    continue
-                lp = self._lp(k - 1, i)
-                vals = np.array([lp.max(c) for c in self._img[i]])
-                self.lps += len(vals)
-                if np.any(vals == -np.inf):
-                    continue  # the cell misses P_{k-1}
-                sup = np.maximum(sup, vals + self._shift[i] + PAD * (1.0 + np.abs(vals)))
-            if self._floor is not None and np.all(np.isfinite(sup)):
-                lam, sigma, beta = self._floor
-                past = 0.5 * dt * lam * float(np.sum(self.min_norm[:k] ** 2))
-                rad = _disc_radius(
-                    self.J_max - past, N - k, lam, sigma, dt, beta, self._slo, self._shi
-                )
-                self.radius[k] = rad
-                if k < N:  # the ball bounds stage costs; x_N carries only the terminal cost
-                    sup = np.minimum(sup, rad) if rad >= 0.0 else np.full_like(sup, -np.inf)
-            self.support[k] = sup
-            self._refresh(k)
+            self._step(k)
 
 
 def reachable_templates(system: SwitchedSystem, J_max: float = np.inf) -> ReachTemplates:
-    """Template polyhedra of every step (see the module docstring); any state dimension."""
+    """Per-mode template polyhedra of every step (see the module docstring); any dimension."""
     reach = ReachTemplates(system, J_max)
     reach.propagate()
     return reach
