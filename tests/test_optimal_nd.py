@@ -103,13 +103,22 @@ def test_tiny_3d_system_matches_brute_force() -> None:
     system = _short(MR3, 0.6, dt=0.1, x0=[-3.3, -1.0, 0.4])
     every = _brute_force(system)
     best = min(r.J for r in every.values())
-    opt = solve_discrete(system, time_limit=30.0)
+    opt = solve_discrete(system, time_limit=30.0, plain_share=0.0)  # the tightened tree only
     assert opt.status == "optimal"
     assert opt.J_upper == pytest.approx(best, rel=1e-7)
+    plain = solve_discrete(system, time_limit=30.0, tighten=False)
+    assert plain.status == "optimal"
+    assert plain.J_upper == pytest.approx(best, rel=1e-7)
     assert opt.J_lower <= best * (1 + 1e-9)
     mi = solve_miqp(system, time_limit=30.0)
     assert mi.status == "optimal"
     assert abs(mi.J_upper - opt.J_upper) <= 1e-6 * best
+    # SCIP given the tightened formulation (templates, exclusions) agrees too
+    assert opt.tightening is not None
+    reach, exclude, cap = opt.tightening
+    tight = solve_miqp(system, time_limit=30.0, reach=reach, exclude=exclude, J_max=cap)
+    assert tight.status == "optimal"
+    assert abs(tight.J_upper - best) <= 1e-6 * best
     J_max = 1.3 * best
     N, M = system.horizon, len(system.regions)
     lb, ub = np.zeros((N, M)), np.ones((N, M))
@@ -152,12 +161,13 @@ def test_miqp_and_branch_and_bound_agree_in_3d_and_4d(path: Path, tf: float, fie
 
 @pytest.mark.parametrize(("path", "tf"), [(MR3, 0.6), (QUAD4, 0.5)])
 def test_3d_and_4d_cards_are_certified(path: Path, tf: float) -> None:
-    """A 3-D and a 4-D card, cut to short horizons that switch, are certified, and the
-    templates did the work: the plain relaxation's root bound leaves a gap."""
+    """A 3-D and a 4-D card, cut to short horizons that switch, are certified; the template
+    tightening alone raises the root bound above the plain relaxation's."""
     system = _short(path, tf)
     opt = solve_discrete(system, time_limit=60.0)
     assert opt.status == "optimal", opt.log
     assert opt.J_lower <= opt.J_upper <= opt.J_lower * (1 + 1e-6)
     assert len(set(opt.sequence.tolist())) > 1  # the optimum switches
     plain = solve_discrete(system, time_limit=60.0, tighten=False, node_limit=0)
-    assert plain.J_lower < opt.J_lower
+    tight = solve_discrete(system, time_limit=60.0, plain_share=0.0, node_limit=0)
+    assert plain.J_lower < tight.J_lower <= opt.J_upper * (1 + 1e-9)

@@ -33,7 +33,7 @@ OUT = Path(__file__).resolve().parents[1] / "results" / "perf" / "optimum.md"
 def method_of(system: object, miqp_time_limit: float, ref: dict) -> str:
     """The short name of what ran on ``system``: the tree's relaxation, then SCIP if used."""
     tight = {1: "", 2: " + reachable polygons and cuts"}.get(
-        system.state_dim, " + reachable templates and cuts"
+        system.state_dim, "; if uncertified after 1/4 of the budget, + reachable templates and cuts"
     )
     scip = " then SCIP MIQP" if miqp_time_limit > 0.0 and "SCIP" in ref.get("solver", "") else ""
     return f"B&B (hull{tight}){scip}"

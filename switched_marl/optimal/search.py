@@ -238,6 +238,7 @@ def solve_discrete(
     sweeps: int = 2,
     sweep_share: float = 0.6,
     seeds: list[tuple[np.ndarray, str]] | None = None,
+    plain_share: float = 0.25,
 ) -> DiscreteOptimum:
     """Branch and bound for the global discrete-time optimum of ``system`` (closed cells).
 
@@ -247,7 +248,51 @@ def solve_discrete(
     ``sweep_share`` of ``time_limit`` (the rest is left to the tree). ``seeds`` are
     ``(controls, provenance)`` pairs (e.g. learned runs' evaluations) that seed the
     incumbent (:class:`~switched_marl.optimal.incumbent.Incumbents`).
+
+    In three or more dimensions the template tightening costs many linear programs and
+    does not always pay: the tree first runs on the plain relaxation for ``plain_share`` of
+    the budget, and only a card it leaves uncertified gets the tightened tree (seeded with
+    its incumbent; both certified bounds are kept).
     """
+    if not (tighten and system.state_dim >= 3 and plain_share > 0.0):
+        return _solve_tree(
+            system, rel_tol, time_limit, node_limit, verbose, tighten, sweeps, sweep_share, seeds
+        )
+    first = _solve_tree(
+        system, rel_tol, plain_share * time_limit, node_limit, verbose, False, 0, 0.0, seeds
+    )
+    first.log.insert(0, f"plain relaxation first ({plain_share:g} of the budget)")
+    if first.status == "optimal":
+        return first
+    more = [*(seeds or []), (first.u, first.source or "plain tree")]
+    rest = max(1.0, time_limit - first.seconds)
+    opt = _solve_tree(system, rel_tol, rest, node_limit, verbose, True, sweeps, sweep_share, more)
+    opt.nodes += first.nodes
+    opt.seconds += first.seconds
+    opt.log = [*first.log, "then the tightened relaxation", *opt.log]
+    if first.J_upper < opt.J_upper:  # the seed's rollout lost the plain tree's best sequence
+        opt.J_upper, opt.sequence, opt.u, opt.x = first.J_upper, first.sequence, first.u, first.x
+        opt.source = first.source
+    # each stage's bound is certified for the whole problem: keep the larger
+    opt.J_lower = float(min(max(opt.J_lower, first.J_lower), opt.J_upper))
+    opt.J_lower_box = float(max(opt.J_lower_box, first.J_lower_box))
+    if opt.J_lower >= opt.J_upper - rel_tol * max(1.0, abs(opt.J_upper)):
+        opt.status = "optimal"
+    return opt
+
+
+def _solve_tree(
+    system: SwitchedSystem,
+    rel_tol: float,
+    time_limit: float,
+    node_limit: int,
+    verbose: bool,
+    tighten: bool,
+    sweeps: int,
+    sweep_share: float,
+    seeds: list[tuple[np.ndarray, str]] | None,
+) -> DiscreteOptimum:
+    """One branch and bound (see :func:`solve_discrete`), tightened or not."""
     t0 = time.perf_counter()
     deadline = t0 + time_limit
     s = system
