@@ -159,7 +159,7 @@ def test_miqp_and_branch_and_bound_agree_in_3d_and_4d(path: Path, tf: float, fie
     assert bnb.J_lower <= mi.J_upper * (1 + 1e-9)
 
 
-@pytest.mark.parametrize(("path", "tf"), [(MR3, 0.6), (QUAD4, 0.5)])
+@pytest.mark.parametrize(("path", "tf"), [(MR3, 0.6), (QUAD4, 0.4)])
 def test_3d_and_4d_cards_are_certified(path: Path, tf: float) -> None:
     """A 3-D and a 4-D card, cut to short horizons that switch, are certified; the template
     tightening alone raises the root bound above the plain relaxation's."""
