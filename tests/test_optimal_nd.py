@@ -159,11 +159,14 @@ def test_miqp_and_branch_and_bound_agree_in_3d_and_4d(path: Path, tf: float, fie
     assert bnb.J_lower <= mi.J_upper * (1 + 1e-9)
 
 
-@pytest.mark.parametrize(("path", "tf"), [(MR3, 0.6), (QUAD4, 0.4)])
-def test_3d_and_4d_cards_are_certified(path: Path, tf: float) -> None:
-    """A 3-D and a 4-D card, cut to short horizons that switch, are certified; the template
-    tightening alone raises the root bound above the plain relaxation's."""
-    system = _short(path, tf)
+@pytest.mark.parametrize(
+    ("path", "x0"), [(MR3, [-3.5, -2.0, 1.0]), (QUAD4, [-0.2, 1.5, 1.0, -0.3])]
+)
+def test_3d_and_4d_cards_are_certified(path: Path, x0: list[float]) -> None:
+    """A 3-D and a 4-D card, cut to 30 steps from a start near a switching surface, are
+    certified; the template tightening alone raises the root bound above the plain
+    relaxation's."""
+    system = _short(path, 0.3, x0=x0)
     opt = solve_discrete(system, time_limit=60.0)
     assert opt.status == "optimal", opt.log
     assert opt.J_lower <= opt.J_upper <= opt.J_lower * (1 + 1e-6)
