@@ -59,6 +59,7 @@ def test_certified_support_and_emptiness() -> None:
         assert _certified_max(np.array([1.0, 2.0, 1.0]), A, b, lo, hi, w) >= 4.0 - 1e-9
     empty = _PolyLP(np.vstack([A, [[1.0, 0.0, 0.0]]]), np.r_[b, -0.5], lo, hi)
     assert empty.max(np.array([1.0, 0.0, 0.0])) == -np.inf
+    assert _PolyLP(A, np.r_[b[:3], -np.inf], lo, hi).max(np.ones(3)) == -np.inf
     thin = _PolyLP(np.vstack([A, [[-1.0, -1.0, 0.0]]]), np.r_[b, -1.0], lo, hi)
     assert thin.max(np.array([1.0, 0.0, 0.0])) == pytest.approx(1.0, abs=1e-7)
 

@@ -70,7 +70,8 @@ class _PolyLP:
     def __init__(self, A: np.ndarray, b: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> None:
         import highspy
 
-        keep = np.isfinite(b)
+        keep = np.isfinite(b)  # a row with b = +inf constrains nothing
+        self.void = bool(np.any(b == -np.inf))  # a row with b = -inf: empty
         self.A, self.b, self.lo, self.hi = A[keep], b[keep], lo, hi
         h = self.h = highspy.Highs()
         h.setOptionValue("output_flag", False)
@@ -90,6 +91,8 @@ class _PolyLP:
 
     def max(self, c: np.ndarray) -> float:
         """A certified upper bound on ``max c' x`` (``-inf`` for a certified empty set)."""
+        if self.void:
+            return -np.inf
         h = self.h
         h.changeColsCost(len(c), self._cols, -np.asarray(c, float))
         h.run()
@@ -100,7 +103,8 @@ class _PolyLP:
         if status == self._infeasible and self._empty():
             return -np.inf
         # no usable answer: the box alone bounds the set
-        return float(np.maximum(c * self.lo, c * self.hi).sum())
+        value = float(np.maximum(c * self.lo, c * self.hi).sum())
+        return value + PAD * (1.0 + abs(value))
 
     def _empty(self) -> bool:
         """Whether a Farkas certificate (multipliers ``w >= 0``) proves the set empty."""
