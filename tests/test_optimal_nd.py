@@ -18,6 +18,7 @@ from switched_marl.optimal.model import modes_of
 from switched_marl.optimal.qp import SequenceQP
 from switched_marl.optimal.search import solve_discrete, tightened_relaxation
 from switched_marl.optimal.template import _certified_max, _PolyLP, reachable_templates
+from switched_marl.optimal.transition import transition_root_bound
 from switched_marl.systems.card import parse_card
 
 CARDS = Path(__file__).parent / "cards"
@@ -175,3 +176,23 @@ def test_3d_and_4d_cards_are_certified(path: Path, x0: list[float]) -> None:
     plain = solve_discrete(system, time_limit=60.0, tighten=False, node_limit=0)
     tight = solve_discrete(system, time_limit=60.0, plain_share=0.0, node_limit=0)
     assert plain.J_lower < tight.J_lower <= opt.J_upper * (1 + 1e-9)
+
+
+@pytest.mark.parametrize(
+    ("path", "x0"), [(MR3, [-3.3, -1.0, 0.4]), (QUAD4, [-0.3, 1.5, 1.0, -0.3])]
+)
+def test_transition_relaxation_bounds_the_optimum_above_the_hull(path: Path, x0) -> None:
+    """6 steps of dt = 0.1: the transition relaxation's bound lies below the enumerated
+    optimum and at or above the hull relaxation's root bound."""
+    from switched_marl.optimal.hull import HullRelaxation
+
+    system = _short(path, 0.6, dt=0.1, x0=x0)
+    best = min(r.J for r in _brute_force(system).values())
+    tr = transition_root_bound(system)
+    assert tr.ok, tr.status
+    N, M = system.horizon, len(system.regions)
+    lb, ub = np.zeros((N, M)), np.ones((N, M))
+    q0 = int(system.region_of(np.asarray([system.x0]))[0])
+    lb[0, q0], ub[0], ub[0, q0] = 1.0, 0.0, 1.0
+    hull = HullRelaxation(system).solve(lb, ub)
+    assert hull.lower - 1e-7 <= tr.lower <= best * (1 + 1e-9)
