@@ -100,6 +100,34 @@ def compare(cards: list[str], tf: float, limit: float) -> None:
         )
 
 
+def roots(cards: list[str]) -> None:
+    """Per card: the plain hull relaxation's root bound beside the transition relaxation's."""
+    import numpy as np
+
+    from switched_marl.optimal.hull import HullRelaxation
+    from switched_marl.optimal.transition import transition_root_bound
+
+    print("| card | J (card) | hull root | transition root | transition status | seconds |")
+    print("|---|---|---|---|---|---|")
+    for card in cards:
+        s = as_card(card)
+        hull = HullRelaxation(s)
+        N, M = s.horizon, hull.n_modes
+        lb, ub = np.zeros((N, M)), np.ones((N, M))
+        q0 = int(s.region_of(np.asarray(s.x0, float)[None])[0])
+        lb[0, q0], ub[0], ub[0, q0] = 1.0, 0.0, 1.0
+        h = hull.solve(lb, ub)
+        t0 = time.perf_counter()
+        tr = transition_root_bound(s)
+        sec = time.perf_counter() - t0
+        value = f"{tr.lower:.10g}" if tr.ok else f"({tr.J:.10g}, primal, not certified)"
+        print(
+            f"| {s.id} | {s.reference.get('J_star', float('nan')):.10g} | {h.lower:.10g} | "
+            f"{value} | {tr.status} | {sec:.1f} |",
+            flush=True,
+        )
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("env_ids", nargs="*")
@@ -135,7 +163,15 @@ def main() -> None:
         default=None,
         help="instead: print the cards' references at git COMMIT beside the current ones",
     )
+    parser.add_argument(
+        "--roots",
+        action="store_true",
+        help="instead: print the hull and the transition relaxations' root bounds per card",
+    )
     args = parser.parse_args()
+    if args.roots:
+        roots(args.env_ids or env_ids())
+        return
     if args.before_after is not None:
         before_after(args.env_ids or env_ids(), args.before_after)
         return
