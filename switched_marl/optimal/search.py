@@ -10,8 +10,9 @@ local search that moves each switch and changes single steps near switches. The 
 ends when the best bound is within ``rel_tol`` of the incumbent or when the node or time
 budget is spent.
 
-For 2-D states the tree runs on a tightened relaxation (:func:`tightened_relaxation`):
-reachable polygons of the trajectories with J <= the first incumbent, sharpened by
+For states of two or more dimensions the tree runs on a tightened relaxation
+(:func:`tightened_relaxation`): reachable sets of the trajectories with J <= the first
+incumbent (exact polygons in 2-D, template polyhedra in higher dimensions), sharpened by
 optimisation-based cell-facet cuts (:func:`_sweep_cuts`: minimise ``g' x_k`` over the
 relaxation with the cost capped at the incumbent; the bound is a cut ``g' x_k >= v`` valid
 for every such trajectory, and it excludes mode i at step k when ``v`` exceeds the facet's
@@ -42,6 +43,7 @@ from switched_marl.optimal.hull import HullRelaxation
 from switched_marl.optimal.incumbent import Incumbents, improve, interior_solution, runs
 from switched_marl.optimal.qp import QPResult, box_exit_cost
 from switched_marl.optimal.reach import ReachPolygons, reachable_polygons
+from switched_marl.optimal.template import ReachTemplates, reachable_templates
 from switched_marl.systems import SwitchedSystem
 
 __all__ = [
@@ -79,9 +81,18 @@ class DiscreteOptimum:
     exit_cost: float = np.nan
 
 
+def reachable_sets(system: SwitchedSystem, J_max: float) -> ReachPolygons | ReachTemplates:
+    """The reachable sets of the trajectories with J <= ``J_max``: exact polygons for 2-D
+    states (:mod:`~switched_marl.optimal.reach`), template polyhedra in any other dimension
+    (:mod:`~switched_marl.optimal.template`)."""
+    if system.state_dim == 2:
+        return reachable_polygons(system, J_max=J_max)
+    return reachable_templates(system, J_max=J_max)
+
+
 def _sweep_cuts(
     system: SwitchedSystem,
-    reach: ReachPolygons,
+    reach: ReachPolygons | ReachTemplates,
     hull: HullRelaxation,
     root: QPResult,
     lb: np.ndarray,
@@ -90,7 +101,7 @@ def _sweep_cuts(
     deadline: float,
     window: int = 8,
 ) -> tuple[int, int, int]:
-    """Optimisation-based bound tightening of ``reach`` by cell-facet cuts (2-D states).
+    """Optimisation-based bound tightening of ``reach`` by cell-facet cuts.
 
     For a step-mode pair (k, i) that the incumbent does not use and whose cell does not
     contain the root relaxation's state ``x_k``, the facet ``g' x <= h`` of mode i's cell
@@ -158,10 +169,10 @@ def tightened_relaxation(
     deadline: float = np.inf,
     log: list[str] | None = None,
     on_root: Callable[[QPResult], None] | None = None,
-) -> tuple[ReachPolygons, HullRelaxation | None, QPResult | None, np.ndarray]:
-    """Bound tightening for the trajectories with J <= ``J_max`` (2-D states).
+) -> tuple[ReachPolygons | ReachTemplates, HullRelaxation | None, QPResult | None, np.ndarray]:
+    """Bound tightening for the trajectories with J <= ``J_max`` (states of 2-D and up).
 
-    Reachable polygons (:func:`~switched_marl.optimal.reach.reachable_polygons`), then
+    Reachable sets (:func:`reachable_sets`), then
     ``sweeps`` rounds of cell-facet cuts (:func:`_sweep_cuts`), each followed by a full
     propagation and a rebuilt relaxation. Every cut and every excluded pair holds for each
     trajectory with J <= J_max, so a lower bound over the tightened relaxation, taken
@@ -174,7 +185,7 @@ def tightened_relaxation(
     s = system
     t0 = time.perf_counter()
     N = s.horizon
-    reach = reachable_polygons(s, J_max=J_max)
+    reach = reachable_sets(s, J_max)
     M = len(reach.modes)
     used = np.zeros((N, M), dtype=bool) if used is None else used
     log = [] if log is None else log
@@ -227,16 +238,61 @@ def solve_discrete(
     sweeps: int = 2,
     sweep_share: float = 0.6,
     seeds: list[tuple[np.ndarray, str]] | None = None,
+    plain_share: float = 0.25,
 ) -> DiscreteOptimum:
     """Branch and bound for the global discrete-time optimum of ``system`` (closed cells).
 
-    With ``tighten`` (2-D states), the tree runs on the relaxation tightened by
+    With ``tighten`` (states of 2-D and up), the tree runs on the relaxation tightened by
     :func:`tightened_relaxation` for trajectories with J at most the first incumbent's:
-    reachable polygons and ``sweeps`` rounds of cell-facet cuts, which stop at
+    reachable sets and ``sweeps`` rounds of cell-facet cuts, which stop at
     ``sweep_share`` of ``time_limit`` (the rest is left to the tree). ``seeds`` are
     ``(controls, provenance)`` pairs (e.g. learned runs' evaluations) that seed the
     incumbent (:class:`~switched_marl.optimal.incumbent.Incumbents`).
+
+    In three or more dimensions the template tightening costs many linear programs and
+    does not always pay: the tree first runs on the plain relaxation for ``plain_share`` of
+    the budget, and only a card it leaves uncertified gets the tightened tree (seeded with
+    its incumbent; both certified bounds are kept).
     """
+    if not (tighten and system.state_dim >= 3 and plain_share > 0.0):
+        return _solve_tree(
+            system, rel_tol, time_limit, node_limit, verbose, tighten, sweeps, sweep_share, seeds
+        )
+    first = _solve_tree(
+        system, rel_tol, plain_share * time_limit, node_limit, verbose, False, 0, 0.0, seeds
+    )
+    first.log.insert(0, f"plain relaxation first ({plain_share:g} of the budget)")
+    if first.status == "optimal":
+        return first
+    more = [*(seeds or []), (first.u, first.source or "plain tree")]
+    rest = max(1.0, time_limit - first.seconds)
+    opt = _solve_tree(system, rel_tol, rest, node_limit, verbose, True, sweeps, sweep_share, more)
+    opt.nodes += first.nodes
+    opt.seconds += first.seconds
+    opt.log = [*first.log, "then the tightened relaxation", *opt.log]
+    if first.J_upper < opt.J_upper:  # the seed's rollout lost the plain tree's best sequence
+        opt.J_upper, opt.sequence, opt.u, opt.x = first.J_upper, first.sequence, first.u, first.x
+        opt.source = first.source
+    # each stage's bound is certified for the whole problem: keep the larger
+    opt.J_lower = float(min(max(opt.J_lower, first.J_lower), opt.J_upper))
+    opt.J_lower_box = float(max(opt.J_lower_box, first.J_lower_box))
+    if opt.J_lower >= opt.J_upper - rel_tol * max(1.0, abs(opt.J_upper)):
+        opt.status = "optimal"
+    return opt
+
+
+def _solve_tree(
+    system: SwitchedSystem,
+    rel_tol: float,
+    time_limit: float,
+    node_limit: int,
+    verbose: bool,
+    tighten: bool,
+    sweeps: int,
+    sweep_share: float,
+    seeds: list[tuple[np.ndarray, str]] | None,
+) -> DiscreteOptimum:
+    """One branch and bound (see :func:`solve_discrete`), tightened or not."""
     t0 = time.perf_counter()
     deadline = t0 + time_limit
     s = system
@@ -272,7 +328,7 @@ def solve_discrete(
     improve(inc, min(0.05 * time_limit, max(0.0, deadline - time.perf_counter())))
     log.append(f"root bound {root.lower:.10g}, first incumbent {inc.J:.10g}")
     tightening = None
-    if s.state_dim == 2 and tighten:
+    if s.state_dim >= 2 and tighten:
         # bound tightening: per-step, per-mode reachable polygons of the trajectories with
         # J <= incumbent (the others cannot improve on it; the final lower bound is
         # min(tree bound, incumbent), so it stays valid for every trajectory)
