@@ -19,6 +19,7 @@ from pathlib import Path
 
 from switched_marl.bench.leaderboard import AggregateRow, Leaderboard, Row
 from switched_marl.bench.render import ci_text, md_table, pct_ci_text
+from switched_marl.escape import md_text, rich_text
 
 __all__ = ["COMPARE_FORMATS", "Board", "parse_board", "render_comparison"]
 
@@ -168,7 +169,7 @@ _NOTE = (
 
 
 def _render_md(boards: Sequence[Board]) -> str:
-    names = ", ".join(f"`{b.name}`" for b in boards)
+    names = ", ".join(md_text(b.name) for b in boards)
     lines = [
         f"# switched-marl comparison: {names}",
         "",
@@ -180,14 +181,14 @@ def _render_md(boards: Sequence[Board]) -> str:
     titles = _titles(boards)
     for env_id in _envs(boards):
         lines += [
-            f"## {titles[env_id]}",
+            f"## {md_text(titles[env_id])}",
             "",
-            *md_table(_COLS, [_env_cells(b, r) for b, r in _env_rows(boards, env_id)]),
+            *md_table(_COLS, [_env_cells(b, r) for b, r in _env_rows(boards, env_id)], 2),
             "",
         ]
     lines += ["## Aggregate across envs (rliable)", ""]
     lines += [
-        *md_table(_AGG_COLS, [_agg_cells(b, a) for b, a in _agg_rows(boards)]),
+        *md_table(_AGG_COLS, [_agg_cells(b, a) for b, a in _agg_rows(boards)], 2),
         "",
         f"- {_NOTE}",
     ]
@@ -201,22 +202,26 @@ def _triple(point: float | None, ci: tuple[float, float] | None) -> list[float |
 
 def _render_csv(boards: Sequence[Board]) -> str:
     buf = io.StringIO()
-    w = csv.writer(buf)
     cols = ["section", "env", "algorithm", "board", "envs", "runs", "failed"]
     for name in ("gap_mean", "gap_iqm", "score_iqm", "poi_vs_ddpg"):
         cols += [name, f"{name}_ci_low", f"{name}_ci_high"]
-    w.writerow(cols)
+    w = csv.DictWriter(buf, fieldnames=cols)
+    w.writeheader()
+
+    def row(values: list[object]) -> None:  # a row of a different length raises
+        w.writerow(dict(zip(cols, values, strict=True)))
+
     for env_id in _envs(boards):
         for b, r in _env_rows(boards, env_id):
             head = ["env", env_id, r.label, b.name, 1, r.n_ok + r.n_failed, r.n_failed]
             gaps = _triple(r.gap_mean, r.gap_mean_ci) + _triple(r.gap, r.gap_ci)
-            w.writerow(head + gaps + ["", "", ""] + _triple(r.poi, r.poi_ci))
+            row(head + gaps + ["", "", ""] + _triple(r.poi, r.poi_ci))
     for b, a in _agg_rows(boards):
         head = ["aggregate", "", a.algo, b.name, a.n_envs, a.n_runs, ""]
         scores = _triple(a.score_iqm, a.score_ci) + _triple(a.poi, a.poi_ci)
-        w.writerow(head + [""] * 6 + scores)
+        row(head + [""] * 6 + scores)
     for line in _header(boards):
-        w.writerow(["protocol", "", line] + [""] * (len(cols) - 3))
+        row(["protocol", "", line] + [""] * (len(cols) - 3))
     return buf.getvalue()
 
 
@@ -229,17 +234,17 @@ def _render_table(boards: Sequence[Board]) -> str:
         console.print(h, markup=False, highlight=False)
     titles = _titles(boards)
     for env_id in _envs(boards):
-        table = Table(title=titles[env_id])
+        table = Table(title=rich_text(titles[env_id]))
         for c in _COLS:
             table.add_column(c, justify="left" if c in ("algorithm", "board") else "right")
         for b, r in _env_rows(boards, env_id):
-            table.add_row(*_env_cells(b, r))
+            table.add_row(*map(rich_text, _env_cells(b, r)))
         console.print(table)
     agg = Table(title="Aggregate across envs (rliable)")
     for c in _AGG_COLS:
         agg.add_column(c, justify="left" if c in ("algorithm", "board") else "right")
     for b, a in _agg_rows(boards):
-        agg.add_row(*_agg_cells(b, a))
+        agg.add_row(*map(rich_text, _agg_cells(b, a)))
     console.print(agg)
     console.print(_NOTE, markup=False, highlight=False)
     return console.export_text()

@@ -30,8 +30,9 @@ from switched_marl.bench.leaderboard import (
 from switched_marl.bench.stats import bootstrap_seed
 from switched_marl.bench.store import ResultsStore, RunRecord
 from switched_marl.catalogue import env_label
+from switched_marl.escape import mpl_text
 
-__all__ = ["OptimalControls", "plot_all", "stored_optimal_controls"]
+__all__ = ["OptimalControls", "algo_colors", "plot_all", "stored_optimal_controls"]
 
 # env id -> the optimal control sequence (N, m), or None when unknown.
 OptimalControls = Callable[[str], "np.ndarray | None"]
@@ -45,6 +46,17 @@ def stored_optimal_controls(env_id: str) -> np.ndarray | None:
         return np.asarray(load_trajectory(env_id)["u"], dtype=np.float64)
     except KeyError:
         return None
+
+
+def algo_colors(algos: Any) -> dict[str, str]:
+    """One colour per algorithm (matplotlib's tab10, then tab20, by sorted name), so that
+    an algorithm has the same colour in every plot of a suite and in its report."""
+    from matplotlib import colormaps
+    from matplotlib.colors import to_hex
+
+    names = sorted(set(algos))
+    palette = [*colormaps["tab10"].colors, *colormaps["tab20"].colors[1::2]]
+    return {a: to_hex(palette[i % len(palette)]) for i, a in enumerate(names)}
 
 
 def _reference_label(ref: Mapping[str, Any]) -> str:
@@ -76,7 +88,13 @@ def _ok(records: list[RunRecord]) -> list[RunRecord]:
     return [r for r in records if r.status == "ok" and r.final_J is not None]
 
 
-def _curves(env_id: str, runs: list[RunRecord], ref: Mapping[str, Any], out: Path) -> list[Path]:
+def _curves(
+    env_id: str,
+    runs: list[RunRecord],
+    ref: Mapping[str, Any],
+    out: Path,
+    colors: Mapping[str, str],
+) -> list[Path]:
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(6.4, 4.0))
     for algo in dict.fromkeys(r.algo for r in runs):
@@ -86,8 +104,8 @@ def _curves(env_id: str, runs: list[RunRecord], ref: Mapping[str, Any], out: Pat
         episodes = sorted(set.intersection(*(set(c) for c in curves)))
         js = np.array([[c[e] for e in episodes] for c in curves], dtype=np.float64)
         mean, std = np.nanmean(js, axis=0), np.nanstd(js, axis=0)
-        (line,) = ax.plot(episodes, mean, label=f"{algo} (n={len(curves)})")
-        ax.fill_between(episodes, mean - std, mean + std, color=line.get_color(), alpha=0.2)
+        ax.plot(episodes, mean, color=colors[algo], label=mpl_text(f"{algo} (n={len(curves)})"))
+        ax.fill_between(episodes, mean - std, mean + std, color=colors[algo], alpha=0.2)
     ax.axhline(float(ref["J_zero"]), color="grey", ls=":", lw=1, label="zero control")
     j_star = usable_j_star(ref)
     if j_star is not None:
@@ -100,7 +118,7 @@ def _curves(env_id: str, runs: list[RunRecord], ref: Mapping[str, Any], out: Pat
             if ref.get("status") == "optimal"
             else "best known J (upper bound)",
         )
-    ax.set(xlabel="training episodes", ylabel="J (evaluation from x0)", title=env_id)
+    ax.set(xlabel="training episodes", ylabel="J (evaluation from x0)", title=mpl_text(env_id))
     ax.set_yscale("log" if all(v > 0 for v in ax.get_ylim()) else "linear")
     ax.legend(fontsize=8)
     return _save(fig, out, f"curves_{env_label(env_id)}")
@@ -122,6 +140,7 @@ def _controls(
     chosen: dict[str, RunRecord],
     u_star: np.ndarray | None,
     out: Path,
+    colors: Mapping[str, str],
     ref_label: str = "optimal",
 ) -> list[Path]:
     from switched_marl.catalogue import load_system
@@ -135,7 +154,13 @@ def _controls(
     for i, ax in enumerate(axes[:, 0]):
         for algo, rec in chosen.items():
             u = np.asarray(rec.extra["controls"], dtype=np.float64).reshape(system.horizon, -1)
-            ax.step(t, u[:, i], where="post", label=f"{algo} (seed {rec.seed})")
+            ax.step(
+                t,
+                u[:, i],
+                where="post",
+                color=colors[algo],
+                label=mpl_text(f"{algo} (seed {rec.seed})"),
+            )
         if u_star is not None:
             ax.step(
                 t,
@@ -146,7 +171,7 @@ def _controls(
                 label=f"{ref_label} u*",
             )
         ax.set(xlabel="t", ylabel=f"u{i + 1}(t)")
-    axes[0, 0].set_title(f"{env_id}: final policy (median seed)")
+    axes[0, 0].set_title(mpl_text(f"{env_id}: final policy (median seed)"))
     axes[0, 0].legend(fontsize=8)
     return _save(fig, out, f"controls_{env_label(env_id)}")
 
@@ -156,6 +181,7 @@ def _trajectories(
     chosen: dict[str, RunRecord],
     u_star: np.ndarray | None,
     out: Path,
+    colors: Mapping[str, str],
     ref_label: str = "optimal",
 ) -> list[Path]:
     from switched_marl.catalogue import load_system
@@ -187,17 +213,24 @@ def _trajectories(
     for k, name in enumerate(system.region_names):
         mask = regions == k
         if mask.any():
-            ax.annotate(name, (gx[mask].mean(), gy[mask].mean()), ha="center", color="dimgrey")
+            ax.annotate(
+                mpl_text(name), (gx[mask].mean(), gy[mask].mean()), ha="center", color="dimgrey"
+            )
     for label, x in paths.items():
-        style = {"color": "black", "ls": "--"} if label == ref_label else {}
-        ax.plot(x[:, 0], x[:, 1], label=label, **style)
+        style = {"color": "black", "ls": "--"} if label == ref_label else {"color": colors[label]}
+        ax.plot(x[:, 0], x[:, 1], label=mpl_text(label), **style)
     ax.plot(*system.x0, "ko", ms=4)
-    ax.set(xlabel="x1", ylabel="x2", title=f"{env_id}: trajectories over the partition")
+    ax.set(xlabel="x1", ylabel="x2", title=mpl_text(f"{env_id}: trajectories over the partition"))
     ax.legend(fontsize=8)
     return _save(fig, out, f"trajectories_{env_label(env_id)}")
 
 
-def _profile(records: list[RunRecord], refs: dict[str, Mapping[str, Any]], out: Path) -> list[Path]:
+def _profile(
+    records: list[RunRecord],
+    refs: dict[str, Mapping[str, Any]],
+    out: Path,
+    colors: Mapping[str, str],
+) -> list[Path]:
     from rliable import library, plot_utils
 
     scores = scores_module()
@@ -223,9 +256,16 @@ def _profile(records: list[RunRecord], refs: dict[str, Mapping[str, Any]], out: 
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(6.4, 4.0))
     plot_utils.plot_performance_profiles(
-        profiles, taus, performance_profile_cis=cis, ax=ax, xlabel="normalised score ($\\tau$)"
+        {mpl_text(a): p for a, p in profiles.items()},
+        taus,
+        performance_profile_cis={mpl_text(a): c for a, c in cis.items()},
+        ax=ax,
+        colors={mpl_text(a): colors[a] for a in profiles},
+        xlabel="normalised score ($\\tau$)",
     )
-    ax.legend(list(profiles), fontsize=8)
+    # the labels rliable gave each line: a bare list of names would be matched to the
+    # lines and CI bands in drawing order, naming the wrong lines
+    ax.legend(fontsize=8)
     return _save(fig, out, "performance_profile")
 
 
@@ -253,20 +293,21 @@ def plot_all(
     records = suite_runs(store, suite)
     files: list[Path] = []
     refs: dict[str, Mapping[str, Any]] = {}
+    colors = algo_colors(r.algo for r in records)
     for env_id in dict.fromkeys(r.env_id for r in records):
         refs[env_id] = (references or {}).get(env_id) or reference_of(env_id)
         runs = _ok([r for r in records if r.env_id == env_id])
         if not runs:
             continue
-        files += _curves(env_id, runs, refs[env_id], out)
+        files += _curves(env_id, runs, refs[env_id], out, colors)
         chosen = _median_runs(runs)
         u_star = optimal_controls(env_id) if optimal_controls else None
         if chosen or u_star is not None:
             from switched_marl.catalogue import load_system
 
             label = _reference_label(refs[env_id])
-            files += _controls(env_id, chosen, u_star, out, label)
+            files += _controls(env_id, chosen, u_star, out, colors, label)
             if load_system(env_id).state_dim == 2:
-                files += _trajectories(env_id, chosen, u_star, out, label)
-    files += _profile(records, refs, out)
+                files += _trajectories(env_id, chosen, u_star, out, colors, label)
+    files += _profile(records, refs, out, colors)
     return files

@@ -7,10 +7,12 @@ from __future__ import annotations
 import csv
 import io
 import math
+from typing import Any
 
 from switched_marl.bench.leaderboard import BELOW_MARK, Leaderboard, Row
+from switched_marl.escape import md_text, rich_text, tex_text
 
-__all__ = ["FORMATS", "ci_text", "md_table", "pct_ci_text", "render"]
+__all__ = ["CSV_COLUMNS", "FORMATS", "ci_text", "md_table", "pct_ci_text", "render"]
 
 FORMATS = ("table", "md", "csv", "latex")
 _ENV_COLS = [
@@ -116,6 +118,7 @@ def _header(board: Leaderboard) -> list[str]:
 
 
 def _env_title(board: Leaderboard, i: int) -> str:
+    """The heading of an env's table, as plain text (each format escapes it)."""
     s = board.sections[i]
     j_star = "-" if s.J_star is None else _g(s.J_star, 8)
     if s.reference_status == "optimal":
@@ -126,15 +129,21 @@ def _env_title(board: Leaderboard, i: int) -> str:
     )
 
 
-def md_table(cols: list[str], rows: list[list[str]]) -> list[str]:
-    """The lines of a markdown table (``|`` in cells escaped)."""
+def md_table(cols: list[str], rows: list[list[str]], text_cols: int = 1) -> list[str]:
+    """The lines of a markdown table. The first ``text_cols`` cells of a row hold names
+    (algorithms, boards) and are escaped as literal text (:func:`md_text`); the rest are
+    numbers, where only ``|`` is escaped."""
+
+    def cell(i: int, c: str) -> str:
+        return md_text(c) if i < text_cols else c.replace("|", "\\|")
+
     out = ["| " + " | ".join(cols) + " |", "|" + "|".join("---" for _ in cols) + "|"]
-    out += ["| " + " | ".join(c.replace("|", "\\|") for c in r) + " |" for r in rows]
+    out += ["| " + " | ".join(cell(i, c) for i, c in enumerate(r)) + " |" for r in rows]
     return out
 
 
 def _render_md(board: Leaderboard) -> str:
-    title = f"suite `{board.suite}`" if board.suite else "all runs"
+    title = f"suite {md_text(board.suite)}" if board.suite else "all runs"
     lines = [
         f"# switched-marl leaderboard: {title}",
         "",
@@ -142,13 +151,13 @@ def _render_md(board: Leaderboard) -> str:
         "do not edit by hand.",
         "",
     ]
-    lines += [f"- {h}" for h in _header(board)] + [""]
+    lines += [f"- {md_text(h)}" for h in _header(board)] + [""]
     for i, section in enumerate(board.sections):
-        lines += [f"## {_env_title(board, i)}", ""]
+        lines += [f"## {md_text(_env_title(board, i))}", ""]
         lines += [*md_table(_ENV_COLS, [_env_cells(r) for r in section.rows]), ""]
     lines += ["## Aggregate across envs (rliable)", ""]
     lines += [*md_table(_AGG_COLS, _agg_cells(board)), ""]
-    lines += [f"- {n}" for n in board.notes]
+    lines += [f"- {md_text(n)}" for n in board.notes]
     lines += [
         "- J: cost of the final deterministic policy from x0 (lower is better); IQM and "
         "CIs: 95% stratified bootstrap; gap = (J - J*) / |J*|; score = (J_zero - J) / "
@@ -160,156 +169,129 @@ def _render_md(board: Leaderboard) -> str:
     return "\n".join(lines) + "\n"
 
 
+CSV_COLUMNS = [
+    "section",
+    "env",
+    "row",
+    "kind",
+    "runs",
+    "failed",
+    "J_mean",
+    "J_std",
+    "J_iqm",
+    "J_ci_low",
+    "J_ci_high",
+    "J_mean_ci_low",
+    "J_mean_ci_high",
+    "gap",
+    "gap_ci_low",
+    "gap_ci_high",
+    "gap_mean",
+    "gap_mean_ci_low",
+    "gap_mean_ci_high",
+    "score",
+    "score_ci_low",
+    "score_ci_high",
+    "episodes_to_5pct",
+    "n_reached",
+    "wall_time_s",
+    "poi_vs_ddpg",
+    "poi_ci_low",
+    "poi_ci_high",
+    "below_reference",
+]
+"""The columns of the CSV leaderboard, the one spec every row is written against: an env
+row fills the J, gap and score columns; an aggregate row the score (IQM over envs and its
+CI) and P(improve); a protocol or note row only its line, under ``row``."""
+
+
+def _ci_fields(name: str, ci: tuple[float, float] | None) -> dict[str, float | None]:
+    low, high = ci if ci is not None else (None, None)
+    return {f"{name}_ci_low": low, f"{name}_ci_high": high}
+
+
+def _csv_env_row(env_id: str, r: Row) -> dict[str, Any]:
+    return {
+        "section": "env",
+        "env": env_id,
+        "row": r.label,
+        "kind": r.kind,
+        "runs": r.n_ok + r.n_failed,
+        "failed": r.n_failed,
+        "J_mean": r.J_mean,
+        "J_std": r.J_std,
+        "J_iqm": r.J_iqm,
+        **_ci_fields("J", r.J_ci),
+        **_ci_fields("J_mean", r.J_mean_ci),
+        "gap": r.gap,
+        **_ci_fields("gap", r.gap_ci),
+        "gap_mean": r.gap_mean,
+        **_ci_fields("gap_mean", r.gap_mean_ci),
+        "score": r.score,
+        "episodes_to_5pct": r.episodes_to_5pct,
+        "n_reached": r.n_reached,
+        "wall_time_s": r.wall_time_s,
+        "poi_vs_ddpg": r.poi,
+        **_ci_fields("poi", r.poi_ci),
+        "below_reference": r.below_reference if r.kind == "algo" else None,
+    }
+
+
 def _render_csv(board: Leaderboard) -> str:
     buf = io.StringIO()
-    w = csv.writer(buf)
-    w.writerow(
-        [
-            "section",
-            "env",
-            "row",
-            "kind",
-            "runs",
-            "failed",
-            "J_mean",
-            "J_std",
-            "J_iqm",
-            "J_ci_low",
-            "J_ci_high",
-            "J_mean_ci_low",
-            "J_mean_ci_high",
-            "gap",
-            "gap_ci_low",
-            "gap_ci_high",
-            "gap_mean",
-            "gap_mean_ci_low",
-            "gap_mean_ci_high",
-            "score",
-            "episodes_to_5pct",
-            "n_reached",
-            "wall_time_s",
-            "poi_vs_ddpg",
-            "poi_ci_low",
-            "poi_ci_high",
-            "below_reference",
-        ]
-    )
+    w = csv.DictWriter(buf, fieldnames=CSV_COLUMNS, restval="")
+    w.writeheader()
     for s in board.sections:
-        for r in s.rows:
-            ci = r.J_ci or (None, None)
-            mci = r.J_mean_ci or (None, None)
-            gci = r.gap_ci or (None, None)
-            gmci = r.gap_mean_ci or (None, None)
-            pci = r.poi_ci or (None, None)
-            w.writerow(
-                [
-                    "env",
-                    s.env_id,
-                    r.label,
-                    r.kind,
-                    r.n_ok + r.n_failed,
-                    r.n_failed,
-                    r.J_mean,
-                    r.J_std,
-                    r.J_iqm,
-                    ci[0],
-                    ci[1],
-                    mci[0],
-                    mci[1],
-                    r.gap,
-                    gci[0],
-                    gci[1],
-                    r.gap_mean,
-                    gmci[0],
-                    gmci[1],
-                    r.score,
-                    r.episodes_to_5pct,
-                    r.n_reached,
-                    r.wall_time_s,
-                    r.poi,
-                    pci[0],
-                    pci[1],
-                    r.below_reference if r.kind == "algo" else "",
-                ]
-            )
+        w.writerows(_csv_env_row(s.env_id, r) for r in s.rows)
     for a in board.aggregate:
-        ci = a.score_ci or (None, None)
-        pci = a.poi_ci or (None, None)
         w.writerow(
-            [
-                "aggregate",
-                "",
-                a.algo,
-                "algo",
-                a.n_runs,
-                "",
-                "",
-                "",
-                a.score_iqm,
-                ci[0],
-                ci[1],
-                "",
-                "",
-                "",
-                "",
-                "",
-                "",
-                "",
-                "",
-                a.score_iqm,
-                "",
-                "",
-                "",
-                a.poi,
-                pci[0],
-                pci[1],
-                "",
-            ]
+            {
+                "section": "aggregate",
+                "row": a.algo,
+                "kind": "algo",
+                "runs": a.n_runs,
+                "score": a.score_iqm,
+                **_ci_fields("score", a.score_ci),
+                "poi_vs_ddpg": a.poi,
+                **_ci_fields("poi", a.poi_ci),
+            }
         )
     for line in board.protocol:  # issue 19: the protocol block, one row per line
-        w.writerow(["protocol", "", line] + [""] * 25)
+        w.writerow({"section": "protocol", "row": line})
     for note in board.notes:  # what a flagged row (below_reference) and the rest mean
-        w.writerow(["note", "", note] + [""] * 25)
+        w.writerow({"section": "note", "row": note})
     return buf.getvalue()
 
 
-def _tex(s: str) -> str:
-    for a, b in (
-        ("\\", "\\textbackslash{}"),
-        ("%", "\\%"),
-        ("_", "\\_"),
-        ("&", "\\&"),
-        ("#", "\\#"),
-        ("±", "$\\pm$"),
-        (BELOW_MARK, "\\dag{}"),
-    ):
-        s = s.replace(a, b)
-    return s
+def _tex_comment(text: str) -> str:
+    """``text`` on one LaTeX comment line (a newline would end the comment)."""
+    return " ".join(str(text).splitlines())
 
 
 def _latex_table(caption: str, cols: list[str], rows: list[list[str]]) -> list[str]:
     out = [
         "\\begin{table}[ht]",
         "\\centering",
-        f"\\caption{{{_tex(caption)}}}",
+        f"\\caption{{{tex_text(caption)}}}",
         "\\begin{tabular}{l" + "r" * (len(cols) - 1) + "}",
         "\\toprule",
-        " & ".join(_tex(c) for c in cols) + " \\\\",
+        " & ".join(tex_text(c) for c in cols) + " \\\\",
         "\\midrule",
     ]
-    out += [" & ".join(_tex(c) for c in r) + " \\\\" for r in rows]
+    out += [" & ".join(tex_text(c) for c in r) + " \\\\" for r in rows]
     return [*out, "\\bottomrule", "\\end{tabular}", "\\end{table}", ""]
 
 
 def _render_latex(board: Leaderboard) -> str:
-    lines = [f"% {h}" for h in _header(board)] + ["% requires \\usepackage{booktabs}", ""]
+    lines = [f"% {_tex_comment(h)}" for h in _header(board)]
+    lines += ["% requires \\usepackage{booktabs}", ""]
     for i, section in enumerate(board.sections):
         caption = _env_title(board, i)
         if any(r.below_reference for r in section.rows):
             caption += f"; {BELOW_MARK}: a run below the reference J* (see the notes)"
         lines += _latex_table(caption, _ENV_COLS, [_env_cells(r) for r in section.rows])
     lines += _latex_table("Aggregate across envs (rliable)", _AGG_COLS, _agg_cells(board))
-    lines += [f"% note: {n}" for n in board.notes]
+    lines += [f"% note: {_tex_comment(n)}" for n in board.notes]
     return "\n".join(lines)
 
 
@@ -321,17 +303,18 @@ def _render_table(board: Leaderboard) -> str:
     for h in _header(board):
         console.print(h, markup=False, highlight=False)
     for i, section in enumerate(board.sections):
-        table = Table(title=_env_title(board, i))
+        table = Table(title=rich_text(_env_title(board, i)))
         for c in _ENV_COLS:
             table.add_column(c, justify="left" if c == "" else "right")
         for r in section.rows:
-            table.add_row(*_env_cells(r), style=None if r.kind == "algo" else "dim")
+            cells = map(rich_text, _env_cells(r))
+            table.add_row(*cells, style=None if r.kind == "algo" else "dim")
         console.print(table)
     agg = Table(title="Aggregate across envs (rliable)")
     for c in _AGG_COLS:
         agg.add_column(c, justify="left" if c == "algorithm" else "right")
     for cells in _agg_cells(board):
-        agg.add_row(*cells)
+        agg.add_row(*map(rich_text, cells))
     console.print(agg)
     for n in board.notes:
         console.print(f"note: {n}", markup=False, highlight=False)
