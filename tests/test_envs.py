@@ -272,3 +272,21 @@ def test_train_cli_takes_a_card_path(tmp_path, monkeypatch) -> None:
     assert code == 0
     summary = json.loads((tmp_path / "runs" / "MY-v0-ddpg-s0" / "summary.json").read_text())
     assert summary["final"]["J"] > 0
+
+
+def test_aec_env_is_order_enforced_and_the_raw_class_stays_available() -> None:
+    """``aec_env()`` follows PettingZoo's factories: stepping before ``reset`` is
+    PettingZoo's clear error, not an ``AttributeError``; the raw class is the fast path."""
+    from pettingzoo.utils.env import AECEnv
+    from pettingzoo.utils.wrappers import OrderEnforcingWrapper
+
+    from switched_marl.envs import SwitchedAECEnv
+
+    env = aec_env("FO-v0")
+    assert isinstance(env, OrderEnforcingWrapper) and isinstance(env.unwrapped, SwitchedAECEnv)
+    with pytest.raises(AttributeError, match="reset"):
+        env.agent_selection  # noqa: B018  (PettingZoo: "... before reset()")
+    with pytest.raises(AssertionError, match="reset"):  # PettingZoo's own error type
+        env.step(np.zeros(1, dtype=np.float32))
+    env.reset(seed=0)
+    assert env.agent_selection == "R1" and isinstance(SwitchedAECEnv("FO-v0"), AECEnv)

@@ -99,6 +99,10 @@ class SwitchedAECEnv(RegionAgents, AECEnv):
         self._accumulate_rewards()
 
 
-def aec_env(env: str | SwitchedSystem = "FO-v0", **kwargs: Any) -> SwitchedAECEnv:
-    """Build the AEC env of ``env`` (PettingZoo's ``env()`` factory convention)."""
-    return SwitchedAECEnv(env, **kwargs)
+def aec_env(env: str | SwitchedSystem = "FO-v0", **kwargs: Any) -> AECEnv:
+    """The AEC env of ``env`` behind PettingZoo's ``OrderEnforcingWrapper`` (PettingZoo's
+    ``env()`` factory convention): stepping or observing before ``reset`` is a clear error.
+    :class:`SwitchedAECEnv` itself is the raw env, for fast paths that manage the order."""
+    from pettingzoo.utils.wrappers import OrderEnforcingWrapper
+
+    return OrderEnforcingWrapper(SwitchedAECEnv(env, **kwargs))

@@ -67,11 +67,11 @@ def make_env(
     if env is None:
         if batch_size:
             raise ValueError("the PettingZoo backend is unbatched; use batch_size=()")
-        from switched_marl.envs import aec_env
+        from switched_marl.envs import SwitchedAECEnv
         from switched_marl.envs.torchrl_wrap import FastPettingZooWrapper
 
-        env = FastPettingZooWrapper(
-            aec_env(env_id, random_x0=random_x0),
+        env = FastPettingZooWrapper(  # the raw env: the wrapper resets before it steps
+            SwitchedAECEnv(env_id, random_x0=random_x0),
             use_mask=True,
             categorical_actions=False,
             group_map=MarlGroupMapType[group_map.upper()],
