@@ -12,12 +12,100 @@ Example::
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import inspect
 import json
+import re
 import sys
 from collections.abc import Sequence
 from typing import Any
 
-__all__ = ["add_train_parser", "main", "run_train"]
+__all__ = ["add_train_parser", "field_docs", "main", "run_train"]
+
+
+_DESCRIPTION = """\
+Train an algorithm on one env from its preset, evaluate the final policy from the card's
+x0, and write summary.json, curve.csv, curve.json and policy.pt.
+
+example:
+  switched-marl train --env FO-v0 --algo smaddpg --seed 0 --episodes 200 \\
+      --out runs/fo-smaddpg-s0 --set batch_size=128 --set frames_per_batch=100"""
+
+_SECTION = re.compile(r"^(\s*)Attributes:\s*$")
+
+
+def field_docs(cls: type) -> dict[str, str]:
+    """The first sentence of each field's entry in the ``Attributes:`` sections of the
+    docstrings of ``cls`` and its bases (the config dataclasses' one source of docs)."""
+    docs: dict[str, str] = {}
+    for klass in reversed(cls.__mro__):
+        entries: dict[str, list[str]] = {}
+        lines = inspect.cleandoc(klass.__doc__ or "").splitlines()
+        current: list[str] | None = None
+        inside, indent = False, 0
+        for line in lines:
+            if _SECTION.match(line):
+                inside, indent, current = True, -1, None
+                continue
+            if not inside or not line.strip():
+                continue
+            here = len(line) - len(line.lstrip())
+            if indent < 0:
+                indent = here
+            if here < indent:
+                inside = False
+            elif here == indent and ":" in line:
+                names, _, text = line.strip().partition(":")
+                current = [text.strip()]
+                for name in names.split(","):
+                    entries[name.strip()] = current
+            elif current is not None:
+                current.append(line.strip())
+        for name, words in entries.items():
+            docs[name] = _first_sentence(" ".join(words).replace("``", ""))
+    return docs
+
+
+def _first_sentence(text: str, limit: int = 90) -> str:
+    """``text`` up to its first ``.`` or ``;`` outside parentheses, at most about
+    ``limit`` characters (cut at a word, with an ellipsis)."""
+    depth = 0
+    for i, ch in enumerate(text):
+        depth += (ch == "(") - (ch == ")")
+        if depth == 0 and ch in ".;" and (i + 1 == len(text) or text[i + 1] == " "):
+            text = text[:i]
+            break
+    if len(text) > limit:
+        text = text[:limit].rsplit(" ", 1)[0] + " ..."
+    return text
+
+
+def _fields_help(cls: type, title: str) -> list[str]:
+    docs = field_docs(cls)
+    lines = [title]
+    for f in dataclasses.fields(cls):
+        default = (
+            f.default
+            if f.default is not dataclasses.MISSING
+            else (f.default_factory() if f.default_factory is not dataclasses.MISSING else "-")
+        )
+        lines.append(f"  {f.name} (default {default!r}): {docs.get(f.name, '')}".rstrip(": "))
+    return lines
+
+
+def _set_epilog() -> str:
+    """The fields ``--set`` accepts, from the config dataclasses' docstrings."""
+    from switched_marl.algorithms.base import TrainConfig
+    from switched_marl.algorithms.registry import get_config_class
+
+    lines = _fields_help(
+        get_config_class("ddpg"),
+        "--set fields of ddpg, smaddpg and iddpg (DDPGConfig; smaddpg and iddpg change\n"
+        "agents, transitions and the layer widths, presets override some defaults; a\n"
+        "plug-in's config class has its own fields):",
+    )
+    lines += ["", *_fields_help(TrainConfig, "--set fields of the run itself (TrainConfig):")]
+    return "\n".join(lines)
 
 
 def add_train_parser(subparsers: Any) -> argparse.ArgumentParser:
@@ -25,7 +113,8 @@ def add_train_parser(subparsers: Any) -> argparse.ArgumentParser:
     p = subparsers.add_parser(
         "train",
         help="train an algorithm on one env; writes curve, policy and summary",
-        description=__doc__,
+        description=_DESCRIPTION,
+        epilog=_set_epilog(),
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("--env", required=True, help="environment id (FO-v0) or path to a .toml card")
@@ -47,7 +136,7 @@ def add_train_parser(subparsers: Any) -> argparse.ArgumentParser:
         action="append",
         default=[],
         metavar="FIELD=VALUE",
-        help="override a config field (TOML value), repeatable",
+        help="override a config field (TOML value), repeatable; the fields are listed below",
     )
     p.add_argument("--out", default=None, help="output folder (default runs/<env>-<algo>-s<seed>)")
     p.add_argument("--logger", default="csv", choices=["csv", "tensorboard", "wandb", "mlflow"])
@@ -60,12 +149,10 @@ def add_train_parser(subparsers: Any) -> argparse.ArgumentParser:
 
 def run_train(args: argparse.Namespace) -> int:
     """Run ``train`` from parsed arguments; prints the final evaluation; exit status."""
-    import logging
     import warnings
 
-    # TorchRL logs every replay-buffer allocation at INFO, and its PettingZoo wrapper warns
-    # about a version it was not tested with (no functional problem): noise on a CLI.
-    logging.getLogger("torchrl").setLevel(logging.WARNING)
+    # TorchRL's INFO logs are off by default (switched_marl/__init__.py); its PettingZoo
+    # wrapper warns about a version it was not tested with (no functional problem).
     warnings.filterwarnings("ignore", message=".*tested using version.*")
 
     from switched_marl.algorithms.base import TrainConfig

@@ -417,7 +417,7 @@ def _run_bench(args: argparse.Namespace) -> int:
             from switched_marl.bench.plots import plot_all
 
             out = _plots_dir(args.store, suite.name, args.plots)
-            files = plot_all(store, out, suite.name)
+            files = plot_all(store, out, suite)  # the loaded suite: a path works too
             print(f"plots: {len(files)} files in {out}")
     return 0
 

@@ -272,7 +272,7 @@ def _profile(
 def plot_all(
     store: ResultsStore,
     out: str | Path,
-    suite: str | None = None,
+    suite: Any = None,
     *,
     references: Mapping[str, Mapping[str, Any]] | None = None,
     optimal_controls: OptimalControls | None = stored_optimal_controls,
@@ -282,7 +282,7 @@ def plot_all(
     Args:
         store: the results store.
         out: output folder (created).
-        suite: the suite's name; None takes every run.
+        suite: the suite (a name, a path or a loaded suite); None takes every run.
         references: per env, ``J_zero``/``J_star``/``status`` overriding the cards'.
         optimal_controls: env id -> optimal u*(t) (N, m) or None; the u(t) and trajectory
             plots show the optimum when it returns one (default: the controls stored with

@@ -298,11 +298,11 @@ class Recorder:
         for spec in task:
             if not self.claims.claim(spec):
                 self.report.claimed_elsewhere += 1
-                self.shown.finished(spec, self.report.failed)
+                self.shown.finished(spec, self.report.failed, "left to another bench process")
             elif self.store.has_run(spec.key, include_failed=not self.retry_failed):
                 self.claims.release(spec)
                 self.report.skipped += 1
-                self.shown.finished(spec, self.report.failed)
+                self.shown.finished(spec, self.report.failed, "already stored")
             else:
                 taken.append(spec)
         return taken
@@ -328,16 +328,19 @@ class Recorder:
             self.store.record(spec, outcome, prov, env_card_hash=card_hash, env_version=version)
         except DuplicateRunError:  # a process that does not claim stored it meanwhile
             report.skipped += 1
-            self.shown.finished(spec, report.failed)
+            self.shown.finished(spec, report.failed, "stored by another process")
             return
         finally:
             self.claims.release(spec)
         if outcome.status == "ok":
             report.ok += 1
+            j = "?" if outcome.final_J is None else f"{outcome.final_J:.6g}"
+            result = f"ok, J = {j}, {outcome.wall_time_s:.1f} s"
         else:
             report.failed += 1
             report.failures.append((spec.label, f"{outcome.reason}: {outcome.message[:200]}"))
-        self.shown.finished(spec, report.failed)
+            result = f"failed ({outcome.reason})"
+        self.shown.finished(spec, report.failed, result)
 
 
 def checkpoint_dir(store: Path) -> Path:

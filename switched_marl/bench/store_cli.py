@@ -219,16 +219,17 @@ def _relative(path: Path, repo: Path) -> str | None:
     from switched_marl.catalogue import data_dir
 
     path = path.resolve()
-    try:
-        return path.relative_to(repo.resolve()).as_posix()
-    except ValueError:
-        pass
+    # the data folders first: an installed package's copy may itself lie inside the
+    # checkout (a venv in it, as the README makes), where its path is not the file's
     for kind in ("envs", "algorithms"):
         try:
             return f"{kind}/{path.relative_to(data_dir(kind).resolve()).as_posix()}"
         except (ValueError, FileNotFoundError):
             continue
-    return None
+    try:
+        return path.relative_to(repo.resolve()).as_posix()
+    except ValueError:
+        return None
 
 
 # -- accounting ---------------------------------------------------------------------------

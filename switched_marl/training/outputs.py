@@ -187,9 +187,19 @@ def write_outputs(out_dir: Path, summary: dict, curve: list[dict], algorithm: An
 
 
 class ProgressBar:
-    """A rich progress bar over episodes that shows the latest evaluation's J and gap."""
+    """Training progress over episodes with the latest evaluation's J and gap: a rich bar in
+    a terminal; elsewhere (a pipe, a log file) one flushed line per evaluation, since a
+    rich bar off a terminal prints only when it stops."""
 
-    def __init__(self, episodes: int) -> None:
+    def __init__(self, episodes: int, stream: Any = None) -> None:
+        import sys
+
+        self._stream = stream if stream is not None else sys.stdout
+        self._episodes = episodes
+        self._live = bool(self._stream.isatty())
+        if not self._live:
+            return
+        from rich.console import Console
         from rich.progress import (
             BarColumn,
             MofNCompleteColumn,
@@ -206,16 +216,26 @@ class ProgressBar:
             TextColumn("{task.fields[score]}"),
             TimeElapsedColumn(),
             TimeRemainingColumn(),
+            console=Console(file=self._stream),
         )
         self._task = self._bar.add_task("train", total=episodes, score="J=?")
         self._bar.start()
 
     def advance(self, episodes: int) -> None:
-        self._bar.update(self._task, completed=episodes)
+        """Training reached ``episodes``."""
+        if self._live:
+            self._bar.update(self._task, completed=episodes)
 
     def show(self, episodes: int, ev: Evaluation) -> None:
+        """An evaluation after ``episodes``."""
         gap = f" gap={100 * ev.gap:.2f}%" if ev.gap is not None else ""
+        if not self._live:
+            line = f"train {episodes}/{self._episodes} episodes: J={ev.J:.4f}{gap}"
+            print(line, file=self._stream, flush=True)
+            return
         self._bar.update(self._task, completed=episodes, score=f"J={ev.J:.4f}{gap}")
 
     def close(self) -> None:
-        self._bar.stop()
+        """Stop the bar."""
+        if self._live:
+            self._bar.stop()
