@@ -298,7 +298,9 @@ def test_bench_with_a_suite_given_by_path_goes_through_every_step(
     from switched_marl.bench.cli import main
 
     suite = write_suite(
-        tmp_path, "mine", 'envs = ["FO-v0"]\nalgorithms = ["alpha"]\nseeds = 1\nepisodes = 4\neval_every = 2\n'
+        tmp_path,
+        "mine",
+        'envs = ["FO-v0"]\nalgorithms = ["alpha"]\nseeds = 1\nepisodes = 4\neval_every = 2\n',
     )
     argv = ["bench", "--suite", str(suite), "--store", str(tmp_path / "s.sqlite")]
     argv += ["--executor", "test_bench:fixture_execute", "--workers", "1"]
