@@ -18,7 +18,7 @@ from typing import Any
 __all__ = ["DEFAULT_STORE", "add_bench_parsers", "main", "run_bench_command"]
 
 DEFAULT_STORE = Path("results") / "bench.sqlite"
-COMMANDS = ("bench", "leaderboard", "compare", "export", "prune", "store", "plot")
+COMMANDS = ("bench", "leaderboard", "compare", "export", "prune", "store", "plot", "report")
 BACKENDS = ("local", "ray")
 
 
@@ -100,6 +100,13 @@ def add_bench_parsers(subparsers: Any) -> None:
         type=Path,
         default=None,
         help="plot folder (default: next to the store, plots/<suite>)",
+    )
+    b.add_argument("--no-report", action="store_true", help="skip the HTML report after the run")
+    b.add_argument(
+        "--report",
+        type=Path,
+        default=None,
+        help="report folder (default: next to the store, report/<suite>)",
     )
     b.add_argument("--no-progress", action="store_true", help="no progress display")
     b.add_argument(
@@ -231,6 +238,22 @@ def add_bench_parsers(subparsers: Any) -> None:
     _store_arg(pl)
     pl.add_argument("--out", type=Path, default=None, help="folder (default: plots/<suite>)")
 
+    rp = subparsers.add_parser(
+        "report",
+        help="the suite's results as a static HTML site (opens offline from file://)",
+        description=(
+            "Write a self-contained site (index.html, plotly.min.js beside it, the plots as "
+            "images, CSV/markdown/LaTeX/JSON downloads): the protocol block, per-card "
+            "sortable leaderboards with CIs, learning curves, u(t), trajectories and "
+            "switching times beside the optimum, the aggregate and performance profiles."
+        ),
+    )
+    rp.add_argument("--suite", default=None, help="suite name or path (default: every run)")
+    _store_arg(rp)
+    rp.add_argument(
+        "--out", type=Path, default=None, help="folder (default: next to the store, report/<suite>)"
+    )
+
 
 def _load_callable(target: str) -> Any:
     module_name, _, attr = target.partition(":")
@@ -317,6 +340,10 @@ def _emit(text: str, output: Path | None) -> None:
 
 def _plots_dir(store: Path, suite: str | None, given: Path | None) -> Path:
     return given if given is not None else store.parent / "plots" / (suite or "all")
+
+
+def _report_dir(store: Path, suite: str | None, given: Path | None) -> Path:
+    return given if given is not None else store.parent / "report" / (suite or "all")
 
 
 def _run_bench(args: argparse.Namespace) -> int:
@@ -419,6 +446,11 @@ def _run_bench(args: argparse.Namespace) -> int:
             out = _plots_dir(args.store, suite.name, args.plots)
             files = plot_all(store, out, suite)  # the loaded suite: a path works too
             print(f"plots: {len(files)} files in {out}")
+        if not args.no_report:
+            from switched_marl.bench.report import write_report
+
+            index = write_report(store, suite, _report_dir(args.store, suite.name, args.report))
+            print(f"report: {index}")
     return 0
 
 
@@ -480,7 +512,7 @@ def _run_command(args: argparse.Namespace) -> int:
         if args.command == "prune":  # the same as `store prune`
             args.store_command = "prune"
         return run_store_command(args)
-    if args.command in ("leaderboard", "plot", "export") and args.suite is not None:
+    if args.command in ("leaderboard", "plot", "export", "report") and args.suite is not None:
         from switched_marl.bench.leaderboard import resolve_suite
 
         try:
@@ -513,6 +545,12 @@ def _run_command(args: argparse.Namespace) -> int:
             out = _plots_dir(args.store, name, args.out)
             files = plot_all(store, out, args.suite)
             print(f"plots: {len(files)} files in {out}")
+        elif args.command == "report":
+            from switched_marl.bench.report import write_report
+
+            name = None if args.suite is None else args.suite.name
+            index = write_report(store, args.suite, _report_dir(args.store, name, args.out))
+            print(f"report: {index}")
         else:
             raise SystemExit(f"not a bench command: {args.command!r}")
     return 0

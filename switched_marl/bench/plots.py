@@ -32,7 +32,13 @@ from switched_marl.bench.store import ResultsStore, RunRecord
 from switched_marl.catalogue import env_label
 from switched_marl.escape import mpl_text
 
-__all__ = ["OptimalControls", "algo_colors", "plot_all", "stored_optimal_controls"]
+__all__ = [
+    "OptimalControls",
+    "algo_colors",
+    "performance_profiles",
+    "plot_all",
+    "stored_optimal_controls",
+]
 
 # env id -> the optimal control sequence (N, m), or None when unknown.
 OptimalControls = Callable[[str], "np.ndarray | None"]
@@ -225,18 +231,18 @@ def _trajectories(
     return _save(fig, out, f"trajectories_{env_label(env_id)}")
 
 
-def _profile(
-    records: list[RunRecord],
-    refs: dict[str, Mapping[str, Any]],
-    out: Path,
-    colors: Mapping[str, str],
-) -> list[Path]:
-    from rliable import library, plot_utils
+def performance_profiles(
+    records: list[RunRecord], refs: Mapping[str, Mapping[str, Any]]
+) -> tuple[np.ndarray, dict[str, np.ndarray], dict[str, np.ndarray]] | None:
+    """rliable's performance profiles of the normalised score of ``records``' ok runs over
+    the envs of ``refs`` with a usable J*: ``(taus, profiles, 95% CIs)`` per algorithm, or
+    None when nothing can be scored (the plot and the report share them)."""
+    from rliable import library
 
     scores = scores_module()
     envs = [e for e in refs if usable_j_star(refs[e]) is not None]
     if scores is None or not envs:
-        return []
+        return None
     per_algo: dict[str, dict[str, list[float]]] = {}
     for r in _ok(records):
         if r.env_id in envs:
@@ -249,10 +255,25 @@ def _profile(
         if n:
             matrices[algo] = np.array([[by_env[e][i] for e in envs] for i in range(n)])
     if not matrices:
-        return []
+        return None
     taus = np.linspace(min(0.0, *(m.min() for m in matrices.values())), 1.05, 101)
     with bootstrap_seed(3):  # rliable draws its resamples from numpy's global generator
         profiles, cis = library.create_performance_profile(matrices, taus, reps=500)
+    return taus, profiles, cis
+
+
+def _profile(
+    records: list[RunRecord],
+    refs: dict[str, Mapping[str, Any]],
+    out: Path,
+    colors: Mapping[str, str],
+) -> list[Path]:
+    from rliable import plot_utils
+
+    computed = performance_profiles(records, refs)
+    if computed is None:
+        return []
+    taus, profiles, cis = computed
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(6.4, 4.0))
     plot_utils.plot_performance_profiles(
