@@ -238,6 +238,7 @@ def test_every_plot_gives_an_algorithm_one_colour_and_legends_name_their_lines(
     """The performance-profile legend once named the lines in drawing order (CI bands
     included), so a line was labelled with another algorithm's name."""
     from matplotlib.colors import to_hex
+    from matplotlib.lines import Line2D
     from test_bench import fixture_execute, write_suite
 
     from switched_marl.bench import plots
@@ -271,6 +272,7 @@ def test_every_plot_gives_an_algorithm_one_colour_and_legends_name_their_lines(
                 continue
             texts, handles = _legend(ax)
             for text, handle in zip(texts, handles, strict=True):
+                assert isinstance(handle, Line2D), (stem, text, handle)  # a line, not a band
                 algo = text.split(" ")[0]
                 if algo in colors:  # one colour per algorithm, in every plot
                     assert to_hex(handle.get_color()) == colors[algo], (stem, text)
