@@ -17,6 +17,9 @@ import torch
 from switched_marl.training import Callbacks, Row, train_rows
 from switched_marl.training.checkpoint import CheckpointError
 
+# the fast subset (`pytest -m "not slow"`) leaves this module out: it trains, kills and resumes lockstep groups
+pytestmark = pytest.mark.slow
+
 SMALL = {"actor_hidden": (32, 32), "critic_hidden": (32, 32), "batch_size": 32}
 TRAIN = {"episodes": 6, "eval_every": 2}
 

@@ -24,6 +24,9 @@ from switched_marl.optimal.store import as_card, load_trajectory, replay_control
 from switched_marl.systems import load_card
 from switched_marl.systems.card import parse_card
 
+# the fast subset (`pytest -m "not slow"`) leaves this module out: it solves the reference optimum of catalogue cards
+pytestmark = pytest.mark.slow
+
 NEW = Path(__file__).parent / "cards" / "NEW-v0.toml"
 #: the suite's DDPG on NEW-v0 after 300 episodes (issue 21): it beat the old reference
 DDPG_ON_NEW = 21.550

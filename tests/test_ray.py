@@ -28,6 +28,9 @@ from switched_marl.bench.spec import RunOutcome, RunSpec
 from switched_marl.bench.store import ResultsStore
 from switched_marl.bench.suite import load_suite
 
+# the fast subset (`pytest -m "not slow"`) leaves this module out: it starts a local Ray cluster
+pytestmark = pytest.mark.slow
+
 TESTS = Path(__file__).resolve().parent
 REPO = TESTS.parent
 FAKE_ALGOS = ("alpha", "beta", "ddpg")

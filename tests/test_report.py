@@ -25,6 +25,9 @@ from switched_marl.bench.store import ResultsStore
 from switched_marl.bench.suite import load_suite
 from switched_marl.catalogue import load_system
 
+# the fast subset (`pytest -m "not slow"`) leaves this module out: it writes a report and drives a real browser
+pytestmark = pytest.mark.slow
+
 CHROMIUM, CHROMEDRIVER = Path("/usr/bin/chromium"), Path("/usr/bin/chromedriver")
 ALGOS = ("alpha", "beta", "ddpg")
 FLAGS = [

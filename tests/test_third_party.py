@@ -19,6 +19,9 @@ import switched_marl.envs  # noqa: F401  (registers the Gymnasium ids)
 from switched_marl.catalogue import load_system
 from switched_marl.envs import SwitchedControlEnv, aec_env, parallel_env
 
+# the fast subset (`pytest -m "not slow"`) leaves this module out: it trains SB3 and Tianshou on the envs
+pytestmark = pytest.mark.slow
+
 sb3 = pytest.importorskip("stable_baselines3", reason="pip install 'switched-marl[test]'")
 ss = pytest.importorskip("supersuit", reason="pip install 'switched-marl[test]'")
 tianshou = pytest.importorskip("tianshou", reason="pip install 'switched-marl[test]'")

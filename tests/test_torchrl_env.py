@@ -25,6 +25,9 @@ from switched_marl.envs.aec import aec_env
 from switched_marl.envs.torchrl_env import SwitchedTorchEnv
 from switched_marl.envs.torchrl_wrap import FastPettingZooWrapper
 
+# the fast subset (`pytest -m "not slow"`) leaves this module out: it rolls out every catalogue env through TorchRL's wrappers
+pytestmark = pytest.mark.slow
+
 ALL = env_ids()
 # Start states on region boundaries (ownership decided by card order).
 BOUNDARY_STARTS = [("FO-v0", [1.0]), ("MR-v0", [-3.0, -3.0]), ("MR-v0", [-5.0, -5.0])]

@@ -23,6 +23,9 @@ from switched_marl.algorithms.presets import default_preset_path
 from switched_marl.algorithms.registry import get_algorithm
 from switched_marl.training.api import train, train_lockstep
 
+# the fast subset (`pytest -m "not slow"`) leaves this module out: it trains many tiny runs to compare the engines
+pytestmark = pytest.mark.slow
+
 
 def _run(algo: str, adam_impl: str, episodes: int, plain: bool = False) -> tuple[dict, dict]:
     """A short FO run; ``plain``: TorchRL's ``SoftUpdate`` instead of ``ListSoftUpdate``."""

@@ -7,6 +7,9 @@ import statistics
 
 import pytest
 
+# the fast subset (`pytest -m "not slow"`) leaves this module out: it Optuna studies with real training trials
+pytestmark = pytest.mark.slow
+
 optuna = pytest.importorskip("optuna")
 
 from switched_marl.algorithms.ddpg import DDPGConfig, SMADDPGConfig  # noqa: E402

@@ -8,6 +8,9 @@ import pytest
 from switched_marl.training import train
 from switched_marl.tune.trainer import TrialConfig, _groups, train_trials
 
+# the fast subset (`pytest -m "not slow"`) leaves this module out: it trains the tuner's trials
+pytestmark = pytest.mark.slow
+
 CONFIGS = [
     TrialConfig({"actor_lr": 1e-4, "batch_size": 16}),
     TrialConfig({"actor_lr": 3e-4, "tau": 0.1, "batch_size": 16}),  # same group: row fields

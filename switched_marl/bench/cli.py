@@ -94,7 +94,9 @@ def add_bench_parsers(subparsers: Any) -> None:
         help="run a tuned-track suite although a study is unfinished or the algorithms' "
         "tuning budgets differ (its leaderboard then says so); default: refuse",
     )
-    b.add_argument("--no-plots", action="store_true", help="skip the plots after the run")
+    b.add_argument(
+        "--no-plots", action="store_true", help="skip the plots and the report after the run"
+    )
     b.add_argument(
         "--plots",
         type=Path,
@@ -238,6 +240,10 @@ def add_bench_parsers(subparsers: Any) -> None:
     _store_arg(pl)
     pl.add_argument("--out", type=Path, default=None, help="folder (default: plots/<suite>)")
 
+    _add_report_parser(subparsers)
+
+
+def _add_report_parser(subparsers: Any) -> None:
     rp = subparsers.add_parser(
         "report",
         help="the suite's results as a static HTML site (opens offline from file://)",
@@ -440,18 +446,23 @@ def _run_bench(args: argparse.Namespace) -> int:
             print("interrupted: rerun the same command to finish the suite", file=sys.stderr)
             return 130
         print(render(build_leaderboard(store, suite), "table"), end="")
-        if not args.no_plots:
-            from switched_marl.bench.plots import plot_all
-
-            out = _plots_dir(args.store, suite.name, args.plots)
-            files = plot_all(store, out, suite)  # the loaded suite: a path works too
-            print(f"plots: {len(files)} files in {out}")
-        if not args.no_report:
-            from switched_marl.bench.report import write_report
-
-            index = write_report(store, suite, _report_dir(args.store, suite.name, args.report))
-            print(f"report: {index}")
+        _plots_and_report(args, store, suite)
     return 0
+
+
+def _plots_and_report(args: argparse.Namespace, store: Any, suite: Any) -> None:
+    """After a suite: its plots and its HTML report (the loaded suite: a path works too)."""
+    if args.no_plots:
+        return
+    from switched_marl.bench.plots import plot_all
+    from switched_marl.bench.report import write_report
+
+    out = _plots_dir(args.store, suite.name, args.plots)
+    files = plot_all(store, out, suite)
+    print(f"plots: {len(files)} files in {out}")
+    if not args.no_report:
+        index = write_report(store, suite, _report_dir(args.store, suite.name, args.report))
+        print(f"report: {index}")
 
 
 def run_bench_command(args: argparse.Namespace) -> int:
