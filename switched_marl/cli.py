@@ -69,13 +69,15 @@ def _run_envs(args: argparse.Namespace) -> int:
     from rich.console import Console
     from rich.table import Table
 
+    from switched_marl.escape import rich_text
+
     table = Table(title="switched-marl environment catalogue")
     for col in ("id", "state dim", "regions", "horizon", "x0", "J(u=0)", "J*", "reference"):
         table.add_column(col, justify="right" if col not in ("id", "x0", "reference") else "left")
     for r in rows:
         j_star = "-" if r["J_star"] is None else f"{r['J_star']:.6g}"
         table.add_row(
-            r["id"],
+            rich_text(r["id"]),  # a card's id is shown as text, never as rich markup
             str(r["state_dim"]),
             str(r["regions"]),
             f"tf={r['tf']:g} ({r['steps']} x {r['dt']:g})",
