@@ -62,6 +62,7 @@ def test_presets_hold_table_i():
     assert iddpg.transitions == "own_turn" and iddpg.agents == "per_region"
 
 
+@pytest.mark.slow
 def test_training_start_box_replaces_the_cards_for_training_only(monkeypatch):
     """x0_low / x0_high: every training episode starts inside the box, the algorithm sees
     the box (its input maps follow it), evaluation still starts at the card's x0."""
@@ -234,6 +235,7 @@ def test_finite_horizon_target(bootstrap, value_max):
 
 
 # ---- training runs -----------------------------------------------------------------------
+@pytest.mark.slow
 def test_smaddpg_learns_on_fo():
     """A few hundred paper-regime updates clearly improve J over the initial policy.
 
@@ -257,6 +259,7 @@ def test_smaddpg_learns_on_fo():
     assert not frozen.curve[-1]["J"] < 0.8 * frozen.curve[0]["J"]
 
 
+@pytest.mark.slow
 def test_batched_env_copies_and_advantage_critic():
     """num_envs copies: episodes and steps are counted per copy; the advantage critic runs."""
     result = train(
@@ -276,6 +279,7 @@ def test_batched_env_copies_and_advantage_critic():
     assert critic.value_net is not None and critic.advantage_scale == 0.05
 
 
+@pytest.mark.slow
 def test_same_seed_same_run():
     runs = [
         train("FO-v0", "iddpg", seed=3, train_overrides=TINY, overrides={"batch_size": 16})
@@ -291,6 +295,7 @@ def test_same_seed_same_run():
     assert other.curve[-1]["J"] != runs[0].curve[-1]["J"]
 
 
+@pytest.mark.slow
 def test_agent_that_never_acts_is_reported_not_updated():
     """FO from x0 = 2 with u = +10 never leaves R1: R2 gets no transitions, no updates."""
     system = load_system("FO-v0")
@@ -309,6 +314,7 @@ def test_agent_that_never_acts_is_reported_not_updated():
     assert result.summary["final"]["modes"] == ["R1"]
 
 
+@pytest.mark.slow
 def test_pettingzoo_backend_gives_the_same_run():
     # From the card's x0: the FO preset trains from random starts, which the two backends
     # draw from different generators.
@@ -367,6 +373,7 @@ def test_evaluation_is_exact_float64():
 
 
 # ---- command line -------------------------------------------------------------------------
+@pytest.mark.slow
 def test_cli_train_writes_curve_policy_and_summary(tmp_path, capsys):
     out = tmp_path / "run"
     code = cli_main(
@@ -416,6 +423,7 @@ def test_missing_logger_package_gives_install_hint(tmp_path):
         make_logger("wandb", tmp_path, "x")
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("algo", ["smaddpg", "ddpg"])
 def test_active_group_policy_is_the_same_algorithm(algo):
     """policy_groups='active' skips inactive groups' forwards but trains identically.
@@ -510,6 +518,7 @@ def _train_two_batches(cls: type, config: DDPGConfig, algo: str) -> DDPGCore:
     return learner
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("schedule", ["linear", "cosine"])
 def test_lr_schedule_follows_training_progress(schedule):
     """Before each batch's updates every optimiser's lr = initial * f(frames before / total)."""
@@ -533,6 +542,7 @@ def test_lr_schedule_follows_training_progress(schedule):
     assert seen[1][1][0] < 1e-4  # the second batch really ran at a lower rate
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("layout", ["stacked", "per_group"])
 def test_noise_schedule_scales_the_collected_noise(layout):
     """With ``noise_schedule = "linear"`` to 0 the second of two batches is collected at
@@ -579,6 +589,7 @@ def test_lr_schedule_needs_the_budget_and_constant_is_untouched():
     assert all("initial_lr" not in g for o in const.optimizers[0] for g in o.param_groups)
 
 
+@pytest.mark.slow
 def test_constant_schedule_is_bitwise_the_default_run():
     kw = {"seed": 2, "train_overrides": TINY}
     base = train("FO-v0", "smaddpg", overrides={"batch_size": 16}, **kw)
@@ -590,6 +601,7 @@ def test_constant_schedule_is_bitwise_the_default_run():
     assert all(torch.equal(a[k][n], b[k][n]) for k in a for n in a[k])
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(("name", "cls"), [("elu", torch.nn.ELU), ("silu", torch.nn.SiLU)])
 def test_critic_activation_is_used(name, cls):
     overrides = {"critic_activation": name, "critic_advantage": 0.05, "batch_size": 16}
@@ -626,6 +638,7 @@ def _state_dicts_equal(a, b) -> None:
             assert torch.equal(sa[key][name], sb[key][name]), (key, name)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     ("env_id", "stacked", "per_agent"),
     [
@@ -688,6 +701,7 @@ def _ou_core(**kw):
     return SMADDPG(system, SMADDPGConfig(exploration="ou", noise=0.05, **kw))
 
 
+@pytest.mark.slow
 def test_ou_exploration_is_time_correlated_and_restarts_each_episode():
     from torchrl.collectors import Collector
     from torchrl.envs import Compose, TransformedEnv
@@ -732,6 +746,7 @@ def test_ou_exploration_is_time_correlated_and_restarts_each_episode():
     assert abs(float(lag1_g)) < 0.2
 
 
+@pytest.mark.slow
 def test_ou_training_is_deterministic_and_policy_groups_agree():
     over = {
         "exploration": "ou",
@@ -826,6 +841,7 @@ def test_n_step_validation():
         TransitionBuilder(2, "own_turn", 1.0, n_steps=2)
 
 
+@pytest.mark.slow
 def test_denormals_are_flushed_during_training_only_and_change_no_run(monkeypatch):
     from switched_marl.algorithms import ddpg as ddpg_module
     from switched_marl.training import lockstep
@@ -900,6 +916,7 @@ def test_warm_ema_is_the_running_mean_then_an_ema():
             DDPGConfig(actor_average=bad)
 
 
+@pytest.mark.slow
 def test_actor_average_is_what_is_evaluated_and_saved_and_training_is_unchanged(monkeypatch):
     """``actor_average``: the same training run bitwise; the evaluated and saved policy is
     the warm EMA of the actor's iterates; the last iterate is evaluated alongside."""
@@ -958,6 +975,7 @@ def test_actor_average_is_what_is_evaluated_and_saved_and_training_is_unchanged(
     assert evaluate(load_system("FO-v0"), fresh).J == run.summary["final"]["J"]
 
 
+@pytest.mark.slow
 def test_actor_average_follows_each_learners_updates():
     run = train(
         "FO-v0",

@@ -250,6 +250,7 @@ def test_git_commit_is_dirty_for_changed_code_not_for_a_store_being_filled(
 
 
 # -- runner -------------------------------------------------------------------------------
+@pytest.mark.slow
 def test_runner_records_failures_and_resumes(tmp_path: Path) -> None:
     body = (
         'envs = ["FO-v0"]\nalgorithms = ["alpha", "beta", "ddpg"]\nseeds = 2\n'
@@ -271,6 +272,7 @@ def test_runner_records_failures_and_resumes(tmp_path: Path) -> None:
         assert retry.skipped == 2 and retry.failed == 4 and store.count() == 6
 
 
+@pytest.mark.slow
 def test_worker_death_is_recorded_and_suite_goes_on(tmp_path: Path) -> None:
     body = (
         'envs = ["FO-v0"]\nalgorithms = ["alpha", "ddpg"]\nseeds = 1\nepisodes = 10\n'
@@ -303,6 +305,7 @@ def _bench_cmd(suite: Path, store: Path) -> list[str]:
     ]
 
 
+@pytest.mark.slow
 def test_sigkill_mid_suite_then_resume(tmp_path: Path) -> None:
     body = (
         BASE
@@ -381,6 +384,7 @@ def filled_store(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict]:
     return path, refs
 
 
+@pytest.mark.slow
 def test_leaderboard_from_store(filled_store: tuple[Path, dict]) -> None:
     path, refs = filled_store
     with ResultsStore(path) as store:
@@ -424,6 +428,7 @@ def test_leaderboard_from_store(filled_store: tuple[Path, dict]) -> None:
     assert "| alpha | 3 | 0 |" in md and "switched-marl 0." in md and "FO-v0 v0" in md
 
 
+@pytest.mark.slow
 def test_compare_puts_each_boards_own_leaderboard_side_by_side(
     filled_store: tuple[Path, dict], tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
@@ -493,6 +498,7 @@ def test_leaderboard_header_keeps_a_commits_dirty_mark() -> None:
         assert "git aaaaaaaaaaaa-dirty, bbbbbbbbbbbb" in render(board, fmt)
 
 
+@pytest.mark.slow
 def test_leaderboard_is_reproducible_from_its_store(filled_store: tuple[Path, dict]) -> None:
     path, refs = filled_store
 
@@ -512,6 +518,7 @@ def test_leaderboard_is_reproducible_from_its_store(filled_store: tuple[Path, di
     assert np.random.random() == expected_next  # and leave that state as it was
 
 
+@pytest.mark.slow
 def test_leaderboard_counts_one_run_per_seed_the_current_configurations(
     tmp_path: Path,
 ) -> None:
@@ -535,6 +542,7 @@ def test_leaderboard_counts_one_run_per_seed_the_current_configurations(
     assert any("1 stored runs left out" in n for n in board.notes)
 
 
+@pytest.mark.slow
 def test_prune_deletes_only_runs_that_a_current_run_replaces(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
@@ -581,6 +589,7 @@ def test_export_formats(filled_store: tuple[Path, dict]) -> None:
     json.dumps(data)
 
 
+@pytest.mark.slow
 def test_a_run_below_the_cards_reference_flags_its_row_until_the_card_is_updated(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
@@ -652,6 +661,7 @@ def test_a_run_below_the_cards_reference_flags_its_row_until_the_card_is_updated
     assert "†" not in render(board, "md")
 
 
+@pytest.mark.slow
 def test_plots(filled_store: tuple[Path, dict], tmp_path: Path) -> None:
     from switched_marl.bench.plots import plot_all
 
@@ -669,6 +679,7 @@ def test_plots(filled_store: tuple[Path, dict], tmp_path: Path) -> None:
     assert all(a.read_bytes() == f.read_bytes() for a, f in zip(again, files, strict=True))
 
 
+@pytest.mark.slow
 def test_execute_run_trains_a_tiny_run() -> None:
     from switched_marl.bench.execute import execute_run
 
@@ -740,6 +751,7 @@ def test_bench_cli_lockstep_flag() -> None:
             _lockstep_arg(bad)
 
 
+@pytest.mark.slow
 def test_lockstep_group_runs_store_one_row_per_seed_and_resume(tmp_path: Path) -> None:
     from switched_marl.bench.execute import execute_run
 

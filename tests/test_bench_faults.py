@@ -56,6 +56,7 @@ def _alive(pid: int) -> bool:
 
 
 # -- timeouts -------------------------------------------------------------------------------
+@pytest.mark.slow
 def test_a_hung_run_times_out_its_worker_is_ended_and_the_suite_goes_on(tmp_path: Path) -> None:
     pidfile = tmp_path / "hung.pid"
     body = (
@@ -108,6 +109,7 @@ def test_a_lockstep_group_that_times_out_records_each_seed(tmp_path: Path) -> No
     assert all("timeout of 1 s" in r.message for r in rows)  # the group's: 2 x 0.5 s
 
 
+@pytest.mark.slow
 def test_the_suite_timeout_field_and_the_cli_flag(tmp_path: Path) -> None:
     pidfile = tmp_path / "hung.pid"
     body = (
@@ -148,6 +150,7 @@ def _filled(tmp: Path) -> tuple[Path, Path]:
     return suite_file, store
 
 
+@pytest.mark.slow
 def test_a_corrupt_store_is_refused_before_anything_trains(tmp_path: Path) -> None:
     suite_file, store = _filled(tmp_path)
     with sqlite3.connect(store) as con:
@@ -206,6 +209,7 @@ def test_a_read_only_store_says_so(tmp_path: Path) -> None:
         tmp_path.chmod(0o755)
 
 
+@pytest.mark.slow
 def test_a_store_replaced_while_open_says_so(tmp_path: Path) -> None:
     """A git checkout or stash of a tracked store swaps the file under a running bench:
     the next write names that, not a read-only file."""
@@ -221,6 +225,7 @@ def test_a_store_replaced_while_open_says_so(tmp_path: Path) -> None:
         assert s.count() > 0
 
 
+@pytest.mark.slow
 def test_two_benches_on_one_store_split_the_work(tmp_path: Path) -> None:
     body = 'envs = ["FO-v0", "MR-v0"]\nalgorithms = ["alpha", "ddpg"]\nseeds = 3\nepisodes = 20\n'
     body += "eval_every = 5\n[algorithm.alpha]\noverrides = { sleep = 0.4 }\n"
@@ -295,6 +300,7 @@ def test_a_subset_of_a_suite_has_the_full_suites_run_keys() -> None:
         suite.select(seeds=[7])
 
 
+@pytest.mark.slow
 def test_bench_cli_runs_a_subset(tmp_path: Path) -> None:
     suite_file, store = _filled(tmp_path)
     args = ["bench", "--suite", str(suite_file), "--store", str(tmp_path / "sub.sqlite")]
@@ -307,6 +313,7 @@ def test_bench_cli_runs_a_subset(tmp_path: Path) -> None:
 
 
 # -- leaderboards ---------------------------------------------------------------------------
+@pytest.mark.slow
 def test_a_leaderboard_of_a_suite_path_counts_only_its_current_runs(tmp_path: Path) -> None:
     body = 'envs = ["FO-v0"]\nalgorithms = ["alpha", "ddpg"]\nseeds = 6\nepisodes = 20\n'
     body += "eval_every = 5\n[algorithm.alpha]\noverrides = { gain = 0.3 }\n"
@@ -350,6 +357,7 @@ def test_a_failed_training_keeps_no_final_J() -> None:
     assert outcome.extra["J_at_failure"] == 7.5 and outcome.message == "boom"
 
 
+@pytest.mark.slow
 def test_a_leaderboard_without_a_suite_never_mixes_suites_or_configs_silently(
     tmp_path: Path,
 ) -> None:

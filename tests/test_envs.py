@@ -260,6 +260,7 @@ def test_a_suite_accepts_card_paths(tmp_path) -> None:
         load_suite(tmp_path / "bad.toml", algorithms=["ddpg"])
 
 
+@pytest.mark.slow
 def test_train_cli_takes_a_card_path(tmp_path, monkeypatch) -> None:
     from switched_marl.cli import main
 

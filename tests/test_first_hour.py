@@ -112,6 +112,7 @@ def test_md_and_latex_escapes_read_back_as_the_name() -> None:
         assert re.sub(r"\\([{}$&#_%])", r"\1", text) == name
 
 
+@pytest.mark.slow
 def test_torchrl_info_logs_are_off_by_default_and_a_users_level_wins() -> None:
     code = (
         "import switched_marl\n"
@@ -232,6 +233,7 @@ def _legend(ax):
     return [t.get_text() for t in leg.get_texts()], leg.legend_handles
 
 
+@pytest.mark.slow
 def test_every_plot_gives_an_algorithm_one_colour_and_legends_name_their_lines(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
@@ -292,6 +294,7 @@ def test_every_plot_gives_an_algorithm_one_colour_and_legends_name_their_lines(
         assert to_hex(handle.get_color()) == to_hex(line.get_color()) == colors[text]
 
 
+@pytest.mark.slow
 def test_bench_with_a_suite_given_by_path_goes_through_every_step(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:

@@ -15,6 +15,7 @@ from switched_marl.optimal.store import load_trajectory, replay_controls
 COMPUTED = [e for e in env_ids() if load_system(e).reference.get("status", "pending") != "pending"]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     ("env_id", "tau", "J"), [("EX1-v0", "0.4694", "1.0209"), ("FO-v0", "0.3132", "6.5274")]
 )
@@ -24,6 +25,7 @@ def test_paper_numbers(env_id: str, tau: str, J: str) -> None:
     assert f"{cont.J:.4f}" == J
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("env_id", ["FO-v0", "EX1-v0", "MR-v0"])
 def test_recompute_fast_cases(env_id: str) -> None:
     system = load_system(env_id)
@@ -87,6 +89,7 @@ def test_scores() -> None:
         optimality_gap(np.nan, 1.0)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("env_id", ["MR-v0"])
 def test_reachable_polygons_contain_cheap_rollouts(env_id: str) -> None:
     """Bound tightening is valid: rollouts with J <= J_max lie in their step's polygons."""
@@ -149,6 +152,7 @@ def _brute_force(system) -> dict:
     return out
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("x0", [[-2.1, -2.6], [-5.1, -4.6], [-2.3, -2.1]])
 def test_tiny_system_matches_brute_force(x0: list[float]) -> None:
     """The certified optimum (cut sweeps included) equals the enumerated one, and the cuts
