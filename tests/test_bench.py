@@ -475,7 +475,9 @@ def test_compare_puts_each_boards_own_leaderboard_side_by_side(
     mr_alpha = next(r for r in csv_rows if r[:4] == ["env", "MR-v0", "alpha", "lb"])
     assert [float(x) for x in mr_alpha[-3:]] == [alpha.poi, *alpha.poi_ci]
     assert main(["compare", boards[1], boards[1], "--format", "md"]) == 0  # told apart
-    assert f"| alpha | lb2@{other_store} |" in capsys.readouterr().out
+    from switched_marl.escape import md_text  # a board's name is text: `_` in it escaped
+
+    assert f"| alpha | {md_text(f'lb2@{other_store}')} |" in capsys.readouterr().out
     assert main(["compare", str(path)]) == 2
     assert "expected SUITE=STORE" in capsys.readouterr().err
     missing = tmp_path / "none.sqlite"

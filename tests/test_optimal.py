@@ -199,6 +199,7 @@ def test_tiny_system_matches_brute_force(x0: list[float]) -> None:
     assert sum(len(c) for c in reach.cuts) > 0  # the sweeps did cut
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("tight", [False, True])
 def test_inexact_relaxation_gives_a_valid_bound(tight: bool, monkeypatch) -> None:
     """A hull relaxation stopped short of convergence (Clarabel's MaxIterations, like the

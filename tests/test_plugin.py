@@ -80,6 +80,7 @@ def test_plugin_ships_its_own_preset(td3_plugin):
     assert default_preset_path("ddpg").parent.name == "algorithms"
 
 
+@pytest.mark.slow
 def test_td3_plugin_runs_through_the_cli_and_evaluation(td3_plugin, tmp_path, capsys):
     out = tmp_path / "td3"
     code = cli_main(
@@ -133,6 +134,7 @@ def test_the_cli_parser_and_the_presets_load_without_torch() -> None:
     assert out.stdout.strip() == "[]", out.stdout + out.stderr
 
 
+@pytest.mark.slow
 def test_a_leaderboard_loads_without_torch(tmp_path: Path) -> None:
     """A leaderboard hashes every run's resolved preset: the built-ins' config classes, and
     so a whole leaderboard of the ``paper`` suite, load with neither torch nor torchrl."""

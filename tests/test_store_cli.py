@@ -23,6 +23,7 @@ def _quick_fo_ddpg() -> list:
     return [s for s in load_suite("quick").runs() if s.env_id == "FO-v0" and s.algo == "ddpg"]
 
 
+@pytest.mark.slow
 def test_merge_copies_a_piece_with_its_curves_and_keeps_what_is_there(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
