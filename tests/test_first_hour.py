@@ -313,3 +313,5 @@ def test_bench_with_a_suite_given_by_path_goes_through_every_step(
     out = capsys.readouterr().out
     assert "[1/1] FO-v0/alpha/s0: ok, J = " in out
     assert "plots: " in out and (tmp_path / "plots" / "mine" / "curves_FO-v0.png").is_file()
+    index = tmp_path / "report" / "mine" / "index.html"
+    assert out.splitlines()[-1] == f"report: {index}" and index.is_file()  # its last line
