@@ -18,7 +18,7 @@ from typing import Any
 __all__ = ["DEFAULT_STORE", "add_bench_parsers", "main", "run_bench_command"]
 
 DEFAULT_STORE = Path("results") / "bench.sqlite"
-COMMANDS = ("bench", "leaderboard", "compare", "export", "prune", "store", "plot")
+COMMANDS = ("bench", "leaderboard", "compare", "export", "prune", "store", "plot", "report")
 BACKENDS = ("local", "ray")
 
 
@@ -94,12 +94,21 @@ def add_bench_parsers(subparsers: Any) -> None:
         help="run a tuned-track suite although a study is unfinished or the algorithms' "
         "tuning budgets differ (its leaderboard then says so); default: refuse",
     )
-    b.add_argument("--no-plots", action="store_true", help="skip the plots after the run")
+    b.add_argument(
+        "--no-plots", action="store_true", help="skip the plots and the report after the run"
+    )
     b.add_argument(
         "--plots",
         type=Path,
         default=None,
         help="plot folder (default: next to the store, plots/<suite>)",
+    )
+    b.add_argument("--no-report", action="store_true", help="skip the HTML report after the run")
+    b.add_argument(
+        "--report",
+        type=Path,
+        default=None,
+        help="report folder (default: next to the store, report/<suite>)",
     )
     b.add_argument("--no-progress", action="store_true", help="no progress display")
     b.add_argument(
@@ -234,6 +243,26 @@ def add_bench_parsers(subparsers: Any) -> None:
     _store_arg(pl)
     pl.add_argument("--out", type=Path, default=None, help="folder (default: plots/<suite>)")
 
+    _add_report_parser(subparsers)
+
+
+def _add_report_parser(subparsers: Any) -> None:
+    rp = subparsers.add_parser(
+        "report",
+        help="the suite's results as a static HTML site (opens offline from file://)",
+        description=(
+            "Write a self-contained site (index.html, plotly.min.js beside it, the plots as "
+            "images, CSV/markdown/LaTeX/JSON downloads): the protocol block, per-card "
+            "sortable leaderboards with CIs, learning curves, u(t), trajectories and "
+            "switching times beside the optimum, the aggregate and performance profiles."
+        ),
+    )
+    rp.add_argument("--suite", default=None, help="suite name or path (default: every run)")
+    _store_arg(rp)
+    rp.add_argument(
+        "--out", type=Path, default=None, help="folder (default: next to the store, report/<suite>)"
+    )
+
 
 def _load_callable(target: str) -> Any:
     module_name, _, attr = target.partition(":")
@@ -347,6 +376,10 @@ def _plots_dir(store: Path, suite: str | None, given: Path | None) -> Path:
     return given if given is not None else store.parent / "plots" / (suite or "all")
 
 
+def _report_dir(store: Path, suite: str | None, given: Path | None) -> Path:
+    return given if given is not None else store.parent / "report" / (suite or "all")
+
+
 def _run_bench(args: argparse.Namespace) -> int:
     from switched_marl.bench.leaderboard import build_leaderboard
     from switched_marl.bench.protocol import tuning_problems
@@ -442,13 +475,23 @@ def _run_bench(args: argparse.Namespace) -> int:
             print("interrupted: rerun the same command to finish the suite", file=sys.stderr)
             return 130
         print(render(build_leaderboard(store, suite), "table"), end="")
-        if not args.no_plots:
-            from switched_marl.bench.plots import plot_all
-
-            out = _plots_dir(args.store, suite.name, args.plots)
-            files = plot_all(store, out, suite.name)
-            print(f"plots: {len(files)} files in {out}")
+        _plots_and_report(args, store, suite)
     return 0
+
+
+def _plots_and_report(args: argparse.Namespace, store: Any, suite: Any) -> None:
+    """After a suite: its plots and its HTML report (the loaded suite: a path works too)."""
+    if args.no_plots:
+        return
+    from switched_marl.bench.plots import plot_all
+    from switched_marl.bench.report import write_report
+
+    out = _plots_dir(args.store, suite.name, args.plots)
+    files = plot_all(store, out, suite)
+    print(f"plots: {len(files)} files in {out}")
+    if not args.no_report:
+        index = write_report(store, suite, _report_dir(args.store, suite.name, args.report))
+        print(f"report: {index}")
 
 
 def run_bench_command(args: argparse.Namespace) -> int:
@@ -515,7 +558,7 @@ def _run_command(args: argparse.Namespace) -> int:
         if args.command == "prune":  # the same as `store prune`
             args.store_command = "prune"
         return run_store_command(args)
-    if args.command in ("leaderboard", "plot", "export") and args.suite is not None:
+    if args.command in ("leaderboard", "plot", "export", "report") and args.suite is not None:
         from switched_marl.bench.leaderboard import resolve_suite
 
         try:
@@ -548,6 +591,12 @@ def _run_command(args: argparse.Namespace) -> int:
             out = _plots_dir(args.store, name, args.out)
             files = plot_all(store, out, args.suite)
             print(f"plots: {len(files)} files in {out}")
+        elif args.command == "report":
+            from switched_marl.bench.report import write_report
+
+            name = None if args.suite is None else args.suite.name
+            index = write_report(store, args.suite, _report_dir(args.store, name, args.out))
+            print(f"report: {index}")
         else:
             raise SystemExit(f"not a bench command: {args.command!r}")
     return 0
