@@ -19,6 +19,7 @@ __all__ = ["main"]
 # imported when the parser is built (optional dependencies are imported by the commands).
 _PLUGINS: list[tuple[str, str, str]] = [
     ("switched_marl.optimal.cli", "add_optimal_parser", "run_optimal"),
+    ("switched_marl.optimal.starts_cli", "add_starts_parser", "run_starts"),
     ("switched_marl.algorithms.cli", "add_train_parser", "run_train"),
     ("switched_marl.bench.cli", "add_bench_parsers", "run_bench_command"),
     ("switched_marl.tune.cli", "add_tune_parser", "run_tune"),

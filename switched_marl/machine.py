@@ -9,7 +9,32 @@ from importlib import metadata
 from pathlib import Path
 from typing import Any
 
-__all__ = ["machine_line", "machine_summary"]
+__all__ = ["KERNEL_FLAGS", "cpu_key", "cpu_record", "machine_line", "machine_summary"]
+
+#: The /proc/cpuinfo flags that select float kernels (oneDNN, MKL, torch's CPU dispatch):
+#: two CPUs that differ in one of them may round float32 results differently.
+KERNEL_FLAGS = (
+    "sse4_1",
+    "sse4_2",
+    "avx",
+    "f16c",
+    "fma",
+    "avx2",
+    "avx512f",
+    "avx512dq",
+    "avx512bw",
+    "avx512vl",
+    "avx512_vnni",
+    "avx512_bf16",
+    "avx512_fp16",
+    "avx_vnni",
+    "amx_tile",
+    "amx_bf16",
+    "amx_int8",
+    "asimd",
+    "sve",
+    "sve2",
+)
 
 
 def _version(dist: str) -> str | None:
@@ -29,8 +54,63 @@ def _cpu_model() -> str:
     return platform.processor() or platform.machine()
 
 
+def _cpuinfo_first() -> dict[str, str]:
+    """The first processor's ``key: value`` lines of /proc/cpuinfo ({} where there is none)."""
+    out: dict[str, str] = {}
+    try:
+        text = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return out
+    for line in text.splitlines():
+        if not line.strip():
+            if out:
+                break
+            continue
+        key, _, value = line.partition(":")
+        out.setdefault(key.strip(), value.strip())
+    return out
+
+
+def cpu_record() -> dict[str, Any]:
+    """What decides a run's float kernels: CPU vendor, family, model, stepping, the
+    :data:`KERNEL_FLAGS` it has, and torch's CPU capability (the kernels it dispatches to).
+
+    Two runs of the same code, config and library versions on CPUs with equal records
+    should agree bitwise; across records only within the CIs.
+    """
+    info = _cpuinfo_first()
+    flags = set((info.get("flags") or info.get("Features") or "").split())
+    try:
+        import torch
+
+        capability = str(torch.backends.cpu.get_cpu_capability())
+    except (ImportError, AttributeError):
+        capability = None
+    return {
+        "vendor": info.get("vendor_id") or info.get("CPU implementer") or platform.processor(),
+        "family": info.get("cpu family") or info.get("CPU architecture"),
+        "model": info.get("model") or info.get("CPU part"),
+        "model_name": _cpu_model(),
+        "stepping": info.get("stepping") or info.get("CPU variant"),
+        "flags": [f for f in KERNEL_FLAGS if f in flags],
+        "torch_capability": capability,
+        "machine": platform.machine(),
+    }
+
+
+def cpu_key(summary: dict[str, Any]) -> tuple | None:
+    """The part of a stored machine summary that bitwise reproduction needs to be equal
+    (CPU record and torch version); None for a summary without a CPU record (older runs)."""
+    rec = summary.get("cpu_record")
+    if not isinstance(rec, dict):
+        return None
+    fields = ("vendor", "family", "model", "stepping", "torch_capability", "machine")
+    return (*(str(rec.get(k)) for k in fields), tuple(rec.get("flags") or ()), summary.get("torch"))
+
+
 def machine_summary() -> dict[str, Any]:
-    """CPU model, core count, platform, library versions, load average and UTC date.
+    """CPU model and record (:func:`cpu_record`), core count, platform, library versions,
+    load average and UTC date.
 
     Non-identifying (no host name); the load average says how shared the machine was
     when the measurement started.
@@ -38,6 +118,7 @@ def machine_summary() -> dict[str, Any]:
     load = os.getloadavg() if hasattr(os, "getloadavg") else None
     return {
         "cpu": _cpu_model(),
+        "cpu_record": cpu_record(),
         "cores": os.cpu_count(),
         "machine": platform.machine(),
         "platform": platform.platform(),

@@ -13,6 +13,7 @@ from switched_marl.algorithms.ddpg import DDPGConfig, SMADDPGConfig  # noqa: E40
 from switched_marl.algorithms.presets import PresetError, resolve  # noqa: E402
 from switched_marl.tune import study as study_mod  # noqa: E402
 from switched_marl.tune.preset import PROVENANCE_KEYS, read_provenance  # noqa: E402
+from switched_marl.tune.score import tuning_score  # noqa: E402
 from switched_marl.tune.space import (  # noqa: E402
     SearchSpaceError,
     load_search_space,
@@ -25,7 +26,25 @@ from switched_marl.tune.study import (  # noqa: E402
     check_seeds_disjoint,
     run_study,
 )
-from switched_marl.tune.trainer import TrialRun  # noqa: E402
+from switched_marl.tune.trainer import TrialRun, _run_of  # noqa: E402
+
+J_ZERO = 10.0  # a zero-control cost for the reporter tests: J = J_ZERO * (1 - score)
+
+
+def _fo_j_zero() -> float:
+    from switched_marl.catalogue import load_system
+
+    return load_system("FO-v0").zero_control_cost()
+
+
+FO_J_ZERO = _fo_j_zero()
+
+
+def as_row(episode: int, score: float, j_zero: float = J_ZERO) -> dict:
+    """An evaluation row whose J has tuning score ``score`` (and a normalised score no
+    tuning code may read)."""
+    return {"episode": episode, "J": j_zero * (1.0 - score), "normalized_score": -99.0}
+
 
 COMMON = {"actor_lr", "critic_lr", "lr_schedule", "noise", "noise_schedule", "tau"}
 COMMON |= {"batch_size", "actor_hidden", "critic_hidden", "value_scale", "random_x0"}
@@ -125,7 +144,7 @@ class FakeTrainer:
             ep, status = eval_every, "completed"
             while callbacks is not None and eval_every and ep < episodes:
                 for k, s in enumerate(seeds):
-                    callbacks.on_evaluated(k, {"episode": ep, "normalized_score": score(s, ep)})
+                    callbacks.on_evaluated(k, as_row(ep, score(s, ep), FO_J_ZERO))
                 if any(callbacks.stop_slot(k, {"episode": ep}) for k in range(len(seeds))):
                     status = "pruned"
                     break
@@ -332,28 +351,28 @@ class RecordingTrial:
 
 def test_a_checkpoint_is_reported_over_the_seeds_evaluated_at_it():
     trial = RecordingTrial()
-    hooks = study_mod._CheckpointReporter(trial, "mean", prune=False).callbacks
+    hooks = study_mod._CheckpointReporter(trial, "mean", prune=False, j_zero=J_ZERO).callbacks
     # one by one (no lockstep): seed 0 reaches episode 60 first; the others count later
-    hooks.on_evaluated(0, {"episode": 60, "normalized_score": 0.5})
+    hooks.on_evaluated(0, as_row(60, 0.5))
     assert hooks.stop_slot(0, {"episode": 60}) is False  # prune=False: report only
-    hooks.on_evaluated(1, {"episode": 60, "normalized_score": 0.9})
+    hooks.on_evaluated(1, as_row(60, 0.9))
     hooks.stop_slot(1, {"episode": 60})
     # side by side: both seeds evaluated, then one report; a non-finite score is the floor
-    hooks.on_evaluated(0, {"episode": 120, "normalized_score": float("nan")})
-    hooks.on_evaluated(1, {"episode": 120, "normalized_score": 0.6})
+    hooks.on_evaluated(0, {"episode": 120, "J": float("nan"), "normalized_score": 0.9})
+    hooks.on_evaluated(1, as_row(120, 0.6))
     hooks.stop_slot(0, {"episode": 120})
     hooks.stop_slot(1, {"episode": 120})
     assert trial.reports == [(0.5, 60), (pytest.approx(-0.2), 120)]
 
 
 def test_the_tuners_reporter_carries_its_reports_over_a_checkpoint():
-    first = study_mod._CheckpointReporter(RecordingTrial(prune=False), "mean", prune=True)
+    first = study_mod._CheckpointReporter(RecordingTrial(prune=False), "mean", True, J_ZERO)
     for episode, scores in ((60, (0.5, 0.7)), (120, (0.6, 0.8))):
         for slot, score in enumerate(scores):
-            first.callbacks.on_evaluated(slot, {"episode": episode, "normalized_score": score})
+            first.callbacks.on_evaluated(slot, as_row(episode, score))
         first.callbacks.stop_slot(0, {"episode": episode})
     saved = first.callbacks.state()
-    again = study_mod._CheckpointReporter(RecordingTrial(prune=False), "mean", prune=True)
+    again = study_mod._CheckpointReporter(RecordingTrial(prune=False), "mean", True, J_ZERO)
     again.callbacks.load_state(saved)
     assert (
         again.trial.reports
@@ -363,4 +382,51 @@ def test_the_tuners_reporter_carries_its_reports_over_a_checkpoint():
             (pytest.approx(0.7), 120),
         ]
     )
-    assert again.latest == {0: 0.6, 1: 0.8} and again.decided == {60: False, 120: False}
+    assert again.latest == pytest.approx({0: 0.6, 1: 0.8}) and again.decided == {
+        60: False,
+        120: False,
+    }
+
+
+class _Result:
+    def __init__(self, J: float, J_star: float, J_zero: float = J_ZERO) -> None:
+        def ev(j: float) -> dict:
+            return {
+                "J": j,
+                "J_zero": J_zero,
+                "J_star": J_star,
+                "normalized_score": (J_zero - j) / (J_zero - J_star),
+            }
+
+        self.summary = {"status": "completed", "final": ev(J)}
+        self.curve = [{"episode": 0, **ev(J + 1.0)}, {"episode": 10, **ev(J)}]
+
+
+def test_the_tuning_score_reads_no_optimum():
+    # the same runs under two different J*: the trial scores and curves are the same
+    a, b = (
+        _run_of(1000, _Result(4.0, J_star=2.0), 1.0),
+        _run_of(1000, _Result(4.0, J_star=3.5), 1.0),
+    )
+    assert a.score == b.score == pytest.approx(0.6) and a.curve == b.curve
+    assert a.curve == [(0, pytest.approx(0.5)), (10, pytest.approx(0.6))]
+    # the reporter ranks by J alone: a row's normalised score is never read
+    hooks = study_mod._CheckpointReporter(RecordingTrial(), "mean", prune=False, j_zero=10.0)
+    hooks.callbacks.on_evaluated(0, {"episode": 5, "J": 3.0, "normalized_score": 123.0})
+    assert hooks.latest == {0: pytest.approx(0.7)}
+    assert tuning_score(float("inf"), 10.0) is None and tuning_score(None, 10.0) is None
+    # a diverged-like J far above J_zero is floored at -1 whatever J* is
+    assert aggregate([tuning_score(50.0, 10.0)], "mean") == -1.0
+
+
+def test_a_study_made_with_the_optimum_relative_score_is_refused_on_resume(tmp_path, monkeypatch):
+    fake = FakeTrainer()
+    monkeypatch.setattr(study_mod, "train_trials", fake)
+    storage = tmp_path / "s.sqlite"
+    budget = Budget(trials=2, seeds_per_trial=1, episodes_per_trial=10)
+    run_study("FO-v0", "smaddpg", budget, storage, max_trials=1, prune=False)
+    name = study_mod.study_name("smaddpg", "FO-v0", budget)
+    old = optuna.load_study(study_name=name, storage=f"sqlite:///{storage}")
+    old.set_user_attr("score", "normalized score")  # as a study of an older version stored it
+    with pytest.raises(TuneError, match="score"):
+        run_study("FO-v0", "smaddpg", budget, storage, prune=False)

@@ -189,6 +189,9 @@ def protocol_block(runs: Sequence[Any], suite: Any) -> list[str]:
         ", ".join(f"{k} {r.machine.get(k)}" for k in _LIBRARIES if r.machine.get(k)) for r in runs
     )
     lines.append("libraries: " + "; ".join(f"{k} ({n} runs)" for k, n in libs.items()))
+    from switched_marl.bench.reproducibility import reproducibility_lines  # issue 43
+
+    lines += reproducibility_lines(runs)
     if loaded is not None:
         keys = {spec.key for spec in loaded.runs()}
         stale = [r for r in runs if (r.suite, r.env_id, r.algo, r.seed, r.config_hash) not in keys]

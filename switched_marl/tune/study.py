@@ -25,6 +25,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
+from switched_marl.tune.score import TUNING_SCORE, tuning_score
 from switched_marl.tune.space import SearchSpace, load_search_space, search_space_path
 from switched_marl.tune.trainer import TrialConfig, train_trials
 
@@ -38,6 +39,7 @@ __all__ = [
     "check_storage",
     "run_study",
     "study_name",
+    "tuning_score",
     "tuning_seeds",
 ]
 
@@ -45,8 +47,9 @@ __all__ = [
 TUNING_SEED_BASE = 1000
 #: How a trial's per-seed scores become its objective value.
 OBJECTIVES = ("mean", "iqm")
-#: Lowest score a run counts with (a diverged run, or one far worse than zero control).
+#: Lowest score a run counts with (a diverged run, or one with J above twice J_zero).
 SCORE_FLOOR = -1.0
+
 #: The fraction of a trial's episodes before which it is never pruned (rl-baselines3-zoo's
 #: rule: no pruning in the first third of the evaluations), so that a configuration that
 #: learns slowly but ends well is not cut on its first, noisiest checkpoint.
@@ -180,16 +183,15 @@ class _CheckpointReporter:
     reported; trained one by one (no lockstep), a checkpoint is decided on the seeds that
     reached it first, and a pruned trial's later seeds do not train."""
 
-    def __init__(self, trial: Any, objective: str, prune: bool) -> None:
+    def __init__(self, trial: Any, objective: str, prune: bool, j_zero: float) -> None:
         from switched_marl.training import Callbacks
 
         reporter = self
 
         class Hooks(Callbacks):
             def on_evaluated(self, slot: int, row: dict[str, Any]) -> None:
-                score = row.get("normalized_score")
-                reporter.latest[slot] = float(score) if isinstance(score, int | float) else None
-                # (None: a non-finite score, counted as the floor)
+                reporter.latest[slot] = tuning_score(row.get("J"), j_zero)
+                # (None: a non-finite J, counted as the floor)
 
             def stop_slot(self, slot: int, row: dict[str, Any]) -> bool:
                 return reporter.decide(int(row["episode"]))
@@ -340,6 +342,7 @@ def run_study(
         "budget": asdict(budget),
         "tuning_seeds": seeds,
         "objective": objective,
+        "score": TUNING_SCORE,
         "evaluations": evaluations,
         "prune": prune,
         "pruner": f"MedianPruner(n_startup_trials=5, n_warmup_steps={warmup}) on the "
@@ -392,7 +395,7 @@ def run_study(
             trial.set_user_attr("overrides", _jsonable(overrides))
             trial.set_user_attr("machine", machine_summary())
             trial.set_user_attr("train", _jsonable(train))
-            reporter = _CheckpointReporter(trial, objective, prune)
+            reporter = _CheckpointReporter(trial, objective, prune, j_zero)
             runs = train_trials(
                 env_id,
                 algo,
@@ -438,7 +441,7 @@ def run_study(
                 "complete": trials_run >= budget.trials,
                 "best_trial": best.number,
                 "best_value": float(best.value),
-                "objective": f"{objective} normalized score of the final deterministic policy",
+                "objective": f"{objective} of {TUNING_SCORE} of the final deterministic policy",
                 "budget": asdict(budget),
                 "tuning_seeds": seeds,
                 "search_space": space_path.name,

@@ -18,6 +18,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from switched_marl.tune.score import tuning_score
+
 __all__ = ["TrialConfig", "TrialRun", "train_trials"]
 
 if TYPE_CHECKING:
@@ -50,12 +52,13 @@ def _finite(x: Any) -> float | None:
 
 def _run_of(seed: int, result: Any, wall_s: float) -> TrialRun:
     final = result.summary["final"]
-    curve = [(int(row["episode"]), _finite(row.get("normalized_score"))) for row in result.curve]
+    j_zero = float(final["J_zero"])
+    curve = [(int(row["episode"]), tuning_score(row.get("J"), j_zero)) for row in result.curve]
     return TrialRun(
         seed=seed,
         status=str(result.summary["status"]),
         J=_finite(final.get("J")),
-        score=_finite(final.get("normalized_score")),
+        score=tuning_score(final.get("J"), j_zero),
         curve=curve,
         wall_s=wall_s,
     )
