@@ -26,7 +26,9 @@ The mapping of a result onto the outcome: ``summary["status"] == "completed"`` w
 final J is ``ok``, any other status is ``failed`` with that status as the reason and no
 final J (the J it reached goes to ``extra["J_at_failure"]``); the curve
 is ``[(row["episode"], row["J"])]``; ``summary["agents"]`` are the per-agent counts; the
-final evaluation's modes, switching times, visits and controls u(t) go to ``extra``.
+final evaluation's modes, switching times, visits and controls u(t) go to ``extra``, and
+so does the score over the card's evaluation start states (``extra["start_set"]``,
+:func:`switched_marl.optimal.eval_starts.score_run_starts`; None for a card without them).
 """
 
 from __future__ import annotations
@@ -237,6 +239,10 @@ def _outcome(spec: RunSpec, result: Any, wall_time_s: float) -> RunOutcome:
             "controls": controls,
         }
     )
+    if ok and getattr(result, "algorithm", None) is not None:  # issue 43: the second score
+        from switched_marl.optimal.eval_starts import score_run_starts
+
+        extra["start_set"] = score_run_starts(spec.env_id, result.algorithm)
     if not ok:  # a failed row keeps the J it reached in the message, never as final_J
         extra["J_at_failure"] = final.get("J")
     return RunOutcome(

@@ -41,6 +41,7 @@ __all__ = [
     "compute_starts",
     "draw_starts",
     "load_starts",
+    "score_run_starts",
     "score_starts",
     "starts_path",
     "write_starts",
@@ -229,3 +230,21 @@ def score_starts(
         "upper_bounds": sum(e["status"] != "optimal" for e in starts["starts"]),
         "n": len(gaps),
     }
+
+
+def score_run_starts(env: Any, algorithm: Any, max_abs_state: float = 1e6) -> dict[str, Any] | None:
+    """:func:`score_starts` of a trained ``algorithm`` on card ``env`` (id, path or system)
+    for a run's record: None while the card has no start-state file; a file that does not
+    load gives ``{"error": ...}`` (the run itself stands)."""
+    from switched_marl.optimal.store import as_card
+
+    system = as_card(env)
+    try:
+        starts = load_starts(system)
+    except StartsError as exc:
+        return {"error": str(exc)}
+    if starts is None:
+        return None
+    out = score_starts(system, algorithm, starts, max_abs_state)
+    out["file_date"] = starts.get("date")
+    return out
