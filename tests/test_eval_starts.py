@@ -153,3 +153,70 @@ def test_a_finished_run_records_its_start_set_score():
     starts = load_starts(load_system("FO-v0"))["starts"]
     assert out["n"] == N_STARTS
     assert out["J"] == pytest.approx([e["J_zero"] for e in starts], rel=1e-6)
+
+
+def start_set_execute(spec):
+    """A test executor: a fixed J and a start-set mean gap of 0.1 * (seed + 1)."""
+    from switched_marl.bench.spec import RunOutcome
+
+    extra = {"start_set": {"mean_gap": 0.1 * (spec.seed + 1), "upper_bounds": 2, "n": 8}}
+    if spec.algo == "iddpg":  # a run of an older store: no start-set score
+        extra = {}
+    return RunOutcome(
+        status="ok", final_J=7.0 + spec.seed, curve=[(1, 8.0)], wall_time_s=0.1, extra=extra
+    )
+
+
+def test_the_leaderboard_reads_the_start_set_column_and_the_cpu_record(tmp_path):
+    from switched_marl.bench.leaderboard import build_leaderboard
+    from switched_marl.bench.runner import run_specs
+    from switched_marl.bench.spec import RunSpec
+    from switched_marl.bench.store import ResultsStore
+
+    specs = [
+        RunSpec("t", "FO-v0", a, s, episodes=2, eval_every=1)
+        for a in ("ddpg", "iddpg")
+        for s in range(4)
+    ]
+    with ResultsStore(tmp_path / "s.sqlite") as store:
+        run_specs(
+            specs,
+            store,
+            executor=start_set_execute,
+            workers=1,
+            progress=False,
+            fresh_process_per_run=False,
+        )
+        board = build_leaderboard(store, reps=50)
+        stored = store.runs("t")
+    rows = {r.label: r for r in board.sections[0].rows}
+    # gaps 0.1, 0.2, 0.3, 0.4: IQM = mean of the middle two = 0.25
+    assert rows["ddpg"].start_gap == pytest.approx(0.25) and rows["ddpg"].start_upper_bounds == 2
+    assert rows["iddpg"].start_gap is None  # backward compatible: no record, no column
+    # every run carries the CPU record; made here, every row should reproduce bitwise here
+    assert all(r.machine["cpu_record"]["torch_capability"] for r in stored)
+    line = next(x for x in board.protocol if x.startswith("reproduce bitwise on this machine"))
+    assert "FO-v0 ddpg" in line and "FO-v0 iddpg" in line
+
+
+def test_rows_reproduce_only_within_cis_on_another_cpu_or_without_a_record():
+    from types import SimpleNamespace
+
+    from switched_marl.bench.reproducibility import reproducibility_lines, row_reproducibility
+    from switched_marl.machine import cpu_key, machine_summary
+
+    here = machine_summary()
+    other = {**here, "cpu_record": {**here["cpu_record"], "stepping": "99"}}
+    runs = [
+        SimpleNamespace(env_id="FO-v0", algo="ddpg", machine=here),
+        SimpleNamespace(env_id="FO-v0", algo="ddpg", machine=other),  # one seed elsewhere
+        SimpleNamespace(env_id="MR-v0", algo="ddpg", machine=here),
+        SimpleNamespace(env_id="MR-v0", algo="iddpg", machine={"cpu": "old store"}),
+    ]
+    rows = row_reproducibility(runs, cpu_key(here))
+    assert rows == {("FO-v0", "ddpg"): "CI", ("MR-v0", "ddpg"): "bitwise", ("MR-v0", "iddpg"): "CI"}
+    lines = reproducibility_lines(runs, here)
+    assert any("no CPU record" in x for x in lines)
+    assert any(x.endswith("MR-v0 ddpg") and "bitwise" in x for x in lines)
+    # another torch version is another record too
+    assert cpu_key({**here, "torch": "0.0"}) != cpu_key(here)

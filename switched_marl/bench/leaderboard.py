@@ -101,6 +101,11 @@ class Row:
     n_reached: int = 0
     wall_time_s: float | None = None
     below_reference: bool = False  # a run of it is below the reference J* (issue 21): flagged
+    # issue 43: the IQM over seeds of each run's mean gap over the card's evaluation start
+    # states (extra["start_set"]); None where a run has none (older stores, cards without)
+    start_gap: float | None = None
+    start_gap_ci: tuple[float, float] | None = None
+    start_upper_bounds: int = 0  # of the start states, how many J* are upper bounds
 
 
 @dataclass
@@ -208,7 +213,21 @@ def _algo_row(
         reached = [e for e in (_first_within(r.curve, j_star, scores) for r in ok) if e is not None]
         row.n_reached = len(reached)
         row.episodes_to_5pct = float(np.median(reached)) if reached else None
+    _start_gap(row, ok, reps)
     return row
+
+
+def _start_gap(row: Row, ok: list[RunRecord], reps: int) -> None:
+    """Fill the row's start-set columns when every ok run has a start-set score."""
+    sets = [r.extra.get("start_set") for r in ok]
+    if not sets or not all(isinstance(s, dict) and "mean_gap" in s for s in sets):
+        return
+    gaps = np.array([s["mean_gap"] for s in sets], dtype=np.float64)
+    row.start_upper_bounds = max(int(s.get("upper_bounds", 0)) for s in sets)
+    if np.isfinite(gaps).all():
+        row.start_gap, row.start_gap_ci = iqm_ci(gaps, reps, seed=0)
+    else:  # a policy that diverged from a start state
+        row.start_gap = math.inf
 
 
 def _neg_j(runs: list[RunRecord]) -> dict[tuple[str, str], dict[int, float]]:
