@@ -89,7 +89,7 @@ def load_preset(path: str | Path) -> dict[str, Any]:
     except tomllib.TOMLDecodeError as exc:
         raise PresetError(f"{path}: invalid TOML: {exc}") from None
     for key, value in data.items():
-        if key == "track" and value in ("paper", "tuned"):  # issue 19: the preset's track
+        if key == "track" and value in ("paper", "tuned", "catalogue"):  # the preset's track
             continue
         if key not in ("defaults", "train", "envs"):
             raise PresetError(

@@ -46,6 +46,8 @@ def preset_track(path: Path | None) -> tuple[str, dict[str, dict[str, Any]]]:
     if data.get("track") == "tuned":
         envs = data.get("envs", {})
         return "tuned", {env: dict(t.get("provenance", {})) for env, t in envs.items()}
+    if data.get("track") == "catalogue":  # issue 43: one preset for every card
+        return "catalogue", {}
     from switched_marl.catalogue import data_dir
 
     builtin = path.resolve().parent == (data_dir("algorithms")).resolve()
@@ -76,6 +78,8 @@ def _preset_of(loaded: Any, algo: str, env_id: str) -> Path | None:
 def _provenance_line(algo: str, env_id: str, track: str, prov: dict[str, Any]) -> str:
     if track == "paper":
         return f"{algo} on {env_id}: paper preset (Table I + project-wide deviations), no tuning"
+    if track == "catalogue":  # issue 43
+        return f"{algo} on {env_id}: catalogue preset (one for every card, no tuning)"
     if track != "tuned":
         return f"{algo} on {env_id}: a custom preset (not a track of the protocol)"
     if not prov:
