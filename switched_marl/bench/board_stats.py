@@ -263,3 +263,44 @@ def stats_markdown(st: BoardStats) -> str:
             )
     lines += [""] + [f"- {note}" for note in st.notes]
     return "\n".join(lines).rstrip() + "\n"
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m switched_marl.bench.board_stats --store S [--suite X] [--out F]``: the
+    statistics of a store's runs (one per seed, ``leaderboard.suite_runs``) as markdown."""
+    import argparse
+    from pathlib import Path
+
+    from switched_marl.bench.leaderboard import suite_runs
+    from switched_marl.bench.store import ResultsStore
+
+    ap = argparse.ArgumentParser(description="cross-card statistics of a results store")
+    ap.add_argument("--store", type=Path, required=True)
+    ap.add_argument("--suite", default=None)
+    ap.add_argument("--reps", type=int, default=2000)
+    ap.add_argument("--out", type=Path, default=None)
+    args = ap.parse_args(argv)
+    if not args.store.is_file():
+        print(f"error: results store {args.store}: no such file")
+        return 1
+    with ResultsStore(args.store) as store:
+        runs = suite_runs(store, args.suite)
+    records = records_of(runs)
+    refs = {}
+    for card in dict.fromkeys(c for c, *_ in records):
+        ref = card_reference(card)
+        if ref is not None:
+            refs[card] = ref
+    kept = [r for r in records if r[0] in refs]
+    text = stats_markdown(board_stats(kept, refs, reps=args.reps))
+    if len(kept) < len(records):
+        text += f"- {len(records) - len(kept)} runs left out: their card has no J* yet\n"
+    if args.out is None:
+        print(text, end="")
+    else:
+        args.out.write_text(text, encoding="utf-8")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
