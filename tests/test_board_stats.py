@@ -93,3 +93,28 @@ def test_an_algorithm_counts_only_seeds_it_has_on_every_card_and_a_missing_card_
 def test_a_divergence_is_finite_and_worst():
     st = board_stats(records("ddpg", [2, 2, 2, math.inf], [1, 1, 1, 1]), REFS, reps=100)
     assert math.isfinite(st.aggregate["ddpg"]["iqm"]) and st.aggregate["ddpg"]["iqm"] == 1.0
+
+
+def test_the_budget_check_reads_the_best_learners_curves():
+    from types import SimpleNamespace
+
+    from switched_marl.bench.board_stats import flattening
+
+    def run(algo, seed, curve, env="A"):
+        return SimpleNamespace(
+            env_id=env, algo=algo, seed=seed, status="ok", final_J=curve[-1][1], curve=curve
+        )
+
+    eps = (800, 850, 900, 950, 1000)
+    flat = [(e, 10.0) for e in eps]  # no change at all
+    falling = [(e, 10.0 + (1000 - e) / 50) for e in eps]  # 14, 13, 12, 11, 10: still learning
+    worse = [(e, 30.0 - (1000 - e) / 10) for e in eps]  # the worst learner: not checked
+    runs = [run("ddpg", s, flat) for s in range(3)] + [run("smaddpg", s, falling) for s in range(3)]
+    runs += [run("iddpg", s, worse) for s in range(3)] + [run("mpc", 0, falling)]
+    out = flattening(runs)["A"]
+    assert set(out["learners"]) == {"ddpg", "smaddpg"}  # the two best; mpc never learns
+    assert out["learners"]["ddpg"]["change"] == 0.0 and out["learners"]["ddpg"]["flat"]
+    # mean of 14, 13, 12, 11 = 12.5 against 10: a change of 25 % of itself
+    assert out["learners"]["smaddpg"]["change"] == pytest.approx(0.25)
+    assert out["pass"] is False
+    assert flattening([run("ddpg", 0, flat)])["A"]["pass"] is True

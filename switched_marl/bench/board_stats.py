@@ -39,6 +39,7 @@ __all__ = [
     "board_stats",
     "card_reference",
     "family_of",
+    "flattening",
     "records_of",
     "stats_markdown",
 ]
@@ -263,6 +264,44 @@ def stats_markdown(st: BoardStats) -> str:
             )
     lines += [""] + [f"- {note}" for note in st.notes]
     return "\n".join(lines).rstrip() + "\n"
+
+
+def flattening(
+    runs: Iterable[Any],
+    checkpoints: tuple[int, ...] = (800, 850, 900, 950, 1000),
+    tol: float = 0.01,
+    top: int = 2,
+) -> dict[str, dict[str, Any]]:
+    """The catalogue protocol's budget check (docs/protocol.md): per card, the ``top``
+    learners with the lowest IQM of final J, and for each the IQM over seeds of its
+    evaluated J at ``checkpoints``; the card passes when, for each, the last differs from
+    the mean of the others by less than ``tol`` of itself. Reads only the learners' own
+    costs (no J*). Model-based rows do not learn and are left out."""
+    from switched_marl.bench.stats import aggregate_iqm
+
+    cells: dict[tuple[str, str], list[Any]] = {}
+    for r in runs:
+        if r.status == "ok" and r.final_J is not None and family_of(r.algo)[0] != "model-based":
+            cells.setdefault((r.env_id, r.algo), []).append(r)
+    out: dict[str, dict[str, Any]] = {}
+    for card in dict.fromkeys(c for c, _ in cells):
+        algos = [a for c, a in cells if c == card]
+        final = {a: aggregate_iqm(np.array([r.final_J for r in cells[(card, a)]])) for a in algos}
+        learners = {}
+        for algo in sorted(algos, key=final.__getitem__)[:top]:
+            at = [dict(r.curve) for r in cells[(card, algo)]]
+            iqm = []
+            for ep in checkpoints:
+                js = [c[ep] for c in at if c.get(ep) is not None and math.isfinite(c[ep])]
+                iqm.append(aggregate_iqm(np.array(js)) if js else math.nan)
+            change = abs(iqm[-1] - float(np.mean(iqm[:-1]))) / abs(iqm[-1])
+            learners[algo] = {"iqm": iqm, "change": change, "flat": bool(change < tol)}
+        out[card] = {
+            "pass": all(v["flat"] for v in learners.values()),
+            "learners": learners,
+            "checkpoints": list(checkpoints),
+        }
+    return out
 
 
 def main(argv: list[str] | None = None) -> int:
