@@ -220,3 +220,17 @@ def test_rows_reproduce_only_within_cis_on_another_cpu_or_without_a_record():
     assert any(x.endswith("MR-v0 ddpg") and "bitwise" in x for x in lines)
     # another torch version is another record too
     assert cpu_key({**here, "torch": "0.0"}) != cpu_key(here)
+
+
+def test_the_starts_command_prints_stored_states_or_the_draw(tmp_path, capsys):
+    from switched_marl.cli import main
+
+    assert main(["starts", "FO-v0"]) == 0
+    out = capsys.readouterr().out
+    assert "FO-v0: 8 states by a Latin hypercube" in out and out.count("J* ") == N_STARTS
+    card = tmp_path / "FO-v0.toml"
+    shutil.copy(load_system("FO-v0").card_path, card)
+    assert main(["starts", str(card)]) == 0
+    assert "no start states stored (use --write)" in capsys.readouterr().out
+    assert main(["starts", "NOPE-v0"]) == 1
+    assert "error:" in capsys.readouterr().out
