@@ -79,6 +79,8 @@ def test_zero_control_scores_its_own_gap_from_every_state():
     want = [e["J_zero"] / e["J_star"] - 1 for e in starts["starts"]]
     assert out["gap"] == pytest.approx(want, rel=1e-6)
     assert out["mean_gap"] == pytest.approx(np.mean(want), rel=1e-6) and out["n"] == N_STARTS
+    pooled = sum(e["J_zero"] for e in starts["starts"]) / sum(e["J_star"] for e in starts["starts"])
+    assert out["pooled_gap"] == pytest.approx(pooled - 1, rel=1e-6)
 
 
 def _card_copy(tmp_path: Path, env: str = "FO-v0") -> tuple[Path, dict]:

@@ -211,7 +211,8 @@ def score_starts(
     system: SwitchedSystem, algorithm: Any, starts: dict[str, Any], max_abs_state: float = 1e6
 ) -> dict[str, Any]:
     """The deterministic policy's cost from every start state, each state's gap
-    ``J / J*_s - 1`` and their mean (``inf`` if the policy diverged from any state).
+    ``J / J*_s - 1``, their mean and the pooled gap ``sum J / sum J* - 1`` (``inf`` if
+    the policy diverged from any state).
 
     The same protocol as :func:`switched_marl.algorithms.evaluation.evaluate` (float64
     simulator, float32 observations), from each stored x0 in turn.
@@ -223,10 +224,14 @@ def score_starts(
         ev = evaluate(_with_x0(system, np.asarray(entry["x0"])), algorithm, max_abs_state)
         J.append(ev.J)
         gaps.append(ev.J / entry["J_star"] - 1.0 if math.isfinite(ev.J) else math.inf)
+    total = sum(e["J_star"] for e in starts["starts"])
     return {
         "J": J,
         "gap": gaps,
         "mean_gap": float(np.mean(gaps)),
+        # sum J / sum J* - 1: the states weighted by their cost (a state with a tiny J*
+        # cannot dominate it as it can the mean of relative gaps)
+        "pooled_gap": float(sum(J) / total - 1.0) if all(map(math.isfinite, J)) else math.inf,
         "upper_bounds": sum(e["status"] != "optimal" for e in starts["starts"]),
         "n": len(gaps),
     }
