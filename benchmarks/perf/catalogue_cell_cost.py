@@ -24,6 +24,25 @@ from switched_marl.machine import machine_line, machine_summary
 from switched_marl.training import train_lockstep
 
 
+def write_md(out: dict, stem: Path) -> None:
+    """The markdown table of the rows measured so far (rewritten after every cell)."""
+    lines = [
+        f"# Catalogue cell cost: {out['seeds']} seeds x {out['episodes']} episodes per cell",
+        "",
+        machine_line(out["machine"]),
+        "",
+        "| env | algo | CPU s | wall s | env steps | CPU ms / seed-step | CPU s per cell "
+        "(10 seeds x 1000 episodes) | load at start, end |",
+        "|---|---|---:|---:|---:|---:|---:|---|",
+    ]
+    for r in out["rows"]:
+        lines.append(
+            f"| {r['env']} | {r['algo']} | {r['cpu_s']} | {r['wall_s']} | {r['env_steps']} "
+            f"| {r['cpu_ms_per_seed_step']} | {r['cell_cpu_s']} | {', '.join(f'{v:.2f}' for v in r['load_average'])} |"
+        )
+    stem.with_suffix(".md").write_text("\n".join(lines) + "\n")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--cells", nargs="+", required=True, help="ENV:ALGO of the catalogue suite")
@@ -64,21 +83,7 @@ def main() -> None:
         out["rows"].append(row)
         print(row, flush=True)
         args.out.with_suffix(".json").write_text(json.dumps(out, indent=1) + "\n")
-    lines = [
-        f"# Catalogue cell cost: {args.seeds} seeds x {args.episodes} episodes per cell",
-        "",
-        machine_line(out["machine"]),
-        "",
-        "| env | algo | CPU s | wall s | env steps | CPU ms / seed-step | CPU s per cell "
-        "(10 seeds x 1000 episodes) | load at start, end |",
-        "|---|---|---:|---:|---:|---:|---:|---|",
-    ]
-    for r in out["rows"]:
-        lines.append(
-            f"| {r['env']} | {r['algo']} | {r['cpu_s']} | {r['wall_s']} | {r['env_steps']} "
-            f"| {r['cpu_ms_per_seed_step']} | {r['cell_cpu_s']} | {r['load_average']} |"
-        )
-    args.out.with_suffix(".md").write_text("\n".join(lines) + "\n")
+        write_md(out, args.out)
 
 
 if __name__ == "__main__":
