@@ -78,6 +78,9 @@ def study_summaries(storage: str | Path) -> list[dict[str, Any]]:
                 "algorithm": attrs.get("algorithm"),
                 "budget": budget,
                 "objective": attrs.get("objective"),
+                # studies made before the J*-free tuning score stored none: theirs was the
+                # normalised score
+                "score": attrs.get("score", "normalized score"),
                 "tuning_seeds": attrs.get("tuning_seeds"),
                 "pruner": attrs.get("pruner"),
                 "search_space": attrs.get("search_space"),
@@ -138,7 +141,7 @@ def format_summaries(summaries: list[dict[str, Any]]) -> str:
             f"## {s['study']}",
             "",
             f"{s['env']} x {s['algorithm']}; budget {s['budget']}; objective: {s['objective']} "
-            f"normalized score over tuning seeds {s['tuning_seeds']}; pruner: {s['pruner']}; "
+            f"of {s['score']} over tuning seeds {s['tuning_seeds']}; pruner: {s['pruner']}; "
             f"search space {s['search_space']}; storage `{s['storage']}`.",
             "",
             "| # | state | value | episodes | scores | CPU s | "
