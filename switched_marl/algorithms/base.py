@@ -45,7 +45,24 @@ if TYPE_CHECKING:  # annotations only: the configs and presets load without torc
     from tensordict import TensorDictBase
     from tensordict.nn import TensorDictModuleBase
 
-__all__ = ["Algorithm", "AlgorithmConfig", "TrainConfig", "TrainingStopped"]
+__all__ = [
+    "KINDS",
+    "LEARNER",
+    "MODEL_BASED",
+    "Algorithm",
+    "AlgorithmConfig",
+    "TrainConfig",
+    "TrainingStopped",
+    "algorithm_kind",
+]
+
+#: ``kind`` of an algorithm that learns from collected experience (the default)
+LEARNER = "learner"
+#: ``kind`` of a controller that knows the card's dynamics and never trains (zero control,
+#: LQR, MPC): ``switched-marl train`` and ``bench`` run one evaluation episode of it, and
+#: every leaderboard shows it in its own block, outside the learners' statistics
+MODEL_BASED = "model-based"
+KINDS = (LEARNER, MODEL_BASED)
 
 
 @dataclass
@@ -171,6 +188,8 @@ class Algorithm(Protocol):
     Class attributes:
         config_class: the config dataclass (a subclass of :class:`AlgorithmConfig`);
             presets are validated against its fields.
+        kind: optional, :data:`LEARNER` (the default when absent) or :data:`MODEL_BASED`
+            (see :func:`algorithm_kind`).
 
     The constructor is ``Algo(system, config, *, seed)``; the runner seeds torch's global
     generator with ``seed`` just before calling it.
@@ -209,3 +228,15 @@ class Algorithm(Protocol):
     def state_dicts(self) -> dict[str, dict[str, torch.Tensor]]:
         """Plain tensor state dicts of the policy (loadable with ``weights_only=True``)."""
         ...
+
+
+def algorithm_kind(cls: Any) -> str:
+    """The ``kind`` class attribute of an algorithm class: :data:`LEARNER` when it has none.
+
+    Raises ``ValueError`` naming the class and value when it is not one of :data:`KINDS`.
+    """
+    kind = getattr(cls, "kind", LEARNER)
+    if kind not in KINDS:
+        name = getattr(cls, "__qualname__", repr(cls))
+        raise ValueError(f"algorithm {name}: kind must be one of {KINDS}, got {kind!r}")
+    return str(kind)

@@ -88,7 +88,16 @@ def run_train(args: argparse.Namespace) -> int:
 
     out = args.out or f"runs/{env_label(args.env)}-{args.algo.replace(':', '.')}-s{args.seed}"
     try:
-        result = train(
+        from switched_marl.algorithms.baselines.run import is_model_based, run_model_based
+
+        # a model-based reference does not train: one evaluation episode (its compute timed)
+        runner = run_model_based if is_model_based(args.algo) else train
+        kwargs: dict[str, Any] = (
+            {}
+            if runner is run_model_based
+            else dict(logger=args.logger, progress=not args.no_progress, threads=args.threads)
+        )
+        result = runner(
             args.env,
             args.algo,
             seed=args.seed,
@@ -97,9 +106,7 @@ def run_train(args: argparse.Namespace) -> int:
             train_overrides=train_overrides,
             backend=args.backend,
             out=out,
-            logger=args.logger,
-            progress=not args.no_progress,
-            threads=args.threads,
+            **kwargs,
         )
     except (KeyError, PresetError, ImportError, TypeError) as exc:
         print(f"error: {exc}", file=sys.stderr)
@@ -111,6 +118,8 @@ def run_train(args: argparse.Namespace) -> int:
     report.update(
         updates=s["updates"], wall_time_s=s["wall_time_s"], updates_per_s=s["updates_per_s"]
     )
+    if "compute" in s:  # a model-based reference: its compute beside its J
+        report["compute"] = s["compute"]
     print(json.dumps(report))
     print(f"wrote {out}/summary.json, curve.csv, curve.json, policy.pt")
     if s["status"] != "completed":

@@ -33,6 +33,10 @@ _BUILTINS = {
     "ddpg": "switched_marl.algorithms.ddpg:DDPG",
     "smaddpg": "switched_marl.algorithms.ddpg:SMADDPG",
     "iddpg": "switched_marl.algorithms.ddpg:IDDPG",
+    # model-based references (kind "model-based", issue 42)
+    "zero": "switched_marl.algorithms.baselines:Zero",
+    "lqr": "switched_marl.algorithms.baselines:LQR",
+    "mpc": "switched_marl.algorithms.baselines:MPC",
 }
 #: The built-ins' config classes, importable without torch (a test checks each equals its
 #: algorithm's ``config_class``).
@@ -40,6 +44,9 @@ _BUILTIN_CONFIGS = {
     "ddpg": "switched_marl.algorithms.ddpg.config:DDPGConfig",
     "smaddpg": "switched_marl.algorithms.ddpg.config:SMADDPGConfig",
     "iddpg": "switched_marl.algorithms.ddpg.config:IDDPGConfig",
+    "zero": "switched_marl.algorithms.baselines.config:ZeroConfig",
+    "lqr": "switched_marl.algorithms.baselines.config:LQRConfig",
+    "mpc": "switched_marl.algorithms.baselines.config:MPCConfig",
 }
 
 

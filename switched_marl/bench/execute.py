@@ -109,9 +109,20 @@ def execute_run(spec: RunSpec) -> RunOutcome:
 
     Exceptions propagate: the runner records them as failed runs with a traceback.
     """
+    from switched_marl.algorithms.baselines.run import is_model_based, run_model_based
     from switched_marl.training.api import train
 
     start = time.perf_counter()
+    if is_model_based(spec.algo):  # one evaluation episode, no training (its compute timed)
+        result = run_model_based(
+            spec.env_id,
+            spec.algo,
+            seed=spec.seed,
+            preset=spec.preset if spec.preset is not None else "auto",
+            overrides=dict(spec.overrides),
+            train_overrides=_train_overrides(spec),
+        )
+        return _outcome(spec, result, time.perf_counter() - start)
     result = train(
         spec.env_id,
         spec.algo,
@@ -131,9 +142,12 @@ def lockstep_group_key(spec: RunSpec) -> tuple[Any, ...] | None:
     """The key grouping ``spec`` with the other seeds of its (env, algorithm, config) for
     one lockstep task (:func:`execute_runs`), or None if its configuration trains only on
     the plain engine (:func:`switched_marl.training.lockstep.lockstep_unsupported`)."""
+    from switched_marl.algorithms.baselines.run import is_model_based
     from switched_marl.training.api import supports_lockstep
 
     try:
+        if is_model_based(spec.algo):  # nothing to train side by side
+            return None
         ok = supports_lockstep(
             spec.algo,
             spec.env_id,
@@ -227,6 +241,8 @@ def _outcome(spec: RunSpec, result: Any, wall_time_s: float) -> RunOutcome:
             "lockstep",
         )
     }
+    # a model-based reference's kind and compute per episode and per step (issue 42)
+    extra.update({key: summary[key] for key in ("kind", "compute") if key in summary})
     extra.update(
         {
             "modes": final.get("modes"),

@@ -8,6 +8,12 @@ the per-run values and the CIs map over), the probability of improvement over DD
 env with its CI, episodes until the evaluation curve first comes within 5% of J*, failed
 runs and mean wall time.
 
+Model-based references (runs stored with ``extra["kind"] == "model-based"``: zero control,
+LQR, MPC; they know the dynamics) get rows of their own per env (``EnvSection.model_based``,
+shown in a block "model-based: knows the dynamics") with their compute per episode and
+per step, and are left out of every learner statistic (probabilities of improvement, the
+aggregate across envs).
+
 Across envs: the IQM of the normalised score with its CI (envs with a reference J*), and
 the probability of improvement of each algorithm over DDPG (rliable), computed on -J per
 env: the statistic is rank-based per env, so it needs no J* and equals the one on
@@ -82,7 +88,7 @@ class Row:
     """One leaderboard row (an algorithm, or a reference row with ``kind`` != 'algo')."""
 
     label: str
-    kind: str  # "algo" | "zero" | "optimum"
+    kind: str  # "algo" | "model-based" | "zero" | "optimum"
     n_ok: int = 0
     n_failed: int = 0
     J_mean: float | None = None
@@ -101,6 +107,9 @@ class Row:
     n_reached: int = 0
     wall_time_s: float | None = None
     below_reference: bool = False  # a run of it is below the reference J* (issue 21): flagged
+    # model-based rows (issue 42): the controller's mean compute per episode and per step
+    compute_s_per_episode: float | None = None
+    compute_s_per_step: float | None = None
 
 
 @dataclass
@@ -114,6 +123,8 @@ class EnvSection:
     J_star: float | None
     reference_status: str
     rows: list[Row]
+    #: model-based references (kind "model-based"), apart from the learners' rows
+    model_based: list[Row] = field(default_factory=list)
 
 
 @dataclass
@@ -208,6 +219,28 @@ def _algo_row(
         reached = [e for e in (_first_within(r.curve, j_star, scores) for r in ok) if e is not None]
         row.n_reached = len(reached)
         row.episodes_to_5pct = float(np.median(reached)) if reached else None
+    return row
+
+
+MODEL_BASED = "model-based"  # the kind a model-based reference's runs are stored with
+
+
+def _model_based_row(
+    algo: str, runs: list[RunRecord], j_star: float | None, j_zero: float, scores: Any, reps: int
+) -> Row:
+    """The row of a model-based reference: J statistics as a learner's, and its compute."""
+    row = _algo_row(algo, runs, j_star, j_zero, scores, reps)
+    row.kind, row.episodes_to_5pct, row.n_reached = MODEL_BASED, None, 0
+    for name, key in (
+        ("compute_s_per_episode", "seconds_per_episode"),
+        ("compute_s_per_step", "seconds_per_step"),
+    ):
+        values = [
+            float(r.extra["compute"][key])
+            for r in runs
+            if (r.extra.get("compute") or {}).get(key) is not None
+        ]
+        setattr(row, name, float(np.mean(values)) if values else None)
     return row
 
 
@@ -399,6 +432,10 @@ def _build(
     algo_order = _ordered(
         dict.fromkeys(r.algo for r in runs), list(loaded.algorithms) if loaded else []
     )
+    # model-based references: rows of their own, outside every learner statistic
+    model_based = {r.algo for r in runs if r.extra.get("kind") == MODEL_BASED}
+    mb_order = [a for a in algo_order if a in model_based]
+    algo_order = [a for a in algo_order if a not in model_based]
     sections = []
     j_stars: dict[str, float | None] = {}
     refs: dict[str, Mapping[str, Any]] = {}
@@ -421,7 +458,14 @@ def _build(
             for a in algo_order
             if any(r.algo == a for r in env_runs)
         ]
-        neg_j = _neg_j(env_runs)
+        mb_rows = [
+            _model_based_row(a, [r for r in env_runs if r.algo == a], j_star, j_zero, scores, reps)
+            for a in mb_order
+            if any(r.algo == a for r in env_runs)
+        ]
+        for row in mb_rows:
+            row.below_reference = row.label in below
+        neg_j = _neg_j([r for r in env_runs if r.algo not in model_based])
         for row in rows:
             row.below_reference = row.label in below
             if row.label != BASELINE and any(r.algo == BASELINE for r in env_runs):
@@ -453,19 +497,21 @@ def _build(
                 J_star=None if ref.get("J_star") is None else float(ref["J_star"]),
                 reference_status=str(ref["status"]),
                 rows=rows,
+                model_based=mb_rows,
             )
         )
         if len(sections[-1].card_hashes) > 1:
             notes.append(
                 f"{env_id}: runs used {len(sections[-1].card_hashes)} different card files."
             )
-    if any(row.below_reference for s in sections for row in s.rows):
+    if any(row.below_reference for s in sections for row in s.rows + s.model_based):
         notes.append(
             f"{BELOW_MARK} on a gap: a run of that row has J below the reference J*, so the "
             "reference is an upper bound that run beats (or the run's evaluation is off); the "
             "notes above give each such run's polished J and the command that updates the card."
         )
-    aggregate = _aggregate(runs, env_order, algo_order, j_stars, refs, scores, reps, notes)
+    learner_runs = [r for r in runs if r.algo not in model_based]
+    aggregate = _aggregate(learner_runs, env_order, algo_order, j_stars, refs, scores, reps, notes)
     return Leaderboard(
         suite=suite,
         package_versions=sorted({r.package_version for r in runs}),

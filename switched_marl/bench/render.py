@@ -26,6 +26,18 @@ _ENV_COLS = [
     "episodes to 5%",
     "wall s/run",
 ]
+#: the block of model-based references (issue 42), apart from the learners' table
+MB_TITLE = "model-based: knows the dynamics"
+_MB_COLS = [
+    MB_TITLE,
+    "runs",
+    "failed",
+    "J mean ± std",
+    "gap mean",
+    "score",
+    "compute s/episode",
+    "compute s/step",
+]
 _AGG_COLS = ["algorithm", "envs", "runs", "score IQM [95% CI]", "P(improve over ddpg) [95% CI]"]
 
 
@@ -77,6 +89,22 @@ def _env_cells(row: Row) -> list[str]:
         "-" if row.poi is None else ci_text(row.poi, row.poi_ci, 3),
         reach,
         _g(row.wall_time_s, 3),
+    ]
+
+
+def _mb_cells(row: Row) -> list[str]:
+    """The cells of a model-based reference's row (:data:`_MB_COLS`)."""
+    mean = "-" if row.J_mean is None else f"{_g(row.J_mean)} ± {_g(row.J_std, 3)}"
+    mark = BELOW_MARK if row.below_reference else ""
+    return [
+        row.label,
+        str(row.n_ok + row.n_failed),
+        str(row.n_failed),
+        mean,
+        pct_ci_text(row.gap_mean, None, mark),
+        _g(row.score, 4),
+        _g(row.compute_s_per_episode, 3),
+        _g(row.compute_s_per_step, 3),
     ]
 
 
@@ -146,6 +174,8 @@ def _render_md(board: Leaderboard) -> str:
     for i, section in enumerate(board.sections):
         lines += [f"## {_env_title(board, i)}", ""]
         lines += [*md_table(_ENV_COLS, [_env_cells(r) for r in section.rows]), ""]
+        if section.model_based:  # issue 42: their own block, outside the learners' statistics
+            lines += [*md_table(_MB_COLS, [_mb_cells(r) for r in section.model_based]), ""]
     lines += ["## Aggregate across envs (rliable)", ""]
     lines += [*md_table(_AGG_COLS, _agg_cells(board)), ""]
     lines += [f"- {n}" for n in board.notes]
@@ -192,10 +222,12 @@ def _render_csv(board: Leaderboard) -> str:
             "poi_ci_low",
             "poi_ci_high",
             "below_reference",
+            "compute_s_per_episode",
+            "compute_s_per_step",
         ]
     )
     for s in board.sections:
-        for r in s.rows:
+        for r in s.rows + s.model_based:  # model-based rows: kind "model-based"
             ci = r.J_ci or (None, None)
             mci = r.J_mean_ci or (None, None)
             gci = r.gap_ci or (None, None)
@@ -229,7 +261,9 @@ def _render_csv(board: Leaderboard) -> str:
                     r.poi,
                     pci[0],
                     pci[1],
-                    r.below_reference if r.kind == "algo" else "",
+                    r.below_reference if r.kind in ("algo", "model-based") else "",
+                    r.compute_s_per_episode,
+                    r.compute_s_per_step,
                 ]
             )
     for a in board.aggregate:
@@ -264,12 +298,14 @@ def _render_csv(board: Leaderboard) -> str:
                 pci[0],
                 pci[1],
                 "",
+                "",
+                "",
             ]
         )
     for line in board.protocol:  # issue 19: the protocol block, one row per line
-        w.writerow(["protocol", "", line] + [""] * 25)
+        w.writerow(["protocol", "", line] + [""] * 27)
     for note in board.notes:  # what a flagged row (below_reference) and the rest mean
-        w.writerow(["note", "", note] + [""] * 25)
+        w.writerow(["note", "", note] + [""] * 27)
     return buf.getvalue()
 
 
@@ -308,6 +344,9 @@ def _render_latex(board: Leaderboard) -> str:
         if any(r.below_reference for r in section.rows):
             caption += f"; {BELOW_MARK}: a run below the reference J* (see the notes)"
         lines += _latex_table(caption, _ENV_COLS, [_env_cells(r) for r in section.rows])
+        if section.model_based:  # issue 42: their own block
+            rows = [_mb_cells(r) for r in section.model_based]
+            lines += _latex_table(f"{section.env_id}: {MB_TITLE}", _MB_COLS, rows)
     lines += _latex_table("Aggregate across envs (rliable)", _AGG_COLS, _agg_cells(board))
     lines += [f"% note: {n}" for n in board.notes]
     return "\n".join(lines)
@@ -327,6 +366,13 @@ def _render_table(board: Leaderboard) -> str:
         for r in section.rows:
             table.add_row(*_env_cells(r), style=None if r.kind == "algo" else "dim")
         console.print(table)
+        if section.model_based:  # issue 42: their own block
+            mb = Table(title=f"{section.env_id}: {MB_TITLE}")
+            for c in _MB_COLS:
+                mb.add_column(c, justify="left" if c == MB_TITLE else "right")
+            for r in section.model_based:
+                mb.add_row(*_mb_cells(r))
+            console.print(mb)
     agg = Table(title="Aggregate across envs (rliable)")
     for c in _AGG_COLS:
         agg.add_column(c, justify="left" if c == "algorithm" else "right")
