@@ -303,9 +303,9 @@ def _render_csv(board: Leaderboard) -> str:
             ]
         )
     for line in board.protocol:  # issue 19: the protocol block, one row per line
-        w.writerow(["protocol", "", line] + [""] * 27)
+        w.writerow(["protocol", "", line] + [""] * 26)
     for note in board.notes:  # what a flagged row (below_reference) and the rest mean
-        w.writerow(["note", "", note] + [""] * 27)
+        w.writerow(["note", "", note] + [""] * 26)
     return buf.getvalue()
 
 

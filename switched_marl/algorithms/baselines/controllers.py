@@ -41,7 +41,8 @@ class ModelBasedController:
         self.config = config
         self.seed = seed
         self.steps = 0
-        self.compute_s = 0.0
+        self.compute_s = 0.0  # wall seconds in act
+        self.cpu_s = 0.0  # this process's CPU seconds in act (less sensitive to a shared machine)
         self.max_step_s = 0.0
 
     def control(self, x: np.ndarray, k: int, region: int) -> np.ndarray:
@@ -50,7 +51,7 @@ class ModelBasedController:
 
     def act(self, observation: torch.Tensor, region: torch.Tensor) -> torch.Tensor:
         """Controls ``(B, m)`` for observations ``[x, t]`` ``(B, n+1)`` (timed)."""
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         obs = np.asarray(observation.detach().cpu(), dtype=np.float64).reshape(
             -1, self.system.state_dim + 1
         )
@@ -61,6 +62,7 @@ class ModelBasedController:
             k = min(max(int(np.rint(obs[b, -1] / dt)), 0), N - 1)
             out[b] = self.control(obs[b, :-1], k, int(q[b]))
         step_s = time.perf_counter() - t0
+        self.cpu_s += time.process_time() - c0
         self.steps += obs.shape[0]
         self.compute_s += step_s
         self.max_step_s = max(self.max_step_s, step_s)
@@ -83,10 +85,11 @@ class ModelBasedController:
         return {"all": {"turns": self.steps, "transitions": 0, "updates": 0}}
 
     def compute_stats(self) -> dict[str, Any]:
-        """Compute spent in :meth:`act` so far: seconds, steps, the slowest step."""
+        """Compute spent in :meth:`act` so far: wall and CPU seconds, steps, the slowest step."""
         return {
             "steps": self.steps,
             "seconds": self.compute_s,
+            "cpu_seconds": self.cpu_s,
             "seconds_per_step": self.compute_s / self.steps if self.steps else None,
             "max_step_seconds": self.max_step_s,
         }

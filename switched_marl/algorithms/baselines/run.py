@@ -5,7 +5,8 @@ What ``switched-marl train`` and ``bench`` do for an algorithm of kind ``"model-
 common protocol (:func:`~switched_marl.algorithms.evaluation.evaluate`, from the card's x0)
 and write the same summary as a training run, with ``episodes = 0`` (a requested training
 budget is ignored and the message says so), a one-row curve at episode 0, and
-``summary["compute"]``: the seconds spent in the controller over the episode and per step.
+``summary["compute"]``: the wall and CPU seconds spent in the controller (its setup and
+every :meth:`act`) over the episode and per step.
 """
 
 from __future__ import annotations
@@ -61,9 +62,9 @@ def run_model_based(
     system = load_system(env_id)
     random.seed(seed)
     torch.manual_seed(seed)
-    start = time.perf_counter()
+    start, cpu_start = time.perf_counter(), time.process_time()
     controller = cls(system, config, seed=seed)
-    setup_s = time.perf_counter() - start
+    setup_s, setup_cpu = time.perf_counter() - start, time.process_time() - cpu_start
     final = evaluate(system, controller, train_cfg.max_abs_state)
     wall = time.perf_counter() - start
     stats = controller.agent_stats()
@@ -72,6 +73,8 @@ def run_model_based(
         "seconds_per_step": round(controller.compute_s / max(controller.steps, 1), 6),
         "max_step_seconds": round(controller.max_step_s, 6),
         "setup_seconds": round(setup_s, 6),
+        "cpu_seconds_per_episode": round(controller.cpu_s + setup_cpu, 6),
+        "cpu_seconds_per_step": round(controller.cpu_s / max(controller.steps, 1), 6),
         "steps": controller.steps,
     }
     if hasattr(controller, "solver"):
