@@ -30,7 +30,10 @@ def add_train_parser(subparsers: Any) -> argparse.ArgumentParser:
     )
     p.add_argument("--env", required=True, help="environment id (FO-v0) or path to a .toml card")
     p.add_argument(
-        "--algo", default="smaddpg", help="smaddpg, ddpg, iddpg, a plug-in name, or module:Class"
+        "--algo",
+        default="smaddpg",
+        help="smaddpg, ddpg, iddpg, a model-based reference (zero, lqr, mpc: one evaluation "
+        "episode, no training), a plug-in name, or module:Class",
     )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--episodes", type=int, default=None, help="training episodes (preset: 1000)")

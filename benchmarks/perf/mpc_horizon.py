@@ -1,0 +1,179 @@
+"""J and compute of the model-based references: ``mpc`` against its horizon H, with
+``zero`` and ``lqr`` beside it.
+
+    python benchmarks/perf/mpc_horizon.py run [--envs ID ...] [--horizons H ...]
+        [--algos zero lqr mpc] [--time-limit S] [--out FILE]
+    python benchmarks/perf/mpc_horizon.py report [--out FILE ...] [--md FILE] [--png FILE]
+
+``run`` evaluates every (env, algorithm, H) cell not yet in ``--out`` (a JSON file, written
+after each cell, so a killed sweep resumes) by :func:`run_model_based`, the path of
+``switched-marl train --algo mpc --set horizon=H``; H ``0`` means the card's whole horizon
+N. Each cell records J, the gap to the card's J*, the wall and CPU seconds per episode and
+per step, the window solves and the solves stopped by the time limit, and the machine.
+``report`` writes the markdown table and the plot of J and CPU seconds per step against H.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+from pathlib import Path
+
+RESULTS = Path(__file__).resolve().parents[1] / "results" / "baselines"
+OUT = RESULTS / "mpc_horizon.json"
+ENVS = ["FO-v0", "MR-v0", "SEA-v0", "COULOMB-v0", "GRID-2-v0"]
+HORIZONS = [5, 10, 25, 50, 0]
+
+
+def _cpu_model() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown"
+
+
+def _load(out: Path) -> list[dict]:
+    return json.loads(out.read_text()) if out.exists() else []
+
+
+def _cell(env: str, algo: str, horizon: int, time_limit: float) -> dict:
+    from switched_marl.algorithms.baselines import run_model_based
+    from switched_marl.catalogue import load_system
+
+    N = load_system(env).horizon
+    overrides = {"horizon": horizon or N, "time_limit": time_limit} if algo == "mpc" else {}
+    s = run_model_based(env, algo, overrides=overrides).summary
+    c, final, stats = s["compute"], s["final"], s["agents"]["all"]
+    return {
+        "env": env,
+        "algo": algo,
+        "H": (horizon or N) if algo == "mpc" else None,
+        "full": algo == "mpc" and (horizon == 0 or horizon >= N),
+        "N": N,
+        "status": s["status"],
+        "J": final["J"],
+        "J_star": final["J_star"],
+        "gap": final["gap"],
+        "score": final["normalized_score"],
+        "wall_s_per_episode": c["seconds_per_episode"],
+        "wall_s_per_step": c["seconds_per_step"],
+        "cpu_s_per_episode": c["cpu_seconds_per_episode"],
+        "cpu_s_per_step": c["cpu_seconds_per_step"],
+        "max_step_s": c["max_step_seconds"],
+        "solves": stats.get("solves", 0),
+        "uncertified_solves": stats.get("uncertified_solves", 0),
+        "solver": c.get("solver"),
+        "cpu": _cpu_model(),
+        "load_average": os.getloadavg()[0],
+    }
+
+
+def run(args: argparse.Namespace) -> None:
+    """Evaluate the missing cells, writing ``args.out`` after each."""
+    rows = _load(args.out)
+    done = {(r["env"], r["algo"], r["H_asked"]) for r in rows}
+    cells = [(e, a, 0) for e in args.envs for a in args.algos if a != "mpc"]
+    cells += [(e, "mpc", h) for h in args.horizons for e in args.envs]
+    for env, algo, horizon in cells:
+        if (env, algo, horizon) in done:
+            continue
+        row = _cell(env, algo, horizon, args.time_limit)
+        row["H_asked"] = horizon
+        rows.append(row)
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(json.dumps(rows, indent=1) + "\n")
+        gap = "-" if row["gap"] is None else f"{100 * row['gap']:.3f}%"
+        print(f"{env} {algo} H={row['H']}: J={row['J']:.6g} gap={gap} "
+              f"cpu/step={row['cpu_s_per_step']:.3g}s", flush=True)  # fmt: skip
+
+
+def _fmt(x: float | None, spec: str) -> str:
+    return "-" if x is None else format(x, spec)
+
+
+def report(args: argparse.Namespace) -> None:
+    """The markdown table and the plot of the cells in ``args.out``."""
+    rows = [r for out in args.out for r in _load(out)]
+    envs = list(dict.fromkeys(r["env"] for r in rows))
+    lines = [
+        "| env | controller | H | J | gap to J* | CPU s/step | wall s/episode | solves "
+        "(uncertified) |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for env in envs:
+        cell = [r for r in rows if r["env"] == env]
+        cell.sort(key=lambda r: (r["algo"] == "mpc", r["H"] or 0))
+        for r in cell:
+            H = "-" if r["H"] is None else f"{r['H']}{' (full)' if r['full'] else ''}"
+            gap = "-" if r["gap"] is None else f"{100 * r['gap']:.3f} %"
+            solves = f"{r['solves']} ({r['uncertified_solves']})" if r["algo"] == "mpc" else "-"
+            lines.append(
+                f"| {env} | {r['algo']} | {H} | {r['J']:.6g} | {gap} | "
+                f"{_fmt(r['cpu_s_per_step'], '.3g')} | {_fmt(r['wall_s_per_episode'], '.3g')} | "
+                f"{solves} |"
+            )
+    machines = sorted({r["cpu"] for r in rows})
+    lines += ["", f"CPU: {', '.join(machines)}; load average at each cell's end: "
+              f"{min(r['load_average'] for r in rows):.1f} to "
+              f"{max(r['load_average'] for r in rows):.1f}."]  # fmt: skip
+    args.md.parent.mkdir(parents=True, exist_ok=True)
+    args.md.write_text("\n".join(lines) + "\n")
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (ax_gap, ax_cpu) = plt.subplots(1, 2, figsize=(11, 4))
+    for env in envs:
+        mpc = sorted(
+            (r for r in rows if r["env"] == env and r["algo"] == "mpc"), key=lambda r: r["H"]
+        )
+        if not mpc or mpc[0]["gap"] is None:
+            continue
+        hs = [r["H"] for r in mpc]
+        (line,) = ax_gap.plot(hs, [max(r["gap"], 1e-9) for r in mpc], "o-", label=env)
+        ax_cpu.plot(hs, [r["cpu_s_per_step"] for r in mpc], "o-", color=line.get_color(), label=env)
+        lqr = [r for r in rows if r["env"] == env and r["algo"] == "lqr"]
+        if lqr and lqr[0]["gap"] is not None:
+            ax_gap.axhline(max(lqr[0]["gap"], 1e-9), color=line.get_color(), ls=":", lw=1)
+    ax_gap.set(xscale="log", yscale="log", xlabel="MPC horizon H (steps)",
+               ylabel="gap J / J* - 1 (dotted: lqr)", title="cost")  # fmt: skip
+    ax_cpu.set(xscale="log", yscale="log", xlabel="MPC horizon H (steps)",
+               ylabel="CPU seconds per step", title="compute")  # fmt: skip
+    ax_gap.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(args.png, dpi=110)
+    print(f"wrote {args.md} and {args.png}")
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Command line (module docstring)."""
+    p = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    sub = p.add_subparsers(dest="command", required=True)
+    r = sub.add_parser("run")
+    r.add_argument("--envs", nargs="+", default=ENVS)
+    r.add_argument("--horizons", nargs="+", type=int, default=HORIZONS)
+    r.add_argument("--algos", nargs="+", default=["zero", "lqr", "mpc"])
+    r.add_argument("--time-limit", type=float, default=60.0)
+    r.add_argument("--out", type=Path, default=OUT)
+    r.set_defaults(func=run)
+    q = sub.add_parser("report")
+    q.add_argument("--out", type=Path, nargs="+", default=[OUT], help="result files, merged")
+    q.add_argument("--md", type=Path, default=RESULTS / "mpc_horizon.md")
+    q.add_argument("--png", type=Path, default=RESULTS / "mpc_horizon.png")
+    q.set_defaults(func=report)
+    args = p.parse_args(argv)
+    args.func(args)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
