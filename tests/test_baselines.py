@@ -191,6 +191,7 @@ def test_bench_stores_references_with_their_compute_and_boards_show_them_apart(
     block and leaves them out of the probabilities of improvement and the aggregate."""
     from test_bench import write_suite
 
+    from switched_marl.bench.export import export_csv, marl_eval_data
     from switched_marl.bench.leaderboard import build_leaderboard
     from switched_marl.bench.render import MB_TITLE, render
     from switched_marl.bench.runner import run_specs
@@ -209,6 +210,13 @@ def test_bench_stores_references_with_their_compute_and_boards_show_them_apart(
                   fresh_process_per_run=False)  # fmt: skip
         runs = store.runs()
         board = build_leaderboard(store, suite_path, reps=200)
+        exported = list(csv.DictReader(io.StringIO(export_csv(store))))
+        marl_eval = marl_eval_data(store, str(suite_path))["switched_marl"]["FO-v0"]
+    kinds = {row["algo"]: row["kind"] for row in exported}
+    assert kinds == {"alpha": "learner", "ddpg": "learner", "zero": MODEL_BASED, "lqr": MODEL_BASED}
+    assert float(next(r for r in exported if r["algo"] == "lqr")["compute_s_per_step"]) > 0
+    assert sorted(marl_eval) == ["alpha", "ddpg"]  # references are not learners
+    assert len(marl_eval["alpha"]["run_0"]) == 3 + 1  # episodes 0, 10, 20 and the final
     zero_runs = [r for r in runs if r.algo == "zero"]
     assert len(zero_runs) == 2 and all(r.status == "ok" for r in zero_runs)
     assert zero_runs[0].extra["kind"] == MODEL_BASED and zero_runs[0].curve == [

@@ -79,7 +79,8 @@ def run(args: argparse.Namespace) -> None:
     rows = _load(args.out)
     done = {(r["env"], r["algo"], r["H_asked"]) for r in rows}
     cells = [(e, a, 0) for e in args.envs for a in args.algos if a != "mpc"]
-    cells += [(e, "mpc", h) for h in args.horizons for e in args.envs]
+    if "mpc" in args.algos:
+        cells += [(e, "mpc", h) for h in args.horizons for e in args.envs]
     for env, algo, horizon in cells:
         if (env, algo, horizon) in done:
             continue

@@ -39,6 +39,11 @@ policy) and are in the CSV with their reason. Every list holds one value: the ev
 protocol runs one deterministic episode from the card's x0. The JSON holds one run per
 seed, as the leaderboard counts them (the current configuration's when the store also
 holds older ones); the CSV holds every stored run, with its ``config_hash``.
+
+Model-based references (zero, LQR, MPC: runs stored with ``kind = "model-based"``) are
+learners' comparators, not learners: the CSV labels them in its ``kind`` column with their
+compute per episode and per step; the marl-eval JSON leaves them out (they have one
+evaluation at episode 0, which would cut every run's steps down to that one).
 """
 
 from __future__ import annotations
@@ -74,6 +79,9 @@ CSV_COLUMNS = [
     "agent_stats",
     "config",
     "message",
+    "kind",
+    "compute_s_per_episode",
+    "compute_s_per_step",
 ]
 
 
@@ -105,6 +113,9 @@ def export_csv(store: ResultsStore, suite: str | None = None) -> str:
                 "agent_stats": json.dumps(r.agent_stats, sort_keys=True),
                 "config": json.dumps(r.config, sort_keys=True),
                 "message": r.message,
+                "kind": r.extra.get("kind", "learner"),
+                "compute_s_per_episode": (r.extra.get("compute") or {}).get("seconds_per_episode"),
+                "compute_s_per_step": (r.extra.get("compute") or {}).get("seconds_per_step"),
             }
         )
     return buf.getvalue()
@@ -132,7 +143,11 @@ def marl_eval_data(
     from switched_marl.bench.leaderboard import suite_runs
 
     refs: dict[str, Any] = dict(references or {})
-    runs = [r for r in suite_runs(store, suite) if r.status == "ok" and r.final_J is not None]
+    runs = [
+        r
+        for r in suite_runs(store, suite)
+        if r.status == "ok" and r.final_J is not None and r.extra.get("kind") != "model-based"
+    ]
     for r in runs:
         if "," in r.algo:
             raise ValueError(f"marl-eval rejects algorithm names with commas: {r.algo!r}")
