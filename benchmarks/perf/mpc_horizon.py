@@ -3,7 +3,8 @@
 
     python benchmarks/perf/mpc_horizon.py run [--envs ID ...] [--horizons H ...]
         [--algos zero lqr mpc] [--time-limit S] [--out FILE]
-    python benchmarks/perf/mpc_horizon.py report [--out FILE ...] [--md FILE] [--png FILE]
+    python benchmarks/perf/mpc_horizon.py report [--out FILE ...] [--envs ID ...] [--md FILE]
+        [--png FILE]
 
 ``run`` evaluates every (env, algorithm, H) cell not yet in ``--out`` (a JSON file, written
 after each cell, so a killed sweep resumes) by :func:`run_model_based`, the path of
@@ -100,7 +101,8 @@ def _fmt(x: float | None, spec: str) -> str:
 
 def report(args: argparse.Namespace) -> None:
     """The markdown table and the plot of the cells in ``args.out``."""
-    rows = [r for out in args.out for r in _load(out)]
+    cells = {(r["env"], r["algo"], r["H"]): r for out in args.out for r in _load(out)}
+    rows = [r for r in cells.values() if not args.envs or r["env"] in args.envs]
     envs = list(dict.fromkeys(r["env"] for r in rows))
     lines = [
         "| env | controller | H | J | gap to J* | CPU s/step | wall s/episode | solves "
@@ -144,7 +146,7 @@ def report(args: argparse.Namespace) -> None:
         if lqr and lqr[0]["gap"] is not None:
             ax_gap.axhline(max(lqr[0]["gap"], 1e-9), color=line.get_color(), ls=":", lw=1)
     ax_gap.set(xscale="log", yscale="log", xlabel="MPC horizon H (steps)",
-               ylabel="gap J / J* - 1 (dotted: lqr)", title="cost")  # fmt: skip
+               ylabel="gap J / J* - 1 (dotted: lqr; < 1e-9 drawn at 1e-9)", title="cost")  # fmt: skip
     ax_cpu.set(xscale="log", yscale="log", xlabel="MPC horizon H (steps)",
                ylabel="CPU seconds per step", title="compute")  # fmt: skip
     ax_gap.legend(fontsize=8)
@@ -168,6 +170,7 @@ def main(argv: list[str] | None = None) -> int:
     r.set_defaults(func=run)
     q = sub.add_parser("report")
     q.add_argument("--out", type=Path, nargs="+", default=[OUT], help="result files, merged")
+    q.add_argument("--envs", nargs="+", default=None, help="only these envs (default: all)")
     q.add_argument("--md", type=Path, default=RESULTS / "mpc_horizon.md")
     q.add_argument("--png", type=Path, default=RESULTS / "mpc_horizon.png")
     q.set_defaults(func=report)
