@@ -241,3 +241,22 @@ def test_bench_stores_references_with_their_compute_and_boards_show_them_apart(
     assert lqr[header.index("kind")] == MODEL_BASED
     assert float(lqr[header.index("compute_s_per_step")]) > 0
     assert all(len(r) == len(header) for r in csv_rows)
+
+
+def test_both_window_solvers_give_the_same_closed_loop() -> None:
+    """SCIP on the convex-hull MIQP and the branch and bound find the same window optima,
+    so the closed loops (controls re-solved on the same mode sequences) coincide."""
+    runs = {
+        solver: run_model_based("FO-v0", "mpc", overrides={"horizon": 5, "solver": solver})
+        for solver in ("miqp", "bnb")
+    }
+    assert runs["miqp"].summary["final"]["J"] == pytest.approx(
+        runs["bnb"].summary["final"]["J"], rel=1e-9
+    )
+    assert "SCIP" in runs["miqp"].summary["compute"]["solver"]
+    assert runs["miqp"].summary["agents"]["all"]["uncertified_solves"] == 0
+
+
+def test_a_reference_refuses_to_be_trained_by_the_loop() -> None:
+    with pytest.raises(TypeError, match="run_model_based"):
+        Zero(load_system("FO-v0"), ZeroConfig()).exploration_policy(None)
