@@ -2,7 +2,7 @@
 ``zero`` and ``lqr`` beside it.
 
     python benchmarks/perf/mpc_horizon.py run [--envs ID ...] [--horizons H ...]
-        [--algos zero lqr mpc] [--time-limit S] [--out FILE]
+        [--algos zero lqr mpc] [--time-limit S] [--terminal-cost card|none] [--out FILE]
     python benchmarks/perf/mpc_horizon.py report [--out FILE ...] [--envs ID ...] [--md FILE]
         [--png FILE]
 
@@ -43,12 +43,16 @@ def _load(out: Path) -> list[dict]:
     return json.loads(out.read_text()) if out.exists() else []
 
 
-def _cell(env: str, algo: str, horizon: int, time_limit: float) -> dict:
+def _cell(env: str, algo: str, horizon: int, time_limit: float, terminal: str) -> dict:
     from switched_marl.algorithms.baselines import run_model_based
     from switched_marl.catalogue import load_system
 
     N = load_system(env).horizon
-    overrides = {"horizon": horizon or N, "time_limit": time_limit} if algo == "mpc" else {}
+    overrides = (
+        {"horizon": horizon or N, "time_limit": time_limit, "terminal_cost": terminal}
+        if algo == "mpc"
+        else {}
+    )
     s = run_model_based(env, algo, overrides=overrides).summary
     c, final, stats = s["compute"], s["final"], s["agents"]["all"]
     return {
@@ -56,6 +60,7 @@ def _cell(env: str, algo: str, horizon: int, time_limit: float) -> dict:
         "algo": algo,
         "H": (horizon or N) if algo == "mpc" else None,
         "full": algo == "mpc" and (horizon == 0 or horizon >= N),
+        "terminal_cost": terminal if algo == "mpc" else None,
         "N": N,
         "status": s["status"],
         "J": final["J"],
@@ -78,14 +83,15 @@ def _cell(env: str, algo: str, horizon: int, time_limit: float) -> dict:
 def run(args: argparse.Namespace) -> None:
     """Evaluate the missing cells, writing ``args.out`` after each."""
     rows = _load(args.out)
-    done = {(r["env"], r["algo"], r["H_asked"]) for r in rows}
+    done = {(r["env"], r["algo"], r["H_asked"], _terminal(r)) for r in rows}
     cells = [(e, a, 0) for e in args.envs for a in args.algos if a != "mpc"]
     if "mpc" in args.algos:
         cells += [(e, "mpc", h) for h in args.horizons for e in args.envs]
     for env, algo, horizon in cells:
-        if (env, algo, horizon) in done:
+        terminal = args.terminal_cost if algo == "mpc" else None
+        if (env, algo, horizon, terminal) in done:
             continue
-        row = _cell(env, algo, horizon, args.time_limit)
+        row = _cell(env, algo, horizon, args.time_limit, args.terminal_cost)
         row["H_asked"] = horizon
         rows.append(row)
         args.out.parent.mkdir(parents=True, exist_ok=True)
@@ -95,29 +101,34 @@ def run(args: argparse.Namespace) -> None:
               f"cpu/step={row['cpu_s_per_step']:.3g}s", flush=True)  # fmt: skip
 
 
+def _terminal(row: dict) -> str | None:
+    """A row's MPC terminal cost (rows written before the field existed used the default)."""
+    return row.get("terminal_cost", "card") if row["algo"] == "mpc" else None
+
+
 def _fmt(x: float | None, spec: str) -> str:
     return "-" if x is None else format(x, spec)
 
 
 def report(args: argparse.Namespace) -> None:
     """The markdown table and the plot of the cells in ``args.out``."""
-    cells = {(r["env"], r["algo"], r["H"]): r for out in args.out for r in _load(out)}
+    cells = {(r["env"], r["algo"], r["H"], _terminal(r)): r for out in args.out for r in _load(out)}
     rows = [r for r in cells.values() if not args.envs or r["env"] in args.envs]
     envs = list(dict.fromkeys(r["env"] for r in rows))
     lines = [
-        "| env | controller | H | J | gap to J* | CPU s/step | wall s/episode | solves "
+        "| env | controller | H | window-end cost | J | gap to J* | CPU s/step | wall s/episode | solves "
         "(uncertified) |",
-        "|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for env in envs:
         cell = [r for r in rows if r["env"] == env]
-        cell.sort(key=lambda r: (r["algo"] == "mpc", r["H"] or 0))
+        cell.sort(key=lambda r: (r["algo"] == "mpc", r["H"] or 0, _terminal(r) or ""))
         for r in cell:
             H = "-" if r["H"] is None else f"{r['H']}{' (full)' if r['full'] else ''}"
             gap = "-" if r["gap"] is None else f"{100 * r['gap']:.3f} %"
             solves = f"{r['solves']} ({r['uncertified_solves']})" if r["algo"] == "mpc" else "-"
             lines.append(
-                f"| {env} | {r['algo']} | {H} | {r['J']:.6g} | {gap} | "
+                f"| {env} | {r['algo']} | {H} | {_terminal(r) or '-'} | {r['J']:.6g} | {gap} | "
                 f"{_fmt(r['cpu_s_per_step'], '.3g')} | {_fmt(r['wall_s_per_episode'], '.3g')} | "
                 f"{solves} |"
             )
@@ -134,9 +145,8 @@ def report(args: argparse.Namespace) -> None:
 
     fig, (ax_gap, ax_cpu) = plt.subplots(1, 2, figsize=(11, 4))
     for env in envs:
-        mpc = sorted(
-            (r for r in rows if r["env"] == env and r["algo"] == "mpc"), key=lambda r: r["H"]
-        )
+        mpc = [r for r in rows if r["env"] == env and r["algo"] == "mpc" and _terminal(r) == "card"]
+        mpc.sort(key=lambda r: r["H"])
         if not mpc or mpc[0]["gap"] is None:
             continue
         hs = [r["H"] for r in mpc]
@@ -166,6 +176,7 @@ def main(argv: list[str] | None = None) -> int:
     r.add_argument("--horizons", nargs="+", type=int, default=HORIZONS)
     r.add_argument("--algos", nargs="+", default=["zero", "lqr", "mpc"])
     r.add_argument("--time-limit", type=float, default=60.0)
+    r.add_argument("--terminal-cost", default="card", choices=["card", "none"])
     r.add_argument("--out", type=Path, default=OUT)
     r.set_defaults(func=run)
     q = sub.add_parser("report")
