@@ -81,7 +81,7 @@ def run_model_based(
         compute["solver"] = controller.solver
     status = "diverged" if final.diverged else "completed"
     requested = train_cfg.episodes
-    message = f"model-based: no training (the {requested} episodes asked for are not run)"
+    message = f"model-based: no training (training episodes asked for: {requested}; none run)"
     summary = run_summary(
         system=system,
         name=name,
