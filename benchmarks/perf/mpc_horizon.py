@@ -102,7 +102,7 @@ def run(args: argparse.Namespace) -> None:
 
 
 def _terminal(row: dict) -> str | None:
-    """A row's MPC terminal cost (rows written before the field existed used the default)."""
+    """A row's MPC window-end cost (rows written before the field existed used ``card``)."""
     return row.get("terminal_cost", "card") if row["algo"] == "mpc" else None
 
 
@@ -115,8 +115,11 @@ def report(args: argparse.Namespace) -> None:
     cells = {(r["env"], r["algo"], r["H"], _terminal(r)): r for out in args.out for r in _load(out)}
     rows = [r for r in cells.values() if not args.envs or r["env"] in args.envs]
     envs = list(dict.fromkeys(r["env"] for r in rows))
+    from switched_marl.catalogue import load_system
+
+    has_terminal = {env: load_system(env).terminal_P is not None for env in envs}
     lines = [
-        "| env | controller | H | window-end cost | J | gap to J* | CPU s/step | wall s/episode | solves "
+        "| env | controller | H | window-end cost (cards with one) | J | gap to J* | CPU s/step | wall s/episode | solves "
         "(uncertified) |",
         "|---|---|---|---|---|---|---|---|---|",
     ]
@@ -127,8 +130,10 @@ def report(args: argparse.Namespace) -> None:
             H = "-" if r["H"] is None else f"{r['H']}{' (full)' if r['full'] else ''}"
             gap = "-" if r["gap"] is None else f"{100 * r['gap']:.3f} %"
             solves = f"{r['solves']} ({r['uncertified_solves']})" if r["algo"] == "mpc" else "-"
+            end = "tf" if r["full"] else (_terminal(r) or "-")
             lines.append(
-                f"| {env} | {r['algo']} | {H} | {_terminal(r) or '-'} | {r['J']:.6g} | {gap} | "
+                f"| {env} | {r['algo']} | {H} | {end if has_terminal[env] else '-'} | "
+                f"{r['J']:.6g} | {gap} | "
                 f"{_fmt(r['cpu_s_per_step'], '.3g')} | {_fmt(r['wall_s_per_episode'], '.3g')} | "
                 f"{solves} |"
             )
@@ -145,7 +150,15 @@ def report(args: argparse.Namespace) -> None:
 
     fig, (ax_gap, ax_cpu) = plt.subplots(1, 2, figsize=(11, 4))
     for env in envs:
-        mpc = [r for r in rows if r["env"] == env and r["algo"] == "mpc" and _terminal(r) == "card"]
+        # the default controller (window-end cost "none"; on a card without a terminal
+        # cost "card" is the same controller, and so is any cost over the whole horizon)
+        mpc = [
+            r
+            for r in rows
+            if r["env"] == env
+            and r["algo"] == "mpc"
+            and (_terminal(r) == "none" or r["full"] or not has_terminal[env])
+        ]
         mpc.sort(key=lambda r: r["H"])
         if not mpc or mpc[0]["gap"] is None:
             continue
@@ -176,7 +189,7 @@ def main(argv: list[str] | None = None) -> int:
     r.add_argument("--horizons", nargs="+", type=int, default=HORIZONS)
     r.add_argument("--algos", nargs="+", default=["zero", "lqr", "mpc"])
     r.add_argument("--time-limit", type=float, default=60.0)
-    r.add_argument("--terminal-cost", default="card", choices=["card", "none"])
+    r.add_argument("--terminal-cost", default="none", choices=["card", "none"])
     r.add_argument("--out", type=Path, default=OUT)
     r.set_defaults(func=run)
     q = sub.add_parser("report")

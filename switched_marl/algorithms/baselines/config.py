@@ -48,9 +48,10 @@ class MPCConfig(AlgorithmConfig):
         time_limit: seconds per window solve; a solve stopped by it applies its best
             feasible plan and is counted as uncertified in the agent stats.
         rel_tol: relative optimality tolerance of each window solve.
-        terminal_cost: at a window end before tf, ``"card"`` charges the card's terminal
-            cost (none on cards without one), ``"none"`` charges nothing; a window ending
-            at tf always charges the card's.
+        terminal_cost: at a window end before tf, ``"none"`` charges nothing (the window's
+            objective is the stage costs of its steps), ``"card"`` charges the card's
+            terminal cost as if tf were there; a window ending at tf always charges the
+            card's. The two differ only on cards with a terminal cost.
         reuse_tail: while the window reaches tf and the observed state is the planned one,
             apply the rest of the last plan instead of re-solving: by Bellman's principle
             the tail of an optimal plan is optimal for the remaining problem.
@@ -62,7 +63,7 @@ class MPCConfig(AlgorithmConfig):
     solver: str = "bnb"
     time_limit: float = 60.0
     rel_tol: float = 1e-6
-    terminal_cost: str = "card"
+    terminal_cost: str = "none"
     reuse_tail: bool = True
     snap_tol: float = 1e-5
 
