@@ -8,11 +8,9 @@ the per-run values and the CIs map over), the probability of improvement over DD
 env with its CI, episodes until the evaluation curve first comes within 5% of J*, failed
 runs and mean wall time.
 
-Model-based references (runs stored with ``extra["kind"] == "model-based"``: zero control,
-LQR, MPC; they know the dynamics) get rows of their own per env (``EnvSection.model_based``,
-shown in a block "model-based: knows the dynamics") with their compute per episode and
-per step, and are left out of every learner statistic (probabilities of improvement, the
-aggregate across envs).
+Model-based references (runs with ``extra["kind"] == "model-based"``: zero, LQR, MPC) get
+rows of their own per env (``EnvSection.model_based``) with their compute per episode and
+per step, outside every learner statistic (probabilities of improvement, the aggregate).
 
 Across envs: the IQM of the normalised score with its CI (envs with a reference J*), and
 the probability of improvement of each algorithm over DDPG (rliable), computed on -J per
@@ -231,17 +229,32 @@ def _model_based_row(
     """The row of a model-based reference: J statistics as a learner's, and its compute."""
     row = _algo_row(algo, runs, j_star, j_zero, scores, reps)
     row.kind, row.episodes_to_5pct, row.n_reached = MODEL_BASED, None, 0
-    for name, key in (
-        ("compute_s_per_episode", "seconds_per_episode"),
-        ("compute_s_per_step", "seconds_per_step"),
-    ):
-        values = [
-            float(r.extra["compute"][key])
-            for r in runs
-            if (r.extra.get("compute") or {}).get(key) is not None
-        ]
+    compute = [r.extra.get("compute") or {} for r in runs]
+    for name, key in (("compute_s_per_episode", "seconds_per_episode"),
+                      ("compute_s_per_step", "seconds_per_step")):  # fmt: skip
+        values = [float(c[key]) for c in compute if c.get(key) is not None]
         setattr(row, name, float(np.mean(values)) if values else None)
     return row
+
+
+def _model_based_rows(
+    algos: list[str],
+    env_runs: list[RunRecord],
+    j_star: float | None,
+    j_zero: float,
+    scores: Any,
+    reps: int,
+    below: set[str],
+) -> list[Row]:
+    """The model-based rows of one env (``below``: the algorithms with a run below J*)."""
+    rows = [
+        _model_based_row(a, [r for r in env_runs if r.algo == a], j_star, j_zero, scores, reps)
+        for a in algos
+        if any(r.algo == a for r in env_runs)
+    ]
+    for row in rows:
+        row.below_reference = row.label in below
+    return rows
 
 
 def _neg_j(runs: list[RunRecord]) -> dict[tuple[str, str], dict[int, float]]:
@@ -458,13 +471,7 @@ def _build(
             for a in algo_order
             if any(r.algo == a for r in env_runs)
         ]
-        mb_rows = [
-            _model_based_row(a, [r for r in env_runs if r.algo == a], j_star, j_zero, scores, reps)
-            for a in mb_order
-            if any(r.algo == a for r in env_runs)
-        ]
-        for row in mb_rows:
-            row.below_reference = row.label in below
+        mb_rows = _model_based_rows(mb_order, env_runs, j_star, j_zero, scores, reps, below)
         neg_j = _neg_j([r for r in env_runs if r.algo not in model_based])
         for row in rows:
             row.below_reference = row.label in below
@@ -510,8 +517,8 @@ def _build(
             "reference is an upper bound that run beats (or the run's evaluation is off); the "
             "notes above give each such run's polished J and the command that updates the card."
         )
-    learner_runs = [r for r in runs if r.algo not in model_based]
-    aggregate = _aggregate(learner_runs, env_order, algo_order, j_stars, refs, scores, reps, notes)
+    learners = [r for r in runs if r.algo not in model_based]
+    aggregate = _aggregate(learners, env_order, algo_order, j_stars, refs, scores, reps, notes)
     return Leaderboard(
         suite=suite,
         package_versions=sorted({r.package_version for r in runs}),
