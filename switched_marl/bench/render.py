@@ -9,7 +9,7 @@ import io
 import math
 from typing import Any
 
-from switched_marl.bench.leaderboard import BELOW_MARK, Leaderboard, Row
+from switched_marl.bench.leaderboard import BELOW_MARK, MODEL_BASED, Leaderboard, Row
 from switched_marl.escape import md_text, rich_text, tex_text
 
 __all__ = ["CSV_COLUMNS", "FORMATS", "ci_text", "md_table", "pct_ci_text", "render"]
@@ -27,6 +27,18 @@ _ENV_COLS = [
     "P(improve over ddpg) [95% CI]",
     "episodes to 5%",
     "wall s/run",
+]
+#: the block of model-based references (issue 42), apart from the learners' table
+MB_TITLE = "model-based: knows the dynamics"
+_MB_COLS = [
+    MB_TITLE,
+    "runs",
+    "failed",
+    "J mean ± std",
+    "gap mean",
+    "score",
+    "compute s/episode",
+    "compute s/step",
 ]
 _AGG_COLS = ["algorithm", "envs", "runs", "score IQM [95% CI]", "P(improve over ddpg) [95% CI]"]
 
@@ -79,6 +91,22 @@ def _env_cells(row: Row) -> list[str]:
         "-" if row.poi is None else ci_text(row.poi, row.poi_ci, 3),
         reach,
         _g(row.wall_time_s, 3),
+    ]
+
+
+def _mb_cells(row: Row) -> list[str]:
+    """The cells of a model-based reference's row (:data:`_MB_COLS`)."""
+    mean = "-" if row.J_mean is None else f"{_g(row.J_mean)} ± {_g(row.J_std, 3)}"
+    mark = BELOW_MARK if row.below_reference else ""
+    return [
+        row.label,
+        str(row.n_ok + row.n_failed),
+        str(row.n_failed),
+        mean,
+        pct_ci_text(row.gap_mean, None, mark),
+        _g(row.score, 4),
+        _g(row.compute_s_per_episode, 3),
+        _g(row.compute_s_per_step, 3),
     ]
 
 
@@ -155,6 +183,8 @@ def _render_md(board: Leaderboard) -> str:
     for i, section in enumerate(board.sections):
         lines += [f"## {md_text(_env_title(board, i))}", ""]
         lines += [*md_table(_ENV_COLS, [_env_cells(r) for r in section.rows]), ""]
+        if section.model_based:  # issue 42: their own block, outside the learners' statistics
+            lines += [*md_table(_MB_COLS, [_mb_cells(r) for r in section.model_based]), ""]
     lines += ["## Aggregate across envs (rliable)", ""]
     lines += [*md_table(_AGG_COLS, _agg_cells(board)), ""]
     lines += [f"- {md_text(n)}" for n in board.notes]
@@ -199,6 +229,8 @@ CSV_COLUMNS = [
     "poi_ci_low",
     "poi_ci_high",
     "below_reference",
+    "compute_s_per_episode",
+    "compute_s_per_step",
 ]
 """The columns of the CSV leaderboard, the one spec every row is written against: an env
 row fills the J, gap and score columns; an aggregate row the score (IQM over envs and its
@@ -233,7 +265,9 @@ def _csv_env_row(env_id: str, r: Row) -> dict[str, Any]:
         "wall_time_s": r.wall_time_s,
         "poi_vs_ddpg": r.poi,
         **_ci_fields("poi", r.poi_ci),
-        "below_reference": r.below_reference if r.kind == "algo" else None,
+        "below_reference": r.below_reference if r.kind in ("algo", MODEL_BASED) else None,
+        "compute_s_per_episode": r.compute_s_per_episode,
+        "compute_s_per_step": r.compute_s_per_step,
     }
 
 
@@ -242,7 +276,8 @@ def _render_csv(board: Leaderboard) -> str:
     w = csv.DictWriter(buf, fieldnames=CSV_COLUMNS, restval="")
     w.writeheader()
     for s in board.sections:
-        w.writerows(_csv_env_row(s.env_id, r) for r in s.rows)
+        # model-based rows (issue 42) follow the learners, with kind "model-based"
+        w.writerows(_csv_env_row(s.env_id, r) for r in s.rows + s.model_based)
     for a in board.aggregate:
         w.writerow(
             {
@@ -290,6 +325,9 @@ def _render_latex(board: Leaderboard) -> str:
         if any(r.below_reference for r in section.rows):
             caption += f"; {BELOW_MARK}: a run below the reference J* (see the notes)"
         lines += _latex_table(caption, _ENV_COLS, [_env_cells(r) for r in section.rows])
+        if section.model_based:  # issue 42: their own block
+            rows = [_mb_cells(r) for r in section.model_based]
+            lines += _latex_table(f"{section.env_id}: {MB_TITLE}", _MB_COLS, rows)
     lines += _latex_table("Aggregate across envs (rliable)", _AGG_COLS, _agg_cells(board))
     lines += [f"% note: {_tex_comment(n)}" for n in board.notes]
     return "\n".join(lines)
@@ -310,6 +348,13 @@ def _render_table(board: Leaderboard) -> str:
             cells = map(rich_text, _env_cells(r))
             table.add_row(*cells, style=None if r.kind == "algo" else "dim")
         console.print(table)
+        if section.model_based:  # issue 42: their own block
+            mb = Table(title=rich_text(f"{section.env_id}: {MB_TITLE}"))
+            for c in _MB_COLS:
+                mb.add_column(c, justify="left" if c == MB_TITLE else "right")
+            for r in section.model_based:
+                mb.add_row(*map(rich_text, _mb_cells(r)))
+            console.print(mb)
     agg = Table(title="Aggregate across envs (rliable)")
     for c in _AGG_COLS:
         agg.add_column(c, justify="left" if c == "algorithm" else "right")
