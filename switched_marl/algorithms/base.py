@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, ClassVar, Protocol, runtime_checkable
 
@@ -45,7 +46,15 @@ if TYPE_CHECKING:  # annotations only: the configs and presets load without torc
     from tensordict import TensorDictBase
     from tensordict.nn import TensorDictModuleBase
 
-__all__ = ["Algorithm", "AlgorithmConfig", "TrainConfig", "TrainingStopped"]
+__all__ = [
+    "Algorithm",
+    "AlgorithmConfig",
+    "EnvLayout",
+    "RowAlgorithm",
+    "TrainConfig",
+    "TrainingStopped",
+    "is_row_native",
+]
 
 
 @dataclass
@@ -209,3 +218,129 @@ class Algorithm(Protocol):
     def state_dicts(self) -> dict[str, dict[str, torch.Tensor]]:
         """Plain tensor state dicts of the policy (loadable with ``weights_only=True``)."""
         ...
+
+
+_KINDS = ("one_group_per_agent", "all_in_one_group")
+
+
+@dataclass(frozen=True)
+class EnvLayout:
+    """Where each region's entries live in a collected batch.
+
+    Attributes:
+        kind: ``"one_group_per_agent"`` (one group per region, in card order, each with a
+            group dimension 1) or ``"all_in_one_group"`` (one stacked group whose agent
+            dimension holds the regions, agent i = region i).
+        groups: the group names: one per region in card order (per-agent), or the one
+            stacked group's name (stacked).
+        n_agents: number of regions (agents).
+
+    Build one with :meth:`per_agent`, :meth:`stacked` or, from an env, :meth:`of`.
+    """
+
+    kind: str
+    groups: tuple[str, ...]
+    n_agents: int
+
+    def __post_init__(self) -> None:
+        if self.kind not in _KINDS:
+            raise ValueError(f"EnvLayout kind must be one of {_KINDS}, got {self.kind!r}")
+        if not isinstance(self.groups, tuple) or not all(isinstance(g, str) for g in self.groups):
+            raise ValueError(f"EnvLayout groups must be a tuple of str, got {self.groups!r}")
+        expected = self.n_agents if self.kind == "one_group_per_agent" else 1
+        if self.n_agents < 1 or len(self.groups) != expected:
+            raise ValueError(
+                f"EnvLayout {self.kind!r} with {self.n_agents} agents needs {expected} "
+                f"group name(s), got {self.groups!r}"
+            )
+
+    @classmethod
+    def per_agent(cls, groups: Sequence[str]) -> EnvLayout:
+        """One group per region; ``groups`` lists them in card (region index) order."""
+        return cls("one_group_per_agent", tuple(groups), len(groups))
+
+    @classmethod
+    def stacked(cls, group: str, n_agents: int) -> EnvLayout:
+        """One group ``group`` holding ``n_agents`` agents, agent i = region i."""
+        return cls("all_in_one_group", (group,), int(n_agents))
+
+    @property
+    def is_stacked(self) -> bool:
+        """True for the one-group (stacked) layout."""
+        return self.kind == "all_in_one_group"
+
+    @classmethod
+    def of(cls, env: Any, region_names: Sequence[str]) -> EnvLayout:
+        """The layout of ``env`` (``SwitchedTorchEnv``, ``PettingZooWrapper``,
+        ``FastPettingZooWrapper``, or a transformed env forwarding ``group_map``).
+
+        ``env.group_map`` must be either ``{r: [r] for r in region_names}`` (one group per
+        agent) or one group listing exactly ``region_names`` in that order (all in one
+        group). Anything else raises ``ValueError``.
+        """
+        names = [str(r) for r in region_names]
+        group_map = getattr(env, "group_map", None)
+        if not isinstance(group_map, dict) or not group_map:
+            raise ValueError(f"env has no group_map dict to read a layout from: {group_map!r}")
+        agents = {g: list(a) for g, a in group_map.items()}
+        if agents == {r: [r] for r in names}:
+            return cls.per_agent(names)
+        if len(agents) == 1:
+            ((group, members),) = agents.items()
+            if members == names:
+                return cls.stacked(group, len(names))
+        raise ValueError(
+            "env.group_map is neither one group per region nor one group of all regions "
+            f"in card order {names}: {group_map!r}"
+        )
+
+
+@runtime_checkable
+class RowAlgorithm(Protocol):
+    """A row-native algorithm: one object trains R runs ("rows") side by side.
+
+    What the built-in actor-critics implement (``switched_marl.algorithms.offpolicy``);
+    the loop's row engine (``switched_marl.training.rows``) drives it::
+
+        algo = Algo.from_rows(system, configs, seeds)     # row r: configs[r], seeds[r]
+        algo.set_training_budget(total_frames)            # per row
+        env = (R x num_envs env copies, row-major, group_map=Algo.group_map)
+        policy = algo.exploration_policy(env)             # acts for every row
+        for batch in Collector(env, policy, ...):
+            algo.observe(batch)                           # every row learns
+            algo.take_failures()                          # {row: message}: rows that
+                                                          #   stopped (non-finite loss)
+            algo.stop_row(r)                              # the loop ended row r
+        algo.row(r).act(obs, region); algo.row(r).agent_stats(); algo.row(r).state_dicts()
+
+    Row ``r`` must train as ``Algo(system, configs[r], seed=seeds[r])`` alone would.
+    ``row_fields`` names the config fields in which rows may differ. The class is also a
+    plain :class:`Algorithm` (R = 1).
+    """
+
+    row_fields: ClassVar[tuple[str, ...]]
+
+    @classmethod
+    def from_rows(cls, system: Any, configs: Sequence[Any], seeds: Sequence[int]) -> Any:
+        """R rows of this algorithm."""
+        ...
+
+    def take_failures(self) -> dict[int, str]:
+        """Rows stopped by the algorithm since the last call, with a message."""
+        ...
+
+    def stop_row(self, row: int) -> None:
+        """Row ``row`` has ended: it must not change any more."""
+        ...
+
+    def row(self, r: int) -> Any:
+        """Row ``r`` as a run: an object with ``act``, ``agent_stats``, ``state_dicts``."""
+        ...
+
+
+def is_row_native(cls: Any) -> bool:
+    """Whether ``cls`` trains stacked rows itself (:class:`RowAlgorithm`'s methods)."""
+    return isinstance(cls, type) and all(
+        callable(getattr(cls, name, None))
+        for name in ("from_rows", "take_failures", "stop_row", "row")
+    )

@@ -33,6 +33,9 @@ _BUILTINS = {
     "ddpg": "switched_marl.algorithms.ddpg:DDPG",
     "smaddpg": "switched_marl.algorithms.ddpg:SMADDPG",
     "iddpg": "switched_marl.algorithms.ddpg:IDDPG",
+    "td3": "switched_marl.algorithms.offpolicy:TD3",
+    "smatd3": "switched_marl.algorithms.offpolicy:SMATD3",
+    "itd3": "switched_marl.algorithms.offpolicy:ITD3",
 }
 #: The built-ins' config classes, importable without torch (a test checks each equals its
 #: algorithm's ``config_class``).
@@ -40,6 +43,9 @@ _BUILTIN_CONFIGS = {
     "ddpg": "switched_marl.algorithms.ddpg.config:DDPGConfig",
     "smaddpg": "switched_marl.algorithms.ddpg.config:SMADDPGConfig",
     "iddpg": "switched_marl.algorithms.ddpg.config:IDDPGConfig",
+    "td3": "switched_marl.algorithms.offpolicy.config:TD3Config",
+    "smatd3": "switched_marl.algorithms.offpolicy.config:SMATD3Config",
+    "itd3": "switched_marl.algorithms.offpolicy.config:ITD3Config",
 }
 
 

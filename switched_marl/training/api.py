@@ -13,7 +13,7 @@ from typing import Any
 
 import torch
 
-from switched_marl.algorithms.base import Algorithm
+from switched_marl.algorithms.base import Algorithm, is_row_native
 from switched_marl.algorithms.ddpg import adam_flags
 from switched_marl.algorithms.presets import default_preset_path, resolve
 from switched_marl.algorithms.registry import get_algorithm
@@ -139,6 +139,8 @@ def supports_lockstep(
 
     cls, _, preset = resolve_algorithm(algo, preset)
     config, train_cfg = resolve(cls.config_class, env_id, preset, overrides, train_overrides)
+    if is_row_native(cls):
+        return backend == "native"
     return lockstep_unsupported(cls, config, train_cfg, backend) is None
 
 
@@ -178,7 +180,7 @@ def train_rows(
     ends as the uninterrupted one; :mod:`~switched_marl.training.checkpoint`). Deleted
     when the group ends.
     """
-    from switched_marl.training.lockstep import engine_class, lockstep_unsupported, row_mismatch
+    from switched_marl.training.lockstep import engine_class, row_mismatch
 
     if adam != "config":
         adam_flags(adam)
@@ -196,11 +198,11 @@ def train_rows(
         config, train_cfg = resolve(
             cls.config_class, env_id, preset, row_overrides, train_overrides
         )
-        reason = lockstep_unsupported(cls, config, train_cfg, backend)
+        reason = _rows_unsupported(cls, config, train_cfg, backend)
         if reason is not None:
             raise ValueError(f"lockstep training does not support this run: {reason}")
         configs.append(config)
-    reason = row_mismatch(configs)
+    reason = row_mismatch(configs, getattr(cls, "row_fields", None))
     if reason is not None:
         raise ValueError(f"{env_id} {name}: {reason}")
     system = train_cfg.training_system(load_system(env_id))
@@ -208,8 +210,15 @@ def train_rows(
     try:
         with training_numerics(threads, flush_denormal):
             seeds = [int(r.seed) for r in rows]
-            engine_cls = engine_class(configs[0])
-            engine = engine_cls(system, cls, configs, train_cfg, seeds, adam, loss)
+            if is_row_native(cls):
+                from switched_marl.training.rows import RowEngine
+
+                engine = RowEngine(system, cls, configs, train_cfg, seeds)
+                algorithms = engine.views()
+            else:
+                engine_cls = engine_class(configs[0])
+                engine = engine_cls(system, cls, configs, train_cfg, seeds, adam, loss)
+                algorithms = engine.cores
             slots = [
                 Slot(
                     seed=seed,
@@ -218,7 +227,7 @@ def train_rows(
                     out=None if outs is None or outs[k] is None else Path(outs[k]),
                 )
                 for k, (seed, core, config) in enumerate(
-                    zip(seeds, engine.cores, configs, strict=True)
+                    zip(seeds, algorithms, configs, strict=True)
                 )
             ]
             for slot in slots:
@@ -237,6 +246,15 @@ def train_rows(
     finally:
         torch.set_rng_state(old_rng)
         random.setstate(old_py)
+
+
+def _rows_unsupported(cls: Any, config: Any, train_cfg: Any, backend: str) -> str | None:
+    """Why ``cls`` with ``config`` cannot train as stacked rows, or None if it can."""
+    if is_row_native(cls):
+        return None if backend == "native" else f"backend={backend!r}: rows need the native env"
+    from switched_marl.training.lockstep import lockstep_unsupported
+
+    return lockstep_unsupported(cls, config, train_cfg, backend)
 
 
 def train_lockstep(

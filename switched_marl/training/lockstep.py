@@ -104,21 +104,25 @@ def lockstep_unsupported(
     return None
 
 
-def row_mismatch(configs: Sequence[DDPGConfig]) -> str | None:
+def row_mismatch(
+    configs: Sequence[DDPGConfig], row_fields: Sequence[str] | None = None
+) -> str | None:
     """Why the row configs ``configs`` cannot share one lockstep group, or None if they
-    can: they may differ only in :data:`ROW_FIELDS` (and must be of one class)."""
+    can: they may differ only in ``row_fields`` (default :data:`ROW_FIELDS`) and must be
+    of one class."""
+    fields_ok = ROW_FIELDS if row_fields is None else tuple(row_fields)
     first = configs[0]
     for config in configs[1:]:
         if type(config) is not type(first):
             return f"rows mix {type(first).__name__} and {type(config).__name__} configs"
     for f in dataclasses.fields(first):
-        if f.name in ROW_FIELDS:
+        if f.name in fields_ok:
             continue
         values = {repr(getattr(c, f.name)) for c in configs}
         if len(values) > 1:
             return (
                 f"rows differ in {f.name!r} ({', '.join(sorted(values))}); rows of one "
-                f"lockstep group may differ only in {', '.join(ROW_FIELDS)}"
+                f"lockstep group may differ only in {', '.join(fields_ok)}"
             )
     return None
 

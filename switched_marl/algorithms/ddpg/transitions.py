@@ -34,87 +34,14 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any
 
 import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.envs.transforms import MultiStepTransform
 
+from switched_marl.algorithms.base import EnvLayout
+
 __all__ = ["EnvLayout", "Steps", "TransitionBuilder", "read_steps", "step_keys"]
-
-_KINDS = ("one_group_per_agent", "all_in_one_group")
-
-
-@dataclass(frozen=True)
-class EnvLayout:
-    """Where each region's entries live in a collected batch.
-
-    Attributes:
-        kind: ``"one_group_per_agent"`` (one group per region, in card order, each with a
-            group dimension 1) or ``"all_in_one_group"`` (one stacked group whose agent
-            dimension holds the regions, agent i = region i).
-        groups: the group names: one per region in card order (per-agent), or the one
-            stacked group's name (stacked).
-        n_agents: number of regions (agents).
-
-    Build one with :meth:`per_agent`, :meth:`stacked` or, from an env, :meth:`of`.
-    """
-
-    kind: str
-    groups: tuple[str, ...]
-    n_agents: int
-
-    def __post_init__(self) -> None:
-        if self.kind not in _KINDS:
-            raise ValueError(f"EnvLayout kind must be one of {_KINDS}, got {self.kind!r}")
-        if not isinstance(self.groups, tuple) or not all(isinstance(g, str) for g in self.groups):
-            raise ValueError(f"EnvLayout groups must be a tuple of str, got {self.groups!r}")
-        expected = self.n_agents if self.kind == "one_group_per_agent" else 1
-        if self.n_agents < 1 or len(self.groups) != expected:
-            raise ValueError(
-                f"EnvLayout {self.kind!r} with {self.n_agents} agents needs {expected} "
-                f"group name(s), got {self.groups!r}"
-            )
-
-    @classmethod
-    def per_agent(cls, groups: Sequence[str]) -> EnvLayout:
-        """One group per region; ``groups`` lists them in card (region index) order."""
-        return cls("one_group_per_agent", tuple(groups), len(groups))
-
-    @classmethod
-    def stacked(cls, group: str, n_agents: int) -> EnvLayout:
-        """One group ``group`` holding ``n_agents`` agents, agent i = region i."""
-        return cls("all_in_one_group", (group,), int(n_agents))
-
-    @property
-    def is_stacked(self) -> bool:
-        """True for the one-group (stacked) layout."""
-        return self.kind == "all_in_one_group"
-
-    @classmethod
-    def of(cls, env: Any, region_names: Sequence[str]) -> EnvLayout:
-        """The layout of ``env`` (``SwitchedTorchEnv``, ``PettingZooWrapper``,
-        ``FastPettingZooWrapper``, or a transformed env forwarding ``group_map``).
-
-        ``env.group_map`` must be either ``{r: [r] for r in region_names}`` (one group per
-        agent) or one group listing exactly ``region_names`` in that order (all in one
-        group). Anything else raises ``ValueError``.
-        """
-        names = [str(r) for r in region_names]
-        group_map = getattr(env, "group_map", None)
-        if not isinstance(group_map, dict) or not group_map:
-            raise ValueError(f"env has no group_map dict to read a layout from: {group_map!r}")
-        agents = {g: list(a) for g, a in group_map.items()}
-        if agents == {r: [r] for r in names}:
-            return cls.per_agent(names)
-        if len(agents) == 1:
-            ((group, members),) = agents.items()
-            if members == names:
-                return cls.stacked(group, len(names))
-        raise ValueError(
-            "env.group_map is neither one group per region nor one group of all regions "
-            f"in card order {names}: {group_map!r}"
-        )
 
 
 def _as_layout(groups: EnvLayout | Sequence[str]) -> EnvLayout:

@@ -1,0 +1,205 @@
+"""Configuration of the row-native off-policy actor-critic core: :class:`ActorCriticConfig`
+(one docstring entry per field, the one source of defaults) and its TD3 variants.
+
+The field names and meanings of the knobs DDPG has are DDPG's
+(:class:`~switched_marl.algorithms.ddpg.DDPGConfig`), so presets and search spaces carry
+over; TD3's tricks are three more fields, all off in :class:`ActorCriticConfig` (which is
+then DDPG, as in Stable-Baselines3, where ``DDPG`` is ``TD3`` with the tricks off).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+from switched_marl.algorithms.base import AlgorithmConfig
+
+__all__ = [
+    "ROW_FIELDS",
+    "SCHEDULES",
+    "ActorCriticConfig",
+    "ITD3Config",
+    "SMATD3Config",
+    "TD3Config",
+    "schedule_factor",
+]
+
+#: Values of ``lr_schedule`` and ``noise_schedule`` (DDPG's shapes).
+SCHEDULES = ("constant", "linear", "cosine")
+#: Hidden activations a critic may use (``stacked.ACTIVATIONS`` maps each to its function).
+ACTIVATIONS = ("relu", "elu", "silu", "tanh", "softplus")
+#: Fields in which the rows of one stacked group may differ (besides the seed): each is a
+#: per-row tensor of the core, so rows differing in them still train in one process.
+ROW_FIELDS = (
+    "actor_lr",
+    "critic_lr",
+    "lr_schedule",
+    "lr_final",
+    "tau",
+    "noise",
+    "noise_schedule",
+    "noise_final",
+    "gamma",
+    "value_scale",
+    "target_noise",
+    "target_noise_clip",
+)
+
+
+def schedule_factor(schedule: str, progress: float, final: float) -> float:
+    """The multiplier of ``schedule`` at training ``progress`` in ``[0, 1]``: 1 for
+    ``"constant"``; from 1 to ``final`` linearly (``"linear"``) or along a half cosine
+    (``"cosine"``); ``progress`` is clipped to ``[0, 1]`` (DDPG's ``lr_factor``)."""
+    if schedule == "constant":
+        return 1.0
+    p = min(max(float(progress), 0.0), 1.0)
+    if schedule == "linear":
+        return 1.0 - (1.0 - final) * p
+    if schedule == "cosine":
+        return final + (1.0 - final) * 0.5 * (1.0 + math.cos(math.pi * p))
+    raise ValueError(f"schedule must be one of {SCHEDULES}, got {schedule!r}")
+
+
+@dataclass
+class ActorCriticConfig(AlgorithmConfig):
+    """The row-native actor-critic (defaults: DDPG, with DDPG's defaults).
+
+    Attributes:
+        agents: ``"single"`` (one learner over the whole state space) or ``"per_region"``
+            (one learner per region; only the active region's learner acts and learns).
+        transitions: ``"step"`` (one transition per env step) or ``"own_turn"`` (from a
+            learner's turn to its next turn or the horizon: the independent learners).
+        bootstrap: ``"own"`` (the learner's own targets at x', the paper) or
+            ``"next_region"`` (the targets of the region x' lies in).
+        actor_hidden: actor hidden layer widths (ReLU; tanh output scaled to the bounds).
+        critic_hidden: critic hidden layer widths (linear output, as DDPG's).
+        actor_lr: actor Adam learning rate.
+        critic_lr: critic Adam learning rate.
+        batch_size: minibatch size of an update.
+        buffer_size: capacity of each learner's replay buffer.
+        gamma: discount factor; 1 = the undiscounted finite-horizon objective J.
+        tau: soft target update coefficient (DDPG's default, see DDPGConfig).
+        noise: standard deviation of the Gaussian exploration noise, as a fraction of the
+            control range (DDPG's ``noise``).
+        updates_per_step: updates per env step a learner acted in (fractions accumulate).
+        warmup: a learner updates only once its buffer holds ``max(batch_size, warmup)``.
+        frames_per_batch: env steps per collected batch (1 = update after every step).
+        normalize_inputs: feed both networks the observation through DDPG's fixed affine
+            map from the card and the critic the action mapped to ``[-1, 1]``.
+        value_scale: the critic's linear output is multiplied by this constant; ``0`` =
+            the card's zero-control cost ``J_zero`` (DDPG's return normalisation).
+        value_max: upper bound on the bootstrapped value in the target (DDPG's cap; every
+            true value is <= 0 in the catalogue); ``inf`` disables it.
+        lr_schedule: ``"constant"``, ``"linear"`` or ``"cosine"`` from the learning rates
+            at progress 0 to ``lr_final`` times them at progress 1 (DDPG's).
+        lr_final: the end of a non-constant ``lr_schedule``, as a fraction.
+        noise_schedule: the exploration noise's schedule, the shapes of ``lr_schedule``.
+        noise_final: the end of a non-constant ``noise_schedule``, as a fraction.
+        critic_activation: the critics' hidden activation (``"relu"``, DDPG's default).
+        critics: 1 (DDPG) or 2 (TD3's clipped double Q: twin critics, the target takes the
+            smaller of the two target critics, each critic regresses on it).
+        policy_delay: the actor and every target network update once per this many
+            critic updates (TD3: 2; DDPG: 1).
+        target_noise: TD3's target policy smoothing: the standard deviation of the
+            Gaussian noise added to the target action, as a fraction of the control
+            half-range (the TD3 paper's ``policy_noise`` times ``max_action``); 0 = off.
+        target_noise_clip: the smoothing noise is clipped to this fraction of the control
+            half-range (the TD3 paper's ``noise_clip``).
+    """
+
+    agents: str = "single"
+    transitions: str = "step"
+    bootstrap: str = "own"
+    actor_hidden: tuple[int, ...] = (256, 256)
+    critic_hidden: tuple[int, ...] = (256, 256)
+    actor_lr: float = 1e-4
+    critic_lr: float = 2e-4
+    batch_size: int = 64
+    buffer_size: int = 1_000_000
+    gamma: float = 1.0
+    tau: float = 0.05
+    noise: float = 0.05
+    updates_per_step: float = 1.0
+    warmup: int = 0
+    frames_per_batch: int = 1
+    normalize_inputs: bool = True
+    value_scale: float = 0.0
+    value_max: float = 0.0
+    lr_schedule: str = "constant"
+    lr_final: float = 0.0
+    noise_schedule: str = "constant"
+    noise_final: float = 0.0
+    critic_activation: str = "relu"
+    critics: int = 1
+    policy_delay: int = 1
+    target_noise: float = 0.0
+    target_noise_clip: float = 0.5
+
+    def __post_init__(self) -> None:
+        choices = {
+            "agents": ("single", "per_region"),
+            "transitions": ("step", "own_turn"),
+            "bootstrap": ("own", "next_region"),
+            "lr_schedule": SCHEDULES,
+            "noise_schedule": SCHEDULES,
+            "critic_activation": ACTIVATIONS,
+        }
+        for name, allowed in choices.items():
+            if getattr(self, name) not in allowed:
+                raise ValueError(f"{name} must be one of {allowed}, got {getattr(self, name)!r}")
+        for name in ("batch_size", "buffer_size", "frames_per_batch", "policy_delay"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or int(value) != value or value < 1:
+                raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
+        if self.critics not in (1, 2):
+            raise ValueError(f"critics must be 1 or 2, got {self.critics!r}")
+        if not 0.0 < self.gamma <= 1.0:
+            raise ValueError(f"gamma must be in (0, 1], got {self.gamma!r}")
+        if not 0.0 < self.tau <= 1.0:
+            raise ValueError(f"tau must be in (0, 1], got {self.tau!r}")
+        for name in ("lr_final", "noise_final"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise ValueError(f"{name} must be in [0, 1], got {getattr(self, name)!r}")
+        for name in ("noise", "updates_per_step", "warmup", "target_noise", "target_noise_clip"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0):
+                raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
+        for name in ("actor_lr", "critic_lr"):
+            if not (math.isfinite(getattr(self, name)) and getattr(self, name) > 0):
+                raise ValueError(f"{name} must be a finite number > 0, got {getattr(self, name)!r}")
+        if self.value_scale < 0:
+            raise ValueError(f"value_scale must be >= 0 (0 = automatic), got {self.value_scale!r}")
+        for name in ("actor_hidden", "critic_hidden"):
+            widths = getattr(self, name)
+            if not widths or not all(isinstance(w, int) and w >= 1 for w in widths):
+                raise ValueError(f"{name} must be a list of integers >= 1, got {widths!r}")
+            setattr(self, name, tuple(widths))
+        if self.agents == "single" and self.bootstrap == "next_region":
+            raise ValueError("bootstrap='next_region' needs agents='per_region'")
+
+
+@dataclass
+class TD3Config(ActorCriticConfig):
+    """TD3 (Fujimoto et al. 2018): twin critics, target policy smoothing and a delayed
+    actor, the TD3 paper's values (0.2 and 0.5 of the control half-range, delay 2)."""
+
+    critics: int = 2
+    policy_delay: int = 2
+    target_noise: float = 0.2
+    target_noise_clip: float = 0.5
+
+
+@dataclass
+class SMATD3Config(TD3Config):
+    """SMATD3: TD3 learners per region, switched as SMADDPG (only the active one acts)."""
+
+    agents: str = "per_region"
+    actor_hidden: tuple[int, ...] = field(default=(32, 32, 32))
+    critic_hidden: tuple[int, ...] = field(default=(32, 32))
+
+
+@dataclass
+class ITD3Config(SMATD3Config):
+    """ITD3: independent per-region TD3 learners over their own turns (as IDDPG)."""
+
+    transitions: str = "own_turn"

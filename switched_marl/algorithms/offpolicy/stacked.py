@@ -1,0 +1,238 @@
+"""The pieces of a learner kept over L stacked learners (rows x agents): MLP parameters,
+Adam and the replay ring buffer, each a tensor with a leading learner axis.
+
+Every operation acts on the learners given by an index (all of them, or the subset that
+updates now) and is the same arithmetic for each learner as for that learner alone, so a
+row of a stacked group trains as it would by itself.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+from collections.abc import Callable, Sequence
+
+import torch
+from torch.nn import functional as F
+
+__all__ = [
+    "ACTIVATIONS",
+    "MLP",
+    "RowAdam",
+    "RowReplay",
+    "mlp_forward",
+    "soft_update",
+]
+
+#: The hidden activations by name (``config.ACTIVATIONS``).
+ACTIVATIONS: dict[str, Callable[[torch.Tensor], torch.Tensor]] = {
+    "relu": F.relu,
+    "elu": F.elu,
+    "silu": F.silu,
+    "tanh": torch.tanh,
+    "softplus": F.softplus,
+}
+
+#: One MLP over stacked learners: ``[W1, b1, W2, b2, ...]`` with ``W (L, out, in)`` and
+#: ``b (L, out)``, the layout of ``torch.nn.Linear`` per learner.
+MLP = list[torch.Tensor]
+
+
+def init_mlp(
+    sizes: Sequence[int], generators: Sequence[torch.Generator], per_generator: int
+) -> MLP:
+    """A fresh MLP per learner, ``per_generator`` consecutive learners from each generator,
+    drawn as ``torch.nn.Linear`` initialises (weight and bias uniform in
+    ``+-1/sqrt(fan_in)``), layer by layer, learner by learner."""
+    out: MLP = []
+    for fan_in, fan_out in itertools.pairwise(sizes):
+        bound = 1.0 / math.sqrt(fan_in)
+        weights, biases = [], []
+        for gen in generators:
+            for _ in range(per_generator):
+                weights.append(torch.empty(fan_out, fan_in).uniform_(-bound, bound, generator=gen))
+                biases.append(torch.empty(fan_out).uniform_(-bound, bound, generator=gen))
+        out += [torch.stack(weights), torch.stack(biases)]
+    return out
+
+
+def mlp_forward(params: MLP, x: torch.Tensor, activation: str = "relu") -> torch.Tensor:
+    """The MLP of each learner on its own inputs: ``x (L, B, in) -> (L, B, out)``; hidden
+    layers with ``activation``, a linear output."""
+    act = ACTIVATIONS[activation]
+    n = len(params) // 2
+    for i in range(n):
+        weight, bias = params[2 * i], params[2 * i + 1]
+        x = torch.baddbmm(bias.unsqueeze(-2), x, weight.transpose(-1, -2))
+        if i < n - 1:
+            x = act(x)
+    return x
+
+
+def select(params: MLP, index: torch.Tensor | None) -> MLP:
+    """The learners ``index`` of ``params`` (all of them, as views, for None)."""
+    if index is None:
+        return list(params)
+    return [p.index_select(0, index) for p in params]
+
+
+@torch.no_grad()
+def soft_update(targets: MLP, sources: MLP, tau: torch.Tensor, index: torch.Tensor | None) -> None:
+    """``target <- target + tau (source - target)`` for the learners ``index`` (None:
+    all), each with its own ``tau`` (shape ``(L,)``)."""
+    for target, source in zip(targets, sources, strict=True):
+        shape = (-1,) + (1,) * (target.dim() - 1)
+        if index is None:
+            target.lerp_(source, tau.view(shape))
+        else:
+            sub = target.index_select(0, index)
+            sub.lerp_(source.index_select(0, index), tau.index_select(0, index).view(shape))
+            target.index_copy_(0, index, sub)
+
+
+class RowAdam:
+    """Adam over stacked learners, each with its own learning rate and step count.
+
+    The arithmetic of torch's single-tensor ``torch.optim.Adam`` step (no weight decay,
+    no amsgrad) per learner; torch's optimiser takes one scalar learning rate, which rows
+    of a tuning group do not share, hence this form (``tests`` check it against torch).
+    """
+
+    def __init__(
+        self, params: MLP, betas: tuple[float, float] = (0.9, 0.999), eps: float = 1e-8
+    ) -> None:
+        self.params = params
+        self.betas, self.eps = betas, eps
+        self.exp_avg = [torch.zeros_like(p) for p in params]
+        self.exp_avg_sq = [torch.zeros_like(p) for p in params]
+        self.steps = torch.zeros(params[0].shape[0], dtype=torch.float64)
+
+    @torch.no_grad()
+    def step(self, grads: MLP, lr: torch.Tensor, index: torch.Tensor | None) -> None:
+        """One step of the learners ``index`` (None: all) with gradients ``grads`` (of
+        those learners) and learning rates ``lr`` (of every learner, shape ``(L,)``)."""
+        beta1, beta2 = self.betas
+        if index is None:
+            self.steps += 1
+            steps, rates = self.steps, lr
+        else:
+            self.steps.index_add_(0, index, torch.ones(len(index), dtype=torch.float64))
+            steps, rates = self.steps.index_select(0, index), lr.index_select(0, index)
+        bias1 = 1 - beta1**steps
+        step_size = (rates.double() / bias1).to(self.params[0].dtype)
+        bias2_sqrt = (1 - beta2**steps).sqrt().to(self.params[0].dtype)
+        for k, grad in enumerate(grads):
+            shape = (-1,) + (1,) * (grad.dim() - 1)
+            if index is None:
+                param, avg, sq = self.params[k], self.exp_avg[k], self.exp_avg_sq[k]
+            else:
+                param = self.params[k].index_select(0, index)
+                avg = self.exp_avg[k].index_select(0, index)
+                sq = self.exp_avg_sq[k].index_select(0, index)
+            avg.lerp_(grad, 1 - beta1)
+            sq.mul_(beta2).addcmul_(grad, grad, value=1 - beta2)
+            denom = (sq.sqrt() / bias2_sqrt.view(shape)).add_(self.eps)
+            param.sub_(step_size.view(shape) * avg / denom)
+            if index is not None:
+                self.params[k].index_copy_(0, index, param)
+                self.exp_avg[k].index_copy_(0, index, avg)
+                self.exp_avg_sq[k].index_copy_(0, index, sq)
+
+    def state_dict(self) -> dict[str, list[torch.Tensor] | torch.Tensor]:
+        """Moments and step counts (plain tensors)."""
+        return {
+            "exp_avg": [t.clone() for t in self.exp_avg],
+            "exp_avg_sq": [t.clone() for t in self.exp_avg_sq],
+            "steps": self.steps.clone(),
+        }
+
+    @torch.no_grad()
+    def load_state_dict(self, state: dict[str, list[torch.Tensor] | torch.Tensor]) -> None:
+        """Copy :meth:`state_dict`'s ``state`` in, in place."""
+        for dst, src in zip(self.exp_avg, state["exp_avg"], strict=True):
+            dst.copy_(src)
+        for dst, src in zip(self.exp_avg_sq, state["exp_avg_sq"], strict=True):
+            dst.copy_(src)
+        self.steps.copy_(state["steps"])  # type: ignore[arg-type]
+
+
+class RowReplay:
+    """One ring buffer per learner, as one tensor per field of shape ``(L, capacity, d)``.
+
+    The capacity grows by doubling up to ``buffer_size`` (a buffer never wraps before it
+    is full, so growing keeps every position); each learner's transitions land in the
+    order they arrive, as in its own ``LazyTensorStorage``. Sampling draws uniform
+    positions of each learner's filled part from the generator given for it.
+    """
+
+    def __init__(self, n_learners: int, buffer_size: int, widths: dict[str, int]) -> None:
+        self.n, self.buffer_size, self.widths = n_learners, int(buffer_size), dict(widths)
+        self.capacity = min(self.buffer_size, 1024)
+        self.data = {k: torch.zeros(n_learners, self.capacity, w) for k, w in widths.items()}
+        self.size = torch.zeros(n_learners, dtype=torch.int64)
+        self.ptr = torch.zeros(n_learners, dtype=torch.int64)
+
+    def _grow(self, needed: int) -> None:
+        capacity = self.capacity
+        while capacity < min(needed, self.buffer_size):
+            capacity *= 2
+        capacity = min(capacity, self.buffer_size)
+        if capacity == self.capacity:
+            return
+        for key, old in self.data.items():
+            new = old.new_zeros(self.n, capacity, old.shape[-1])
+            new[:, : self.capacity] = old
+            self.data[key] = new
+        self.capacity = capacity
+
+    def extend(self, learner: torch.Tensor, fields: dict[str, torch.Tensor]) -> None:
+        """Append transition ``j`` (``fields[k][j]``) to learner ``learner[j]``'s buffer,
+        in order (a learner given more than its capacity keeps its latest)."""
+        if learner.numel() == 0:
+            return
+        counts = torch.bincount(learner, minlength=self.n)
+        self._grow(int((self.size + counts).max()))
+        order = torch.argsort(learner, stable=True)
+        owner = learner[order]
+        starts = torch.cumsum(counts, 0) - counts
+        rank = torch.arange(len(owner)) - starts[owner]
+        keep = rank >= counts[owner] - self.capacity
+        owner, rank, order = owner[keep], rank[keep], order[keep]
+        pos = (self.ptr[owner] + rank) % self.capacity
+        for key, value in fields.items():
+            self.data[key][owner, pos] = value[order].to(self.data[key].dtype)
+        self.ptr = (self.ptr + counts) % self.capacity
+        self.size = torch.minimum(self.size + counts, torch.tensor(self.capacity))
+
+    def sample(
+        self, index: torch.Tensor, batch: int, generators: Sequence[torch.Generator]
+    ) -> dict[str, torch.Tensor]:
+        """A minibatch of ``batch`` transitions of each learner ``index[k]`` (positions
+        drawn from ``generators[k]``): every field of shape ``(len(index), batch, d)``."""
+        sizes = self.size[index].tolist()
+        picks = [
+            torch.randint(size, (batch,), generator=gen)
+            for size, gen in zip(sizes, generators, strict=True)
+        ]
+        flat = (index[:, None] * self.capacity + torch.stack(picks)).reshape(-1)
+        return {
+            k: v.reshape(-1, v.shape[-1]).index_select(0, flat).reshape(len(index), batch, -1)
+            for k, v in self.data.items()
+        }
+
+    def state_dict(self) -> dict[str, torch.Tensor]:
+        """The filled part of every buffer and its pointers (plain tensors)."""
+        filled = int(self.size.max()) if self.n else 0
+        out = {f"data.{k}": v[:, :filled].clone() for k, v in self.data.items()}
+        out.update(size=self.size.clone(), ptr=self.ptr.clone())
+        out["capacity"] = torch.tensor(self.capacity)
+        return out
+
+    def load_state_dict(self, state: dict[str, torch.Tensor]) -> None:
+        """Load :meth:`state_dict`'s ``state``."""
+        self.capacity = int(state["capacity"])
+        for key in self.widths:
+            saved = state[f"data.{key}"]
+            self.data[key] = saved.new_zeros(self.n, self.capacity, saved.shape[-1])
+            self.data[key][:, : saved.shape[1]] = saved
+        self.size, self.ptr = state["size"].clone(), state["ptr"].clone()
