@@ -10,6 +10,7 @@ import pytest
 
 from switched_marl.algorithms.base import TrainConfig
 from switched_marl.algorithms.ddpg import DDPGConfig, IDDPGConfig, SMADDPGConfig
+from switched_marl.algorithms.offpolicy import ITD3Config, SMATD3Config, TD3Config
 from switched_marl.algorithms.presets import default_preset_path, resolve
 from switched_marl.catalogue import data_dir
 
@@ -32,6 +33,13 @@ TABLE_I = {
     ("ddpg", "MR-v0"): {"actor_hidden": (256, 256, 256), "critic_hidden": (256, 256), **_SHARED},
 }
 TABLE_I.update({("iddpg", env): TABLE_I[("smaddpg", env)] for env in ("FO-v0", "MR-v0")})
+# Algorithms beyond the paper (docs/protocol.md): the Table I column of their DDPG
+# counterpart for DDPG's knobs; their own knobs are dataclass defaults from their paper.
+COUNTERPART = {"td3": "ddpg", "smatd3": "smaddpg", "itd3": "iddpg"}
+BEYOND = {"td3": TD3Config, "smatd3": SMATD3Config, "itd3": ITD3Config}
+TABLE_I.update(
+    {(a, env): TABLE_I[(c, env)] for a, c in COUNTERPART.items() for env in ("FO-v0", "MR-v0")}
+)
 #: The paper's training budget, and the evaluation cadence (scores only).
 PAPER_TRAIN = {"episodes": 1000, "eval_every": 50}
 #: The generic defaults (docs/protocol.md): what every algorithm gets on an unnamed card.
@@ -72,7 +80,7 @@ def preset_violations(path: Path, algo: str) -> list[str]:
     return bad
 
 
-@pytest.mark.parametrize("algo", sorted(CLASSES))
+@pytest.mark.parametrize("algo", sorted(CLASSES) + sorted(BEYOND))
 def test_paper_presets_set_only_table_i_values(algo):
     assert preset_violations(default_preset_path(algo), algo) == []
 
@@ -118,6 +126,24 @@ def test_a_card_no_preset_names_gets_the_same_config_for_every_algorithm():
         assert (config.actor_hidden, config.critic_hidden) == ((256, 256), (256, 256))
         assert not train.random_x0 and train.x0_high is None, algo  # the card's x0
     assert configs["ddpg"] == configs["smaddpg"] == configs["iddpg"]
+
+
+def test_algorithms_beyond_the_paper_share_ddpgs_configuration():
+    """On every card, a TD3-family config equals its DDPG counterpart's on every field
+    DDPG has (the deviations included); its own fields are the TD3 paper's values."""
+    ddpg_fields = {f.name for f in dataclasses.fields(DDPGConfig)}
+    for algo, cls in BEYOND.items():
+        for env_id in ("FO-v0", "MR-v0", "EX1-v0"):
+            ours, _ = resolve(cls, env_id, default_preset_path(algo))
+            theirs, _ = resolve(
+                CLASSES[COUNTERPART[algo]], env_id, default_preset_path(COUNTERPART[algo])
+            )
+            shared = {f.name for f in dataclasses.fields(ours)} & ddpg_fields
+            assert {n: getattr(ours, n) for n in shared} == {
+                n: getattr(theirs, n) for n in shared
+            }, (algo, env_id)
+            assert (ours.critics, ours.policy_delay) == (2, 2)
+            assert (ours.target_noise, ours.target_noise_clip) == (0.2, 0.5)
 
 
 def test_paper_track_trains_from_the_cards_x0_for_every_algorithm():
