@@ -73,6 +73,17 @@ CASES = {
     "smaddpg": ([Row(0), Row(1), Row(2)], {"exploration": "ou", "frames_per_batch": 150}, {}, 1),
     # own-turn transitions (turns open across batches)
     "iddpg": ([Row(0), Row(1)], {"frames_per_batch": 150}, {"random_x0": True}, None),
+    # the row-native core: rows with their own rates and both schedules, random starts
+    "td3": (
+        [Row(0, {"actor_lr": 1e-4}), Row(1, {"actor_lr": 3e-4})],
+        {"lr_schedule": "linear", "noise_schedule": "linear"},
+        {"random_x0": True},
+        None,
+    ),
+    # per-region TD3 learners, batches ending mid-episode, a row pruned before the kill
+    "smatd3": ([Row(0), Row(1), Row(2)], {"frames_per_batch": 150}, {}, 1),
+    # own-turn TD3 learners (turns open across batches)
+    "itd3": ([Row(0), Row(1)], {"frames_per_batch": 150}, {"random_x0": True}, None),
 }
 
 
@@ -85,6 +96,7 @@ def test_a_killed_group_resumes_from_its_checkpoint_bitwise(algo, tmp_path):
     with pytest.raises(Killed):
         train_rows("FO-v0", algo, rows, checkpoint=ckpt, callbacks=Hooks(4, prune), **kw)
     assert ckpt.is_file()  # written at episode 2, not at the kill (episode 4)
+    torch.load(ckpt, weights_only=True)  # plain data: nothing in it can run code
     resumed = train_rows("FO-v0", algo, rows, checkpoint=ckpt, callbacks=Hooks(prune=prune), **kw)
     assert not ckpt.exists()  # deleted when the group ended
     _assert_same(plain, resumed)

@@ -9,7 +9,9 @@ state). A run killed between checkpoints resumes from the last one and ends exac
 uninterrupted run (``tests/test_checkpoint.py`` checks it bitwise), so a killed tuning
 trial or benchmark group loses at most the episodes since its last evaluation.
 
-The file is written atomically (a temporary file, then ``os.replace``); it carries a
+It holds only tensors, numbers, strings, lists, tuples and dicts (the loop's evaluations
+as dicts, the collector's carrier as a nested dict), and is read with
+``torch.load(weights_only=True)``: a checkpoint cannot run code. The file is written atomically (a temporary file, then ``os.replace``); it carries a
 fingerprint of the run (env, algorithm, configs, training config, seeds, engine options,
 torch version), and a file of another run is ignored with a warning. It is deleted when
 the run ends. The plain engine is not checkpointed (``checkpoint_unsupported``).
@@ -34,15 +36,19 @@ __all__ = [
     "clone_pending",
     "core_state",
     "fingerprint",
+    "from_plain_data",
     "load_checkpoint",
     "load_core_state",
     "load_module_values",
     "module_values",
+    "plain_data",
     "save_checkpoint",
 ]
 
 #: bump when the saved state's layout changes (an older file is then ignored)
-FORMAT = 1
+FORMAT = 2
+#: the key that marks a TensorDict stored as a nested dict (:func:`plain_data`)
+_TD = "__tensordict__"
 
 
 class CheckpointError(ValueError):
@@ -74,11 +80,50 @@ def fingerprint(
     return hashlib.sha256(repr(parts).encode()).hexdigest()
 
 
+def plain_data(obj: Any) -> Any:
+    """``obj`` with every value ``torch.load(weights_only=True)`` refuses made plain:
+    subclasses of ``str`` / ``int`` / ``float`` (torch's version string, numpy scalars)
+    and paths become the built-in values, a TensorDict a tagged nested dict
+    (:func:`from_plain_data` restores it); containers are copied, tensors kept."""
+    if isinstance(obj, torch.Tensor) or obj is None or type(obj) in (str, int, float, bool):
+        return obj
+    if isinstance(obj, TensorDictBase):
+        return {_TD: plain_data(obj.to_dict()), "batch_size": list(obj.batch_size)}
+    if isinstance(obj, dict):
+        return {plain_data(k): plain_data(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        out = [plain_data(v) for v in obj]
+        return out if isinstance(obj, list) else tuple(out)
+    if isinstance(obj, bool):
+        return bool(obj)
+    if isinstance(obj, str | Path):
+        return str(obj)
+    if isinstance(obj, int):
+        return int(obj)
+    if isinstance(obj, float):
+        return float(obj)
+    if hasattr(obj, "item") and callable(obj.item):  # numpy scalars
+        return obj.item()
+    raise TypeError(f"checkpoint: cannot store a {type(obj).__name__} as plain data")
+
+
+def from_plain_data(obj: Any) -> Any:
+    """:func:`plain_data`'s inverse for the TensorDicts it tagged."""
+    if isinstance(obj, dict):
+        if _TD in obj:
+            return TensorDict(from_plain_data(obj[_TD]), batch_size=obj["batch_size"])
+        return {k: from_plain_data(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        out = [from_plain_data(v) for v in obj]
+        return out if isinstance(obj, list) else tuple(out)
+    return obj
+
+
 def save_checkpoint(path: Path, state: dict[str, Any]) -> None:
     """Write ``state`` to ``path`` atomically (a reader sees the old file or the new one)."""
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f"{path.name}.tmp{os.getpid()}")
-    torch.save(state, tmp)
+    torch.save(plain_data(state), tmp)
     os.replace(tmp, path)
 
 
@@ -91,8 +136,8 @@ def load_checkpoint(path: Path, digest: str) -> dict[str, Any] | None:
     if not path.is_file():
         return None
     try:
-        # our own file, with Python objects (curves, summaries): not weights only
-        state = torch.load(path, map_location="cpu", weights_only=False)
+        # plain tensors, numbers, strings and containers only: nothing in it can run code
+        state = from_plain_data(torch.load(path, map_location="cpu", weights_only=True))
     except Exception as exc:  # torch raises several kinds for a damaged file
         raise CheckpointError(
             f"{path}: not a readable training checkpoint ({type(exc).__name__}: {exc}); "

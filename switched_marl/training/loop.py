@@ -19,6 +19,7 @@ running slot), or a callback's :meth:`Callbacks.stop_slot` (``"pruned"``).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import random
 import time
@@ -251,7 +252,7 @@ class _Loop:
                 "message": s.message,
                 "curve": s.curve,
                 "returns": s.returns,
-                "last": s.last,
+                "last": None if s.last is None else dataclasses.asdict(s.last),
                 "summary": None if s.result is None else s.result.summary,
             }
             for s in self.slots
@@ -271,7 +272,7 @@ class _Loop:
             },
             "engine": self.engine.checkpoint_state(),
             "collector": {
-                "carrier": carrier.clone(),
+                "carrier": carrier.to_dict(),
                 "frames": collector._frames,
                 "iter": collector._iter,
             },
@@ -298,7 +299,8 @@ class _Loop:
         self.engine.restore_state(state["engine"])
         for i, (slot, saved) in enumerate(zip(self.slots, loop["slots"], strict=True)):
             slot.status, slot.message = saved["status"], saved["message"]
-            slot.curve, slot.returns, slot.last = saved["curve"], saved["returns"], saved["last"]
+            slot.curve, slot.returns = saved["curve"], saved["returns"]
+            slot.last = None if saved["last"] is None else Evaluation(**saved["last"])
             if saved["summary"] is not None:
                 slot.result = TrainResult(saved["summary"], slot.curve, slot.algorithm)
             elif slot.status != "running":  # pragma: no cover - finish() sets the result

@@ -84,6 +84,34 @@ class RowEngine:
             stop(row, "nan_loss", message)
         return metrics
 
+    def fingerprint(self) -> str:
+        """What determines this group's training, to match a checkpoint to it."""
+        from switched_marl.training.checkpoint import fingerprint
+
+        return fingerprint(
+            self.system, self.cls, self.configs, self.train_cfg, self.seeds, ("RowEngine",)
+        )
+
+    def checkpoint_unsupported(self) -> str | None:
+        """None: every row-native group can be checkpointed."""
+        return None
+
+    def checkpoint_state(self) -> dict[str, Any]:
+        """The algorithm's state and the env copies' start-state generators (the loop adds
+        its own and the collector's)."""
+        return {
+            "algorithm": self.algorithm.state_dict(),
+            "env_rngs": [g.get_state() for g in self.env.copy_rngs],
+            "elapsed": time.perf_counter() - self._start,
+        }
+
+    def restore_state(self, state: dict[str, Any]) -> None:
+        """Load :meth:`checkpoint_state`'s ``state`` (after :meth:`collector`)."""
+        self.algorithm.load_state_dict(state["algorithm"])
+        for g, saved in zip(self.env.copy_rngs, state["env_rngs"], strict=True):
+            g.set_state(saved)
+        self._start = time.perf_counter() - state["elapsed"]
+
     def release(self, slot: int) -> None:
         """Row ``slot`` stopped: the algorithm freezes it."""
         self.algorithm.stop_row(slot)

@@ -518,6 +518,55 @@ class RowActorCritic:
         """Row ``row`` has stopped: it acts 0 and never updates again."""
         self.live[row] = False
 
+    # ---- the whole training state (checkpoints) ---------------------------------------
+    def state_dict(self) -> dict[str, Any]:
+        """Every row's training state as plain tensors, lists and numbers (loadable with
+        ``torch.load(weights_only=True)``): parameters, targets, Adam, replay, counters,
+        schedules, open turns and the rows' generator states."""
+        pending = self.builder._pending
+        return {
+            "actor": [p.clone() for p in self.actor],
+            "critics": [[p.clone() for p in c] for c in self.critics],
+            "actor_target": [p.clone() for p in self.actor_target],
+            "critic_targets": [[p.clone() for p in c] for c in self.critic_targets],
+            "actor_adam": self.actor_adam.state_dict(),
+            "critic_adams": [a.state_dict() for a in self.critic_adams],
+            "replay": self.replay.state_dict(),
+            "counts": {k: v.clone() for k, v in self.counts.items()},
+            "critic_updates": self.critic_updates.clone(),
+            "carry": self.carry.clone(),
+            "live": list(self.live),
+            "frames_seen": int(self.frames_seen),
+            "generators": [g.get_state() for g in self.generators],
+            "pending": None if pending is None else {k: v.clone() for k, v in pending.items()},
+        }
+
+    @torch.no_grad()
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Load :meth:`state_dict`'s ``state`` into this core (built with the same rows)."""
+        pairs = [(self.actor, state["actor"]), (self.actor_target, state["actor_target"])]
+        pairs += list(zip(self.critics, state["critics"], strict=True))
+        pairs += list(zip(self.critic_targets, state["critic_targets"], strict=True))
+        for params, saved in pairs:
+            for p, v in zip(params, saved, strict=True):
+                p.copy_(v)
+        self.actor_adam.load_state_dict(state["actor_adam"])
+        for adam, saved in zip(self.critic_adams, state["critic_adams"], strict=True):
+            adam.load_state_dict(saved)
+        self.replay.load_state_dict(state["replay"])
+        self.counts = {k: v.clone() for k, v in state["counts"].items()}
+        self.critic_updates = state["critic_updates"].clone()
+        self.carry = state["carry"].clone()
+        self.live = list(state["live"])
+        self.frames_seen = int(state["frames_seen"])
+        for g, saved in zip(self.generators, state["generators"], strict=True):
+            g.set_state(saved)
+        pending = state["pending"]
+        self.builder._pending = (
+            None if pending is None else {k: v.clone() for k, v in pending.items()}
+        )
+        self._apply_noise_schedule()
+
     # ---- per row: what the loop evaluates and saves ----------------------------------
     def row(self, r: int) -> RowView:
         """Row ``r`` as the loop sees a run (``act``, ``agent_stats``, ``state_dicts``)."""
