@@ -238,15 +238,15 @@ def test_td3_loss_equals_torchrl(float64, smoothing):
 
 
 def test_row_adam_equals_torch_adam(float64):
-    """RowAdam over stacked learners with their own learning rates is torch's Adam per
-    learner."""
+    """RowAdam over stacked learners with their own learning rates is torch's (fused)
+    Adam per learner, bitwise."""
     from switched_marl.algorithms.offpolicy.stacked import RowAdam
 
     g = torch.Generator().manual_seed(0)
     params = [torch.randn(3, 4, 5, generator=g), torch.randn(3, 4, generator=g)]
     lrs = torch.tensor([1e-3, 3e-3, 1e-2], dtype=torch.float64)
     refs = [[p[j].clone().requires_grad_() for p in params] for j in range(3)]
-    opts = [torch.optim.Adam(r, lr=float(lr)) for r, lr in zip(refs, lrs, strict=True)]
+    opts = [torch.optim.Adam(r, lr=float(lr), fused=True) for r, lr in zip(refs, lrs, strict=True)]
     adam = RowAdam(params)
     for step in range(5):
         grads = [torch.randn(p.shape, generator=g) for p in params]
@@ -258,7 +258,7 @@ def test_row_adam_equals_torch_adam(float64):
             opts[j].step()
     for j in range(3):
         for p, r in zip(params, refs[j], strict=True):
-            torch.testing.assert_close(p[j], r.detach(), rtol=1e-12, atol=1e-12)
+            assert torch.equal(p[j], r.detach())
 
 
 def test_nan_loss_stops_only_its_row():

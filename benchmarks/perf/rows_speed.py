@@ -1,27 +1,44 @@
 """Cost per env step of one training run alone versus R runs stacked in one process.
 
-For each algorithm: ``--rows`` single runs (``switched_marl.training.train``, one after
-another) and one stacked group of the same seeds (``train_lockstep``), same preset, same
-overrides, one process. Prints one JSON line per (env, algorithm) with the wall seconds
-per env step per row of each, and their ratio. It imports whichever ``switched_marl`` is
-first on ``PYTHONPATH``, so the same command measures two source trees side by side::
+For each (env, algorithm): ``--single`` runs alone (``switched_marl.training.train``, one
+after another) and one stacked group of ``--rows`` seeds (``train_lockstep``), same preset,
+same overrides, one process; one JSON line each with the wall milliseconds per env step
+per row of both and their ratio. It imports whichever ``switched_marl`` is first on
+``PYTHONPATH``.
 
-    PYTHONPATH=. python benchmarks/perf/rows_speed.py --algos ddpg td3 --envs MR-v0 \
-        --episodes 4 --rows 10 --set frames_per_batch=1
+``--row-native`` trains DDPG, SMADDPG and IDDPG as configurations of the row-native core
+(``RowActorCritic`` with TD3's tricks off, the same preset file); ``--compare TREE`` runs
+every measurement twice, alternately, in subprocesses: once with ``TREE`` on the path
+(e.g. an export of an older commit: its own engine) and once with this checkout and
+``--row-native``, so both see the same machine load::
 
-``--set`` overrides apply to every algorithm (e.g. the update regime); ``--single 0``
-skips the single runs (only the stacked group is timed).
+    git -C /work/main archive 070e081 | tar -x -C /tmp/old070
+    PYTHONPATH=. python benchmarks/perf/rows_speed.py --compare /tmp/old070 \\
+        --algos ddpg smaddpg iddpg --envs FO-v0 MR-v0 --episodes 3 --rows 10 --single 2
+
+``--set`` overrides apply to every algorithm (e.g. the update regime).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
+import subprocess
+import sys
 import time
+from pathlib import Path
 
 import tomllib
 
-from switched_marl.training import train, train_lockstep
+ROOT = Path(__file__).resolve().parents[2]
+#: the DDPG-family names as configurations of the row-native core (``--row-native``)
+ROW_NATIVE = {
+    "ddpg": {},
+    "smaddpg": {"agents": "per_region"},
+    "iddpg": {"agents": "per_region", "transitions": "own_turn"},
+}
+CORE = "switched_marl.algorithms.offpolicy.core:RowActorCritic"
 
 
 def parse_set(items: list[str]) -> dict[str, object]:
@@ -36,33 +53,40 @@ def parse_set(items: list[str]) -> dict[str, object]:
 
 
 def measure(env: str, algo: str, args: argparse.Namespace) -> dict[str, object]:
-    """Seconds per env step per row: single runs and one stacked group."""
+    """Milliseconds per env step per row: single runs and one stacked group."""
+    from switched_marl.training import train, train_lockstep
+
     overrides = parse_set(args.set)
-    train_over = {"episodes": args.episodes, "eval_every": 0}
+    preset: object = "auto"
+    name = algo
+    if args.row_native:
+        if algo not in ROW_NATIVE:
+            raise SystemExit(f"--row-native: {algo!r} is not one of {sorted(ROW_NATIVE)}")
+        overrides = {**ROW_NATIVE[algo], **overrides}
+        preset, name = ROOT / "algorithms" / f"{algo}.toml", CORE
+    kw = {
+        "preset": preset,
+        "overrides": overrides,
+        "train_overrides": {"episodes": args.episodes, "eval_every": 0},
+    }
     seeds = list(range(args.rows))
-    steps = None
     single = None
     if args.single:
         t0 = time.perf_counter()
         for seed in seeds[: args.single]:
-            result = train(
-                env, algo, seed=seed, overrides=overrides, train_overrides=train_over, logger=None
-            )
-            steps = result.summary["env_steps"]
+            train(env, name, seed=seed, logger=None, **kw)
         single = (time.perf_counter() - t0) / args.single
     t0 = time.perf_counter()
-    results = train_lockstep(
-        env, algo, seeds=seeds, overrides=overrides, train_overrides=train_over
-    )
+    results = train_lockstep(env, name, seeds=seeds, **kw)
     stacked = (time.perf_counter() - t0) / len(seeds)
     steps = results[0].summary["env_steps"]
     out: dict[str, object] = {
         "env": env,
         "algo": algo,
+        "engine": "row-native" if args.row_native or algo not in ROW_NATIVE else "lockstep",
         "rows": len(seeds),
         "env_steps_per_row": steps,
         "stacked_ms_per_step_per_row": round(1e3 * stacked / steps, 4),
-        "J_stacked_row0": round(float(results[0].summary["final"]["J"]), 6),
     }
     if single is not None:
         out["single_ms_per_step"] = round(1e3 * single / steps, 4)
@@ -70,16 +94,43 @@ def measure(env: str, algo: str, args: argparse.Namespace) -> dict[str, object]:
     return out
 
 
+def compare(args: argparse.Namespace) -> None:
+    """Each measurement in ``args.compare``'s tree and in this one, alternately."""
+    common = [
+        "--episodes", str(args.episodes), "--rows", str(args.rows),
+        "--single", str(args.single), "--set", *args.set,
+    ]  # fmt: skip
+    for _ in range(args.repeats):
+        for env in args.envs:
+            for algo in args.algos:
+                for tree, extra in ((args.compare, []), (str(ROOT), ["--row-native"])):
+                    cmd = [sys.executable, __file__, "--envs", env, "--algos", algo, *common]
+                    environ = {**os.environ, "PYTHONPATH": tree}
+                    done = subprocess.run(
+                        cmd + extra, env=environ, capture_output=True, text=True, check=False
+                    )
+                    lines = [ln for ln in done.stdout.splitlines() if ln.startswith("{")]
+                    if done.returncode != 0 or not lines:
+                        raise SystemExit(f"{tree}: {done.stderr[-2000:]}")
+                    print(json.dumps({"tree": tree, **json.loads(lines[-1])}), flush=True)
+
+
 def main() -> None:
-    """Parse the arguments and print one JSON line per (env, algorithm)."""
+    """Parse the arguments and print one JSON line per measurement."""
     ap = argparse.ArgumentParser(description=__doc__.split("\n", 1)[0])
     ap.add_argument("--algos", nargs="+", default=["ddpg", "smaddpg", "iddpg"])
     ap.add_argument("--envs", nargs="+", default=["FO-v0", "MR-v0"])
-    ap.add_argument("--episodes", type=int, default=4)
+    ap.add_argument("--episodes", type=int, default=3)
     ap.add_argument("--rows", type=int, default=10)
     ap.add_argument("--single", type=int, default=2, help="single runs timed (0: none)")
     ap.add_argument("--set", nargs="*", default=[], help="config overrides key=value")
+    ap.add_argument("--row-native", action="store_true", help="DDPG family on the new core")
+    ap.add_argument("--compare", metavar="TREE", help="also measure TREE, alternately")
+    ap.add_argument("--repeats", type=int, default=1, help="with --compare: rounds")
     args = ap.parse_args()
+    if args.compare:
+        compare(args)
+        return
     for env in args.envs:
         for algo in args.algos:
             print(json.dumps(measure(env, algo, args)), flush=True)

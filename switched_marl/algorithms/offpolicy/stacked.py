@@ -76,26 +76,38 @@ def select(params: MLP, index: torch.Tensor | None) -> MLP:
     return [p.index_select(0, index) for p in params]
 
 
+def _by_value(values: torch.Tensor, index: torch.Tensor | None) -> dict[float, list[int]]:
+    """The learners ``index`` (None: all) grouped by their entry of ``values``."""
+    learners = range(len(values)) if index is None else index.tolist()
+    groups: dict[float, list[int]] = {}
+    for j in learners:
+        groups.setdefault(float(values[j]), []).append(j)
+    return groups
+
+
 @torch.no_grad()
 def soft_update(targets: MLP, sources: MLP, tau: torch.Tensor, index: torch.Tensor | None) -> None:
     """``target <- target + tau (source - target)`` for the learners ``index`` (None:
-    all), each with its own ``tau`` (shape ``(L,)``)."""
-    for target, source in zip(targets, sources, strict=True):
-        shape = (-1,) + (1,) * (target.dim() - 1)
-        if index is None:
-            target.lerp_(source, tau.view(shape))
-        else:
-            sub = target.index_select(0, index)
-            sub.lerp_(source.index_select(0, index), tau.index_select(0, index).view(shape))
-            target.index_copy_(0, index, sub)
+    all), each with its own ``tau`` (shape ``(L,)``): one ``torch._foreach_lerp_`` per
+    distinct ``tau`` over the learners' rows (views, updated in place)."""
+    for weight, learners in _by_value(tau, index).items():
+        if index is None and len(learners) == len(tau):
+            torch._foreach_lerp_(list(targets), list(sources), weight)
+            continue
+        torch._foreach_lerp_(
+            [t[j] for j in learners for t in targets],
+            [s[j] for j in learners for s in sources],
+            weight,
+        )
 
 
 class RowAdam:
-    """Adam over stacked learners, each with its own learning rate and step count.
+    """Adam over stacked learners, each with its own learning rate and step counts.
 
-    The arithmetic of torch's single-tensor ``torch.optim.Adam`` step (no weight decay,
-    no amsgrad) per learner; torch's optimiser takes one scalar learning rate, which rows
-    of a tuning group do not share, hence this form (``tests`` check it against torch).
+    torch's functional Adam (``torch.optim.adam.adam``, fused) on each learner's rows of
+    the stacked tensors (views, stepped in place), one call per distinct learning rate:
+    for every learner the arithmetic of its own ``torch.optim.Adam(fused=True)``, which
+    takes one scalar rate (``tests`` check it against torch's optimiser).
     """
 
     def __init__(
@@ -105,38 +117,50 @@ class RowAdam:
         self.betas, self.eps = betas, eps
         self.exp_avg = [torch.zeros_like(p) for p in params]
         self.exp_avg_sq = [torch.zeros_like(p) for p in params]
-        self.steps = torch.zeros(params[0].shape[0], dtype=torch.float64)
+        # torch's Adam keeps one step count per parameter tensor: here per (learner, tensor)
+        step_dtype = torch.float64 if params[0].dtype == torch.float64 else torch.float32
+        self.steps = torch.zeros(params[0].shape[0], len(params), dtype=step_dtype)
 
     @torch.no_grad()
     def step(self, grads: MLP, lr: torch.Tensor, index: torch.Tensor | None) -> None:
         """One step of the learners ``index`` (None: all) with gradients ``grads`` (of
-        those learners) and learning rates ``lr`` (of every learner, shape ``(L,)``)."""
+        those learners, in ``index`` order) and learning rates ``lr`` (of every learner,
+        shape ``(L,)``)."""
+        from torch.optim.adam import adam
+
+        position = {j: k for k, j in enumerate(range(len(lr)) if index is None else index.tolist())}
         beta1, beta2 = self.betas
-        if index is None:
-            self.steps += 1
-            steps, rates = self.steps, lr
-        else:
-            self.steps.index_add_(0, index, torch.ones(len(index), dtype=torch.float64))
-            steps, rates = self.steps.index_select(0, index), lr.index_select(0, index)
-        bias1 = 1 - beta1**steps
-        step_size = (rates.double() / bias1).to(self.params[0].dtype)
-        bias2_sqrt = (1 - beta2**steps).sqrt().to(self.params[0].dtype)
-        for k, grad in enumerate(grads):
-            shape = (-1,) + (1,) * (grad.dim() - 1)
-            if index is None:
-                param, avg, sq = self.params[k], self.exp_avg[k], self.exp_avg_sq[k]
-            else:
-                param = self.params[k].index_select(0, index)
-                avg = self.exp_avg[k].index_select(0, index)
-                sq = self.exp_avg_sq[k].index_select(0, index)
-            avg.lerp_(grad, 1 - beta1)
-            sq.mul_(beta2).addcmul_(grad, grad, value=1 - beta2)
-            denom = (sq.sqrt() / bias2_sqrt.view(shape)).add_(self.eps)
-            param.sub_(step_size.view(shape) * avg / denom)
-            if index is not None:
-                self.params[k].index_copy_(0, index, param)
-                self.exp_avg[k].index_copy_(0, index, avg)
-                self.exp_avg_sq[k].index_copy_(0, index, sq)
+        for rate, learners in _by_value(lr, index).items():
+            lists: dict[str, list[torch.Tensor]] = {
+                "params": [],
+                "grads": [],
+                "avg": [],
+                "sq": [],
+                "steps": [],
+            }
+            for j in learners:
+                k = position[j]
+                lists["params"] += [p[j] for p in self.params]
+                lists["grads"] += [g[k] for g in grads]
+                lists["avg"] += [a[j] for a in self.exp_avg]
+                lists["sq"] += [q[j] for q in self.exp_avg_sq]
+                lists["steps"] += list(self.steps[j].unbind(0))
+            adam(
+                lists["params"],
+                lists["grads"],
+                lists["avg"],
+                lists["sq"],
+                [],
+                lists["steps"],
+                fused=True,
+                amsgrad=False,
+                beta1=beta1,
+                beta2=beta2,
+                lr=rate,
+                weight_decay=0.0,
+                eps=self.eps,
+                maximize=False,
+            )
 
     def state_dict(self) -> dict[str, list[torch.Tensor] | torch.Tensor]:
         """Moments and step counts (plain tensors)."""
