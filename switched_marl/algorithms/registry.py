@@ -4,9 +4,10 @@ or ``module:Class``.
 A third-party package registers an algorithm with, in its ``pyproject.toml``::
 
     [project.entry-points."switched_marl.algorithms"]
-    td3 = "td3_plugin:TD3"
+    random = "random_plugin:RandomPolicy"
 
-and is then available as ``switched-marl train --algo td3`` with no edit to this library.
+and is then available as ``switched-marl train --algo random`` with no edit to this library
+(``examples/random_plugin``).
 """
 
 from __future__ import annotations

@@ -100,8 +100,8 @@ class DDPGCore:
         seed: recorded only; the runner seeds torch's generator before construction.
 
     Subclasses may override :meth:`make_loss` (and :attr:`loss_terms`) to swap the
-    objective while keeping buffers, transitions, update regime and exploration, as the
-    TD3 plug-in in ``examples/td3_plugin`` does.
+    objective while keeping buffers, transitions, update regime and exploration (they
+    then train on the plain engine only).
     """
 
     config_class: ClassVar[type[AlgorithmConfig]] = DDPGConfig

@@ -30,6 +30,7 @@ SCHEDULES = ("constant", "linear", "cosine")
 ACTIVATIONS = ("relu", "elu", "silu", "tanh", "softplus")
 #: Fields in which the rows of one stacked group may differ (besides the seed): each is a
 #: per-row tensor of the core, so rows differing in them still train in one process.
+#: (``gamma`` is not: the transitions, which carry the discount, are built once per batch.)
 ROW_FIELDS = (
     "actor_lr",
     "critic_lr",
@@ -39,7 +40,6 @@ ROW_FIELDS = (
     "noise",
     "noise_schedule",
     "noise_final",
-    "gamma",
     "value_scale",
     "target_noise",
     "target_noise_clip",

@@ -1,0 +1,82 @@
+"""Every registered algorithm and the example plug-in, through ``train`` and ``bench``, on
+FO-v0, MR-v0 and a three-region card (tiny networks, one or two episodes: a smoke test)."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+
+from switched_marl.algorithms import registry
+from switched_marl.bench.runner import run_specs
+from switched_marl.bench.store import ResultsStore
+from switched_marl.bench.suite import load_suite
+from switched_marl.training import train
+
+pytestmark = pytest.mark.filterwarnings("ignore::UserWarning")
+
+ROOT = Path(__file__).resolve().parents[1]
+TRI = str(ROOT / "tests" / "cards" / "TRI-v0.toml")
+ENVS = ["FO-v0", "MR-v0", TRI]
+EXAMPLE = "random_plugin:RandomPolicy"
+#: every registered name (built-ins and installed plug-ins) and the example by module path
+ALGOS = [*registry.algorithm_names(), EXAMPLE]
+TINY = {"actor_hidden": [8, 8], "critic_hidden": [8, 8], "batch_size": 8}
+
+
+def overrides(algo: str) -> dict:
+    """Tiny networks for the actor-critics; the example's own defaults."""
+    fields = {f for f in registry.get_config_class(algo).__dataclass_fields__}
+    return {k: v for k, v in {**TINY, "frames_per_batch": 50}.items() if k in fields}
+
+
+@pytest.fixture(autouse=True)
+def example_importable(monkeypatch):
+    monkeypatch.syspath_prepend(str(ROOT / "examples" / "random_plugin"))
+    path = os.environ.get("PYTHONPATH", "")
+    example = str(ROOT / "examples" / "random_plugin")
+    monkeypatch.setenv("PYTHONPATH", os.pathsep.join(p for p in (example, path) if p))
+
+
+@pytest.mark.parametrize("env_id", ENVS, ids=["FO", "MR", "TRI"])
+@pytest.mark.parametrize("algo", ALGOS)
+def test_train(algo, env_id):
+    result = train(
+        env_id,
+        algo,
+        seed=0,
+        overrides=overrides(algo),
+        train_overrides={"episodes": 1, "eval_every": 0},
+        logger=None,
+    )
+    assert result.summary["status"] == "completed", result.summary["message"]
+    assert result.summary["final"]["J"] > 0
+
+
+def test_bench(tmp_path):
+    """One suite of every algorithm x the three cards x 2 seeds through the runner (the
+    stacked path where an algorithm has one), stored and ranked."""
+    lines = [
+        'name = "smoke"',
+        'description = "every algorithm, tiny"',
+        f"envs = {ENVS!r}".replace("'", '"'),
+        f"algorithms = {ALGOS!r}".replace("'", '"'),
+        "seeds = 2",
+        "episodes = 1",
+        "eval_every = 0",
+    ]
+    for algo in ALGOS:
+        inline = ", ".join(f"{k} = {v!r}".replace("'", '"') for k, v in overrides(algo).items())
+        lines += [f'[algorithm."{algo}"]', f"overrides = {{ {inline} }}"]
+    suite_file = tmp_path / "smoke.toml"
+    suite_file.write_text("\n".join(lines) + "\n")
+    store = ResultsStore(tmp_path / "bench.sqlite")
+    run_specs(
+        load_suite(suite_file).runs(), store, workers=1, progress=False, fresh_process_per_run=False
+    )
+    runs = store.runs("smoke", with_curves=False)
+    assert len(runs) == len(ALGOS) * len(ENVS) * 2
+    assert {r.status for r in runs} == {"completed"}, [
+        (r.algo, r.env_id, r.message) for r in runs if r.status != "completed"
+    ]
