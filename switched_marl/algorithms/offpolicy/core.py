@@ -48,10 +48,10 @@ from switched_marl.algorithms.offpolicy.config import (
 from switched_marl.algorithms.offpolicy.stacked import (
     RowAdam,
     RowReplay,
+    SoftUpdate,
     init_mlp,
     mlp_forward,
     select,
-    soft_update,
 )
 
 __all__ = ["RowActorCritic", "RowPolicy", "RowView", "row_mismatch"]
@@ -205,6 +205,10 @@ class RowActorCritic:
         self.critic_targets = [[p.clone() for p in c] for c in self.critics]
         self.actor_adam = RowAdam(self.actor)
         self.critic_adams = [RowAdam(c) for c in self.critics]
+        self.soft_updates = [SoftUpdate(self.actor_target, self.actor, self.tau)] + [
+            SoftUpdate(t, c, self.tau)
+            for t, c in zip(self.critic_targets, self.critics, strict=True)
+        ]
         o, m = self.obs_dim, self.m
         widths = {"obs": o, "action": m, "reward": 1, "next_obs": o, "live": 1, "region": 1}
         self.replay = RowReplay(self.L, config.buffer_size, widths)
@@ -504,9 +508,8 @@ class RowActorCritic:
                 return loss.detach()[ok]
         lr = (self.actor_lr0 * self.lr_factor).repeat_interleave(self.A)
         self.actor_adam.step(list(grads), lr, sub)
-        soft_update(self.actor_target, self.actor, self.tau, sub)
-        for target, critic_params in zip(self.critic_targets, self.critics, strict=True):
-            soft_update(target, critic_params, self.tau, sub)
+        for updater in self.soft_updates:
+            updater.step(sub)
         return loss.detach()[ok]
 
     def take_failures(self) -> dict[int, str]:

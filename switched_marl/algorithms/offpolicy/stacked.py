@@ -20,8 +20,8 @@ __all__ = [
     "MLP",
     "RowAdam",
     "RowReplay",
+    "SoftUpdate",
     "mlp_forward",
-    "soft_update",
 ]
 
 #: The hidden activations by name (``config.ACTIVATIONS``).
@@ -78,27 +78,33 @@ def select(params: MLP, index: torch.Tensor | None) -> MLP:
 
 def _by_value(values: torch.Tensor, index: torch.Tensor | None) -> dict[float, list[int]]:
     """The learners ``index`` (None: all) grouped by their entry of ``values``."""
-    learners = range(len(values)) if index is None else index.tolist()
+    flat = values.tolist()
+    learners = range(len(flat)) if index is None else index.tolist()
     groups: dict[float, list[int]] = {}
     for j in learners:
-        groups.setdefault(float(values[j]), []).append(j)
+        groups.setdefault(flat[j], []).append(j)
     return groups
 
 
-@torch.no_grad()
-def soft_update(targets: MLP, sources: MLP, tau: torch.Tensor, index: torch.Tensor | None) -> None:
-    """``target <- target + tau (source - target)`` for the learners ``index`` (None:
-    all), each with its own ``tau`` (shape ``(L,)``): one ``torch._foreach_lerp_`` per
-    distinct ``tau`` over the learners' rows (views, updated in place)."""
-    for weight, learners in _by_value(tau, index).items():
-        if index is None and len(learners) == len(tau):
-            torch._foreach_lerp_(list(targets), list(sources), weight)
-            continue
-        torch._foreach_lerp_(
-            [t[j] for j in learners for t in targets],
-            [s[j] for j in learners for s in sources],
-            weight,
-        )
+class SoftUpdate:
+    """``target <- target + tau (source - target)`` for chosen learners, each with its own
+    ``tau`` (shape ``(L,)``): one ``torch._foreach_lerp_`` per distinct ``tau`` over the
+    learners' rows (views made once, updated in place)."""
+
+    def __init__(self, targets: MLP, sources: MLP, tau: torch.Tensor) -> None:
+        self.targets, self.sources, self.tau = list(targets), list(sources), tau
+        self.rows = [([t[j] for t in targets], [s[j] for s in sources]) for j in range(len(tau))]
+
+    @torch.no_grad()
+    def step(self, index: torch.Tensor | None) -> None:
+        """Update the learners ``index`` (None: all)."""
+        for weight, learners in _by_value(self.tau, index).items():
+            if len(learners) == len(self.tau):
+                torch._foreach_lerp_(self.targets, self.sources, weight)
+                continue
+            targets = [t for j in learners for t in self.rows[j][0]]
+            sources = [s for j in learners for s in self.rows[j][1]]
+            torch._foreach_lerp_(targets, sources, weight)
 
 
 class RowAdam:
@@ -120,6 +126,16 @@ class RowAdam:
         # torch's Adam keeps one step count per parameter tensor: here per (learner, tensor)
         step_dtype = torch.float64 if params[0].dtype == torch.float64 else torch.float32
         self.steps = torch.zeros(params[0].shape[0], len(params), dtype=step_dtype)
+        #: per learner, views of its rows (made once: the tensors are updated in place)
+        self.rows = [
+            (
+                [p[j] for p in params],
+                [a[j] for a in self.exp_avg],
+                [q[j] for q in self.exp_avg_sq],
+                list(self.steps[j].unbind(0)),
+            )
+            for j in range(params[0].shape[0])
+        ]
 
     @torch.no_grad()
     def step(self, grads: MLP, lr: torch.Tensor, index: torch.Tensor | None) -> None:
@@ -139,12 +155,12 @@ class RowAdam:
                 "steps": [],
             }
             for j in learners:
-                k = position[j]
-                lists["params"] += [p[j] for p in self.params]
-                lists["grads"] += [g[k] for g in grads]
-                lists["avg"] += [a[j] for a in self.exp_avg]
-                lists["sq"] += [q[j] for q in self.exp_avg_sq]
-                lists["steps"] += list(self.steps[j].unbind(0))
+                params, avg, sq, steps = self.rows[j]
+                lists["params"] += params
+                lists["grads"] += [g[position[j]] for g in grads]
+                lists["avg"] += avg
+                lists["sq"] += sq
+                lists["steps"] += steps
             adam(
                 lists["params"],
                 lists["grads"],
@@ -181,7 +197,8 @@ class RowAdam:
 
 
 class RowReplay:
-    """One ring buffer per learner, as one tensor per field of shape ``(L, capacity, d)``.
+    """One ring buffer per learner, as one tensor ``(L, capacity, d)`` holding every field
+    side by side (``widths``: each field's width, in order).
 
     The capacity grows by doubling up to ``buffer_size`` (a buffer never wraps before it
     is full, so growing keeps every position); each learner's transitions land in the
@@ -192,7 +209,12 @@ class RowReplay:
     def __init__(self, n_learners: int, buffer_size: int, widths: dict[str, int]) -> None:
         self.n, self.buffer_size, self.widths = n_learners, int(buffer_size), dict(widths)
         self.capacity = min(self.buffer_size, 1024)
-        self.data = {k: torch.zeros(n_learners, self.capacity, w) for k, w in widths.items()}
+        self.slices: dict[str, slice] = {}
+        start = 0
+        for key, width in widths.items():
+            self.slices[key] = slice(start, start + width)
+            start += width
+        self.data = torch.zeros(n_learners, self.capacity, start)
         self.size = torch.zeros(n_learners, dtype=torch.int64)
         self.ptr = torch.zeros(n_learners, dtype=torch.int64)
 
@@ -203,11 +225,9 @@ class RowReplay:
         capacity = min(capacity, self.buffer_size)
         if capacity == self.capacity:
             return
-        for key, old in self.data.items():
-            new = old.new_zeros(self.n, capacity, old.shape[-1])
-            new[:, : self.capacity] = old
-            self.data[key] = new
-        self.capacity = capacity
+        new = self.data.new_zeros(self.n, capacity, self.data.shape[-1])
+        new[:, : self.capacity] = self.data
+        self.data, self.capacity = new, capacity
 
     def extend(self, learner: torch.Tensor, fields: dict[str, torch.Tensor]) -> None:
         """Append transition ``j`` (``fields[k][j]``) to learner ``learner[j]``'s buffer,
@@ -223,8 +243,8 @@ class RowReplay:
         keep = rank >= counts[owner] - self.capacity
         owner, rank, order = owner[keep], rank[keep], order[keep]
         pos = (self.ptr[owner] + rank) % self.capacity
-        for key, value in fields.items():
-            self.data[key][owner, pos] = value[order].to(self.data[key].dtype)
+        rows = torch.cat([fields[k].to(self.data.dtype) for k in self.widths], -1)
+        self.data[owner, pos] = rows[order]
         self.ptr = (self.ptr + counts) % self.capacity
         self.size = torch.minimum(self.size + counts, torch.tensor(self.capacity))
 
@@ -239,24 +259,24 @@ class RowReplay:
             for size, gen in zip(sizes, generators, strict=True)
         ]
         flat = (index[:, None] * self.capacity + torch.stack(picks)).reshape(-1)
-        return {
-            k: v.reshape(-1, v.shape[-1]).index_select(0, flat).reshape(len(index), batch, -1)
-            for k, v in self.data.items()
-        }
+        rows = self.data.reshape(-1, self.data.shape[-1]).index_select(0, flat)
+        rows = rows.reshape(len(index), batch, -1)
+        return {k: rows[..., sl] for k, sl in self.slices.items()}
 
     def state_dict(self) -> dict[str, torch.Tensor]:
         """The filled part of every buffer and its pointers (plain tensors)."""
         filled = int(self.size.max()) if self.n else 0
-        out = {f"data.{k}": v[:, :filled].clone() for k, v in self.data.items()}
-        out.update(size=self.size.clone(), ptr=self.ptr.clone())
-        out["capacity"] = torch.tensor(self.capacity)
-        return out
+        return {
+            "data": self.data[:, :filled].clone(),
+            "size": self.size.clone(),
+            "ptr": self.ptr.clone(),
+            "capacity": torch.tensor(self.capacity),
+        }
 
     def load_state_dict(self, state: dict[str, torch.Tensor]) -> None:
         """Load :meth:`state_dict`'s ``state``."""
         self.capacity = int(state["capacity"])
-        for key in self.widths:
-            saved = state[f"data.{key}"]
-            self.data[key] = saved.new_zeros(self.n, self.capacity, saved.shape[-1])
-            self.data[key][:, : saved.shape[1]] = saved
+        saved = state["data"]
+        self.data = saved.new_zeros(self.n, self.capacity, saved.shape[-1])
+        self.data[:, : saved.shape[1]] = saved
         self.size, self.ptr = state["size"].clone(), state["ptr"].clone()
