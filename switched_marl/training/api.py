@@ -180,8 +180,6 @@ def train_rows(
     ends as the uninterrupted one; :mod:`~switched_marl.training.checkpoint`). Deleted
     when the group ends.
     """
-    from switched_marl.training.lockstep import engine_class, row_mismatch
-
     if adam != "config":
         adam_flags(adam)
     if loss not in LOSS_IMPLS:
@@ -192,47 +190,15 @@ def train_rows(
     if outs is not None and len(outs) != len(rows):
         raise ValueError(f"outs must have one entry per row ({len(rows)}), got {len(outs)}")
     cls, name, preset = resolve_algorithm(algo, preset)
-    configs, train_cfg = [], None
-    for row in rows:
-        row_overrides = {**(overrides or {}), **dict(row.overrides)}
-        config, train_cfg = resolve(
-            cls.config_class, env_id, preset, row_overrides, train_overrides
-        )
-        reason = _rows_unsupported(cls, config, train_cfg, backend)
-        if reason is not None:
-            raise ValueError(f"lockstep training does not support this run: {reason}")
-        configs.append(config)
-    reason = row_mismatch(configs, getattr(cls, "row_fields", None))
-    if reason is not None:
-        raise ValueError(f"{env_id} {name}: {reason}")
+    configs, train_cfg = _row_configs(
+        env_id, cls, name, preset, rows, overrides, train_overrides, backend
+    )
     system = train_cfg.training_system(load_system(env_id))
     old_rng, old_py = torch.get_rng_state(), random.getstate()
     try:
         with training_numerics(threads, flush_denormal):
             seeds = [int(r.seed) for r in rows]
-            if is_row_native(cls):
-                from switched_marl.training.rows import RowEngine
-
-                engine = RowEngine(system, cls, configs, train_cfg, seeds)
-                algorithms = engine.views()
-            else:
-                engine_cls = engine_class(configs[0])
-                engine = engine_cls(system, cls, configs, train_cfg, seeds, adam, loss)
-                algorithms = engine.cores
-            slots = [
-                Slot(
-                    seed=seed,
-                    algorithm=core,
-                    config=config,
-                    out=None if outs is None or outs[k] is None else Path(outs[k]),
-                )
-                for k, (seed, core, config) in enumerate(
-                    zip(seeds, algorithms, configs, strict=True)
-                )
-            ]
-            for slot in slots:
-                if slot.out is not None:
-                    slot.out.mkdir(parents=True, exist_ok=True)
+            engine, slots = _row_engine(system, cls, configs, train_cfg, seeds, outs, adam, loss)
             meta = {"name": name, "cls": cls, "backend": backend, "preset": preset}
             return run_slots(
                 engine,
@@ -246,6 +212,73 @@ def train_rows(
     finally:
         torch.set_rng_state(old_rng)
         random.setstate(old_py)
+
+
+def _row_engine(
+    system: Any,
+    cls: Any,
+    configs: list[Any],
+    train_cfg: Any,
+    seeds: list[int],
+    outs: Sequence[str | Path | None] | None,
+    adam: str,
+    loss: str,
+) -> tuple[Any, list[Slot]]:
+    """The engine of a stacked group (the row engine for a row-native class, else the
+    lockstep engine) and one loop slot per row."""
+    if is_row_native(cls):
+        from switched_marl.training.rows import RowEngine
+
+        engine: Any = RowEngine(system, cls, configs, train_cfg, seeds)
+        algorithms = engine.views()
+    else:
+        from switched_marl.training.lockstep import engine_class
+
+        engine = engine_class(configs[0])(system, cls, configs, train_cfg, seeds, adam, loss)
+        algorithms = engine.cores
+    slots = [
+        Slot(
+            seed=seed,
+            algorithm=algorithm,
+            config=config,
+            out=None if outs is None or outs[k] is None else Path(outs[k]),
+        )
+        for k, (seed, algorithm, config) in enumerate(zip(seeds, algorithms, configs, strict=True))
+    ]
+    for slot in slots:
+        if slot.out is not None:
+            slot.out.mkdir(parents=True, exist_ok=True)
+    return engine, slots
+
+
+def _row_configs(
+    env_id: str,
+    cls: Any,
+    name: str,
+    preset: Any,
+    rows: Sequence[Row],
+    overrides: dict[str, Any] | None,
+    train_overrides: dict[str, Any] | None,
+    backend: str,
+) -> tuple[list[Any], Any]:
+    """Each row's resolved config and the group's train config; ``ValueError`` naming the
+    field when the rows cannot share a group."""
+    from switched_marl.training.lockstep import row_mismatch
+
+    configs, train_cfg = [], None
+    for row in rows:
+        row_overrides = {**(overrides or {}), **dict(row.overrides)}
+        config, train_cfg = resolve(
+            cls.config_class, env_id, preset, row_overrides, train_overrides
+        )
+        reason = _rows_unsupported(cls, config, train_cfg, backend)
+        if reason is not None:
+            raise ValueError(f"lockstep training does not support this run: {reason}")
+        configs.append(config)
+    reason = row_mismatch(configs, getattr(cls, "row_fields", None))
+    if reason is not None:
+        raise ValueError(f"{env_id} {name}: {reason}")
+    return configs, train_cfg
 
 
 def _rows_unsupported(cls: Any, config: Any, train_cfg: Any, backend: str) -> str | None:

@@ -28,7 +28,6 @@ same order as the row alone, so a row of a stacked group is the run of that seed
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from collections.abc import Sequence
 from typing import Any, ClassVar
@@ -45,55 +44,18 @@ from switched_marl.algorithms.offpolicy.config import (
     ActorCriticConfig,
     schedule_factor,
 )
+from switched_marl.algorithms.offpolicy.rows import RowPolicy, RowView, row_mismatch
 from switched_marl.algorithms.offpolicy.stacked import (
     RowAdam,
     RowReplay,
     SoftUpdate,
     init_mlp,
+    input_maps,
     mlp_forward,
     select,
 )
 
-__all__ = ["RowActorCritic", "RowPolicy", "RowView", "row_mismatch"]
-
-
-def row_mismatch(configs: Sequence[Any], row_fields: Sequence[str] = ROW_FIELDS) -> str | None:
-    """Why ``configs`` cannot be the rows of one stacked group (they may differ only in
-    ``row_fields`` and must be of one class), or None if they can."""
-    first = configs[0]
-    for config in configs[1:]:
-        if type(config) is not type(first):
-            return f"rows mix {type(first).__name__} and {type(config).__name__} configs"
-    for f in dataclasses.fields(first):
-        if f.name in row_fields:
-            continue
-        values = {repr(getattr(c, f.name)) for c in configs}
-        if len(values) > 1:
-            return (
-                f"rows differ in {f.name!r} ({', '.join(sorted(values))}); rows of one "
-                f"stacked group may differ only in {', '.join(row_fields)}"
-            )
-    return None
-
-
-def _input_maps(system: Any) -> tuple[torch.Tensor, ...]:
-    """DDPG's fixed input maps (``normalize_inputs``): observation and action
-    ``(loc, scale)``: ``x`` on the training-start box (the domain without one), ``t`` on
-    ``[0, tf]``, the action on the control box, each to ``[-1, 1]``."""
-    if system.x0_distribution is not None:
-        lo, hi = (torch.as_tensor(v, dtype=torch.float64) for v in system.x0_distribution)
-    else:
-        lo = torch.as_tensor(system.domain_low, dtype=torch.float64)
-        hi = torch.as_tensor(system.domain_high, dtype=torch.float64)
-    obs_loc = torch.cat([(hi + lo) / 2, torch.tensor([system.tf / 2])])
-    obs_scale = torch.cat([((hi - lo) / 2).clamp_min(1e-3), torch.tensor([system.tf / 2])])
-    u_lo = torch.as_tensor(system.u_low, dtype=torch.float64)
-    u_hi = torch.as_tensor(system.u_high, dtype=torch.float64)
-    dtype = torch.get_default_dtype()
-    return tuple(
-        t.to(dtype)
-        for t in (obs_loc, obs_scale, (u_hi + u_lo) / 2, ((u_hi - u_lo) / 2).clamp_min(1e-6))
-    )
+__all__ = ["RowActorCritic"]
 
 
 class RowActorCritic:
@@ -162,7 +124,7 @@ class RowActorCritic:
 
     def _build_maps(self, system: Any, configs: list[Any]) -> None:
         dtype = torch.get_default_dtype()
-        obs_loc, obs_scale, act_loc, act_scale = _input_maps(system)
+        obs_loc, obs_scale, act_loc, act_scale = input_maps(system)
         if not configs[0].normalize_inputs:
             obs_loc, act_loc = torch.zeros_like(obs_loc), torch.zeros_like(act_loc)
             obs_scale, act_scale = torch.ones_like(obs_scale), torch.ones_like(act_scale)
@@ -626,48 +588,3 @@ def _detached(params: list[torch.Tensor], index: torch.Tensor | None) -> list[to
     if index is None:
         return [p.detach() for p in params]
     return [p.index_select(0, index) for p in params]
-
-
-class RowView:
-    """One row of a :class:`RowActorCritic`, as the training loop sees a run."""
-
-    def __init__(self, core: RowActorCritic, r: int) -> None:
-        self.core, self.r = core, r
-        self.config = core.configs[r]
-
-    def act(self, observation: torch.Tensor, region: torch.Tensor) -> torch.Tensor:
-        """Deterministic controls of this row."""
-        return self.core.act_row(self.r, observation, region)
-
-    def agent_stats(self) -> dict[str, dict[str, int]]:
-        """This row's per learner counts."""
-        return self.core.stats_row(self.r)
-
-    def state_dicts(self) -> dict[str, dict[str, torch.Tensor]]:
-        """This row's networks."""
-        return self.core.state_dicts_row(self.r)
-
-
-class RowPolicy(TensorDictModuleBase):
-    """The collection policy of a :class:`RowActorCritic` on the stacked env layout:
-    reads ``(group, "observation")`` and ``(group, "mask")``, writes ``(group, "action")``
-    (the active agent's column; the others 0, which the env ignores)."""
-
-    def __init__(self, core: RowActorCritic, group: str) -> None:
-        super().__init__()
-        self.core, self.group = core, group
-        self.in_keys = [(group, "observation"), (group, "mask")]
-        self.out_keys = [(group, "action")]
-
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        """Write ``(group, "action")`` for every env copy."""
-        obs = tensordict.get((self.group, "observation"))
-        n_agents, dim = obs.shape[-2], obs.shape[-1]
-        flat = obs.reshape(-1, n_agents, dim)[:, 0]
-        mask = tensordict.get((self.group, "mask")).reshape(-1, n_agents)
-        active = mask.to(torch.int64).argmax(-1)
-        u = self.core.collect(flat, active)
-        action = u.new_zeros(flat.shape[0], n_agents, u.shape[-1])
-        action[torch.arange(flat.shape[0]), active] = u
-        tensordict.set((self.group, "action"), action.reshape(*obs.shape[:-1], u.shape[-1]))
-        return tensordict

@@ -11,6 +11,7 @@ from __future__ import annotations
 import itertools
 import math
 from collections.abc import Callable, Sequence
+from typing import Any
 
 import torch
 from torch.nn import functional as F
@@ -21,6 +22,7 @@ __all__ = [
     "RowAdam",
     "RowReplay",
     "SoftUpdate",
+    "input_maps",
     "mlp_forward",
 ]
 
@@ -36,6 +38,26 @@ ACTIVATIONS: dict[str, Callable[[torch.Tensor], torch.Tensor]] = {
 #: One MLP over stacked learners: ``[W1, b1, W2, b2, ...]`` with ``W (L, out, in)`` and
 #: ``b (L, out)``, the layout of ``torch.nn.Linear`` per learner.
 MLP = list[torch.Tensor]
+
+
+def input_maps(system: Any) -> tuple[torch.Tensor, ...]:
+    """DDPG's fixed input maps (``normalize_inputs``): observation and action
+    ``(loc, scale)``: ``x`` on the training-start box (the domain without one), ``t`` on
+    ``[0, tf]``, the action on the control box, each to ``[-1, 1]``."""
+    if system.x0_distribution is not None:
+        lo, hi = (torch.as_tensor(v, dtype=torch.float64) for v in system.x0_distribution)
+    else:
+        lo = torch.as_tensor(system.domain_low, dtype=torch.float64)
+        hi = torch.as_tensor(system.domain_high, dtype=torch.float64)
+    obs_loc = torch.cat([(hi + lo) / 2, torch.tensor([system.tf / 2])])
+    obs_scale = torch.cat([((hi - lo) / 2).clamp_min(1e-3), torch.tensor([system.tf / 2])])
+    u_lo = torch.as_tensor(system.u_low, dtype=torch.float64)
+    u_hi = torch.as_tensor(system.u_high, dtype=torch.float64)
+    dtype = torch.get_default_dtype()
+    return tuple(
+        t.to(dtype)
+        for t in (obs_loc, obs_scale, (u_hi + u_lo) / 2, ((u_hi - u_lo) / 2).clamp_min(1e-6))
+    )
 
 
 def init_mlp(

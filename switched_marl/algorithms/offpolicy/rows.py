@@ -1,0 +1,84 @@
+"""A row-native core's rows as the training loop sees runs (:class:`RowView`), its
+collection policy over every row's env copies (:class:`RowPolicy`), and which configs may
+share a group (:func:`row_mismatch`)."""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Sequence
+from typing import TYPE_CHECKING, Any
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+
+from switched_marl.algorithms.offpolicy.config import ROW_FIELDS
+
+if TYPE_CHECKING:
+    from switched_marl.algorithms.offpolicy.core import RowActorCritic
+
+__all__ = ["RowPolicy", "RowView", "row_mismatch"]
+
+
+def row_mismatch(configs: Sequence[Any], row_fields: Sequence[str] = ROW_FIELDS) -> str | None:
+    """Why ``configs`` cannot be the rows of one stacked group (they may differ only in
+    ``row_fields`` and must be of one class), or None if they can."""
+    first = configs[0]
+    for config in configs[1:]:
+        if type(config) is not type(first):
+            return f"rows mix {type(first).__name__} and {type(config).__name__} configs"
+    for f in dataclasses.fields(first):
+        if f.name in row_fields:
+            continue
+        values = {repr(getattr(c, f.name)) for c in configs}
+        if len(values) > 1:
+            return (
+                f"rows differ in {f.name!r} ({', '.join(sorted(values))}); rows of one "
+                f"stacked group may differ only in {', '.join(row_fields)}"
+            )
+    return None
+
+
+class RowView:
+    """One row of a :class:`RowActorCritic`, as the training loop sees a run."""
+
+    def __init__(self, core: RowActorCritic, r: int) -> None:
+        self.core, self.r = core, r
+        self.config = core.configs[r]
+
+    def act(self, observation: torch.Tensor, region: torch.Tensor) -> torch.Tensor:
+        """Deterministic controls of this row."""
+        return self.core.act_row(self.r, observation, region)
+
+    def agent_stats(self) -> dict[str, dict[str, int]]:
+        """This row's per learner counts."""
+        return self.core.stats_row(self.r)
+
+    def state_dicts(self) -> dict[str, dict[str, torch.Tensor]]:
+        """This row's networks."""
+        return self.core.state_dicts_row(self.r)
+
+
+class RowPolicy(TensorDictModuleBase):
+    """The collection policy of a :class:`RowActorCritic` on the stacked env layout:
+    reads ``(group, "observation")`` and ``(group, "mask")``, writes ``(group, "action")``
+    (the active agent's column; the others 0, which the env ignores)."""
+
+    def __init__(self, core: RowActorCritic, group: str) -> None:
+        super().__init__()
+        self.core, self.group = core, group
+        self.in_keys = [(group, "observation"), (group, "mask")]
+        self.out_keys = [(group, "action")]
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """Write ``(group, "action")`` for every env copy."""
+        obs = tensordict.get((self.group, "observation"))
+        n_agents, dim = obs.shape[-2], obs.shape[-1]
+        flat = obs.reshape(-1, n_agents, dim)[:, 0]
+        mask = tensordict.get((self.group, "mask")).reshape(-1, n_agents)
+        active = mask.to(torch.int64).argmax(-1)
+        u = self.core.collect(flat, active)
+        action = u.new_zeros(flat.shape[0], n_agents, u.shape[-1])
+        action[torch.arange(flat.shape[0]), active] = u
+        tensordict.set((self.group, "action"), action.reshape(*obs.shape[:-1], u.shape[-1]))
+        return tensordict
