@@ -1,5 +1,6 @@
 """Training: one loop (:mod:`~switched_marl.training.loop`) driving 1..S seed slots through
-an engine: the plain engine (any algorithm's ``observe``) or the lockstep engine (S rows of
+an engine: the plain engine (any algorithm's ``observe``), the row engine (a row-native
+algorithm's S rows, :mod:`~switched_marl.training.rows`) or the lockstep engine (S rows of
 a DDPG-family configuration, seeds and per-row hyperparameters, side by side).
 
 - :func:`train`: one run of any algorithm (what ``switched-marl train`` calls).

@@ -313,20 +313,47 @@ class _Loop:
         self.callbacks.load_state(state["callbacks"])
         return loop["running"], loop["next_eval"]
 
+    def account(
+        self, batch: TensorDictBase, running: torch.Tensor, group: str, copies: int
+    ) -> torch.Tensor:
+        """Count the batch's steps and finished episodes; per env copy, sum the training
+        return (``running``, shape (slots, copies)) and hand finished ones to the slots.
+        Returns the batch's done flags, shape (slots, copies, T)."""
+        n = len(self.slots)
+        reward = batch["next", group, "reward"][..., 0, 0].reshape(n, copies, -1)
+        done = batch["next", "done"].reshape(n, copies, -1)
+        self.steps += reward.shape[1] * reward.shape[2]
+        for t in range(reward.shape[2]):
+            running += reward[..., t].double()
+            finished = done[..., t]
+            if bool(finished.any()):
+                if not bool(finished.all()):
+                    raise RuntimeError("the env copies left step")
+                for i in self.running():
+                    self.slots[i].returns.extend(running[i].tolist())
+                running.zero_()
+                self.episodes += copies
+        return done
+
+    def start_or_resume(self, collector: Any, copies: int) -> tuple[torch.Tensor, int]:
+        """Resume from the checkpoint, or evaluate the initial policies (the baseline every
+        curve starts from): the running returns per env copy and the next evaluation."""
+        self.start = time.perf_counter()
+        resumed = self.restore(collector)
+        if resumed is not None:
+            return resumed
+        for i in range(len(self.slots)):
+            self.record(i)
+        return torch.zeros(len(self.slots), copies, dtype=torch.float64), (
+            self.cfg.eval_every or self.cfg.episodes
+        )
+
     def run(self) -> list[TrainResult]:
         cfg, engine, n = self.cfg, self.engine, len(self.slots)
         collector = engine.collector()
         copies = int(engine.copies)
         dim = self.system.state_dim + 1
-        next_eval = cfg.eval_every or cfg.episodes
-        self.start = time.perf_counter()
-        resumed = self.restore(collector)
-        if resumed is not None:
-            running, next_eval = resumed
-        else:
-            for i in range(n):  # the initial policy: the baseline every curve starts from
-                self.record(i)
-            running = torch.zeros(n, copies, dtype=torch.float64)
+        running, next_eval = self.start_or_resume(collector, copies)
         group = engine.layout.groups[0]
         logged = any(slot.log is not None for slot in self.slots)
         try:
@@ -354,20 +381,7 @@ class _Loop:
                 self.callbacks.on_observed(metrics)
                 if not self.running():
                     break
-                # per-episode training returns, one running sum per env copy: (slots, copies, T)
-                reward = batch["next", group, "reward"][..., 0, 0].reshape(n, copies, -1)
-                done = batch["next", "done"].reshape(n, copies, -1)
-                self.steps += reward.shape[1] * reward.shape[2]
-                for t in range(reward.shape[2]):
-                    running += reward[..., t].double()
-                    finished = done[..., t]
-                    if bool(finished.any()):
-                        if not bool(finished.all()):
-                            raise RuntimeError("the env copies left step")
-                        for i in self.running():
-                            self.slots[i].returns.extend(running[i].tolist())
-                        running.zero_()
-                        self.episodes += copies
+                done = self.account(batch, running, group, copies)
                 if metrics and logged and bool(done.any()):
                     for i in self.running():
                         if self.slots[i].log is not None:
