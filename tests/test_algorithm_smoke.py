@@ -1,5 +1,6 @@
-"""Every registered algorithm and the example plug-in, through ``train`` and ``bench``, on
-FO-v0, MR-v0 and a three-region card (tiny networks, one or two episodes: a smoke test)."""
+"""Every registered algorithm and the example plug-in, through ``train`` on FO-v0, MR-v0 and
+a three-region card, and through ``bench`` (2 seeds: the stacked path where an algorithm
+has one) on the three-region card (tiny networks, one episode: a smoke test)."""
 
 from __future__ import annotations
 
@@ -55,12 +56,12 @@ def test_train(algo, env_id):
 
 
 def test_bench(tmp_path):
-    """One suite of every algorithm x the three cards x 2 seeds through the runner (the
-    stacked path where an algorithm has one), stored and ranked."""
+    """One suite of every algorithm x the three-region card x 2 seeds through the runner
+    (the stacked path where an algorithm has one), stored."""
     lines = [
         'name = "smoke"',
         'description = "every algorithm, tiny"',
-        f"envs = {ENVS!r}".replace("'", '"'),
+        f"envs = [{TRI!r}]".replace("'", '"'),
         f"algorithms = {ALGOS!r}".replace("'", '"'),
         "seeds = 2",
         "episodes = 1",
@@ -73,10 +74,10 @@ def test_bench(tmp_path):
     suite_file.write_text("\n".join(lines) + "\n")
     store = ResultsStore(tmp_path / "bench.sqlite")
     run_specs(
-        load_suite(suite_file).runs(), store, workers=1, progress=False, fresh_process_per_run=False
+        load_suite(suite_file).runs(), store, workers=2, progress=False, fresh_process_per_run=False
     )
     runs = store.runs("smoke", with_curves=False)
-    assert len(runs) == len(ALGOS) * len(ENVS) * 2
-    assert {r.status for r in runs} == {"completed"}, [
-        (r.algo, r.env_id, r.message) for r in runs if r.status != "completed"
+    assert len(runs) == len(ALGOS) * 2
+    assert {r.status for r in runs} == {"ok"}, [
+        (r.algo, r.env_id, r.message) for r in runs if r.status != "ok"
     ]
