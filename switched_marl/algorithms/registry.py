@@ -4,9 +4,10 @@ or ``module:Class``.
 A third-party package registers an algorithm with, in its ``pyproject.toml``::
 
     [project.entry-points."switched_marl.algorithms"]
-    td3 = "td3_plugin:TD3"
+    random = "random_plugin:RandomPolicy"
 
-and is then available as ``switched-marl train --algo td3`` with no edit to this library.
+and is then available as ``switched-marl train --algo random`` with no edit to this library
+(``examples/random_plugin``).
 
 A ``module:Class`` name imports ``module``, so it is loaded only when the user chose it:
 named on the command line (``--plugin module:Class``, or ``train --algo module:Class``,
@@ -45,6 +46,9 @@ _BUILTINS = {
     "ddpg": "switched_marl.algorithms.ddpg:DDPG",
     "smaddpg": "switched_marl.algorithms.ddpg:SMADDPG",
     "iddpg": "switched_marl.algorithms.ddpg:IDDPG",
+    "td3": "switched_marl.algorithms.offpolicy:TD3",
+    "smatd3": "switched_marl.algorithms.offpolicy:SMATD3",
+    "itd3": "switched_marl.algorithms.offpolicy:ITD3",
     # model-based references (kind "model-based", issue 42)
     "zero": "switched_marl.algorithms.baselines:Zero",
     "lqr": "switched_marl.algorithms.baselines:LQR",
@@ -56,6 +60,9 @@ _BUILTIN_CONFIGS = {
     "ddpg": "switched_marl.algorithms.ddpg.config:DDPGConfig",
     "smaddpg": "switched_marl.algorithms.ddpg.config:SMADDPGConfig",
     "iddpg": "switched_marl.algorithms.ddpg.config:IDDPGConfig",
+    "td3": "switched_marl.algorithms.offpolicy.config:TD3Config",
+    "smatd3": "switched_marl.algorithms.offpolicy.config:SMATD3Config",
+    "itd3": "switched_marl.algorithms.offpolicy.config:ITD3Config",
     "zero": "switched_marl.algorithms.baselines.config:ZeroConfig",
     "lqr": "switched_marl.algorithms.baselines.config:LQRConfig",
     "mpc": "switched_marl.algorithms.baselines.config:MPCConfig",

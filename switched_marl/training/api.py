@@ -13,7 +13,7 @@ from typing import Any
 
 import torch
 
-from switched_marl.algorithms.base import Algorithm
+from switched_marl.algorithms.base import Algorithm, is_row_native
 from switched_marl.algorithms.ddpg import adam_flags
 from switched_marl.algorithms.presets import default_preset_path, resolve
 from switched_marl.algorithms.registry import get_algorithm
@@ -139,6 +139,8 @@ def supports_lockstep(
 
     cls, _, preset = resolve_algorithm(algo, preset)
     config, train_cfg = resolve(cls.config_class, env_id, preset, overrides, train_overrides)
+    if is_row_native(cls):
+        return backend == "native"
     return lockstep_unsupported(cls, config, train_cfg, backend) is None
 
 
@@ -178,8 +180,6 @@ def train_rows(
     ends as the uninterrupted one; :mod:`~switched_marl.training.checkpoint`). Deleted
     when the group ends.
     """
-    from switched_marl.training.lockstep import engine_class, lockstep_unsupported, row_mismatch
-
     if adam != "config":
         adam_flags(adam)
     if loss not in LOSS_IMPLS:
@@ -190,40 +190,15 @@ def train_rows(
     if outs is not None and len(outs) != len(rows):
         raise ValueError(f"outs must have one entry per row ({len(rows)}), got {len(outs)}")
     cls, name, preset = resolve_algorithm(algo, preset)
-    configs, train_cfg = [], None
-    for row in rows:
-        row_overrides = {**(overrides or {}), **dict(row.overrides)}
-        config, train_cfg = resolve(
-            cls.config_class, env_id, preset, row_overrides, train_overrides
-        )
-        reason = lockstep_unsupported(cls, config, train_cfg, backend)
-        if reason is not None:
-            raise ValueError(f"lockstep training does not support this run: {reason}")
-        configs.append(config)
-    reason = row_mismatch(configs)
-    if reason is not None:
-        raise ValueError(f"{env_id} {name}: {reason}")
+    configs, train_cfg = _row_configs(
+        env_id, cls, name, preset, rows, overrides, train_overrides, backend
+    )
     system = train_cfg.training_system(load_system(env_id))
     old_rng, old_py = torch.get_rng_state(), random.getstate()
     try:
         with training_numerics(threads, flush_denormal):
             seeds = [int(r.seed) for r in rows]
-            engine_cls = engine_class(configs[0])
-            engine = engine_cls(system, cls, configs, train_cfg, seeds, adam, loss)
-            slots = [
-                Slot(
-                    seed=seed,
-                    algorithm=core,
-                    config=config,
-                    out=None if outs is None or outs[k] is None else Path(outs[k]),
-                )
-                for k, (seed, core, config) in enumerate(
-                    zip(seeds, engine.cores, configs, strict=True)
-                )
-            ]
-            for slot in slots:
-                if slot.out is not None:
-                    slot.out.mkdir(parents=True, exist_ok=True)
+            engine, slots = _row_engine(system, cls, configs, train_cfg, seeds, outs, adam, loss)
             meta = {"name": name, "cls": cls, "backend": backend, "preset": preset}
             return run_slots(
                 engine,
@@ -237,6 +212,82 @@ def train_rows(
     finally:
         torch.set_rng_state(old_rng)
         random.setstate(old_py)
+
+
+def _row_engine(
+    system: Any,
+    cls: Any,
+    configs: list[Any],
+    train_cfg: Any,
+    seeds: list[int],
+    outs: Sequence[str | Path | None] | None,
+    adam: str,
+    loss: str,
+) -> tuple[Any, list[Slot]]:
+    """The engine of a stacked group (the row engine for a row-native class, else the
+    lockstep engine) and one loop slot per row."""
+    if is_row_native(cls):
+        from switched_marl.training.rows import RowEngine
+
+        engine: Any = RowEngine(system, cls, configs, train_cfg, seeds)
+        algorithms = engine.views()
+    else:
+        from switched_marl.training.lockstep import engine_class
+
+        engine = engine_class(configs[0])(system, cls, configs, train_cfg, seeds, adam, loss)
+        algorithms = engine.cores
+    slots = [
+        Slot(
+            seed=seed,
+            algorithm=algorithm,
+            config=config,
+            out=None if outs is None or outs[k] is None else Path(outs[k]),
+        )
+        for k, (seed, algorithm, config) in enumerate(zip(seeds, algorithms, configs, strict=True))
+    ]
+    for slot in slots:
+        if slot.out is not None:
+            slot.out.mkdir(parents=True, exist_ok=True)
+    return engine, slots
+
+
+def _row_configs(
+    env_id: str,
+    cls: Any,
+    name: str,
+    preset: Any,
+    rows: Sequence[Row],
+    overrides: dict[str, Any] | None,
+    train_overrides: dict[str, Any] | None,
+    backend: str,
+) -> tuple[list[Any], Any]:
+    """Each row's resolved config and the group's train config; ``ValueError`` naming the
+    field when the rows cannot share a group."""
+    from switched_marl.training.lockstep import row_mismatch
+
+    configs, train_cfg = [], None
+    for row in rows:
+        row_overrides = {**(overrides or {}), **dict(row.overrides)}
+        config, train_cfg = resolve(
+            cls.config_class, env_id, preset, row_overrides, train_overrides
+        )
+        reason = _rows_unsupported(cls, config, train_cfg, backend)
+        if reason is not None:
+            raise ValueError(f"lockstep training does not support this run: {reason}")
+        configs.append(config)
+    reason = row_mismatch(configs, getattr(cls, "row_fields", None))
+    if reason is not None:
+        raise ValueError(f"{env_id} {name}: {reason}")
+    return configs, train_cfg
+
+
+def _rows_unsupported(cls: Any, config: Any, train_cfg: Any, backend: str) -> str | None:
+    """Why ``cls`` with ``config`` cannot train as stacked rows, or None if it can."""
+    if is_row_native(cls):
+        return None if backend == "native" else f"backend={backend!r}: rows need the native env"
+    from switched_marl.training.lockstep import lockstep_unsupported
+
+    return lockstep_unsupported(cls, config, train_cfg, backend)
 
 
 def train_lockstep(
