@@ -37,6 +37,7 @@ _BUILTINS = {
     "td3": "switched_marl.algorithms.offpolicy:TD3",
     "smatd3": "switched_marl.algorithms.offpolicy:SMATD3",
     "itd3": "switched_marl.algorithms.offpolicy:ITD3",
+    "maddpg": "switched_marl.algorithms.offpolicy.maddpg:MADDPG",
 }
 #: The built-ins' config classes, importable without torch (a test checks each equals its
 #: algorithm's ``config_class``).
@@ -47,6 +48,7 @@ _BUILTIN_CONFIGS = {
     "td3": "switched_marl.algorithms.offpolicy.config:TD3Config",
     "smatd3": "switched_marl.algorithms.offpolicy.config:SMATD3Config",
     "itd3": "switched_marl.algorithms.offpolicy.config:ITD3Config",
+    "maddpg": "switched_marl.algorithms.offpolicy.maddpg_config:MADDPGConfig",
 }
 
 
