@@ -121,7 +121,7 @@ class MADDPG(RowActorCritic):
     # ---- acting and storing -------------------------------------------------------------
     @torch.no_grad()
     def collect(self, obs: torch.Tensor, active: torch.Tensor) -> torch.Tensor:
-        """Exploration controls ``(N, m)`` for the env copies (row-major): the active
+        """Exploration controls ``(E, m)`` for the E env copies (row-major): the active
         region's actor plus the row's Gaussian noise, clamped; 0 for a stopped row."""
         copies = obs.shape[0] // self.R
         x = obs.to(self.u_low.dtype).reshape(self.R, copies, -1)
