@@ -49,6 +49,7 @@ _BUILTINS = {
     "td3": "switched_marl.algorithms.offpolicy:TD3",
     "smatd3": "switched_marl.algorithms.offpolicy:SMATD3",
     "itd3": "switched_marl.algorithms.offpolicy:ITD3",
+    "maddpg": "switched_marl.algorithms.offpolicy.maddpg:MADDPG",
     # model-based references (kind "model-based", issue 42)
     "zero": "switched_marl.algorithms.baselines:Zero",
     "lqr": "switched_marl.algorithms.baselines:LQR",
@@ -63,6 +64,7 @@ _BUILTIN_CONFIGS = {
     "td3": "switched_marl.algorithms.offpolicy.config:TD3Config",
     "smatd3": "switched_marl.algorithms.offpolicy.config:SMATD3Config",
     "itd3": "switched_marl.algorithms.offpolicy.config:ITD3Config",
+    "maddpg": "switched_marl.algorithms.offpolicy.maddpg_config:MADDPGConfig",
     "zero": "switched_marl.algorithms.baselines.config:ZeroConfig",
     "lqr": "switched_marl.algorithms.baselines.config:LQRConfig",
     "mpc": "switched_marl.algorithms.baselines.config:MPCConfig",
