@@ -43,6 +43,7 @@ from typing import Any
 import numpy as np
 
 from switched_marl.bench.protocol import protocol_block  # issue 19
+from switched_marl.bench.row_columns import fill_compute, fill_start_gap
 from switched_marl.bench.stats import bootstrap_seed, iqm_ci, poi_ci
 from switched_marl.bench.store import ResultsStore, RunRecord
 from switched_marl.bench.suite import Suite
@@ -222,21 +223,8 @@ def _algo_row(
         reached = [e for e in (_first_within(r.curve, j_star, scores) for r in ok) if e is not None]
         row.n_reached = len(reached)
         row.episodes_to_5pct = float(np.median(reached)) if reached else None
-    _start_gap(row, ok, reps)
+    fill_start_gap(row, ok, reps)
     return row
-
-
-def _start_gap(row: Row, ok: list[RunRecord], reps: int) -> None:
-    """Fill the row's start-set columns when every ok run has a start-set score."""
-    sets = [r.extra.get("start_set") for r in ok]
-    if not sets or not all(isinstance(s, dict) and "mean_gap" in s for s in sets):
-        return
-    gaps = np.array([s["mean_gap"] for s in sets], dtype=np.float64)
-    row.start_upper_bounds = max(int(s.get("upper_bounds", 0)) for s in sets)
-    if np.isfinite(gaps).all():
-        row.start_gap, row.start_gap_ci = iqm_ci(gaps, reps, seed=0)
-    else:  # a policy that diverged from a start state
-        row.start_gap = math.inf
 
 
 MODEL_BASED = "model-based"  # the kind a model-based reference's runs are stored with
@@ -248,11 +236,7 @@ def _model_based_row(
     """The row of a model-based reference: J statistics as a learner's, and its compute."""
     row = _algo_row(algo, runs, j_star, j_zero, scores, reps)
     row.kind, row.episodes_to_5pct, row.n_reached = MODEL_BASED, None, 0
-    compute = [r.extra.get("compute") or {} for r in runs]
-    for name, key in (("compute_s_per_episode", "seconds_per_episode"),
-                      ("compute_s_per_step", "seconds_per_step")):  # fmt: skip
-        values = [float(c[key]) for c in compute if c.get(key) is not None]
-        setattr(row, name, float(np.mean(values)) if values else None)
+    fill_compute(row, runs)
     return row
 
 
