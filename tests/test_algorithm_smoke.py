@@ -15,7 +15,8 @@ from switched_marl.bench.store import ResultsStore
 from switched_marl.bench.suite import load_suite
 from switched_marl.training import train
 
-pytestmark = pytest.mark.filterwarnings("ignore::UserWarning")
+# every algorithm x three cards: minutes, so outside the fast subset
+pytestmark = [pytest.mark.filterwarnings("ignore::UserWarning"), pytest.mark.slow]
 
 ROOT = Path(__file__).resolve().parents[1]
 TRI = str(ROOT / "tests" / "cards" / "TRI-v0.toml")

@@ -29,6 +29,9 @@ from switched_marl.algorithms.baselines import (
 from switched_marl.algorithms.registry import get_algorithm, get_config_class
 from switched_marl.catalogue import load_system
 
+# MPC solves and full-horizon episodes: seconds each, so outside the fast subset
+pytestmark = pytest.mark.slow
+
 REPO = Path(__file__).resolve().parents[1]
 
 

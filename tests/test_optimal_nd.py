@@ -21,6 +21,9 @@ from switched_marl.optimal.template import _certified_max, _PolyLP, reachable_te
 from switched_marl.optimal.transition import transition_root_bound
 from switched_marl.systems.card import parse_card
 
+# branch-and-bound certifications in 3-D and 4-D: seconds each, so outside the fast subset
+pytestmark = pytest.mark.slow
+
 CARDS = Path(__file__).parent / "cards"
 MR3 = CARDS / "MR3-v0.toml"  # 3-D, three regions
 QUAD4 = CARDS / "QUAD4-v0.toml"  # 4-D, four regions

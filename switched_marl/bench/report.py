@@ -99,6 +99,23 @@ def curve_bands(
     return out
 
 
+def _band_trace(x: list[Any], low: Any, high: Any, color: str, name: str) -> dict[str, Any]:
+    """A filled plotly band between ``low`` and ``high`` over ``x`` (a 95 % CI), no legend."""
+    return {
+        "x": list(x) + list(x)[::-1],
+        "y": _finite(list(high) + list(low[::-1])),
+        "fill": "toself",
+        "fillcolor": color,
+        "opacity": 0.2,
+        "line": {"width": 0},
+        "hoverinfo": "skip",
+        "legendgroup": name,
+        "showlegend": False,
+        "type": "scatter",
+        "name": f"{name}: 95% CI",
+    }
+
+
 def _finite(values: Any) -> list[float | None]:
     return [float(v) if v is not None and math.isfinite(v) else None for v in values]
 
@@ -118,21 +135,7 @@ def _curve_figure(
     for algo, (episodes, mean, low, high) in bands.items():
         n = sum(1 for r in runs if r.algo == algo and r.curve)
         name = html_text(f"{algo} (n={n})")
-        traces.append(
-            {
-                "x": episodes + episodes[::-1],
-                "y": _finite(list(high) + list(low[::-1])),
-                "fill": "toself",
-                "fillcolor": colors[algo],
-                "opacity": 0.2,
-                "line": {"width": 0},
-                "hoverinfo": "skip",
-                "legendgroup": name,
-                "showlegend": False,
-                "type": "scatter",
-                "name": f"{name}: 95% CI",
-            }
-        )
+        traces.append(_band_trace(episodes, low, high, colors[algo], name))
         traces.append(
             {
                 "x": episodes,
@@ -188,21 +191,7 @@ def _profile_figure(
     for algo, profile in profiles.items():
         low, high = cis[algo]
         name = html_text(algo)
-        traces.append(
-            {
-                "x": x + x[::-1],
-                "y": _finite(list(high) + list(low[::-1])),
-                "fill": "toself",
-                "fillcolor": colors[algo],
-                "opacity": 0.2,
-                "line": {"width": 0},
-                "hoverinfo": "skip",
-                "legendgroup": name,
-                "showlegend": False,
-                "type": "scatter",
-                "name": f"{name}: 95% CI",
-            }
-        )
+        traces.append(_band_trace(x, low, high, colors[algo], name))
         traces.append(
             {
                 "x": x,
