@@ -10,6 +10,7 @@ from pathlib import Path
 import pytest
 
 from switched_marl.algorithms import registry
+from switched_marl.algorithms.baselines.run import is_model_based, run_model_based
 from switched_marl.bench.runner import run_specs
 from switched_marl.bench.store import ResultsStore
 from switched_marl.bench.suite import load_suite
@@ -44,14 +45,18 @@ def example_importable(monkeypatch):
 @pytest.mark.parametrize("env_id", ENVS, ids=["FO", "MR", "TRI"])
 @pytest.mark.parametrize("algo", ALGOS)
 def test_train(algo, env_id):
-    result = train(
-        env_id,
-        algo,
-        seed=0,
-        overrides=overrides(algo),
-        train_overrides={"episodes": 1, "eval_every": 0},
-        logger=None,
-    )
+    # as `switched-marl train` does: a model-based reference runs one evaluation episode
+    if is_model_based(algo):
+        result = run_model_based(env_id, algo, seed=0, overrides=overrides(algo))
+    else:
+        result = train(
+            env_id,
+            algo,
+            seed=0,
+            overrides=overrides(algo),
+            train_overrides={"episodes": 1, "eval_every": 0},
+            logger=None,
+        )
     assert result.summary["status"] == "completed", result.summary["message"]
     assert result.summary["final"]["J"] > 0
 
