@@ -261,6 +261,34 @@ def test_row_adam_equals_torch_adam(float64):
             assert torch.equal(p[j], r.detach())
 
 
+def test_row_adam_takes_autograd_gradients_of_the_stacked_mlp(float64):
+    """The gradients the core passes to RowAdam come from autograd through ``baddbmm``,
+    so a weight's gradient is transposed in memory; each learner's step must still be
+    torch's Adam on that gradient (the fused kernel alone would read it in the weight's
+    layout and update the hidden weights with scrambled gradients)."""
+    from switched_marl.algorithms.offpolicy.stacked import RowAdam, init_mlp, mlp_forward
+
+    g = torch.Generator().manual_seed(0)
+    params = init_mlp([3, 8, 6, 1], [g], 2)
+    refs = [[p[j].clone().requires_grad_() for p in params] for j in range(2)]
+    opts = [torch.optim.Adam(r, lr=1e-3) for r in refs]
+    adam = RowAdam(params)
+    lrs = torch.tensor([1e-3, 1e-3], dtype=torch.float64)
+    for _ in range(3):
+        x = torch.randn(2, 16, 3, generator=g)
+        leaves = [p.detach().requires_grad_() for p in params]
+        grads = torch.autograd.grad(mlp_forward(leaves, x).pow(2).mean(), leaves)
+        assert not grads[0].is_contiguous()  # the layout this test is about
+        adam.step(list(grads), lrs, None)
+        for j in range(2):
+            for r, gr in zip(refs[j], grads, strict=True):
+                r.grad = gr[j].contiguous()
+            opts[j].step()
+    for j in range(2):
+        for p, r in zip(params, refs[j], strict=True):
+            torch.testing.assert_close(p[j], r.detach(), rtol=1e-12, atol=1e-12)
+
+
 def test_nan_loss_stops_only_its_row():
     """A row whose loss is not finite stops as ``nan_loss``; the other rows train on."""
     rows = train_rows(

@@ -163,9 +163,12 @@ class RowAdam:
     def step(self, grads: MLP, lr: torch.Tensor, index: torch.Tensor | None) -> None:
         """One step of the learners ``index`` (None: all) with gradients ``grads`` (of
         those learners, in ``index`` order) and learning rates ``lr`` (of every learner,
-        shape ``(L,)``)."""
+        shape ``(L,)``). Gradients of any memory layout are accepted: a weight's gradient
+        from ``baddbmm`` is transposed in memory, and the fused kernel reads a gradient in
+        its parameter's layout, so each is made contiguous (as the parameters are) first."""
         from torch.optim.adam import adam
 
+        grads = [g.contiguous() for g in grads]
         position = {j: k for k, j in enumerate(range(len(lr)) if index is None else index.tolist())}
         beta1, beta2 = self.betas
         for rate, learners in _by_value(lr, index).items():
