@@ -3,8 +3,11 @@
 from __future__ import annotations
 
 import datetime
+import functools
 import os
 import platform
+import subprocess
+import sys
 from importlib import metadata
 from pathlib import Path
 from typing import Any
@@ -71,6 +74,29 @@ def _cpuinfo_first() -> dict[str, str]:
     return out
 
 
+@functools.lru_cache(maxsize=1)
+def torch_cpu_capability() -> str | None:
+    """torch's CPU capability (``torch.backends.cpu.get_cpu_capability()``), or None.
+
+    Where torch is not imported yet (a leaderboard, which stays torch-free), it is asked in
+    a short child process, so that this process does not pay torch's import.
+    """
+    torch = sys.modules.get("torch")
+    if torch is not None:
+        try:
+            return str(torch.backends.cpu.get_cpu_capability())
+        except AttributeError:
+            return None
+    code = "import torch; print(torch.backends.cpu.get_cpu_capability())"
+    try:
+        out = subprocess.run(
+            [sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=True
+        )
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return out.stdout.strip() or None
+
+
 def cpu_record() -> dict[str, Any]:
     """What decides a run's float kernels: CPU vendor, family, model, stepping, the
     :data:`KERNEL_FLAGS` it has, and torch's CPU capability (the kernels it dispatches to).
@@ -80,12 +106,6 @@ def cpu_record() -> dict[str, Any]:
     """
     info = _cpuinfo_first()
     flags = set((info.get("flags") or info.get("Features") or "").split())
-    try:
-        import torch
-
-        capability = str(torch.backends.cpu.get_cpu_capability())
-    except (ImportError, AttributeError):
-        capability = None
     return {
         "vendor": info.get("vendor_id") or info.get("CPU implementer") or platform.processor(),
         "family": info.get("cpu family") or info.get("CPU architecture"),
@@ -93,7 +113,7 @@ def cpu_record() -> dict[str, Any]:
         "model_name": _cpu_model(),
         "stepping": info.get("stepping") or info.get("CPU variant"),
         "flags": [f for f in KERNEL_FLAGS if f in flags],
-        "torch_capability": capability,
+        "torch_capability": torch_cpu_capability(),
         "machine": platform.machine(),
     }
 

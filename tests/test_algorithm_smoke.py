@@ -40,6 +40,8 @@ def example_importable(monkeypatch):
     path = os.environ.get("PYTHONPATH", "")
     example = str(ROOT / "examples" / "random_plugin")
     monkeypatch.setenv("PYTHONPATH", os.pathsep.join(p for p in (example, path) if p))
+    # the example by module path is a plug-in the user names (as `--plugin` does)
+    monkeypatch.setenv(registry.PLUGINS_VARIABLE, EXAMPLE)
 
 
 @pytest.mark.parametrize("env_id", ENVS, ids=["FO", "MR", "TRI"])

@@ -51,6 +51,7 @@ from switched_marl.bench.store_file import (
     keep_replaced,
     move_wal_aside,
     register_open,
+    release_header_fds,
     unregister_open,
     wal_mismatch,
 )
@@ -251,6 +252,7 @@ class ResultsStore:
             close_stale(self._conn, self.path)
         else:
             self._conn.close()
+        release_header_fds(self.path)
 
     def replaced_why(self) -> str | None:
         """Why the file at :attr:`path` is no longer the one this store opened (moved

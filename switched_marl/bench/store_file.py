@@ -49,6 +49,7 @@ __all__ = [
     "move_wal_aside",
     "read_header",
     "register_open",
+    "release_header_fds",
     "unregister_open",
     "wal_mismatch",
     "wal_page1_frames",
@@ -96,12 +97,43 @@ def file_identity(path: Path) -> tuple[int, int] | None:
     return st.st_dev, st.st_ino
 
 
+#: one read-only descriptor per store file (by device and inode), kept while a connection
+#: of this process is open: closing any descriptor of a file drops every POSIX lock this
+#: process holds on it, SQLite's included, and another process could then checkpoint and
+#: truncate the log under a live connection (SQLite's "how to corrupt", section 2.2)
+_HEADER_FDS: dict[tuple[int, int], int] = {}
+
+
+def _header_fd(path: Path) -> int:
+    st = os.stat(path)
+    key = (st.st_dev, st.st_ino)
+    with _OPEN_LOCK:
+        fd = _HEADER_FDS.get(key)
+        if fd is None:
+            fd = _HEADER_FDS[key] = os.open(path, os.O_RDONLY)
+        return fd
+
+
+def release_header_fds(path: Path) -> None:
+    """Close the header descriptors of ``path``'s file once no connection of this process
+    is open on it (called after the last SQLite connection closed)."""
+    if os.path.realpath(path) in _OPEN:
+        return
+    try:
+        st = os.stat(path)
+    except OSError:
+        return
+    with _OPEN_LOCK:
+        fd = _HEADER_FDS.pop((st.st_dev, st.st_ino), None)
+    if fd is not None:
+        os.close(fd)
+
+
 def read_header(path: Path) -> WalPage1 | None:
     """The identity and commit counter in the main file's header, read without SQLite;
     None when the file is missing or shorter than a header."""
     try:
-        with open(path, "rb") as fh:
-            head = fh.read(100)
+        head = os.pread(_header_fd(path), 100, 0)
     except OSError:
         return None
     if len(head) < 100 or not head.startswith(b"SQLite format 3\x00"):
