@@ -322,7 +322,7 @@ def main(argv: list[str] | None = None) -> int:
     if not args.store.is_file():
         print(f"error: results store {args.store}: no such file")
         return 1
-    with ResultsStore(args.store) as store:
+    with ResultsStore(args.store, readonly=True) as store:
         runs = suite_runs(store, args.suite)
     records = records_of(runs)
     refs = {}

@@ -95,7 +95,7 @@ def track_rows(root: Path) -> dict[str, dict[tuple[str, str], dict[str, Any]]]:
 
     out: dict[str, dict[tuple[str, str], dict[str, Any]]] = {}
     for track in TRACKS:
-        with ResultsStore(root / track / "bench.sqlite") as store:
+        with ResultsStore(root / track / "bench.sqlite", readonly=True) as store:
             runs = suite_runs(store, track)
         cells: dict[tuple[str, str], dict[str, Any]] = {}
         for r in runs:
