@@ -44,15 +44,13 @@ from switched_marl.bench.store_file import (
     _Transaction,
     _TxConnection,
     _why,
-    close_stale,
+    close_connection,
     file_identity,
     header_mismatch,
     held_elsewhere,
     keep_replaced,
     move_wal_aside,
     register_open,
-    release_header_fds,
-    unregister_open,
     wal_mismatch,
 )
 from switched_marl.bench.store_rows import _insert_record, delete_superseded
@@ -247,12 +245,7 @@ class ResultsStore:
     def _close_connection(self) -> None:
         self._closed = True
         _LIVE.discard(self)
-        unregister_open(self.path)
-        if self._stale:
-            close_stale(self._conn, self.path)
-        else:
-            self._conn.close()
-        release_header_fds(self.path)
+        close_connection(self._conn, self.path, stale=self._stale)
 
     def replaced_why(self) -> str | None:
         """Why the file at :attr:`path` is no longer the one this store opened (moved

@@ -41,6 +41,7 @@ __all__ = [
     "StoreError",
     "StoreWarning",
     "WalPage1",
+    "close_connection",
     "close_stale",
     "file_identity",
     "header_mismatch",
@@ -491,3 +492,14 @@ def _why(exc: BaseException) -> str:
     if isinstance(exc, PermissionError) or "readonly" in text or "read-only" in text:
         return f"{text}; the file or its folder is read-only"
     return text
+
+
+def close_connection(conn: sqlite3.Connection, path: Path, *, stale: bool) -> None:
+    """Close a store's connection (a replaced file's without letting SQLite checkpoint its
+    log: :func:`close_stale`), then the header descriptors once no connection is left."""
+    unregister_open(path)
+    if stale:
+        close_stale(conn, path)
+    else:
+        conn.close()
+    release_header_fds(path)
