@@ -32,6 +32,7 @@ simulator, follow exactly that sequence under the region rule.
 
 from __future__ import annotations
 
+import dataclasses
 import heapq
 import time
 from collections.abc import Callable
@@ -41,12 +42,15 @@ import numpy as np
 
 from switched_marl.optimal.hull import HullRelaxation
 from switched_marl.optimal.incumbent import Incumbents, improve, interior_solution, runs
+from switched_marl.optimal.lqr import lqr_controls
 from switched_marl.optimal.qp import QPResult, box_exit_cost
 from switched_marl.optimal.reach import ReachPolygons, reachable_polygons
 from switched_marl.optimal.template import ReachTemplates, reachable_templates
+from switched_marl.optimal.transition import TransitionRelaxation
 from switched_marl.systems import SwitchedSystem
 
 __all__ = [
+    "RELAXATIONS",
     "DiscreteOptimum",
     "interior_solution",
     "runs",
@@ -239,6 +243,7 @@ def solve_discrete(
     sweep_share: float = 0.6,
     seeds: list[tuple[np.ndarray, str]] | None = None,
     plain_share: float = 0.25,
+    relaxation: str = "auto",
 ) -> DiscreteOptimum:
     """Branch and bound for the global discrete-time optimum of ``system`` (closed cells).
 
@@ -247,26 +252,32 @@ def solve_discrete(
     reachable sets and ``sweeps`` rounds of cell-facet cuts, which stop at
     ``sweep_share`` of ``time_limit`` (the rest is left to the tree). ``seeds`` are
     ``(controls, provenance)`` pairs (e.g. learned runs' evaluations) that seed the
-    incumbent (:class:`~switched_marl.optimal.incumbent.Incumbents`).
+    incumbent (:class:`~switched_marl.optimal.incumbent.Incumbents`), beside the switching
+    LQR's closed loop (:func:`~switched_marl.optimal.lqr.lqr_controls`).
+
+    ``relaxation`` picks the node relaxation: ``"hull"`` (per-step convex hull),
+    ``"transition"`` (mode pairs, :class:`~switched_marl.optimal.transition.
+    TransitionRelaxation`, with the same reachable sets) or ``"auto"``: on states of 2-D
+    and up, the transition relaxation when its root bound is the higher.
 
     In three or more dimensions the template tightening costs many linear programs and
     does not always pay: the tree first runs on the plain relaxation for ``plain_share`` of
     the budget, and only a card it leaves uncertified gets the tightened tree (seeded with
     its incumbent; both certified bounds are kept).
     """
+    if relaxation not in RELAXATIONS:
+        raise ValueError(f"relaxation {relaxation!r}: expected one of {', '.join(RELAXATIONS)}")
+    opts = _TreeOptions(rel_tol, node_limit, verbose, tighten, sweeps, sweep_share, relaxation)
     if not (tighten and system.state_dim >= 3 and plain_share > 0.0):
-        return _solve_tree(
-            system, rel_tol, time_limit, node_limit, verbose, tighten, sweeps, sweep_share, seeds
-        )
-    first = _solve_tree(
-        system, rel_tol, plain_share * time_limit, node_limit, verbose, False, 0, 0.0, seeds
-    )
+        return _solve_tree(system, time_limit, opts, seeds)
+    plain = dataclasses.replace(opts, tighten=False, sweeps=0, sweep_share=0.0)
+    first = _solve_tree(system, plain_share * time_limit, plain, seeds)
     first.log.insert(0, f"plain relaxation first ({plain_share:g} of the budget)")
     if first.status == "optimal":
         return first
     more = [*(seeds or []), (first.u, first.source or "plain tree")]
     rest = max(1.0, time_limit - first.seconds)
-    opt = _solve_tree(system, rel_tol, rest, node_limit, verbose, True, sweeps, sweep_share, more)
+    opt = _solve_tree(system, rest, opts, more)
     opt.nodes += first.nodes
     opt.seconds += first.seconds
     opt.log = [*first.log, "then the tightened relaxation", *opt.log]
@@ -281,42 +292,53 @@ def solve_discrete(
     return opt
 
 
-def _solve_tree(
-    system: SwitchedSystem,
-    rel_tol: float,
-    time_limit: float,
-    node_limit: int,
-    verbose: bool,
-    tighten: bool,
-    sweeps: int,
-    sweep_share: float,
-    seeds: list[tuple[np.ndarray, str]] | None,
-) -> DiscreteOptimum:
-    """One branch and bound (see :func:`solve_discrete`), tightened or not."""
-    t0 = time.perf_counter()
-    deadline = t0 + time_limit
-    s = system
-    N = s.horizon
-    hull = HullRelaxation(s)
-    M = hull.n_modes
-    inc = Incumbents(s)
-    log: list[str] = []
-    lb = np.zeros((N, M))
-    ub = np.ones((N, M))
-    seq0 = inc.sequence_of_states(np.vstack([s.x0, s.x0]))[0]
+#: the node relaxations :func:`solve_discrete` offers
+RELAXATIONS = ("auto", "hull", "transition")
+
+
+@dataclass(frozen=True)
+class _TreeOptions:
+    """The settings of one branch and bound (see :func:`solve_discrete`)."""
+
+    rel_tol: float
+    node_limit: int
+    verbose: bool
+    tighten: bool
+    sweeps: int
+    sweep_share: float
+    relaxation: str = "auto"
+
+
+def _initial_bounds(s: SwitchedSystem, hull: HullRelaxation, seq0: int) -> tuple:
+    """Node bounds of the root: step 0's mode fixed by x0, modes whose cell misses step
+    k's reachable box out."""
+    N, M = s.horizon, hull.n_modes
+    lb, ub = np.zeros((N, M)), np.ones((N, M))
     lb[0, seq0], ub[0, :], ub[0, seq0] = 1.0, 0.0, 1.0
-    # step 0's mode is fixed by x0; modes whose cell misses step k's reachable box are out
     for k in range(1, N):
         lo, hi = hull.boxes[k]
         for i, md in enumerate(hull.modes):
             if np.any(np.minimum(md.G * lo, md.G * hi).sum(axis=1) > md.h + 1e-12):
                 ub[k, i] = 0.0
+    return lb, ub
+
+
+def _seed_incumbents(
+    inc: Incumbents,
+    root: QPResult,
+    seq0: int,
+    seeds: list[tuple[np.ndarray, str]] | None,
+    time_limit: float,
+    deadline: float,
+) -> None:
+    """The first incumbents: the root's rounding, the zero control, the switching LQR's
+    closed loop, one-switch sweeps (few modes), the seeds; then local search."""
+    s, N, M = inc.system, inc.system.horizon, len(inc.modes)
     inc.evaluate(np.full(N, seq0))
-    root = hull.solve(lb, ub)
-    if not root.ok or root.u is None:
-        raise RuntimeError(f"{s.id}: the root relaxation failed ({root.status})")
-    inc.from_controls(root.u, source="root relaxation")
+    if root.u is not None:
+        inc.from_controls(root.u, source="root relaxation")
     inc.from_controls(np.zeros((N, s.control_dim)), source="zero control")
+    inc.from_controls(lqr_controls(s), source="switching LQR rollout")
     if M <= 4:  # one switch from the start mode to each other mode, every 4 steps
         for j in range(M):
             for ks in range(4, N, 4):
@@ -326,58 +348,116 @@ def _solve_tree(
         inc.from_controls(np.asarray(u_seed, float).reshape(N, s.control_dim), 5, source)
     inc.local_search(deadline)
     improve(inc, min(0.05 * time_limit, max(0.0, deadline - time.perf_counter())))
-    log.append(f"root bound {root.lower:.10g}, first incumbent {inc.J:.10g}")
-    tightening = None
-    if s.state_dim >= 2 and tighten:
-        # bound tightening: per-step, per-mode reachable polygons of the trajectories with
-        # J <= incumbent (the others cannot improve on it; the final lower bound is
-        # min(tree bound, incumbent), so it stays valid for every trajectory)
-        used = np.zeros((N, M), dtype=bool)
-        if inc.seq is not None:
-            used[np.arange(N), inc.seq] = True
 
-        def on_root(res: QPResult) -> None:
-            if res.u is not None:
-                inc.from_controls(res.u, rounds=2)
-            if res.lam is not None:
-                inc.evaluate(res.lam.argmax(axis=1))
 
-        tight_cap = inc.J * (1.0 + 1e-9)
-        t_reach, t_hull, t_root, t_ub = tightened_relaxation(
-            s,
-            tight_cap,
-            lb,
-            ub.copy(),
-            used=used,
-            sweeps=sweeps,
-            deadline=min(deadline, t0 + sweep_share * time_limit),
-            log=log,
-            on_root=on_root,
-        )
-        if t_hull is not None and t_root is not None:
-            hull, root, ub = t_hull, t_root, t_ub
-            tightening = (t_reach, t_ub <= 0.0, tight_cap)
-    heap: list = [(root.lower, 0, lb, ub, root)]
-    counter, nodes = 1, 0
-    global_lower = root.lower
-    pruned_min = np.inf  # smallest bound of a node discarded by the bound test
-    uncertified = 0
-    failed_min = np.inf  # parent bound of children whose relaxation failed numerically
+def _tighten(
+    s: SwitchedSystem,
+    inc: Incumbents,
+    lb: np.ndarray,
+    ub: np.ndarray,
+    opts: _TreeOptions,
+    deadline: float,
+    log: list[str],
+) -> tuple:
+    """:func:`tightened_relaxation` at the incumbent's cost, its root solutions feeding the
+    incumbent. Returns (reach, relaxation, root, ub, tightening) or Nones."""
+    N, M = s.horizon, ub.shape[1]
+    used = np.zeros((N, M), dtype=bool)
+    if inc.seq is not None:
+        used[np.arange(N), inc.seq] = True
+
+    def on_root(res: QPResult) -> None:
+        if res.u is not None:
+            inc.from_controls(res.u, rounds=2)
+        if res.lam is not None:
+            inc.evaluate(res.lam.argmax(axis=1))
+
+    cap = inc.J * (1.0 + 1e-9)
+    reach, t_hull, t_root, t_ub = tightened_relaxation(
+        s,
+        cap,
+        lb,
+        ub.copy(),
+        used=used,
+        sweeps=opts.sweeps,
+        deadline=deadline,
+        log=log,
+        on_root=on_root,
+    )
+    if t_hull is None or t_root is None:
+        return reach, None, None, ub, None
+    return reach, t_hull, t_root, t_ub, (reach, t_ub <= 0.0, cap)
+
+
+def _transition_root(
+    s: SwitchedSystem,
+    reach: ReachPolygons | ReachTemplates | None,
+    lb: np.ndarray,
+    ub: np.ndarray,
+    root: QPResult,
+    opts: _TreeOptions,
+    inc: Incumbents,
+    log: list[str],
+) -> tuple[TransitionRelaxation, QPResult] | None:
+    """The transition relaxation and its root, when ``opts.relaxation`` asks for it and
+    (``"auto"``) its bound beats the hull root's ``root``; else None."""
+    if opts.relaxation == "hull" or (opts.relaxation == "auto" and s.state_dim < 2):
+        return None
+    t0 = time.perf_counter()
+    tr = TransitionRelaxation(s, reach=reach)
+    t_root = tr.solve(lb, ub)
+    log.append(
+        f"transition root bound {t_root.lower:.10g} ({t_root.status}, {len(tr.edges)} "
+        f"transitions, {time.perf_counter() - t0:.1f} s) against the hull's {root.lower:.10g}"
+    )
+    if not t_root.ok:
+        return None
+    if t_root.u is not None:
+        inc.from_controls(t_root.u, rounds=2, source="transition root")
+    if t_root.lam is not None:
+        inc.evaluate(t_root.lam.argmax(axis=1), "transition root")
+    if opts.relaxation == "auto" and t_root.lower <= root.lower:
+        return None
+    return tr, t_root
+
+
+@dataclass
+class _Tree:
+    """The state of one branch and bound's node loop."""
+
+    heap: list
+    nodes: int = 0
+    counter: int = 1
+    pruned_min: float = np.inf  # smallest bound of a node discarded by the bound test
+    uncertified: int = 0
+    failed_min: float = np.inf  # parent bound of children whose relaxation failed
+
+
+def _branch(
+    tree: _Tree,
+    relax: HullRelaxation | TransitionRelaxation,
+    inc: Incumbents,
+    opts: _TreeOptions,
+    deadline: float,
+    name: str,
+) -> None:
+    """Best-bound node loop: branch on the most fractional step until the gap closes or
+    the node or time budget is spent (the open nodes stay in ``tree.heap``)."""
+    heap = tree.heap
 
     def gap_closed(bound: float) -> bool:
-        return bound >= inc.J - rel_tol * max(1.0, abs(inc.J))
+        return bound >= inc.J - opts.rel_tol * max(1.0, abs(inc.J))
 
     while heap:
         bound, _, lb, ub, res = heap[0]
-        global_lower = bound
         if gap_closed(bound):
-            pruned_min = min(pruned_min, bound)
+            tree.pruned_min = min(tree.pruned_min, bound)
             heap.clear()
             break
-        if nodes >= node_limit or time.perf_counter() > deadline:
+        if tree.nodes >= opts.node_limit or time.perf_counter() > deadline:
             break
         heapq.heappop(heap)
-        nodes += 1
+        tree.nodes += 1
         lam = res.lam
         top = lam.max(axis=1)
         frac = top < 1.0 - 1e-6
@@ -387,10 +467,10 @@ def _solve_tree(
                 # an inexact solve (its bound from the dual, see HullRelaxation.solve) does
                 # not show that the integral point is the node's optimum: the node keeps
                 # its bound in the lower bound
-                uncertified += 1
-                failed_min = min(failed_min, bound)
+                tree.uncertified += 1
+                tree.failed_min = min(tree.failed_min, bound)
             continue
-        if nodes % 25 == 1 and res.u is not None:
+        if tree.nodes % 25 == 1 and res.u is not None:
             inc.from_controls(res.u, rounds=2)
             inc.evaluate(lam.argmax(axis=1))
         k = int(np.argmin(np.where(frac, top, np.inf)))
@@ -404,40 +484,93 @@ def _solve_tree(
                 u2[k, i] = 0.0
             if u2[k].sum() == 0.0:
                 continue
-            child = hull.solve(l2, u2)
+            child = relax.solve(l2, u2)
             if not child.ok:
                 if "Infeasible" not in child.status:
                     # a solver failure is never counted as pruned: the child's subtree
                     # keeps its parent's bound in the lower bound
-                    uncertified += 1
-                    failed_min = min(failed_min, bound)
+                    tree.uncertified += 1
+                    tree.failed_min = min(tree.failed_min, bound)
                 continue
             if gap_closed(child.lower):
-                pruned_min = min(pruned_min, child.lower)
+                tree.pruned_min = min(tree.pruned_min, child.lower)
             else:
-                counter += 1
-                heapq.heappush(heap, (child.lower, counter, l2, u2, child))
-        if verbose and nodes % 100 == 0:
-            print(f"{s.id}: {nodes} nodes, bound {bound:.8g}, incumbent {inc.J:.8g}")
+                tree.counter += 1
+                heapq.heappush(heap, (child.lower, tree.counter, l2, u2, child))
+        if opts.verbose and tree.nodes % 100 == 0:
+            print(f"{name}: {tree.nodes} nodes, bound {bound:.8g}, incumbent {inc.J:.8g}")
+
+
+def _solve_tree(
+    system: SwitchedSystem,
+    time_limit: float,
+    opts: _TreeOptions,
+    seeds: list[tuple[np.ndarray, str]] | None,
+) -> DiscreteOptimum:
+    """One branch and bound (see :func:`solve_discrete`), tightened or not."""
+    t0 = time.perf_counter()
+    deadline = t0 + time_limit
+    s = system
+    hull = HullRelaxation(s)
+    inc = Incumbents(s)
+    log: list[str] = []
+    seq0 = int(inc.sequence_of_states(np.vstack([s.x0, s.x0]))[0])
+    lb, ub = _initial_bounds(s, hull, seq0)
+    root = hull.solve(lb, ub)
+    if not root.ok or root.u is None:
+        raise RuntimeError(f"{s.id}: the root relaxation failed ({root.status})")
+    _seed_incumbents(inc, root, seq0, seeds, time_limit, deadline)
+    log.append(f"root bound {root.lower:.10g}, first incumbent {inc.J:.10g}")
+    tightening, reach = None, None
+    relax: HullRelaxation | TransitionRelaxation = hull
+    if s.state_dim >= 2 and opts.tighten:
+        # bound tightening: per-step, per-mode reachable sets of the trajectories with
+        # J <= incumbent (the others cannot improve on it; the final lower bound is
+        # min(tree bound, incumbent), so it stays valid for every trajectory)
+        sweep_end = min(deadline, t0 + opts.sweep_share * time_limit)
+        reach, t_hull, t_root, t_ub, t_info = _tighten(s, inc, lb, ub, opts, sweep_end, log)
+        if t_hull is not None and t_root is not None:
+            relax, root, ub, tightening = t_hull, t_root, t_ub, t_info
+        else:
+            reach = None
+    picked = _transition_root(s, reach, lb, ub, root, opts, inc, log)
+    if picked is not None:
+        relax, root = picked
+        log.append("the tree runs on the transition relaxation")
+    tree = _Tree(heap=[(root.lower, 0, lb, ub, root)])
+    _branch(tree, relax, inc, opts, deadline, s.id)
     # the final polish gets a share of the budget (past the deadline: time_limit is honoured
     # up to this and the solves in flight)
     improve(inc, max(1.0, 0.05 * time_limit))
-    open_min = heap[0][0] if heap else np.inf
-    global_lower = min(inc.J, pruned_min, open_min, failed_min)
+    return _finish(s, inc, tree, opts, log, t0, tightening)
+
+
+def _finish(
+    s: SwitchedSystem,
+    inc: Incumbents,
+    tree: _Tree,
+    opts: _TreeOptions,
+    log: list[str],
+    t0: float,
+    tightening: tuple | None,
+) -> DiscreteOptimum:
+    """The certified bounds of a finished tree (box and box exit) and its result."""
+    open_min = tree.heap[0][0] if tree.heap else np.inf
+    global_lower = min(inc.J, tree.pruned_min, open_min, tree.failed_min)
     if inc.best is None or inc.seq is None:
         raise RuntimeError(f"{s.id}: no feasible mode sequence found")
     # the box bound and the exit bound together bound the unrestricted problem
     box_lower = float(min(global_lower, inc.J))
     exit_cost = box_exit_cost(s)
     global_lower = min(box_lower, exit_cost)
-    closed = gap_closed(global_lower)
-    if uncertified:
+    closed = global_lower >= inc.J - opts.rel_tol * max(1.0, abs(inc.J))
+    if tree.uncertified:
         log.append(
-            f"{uncertified} node relaxations failed numerically (their subtrees keep the "
-            f"parent bound, min {failed_min:.10g})"
+            f"{tree.uncertified} node relaxations failed numerically (their subtrees keep "
+            f"the parent bound, min {tree.failed_min:.10g})"
         )
     log.append(
-        f"{nodes} nodes, lower {global_lower:.10g} (in box {box_lower:.10g}, "
+        f"{tree.nodes} nodes, lower {global_lower:.10g} (in box {box_lower:.10g}, "
         f"box exit {exit_cost:.6g}), upper {inc.J:.10g}"
     )
     return DiscreteOptimum(
@@ -448,9 +581,9 @@ def _solve_tree(
         sequence=inc.seq,
         u=inc.best.u,
         x=inc.best.x,
-        nodes=nodes,
+        nodes=tree.nodes,
         seconds=time.perf_counter() - t0,
-        rel_tol=rel_tol,
+        rel_tol=opts.rel_tol,
         log=log,
         J_lower_box=box_lower,
         exit_cost=float(exit_cost),

@@ -18,6 +18,7 @@ import torch
 
 from switched_marl.algorithms.base import MODEL_BASED, AlgorithmConfig
 from switched_marl.algorithms.baselines.config import LQRConfig, ZeroConfig
+from switched_marl.optimal.lqr import riccati_gains
 from switched_marl.systems import SwitchedSystem
 
 __all__ = ["LQR", "ModelBasedController", "Zero", "riccati_gains", "without_reference"]
@@ -108,34 +109,6 @@ class Zero(ModelBasedController):
         """Zero, clipped into the control box."""
         s = self.system
         return np.clip(np.zeros(s.control_dim), s.u_low, s.u_high)
-
-
-def riccati_gains(system: SwitchedSystem) -> tuple[np.ndarray, np.ndarray]:
-    """Per region and step, the finite-horizon LQR gains ``(K, kff)`` of shape
-    ``(regions, N, m, n)`` and ``(regions, N, m)``: ``u_k = -K_k x - kff_k`` minimises
-    ``sum dt/2 (x'Qx + u'Ru) + x_N' P x_N / 2`` for ``x+ = (I + dt A) x + dt B u + dt c``
-    of that one region (the affine term handled exactly, no control bound)."""
-    s = system
-    n, m, N, dt = s.state_dim, s.control_dim, s.horizon, s.dt
-    K_all = np.zeros((s.n_regions, N, m, n))
-    k_all = np.zeros((s.n_regions, N, m))
-    P_end = np.zeros((n, n)) if s.terminal_P is None else np.asarray(s.terminal_P, float)
-    for i, reg in enumerate(s.regions):
-        F = np.eye(n) + dt * np.asarray(reg.A, float)
-        Bd = dt * np.asarray(reg.B, float).reshape(n, m)
-        cd = dt * np.asarray(reg.c, float).reshape(n)
-        Qd, Rd = dt * np.asarray(reg.Q, float), dt * np.asarray(reg.R, float)
-        P, p = P_end.copy(), np.zeros(n)
-        for k in range(N - 1, -1, -1):
-            S = Rd + Bd.T @ P @ Bd
-            K = np.linalg.solve(S, Bd.T @ P @ F)
-            kff = np.linalg.solve(S, Bd.T @ (P @ cd + p))
-            Fc = F - Bd @ K
-            p = K.T @ Rd @ kff + Fc.T @ (P @ (cd - Bd @ kff) + p)
-            P = Qd + K.T @ Rd @ K + Fc.T @ P @ Fc
-            P = 0.5 * (P + P.T)
-            K_all[i, k], k_all[i, k] = K, kff
-    return K_all, k_all
 
 
 class LQR(ModelBasedController):
