@@ -176,8 +176,10 @@ def test_3d_and_4d_cards_are_certified(path: Path, x0: list[float]) -> None:
     assert opt.status == "optimal", opt.log
     assert opt.J_lower <= opt.J_upper <= opt.J_lower * (1 + 1e-6)
     assert len(set(opt.sequence.tolist())) > 1  # the optimum switches
-    plain = solve_discrete(system, time_limit=60.0, tighten=False, node_limit=0)
-    tight = solve_discrete(system, time_limit=60.0, plain_share=0.0, node_limit=0)
+    plain = solve_discrete(system, time_limit=60.0, tighten=False, node_limit=0, relaxation="hull")
+    tight = solve_discrete(
+        system, time_limit=60.0, plain_share=0.0, node_limit=0, relaxation="hull"
+    )
     assert plain.J_lower < tight.J_lower <= opt.J_upper * (1 + 1e-9)
 
 
@@ -199,3 +201,80 @@ def test_transition_relaxation_bounds_the_optimum_above_the_hull(path: Path, x0)
     lb[0, q0], ub[0], ub[0, q0] = 1.0, 0.0, 1.0
     hull = HullRelaxation(system).solve(lb, ub)
     assert hull.lower - 1e-7 <= tr.lower <= best * (1 + 1e-9)
+
+
+def _node_cases(system, rng: np.random.Generator, count: int) -> list:
+    """Random node fixings (step 0 fixed by x0; some steps forced, some modes excluded)."""
+    N, M = system.horizon, len(system.regions)
+    q0 = int(system.region_of(np.asarray([system.x0]))[0])
+    cases = []
+    for _ in range(count):
+        lb, ub = np.zeros((N, M)), np.ones((N, M))
+        lb[0, q0], ub[0], ub[0, q0] = 1.0, 0.0, 1.0
+        for k in rng.choice(np.arange(1, N), size=2, replace=False):
+            if rng.random() < 0.5:
+                i = int(rng.integers(M))
+                ub[k], lb[k, i], ub[k, i] = 0.0, 1.0, 1.0
+            else:
+                ub[k, int(rng.integers(M))] = 0.0
+        cases.append((lb, ub))
+    return cases
+
+
+@pytest.mark.parametrize(
+    ("path", "x0"), [(MR3, [-3.3, -1.0, 0.4]), (QUAD4, [-0.3, 1.5, 1.0, -0.3])]
+)
+def test_transition_node_bounds_are_valid(path: Path, x0) -> None:
+    """At random nodes (forced and excluded step-mode pairs), the transition relaxation's
+    certified bound is at or above the hull's and never above the least cost of the
+    enumerated sequences the node allows; infeasible only where none is allowed."""
+    from switched_marl.optimal.hull import HullRelaxation
+    from switched_marl.optimal.transition import TransitionRelaxation
+
+    system = _short(path, 0.6, dt=0.1, x0=x0)
+    every = _brute_force(system)
+    q0 = int(system.region_of(np.asarray([system.x0]))[0])
+    hull, tr = HullRelaxation(system), TransitionRelaxation(system)
+    checked = 0
+    for lb, ub in _node_cases(system, np.random.default_rng(3), 12):
+        allowed = [
+            r.J
+            for tail, r in every.items()
+            if all(
+                ub[k, q] > 0 and lb[k].sum() in (0.0, lb[k, q]) for k, q in enumerate((q0, *tail))
+            )
+        ]
+        res = tr.solve(lb, ub)
+        if not allowed:
+            assert not res.ok or res.lower >= 0.0
+            continue
+        assert res.ok, res.status
+        assert res.lower <= min(allowed) * (1 + 1e-9) + 1e-9
+        h = hull.solve(lb, ub)
+        assert h.ok and h.lower - 1e-7 * (1 + abs(h.lower)) <= res.lower
+        checked += 1
+    assert checked >= 6
+
+
+def test_transition_tree_agrees_with_miqp_and_brute_force_in_3d() -> None:
+    """3-D, 6 steps: the branch and bound on the transition relaxation alone (with the
+    template sets), SCIP's MIQP and the enumeration agree to 1e-6."""
+    system = _short(MR3, 0.6, dt=0.1, x0=[-3.3, -1.0, 0.4])
+    best = min(r.J for r in _brute_force(system).values())
+    opt = solve_discrete(system, time_limit=60.0, plain_share=0.0, relaxation="transition")
+    assert opt.status == "optimal", opt.log
+    assert any("transition tree" in line for line in opt.log)
+    assert abs(opt.J_upper - best) <= 1e-6 * best
+    assert opt.J_lower <= best * (1 + 1e-9)
+    mi = solve_miqp(system, time_limit=30.0)
+    assert mi.status == "optimal"
+    assert abs(mi.J_upper - opt.J_upper) <= 1e-6 * best
+
+
+def test_transition_tree_agrees_with_miqp_in_3d_20_steps() -> None:
+    """3-D, 20 steps of dt = 0.01: the transition tree and SCIP's MIQP agree to 1e-6."""
+    system = _short(MR3, 0.2)
+    opt = solve_discrete(system, time_limit=60.0, relaxation="transition")
+    mi = solve_miqp(system, time_limit=60.0)
+    assert opt.status == "optimal" and mi.status == "optimal", opt.log
+    assert abs(mi.J_upper - opt.J_upper) <= 1e-6 * opt.J_upper

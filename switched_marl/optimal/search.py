@@ -244,6 +244,7 @@ def solve_discrete(
     seeds: list[tuple[np.ndarray, str]] | None = None,
     plain_share: float = 0.25,
     relaxation: str = "auto",
+    hull_share: float = 0.5,
 ) -> DiscreteOptimum:
     """Branch and bound for the global discrete-time optimum of ``system`` (closed cells).
 
@@ -258,7 +259,9 @@ def solve_discrete(
     ``relaxation`` picks the node relaxation: ``"hull"`` (per-step convex hull),
     ``"transition"`` (mode pairs, :class:`~switched_marl.optimal.transition.
     TransitionRelaxation`, with the same reachable sets) or ``"auto"``: on states of 2-D
-    and up, the transition relaxation when its root bound is the higher.
+    and up, a hull tree (cheap nodes) for ``hull_share`` of the time left after the
+    tightening and, if it does not certify, a transition tree (tighter, dearer nodes) for
+    the rest; both bounds hold, the larger is kept. 1-D cards run the hull tree only.
 
     In three or more dimensions the template tightening costs many linear programs and
     does not always pay: the tree first runs on the plain relaxation for ``plain_share`` of
@@ -267,7 +270,9 @@ def solve_discrete(
     """
     if relaxation not in RELAXATIONS:
         raise ValueError(f"relaxation {relaxation!r}: expected one of {', '.join(RELAXATIONS)}")
-    opts = _TreeOptions(rel_tol, node_limit, verbose, tighten, sweeps, sweep_share, relaxation)
+    opts = _TreeOptions(
+        rel_tol, node_limit, verbose, tighten, sweeps, sweep_share, relaxation, hull_share
+    )
     if not (tighten and system.state_dim >= 3 and plain_share > 0.0):
         return _solve_tree(system, time_limit, opts, seeds)
     plain = dataclasses.replace(opts, tighten=False, sweeps=0, sweep_share=0.0)
@@ -307,6 +312,7 @@ class _TreeOptions:
     sweeps: int
     sweep_share: float
     relaxation: str = "auto"
+    hull_share: float = 0.5
 
 
 def _initial_bounds(s: SwitchedSystem, hull: HullRelaxation, seq0: int) -> tuple:
@@ -399,8 +405,8 @@ def _transition_root(
     inc: Incumbents,
     log: list[str],
 ) -> tuple[TransitionRelaxation, QPResult] | None:
-    """The transition relaxation and its root, when ``opts.relaxation`` asks for it and
-    (``"auto"``) its bound beats the hull root's ``root``; else None."""
+    """The transition relaxation (with the same reachable sets) and its root, when
+    ``opts.relaxation`` asks for it and its root solves; else None."""
     if opts.relaxation == "hull" or (opts.relaxation == "auto" and s.state_dim < 2):
         return None
     t0 = time.perf_counter()
@@ -416,8 +422,6 @@ def _transition_root(
         inc.from_controls(t_root.u, rounds=2, source="transition root")
     if t_root.lam is not None:
         inc.evaluate(t_root.lam.argmax(axis=1), "transition root")
-    if opts.relaxation == "auto" and t_root.lower <= root.lower:
-        return None
     return tr, t_root
 
 
@@ -501,6 +505,18 @@ def _branch(
             print(f"{name}: {tree.nodes} nodes, bound {bound:.8g}, incumbent {inc.J:.8g}")
 
 
+def _closed(bound: float, inc: Incumbents, opts: _TreeOptions) -> bool:
+    """Whether ``bound`` certifies the incumbent to ``opts.rel_tol``."""
+    return bound >= inc.J - opts.rel_tol * max(1.0, abs(inc.J))
+
+
+def _tree_lower(tree: _Tree, inc: Incumbents) -> float:
+    """The certified bound of a (finished or stopped) tree: its open, pruned and failed
+    nodes' least bound, or the incumbent."""
+    open_min = tree.heap[0][0] if tree.heap else np.inf
+    return float(min(inc.J, tree.pruned_min, open_min, tree.failed_min))
+
+
 def _solve_tree(
     system: SwitchedSystem,
     time_limit: float,
@@ -533,44 +549,61 @@ def _solve_tree(
             relax, root, ub, tightening = t_hull, t_root, t_ub, t_info
         else:
             reach = None
-    picked = _transition_root(s, reach, lb, ub, root, opts, inc, log)
-    if picked is not None:
-        relax, root = picked
-        log.append("the tree runs on the transition relaxation")
-    tree = _Tree(heap=[(root.lower, 0, lb, ub, root)])
-    _branch(tree, relax, inc, opts, deadline, s.id)
+    trees: list[_Tree] = []
+    if opts.relaxation != "transition" or s.state_dim < 2:
+        tree = _Tree(heap=[(root.lower, 0, lb, ub, root)])
+        last = opts.relaxation == "hull" or s.state_dim < 2
+        now = time.perf_counter()
+        end = deadline if last else now + opts.hull_share * max(0.0, deadline - now)
+        _branch(tree, relax, inc, opts, end, s.id)
+        trees.append(tree)
+        log.append(f"hull tree: {tree.nodes} nodes, bound {_tree_lower(tree, inc):.10g}")
+    if not trees or not _closed(_tree_lower(trees[0], inc), inc, opts):
+        picked = _transition_root(s, reach, lb, ub, root, opts, inc, log)
+        if picked is not None:
+            tree = _Tree(heap=[(picked[1].lower, 0, lb, ub, picked[1])])
+            _branch(tree, picked[0], inc, opts, deadline, s.id)
+            trees.append(tree)
+            log.append(f"transition tree: {tree.nodes} nodes, bound {_tree_lower(tree, inc):.10g}")
+    if not trees:  # the transition relaxation failed at its root: the hull tree after all
+        tree = _Tree(heap=[(root.lower, 0, lb, ub, root)])
+        _branch(tree, relax, inc, opts, deadline, s.id)
+        trees.append(tree)
     # the final polish gets a share of the budget (past the deadline: time_limit is honoured
     # up to this and the solves in flight)
     improve(inc, max(1.0, 0.05 * time_limit))
-    return _finish(s, inc, tree, opts, log, t0, tightening)
+    return _finish(s, inc, trees, opts, log, t0, tightening)
 
 
 def _finish(
     s: SwitchedSystem,
     inc: Incumbents,
-    tree: _Tree,
+    trees: list[_Tree],
     opts: _TreeOptions,
     log: list[str],
     t0: float,
     tightening: tuple | None,
 ) -> DiscreteOptimum:
     """The certified bounds of a finished tree (box and box exit) and its result."""
-    open_min = tree.heap[0][0] if tree.heap else np.inf
-    global_lower = min(inc.J, tree.pruned_min, open_min, tree.failed_min)
+    # every tree's bound holds for the same trajectories: the larger is kept
+    global_lower = max(_tree_lower(tree, inc) for tree in trees)
+    nodes = sum(tree.nodes for tree in trees)
+    uncertified = sum(tree.uncertified for tree in trees)
+    failed_min = min(tree.failed_min for tree in trees)
     if inc.best is None or inc.seq is None:
         raise RuntimeError(f"{s.id}: no feasible mode sequence found")
     # the box bound and the exit bound together bound the unrestricted problem
     box_lower = float(min(global_lower, inc.J))
     exit_cost = box_exit_cost(s)
     global_lower = min(box_lower, exit_cost)
-    closed = global_lower >= inc.J - opts.rel_tol * max(1.0, abs(inc.J))
-    if tree.uncertified:
+    closed = _closed(global_lower, inc, opts)
+    if uncertified:
         log.append(
-            f"{tree.uncertified} node relaxations failed numerically (their subtrees keep "
-            f"the parent bound, min {tree.failed_min:.10g})"
+            f"{uncertified} node relaxations failed numerically (their subtrees keep "
+            f"the parent bound, min {failed_min:.10g})"
         )
     log.append(
-        f"{tree.nodes} nodes, lower {global_lower:.10g} (in box {box_lower:.10g}, "
+        f"{nodes} nodes, lower {global_lower:.10g} (in box {box_lower:.10g}, "
         f"box exit {exit_cost:.6g}), upper {inc.J:.10g}"
     )
     return DiscreteOptimum(
@@ -581,7 +614,7 @@ def _finish(
         sequence=inc.seq,
         u=inc.best.u,
         x=inc.best.x,
-        nodes=tree.nodes,
+        nodes=nodes,
         seconds=time.perf_counter() - t0,
         rel_tol=opts.rel_tol,
         log=log,
