@@ -63,7 +63,7 @@ class HullRelaxation:
         s = self.system = system
         self.modes = modes_of(system)
         M = self.n_modes = len(self.modes)
-        n, m, N, dt = s.state_dim, s.control_dim, s.horizon, s.dt
+        n, m, N = s.state_dim, s.control_dim, s.horizon
         self.boxes = reachable_boxes(system)
         self.active = np.ones((N, M), dtype=bool)
         if reach is not None:
@@ -75,146 +75,174 @@ class HullRelaxation:
             for i, md in enumerate(self.modes):
                 if np.any(np.minimum(md.G * lo, md.G * hi).sum(axis=1) > md.h + 1e-12):
                     self.active[k, i] = False
-        w = n + m + 2  # x^i, u^i, lambda, t
+        self._w = w = n + m + 2  # x^i, u^i, lambda, t
         pairs = [(k, i) for k in range(N) for i in range(M) if self.active[k, i]]
         self._pair = np.full((N, M), -1, dtype=np.int64)
         for p, (k, i) in enumerate(pairs):
             self._pair[k, i] = p
-        nl = len(pairs) * w
+        self._nl = nl = len(pairs) * w
         self.nv = nl + N * n
         self.x0 = np.asarray(s.x0, float)
         #: steps without any active mode: the relaxation is infeasible
         self.empty = not bool(self.active.any(axis=1).all())
-
-        def xm(k: int, i: int) -> int:
-            return int(self._pair[k, i]) * w
-
-        def lam(k: int, i: int) -> int:
-            return int(self._pair[k, i]) * w + n + m
-
-        def xk(k: int) -> int:  # k = 1..N
-            return nl + (k - 1) * n
-
-        self._lam_cols = np.array([lam(k, i) for k, i in pairs], dtype=np.int64)
+        self._lam_cols = np.array([self._lam(k, i) for k, i in pairs], dtype=np.int64)
         self._pairs = np.array(pairs, dtype=np.int64).reshape(-1, 2)
-        self._xk = np.array([xk(k) for k in range(1, N + 1)])
-        self._u_cols = np.array([xm(k, i) + n for k, i in pairs], dtype=np.int64)
-        self._t_cols = np.array([xm(k, i) + n + m + 1 for k, i in pairs], dtype=np.int64)
-        factors = []
+        self._xk = np.array([self._xcol(k) for k in range(1, N + 1)])
+        self._u_cols = np.array([self._xm(k, i) + n for k, i in pairs], dtype=np.int64)
+        self._t_cols = np.array([self._xm(k, i) + n + m + 1 for k, i in pairs], dtype=np.int64)
+        self._factors = []
         for md in self.modes:
             reg = s.regions[md.region]
             W = np.zeros((n + m, n + m))
             W[:n, :n], W[n:, n:] = reg.Q, reg.R
             ev, V = np.linalg.eigh(0.5 * (W + W.T))
-            factors.append(np.sqrt(np.clip(ev, 0.0, None))[:, None] * V.T)  # L'L = W
-        q = np.zeros(self.nv)
+            self._factors.append(np.sqrt(np.clip(ev, 0.0, None))[:, None] * V.T)  # L'L = W
+        self._assemble(reach, directions, reach_pad)
+
+    # column layout: per active pair (x^i, u^i, lambda, t), then x_1..x_N
+    def _xm(self, k: int, i: int) -> int:
+        return int(self._pair[k, i]) * self._w
+
+    def _lam(self, k: int, i: int) -> int:
+        return int(self._pair[k, i]) * self._w + self.system.state_dim + self.system.control_dim
+
+    def _xcol(self, k: int) -> int:  # k = 1..N
+        return self._nl + (k - 1) * self.system.state_dim
+
+    def _assemble(
+        self, reach: ReachPolygons | ReachTemplates | None, directions: int, reach_pad: float
+    ) -> None:
+        """Every row of the relaxation, the cost and the implied variable box."""
+        s = self.system
+        n, N = s.state_dim, s.horizon
+        self.q = np.zeros(self.nv)
         # implied bounds of every variable over the feasible set, for the safe dual bound
         # of an inexact solve (:meth:`_safe_lower`); lambda's come from the node's bounds
-        col_lo, col_hi = np.zeros(self.nv), np.zeros(self.nv)
+        self._col_lo, self._col_hi = np.zeros(self.nv), np.zeros(self.nv)
         for k in range(1, N):
-            col_lo[xk(k) : xk(k) + n], col_hi[xk(k) : xk(k) + n] = self.boxes[k]
-        xN_lo, xN_hi = np.full(n, np.inf), np.full(n, -np.inf)
-        eq, ineq, soc = _Triplets(), _Triplets(), _Triplets()
-        b_eq: list[float] = []
-        h_in: list[float] = []
+            self._col_lo[self._xcol(k) : self._xcol(k) + n] = self.boxes[k][0]
+            self._col_hi[self._xcol(k) : self._xcol(k) + n] = self.boxes[k][1]
+        self._xN = [np.full(n, np.inf), np.full(n, -np.inf)]
+        self._eq, self._ineq, self._soc = _Triplets(), _Triplets(), _Triplets()
+        self._b_list: list[float] = []
+        self._h_list: list[float] = []
         for k in range(N):
-            lo, hi = self.boxes[k]
-            act = [i for i in range(M) if self.active[k, i]]
-            for d in range(n):
-                r = eq.new_row()
-                for i in act:
-                    eq.add(r, xm(k, i) + d, 1.0)
-                if k == 0:
-                    b_eq.append(self.x0[d])
-                else:
-                    eq.add(r, xk(k) + d, -1.0)
-                    b_eq.append(0.0)
+            self._step_rows(k)
+            for i in range(self.n_modes):
+                if self.active[k, i]:
+                    self._copy_rows(k, i, reach, directions, reach_pad)
+        xN = self._xcol(N)
+        self._col_lo[xN : xN + n], self._col_hi[xN : xN + n] = self._xN
+        self._bound_rows()
+        self._matrices()
+
+    def _step_rows(self, k: int) -> None:
+        """Step k's sums: ``x_k = sum_i x^i_k``, ``sum_i lambda = 1`` and the dynamics."""
+        s, eq, b_eq = self.system, self._eq, self._b_list
+        n, m, dt = s.state_dim, s.control_dim, s.dt
+        act = [i for i in range(self.n_modes) if self.active[k, i]]
+        for d in range(n):
             r = eq.new_row()
             for i in act:
-                eq.add(r, lam(k, i), 1.0)
-            b_eq.append(1.0)
-            for d in range(n):
-                r = eq.new_row()
-                eq.add(r, xk(k + 1) + d, 1.0)
-                for i in act:
-                    reg = s.regions[self.modes[i].region]
-                    a_row = np.eye(n)[d] + dt * reg.A[d]
-                    for e in range(n):
-                        eq.add(r, xm(k, i) + e, -a_row[e])
-                    for e in range(m):
-                        eq.add(r, xm(k, i) + n + e, -dt * reg.B[d, e])
-                    eq.add(r, lam(k, i), -dt * reg.c[d])
+                eq.add(r, self._xm(k, i) + d, 1.0)
+            if k == 0:
+                b_eq.append(self.x0[d])
+            else:
+                eq.add(r, self._xcol(k) + d, -1.0)
                 b_eq.append(0.0)
+        r = eq.new_row()
+        for i in act:
+            eq.add(r, self._lam(k, i), 1.0)
+        b_eq.append(1.0)
+        for d in range(n):
+            r = eq.new_row()
+            eq.add(r, self._xcol(k + 1) + d, 1.0)
             for i in act:
-                md = self.modes[i]
-                base = xm(k, i)
-                for gr, hr in zip(md.G, md.h, strict=True):
-                    r = ineq.new_row()
-                    for e in range(n):
-                        ineq.add(r, base + e, gr[e])
-                    ineq.add(r, lam(k, i), -hr)
-                    h_in.append(0.0)
-                mlo, mhi = lo, hi
-                if reach is not None:
-                    plo, phi, scale = reach.mode_bounds(k, i)
-                    pad = reach_pad * (1.0 + scale)
-                    mlo = np.maximum(lo, plo - pad)
-                    mhi = np.minimum(hi, phi + pad)
-                    dirs, svals = reach.support_rows(k, i, directions)
-                    for dvec, sval in zip(dirs, svals + pad, strict=True):
-                        r = ineq.new_row()
-                        for e in range(n):
-                            ineq.add(r, base + e, dvec[e])
-                        ineq.add(r, lam(k, i), -sval)
-                        h_in.append(0.0)
-                box_lo = np.concatenate([mlo, s.u_low])
-                box_hi = np.concatenate([mhi, s.u_high])
-                # x^i, u^i in lambda * box, lambda in [0, 1]; the epigraph t can be lowered
-                # to ||L z||^2 / (2 lambda) <= max over the box of ||L z||^2 / 2 (its
-                # objective and cap coefficients are >= 0), which bounds it at the optimum
-                col_lo[base : base + n + m] = np.minimum(box_lo, 0.0)
-                col_hi[base : base + n + m] = np.maximum(box_hi, 0.0)
-                amp = np.maximum(-box_lo, box_hi)  # ||L z|| <= sum_j ||L e_j|| |z_j|
-                col_hi[base + n + m + 1] = (
-                    0.5 * float(np.linalg.norm(factors[i], axis=0) @ amp) ** 2
-                )
-                if k == N - 1 and np.all(mlo <= mhi):  # x_N: convex combination of images
-                    reg = s.regions[md.region]
-                    F, Bd = np.eye(n) + dt * reg.A, dt * reg.B
-                    mid = F @ (0.5 * (mlo + mhi)) + Bd @ (0.5 * (s.u_low + s.u_high))
-                    rad = np.abs(F) @ (0.5 * (mhi - mlo)) + np.abs(Bd) @ (
-                        0.5 * (s.u_high - s.u_low)
-                    )
-                    xN_lo = np.minimum(xN_lo, mid + dt * reg.c - rad)
-                    xN_hi = np.maximum(xN_hi, mid + dt * reg.c + rad)
-                for e in range(n + m):
-                    r = ineq.new_row()
-                    ineq.add(r, base + e, 1.0)
-                    ineq.add(r, lam(k, i), -box_hi[e])
-                    h_in.append(0.0)
-                    r = ineq.new_row()
-                    ineq.add(r, base + e, -1.0)
-                    ineq.add(r, lam(k, i), box_lo[e])
-                    h_in.append(0.0)
-                # perspective cost: ||L z||^2 <= 2 t lambda  <=>
-                # ((t + lam)/sqrt2, (t - lam)/sqrt2, L z) in SOC
-                tcol, lcol = base + n + m + 1, lam(k, i)
-                q[tcol] = dt
-                c2 = 1.0 / np.sqrt(2.0)
-                r = soc.new_row()
-                soc.add(r, tcol, -c2)
-                soc.add(r, lcol, -c2)
-                r = soc.new_row()
-                soc.add(r, tcol, -c2)
-                soc.add(r, lcol, c2)
-                L = factors[i]
-                for a_ in range(n + m):
-                    r = soc.new_row()
-                    for e in range(n + m):
-                        soc.add(r, base + e, -L[a_, e])
-        n_pairs = len(pairs)
-        col_lo[xk(N) : xk(N) + n], col_hi[xk(N) : xk(N) + n] = xN_lo, xN_hi
-        self._col_lo, self._col_hi = col_lo, col_hi
+                reg = s.regions[self.modes[i].region]
+                a_row = np.eye(n)[d] + dt * reg.A[d]
+                for e in range(n):
+                    eq.add(r, self._xm(k, i) + e, -a_row[e])
+                for e in range(m):
+                    eq.add(r, self._xm(k, i) + n + e, -dt * reg.B[d, e])
+                eq.add(r, self._lam(k, i), -dt * reg.c[d])
+            b_eq.append(0.0)
+
+    def _leq(self, terms: list[tuple[int, float]]) -> None:
+        """One row ``sum coef * var <= 0``."""
+        r = self._ineq.new_row()
+        for col, val in terms:
+            self._ineq.add(r, col, val)
+        self._h_list.append(0.0)
+
+    def _copy_rows(
+        self,
+        k: int,
+        i: int,
+        reach: ReachPolygons | ReachTemplates | None,
+        directions: int,
+        reach_pad: float,
+    ) -> None:
+        """Mode i's copy at step k: its cell, the reach support rows, its box, the
+        perspective cost; its implied variable box."""
+        s = self.system
+        n, m, N, dt = s.state_dim, s.control_dim, s.horizon, s.dt
+        md, base, lcol = self.modes[i], self._xm(k, i), self._lam(k, i)
+        for gr, hr in zip(md.G, md.h, strict=True):
+            self._leq([(base + e, gr[e]) for e in range(n)] + [(lcol, -hr)])
+        mlo, mhi = self.boxes[k]
+        if reach is not None:
+            plo, phi, scale = reach.mode_bounds(k, i)
+            pad = reach_pad * (1.0 + scale)
+            mlo = np.maximum(mlo, plo - pad)
+            mhi = np.minimum(mhi, phi + pad)
+            dirs, svals = reach.support_rows(k, i, directions)
+            for dvec, sval in zip(dirs, svals + pad, strict=True):
+                self._leq([(base + e, dvec[e]) for e in range(n)] + [(lcol, -sval)])
+        box_lo = np.concatenate([mlo, s.u_low])
+        box_hi = np.concatenate([mhi, s.u_high])
+        # x^i, u^i in lambda * box, lambda in [0, 1]; the epigraph t can be lowered
+        # to ||L z||^2 / (2 lambda) <= max over the box of ||L z||^2 / 2 (its
+        # objective and cap coefficients are >= 0), which bounds it at the optimum
+        self._col_lo[base : base + n + m] = np.minimum(box_lo, 0.0)
+        self._col_hi[base : base + n + m] = np.maximum(box_hi, 0.0)
+        amp = np.maximum(-box_lo, box_hi)  # ||L z|| <= sum_j ||L e_j|| |z_j|
+        self._col_hi[base + n + m + 1] = (
+            0.5 * float(np.linalg.norm(self._factors[i], axis=0) @ amp) ** 2
+        )
+        if k == N - 1 and np.all(mlo <= mhi):  # x_N: convex combination of images
+            reg = s.regions[md.region]
+            F, Bd = np.eye(n) + dt * reg.A, dt * reg.B
+            mid = F @ (0.5 * (mlo + mhi)) + Bd @ (0.5 * (s.u_low + s.u_high))
+            rad = np.abs(F) @ (0.5 * (mhi - mlo)) + np.abs(Bd) @ (0.5 * (s.u_high - s.u_low))
+            self._xN[0] = np.minimum(self._xN[0], mid + dt * reg.c - rad)
+            self._xN[1] = np.maximum(self._xN[1], mid + dt * reg.c + rad)
+        for e in range(n + m):
+            self._leq([(base + e, 1.0), (lcol, -box_hi[e])])
+            self._leq([(base + e, -1.0), (lcol, box_lo[e])])
+        # perspective cost: ||L z||^2 <= 2 t lambda  <=>
+        # ((t + lam)/sqrt2, (t - lam)/sqrt2, L z) in SOC
+        soc, tcol = self._soc, base + n + m + 1
+        self.q[tcol] = dt
+        c2 = 1.0 / np.sqrt(2.0)
+        r = soc.new_row()
+        soc.add(r, tcol, -c2)
+        soc.add(r, lcol, -c2)
+        r = soc.new_row()
+        soc.add(r, tcol, -c2)
+        soc.add(r, lcol, c2)
+        L = self._factors[i]
+        for a_ in range(n + m):
+            r = soc.new_row()
+            for e in range(n + m):
+                soc.add(r, base + e, -L[a_, e])
+
+    def _bound_rows(self) -> None:
+        """lambda <= ub and -lambda <= -lb per pair (right-hand sides per node), then the
+        cost cap row (last inequality; used only by capped solves): dt * sum t <= cap, the
+        stage costs only (a terminal cost is >= 0 and left out, so the row is implied by
+        J <= cap)."""
+        ineq, h_in = self._ineq, self._h_list
+        n_pairs = len(self._pairs)
         self._ub_row0 = ineq.rows
         for p in range(n_pairs):
             ineq.add(ineq.new_row(), self._lam_cols[p], 1.0)
@@ -223,37 +251,41 @@ class HullRelaxation:
         for p in range(n_pairs):
             ineq.add(ineq.new_row(), self._lam_cols[p], -1.0)
             h_in.append(0.0)
-        # the cost cap row (last inequality; used only by capped solves):
-        # dt * sum t <= cap, the stage costs only (a terminal cost is >= 0 and left out,
-        # so the row is implied by J <= cap)
         self._cap_row = ineq.rows
         r = ineq.new_row()
         for col in self._t_cols:
-            ineq.add(r, int(col), dt)
+            ineq.add(r, int(col), self.system.dt)
         h_in.append(0.0)
+
+    def _matrices(self) -> None:
+        """The sparse data Clarabel is given (with and without the cap row)."""
+        s = self.system
+        n, N = s.state_dim, s.horizon
+        eq, ineq, soc = self._eq, self._ineq, self._soc
         P = sp.csc_matrix((self.nv, self.nv))
         if s.terminal_P is not None:
+            xN = self._xcol(N)
             Pt = sp.lil_matrix((self.nv, self.nv))
-            Pt[xk(N) : xk(N) + n, xk(N) : xk(N) + n] = np.asarray(s.terminal_P, float)
+            Pt[xN : xN + n, xN : xN + n] = np.asarray(s.terminal_P, float)
             P = sp.csc_matrix(Pt)
         self.P = sp.triu(P, format="csc")
-        self.q = q
         self.n_eq, self.n_in = eq.rows, ineq.rows
-        self.soc_dim = n + m + 2
-        self.n_soc = n_pairs
+        self.soc_dim = s.state_dim + s.control_dim + 2
+        self.n_soc = len(self._pairs)
         A_eq, A_in, A_soc = eq.matrix(self.nv), ineq.matrix(self.nv), soc.matrix(self.nv)
         keep = np.ones(ineq.rows, dtype=bool)
         keep[self._cap_row] = False
         self.A = sp.vstack([A_eq, A_in[keep], A_soc], format="csc")
         self.A_cap = sp.vstack([A_eq, A_in, A_soc], format="csc")
-        h_arr = np.asarray(h_in)
+        h_arr = np.asarray(self._h_list)
         self._h_in = h_arr
         self._soc_rows = soc.rows
-        self._b_eq = np.asarray(b_eq)
+        self._b_eq = np.asarray(self._b_list)
         self.b0 = np.concatenate([self._b_eq, h_arr[keep], np.zeros(soc.rows)])
         self._cones: dict[bool, list] = {}
         self._settings: Any = None
         self._solvers: dict[tuple[bool, bool], Any] = {}
+        del self._eq, self._ineq, self._soc, self._b_list, self._h_list
 
     def _rhs(self, lam_lb: np.ndarray, lam_ub: np.ndarray, cap: float | None) -> np.ndarray:
         h = self._h_in.copy()
@@ -305,15 +337,7 @@ class HullRelaxation:
                 clarabel.NonnegativeConeT(self.n_in - (0 if capped else 1)),
                 *[clarabel.SecondOrderConeT(self.soc_dim)] * self.n_soc,
             ]
-        if self._settings is None:
-            # Nodes first skip Clarabel's iterative refinement of the KKT solves (half
-            # the time; its termination tests on the residuals are unchanged); a solve
-            # that does not reach them is repeated with refinement. The fast attempt is
-            # dropped while it fails more often than it succeeds (after 3 tries).
-            self._settings = _settings()
-            self._fast = _settings()
-            self._fast.iterative_refinement_enable = False
-            self.fast_stats = [0, 0]  # successes, failures
+        self._ensure_settings()
         cones = self._cones[capped]
 
         def run(settings: Any, fast: bool) -> Any:
@@ -329,15 +353,7 @@ class HullRelaxation:
                 solver.update(b=b)
             return solver.solve()
 
-        status = ""
-        ok, bad = self.fast_stats
-        if ok + bad < 3 or ok >= bad:
-            res = run(self._fast, True)
-            status = str(res.status)
-            self.fast_stats[0 if status == "Solved" else 1] += 1
-        if status != "Solved":
-            res = run(self._settings, False)
-            status = str(res.status)
+        res, status = self._fast_then_refined(run)
         if status == "Solved":
             J = float(res.obj_val)
             lower = min(J, float(getattr(res, "obj_val_dual", J))) - _gap_slack(J)
@@ -353,7 +369,36 @@ class HullRelaxation:
             J = float(res.obj_val)
             if not np.isfinite(J):
                 J = lower
-        z = np.asarray(res.x)
+        return self._result(np.asarray(res.x), J, lower, status)
+
+    def _ensure_settings(self) -> None:
+        """Nodes first skip Clarabel's iterative refinement of the KKT solves (half the
+        time; its termination tests on the residuals are unchanged); a solve that does not
+        reach them is repeated with refinement. The fast attempt is dropped while it fails
+        more often than it succeeds (after 3 tries)."""
+        if self._settings is None:
+            self._settings = _settings()
+            self._fast = _settings()
+            self._fast.iterative_refinement_enable = False
+            self.fast_stats = [0, 0]  # successes, failures
+
+    def _fast_then_refined(self, run: Any) -> tuple[Any, str]:
+        """``run(settings, fast)`` without refinement first (see :meth:`_ensure_settings`),
+        then with it if that did not end ``Solved``; returns (result, status)."""
+        status, res = "", None
+        ok, bad = self.fast_stats
+        if ok + bad < 3 or ok >= bad:
+            res = run(self._fast, True)
+            status = str(res.status)
+            self.fast_stats[0 if status == "Solved" else 1] += 1
+        if status != "Solved":
+            res = run(self._settings, False)
+            status = str(res.status)
+        return res, status
+
+    def _result(self, z: np.ndarray, J: float, lower: float, status: str) -> QPResult:
+        """The per-step weights, controls and states of a solution ``z``."""
+        s = self.system
         N, M, m = s.horizon, self.n_modes, s.control_dim
         lam = np.zeros((N, M))
         lam[self._pairs[:, 0], self._pairs[:, 1]] = z[self._lam_cols]

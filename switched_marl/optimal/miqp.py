@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -93,6 +94,179 @@ def _quad(W: np.ndarray, z: list) -> object:
     return expr
 
 
+def _active_pairs(
+    s: SwitchedSystem,
+    modes: list,
+    reach: ReachPolygons | ReachTemplates | None,
+    exclude: np.ndarray | None,
+) -> tuple[np.ndarray, int]:
+    """The step-mode pairs the model keeps (cell meets the reachable box, kept by
+    ``reach`` and not in ``exclude``) and step 0's mode (x0's)."""
+    N, M = s.horizon, len(modes)
+    boxes = reachable_boxes(s)
+    active = np.ones((N, M), dtype=bool)
+    if exclude is not None:
+        active &= ~np.asarray(exclude, dtype=bool)
+    for k in range(N):
+        lo, hi = boxes[k]
+        for i, md in enumerate(modes):
+            if np.any(np.minimum(md.G * lo, md.G * hi).sum(axis=1) > md.h + 1e-12) or (
+                reach is not None and not reach.active(k, i)
+            ):
+                active[k, i] = False
+    x0 = np.asarray(s.x0, float)
+    q0 = int(s.region_of(x0[None])[0])
+    cands = [j for j, md in enumerate(modes) if md.region == q0]
+    i0 = cands[int(np.argmin([float(np.max(modes[j].G @ x0 - modes[j].h)) for j in cands]))]
+    active[0] = False
+    active[0, i0] = True
+    return active, i0
+
+
+def _new_model(s: SwitchedSystem, time_limit: float, rel_tol: float, verbose: bool) -> Any:
+    """An empty SCIP model with the suite's parameters."""
+    from pyscipopt import Model
+
+    model = Model(f"{s.id}-miqp")
+    if not verbose:
+        model.hideOutput()
+    model.setParam("limits/time", max(1.0, float(time_limit)))
+    model.setParam("limits/gap", 0.5 * rel_tol)
+    model.setParam("limits/absgap", 0.0)
+    model.setParam("parallel/maxnthreads", 1)
+    for key, val in SCIP_PARAMS.items():
+        model.setParam(key, val)
+    return model
+
+
+def _mode_copy(
+    model: Any,
+    s: SwitchedSystem,
+    k: int,
+    md: Any,
+    d: Any,
+    box: tuple[np.ndarray, np.ndarray],
+    reach_rows: tuple[np.ndarray, np.ndarray] | None,
+) -> tuple[list, list, list]:
+    """Mode ``md``'s copy at step k with indicator ``d``: its state (x0 at step 0) and
+    control in ``d`` times their boxes, its cell (and reach rows), and its image."""
+    from pyscipopt import quicksum
+
+    n, m, dt = s.state_dim, s.control_dim, s.dt
+    reg = s.regions[md.region]
+    if k == 0:
+        xi = [float(v) for v in s.x0]
+    else:
+        mlo, mhi = box
+        xi = [model.addVar(lb=min(0.0, mlo[e]), ub=max(0.0, mhi[e])) for e in range(n)]
+        for e in range(n):
+            model.addCons(xi[e] <= float(mhi[e]) * d)
+            model.addCons(xi[e] >= float(mlo[e]) * d)
+        for gr, hr in zip(md.G, md.h, strict=True):
+            model.addCons(quicksum(float(gr[e]) * xi[e] for e in range(n)) <= float(hr) * d)
+        if reach_rows is not None:
+            for dv, sv in zip(*reach_rows, strict=True):
+                model.addCons(quicksum(float(dv[e]) * xi[e] for e in range(n)) <= sv * d)
+    ui = [
+        model.addVar(lb=min(0.0, float(s.u_low[e])), ub=max(0.0, float(s.u_high[e])))
+        for e in range(m)
+    ]
+    for e in range(m):
+        model.addCons(ui[e] <= float(s.u_high[e]) * d)
+        model.addCons(ui[e] >= float(s.u_low[e]) * d)
+    F = np.eye(n) + dt * np.asarray(reg.A, float)
+    Bd = dt * np.asarray(reg.B, float)
+    c = dt * np.asarray(reg.c, float)
+    image = [
+        quicksum(float(F[r, e]) * xi[e] for e in range(n) if F[r, e] != 0.0)
+        + quicksum(float(Bd[r, e]) * ui[e] for e in range(m) if Bd[r, e] != 0.0)
+        + float(c[r]) * d
+        for r in range(n)
+    ]
+    return xi, ui, image
+
+
+def _build_model(
+    model: Any,
+    s: SwitchedSystem,
+    modes: list,
+    active: np.ndarray,
+    reach: ReachPolygons | ReachTemplates | None,
+    directions: int,
+) -> tuple[dict, list, list]:
+    """The convex-hull MIQP (see the module docstring); returns (indicators by step and
+    mode, states x_1..x_N, controls)."""
+    from pyscipopt import quicksum
+
+    M, n, m, N, dt = len(modes), s.state_dim, s.control_dim, s.horizon, s.dt
+    boxes = reachable_boxes(s)
+    W, shared = _weights(s)
+    inf = model.infinity()
+    X = [[model.addVar(lb=None, ub=None) for _ in range(n)] for _ in range(N)]  # x_1..x_N
+    U = [[model.addVar(lb=None, ub=None) for _ in range(m)] for _ in range(N)]
+    cost_terms = []
+    delta: dict[tuple[int, int], object] = {}
+    for k in range(N):
+        lo, hi = boxes[k]
+        act = [i for i in range(M) if active[k, i]]
+        xs, us, nxt = [], [], [[] for _ in range(n)]
+        for i in act:
+            d = delta[k, i] = model.addVar(vtype="B") if k > 0 else 1.0
+            mlo, mhi, rows = lo, hi, None
+            if reach is not None and k > 0:
+                plo, phi, scale = reach.mode_bounds(k, i)
+                pad = 1e-6 * (1.0 + scale)
+                mlo, mhi = np.maximum(lo, plo - pad), np.minimum(hi, phi + pad)
+                dirs, svals = reach.support_rows(k, i, directions)
+                rows = (dirs, svals + 1e-6)
+            xi, ui, image = _mode_copy(model, s, k, modes[i], d, (mlo, mhi), rows)
+            for r in range(n):
+                nxt[r].append(image[r])
+            xs.append(xi)
+            us.append(ui)
+            if not shared:
+                t = model.addVar(lb=0.0, ub=inf)
+                model.addCons(t >= 0.5 * _quad(W[i], xi + ui))
+                cost_terms.append(t)
+        if k > 0:
+            model.addCons(quicksum(delta[k, i] for i in act) == 1)
+            for e in range(n):
+                model.addCons(X[k - 1][e] == quicksum(xi[e] for xi in xs))
+        for e in range(m):
+            model.addCons(U[k][e] == quicksum(ui[e] for ui in us))
+        for r in range(n):
+            model.addCons(X[k][r] == quicksum(nxt[r]))
+        if shared:
+            t = model.addVar(lb=0.0, ub=inf)
+            z = ([float(v) for v in s.x0] if k == 0 else X[k - 1]) + U[k]
+            model.addCons(t >= 0.5 * _quad(W[0], z))
+            cost_terms.append(t)
+    obj = dt * quicksum(cost_terms)
+    if s.terminal_P is not None:
+        t = model.addVar(lb=None, ub=inf)
+        model.addCons(t >= 0.5 * _quad(np.asarray(s.terminal_P, float), X[N - 1]))
+        obj = obj + t
+    tvar = model.addVar(lb=None, ub=inf)
+    model.addCons(tvar >= obj)
+    model.setObjective(tvar, "minimize")
+    return delta, X, U
+
+
+def _add_start(model: Any, delta: dict, X: list, U: list, seq: np.ndarray, best: Any) -> None:
+    """Hand SCIP the QP solution ``best`` of mode sequence ``seq`` as a (partial) start."""
+    N, n, m = len(X), len(X[0]), len(U[0])
+    sol = model.createSol()
+    for (k, i), d in delta.items():
+        if k > 0:
+            model.setSolVal(sol, d, float(seq[k] == i))
+    for k in range(N):
+        for e in range(n):
+            model.setSolVal(sol, X[k][e], float(best.x[k + 1, e]))
+        for e in range(m):
+            model.setSolVal(sol, U[k][e], float(best.u[k, e]))
+    model.addSol(sol, free=True)  # partial: SCIP completes the copies or drops it
+
+
 def solve_miqp(
     system: SwitchedSystem,
     time_limit: float = 60.0,
@@ -112,29 +286,11 @@ def solve_miqp(
     first solution. The lower bound is certified up to SCIP's tolerances (1e-8).
     """
     _require_scip()
-    from pyscipopt import Model, quicksum
-
     t0 = time.perf_counter()
     s = system
     modes = modes_of(s)
-    M, n, m, N, dt = len(modes), s.state_dim, s.control_dim, s.horizon, s.dt
-    boxes = reachable_boxes(s)
-    active = np.ones((N, M), dtype=bool)
-    if exclude is not None:
-        active &= ~np.asarray(exclude, dtype=bool)
-    for k in range(N):
-        lo, hi = boxes[k]
-        for i, md in enumerate(modes):
-            if np.any(np.minimum(md.G * lo, md.G * hi).sum(axis=1) > md.h + 1e-12) or (
-                reach is not None and not reach.active(k, i)
-            ):
-                active[k, i] = False
-    x0 = np.asarray(s.x0, float)
-    q0 = int(s.region_of(x0[None])[0])
-    cands = [j for j, md in enumerate(modes) if md.region == q0]
-    i0 = cands[int(np.argmin([float(np.max(modes[j].G @ x0 - modes[j].h)) for j in cands]))]
-    active[0] = False
-    active[0, i0] = True
+    N = s.horizon
+    active, i0 = _active_pairs(s, modes, reach, exclude)
     exit_cost = box_exit_cost(s)
     if not active.any(axis=1).all():
         return MIQPResult(
@@ -142,90 +298,8 @@ def solve_miqp(
             time.perf_counter() - t0, "infeasible (no active mode at some step)", np.inf,
             exit_cost,
         )  # fmt: skip
-    W, shared = _weights(s)
-    model = Model(f"{s.id}-miqp")
-    if not verbose:
-        model.hideOutput()
-    model.setParam("limits/time", max(1.0, float(time_limit)))
-    model.setParam("limits/gap", 0.5 * rel_tol)
-    model.setParam("limits/absgap", 0.0)
-    model.setParam("parallel/maxnthreads", 1)
-    for key, val in SCIP_PARAMS.items():
-        model.setParam(key, val)
-    inf = model.infinity()
-    X = [[model.addVar(lb=None, ub=None) for _ in range(n)] for _ in range(N)]  # x_1..x_N
-    U = [[model.addVar(lb=None, ub=None) for _ in range(m)] for _ in range(N)]
-    cost_terms = []
-    delta: dict[tuple[int, int], object] = {}
-    for k in range(N):
-        lo, hi = boxes[k]
-        act = [i for i in range(M) if active[k, i]]
-        xs, us, nxt = [], [], [[] for _ in range(n)]
-        for i in act:
-            md, reg = modes[i], s.regions[modes[i].region]
-            d = delta[k, i] = model.addVar(vtype="B") if k > 0 else 1.0
-            if k == 0:
-                xi = [float(v) for v in x0]
-            else:
-                mlo, mhi = lo, hi
-                if reach is not None:
-                    plo, phi, scale = reach.mode_bounds(k, i)
-                    pad = 1e-6 * (1.0 + scale)
-                    mlo = np.maximum(lo, plo - pad)
-                    mhi = np.minimum(hi, phi + pad)
-                xi = [model.addVar(lb=min(0.0, mlo[e]), ub=max(0.0, mhi[e])) for e in range(n)]
-                for e in range(n):
-                    model.addCons(xi[e] <= float(mhi[e]) * d)
-                    model.addCons(xi[e] >= float(mlo[e]) * d)
-                for gr, hr in zip(md.G, md.h, strict=True):
-                    model.addCons(quicksum(float(gr[e]) * xi[e] for e in range(n)) <= float(hr) * d)
-                if reach is not None:
-                    dirs, svals = reach.support_rows(k, i, directions)
-                    for dv, sv in zip(dirs, svals + 1e-6, strict=True):
-                        model.addCons(quicksum(float(dv[e]) * xi[e] for e in range(n)) <= sv * d)
-            ui = [
-                model.addVar(lb=min(0.0, float(s.u_low[e])), ub=max(0.0, float(s.u_high[e])))
-                for e in range(m)
-            ]
-            for e in range(m):
-                model.addCons(ui[e] <= float(s.u_high[e]) * d)
-                model.addCons(ui[e] >= float(s.u_low[e]) * d)
-            F = np.eye(n) + dt * np.asarray(reg.A, float)
-            Bd = dt * np.asarray(reg.B, float)
-            c = dt * np.asarray(reg.c, float)
-            for r in range(n):
-                nxt[r].append(
-                    quicksum(float(F[r, e]) * xi[e] for e in range(n) if F[r, e] != 0.0)
-                    + quicksum(float(Bd[r, e]) * ui[e] for e in range(m) if Bd[r, e] != 0.0)
-                    + float(c[r]) * d
-                )
-            xs.append(xi)
-            us.append(ui)
-            if not shared:
-                t = model.addVar(lb=0.0, ub=inf)
-                model.addCons(t >= 0.5 * _quad(W[i], xi + ui))
-                cost_terms.append(t)
-        if k > 0:
-            model.addCons(quicksum(delta[k, i] for i in act) == 1)
-            for e in range(n):
-                model.addCons(X[k - 1][e] == quicksum(xi[e] for xi in xs))
-        for e in range(m):
-            model.addCons(U[k][e] == quicksum(ui[e] for ui in us))
-        for r in range(n):
-            model.addCons(X[k][r] == quicksum(nxt[r]))
-        if shared:
-            t = model.addVar(lb=0.0, ub=inf)
-            z = ([float(v) for v in x0] if k == 0 else X[k - 1]) + U[k]
-            model.addCons(t >= 0.5 * _quad(W[0], z))
-            cost_terms.append(t)
-    obj = dt * quicksum(cost_terms)
-    if s.terminal_P is not None:
-        t = model.addVar(lb=None, ub=inf)
-        model.addCons(t >= 0.5 * _quad(np.asarray(s.terminal_P, float), X[N - 1]))
-        obj = obj + t
-    tvar = model.addVar(lb=None, ub=inf)
-    model.addCons(tvar >= obj)
-    model.setObjective(tvar, "minimize")
+    model = _new_model(s, time_limit, rel_tol, verbose)
+    delta, X, U = _build_model(model, s, modes, active, reach, directions)
     qp = SequenceQP(s)
     best_seq, best = None, None
 
@@ -238,16 +312,7 @@ def solve_miqp(
     if start is not None:
         consider(np.asarray(start, dtype=np.int64))
     if best is not None and best_seq is not None:
-        sol = model.createSol()
-        for (k, i), d in delta.items():
-            if k > 0:
-                model.setSolVal(sol, d, float(best_seq[k] == i))
-        for k in range(N):
-            for e in range(n):
-                model.setSolVal(sol, X[k][e], float(best.x[k + 1, e]))
-            for e in range(m):
-                model.setSolVal(sol, U[k][e], float(best.u[k, e]))
-        model.addSol(sol, free=True)  # partial: SCIP completes the copies or drops it
+        _add_start(model, delta, X, U, best_seq, best)
     model.setParam("limits/time", max(1.0, float(time_limit) - (time.perf_counter() - t0)))
     model.optimize()
     scip_status = str(model.getStatus())

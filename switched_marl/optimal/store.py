@@ -48,7 +48,7 @@ METHOD = (
     "by optimisation-based cell-facet cuts (minimise g'x_k over the relaxation with the "
     "stage cost capped at that incumbent: g'x_k >= the certified minimum holds for every "
     "such trajectory; pairs whose cell lies beyond a cut are excluded; "
-    "switched_marl.optimal.search.tightened_relaxation), so "
+    "switched_marl.optimal.tighten.tightened_relaxation), so "
     "lower_bound_in_box = min(tree bound, best J) bounds every trajectory in the box; "
     "for states of 2-D and up a hull tree for half the time left after the tightening, then "
     "(if uncertified) a tree on the transition (mode-pair) relaxation with the same sets "
@@ -121,6 +121,75 @@ def replay_controls(env: str | Path | SwitchedSystem) -> float:
     return float(system.rollout(load_trajectory(system)["u"])["J"])
 
 
+def _miqp_stage(system: SwitchedSystem, opt: Any, time_limit: float, rel_tol: float) -> str:
+    """SCIP's MIQP after an uncertified branch and bound, from its incumbent and with its
+    tightening; updates ``opt`` in place (better sequence, larger bound, status; the last
+    log line then says who certified) and returns SCIP's version."""
+    from switched_marl.optimal.miqp import scip_version, solve_miqp
+
+    reach, exclude, J_max = opt.tightening or (None, None, np.inf)
+    mi = solve_miqp(
+        system,
+        time_limit=time_limit,
+        rel_tol=rel_tol,
+        start=opt.sequence,
+        reach=reach,
+        exclude=exclude,
+        J_max=J_max,
+    )
+    opt.log.append(
+        f"SCIP MIQP: {mi.scip_status}, lower {mi.J_lower:.10g}, upper {mi.J_upper:.10g}, "
+        f"{mi.nodes} nodes, {mi.seconds:.1f} s"
+    )
+    if mi.sequence is not None and mi.u is not None and mi.J_upper < opt.J_upper:
+        opt.J_upper, opt.sequence, opt.source = mi.J_upper, mi.sequence, "SCIP MIQP"
+        opt.u, opt.x = mi.u, mi.x
+    tol = rel_tol * max(1.0, abs(opt.J_upper))
+    bounds = (("branch and bound", opt.J_lower), ("SCIP MIQP", mi.J_lower))
+    by = [name for name, lb in bounds if lb >= opt.J_upper - tol]
+    opt.J_lower = max(opt.J_lower, mi.J_lower)
+    opt.J_lower_box = max(opt.J_lower_box, mi.J_lower)
+    if by:
+        opt.status = "optimal"
+        opt.log.append("certified by " + " and ".join(by))
+    return scip_version()
+
+
+def _continuous(system: SwitchedSystem) -> dict[str, Any]:
+    """The continuous-time one-switch optimum of a 1-D two-region card (else nothing)."""
+    if not (system.state_dim == 1 and system.n_regions == 2):
+        return {}
+    from switched_marl.optimal.continuous import continuous_one_switch
+
+    try:
+        cont = continuous_one_switch(system)
+    except ValueError:
+        return {}
+    if cont is None:
+        return {}
+    return {
+        "J_star_continuous": cont.J,
+        "switching_time_continuous": cont.tau,
+        "continuous_method": (
+            "one-switch PMP: exact LQ phases by matrix exponential, switching time "
+            "by bounded Brent search (xatol 1e-12)"
+        ),
+    }
+
+
+def _upper_bound_note(opt: Any, rel_tol: float) -> str:
+    """Why an uncertified reference stops, for its ``note`` field."""
+    if opt.J_lower_box < opt.J_upper * (1 - rel_tol) or opt.exit_cost > opt.J_upper:
+        why = "the search budget ran out before the gap closed"
+    else:
+        why = "the gap closed only inside the search box, which is not justified"
+    return (
+        f"UPPER BOUND: {why}; J_star is the best trajectory found (feasible in the env), "
+        "lower_bound the certified bound of the unrestricted problem "
+        "(min of lower_bound_in_box and box_exit_bound)."
+    )
+
+
 def compute_reference(
     env: str | Path | SwitchedSystem,
     time_limit: float = 60.0,
@@ -151,33 +220,9 @@ def compute_reference(
     if opt.status != "optimal" and miqp_time_limit > 0.0:
         budget += float(miqp_time_limit)
         method += MIQP_METHOD
-        from switched_marl.optimal.miqp import scip_version, solve_miqp
-
-        reach, exclude, J_max = opt.tightening or (None, None, np.inf)
-        mi = solve_miqp(
-            system,
-            time_limit=miqp_time_limit,
-            rel_tol=rel_tol,
-            start=opt.sequence,
-            reach=reach,
-            exclude=exclude,
-            J_max=J_max,
-        )
-        solver += "; " + scip_version()
-        opt.log.append(
-            f"SCIP MIQP: {mi.scip_status}, lower {mi.J_lower:.10g}, upper {mi.J_upper:.10g}, "
-            f"{mi.nodes} nodes, {mi.seconds:.1f} s"
-        )
-        if mi.sequence is not None and mi.u is not None and mi.J_upper < opt.J_upper:
-            opt.J_upper, opt.sequence, opt.source = mi.J_upper, mi.sequence, "SCIP MIQP"
-            opt.u, opt.x = mi.u, mi.x
-        tol = rel_tol * max(1.0, abs(opt.J_upper))
-        bounds = (("branch and bound", opt.J_lower), ("SCIP MIQP", mi.J_lower))
-        by = [name for name, lb in bounds if lb >= opt.J_upper - tol]
-        opt.J_lower = max(opt.J_lower, mi.J_lower)
-        opt.J_lower_box = max(opt.J_lower_box, mi.J_lower)
-        if by:
-            opt.status, certified_by = "optimal", " and ".join(by)
+        solver += "; " + _miqp_stage(system, opt, miqp_time_limit, rel_tol)
+        if opt.status == "optimal":
+            certified_by = opt.log[-1].removeprefix("certified by ")
     roll, margin = interior_solution(system, opt.sequence)
     seconds = time.perf_counter() - t0
     names = [system.region_names[q] for q in roll["region"]]
@@ -209,30 +254,9 @@ def compute_reference(
         "date": datetime.date.today().isoformat(),
         "trajectory": f"reference/{env_id}.npz",
     }
-    if system.state_dim == 1 and system.n_regions == 2:
-        from switched_marl.optimal.continuous import continuous_one_switch
-
-        try:
-            cont = continuous_one_switch(system)
-        except ValueError:
-            cont = None
-        if cont is not None:
-            ref["J_star_continuous"] = cont.J
-            ref["switching_time_continuous"] = cont.tau
-            ref["continuous_method"] = (
-                "one-switch PMP: exact LQ phases by matrix exponential, switching time "
-                "by bounded Brent search (xatol 1e-12)"
-            )
+    ref.update(_continuous(system))
     if opt.status != "optimal":
-        if opt.J_lower_box < opt.J_upper * (1 - rel_tol) or opt.exit_cost > opt.J_upper:
-            why = "the search budget ran out before the gap closed"
-        else:
-            why = "the gap closed only inside the search box, which is not justified"
-        ref["note"] = (
-            f"UPPER BOUND: {why}; J_star is the best trajectory found (feasible in the env), "
-            "lower_bound the certified bound of the unrestricted problem "
-            "(min of lower_bound_in_box and box_exit_bound)."
-        )
+        ref["note"] = _upper_bound_note(opt, rel_tol)
     arrays = {"u": roll["u"], "x": roll["x"], "region": roll["region"]}
     return ref, arrays
 

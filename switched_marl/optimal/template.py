@@ -20,7 +20,7 @@ The cost ball and the cuts are those of :mod:`~switched_marl.optimal.reach`: eve
 cost is at least ``dt/2 lam |x|^2``, so a trajectory with J <= J_max has ``|x_k| <= rho_k``
 (the directions being unit vectors, ``d' x_k <= rho_k``), and a cut ``g' x_k >= v`` proved
 for every such trajectory (optimisation-based bound tightening,
-:func:`~switched_marl.optimal.search.tightened_relaxation`) clips step k and is carried to
+:func:`~switched_marl.optimal.tighten.tightened_relaxation`) clips step k and is carried to
 the later steps by :meth:`ReachTemplates.propagate`.
 """
 

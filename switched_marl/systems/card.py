@@ -264,21 +264,8 @@ def load_card(path: str | Path) -> Any:
     return system
 
 
-def parse_card(data: dict[str, Any], path: str | Path = "<card>") -> Any:
-    """Validate an already parsed card ``data`` (from ``path``, for messages)."""
-    from switched_marl.systems.geometry import check_partition
-    from switched_marl.systems.system import Cell, Region, SwitchedSystem
-
-    rd = _Reader(path)
-    rd.check_keys(data, CARD_KEYS, "")
-    env_id = rd.string(data["id"], "id")
-    match = _ID_RE.match(env_id)
-    if match is None:
-        raise rd.error("id", f"expected a versioned id like 'NAME-v0', got {_fmt(env_id)}")
-    for key in ("name", "summary", "description", "boundary_ownership"):
-        rd.string(data[key], key)
-    n = rd.integer(data["state_dim"], "state_dim")
-    m = rd.integer(data["control_dim"], "control_dim")
+def _horizon(rd: _Reader, data: dict[str, Any]) -> tuple[float, float, int]:
+    """``(dt, tf, steps)``: tf / dt a whole number of steps, at most the card limit."""
     dt = rd.positive(data["dt"], "dt")
     tf = rd.positive(data["tf"], "tf")
     steps = round(tf / dt)
@@ -291,78 +278,102 @@ def parse_card(data: dict[str, Any], path: str | Path = "<card>") -> Any:
             f"tf / dt = {steps} steps, more than the {most} a card may have "
             + hint("MAX_HORIZON_STEPS"),
         )
+    return dt, tf, steps
+
+
+def _x0_distribution(
+    rd: _Reader, data: dict[str, Any], n: int, d_low: np.ndarray, d_high: np.ndarray
+) -> tuple[np.ndarray, np.ndarray] | None:
+    """The optional ``[x0_distribution]`` box (uniform, inside the domain)."""
+    if "x0_distribution" not in data:
+        return None
+    table = data["x0_distribution"]
+    rd.check_keys(table, {"kind": True, "low": True, "high": True}, "x0_distribution")
+    if table["kind"] != "uniform":
+        raise rd.error(
+            "x0_distribution.kind", f"only 'uniform' is supported, got {_fmt(table['kind'])}"
+        )
+    lo, hi = rd.box({"low": table["low"], "high": table["high"]}, "x0_distribution", n)
+    if np.any(lo < d_low) or np.any(hi > d_high):
+        raise rd.error("x0_distribution", "the box must lie inside the domain box")
+    return lo, hi
+
+
+def _region(rd: _Reader, reg: Any, f: str, n: int, m: int, names: set[str]) -> Any:
+    """One ``[[regions]]`` table (``f`` names it in messages); its name joins ``names``."""
+    from switched_marl.systems.system import Cell, Region
+
+    rd.check_keys(reg, _REGION_KEYS, f)
+    name = rd.string(reg["name"], f"{f}.name")
+    if name in RESERVED_REGION_NAMES or name.startswith("_"):
+        raise rd.error(
+            f"{f}.name",
+            f"{_fmt(name)} is reserved (a key of the TorchRL env's tensordicts, or "
+            f"starts with '_'); reserved: {', '.join(sorted(RESERVED_REGION_NAMES))}",
+        )
+    if name in names:
+        raise rd.error(f"{f}.name", f"duplicate region name {_fmt(name)}")
+    names.add(name)
+    a_mat = rd.array(reg["A"], f"{f}.A", (n, n))
+    b_mat = rd.array(reg["B"], f"{f}.B", (n, m))
+    c_vec = rd.array(reg.get("c", [0.0] * n), f"{f}.c", (n,))
+    q_mat = rd.symmetric(reg["Q"], f"{f}.Q", n, definite=False)
+    r_mat = rd.symmetric(reg["R"], f"{f}.R", m, definite=True)
+    cells_raw = reg["cells"]
+    if not isinstance(cells_raw, list) or not cells_raw:
+        raise rd.error(f"{f}.cells", f"expected a non-empty array, got {_fmt(cells_raw)}")
+    cells = []
+    for j, cell in enumerate(cells_raw):
+        cf = f"{f}.cells[{j}]"
+        rd.check_keys(cell, {"G": True, "h": True}, cf)
+        g_mat = rd.matrix_rows(cell["G"], f"{cf}.G", n)
+        h_vec = rd.array(cell["h"], f"{cf}.h", (g_mat.shape[0],))
+        if np.any(np.all(g_mat == 0.0, axis=1)):
+            raise rd.error(f"{cf}.G", f"a row is all zeros: {_fmt(cell['G'])}")
+        cells.append(Cell(G=g_mat, h=h_vec))
+    return Region(
+        name=name,
+        A=a_mat,
+        B=b_mat,
+        c=c_vec,
+        Q=q_mat,
+        R=r_mat,
+        cells=tuple(cells),
+        description=str(reg.get("description", "")),
+    )
+
+
+def parse_card(data: dict[str, Any], path: str | Path = "<card>") -> Any:
+    """Validate an already parsed card ``data`` (from ``path``, for messages)."""
+    from switched_marl.systems.geometry import check_partition
+    from switched_marl.systems.system import SwitchedSystem
+
+    rd = _Reader(path)
+    rd.check_keys(data, CARD_KEYS, "")
+    env_id = rd.string(data["id"], "id")
+    match = _ID_RE.match(env_id)
+    if match is None:
+        raise rd.error("id", f"expected a versioned id like 'NAME-v0', got {_fmt(env_id)}")
+    for key in ("name", "summary", "description", "boundary_ownership"):
+        rd.string(data[key], key)
+    n = rd.integer(data["state_dim"], "state_dim")
+    m = rd.integer(data["control_dim"], "control_dim")
+    dt, tf, steps = _horizon(rd, data)
     u_low, u_high = rd.box(data["control"], "control", m)
     d_low, d_high = rd.box(data["domain"], "domain", n)
     x0 = rd.array(data["x0"], "x0", (n,))
     if np.any(x0 < d_low) or np.any(x0 > d_high):
         raise rd.error("x0", f"must lie in the domain box, got {x0.tolist()}")
-
-    x0_dist = None
-    if "x0_distribution" in data:
-        table = data["x0_distribution"]
-        rd.check_keys(table, {"kind": True, "low": True, "high": True}, "x0_distribution")
-        if table["kind"] != "uniform":
-            raise rd.error(
-                "x0_distribution.kind", f"only 'uniform' is supported, got {_fmt(table['kind'])}"
-            )
-        lo, hi = rd.box({"low": table["low"], "high": table["high"]}, "x0_distribution", n)
-        if np.any(lo < d_low) or np.any(hi > d_high):
-            raise rd.error("x0_distribution", "the box must lie inside the domain box")
-        x0_dist = (lo, hi)
-
+    x0_dist = _x0_distribution(rd, data, n, d_low, d_high)
     terminal = None
     if "terminal" in data:
         rd.check_keys(data["terminal"], {"P": True}, "terminal")
         terminal = rd.symmetric(data["terminal"]["P"], "terminal.P", n, definite=False)
-
     regions_raw = data["regions"]
     if not isinstance(regions_raw, list) or not regions_raw:
         raise rd.error("regions", f"expected a non-empty array of tables, got {_fmt(regions_raw)}")
-    regions: list[Region] = []
     names: set[str] = set()
-    for i, reg in enumerate(regions_raw):
-        f = f"regions[{i}]"
-        rd.check_keys(reg, _REGION_KEYS, f)
-        name = rd.string(reg["name"], f"{f}.name")
-        if name in RESERVED_REGION_NAMES or name.startswith("_"):
-            raise rd.error(
-                f"{f}.name",
-                f"{_fmt(name)} is reserved (a key of the TorchRL env's tensordicts, or "
-                f"starts with '_'); reserved: {', '.join(sorted(RESERVED_REGION_NAMES))}",
-            )
-        if name in names:
-            raise rd.error(f"{f}.name", f"duplicate region name {_fmt(name)}")
-        names.add(name)
-        a_mat = rd.array(reg["A"], f"{f}.A", (n, n))
-        b_mat = rd.array(reg["B"], f"{f}.B", (n, m))
-        c_vec = rd.array(reg.get("c", [0.0] * n), f"{f}.c", (n,))
-        q_mat = rd.symmetric(reg["Q"], f"{f}.Q", n, definite=False)
-        r_mat = rd.symmetric(reg["R"], f"{f}.R", m, definite=True)
-        cells_raw = reg["cells"]
-        if not isinstance(cells_raw, list) or not cells_raw:
-            raise rd.error(f"{f}.cells", f"expected a non-empty array, got {_fmt(cells_raw)}")
-        cells = []
-        for j, cell in enumerate(cells_raw):
-            cf = f"{f}.cells[{j}]"
-            rd.check_keys(cell, {"G": True, "h": True}, cf)
-            g_mat = rd.matrix_rows(cell["G"], f"{cf}.G", n)
-            h_vec = rd.array(cell["h"], f"{cf}.h", (g_mat.shape[0],))
-            if np.any(np.all(g_mat == 0.0, axis=1)):
-                raise rd.error(f"{cf}.G", f"a row is all zeros: {_fmt(cell['G'])}")
-            cells.append(Cell(G=g_mat, h=h_vec))
-        regions.append(
-            Region(
-                name=name,
-                A=a_mat,
-                B=b_mat,
-                c=c_vec,
-                Q=q_mat,
-                R=r_mat,
-                cells=tuple(cells),
-                description=str(reg.get("description", "")),
-            )
-        )
-
+    regions = [_region(rd, reg, f"regions[{i}]", n, m, names) for i, reg in enumerate(regions_raw)]
     _check_docs(rd, data)
     system = SwitchedSystem(
         id=env_id,

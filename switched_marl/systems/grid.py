@@ -54,6 +54,39 @@ def _dynamics(seed: int, k: int, r: int, c: int) -> tuple[list, list, list, str]
     return np.round(a, 12).tolist(), np.round(b, 12).tolist(), np.round(cvec, 12).tolist(), kind
 
 
+def _grid_region(k: int, r: int, c: int, cuts: np.ndarray, seed: int) -> tuple[dict, str]:
+    """Region ``R<r>_<c>`` of the k x k grid (as a TOML-ready table) and its table row."""
+    g, h = [], []
+    # Inner cut lines only: border cells extend to infinity, so the regions
+    # partition the whole plane and every state has an owner.
+    if c > 1:
+        g.append([-1.0, 0.0])
+        h.append(-float(cuts[c - 1]))
+    if c < k:
+        g.append([1.0, 0.0])
+        h.append(float(cuts[c]))
+    if r > 1:
+        g.append([0.0, -1.0])
+        h.append(-float(cuts[r - 1]))
+    if r < k:
+        g.append([0.0, 1.0])
+        h.append(float(cuts[r]))
+    a, b, cvec, kind = _dynamics(seed, k, r, c)
+    name = f"R{r}_{c}"
+    span = f"x1 in [{cuts[c - 1]:.4g}, {cuts[c]:.4g}], x2 in [{cuts[r - 1]:.4g}, {cuts[r]:.4g}]"
+    region = {
+        "name": name,
+        "description": f"{span} (border cells unbounded outward); {kind}",
+        "A": a,
+        "B": b,
+        "c": cvec,
+        "Q": [[1.0, 0.0], [0.0, 1.0]],
+        "R": [[1.0]],
+        "cells": [{"G": g, "h": h}],
+    }
+    return region, f"| {name} | {span} | {kind} |"
+
+
 def grid_card(k: int, seed: int = GRID_SEED) -> dict[str, Any]:
     """The card (as a TOML-ready dict) of ``GRID-k-v0``."""
     if k not in GRID_SIZES:
@@ -62,41 +95,15 @@ def grid_card(k: int, seed: int = GRID_SEED) -> dict[str, Any]:
     regions, rows = [], []
     for r in range(1, k + 1):
         for c in range(1, k + 1):
-            g, h = [], []
-            # Inner cut lines only: border cells extend to infinity, so the regions
-            # partition the whole plane and every state has an owner.
-            if c > 1:
-                g.append([-1.0, 0.0])
-                h.append(-float(cuts[c - 1]))
-            if c < k:
-                g.append([1.0, 0.0])
-                h.append(float(cuts[c]))
-            if r > 1:
-                g.append([0.0, -1.0])
-                h.append(-float(cuts[r - 1]))
-            if r < k:
-                g.append([0.0, 1.0])
-                h.append(float(cuts[r]))
-            a, b, cvec, kind = _dynamics(seed, k, r, c)
-            name = f"R{r}_{c}"
-            span = (
-                f"x1 in [{cuts[c - 1]:.4g}, {cuts[c]:.4g}], "
-                f"x2 in [{cuts[r - 1]:.4g}, {cuts[r]:.4g}]"
-            )
-            regions.append(
-                {
-                    "name": name,
-                    "description": f"{span} (border cells unbounded outward); {kind}",
-                    "A": a,
-                    "B": b,
-                    "c": cvec,
-                    "Q": [[1.0, 0.0], [0.0, 1.0]],
-                    "R": [[1.0]],
-                    "cells": [{"G": g, "h": h}],
-                }
-            )
-            rows.append(f"| {name} | {span} | {kind} |")
+            region, row = _grid_region(k, r, c, cuts, seed)
+            regions.append(region)
+            rows.append(row)
     table = "\n".join(["| region | cell | dynamics |", "|---|---|---|", *rows])
+    return _grid_table(k, seed, regions, table)
+
+
+def _grid_table(k: int, seed: int, regions: list[dict], table: str) -> dict[str, Any]:
+    """The card's fields around its regions (description, boxes, provenance)."""
     description = f"""
 ## Description
 A generated scaling benchmark: the box [-1, 1]^2 cut into {k} x {k} = {k * k} square cells,
