@@ -236,3 +236,39 @@ def test_inexact_relaxation_gives_a_valid_bound(tight: bool, monkeypatch) -> Non
         monkeypatch.setitem(qp.CLARABEL_SETTINGS, "max_iter", 400)
         assert len(inexact) >= 3
         assert exact.J - 0.1 * (1.0 + abs(exact.J)) <= inexact[-1] <= exact.J + 1e-6
+
+
+@pytest.mark.slow
+def test_inexact_transition_relaxation_gives_a_valid_bound(monkeypatch) -> None:
+    """The transition relaxation stopped short of convergence still gives a lower bound
+    (its dual iterate over the implied variable box): never above the best sequence of
+    the node (brute force), and near the converged value at the last iterations."""
+    from switched_marl.optimal import qp
+    from switched_marl.optimal.transition import TransitionRelaxation
+
+    system = _tiny_mr([-2.1, -2.6])
+    every = _brute_force(system)
+    N, M = system.horizon, len(system.regions)
+    lb, ub = np.zeros((N, M)), np.ones((N, M))
+    q0 = int(system.region_of(np.asarray([system.x0]))[0])
+    ub[0], lb[0, q0], ub[0, q0] = 0.0, 1.0, 1.0
+    lb_node, ub_node = lb.copy(), ub.copy()
+    ub_node[2, q0] = 0.0
+    best_root = min(r.J for r in every.values())
+    best_node = min(r.J for t, r in every.items() if t[1] != q0)
+    for lo_, hi_, best in ((lb, ub, best_root), (lb_node, ub_node, best_node)):
+        exact = TransitionRelaxation(system).solve(lo_, hi_)
+        assert exact.ok, exact.status
+        assert exact.lower <= best * (1 + 1e-9)
+        inexact = []
+        for iters in range(2, 40):
+            monkeypatch.setitem(qp.CLARABEL_SETTINGS, "max_iter", iters)
+            res = TransitionRelaxation(system).solve(lo_, hi_)
+            if res.status in ("Solved", "AlmostSolved"):
+                break
+            if res.ok:
+                assert res.lower <= best * (1 + 1e-9), (iters, res.lower, best)
+                inexact.append(res.lower)
+        monkeypatch.setitem(qp.CLARABEL_SETTINGS, "max_iter", 400)
+        assert len(inexact) >= 3
+        assert exact.J - 0.1 * (1.0 + abs(exact.J)) <= inexact[-1] <= exact.J + 1e-6
