@@ -36,7 +36,8 @@ def method_of(system: object, miqp_time_limit: float, ref: dict) -> str:
         system.state_dim, "; if uncertified after 1/4 of the budget, + reachable templates and cuts"
     )
     scip = " then SCIP MIQP" if miqp_time_limit > 0.0 and "SCIP" in ref.get("solver", "") else ""
-    return f"B&B (hull{tight}){scip}"
+    pairs = "" if system.state_dim == 1 else "; uncertified: + a transition (mode-pair) tree"
+    return f"B&B (hull{tight}{pairs}){scip}"
 
 
 def before_after(cards: list[str], commit: str) -> None:

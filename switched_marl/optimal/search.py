@@ -416,7 +416,9 @@ def _solve_tree(
         _branch(tree, relax, inc, opts, end, s.id)
         trees.append(tree)
         log.append(f"hull tree: {tree.nodes} nodes, bound {_tree_lower(tree, inc):.10g}")
-    if not trees or not _closed(_tree_lower(trees[0], inc), inc, opts):
+    if not trees or not (
+        _closed(_tree_lower(trees[0], inc), inc, opts) or time.perf_counter() > deadline
+    ):
         picked = _transition_root(s, reach, lb, ub, root, opts, inc, log)
         if picked is not None:
             tree = _Tree(heap=[(picked[1].lower, 0, lb, ub, picked[1])])
