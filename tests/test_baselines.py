@@ -263,3 +263,17 @@ def test_both_window_solvers_give_the_same_closed_loop() -> None:
 def test_a_reference_refuses_to_be_trained_by_the_loop() -> None:
     with pytest.raises(TypeError, match="run_model_based"):
         Zero(load_system("FO-v0"), ZeroConfig()).exploration_policy(None)
+
+
+def test_reference_lqr_seed_is_the_lqr_baselines_closed_loop() -> None:
+    """The switching-LQR controls that seed the reference search
+    (``switched_marl.optimal.lqr.lqr_controls``) are the LQR baseline's episode: the
+    same controls (to float32 rounding) and the same J in the simulator."""
+    from switched_marl.optimal.lqr import lqr_controls
+
+    for env in ("MR-v0", "GRID-3-v0"):
+        s = load_system(env)
+        final = run_model_based(env, "lqr").summary["final"]
+        u = lqr_controls(s)
+        assert np.allclose(u, np.array(final["controls"]).reshape(u.shape), atol=1e-4)
+        assert float(s.rollout(u)["J"]) == pytest.approx(final["J"], rel=1e-4)
