@@ -262,13 +262,20 @@ def _transition_root(
     opts: _TreeOptions,
     inc: Incumbents,
     log: list[str],
+    deadline: float,
 ) -> tuple[TransitionRelaxation, QPResult] | None:
     """The transition relaxation (with the same reachable sets) and its root, when
     ``opts.relaxation`` asks for it and its root solves; else None."""
     if opts.relaxation == "hull" or (opts.relaxation == "auto" and s.state_dim < 2):
         return None
     t0 = time.perf_counter()
-    tr = TransitionRelaxation(s, reach=reach)
+    try:
+        tr = TransitionRelaxation(s, reach=reach, deadline=deadline)
+    except TimeoutError:
+        log.append(
+            f"transition relaxation not built by the deadline ({time.perf_counter() - t0:.1f} s)"
+        )
+        return None
     t_root = tr.solve(lb, ub)
     log.append(
         f"transition root bound {t_root.lower:.10g} ({t_root.status}, {len(tr.edges)} "
@@ -419,7 +426,7 @@ def _solve_tree(
     if not trees or not (
         _closed(_tree_lower(trees[0], inc), inc, opts) or time.perf_counter() > deadline
     ):
-        picked = _transition_root(s, reach, lb, ub, root, opts, inc, log)
+        picked = _transition_root(s, reach, lb, ub, root, opts, inc, log, deadline)
         if picked is not None:
             tree = _Tree(heap=[(picked[1].lower, 0, lb, ub, picked[1])])
             _branch(tree, picked[0], inc, opts, deadline, s.id)

@@ -19,6 +19,7 @@ of the copy's box must meet mode j's cell and step k + 1's box.
 
 from __future__ import annotations
 
+import time
 import warnings
 from typing import Any
 
@@ -83,8 +84,15 @@ class TransitionRelaxation:
         reach: ReachPolygons | ReachTemplates | None = None,
         directions: int = 16,
         reach_pad: float = 1e-6,
+        deadline: float = np.inf,
     ) -> None:
-        """Build the transitions, their rows and the (kept) Clarabel data."""
+        """Build the transitions, their rows and the (kept) Clarabel data.
+
+        ``deadline`` (a ``time.perf_counter()`` value): the build raises ``TimeoutError``
+        once past it (a card with many modes can take minutes to assemble), and each solve
+        gets the time left as Clarabel's limit (its bound then comes from the dual iterate).
+        """
+        self.deadline = deadline
         s = self.system = system
         self.modes = modes = modes_of(s)
         self.n_modes = len(modes)
@@ -145,6 +153,11 @@ class TransitionRelaxation:
                 self.active[k, i] = True
                 self.xbox[(k, i)] = (mlo.copy(), mhi.copy())
 
+    def _check_time(self) -> None:
+        """``TimeoutError`` once past the build's deadline."""
+        if time.perf_counter() > self.deadline:
+            raise TimeoutError(f"{self.system.id}: transition relaxation not built in time")
+
     def _image_box(self, k: int, i: int) -> tuple[np.ndarray, np.ndarray]:
         """Interval image of pair (k, i)'s box and the control box under mode i."""
         s, (lo, hi) = self.system, self.xbox[(k, i)]
@@ -160,6 +173,7 @@ class TransitionRelaxation:
         N, M = self.N, self.n_modes
         succ: dict[tuple[int, int], list[int]] = {}
         for k in range(N - 1):
+            self._check_time()
             for i in np.flatnonzero(self.active[k]):
                 ilo, ihi = self._image_box(k, int(i))
                 succ[(k, int(i))] = [
@@ -343,6 +357,8 @@ class TransitionRelaxation:
         if self.empty:
             return
         for e in range(len(self.edges)):
+            if e % 1000 == 0:
+                self._check_time()
             self._copy_rows(e)
         self._coupling_rows()
         self._node_rows()
@@ -394,8 +410,11 @@ class TransitionRelaxation:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             if self._solver is None or not self._solver.is_data_update_allowed():
+                settings = _settings()
+                if np.isfinite(self.deadline):
+                    settings.time_limit = max(1.0, self.deadline - time.perf_counter())
                 self._solver = clarabel.DefaultSolver(
-                    self.P, self.q, self.A, b, self.cones, _settings()
+                    self.P, self.q, self.A, b, self.cones, settings
                 )
             else:
                 self._solver.update(b=b)
