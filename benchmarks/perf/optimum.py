@@ -51,9 +51,9 @@ def before_after(cards: list[str], commit: str) -> None:
 
     print(
         "| card | J before | LB before | status before | J after | LB after | gap after "
-        "| status after | certified by | best incumbent from | seconds (budget) |"
+        "| status after | certified by | best incumbent from | nodes | seconds (budget) |"
     )
-    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     for card in cards:
         system = as_card(card)
         a = system.reference
@@ -72,7 +72,8 @@ def before_after(cards: list[str], commit: str) -> None:
             f"| {system.id} | {g(b, 'J_star')} | {g(b, 'lower_bound')} | "
             f"{b.get('status', '-')} | {a['J_star']:.10g} | {a['lower_bound']:.10g} | "
             f"{gap:.2e} | {a['status']} | {a.get('certified_by', '-')} | "
-            f"{a.get('incumbent_source', '-')} | {a['seconds']:g} ({a.get('time_limit', 0):g}) |"
+            f"{a.get('incumbent_source', '-')} | {a.get('nodes', '-')} | "
+            f"{a['seconds']:g} ({a.get('time_limit', 0):g}) |"
         )
 
 
