@@ -36,7 +36,8 @@ def method_of(system: object, miqp_time_limit: float, ref: dict) -> str:
         system.state_dim, "; if uncertified after 1/4 of the budget, + reachable templates and cuts"
     )
     scip = " then SCIP MIQP" if miqp_time_limit > 0.0 and "SCIP" in ref.get("solver", "") else ""
-    return f"B&B (hull{tight}){scip}"
+    pairs = "" if system.state_dim == 1 else "; uncertified: + a transition (mode-pair) tree"
+    return f"B&B (hull{tight}{pairs}){scip}"
 
 
 def before_after(cards: list[str], commit: str) -> None:
@@ -50,9 +51,9 @@ def before_after(cards: list[str], commit: str) -> None:
 
     print(
         "| card | J before | LB before | status before | J after | LB after | gap after "
-        "| status after | certified by | best incumbent from | seconds (budget) |"
+        "| status after | certified by | best incumbent from | nodes | seconds (budget) |"
     )
-    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     for card in cards:
         system = as_card(card)
         a = system.reference
@@ -71,7 +72,8 @@ def before_after(cards: list[str], commit: str) -> None:
             f"| {system.id} | {g(b, 'J_star')} | {g(b, 'lower_bound')} | "
             f"{b.get('status', '-')} | {a['J_star']:.10g} | {a['lower_bound']:.10g} | "
             f"{gap:.2e} | {a['status']} | {a.get('certified_by', '-')} | "
-            f"{a.get('incumbent_source', '-')} | {a['seconds']:g} ({a.get('time_limit', 0):g}) |"
+            f"{a.get('incumbent_source', '-')} | {a.get('nodes', '-')} | "
+            f"{a['seconds']:g} ({a.get('time_limit', 0):g}) |"
         )
 
 

@@ -11,13 +11,17 @@ ends when the best bound is within ``rel_tol`` of the incumbent or when the node
 budget is spent.
 
 For states of two or more dimensions the tree runs on a tightened relaxation
-(:func:`tightened_relaxation`): reachable sets of the trajectories with J <= the first
+(:func:`~switched_marl.optimal.tighten.tightened_relaxation`): reachable sets of the trajectories with J <= the first
 incumbent (exact polygons in 2-D, template polyhedra in higher dimensions), sharpened by
-optimisation-based cell-facet cuts (:func:`_sweep_cuts`: minimise ``g' x_k`` over the
+optimisation-based cell-facet cuts (``tighten._sweep_cuts``: minimise ``g' x_k`` over the
 relaxation with the cost capped at the incumbent; the bound is a cut ``g' x_k >= v`` valid
 for every such trajectory, and it excludes mode i at step k when ``v`` exceeds the facet's
 offset). The trajectories it removes all cost more than the incumbent, so the final lower
-bound ``min(tree bound, incumbent)`` still holds for every trajectory in the box.
+bound ``min(tree bound, incumbent)`` still holds for every trajectory in the box. A card the
+hull tree does not certify in its share of the time then gets a second tree on the
+transition relaxation (:class:`~switched_marl.optimal.transition.TransitionRelaxation`:
+mode pairs of consecutive steps, the same reachable sets), whose nodes are dearer and whose
+bounds are tighter; both trees' bounds hold, and the larger is kept.
 
 States are searched in :func:`~switched_marl.optimal.qp.search_box`; the bound found there
 holds for the env's (unrestricted) problem only together with
@@ -32,27 +36,32 @@ simulator, follow exactly that sequence under the region rule.
 
 from __future__ import annotations
 
+import dataclasses
 import heapq
 import time
-from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from switched_marl.optimal.hull import HullRelaxation
 from switched_marl.optimal.incumbent import Incumbents, improve, interior_solution, runs
+from switched_marl.optimal.lqr import lqr_controls
 from switched_marl.optimal.qp import QPResult, box_exit_cost
-from switched_marl.optimal.reach import ReachPolygons, reachable_polygons
-from switched_marl.optimal.template import ReachTemplates, reachable_templates
+from switched_marl.optimal.reach import ReachPolygons
+from switched_marl.optimal.template import ReachTemplates
+from switched_marl.optimal.tighten import reachable_sets, tightened_relaxation
+from switched_marl.optimal.transition import TransitionRelaxation
 from switched_marl.systems import SwitchedSystem
 
 __all__ = [
+    "RELAXATIONS",
     "DiscreteOptimum",
     "interior_solution",
+    "reachable_sets",
     "runs",
     "solve_discrete",
     "tightened_relaxation",
-]  # interior_solution, runs: re-exported from optimal.incumbent
+]  # interior_solution, runs: from optimal.incumbent; the tightening: from optimal.tighten
 
 
 @dataclass
@@ -81,153 +90,6 @@ class DiscreteOptimum:
     exit_cost: float = np.nan
 
 
-def reachable_sets(system: SwitchedSystem, J_max: float) -> ReachPolygons | ReachTemplates:
-    """The reachable sets of the trajectories with J <= ``J_max``: exact polygons for 2-D
-    states (:mod:`~switched_marl.optimal.reach`), template polyhedra in any other dimension
-    (:mod:`~switched_marl.optimal.template`)."""
-    if system.state_dim == 2:
-        return reachable_polygons(system, J_max=J_max)
-    return reachable_templates(system, J_max=J_max)
-
-
-def _sweep_cuts(
-    system: SwitchedSystem,
-    reach: ReachPolygons | ReachTemplates,
-    hull: HullRelaxation,
-    root: QPResult,
-    lb: np.ndarray,
-    ub: np.ndarray,
-    used: np.ndarray,
-    deadline: float,
-    window: int = 8,
-) -> tuple[int, int, int]:
-    """Optimisation-based bound tightening of ``reach`` by cell-facet cuts.
-
-    For a step-mode pair (k, i) that the incumbent does not use and whose cell does not
-    contain the root relaxation's state ``x_k``, the facet ``g' x <= h`` of mode i's cell
-    most violated by that state gives the convex program: minimise ``g' x_k`` over the
-    relaxation with the stage costs capped at ``reach.J_max``. Every trajectory with
-    J <= J_max is feasible for it, so its certified lower bound ``v`` gives the valid cut
-    ``g' x_k >= v`` (:meth:`ReachPolygons.add_cut`), applied to every mode's set at step k;
-    when ``v > h`` no such trajectory is in mode i at step k (the pair is excluded). The
-    cut is then propagated ``window`` steps ahead (the later sets shrink, often emptying
-    further pairs). A mode whose attempt fails is tried again after a doubling stride.
-    Returns (solves, cuts, pairs excluded).
-    """
-    s = system
-    N, M = s.horizon, hull.n_modes
-    x_root = root.x
-    stride = np.ones(M, dtype=np.int64)
-    next_try = np.ones(M, dtype=np.int64)
-    solves = cuts = excluded = 0
-    cap = reach.J_max
-    for k in range(1, N):
-        if time.perf_counter() > deadline:
-            break
-        open_modes = [i for i in range(M) if reach.active(k, i) and ub[k, i] > 0.0]
-        if len(open_modes) <= 1:
-            continue
-        changed = False
-        for i in open_modes:
-            if used[k, i] or k < next_try[i] or not reach.active(k, i):
-                continue
-            md = hull.modes[i]
-            viol = md.G @ x_root[k] - md.h
-            j = int(np.argmax(viol))
-            if viol[j] <= 0.0:
-                continue
-            g = md.G[j]
-            res = hull.solve(lb, ub, state_objective=(k, g), cost_cap=cap)
-            solves += 1
-            if not res.ok:  # no cut (an infeasible verdict is not trusted either)
-                continue
-            reach.add_cut(k, g, res.lower)
-            cuts += 1
-            changed = True
-            if res.lower > md.h[j]:
-                stride[i] = 1
-            else:
-                next_try[i] = k + stride[i]
-                stride[i] *= 2
-        if changed:
-            reach.propagate(k + 1, k + 1 + window)
-            for kk in range(k, min(k + 1 + window, N)):
-                for i in range(M):
-                    if ub[kk, i] > 0.0 and not reach.active(kk, i):
-                        ub[kk, i] = 0.0
-                        excluded += 1
-    return solves, cuts, excluded
-
-
-def tightened_relaxation(
-    system: SwitchedSystem,
-    J_max: float,
-    lb: np.ndarray,
-    ub: np.ndarray,
-    used: np.ndarray | None = None,
-    sweeps: int = 2,
-    deadline: float = np.inf,
-    log: list[str] | None = None,
-    on_root: Callable[[QPResult], None] | None = None,
-) -> tuple[ReachPolygons | ReachTemplates, HullRelaxation | None, QPResult | None, np.ndarray]:
-    """Bound tightening for the trajectories with J <= ``J_max`` (states of 2-D and up).
-
-    Reachable sets (:func:`reachable_sets`), then
-    ``sweeps`` rounds of cell-facet cuts (:func:`_sweep_cuts`), each followed by a full
-    propagation and a rebuilt relaxation. Every cut and every excluded pair holds for each
-    trajectory with J <= J_max, so a lower bound over the tightened relaxation, taken
-    together with ``J_max`` (min of both), bounds every trajectory. ``used`` marks the
-    incumbent's pairs (never tried); ``ub`` comes back with the inactive pairs set to 0;
-    ``on_root`` sees every root solution (incumbent heuristics). Returns (polygons,
-    relaxation, its root solution, ub), with the last relaxation whose root solved (a
-    later one that fails numerically is dropped), or ``None, None`` if the first failed.
-    """
-    s = system
-    t0 = time.perf_counter()
-    N = s.horizon
-    reach = reachable_sets(s, J_max)
-    M = len(reach.modes)
-    used = np.zeros((N, M), dtype=bool) if used is None else used
-    log = [] if log is None else log
-    fixed0 = lb[0] > 0.0
-    if s.terminal_P is not None:
-        P = np.asarray(s.terminal_P, float)
-        if float(np.linalg.eigvalsh(0.5 * (P + P.T)).min()) < 0.0:
-            # the cuts cap the stage costs at J_max, implied by J <= J_max only when the
-            # terminal cost is nonnegative
-            sweeps = 0
-    best: tuple[HullRelaxation, QPResult, np.ndarray] | None = None
-    for rnd in range(sweeps + 1):
-        hull = HullRelaxation(s, reach)
-        ub_r = np.where(hull.active, ub if best is None else best[2], 0.0)
-        if fixed0.any():
-            ub_r[0] = np.where(fixed0, 1.0, 0.0)
-        root = hull.solve(lb, ub_r)
-        if not root.ok or root.u is None:
-            # keep the previous round's relaxation: its root bound ignores the later cuts
-            # (a weaker, still valid bound), and the exclusions in ub stay valid
-            log.append(
-                f"tightened relaxation {rnd} failed numerically ({root.status}); "
-                "the previous one is kept"
-            )
-            break
-        best = (hull, root, ub_r)
-        log.append(
-            f"tightened root bound {root.lower:.10g} ({int(hull.active.sum())} of "
-            f"{hull.active.size} step-mode pairs reachable, {time.perf_counter() - t0:.1f} s)"
-        )
-        if on_root is not None:
-            on_root(root)
-        if rnd == sweeps or time.perf_counter() > deadline:
-            break
-        solves, n_cuts, n_excl = _sweep_cuts(s, reach, hull, root, lb, ub_r, used, deadline)
-        reach.propagate()
-        log.append(f"cut sweep {rnd + 1}: {solves} solves, {n_cuts} cuts, {n_excl} pairs out")
-    if best is None:
-        return reach, None, None, ub
-    return reach, *best
-
-
 def solve_discrete(
     system: SwitchedSystem,
     rel_tol: float = 1e-6,
@@ -239,6 +101,8 @@ def solve_discrete(
     sweep_share: float = 0.6,
     seeds: list[tuple[np.ndarray, str]] | None = None,
     plain_share: float = 0.25,
+    relaxation: str = "auto",
+    hull_share: float = 0.5,
 ) -> DiscreteOptimum:
     """Branch and bound for the global discrete-time optimum of ``system`` (closed cells).
 
@@ -247,26 +111,36 @@ def solve_discrete(
     reachable sets and ``sweeps`` rounds of cell-facet cuts, which stop at
     ``sweep_share`` of ``time_limit`` (the rest is left to the tree). ``seeds`` are
     ``(controls, provenance)`` pairs (e.g. learned runs' evaluations) that seed the
-    incumbent (:class:`~switched_marl.optimal.incumbent.Incumbents`).
+    incumbent (:class:`~switched_marl.optimal.incumbent.Incumbents`), beside the switching
+    LQR's closed loop (:func:`~switched_marl.optimal.lqr.lqr_controls`).
+
+    ``relaxation`` picks the node relaxation: ``"hull"`` (per-step convex hull),
+    ``"transition"`` (mode pairs, :class:`~switched_marl.optimal.transition.
+    TransitionRelaxation`, with the same reachable sets) or ``"auto"``: on states of 2-D
+    and up, a hull tree (cheap nodes) for ``hull_share`` of the time left after the
+    tightening and, if it does not certify, a transition tree (tighter, dearer nodes) for
+    the rest; both bounds hold, the larger is kept. 1-D cards run the hull tree only.
 
     In three or more dimensions the template tightening costs many linear programs and
     does not always pay: the tree first runs on the plain relaxation for ``plain_share`` of
     the budget, and only a card it leaves uncertified gets the tightened tree (seeded with
     its incumbent; both certified bounds are kept).
     """
-    if not (tighten and system.state_dim >= 3 and plain_share > 0.0):
-        return _solve_tree(
-            system, rel_tol, time_limit, node_limit, verbose, tighten, sweeps, sweep_share, seeds
-        )
-    first = _solve_tree(
-        system, rel_tol, plain_share * time_limit, node_limit, verbose, False, 0, 0.0, seeds
+    if relaxation not in RELAXATIONS:
+        raise ValueError(f"relaxation {relaxation!r}: expected one of {', '.join(RELAXATIONS)}")
+    opts = _TreeOptions(
+        rel_tol, node_limit, verbose, tighten, sweeps, sweep_share, relaxation, hull_share
     )
+    if not (tighten and system.state_dim >= 3 and plain_share > 0.0):
+        return _solve_tree(system, time_limit, opts, seeds)
+    plain = dataclasses.replace(opts, tighten=False, sweeps=0, sweep_share=0.0)
+    first = _solve_tree(system, plain_share * time_limit, plain, seeds)
     first.log.insert(0, f"plain relaxation first ({plain_share:g} of the budget)")
     if first.status == "optimal":
         return first
     more = [*(seeds or []), (first.u, first.source or "plain tree")]
     rest = max(1.0, time_limit - first.seconds)
-    opt = _solve_tree(system, rel_tol, rest, node_limit, verbose, True, sweeps, sweep_share, more)
+    opt = _solve_tree(system, rest, opts, more)
     opt.nodes += first.nodes
     opt.seconds += first.seconds
     opt.log = [*first.log, "then the tightened relaxation", *opt.log]
@@ -281,42 +155,54 @@ def solve_discrete(
     return opt
 
 
-def _solve_tree(
-    system: SwitchedSystem,
-    rel_tol: float,
-    time_limit: float,
-    node_limit: int,
-    verbose: bool,
-    tighten: bool,
-    sweeps: int,
-    sweep_share: float,
-    seeds: list[tuple[np.ndarray, str]] | None,
-) -> DiscreteOptimum:
-    """One branch and bound (see :func:`solve_discrete`), tightened or not."""
-    t0 = time.perf_counter()
-    deadline = t0 + time_limit
-    s = system
-    N = s.horizon
-    hull = HullRelaxation(s)
-    M = hull.n_modes
-    inc = Incumbents(s)
-    log: list[str] = []
-    lb = np.zeros((N, M))
-    ub = np.ones((N, M))
-    seq0 = inc.sequence_of_states(np.vstack([s.x0, s.x0]))[0]
+#: the node relaxations :func:`solve_discrete` offers
+RELAXATIONS = ("auto", "hull", "transition")
+
+
+@dataclass(frozen=True)
+class _TreeOptions:
+    """The settings of one branch and bound (see :func:`solve_discrete`)."""
+
+    rel_tol: float
+    node_limit: int
+    verbose: bool
+    tighten: bool
+    sweeps: int
+    sweep_share: float
+    relaxation: str = "auto"
+    hull_share: float = 0.5
+
+
+def _initial_bounds(s: SwitchedSystem, hull: HullRelaxation, seq0: int) -> tuple:
+    """Node bounds of the root: step 0's mode fixed by x0, modes whose cell misses step
+    k's reachable box out."""
+    N, M = s.horizon, hull.n_modes
+    lb, ub = np.zeros((N, M)), np.ones((N, M))
     lb[0, seq0], ub[0, :], ub[0, seq0] = 1.0, 0.0, 1.0
-    # step 0's mode is fixed by x0; modes whose cell misses step k's reachable box are out
     for k in range(1, N):
         lo, hi = hull.boxes[k]
         for i, md in enumerate(hull.modes):
             if np.any(np.minimum(md.G * lo, md.G * hi).sum(axis=1) > md.h + 1e-12):
                 ub[k, i] = 0.0
+    return lb, ub
+
+
+def _seed_incumbents(
+    inc: Incumbents,
+    root: QPResult,
+    seq0: int,
+    seeds: list[tuple[np.ndarray, str]] | None,
+    time_limit: float,
+    deadline: float,
+) -> None:
+    """The first incumbents: the root's rounding, the zero control, the switching LQR's
+    closed loop, one-switch sweeps (few modes), the seeds; then local search."""
+    s, N, M = inc.system, inc.system.horizon, len(inc.modes)
     inc.evaluate(np.full(N, seq0))
-    root = hull.solve(lb, ub)
-    if not root.ok or root.u is None:
-        raise RuntimeError(f"{s.id}: the root relaxation failed ({root.status})")
-    inc.from_controls(root.u, source="root relaxation")
+    if root.u is not None:
+        inc.from_controls(root.u, source="root relaxation")
     inc.from_controls(np.zeros((N, s.control_dim)), source="zero control")
+    inc.from_controls(lqr_controls(s), source="switching LQR rollout")
     if M <= 4:  # one switch from the start mode to each other mode, every 4 steps
         for j in range(M):
             for ks in range(4, N, 4):
@@ -326,58 +212,121 @@ def _solve_tree(
         inc.from_controls(np.asarray(u_seed, float).reshape(N, s.control_dim), 5, source)
     inc.local_search(deadline)
     improve(inc, min(0.05 * time_limit, max(0.0, deadline - time.perf_counter())))
-    log.append(f"root bound {root.lower:.10g}, first incumbent {inc.J:.10g}")
-    tightening = None
-    if s.state_dim >= 2 and tighten:
-        # bound tightening: per-step, per-mode reachable polygons of the trajectories with
-        # J <= incumbent (the others cannot improve on it; the final lower bound is
-        # min(tree bound, incumbent), so it stays valid for every trajectory)
-        used = np.zeros((N, M), dtype=bool)
-        if inc.seq is not None:
-            used[np.arange(N), inc.seq] = True
 
-        def on_root(res: QPResult) -> None:
-            if res.u is not None:
-                inc.from_controls(res.u, rounds=2)
-            if res.lam is not None:
-                inc.evaluate(res.lam.argmax(axis=1))
 
-        tight_cap = inc.J * (1.0 + 1e-9)
-        t_reach, t_hull, t_root, t_ub = tightened_relaxation(
-            s,
-            tight_cap,
-            lb,
-            ub.copy(),
-            used=used,
-            sweeps=sweeps,
-            deadline=min(deadline, t0 + sweep_share * time_limit),
-            log=log,
-            on_root=on_root,
+def _tighten(
+    s: SwitchedSystem,
+    inc: Incumbents,
+    lb: np.ndarray,
+    ub: np.ndarray,
+    opts: _TreeOptions,
+    deadline: float,
+    log: list[str],
+) -> tuple:
+    """:func:`tightened_relaxation` at the incumbent's cost, its root solutions feeding the
+    incumbent. Returns (reach, relaxation, root, ub, tightening) or Nones."""
+    N, M = s.horizon, ub.shape[1]
+    used = np.zeros((N, M), dtype=bool)
+    if inc.seq is not None:
+        used[np.arange(N), inc.seq] = True
+
+    def on_root(res: QPResult) -> None:
+        if res.u is not None:
+            inc.from_controls(res.u, rounds=2)
+        if res.lam is not None:
+            inc.evaluate(res.lam.argmax(axis=1))
+
+    cap = inc.J * (1.0 + 1e-9)
+    reach, t_hull, t_root, t_ub = tightened_relaxation(
+        s,
+        cap,
+        lb,
+        ub.copy(),
+        used=used,
+        sweeps=opts.sweeps,
+        deadline=deadline,
+        log=log,
+        on_root=on_root,
+    )
+    if t_hull is None or t_root is None:
+        return reach, None, None, ub, None
+    return reach, t_hull, t_root, t_ub, (reach, t_ub <= 0.0, cap)
+
+
+def _transition_root(
+    s: SwitchedSystem,
+    reach: ReachPolygons | ReachTemplates | None,
+    lb: np.ndarray,
+    ub: np.ndarray,
+    root: QPResult,
+    opts: _TreeOptions,
+    inc: Incumbents,
+    log: list[str],
+    deadline: float,
+) -> tuple[TransitionRelaxation, QPResult] | None:
+    """The transition relaxation (with the same reachable sets) and its root, when
+    ``opts.relaxation`` asks for it and its root solves; else None."""
+    if opts.relaxation == "hull" or (opts.relaxation == "auto" and s.state_dim < 2):
+        return None
+    t0 = time.perf_counter()
+    try:
+        tr = TransitionRelaxation(s, reach=reach, deadline=deadline)
+    except TimeoutError:
+        log.append(
+            f"transition relaxation not built by the deadline ({time.perf_counter() - t0:.1f} s)"
         )
-        if t_hull is not None and t_root is not None:
-            hull, root, ub = t_hull, t_root, t_ub
-            tightening = (t_reach, t_ub <= 0.0, tight_cap)
-    heap: list = [(root.lower, 0, lb, ub, root)]
-    counter, nodes = 1, 0
-    global_lower = root.lower
-    pruned_min = np.inf  # smallest bound of a node discarded by the bound test
-    uncertified = 0
-    failed_min = np.inf  # parent bound of children whose relaxation failed numerically
+        return None
+    t_root = tr.solve(lb, ub)
+    log.append(
+        f"transition root bound {t_root.lower:.10g} ({t_root.status}, {len(tr.edges)} "
+        f"transitions, {time.perf_counter() - t0:.1f} s) against the hull's {root.lower:.10g}"
+    )
+    if not t_root.ok:
+        return None
+    if t_root.u is not None:
+        inc.from_controls(t_root.u, rounds=2, source="transition root")
+    if t_root.lam is not None:
+        inc.evaluate(t_root.lam.argmax(axis=1), "transition root")
+    return tr, t_root
+
+
+@dataclass
+class _Tree:
+    """The state of one branch and bound's node loop."""
+
+    heap: list
+    nodes: int = 0
+    counter: int = 1
+    pruned_min: float = np.inf  # smallest bound of a node discarded by the bound test
+    uncertified: int = 0
+    failed_min: float = np.inf  # parent bound of children whose relaxation failed
+
+
+def _branch(
+    tree: _Tree,
+    relax: HullRelaxation | TransitionRelaxation,
+    inc: Incumbents,
+    opts: _TreeOptions,
+    deadline: float,
+    name: str,
+) -> None:
+    """Best-bound node loop: branch on the most fractional step until the gap closes or
+    the node or time budget is spent (the open nodes stay in ``tree.heap``)."""
+    heap = tree.heap
 
     def gap_closed(bound: float) -> bool:
-        return bound >= inc.J - rel_tol * max(1.0, abs(inc.J))
+        return bound >= inc.J - opts.rel_tol * max(1.0, abs(inc.J))
 
     while heap:
         bound, _, lb, ub, res = heap[0]
-        global_lower = bound
         if gap_closed(bound):
-            pruned_min = min(pruned_min, bound)
+            tree.pruned_min = min(tree.pruned_min, bound)
             heap.clear()
             break
-        if nodes >= node_limit or time.perf_counter() > deadline:
+        if tree.nodes >= opts.node_limit or time.perf_counter() > deadline:
             break
         heapq.heappop(heap)
-        nodes += 1
+        tree.nodes += 1
         lam = res.lam
         top = lam.max(axis=1)
         frac = top < 1.0 - 1e-6
@@ -387,10 +336,10 @@ def _solve_tree(
                 # an inexact solve (its bound from the dual, see HullRelaxation.solve) does
                 # not show that the integral point is the node's optimum: the node keeps
                 # its bound in the lower bound
-                uncertified += 1
-                failed_min = min(failed_min, bound)
+                tree.uncertified += 1
+                tree.failed_min = min(tree.failed_min, bound)
             continue
-        if nodes % 25 == 1 and res.u is not None:
+        if tree.nodes % 25 == 1 and res.u is not None:
             inc.from_controls(res.u, rounds=2)
             inc.evaluate(lam.argmax(axis=1))
         k = int(np.argmin(np.where(frac, top, np.inf)))
@@ -404,37 +353,121 @@ def _solve_tree(
                 u2[k, i] = 0.0
             if u2[k].sum() == 0.0:
                 continue
-            child = hull.solve(l2, u2)
+            child = relax.solve(l2, u2)
             if not child.ok:
                 if "Infeasible" not in child.status:
                     # a solver failure is never counted as pruned: the child's subtree
                     # keeps its parent's bound in the lower bound
-                    uncertified += 1
-                    failed_min = min(failed_min, bound)
+                    tree.uncertified += 1
+                    tree.failed_min = min(tree.failed_min, bound)
                 continue
             if gap_closed(child.lower):
-                pruned_min = min(pruned_min, child.lower)
+                tree.pruned_min = min(tree.pruned_min, child.lower)
             else:
-                counter += 1
-                heapq.heappush(heap, (child.lower, counter, l2, u2, child))
-        if verbose and nodes % 100 == 0:
-            print(f"{s.id}: {nodes} nodes, bound {bound:.8g}, incumbent {inc.J:.8g}")
+                tree.counter += 1
+                heapq.heappush(heap, (child.lower, tree.counter, l2, u2, child))
+        if opts.verbose and tree.nodes % 100 == 0:
+            print(f"{name}: {tree.nodes} nodes, bound {bound:.8g}, incumbent {inc.J:.8g}")
+
+
+def _closed(bound: float, inc: Incumbents, opts: _TreeOptions) -> bool:
+    """Whether ``bound`` certifies the incumbent to ``opts.rel_tol``."""
+    return bound >= inc.J - opts.rel_tol * max(1.0, abs(inc.J))
+
+
+def _tree_lower(tree: _Tree, inc: Incumbents) -> float:
+    """The certified bound of a (finished or stopped) tree: its open, pruned and failed
+    nodes' least bound, or the incumbent."""
+    open_min = tree.heap[0][0] if tree.heap else np.inf
+    return float(min(inc.J, tree.pruned_min, open_min, tree.failed_min))
+
+
+def _solve_tree(
+    system: SwitchedSystem,
+    time_limit: float,
+    opts: _TreeOptions,
+    seeds: list[tuple[np.ndarray, str]] | None,
+) -> DiscreteOptimum:
+    """One branch and bound (see :func:`solve_discrete`), tightened or not."""
+    t0 = time.perf_counter()
+    deadline = t0 + time_limit
+    s = system
+    hull = HullRelaxation(s)
+    inc = Incumbents(s)
+    log: list[str] = []
+    seq0 = int(inc.sequence_of_states(np.vstack([s.x0, s.x0]))[0])
+    lb, ub = _initial_bounds(s, hull, seq0)
+    root = hull.solve(lb, ub)
+    if not root.ok or root.u is None:
+        raise RuntimeError(f"{s.id}: the root relaxation failed ({root.status})")
+    _seed_incumbents(inc, root, seq0, seeds, time_limit, deadline)
+    log.append(f"root bound {root.lower:.10g}, first incumbent {inc.J:.10g}")
+    tightening, reach = None, None
+    relax: HullRelaxation | TransitionRelaxation = hull
+    if s.state_dim >= 2 and opts.tighten:
+        # bound tightening: per-step, per-mode reachable sets of the trajectories with
+        # J <= incumbent (the others cannot improve on it; the final lower bound is
+        # min(tree bound, incumbent), so it stays valid for every trajectory)
+        sweep_end = min(deadline, t0 + opts.sweep_share * time_limit)
+        reach, t_hull, t_root, t_ub, t_info = _tighten(s, inc, lb, ub, opts, sweep_end, log)
+        if t_hull is not None and t_root is not None:
+            relax, root, ub, tightening = t_hull, t_root, t_ub, t_info
+        else:
+            reach = None
+    trees: list[_Tree] = []
+    if opts.relaxation != "transition" or s.state_dim < 2:
+        tree = _Tree(heap=[(root.lower, 0, lb, ub, root)])
+        last = opts.relaxation == "hull" or s.state_dim < 2
+        now = time.perf_counter()
+        end = deadline if last else now + opts.hull_share * max(0.0, deadline - now)
+        _branch(tree, relax, inc, opts, end, s.id)
+        trees.append(tree)
+        log.append(f"hull tree: {tree.nodes} nodes, bound {_tree_lower(tree, inc):.10g}")
+    if not trees or not (
+        _closed(_tree_lower(trees[0], inc), inc, opts) or time.perf_counter() > deadline
+    ):
+        picked = _transition_root(s, reach, lb, ub, root, opts, inc, log, deadline)
+        if picked is not None:
+            tree = _Tree(heap=[(picked[1].lower, 0, lb, ub, picked[1])])
+            _branch(tree, picked[0], inc, opts, deadline, s.id)
+            trees.append(tree)
+            log.append(f"transition tree: {tree.nodes} nodes, bound {_tree_lower(tree, inc):.10g}")
+    if not trees:  # the transition relaxation failed at its root: the hull tree after all
+        tree = _Tree(heap=[(root.lower, 0, lb, ub, root)])
+        _branch(tree, relax, inc, opts, deadline, s.id)
+        trees.append(tree)
     # the final polish gets a share of the budget (past the deadline: time_limit is honoured
     # up to this and the solves in flight)
     improve(inc, max(1.0, 0.05 * time_limit))
-    open_min = heap[0][0] if heap else np.inf
-    global_lower = min(inc.J, pruned_min, open_min, failed_min)
+    return _finish(s, inc, trees, opts, log, t0, tightening)
+
+
+def _finish(
+    s: SwitchedSystem,
+    inc: Incumbents,
+    trees: list[_Tree],
+    opts: _TreeOptions,
+    log: list[str],
+    t0: float,
+    tightening: tuple | None,
+) -> DiscreteOptimum:
+    """The certified bounds of a finished tree (box and box exit) and its result."""
+    # every tree's bound holds for the same trajectories: the larger is kept
+    global_lower = max(_tree_lower(tree, inc) for tree in trees)
+    nodes = sum(tree.nodes for tree in trees)
+    uncertified = sum(tree.uncertified for tree in trees)
+    failed_min = min(tree.failed_min for tree in trees)
     if inc.best is None or inc.seq is None:
         raise RuntimeError(f"{s.id}: no feasible mode sequence found")
     # the box bound and the exit bound together bound the unrestricted problem
     box_lower = float(min(global_lower, inc.J))
     exit_cost = box_exit_cost(s)
     global_lower = min(box_lower, exit_cost)
-    closed = gap_closed(global_lower)
+    closed = _closed(global_lower, inc, opts)
     if uncertified:
         log.append(
-            f"{uncertified} node relaxations failed numerically (their subtrees keep the "
-            f"parent bound, min {failed_min:.10g})"
+            f"{uncertified} node relaxations failed numerically (their subtrees keep "
+            f"the parent bound, min {failed_min:.10g})"
         )
     log.append(
         f"{nodes} nodes, lower {global_lower:.10g} (in box {box_lower:.10g}, "
@@ -450,7 +483,7 @@ def _solve_tree(
         x=inc.best.x,
         nodes=nodes,
         seconds=time.perf_counter() - t0,
-        rel_tol=rel_tol,
+        rel_tol=opts.rel_tol,
         log=log,
         J_lower_box=box_lower,
         exit_cost=float(exit_cost),
