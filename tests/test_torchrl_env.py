@@ -481,7 +481,7 @@ def _rollout_with(env, actions: torch.Tensor):
 
 @pytest.mark.parametrize("env_id", ["FO-v0", "MR-v0", "GRID-3-v0"])
 def test_read_steps_is_the_same_from_both_layouts(env_id):
-    from switched_marl.algorithms.ddpg.transitions import EnvLayout, read_steps, step_keys
+    from switched_marl.algorithms.offpolicy.transitions import EnvLayout, read_steps, step_keys
 
     system = load_system(env_id)
     actions = _agent_actions(system, system.horizon + 9, seed=6, batch=(3,))
@@ -511,7 +511,7 @@ def test_read_steps_is_the_same_from_both_layouts(env_id):
 
 
 def test_env_layout_of_the_wrappers_and_bad_group_maps():
-    from switched_marl.algorithms.ddpg.transitions import EnvLayout
+    from switched_marl.algorithms.offpolicy.transitions import EnvLayout
 
     names = load_system("MR-v0").region_names
     assert EnvLayout.of(_wrapped("MR-v0"), names) == EnvLayout.per_agent(names)

@@ -1,7 +1,7 @@
 """The plug-in interface: the :class:`Algorithm` protocol the training loop drives.
 
-Built-in algorithms (DDPG, SMADDPG, IDDPG) implement this protocol exactly as a third-party
-algorithm would; nothing in the training loop, the evaluation or the CLI knows more about them.
+Built-in algorithms (DDPG, SMADDPG, IDDPG, TD3, ...) implement this protocol exactly as a
+third-party algorithm would; nothing in the training loop, the evaluation or the CLI knows more about them.
 
 How the training loop drives an algorithm (``switched_marl.training``, plain engine)::
 
@@ -27,8 +27,7 @@ use_mask=True, categorical_actions=False, group_map=...)``. With the default gro
 reward ``-L dt``, and root ``("next", "done")`` at the horizon. With
 ``group_map = "all_in_one_group"`` (TorchRL's ``MarlGroupMapType.ALL_IN_ONE_GROUP``, which
 the built-in algorithms ask for) the same entries live in one group with an agent
-dimension, agent i = region i (``switched_marl.algorithms.ddpg.transitions.EnvLayout`` reads
-either).
+dimension, agent i = region i (:class:`EnvLayout` reads either).
 """
 
 from __future__ import annotations

@@ -43,9 +43,9 @@ __all__ = [
 ENTRY_POINT_GROUP = "switched_marl.algorithms"
 
 _BUILTINS = {
-    "ddpg": "switched_marl.algorithms.ddpg:DDPG",
-    "smaddpg": "switched_marl.algorithms.ddpg:SMADDPG",
-    "iddpg": "switched_marl.algorithms.ddpg:IDDPG",
+    "ddpg": "switched_marl.algorithms.offpolicy:DDPG",
+    "smaddpg": "switched_marl.algorithms.offpolicy:SMADDPG",
+    "iddpg": "switched_marl.algorithms.offpolicy:IDDPG",
     "td3": "switched_marl.algorithms.offpolicy:TD3",
     "smatd3": "switched_marl.algorithms.offpolicy:SMATD3",
     "itd3": "switched_marl.algorithms.offpolicy:ITD3",
@@ -58,9 +58,9 @@ _BUILTINS = {
 #: The built-ins' config classes, importable without torch (a test checks each equals its
 #: algorithm's ``config_class``).
 _BUILTIN_CONFIGS = {
-    "ddpg": "switched_marl.algorithms.ddpg.config:DDPGConfig",
-    "smaddpg": "switched_marl.algorithms.ddpg.config:SMADDPGConfig",
-    "iddpg": "switched_marl.algorithms.ddpg.config:IDDPGConfig",
+    "ddpg": "switched_marl.algorithms.offpolicy.config:DDPGConfig",
+    "smaddpg": "switched_marl.algorithms.offpolicy.config:SMADDPGConfig",
+    "iddpg": "switched_marl.algorithms.offpolicy.config:IDDPGConfig",
     "td3": "switched_marl.algorithms.offpolicy.config:TD3Config",
     "smatd3": "switched_marl.algorithms.offpolicy.config:SMATD3Config",
     "itd3": "switched_marl.algorithms.offpolicy.config:ITD3Config",

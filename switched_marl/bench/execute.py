@@ -143,7 +143,7 @@ def execute_run(spec: RunSpec) -> RunOutcome:
 def lockstep_group_key(spec: RunSpec) -> tuple[Any, ...] | None:
     """The key grouping ``spec`` with the other seeds of its (env, algorithm, config) for
     one lockstep task (:func:`execute_runs`), or None if its configuration trains only on
-    the plain engine (:func:`switched_marl.training.lockstep.lockstep_unsupported`)."""
+    the plain engine (it is not row-native: :func:`switched_marl.training.api.supports_lockstep`)."""
     from switched_marl.algorithms.baselines.run import is_model_based
     from switched_marl.training.api import supports_lockstep
 

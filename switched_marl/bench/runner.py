@@ -6,7 +6,7 @@
   interruption loses at most those.
 - Lockstep groups (default executor only): the pending seeds of one (env, algorithm,
   config) whose configuration supports it
-  (:func:`switched_marl.training.lockstep.lockstep_unsupported`) form one task that
+  (a row-native algorithm: :func:`switched_marl.training.api.supports_lockstep`) form one task that
   trains them side by side in one process (:func:`switched_marl.bench.execute.
   execute_runs`, the same results per seed to floating-point tolerance, several times
   cheaper per run). The store still gets one row per seed; a crash of the group's

@@ -1,7 +1,8 @@
 """Training: one loop (:mod:`~switched_marl.training.loop`) driving 1..S seed slots through
-an engine: the plain engine (any algorithm's ``observe``), the row engine (a row-native
-algorithm's S rows, :mod:`~switched_marl.training.rows`) or the lockstep engine (S rows of
-a DDPG-family configuration, seeds and per-row hyperparameters, side by side).
+an engine: the plain engine (any algorithm's ``observe``,
+:mod:`~switched_marl.training.plain`) or the row engine (a row-native algorithm's S rows:
+seeds and per-row hyperparameters side by side, :mod:`~switched_marl.training.rows`).
+It knows the algorithm protocol (:mod:`switched_marl.algorithms.base`), never a family.
 
 - :func:`train`: one run of any algorithm (what ``switched-marl train`` calls).
 - :func:`train_lockstep`: the seeds of one configuration in one process.
@@ -16,7 +17,6 @@ from __future__ import annotations
 from typing import Any
 
 __all__ = [
-    "ROW_FIELDS",
     "Callbacks",
     "Row",
     "TrainResult",
@@ -28,7 +28,6 @@ __all__ = [
 ]
 
 _WHERE = {
-    "ROW_FIELDS": "lockstep",
     "Callbacks": "loop",
     "Row": "api",
     "TrainResult": "outputs",

@@ -1,7 +1,9 @@
-"""The training entry points: :func:`train` (one run, any algorithm), :func:`train_lockstep`
-(the seeds of one DDPG-family configuration side by side) and :func:`train_rows` (rows
-of seeds x per-row hyperparameters side by side, for tuning). All three run the one loop
-(:func:`~switched_marl.training.loop.run_slots`) through an engine."""
+"""The training entry points: :func:`train` (one run, any algorithm; a model-based one runs
+its evaluation episode), :func:`train_lockstep` (the seeds of one configuration of a
+row-native algorithm side by side) and :func:`train_rows` (rows of seeds x per-row
+hyperparameters side by side, for tuning). All three run the one loop
+(:func:`~switched_marl.training.loop.run_slots`) through an engine: the plain engine (any
+algorithm's ``observe``) or the row engine (a row-native algorithm's rows)."""
 
 from __future__ import annotations
 
@@ -13,8 +15,7 @@ from typing import Any
 
 import torch
 
-from switched_marl.algorithms.base import Algorithm, is_row_native
-from switched_marl.algorithms.ddpg import adam_flags
+from switched_marl.algorithms.base import MODEL_BASED, Algorithm, algorithm_kind, is_row_native
 from switched_marl.algorithms.presets import default_preset_path, resolve
 from switched_marl.algorithms.registry import get_algorithm
 from switched_marl.catalogue import load_system
@@ -22,7 +23,6 @@ from switched_marl.training.loop import Callbacks, Slot, run_slots
 from switched_marl.training.numerics import training_numerics
 from switched_marl.training.outputs import TrainResult, make_logger
 from switched_marl.training.plain import PlainEngine
-from switched_marl.training.rowwise import LOSS_IMPLS
 
 __all__ = [
     "Row",
@@ -83,8 +83,26 @@ def train(
         flush_denormal: flush denormal floats to zero during the run (see
             :func:`~switched_marl.training.numerics.training_numerics`).
         callbacks: hooks of the loop (:class:`~switched_marl.training.loop.Callbacks`).
+
+    A model-based algorithm (kind ``"model-based"``: zero control, LQR, MPC) does not
+    train: it runs its one evaluation episode
+    (:func:`~switched_marl.algorithms.baselines.run_model_based`), which the result holds
+    as both its final evaluation and its one-row curve.
     """
     cls, name, preset = resolve_algorithm(algo, preset)
+    if algorithm is None and algorithm_kind(cls) == MODEL_BASED:
+        from switched_marl.algorithms.baselines import run_model_based
+
+        return run_model_based(
+            env_id,
+            algo,
+            seed=seed,
+            preset=preset,
+            overrides=overrides,
+            train_overrides=train_overrides,
+            out=out,
+            backend=backend,
+        )
     config, train_cfg = resolve(cls.config_class, env_id, preset, overrides, train_overrides)
     system = train_cfg.training_system(load_system(env_id))
     with training_numerics(threads, flush_denormal):
@@ -117,9 +135,9 @@ def train(
 
 @dataclass(frozen=True)
 class Row:
-    """One row of a lockstep group: a seed and the config overrides of its own run (on top
-    of the group's preset and overrides; only :data:`~switched_marl.training.lockstep.ROW_FIELDS`
-    may differ between rows)."""
+    """One row of a stacked group: a seed and the config overrides of its own run (on top
+    of the group's preset and overrides; only the algorithm class's ``row_fields`` may
+    differ between rows)."""
 
     seed: int
     overrides: Mapping[str, Any] = field(default_factory=dict)
@@ -134,14 +152,11 @@ def supports_lockstep(
     train_overrides: dict[str, Any] | None = None,
     backend: str = "native",
 ) -> bool:
-    """Whether :func:`train_lockstep` accepts this run configuration."""
-    from switched_marl.training.lockstep import lockstep_unsupported
-
+    """Whether :func:`train_lockstep` accepts this run configuration: a row-native
+    algorithm on the native env (the preset and overrides must resolve)."""
     cls, _, preset = resolve_algorithm(algo, preset)
-    config, train_cfg = resolve(cls.config_class, env_id, preset, overrides, train_overrides)
-    if is_row_native(cls):
-        return backend == "native"
-    return lockstep_unsupported(cls, config, train_cfg, backend) is None
+    resolve(cls.config_class, env_id, preset, overrides, train_overrides)
+    return _rows_unsupported(cls, backend) is None
 
 
 def train_rows(
@@ -155,9 +170,7 @@ def train_rows(
     backend: str = "native",
     outs: Sequence[str | Path | None] | None = None,
     threads: int | None = 1,
-    adam: str = "fused",
     flush_denormal: bool = True,
-    loss: str = "rowwise",
     callbacks: Callbacks | None = None,
     checkpoint: str | Path | None = None,
 ) -> list[TrainResult]:
@@ -165,25 +178,17 @@ def train_rows(
     process; one :class:`TrainResult` per row, in order, each the run :func:`train` gives
     for that seed and config alone (to floating-point tolerance).
 
-    For a tuning batch of K configs x S seeds, pass K x S rows. Rows may differ only in
-    :data:`~switched_marl.training.lockstep.ROW_FIELDS`; anything else raises ``ValueError``
-    naming the field, as does an unsupported configuration
-    (:func:`~switched_marl.training.lockstep.lockstep_unsupported`).
-
-    ``adam``: torch's Adam for the stacked steps: ``"fused"`` (default, fastest on CPU),
-    ``"foreach"``, ``"for_loop"`` or ``"config"`` (the run's ``adam_impl``). ``loss``:
-    ``"rowwise"`` (default: batched products over the rows) or ``"vmap"``. Each summary
-    also has ``"lockstep"``: the group's seeds and the row's share of the group's wall time.
+    ``algo`` must be row-native (:func:`~switched_marl.algorithms.base.is_row_native`),
+    on the native env. For a tuning batch of K configs x S seeds, pass K x S rows. Rows
+    may differ only in the class's ``row_fields``; anything else raises ``ValueError``
+    naming the field, as does an unsupported configuration. Each summary also has
+    ``"lockstep"``: the group's seeds and the row's share of the group's wall time.
 
     ``checkpoint``: a file the group's whole training state is written to at every
     evaluation on the cadence, and resumed from if it exists (a run killed in between
     ends as the uninterrupted one; :mod:`~switched_marl.training.checkpoint`). Deleted
     when the group ends.
     """
-    if adam != "config":
-        adam_flags(adam)
-    if loss not in LOSS_IMPLS:
-        raise ValueError(f"loss must be one of {LOSS_IMPLS}, got {loss!r}")
     rows = list(rows)
     if not rows:
         raise ValueError("rows must be non-empty")
@@ -198,7 +203,7 @@ def train_rows(
     try:
         with training_numerics(threads, flush_denormal):
             seeds = [int(r.seed) for r in rows]
-            engine, slots = _row_engine(system, cls, configs, train_cfg, seeds, outs, adam, loss)
+            engine, slots = _row_engine(system, cls, configs, train_cfg, seeds, outs)
             meta = {"name": name, "cls": cls, "backend": backend, "preset": preset}
             return run_slots(
                 engine,
@@ -221,21 +226,12 @@ def _row_engine(
     train_cfg: Any,
     seeds: list[int],
     outs: Sequence[str | Path | None] | None,
-    adam: str,
-    loss: str,
 ) -> tuple[Any, list[Slot]]:
-    """The engine of a stacked group (the row engine for a row-native class, else the
-    lockstep engine) and one loop slot per row."""
-    if is_row_native(cls):
-        from switched_marl.training.rows import RowEngine
+    """The row engine of a stacked group and one loop slot per row."""
+    from switched_marl.training.rows import RowEngine
 
-        engine: Any = RowEngine(system, cls, configs, train_cfg, seeds)
-        algorithms = engine.views()
-    else:
-        from switched_marl.training.lockstep import engine_class
-
-        engine = engine_class(configs[0])(system, cls, configs, train_cfg, seeds, adam, loss)
-        algorithms = engine.cores
+    engine = RowEngine(system, cls, configs, train_cfg, seeds)
+    algorithms = engine.views()
     slots = [
         Slot(
             seed=seed,
@@ -263,31 +259,30 @@ def _row_configs(
 ) -> tuple[list[Any], Any]:
     """Each row's resolved config and the group's train config; ``ValueError`` naming the
     field when the rows cannot share a group."""
-    from switched_marl.training.lockstep import row_mismatch
+    from switched_marl.algorithms.offpolicy.rows import row_mismatch
 
+    reason = _rows_unsupported(cls, backend)
+    if reason is not None:
+        raise ValueError(f"lockstep training does not support this run: {reason}")
     configs, train_cfg = [], None
     for row in rows:
         row_overrides = {**(overrides or {}), **dict(row.overrides)}
         config, train_cfg = resolve(
             cls.config_class, env_id, preset, row_overrides, train_overrides
         )
-        reason = _rows_unsupported(cls, config, train_cfg, backend)
-        if reason is not None:
-            raise ValueError(f"lockstep training does not support this run: {reason}")
         configs.append(config)
-    reason = row_mismatch(configs, getattr(cls, "row_fields", None))
+    reason = row_mismatch(configs, cls.row_fields)
     if reason is not None:
         raise ValueError(f"{env_id} {name}: {reason}")
     return configs, train_cfg
 
 
-def _rows_unsupported(cls: Any, config: Any, train_cfg: Any, backend: str) -> str | None:
-    """Why ``cls`` with ``config`` cannot train as stacked rows, or None if it can."""
-    if is_row_native(cls):
-        return None if backend == "native" else f"backend={backend!r}: rows need the native env"
-    from switched_marl.training.lockstep import lockstep_unsupported
-
-    return lockstep_unsupported(cls, config, train_cfg, backend)
+def _rows_unsupported(cls: Any, backend: str) -> str | None:
+    """Why ``cls`` cannot train as stacked rows, or None if it can."""
+    if not is_row_native(cls):
+        name = getattr(cls, "__qualname__", repr(cls))
+        return f"{name} is not row-native (it trains one run at a time with train())"
+    return None if backend == "native" else f"backend={backend!r}: rows need the native env"
 
 
 def train_lockstep(

@@ -1,11 +1,11 @@
-"""Resumable training: the whole state of a lockstep group at its evaluation checkpoints.
+"""Resumable training: the whole state of a stacked group at its evaluation checkpoints.
 
 At every evaluation on the cadence the loop (:func:`~switched_marl.training.loop.run_slots`)
 writes one file holding everything the rest of the run depends on: the loop's counters and
-curves, the engine's parameters, Adam moments and step counts, replay buffers, learners'
-counters and schedules, every row's random-generator state, the env copies' start-state
-generators, and the collector's carrier (the env state and the policy's carried noise
-state). A run killed between checkpoints resumes from the last one and ends exactly as the
+curves, the algorithm's own training state (its ``state_dict()``: for the row-native core
+parameters, Adam moments and step counts, replay buffers, counters, schedules and every
+row's random-generator state), the env copies' start-state generators, and the
+collector's public state (its carrier: the env state the next step starts from). A run killed between checkpoints resumes from the last one and ends exactly as the
 uninterrupted run (``tests/test_checkpoint.py`` checks it bitwise), so a killed tuning
 trial or benchmark group loses at most the episodes since its last evaluation.
 
@@ -23,24 +23,16 @@ import hashlib
 import os
 import warnings
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import torch
 from tensordict import TensorDict, TensorDictBase
 
-if TYPE_CHECKING:
-    from switched_marl.algorithms.ddpg import DDPGCore
-
 __all__ = [
     "CheckpointError",
-    "clone_pending",
-    "core_state",
     "fingerprint",
     "from_plain_data",
     "load_checkpoint",
-    "load_core_state",
-    "load_module_values",
-    "module_values",
     "plain_data",
     "save_checkpoint",
 ]
@@ -154,63 +146,3 @@ def load_checkpoint(path: Path, digest: str) -> dict[str, Any] | None:
         )
         return None
     return state
-
-
-def module_values(module_or_td: Any) -> dict[Any, torch.Tensor]:
-    """Copies of every tensor (parameters, buffers) of a module or TensorDict, by key."""
-    td = module_or_td if isinstance(module_or_td, TensorDictBase) else None
-    if td is None:
-        td = TensorDict.from_module(module_or_td)
-    return {k: v.detach().clone() for k, v in td.items(True, True)}
-
-
-@torch.no_grad()
-def load_module_values(module_or_td: Any, values: dict[Any, torch.Tensor]) -> None:
-    """Copy ``values`` (:func:`module_values`) into the tensors of a module or TensorDict, in place
-    (so every view of them, the rows' modules included, sees them)."""
-    td = module_or_td if isinstance(module_or_td, TensorDictBase) else None
-    if td is None:
-        td = TensorDict.from_module(module_or_td)
-    keys = set(td.keys(True, True))
-    if keys != set(values):
-        raise ValueError(f"checkpoint: tensors {sorted(map(str, set(values) ^ keys))} differ")
-    for key, value in values.items():
-        td.get(key).data.copy_(value)
-    if not isinstance(module_or_td, TensorDictBase):
-        module_or_td.__dict__.pop("_cache", None)  # DDPGLoss's cached views
-
-
-def clone_pending(pending: dict[str, torch.Tensor] | None) -> dict[str, torch.Tensor] | None:
-    """A copy of a transition builder's open turns (None: none)."""
-    return None if pending is None else {k: v.clone() for k, v in pending.items()}
-
-
-def core_state(core: DDPGCore) -> dict[str, Any]:
-    """A learner core's counters, schedule state, averaged actors and open turns."""
-    return {
-        "counts": {k: list(v) for k, v in core._counts.items()},
-        "carry": list(core._carry),
-        "frames_seen": core.frames_seen,
-        "lr": [
-            [[(g["lr"], g.get("initial_lr")) for g in opt.param_groups] for opt in opts]
-            for opts in core.optimizers
-        ],
-        "averages": [avg.state_dict() for avg in core.averages],
-        "pending": clone_pending(core.builder._pending),
-    }
-
-
-def load_core_state(core: DDPGCore, state: dict[str, Any]) -> None:
-    core._counts = {k: list(v) for k, v in state["counts"].items()}
-    core._carry = list(state["carry"])
-    core.frames_seen = state["frames_seen"]
-    for opts, saved_opts in zip(core.optimizers, state["lr"], strict=True):
-        for opt, groups in zip(opts, saved_opts, strict=True):
-            for group, (lr, initial) in zip(opt.param_groups, groups, strict=True):
-                group["lr"] = lr
-                if initial is not None:
-                    group["initial_lr"] = initial
-    for avg, saved in zip(core.averages, state["averages"], strict=True):
-        avg.load_state_dict(saved)
-    core.builder._pending = clone_pending(state["pending"])
-    core.apply_noise_schedule()  # the noise of the next batch, from frames_seen

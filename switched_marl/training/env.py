@@ -11,7 +11,7 @@ from typing import Any
 import torch
 from tensordict import TensorDictBase
 
-from switched_marl.algorithms.ddpg.transitions import EnvLayout
+from switched_marl.algorithms.base import EnvLayout
 from switched_marl.envs.torchrl_env import SwitchedTorchEnv
 from switched_marl.systems.system import SwitchedSystem
 

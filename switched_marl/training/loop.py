@@ -2,11 +2,11 @@
 and outputs, for 1..S seed slots trained side by side through an engine.
 
 An engine (:class:`Engine`) holds what differs between ways of learning: the plain engine
-(:mod:`~switched_marl.training.plain`) calls one algorithm's ``observe(batch)``, the
-lockstep engine (:mod:`~switched_marl.training.lockstep`) updates S stacked DDPG-family
-learners at once. Everything else a run does is here, written once.
+(:mod:`~switched_marl.training.plain`) calls one algorithm's ``observe(batch)``, the row
+engine (:mod:`~switched_marl.training.rows`) hands every batch to a row-native algorithm
+that learns for S stacked rows at once. Everything else a run does is here, written once.
 
-With ``checkpoint`` (engines that support it: the lockstep engines), the loop writes the
+With ``checkpoint`` (engines that support it: the row engine), the loop writes the
 whole training state at every evaluation on the cadence and resumes from that file when it
 exists (:mod:`~switched_marl.training.checkpoint`).
 
@@ -32,8 +32,7 @@ from typing import Any, Protocol
 import torch
 from tensordict import TensorDictBase
 
-from switched_marl.algorithms.base import TrainingStopped
-from switched_marl.algorithms.ddpg.transitions import EnvLayout
+from switched_marl.algorithms.base import EnvLayout, TrainingStopped
 from switched_marl.algorithms.evaluation import Evaluation, evaluate, evaluate_last_iterate
 from switched_marl.training.env import next_observations
 from switched_marl.training.outputs import (

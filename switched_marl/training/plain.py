@@ -7,7 +7,7 @@ from typing import Any
 
 from tensordict import TensorDictBase
 
-from switched_marl.algorithms.ddpg.transitions import EnvLayout
+from switched_marl.algorithms.base import EnvLayout
 from switched_marl.training.env import make_env, with_env_transforms
 from switched_marl.training.loop import StopSlot
 

@@ -1,10 +1,10 @@
 """The one place where a tuning study trains: :func:`train_trials`.
 
-Configurations that differ only in per-row hyperparameters
-(:data:`~switched_marl.training.lockstep.ROW_FIELDS`: learning rates, noise, their schedules,
-tau, gamma, value scale) train as one per-row lockstep group, K configs x S seeds in one process
-(:func:`~switched_marl.training.train_rows`); the rest (and plug-ins that lockstep does not
-support) train one run at a time with :func:`~switched_marl.training.train`. A callback
+Configurations that differ only in per-row hyperparameters (the algorithm class's
+``row_fields``; for the row-native actor-critics learning rates, noise, their schedules, tau,
+value scale, TD3's smoothing) train as one stacked group, K configs x S seeds in one process
+(:func:`~switched_marl.training.train_rows`); the rest (and plug-ins that are not row-native)
+train one run at a time with :func:`~switched_marl.training.train`. A callback
 (a tuner's pruner) sees every run as one slot, numbered config-major (config i, seed k:
 slot ``i * len(seeds) + k``), whichever way it trains.
 """
@@ -20,7 +20,7 @@ from typing import TYPE_CHECKING, Any
 
 from switched_marl.tune.score import tuning_score
 
-__all__ = ["TrialConfig", "TrialRun", "train_trials"]
+__all__ = ["TrialConfig", "TrialRun", "row_fields", "train_trials"]
 
 if TYPE_CHECKING:
     from switched_marl.training import Callbacks
@@ -92,15 +92,24 @@ def _slots_as(callbacks: Callbacks | None, slots: Sequence[int]) -> Callbacks | 
     return Renumbered()
 
 
-def _groups(configs: Sequence[TrialConfig]) -> dict[str, list[int]]:
-    """Indices of ``configs`` by what a lockstep group must share (train settings and every
-    override that is not a per-row field)."""
+def row_fields(algo: str | type) -> tuple[str, ...]:
+    """The config fields in which the rows of one stacked group of ``algo`` may differ: its
+    class's ``row_fields`` (none for an algorithm that is not row-native)."""
+    from switched_marl.algorithms.base import is_row_native
+    from switched_marl.training.api import resolve_algorithm
+
+    cls = resolve_algorithm(algo, None)[0]
+    return tuple(getattr(cls, "row_fields", ())) if is_row_native(cls) else ()
+
+
+def _groups(configs: Sequence[TrialConfig], fields: Sequence[str]) -> dict[str, list[int]]:
+    """Indices of ``configs`` by what a stacked group must share (train settings and every
+    override that is not one of the per-row ``fields``)."""
     from switched_marl.bench.spec import canonical_json
-    from switched_marl.training.lockstep import ROW_FIELDS
 
     groups: dict[str, list[int]] = {}
     for i, c in enumerate(configs):
-        shared = {k: v for k, v in c.overrides.items() if k not in ROW_FIELDS}
+        shared = {k: v for k, v in c.overrides.items() if k not in fields}
         groups.setdefault(canonical_json([shared, c.train]), []).append(i)
     return groups
 
@@ -126,17 +135,17 @@ def train_trials(
     which a killed trial resumes from (:mod:`~switched_marl.training.checkpoint`); with
     ``seal_key`` only if the study sealed it (:mod:`switched_marl.bench.seal`)."""
     from switched_marl.training import Row, supports_lockstep, train, train_rows
-    from switched_marl.training.lockstep import ROW_FIELDS
 
+    fields = row_fields(algo)
     out: list[list[TrialRun] | None] = [None] * len(configs)
-    for g, members in enumerate(_groups(configs).values()):
+    for g, members in enumerate(_groups(configs, fields).values()):
         first = configs[members[0]]
-        shared = {k: v for k, v in first.overrides.items() if k not in ROW_FIELDS}
+        shared = {k: v for k, v in first.overrides.items() if k not in fields}
         train_overrides = {**first.train, "episodes": int(episodes), "eval_every": eval_every}
         kw = {"preset": None, "train_overrides": train_overrides}
         if supports_lockstep(algo, env_id, overrides=first.overrides, **kw):
             rows = [
-                Row(int(seed), {k: v for k, v in configs[i].overrides.items() if k in ROW_FIELDS})
+                Row(int(seed), {k: v for k, v in configs[i].overrides.items() if k in fields})
                 for i in members
                 for seed in seeds
             ]

@@ -1,10 +1,10 @@
 """Configuration of the row-native off-policy actor-critic core: :class:`ActorCriticConfig`
-(one docstring entry per field, the one source of defaults) and its TD3 variants.
+(one docstring entry per field, the one source of defaults) and its DDPG and TD3 variants.
 
-The field names and meanings of the knobs DDPG has are DDPG's
-(:class:`~switched_marl.algorithms.ddpg.DDPGConfig`), so presets and search spaces carry
-over; TD3's tricks are three more fields, all off in :class:`ActorCriticConfig` (which is
-then DDPG, as in Stable-Baselines3, where ``DDPG`` is ``TD3`` with the tricks off).
+DDPG, SMADDPG and IDDPG (:class:`DDPGConfig`, ...) and TD3, SMATD3 and ITD3
+(:class:`TD3Config`, ...) are configurations of the one core: TD3's tricks are three
+fields, all off for DDPG (as in Stable-Baselines3, where ``DDPG`` is ``TD3`` with the
+tricks off), and ``loss_order`` says which parameters the actor loss sees.
 """
 
 from __future__ import annotations
@@ -15,10 +15,15 @@ from dataclasses import dataclass, field
 from switched_marl.algorithms.base import AlgorithmConfig
 
 __all__ = [
+    "EXPLORATIONS",
+    "LOSS_ORDERS",
     "ROW_FIELDS",
     "SCHEDULES",
     "ActorCriticConfig",
+    "DDPGConfig",
+    "IDDPGConfig",
     "ITD3Config",
+    "SMADDPGConfig",
     "SMATD3Config",
     "TD3Config",
     "schedule_factor",
@@ -28,6 +33,10 @@ __all__ = [
 SCHEDULES = ("constant", "linear", "cosine")
 #: Hidden activations a critic may use (``stacked.ACTIVATIONS`` maps each to its function).
 ACTIVATIONS = ("relu", "elu", "silu", "tanh", "softplus")
+#: Values of ``exploration``.
+EXPLORATIONS = ("gaussian", "ou")
+#: Values of ``loss_order``.
+LOSS_ORDERS = ("critic_first", "joint")
 #: Fields in which the rows of one stacked group may differ (besides the seed): each is a
 #: per-row tensor of the core, so rows differing in them still train in one process.
 #: (``gamma`` is not: the transitions, which carry the discount, are built once per batch.)
@@ -78,9 +87,28 @@ class ActorCriticConfig(AlgorithmConfig):
         batch_size: minibatch size of an update.
         buffer_size: capacity of each learner's replay buffer.
         gamma: discount factor; 1 = the undiscounted finite-horizon objective J.
-        tau: soft target update coefficient (DDPG's default, see DDPGConfig).
-        noise: standard deviation of the Gaussian exploration noise, as a fraction of the
-            control range (DDPG's ``noise``).
+        tau: soft target update coefficient (the paper: tau << 1, no value). 0.05 rather
+            than the common 0.005: with gamma = 1 a TD(0) backup moves the cost-to-go one
+            step per target refresh (docs/quality.md).
+        noise: exploration noise scale, as a fraction of the control range: the standard
+            deviation of the Gaussian noise, or the OU process's ``sigma``.
+        exploration: ``"gaussian"`` (independent noise at every step, TorchRL's
+            ``AdditiveGaussianModule``) or ``"ou"`` (the time-correlated
+            Ornstein-Uhlenbeck noise of the original DDPG, TorchRL's
+            ``OrnsteinUhlenbeckProcessModule``: ``n_k = n_{k-1} - theta n_{k-1} dt +
+            sigma sqrt(dt) W_k`` with the card's ``dt``, ``theta = ou_theta``, ``sigma =
+            noise`` times the control range, restarted from 0 at every episode start).
+            Each learner of a row has its own process per env copy, which advances at
+            every step; the active learner's is added to its action.
+        ou_theta: the OU process's mean-reversion rate in 1/s (``exploration = "ou"``);
+            its correlation time is ``1 / ou_theta`` seconds (TorchRL's and the DDPG
+            paper's 0.15).
+        n_steps: ``transitions = "step"`` only: 1 (the one-step TD target) or ``n > 1``:
+            n-step transitions (TorchRL's ``MultiStepTransform`` on each env copy's step
+            stream): the target sums the next ``n`` rewards and bootstraps ``gamma^n``
+            from the critic at ``x_{k+n}`` (or stops at the horizon). The rewards come
+            from the behaviour policy (no off-policy correction, as in D4PG). Not in the
+            paper.
         updates_per_step: updates per env step a learner acted in (fractions accumulate).
         warmup: a learner updates only once its buffer holds ``max(batch_size, warmup)``.
         frames_per_batch: env steps per collected batch (1 = update after every step).
@@ -105,6 +133,10 @@ class ActorCriticConfig(AlgorithmConfig):
             half-range (the TD3 paper's ``policy_noise`` times ``max_action``); 0 = off.
         target_noise_clip: the smoothing noise is clipped to this fraction of the control
             half-range (the TD3 paper's ``noise_clip``).
+        loss_order: ``"critic_first"`` (TD3's order: the critic steps, then the actor
+            loss is taken on the updated critic) or ``"joint"`` (TorchRL's ``DDPGLoss``
+            and its sota ``ddpg.py``: both losses from the same pre-step parameters, then
+            both steps). Either way the targets update after both steps.
     """
 
     agents: str = "single"
@@ -119,6 +151,9 @@ class ActorCriticConfig(AlgorithmConfig):
     gamma: float = 1.0
     tau: float = 0.05
     noise: float = 0.05
+    exploration: str = "gaussian"
+    ou_theta: float = 0.15
+    n_steps: int = 1
     updates_per_step: float = 1.0
     warmup: int = 0
     frames_per_batch: int = 1
@@ -134,6 +169,7 @@ class ActorCriticConfig(AlgorithmConfig):
     policy_delay: int = 1
     target_noise: float = 0.0
     target_noise_clip: float = 0.5
+    loss_order: str = "critic_first"
 
     def __post_init__(self) -> None:
         choices = {
@@ -143,14 +179,23 @@ class ActorCriticConfig(AlgorithmConfig):
             "lr_schedule": SCHEDULES,
             "noise_schedule": SCHEDULES,
             "critic_activation": ACTIVATIONS,
+            "exploration": EXPLORATIONS,
+            "loss_order": LOSS_ORDERS,
         }
         for name, allowed in choices.items():
             if getattr(self, name) not in allowed:
                 raise ValueError(f"{name} must be one of {allowed}, got {getattr(self, name)!r}")
-        for name in ("batch_size", "buffer_size", "frames_per_batch", "policy_delay"):
+        for name in ("batch_size", "buffer_size", "frames_per_batch", "policy_delay", "n_steps"):
             value = getattr(self, name)
             if isinstance(value, bool) or int(value) != value or value < 1:
                 raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
+        if self.transitions == "own_turn" and self.n_steps != 1:
+            raise ValueError(
+                f"n_steps={self.n_steps!r} needs transitions='step' (own-turn transitions "
+                "already span a learner's turn)"
+            )
+        if not (math.isfinite(self.ou_theta) and self.ou_theta > 0):
+            raise ValueError(f"ou_theta must be a finite number > 0, got {self.ou_theta!r}")
         if self.critics not in (1, 2):
             raise ValueError(f"critics must be 1 or 2, got {self.critics!r}")
         if not 0.0 < self.gamma <= 1.0:
@@ -176,6 +221,31 @@ class ActorCriticConfig(AlgorithmConfig):
             setattr(self, name, tuple(widths))
         if self.agents == "single" and self.bootstrap == "next_region":
             raise ValueError("bootstrap='next_region' needs agents='per_region'")
+
+
+@dataclass
+class DDPGConfig(ActorCriticConfig):
+    """DDPG (the paper's vanilla DDPG, Table I's FO nets): one learner over the whole state
+    space, TD3's tricks off, both losses from the same pre-step parameters (``DDPGLoss``)."""
+
+    loss_order: str = "joint"
+
+
+@dataclass
+class SMADDPGConfig(DDPGConfig):
+    """SMADDPG (paper Algorithm 1): one DDPG learner per region; only the active region's
+    acts, stores and learns."""
+
+    agents: str = "per_region"
+    actor_hidden: tuple[int, ...] = field(default=(32, 32, 32))
+    critic_hidden: tuple[int, ...] = field(default=(32, 32))
+
+
+@dataclass
+class IDDPGConfig(SMADDPGConfig):
+    """IDDPG: independent per-region DDPG learners over their own turns only."""
+
+    transitions: str = "own_turn"
 
 
 @dataclass

@@ -17,9 +17,12 @@ One update of a learner (Fujimoto et al.'s TD3; DDPG with the tricks off):
   (``target_noise``; 0 for DDPG) kept in the control box;
 - critic loss ``sum_c mean (Q_c(x, u) - y)^2`` (TorchRL's ``TD3Loss`` / ``DDPGLoss``
   ``loss_value``) and an Adam step of the critics;
-- every ``policy_delay``-th update: actor loss ``-mean Q_1(x, mu(x))`` on the updated
-  critic (TorchRL's ``loss_actor``), an Adam step of the actor and the soft update of
-  every target.
+- every ``policy_delay``-th update: actor loss ``-mean Q_1(x, mu(x))`` (TorchRL's
+  ``loss_actor``), on the updated critic (``loss_order = "critic_first"``, TD3's order) or
+  on the critic before its step (``"joint"``: ``DDPGLoss``, both losses from the same
+  parameters), an Adam step of the actor and then the soft update of every target.
+
+Exploration: Gaussian noise or a per-learner OU process (``exploration``) on the action.
 
 Randomness: each row draws its initial weights, exploration noise, minibatch positions
 and smoothing noise from its own ``torch.Generator`` seeded with the row's seed, in the
@@ -37,13 +40,13 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torchrl.envs.utils import ExplorationType, exploration_type
 
-from switched_marl.algorithms.base import AlgorithmConfig, TrainingStopped
-from switched_marl.algorithms.ddpg.transitions import EnvLayout, TransitionBuilder, read_steps
+from switched_marl.algorithms.base import AlgorithmConfig, EnvLayout, TrainingStopped
 from switched_marl.algorithms.offpolicy.config import (
     ROW_FIELDS,
     ActorCriticConfig,
     schedule_factor,
 )
+from switched_marl.algorithms.offpolicy.exploration import OUNoise
 from switched_marl.algorithms.offpolicy.rows import RowPolicy, RowView, row_mismatch
 from switched_marl.algorithms.offpolicy.stacked import (
     RowAdam,
@@ -54,6 +57,8 @@ from switched_marl.algorithms.offpolicy.stacked import (
     mlp_forward,
     select,
 )
+from switched_marl.algorithms.offpolicy.state import load_training_state, training_state
+from switched_marl.algorithms.offpolicy.transitions import TransitionBuilder, read_steps
 
 __all__ = ["RowActorCritic"]
 
@@ -105,7 +110,9 @@ class RowActorCritic:
         self.generators = [torch.Generator().manual_seed(s) for s in seeds]
         self._build_maps(system, configs)
         self._build_learners(config)
-        self.builder = TransitionBuilder(self.A, config.transitions, config.gamma)
+        self.builder = TransitionBuilder(
+            self.A, config.transitions, config.gamma, int(config.n_steps)
+        )
         self.row_of = torch.arange(self.L) // self.A
         self.counts = {
             k: torch.zeros(self.L, dtype=torch.int64)
@@ -148,6 +155,9 @@ class RowActorCritic:
         self.value_scale = rows.repeat_interleave(self.A).view(-1, 1, 1)
         span = self.u_high - self.u_low
         self.noise_std = torch.stack([c.noise * span for c in configs])  # (R, m)
+        self.ou = None
+        if configs[0].exploration == "ou":
+            self.ou = OUNoise(self.noise_std, configs[0].ou_theta, system.dt, self.A)
         self.target_std = torch.tensor([c.target_noise for c in configs]).repeat_interleave(self.A)
         self.target_clip = torch.tensor([c.target_noise_clip for c in configs]).repeat_interleave(
             self.A
@@ -239,7 +249,7 @@ class RowActorCritic:
     @torch.no_grad()
     def collect(self, obs: torch.Tensor, active: torch.Tensor) -> torch.Tensor:
         """Exploration controls ``(N, m)`` for ``N = R * copies`` env copies (row-major):
-        each copy's active learner's actor, plus the row's Gaussian noise (under
+        each copy's active learner's actor, plus the row's Gaussian or OU noise (under
         ``ExplorationType.RANDOM``), clamped to the control box; 0 for a stopped row."""
         copies = obs.shape[0] // self.R
         x = obs.to(self.u_low.dtype).reshape(self.R, copies, -1)
@@ -255,9 +265,16 @@ class RowActorCritic:
             if not self.live[r]:
                 u[r] = 0.0
             elif explore and bool((self.noise_std[r] > 0).any()):
-                eps = torch.randn((copies, self.m), generator=self.generators[r], dtype=u.dtype)
-                u[r] = u[r] + eps * (self.noise_std[r] * self.noise_factor[r])
+                u[r] = u[r] + self._noise(r, x[r], active.reshape(self.R, copies)[r], u.dtype)
         return torch.maximum(torch.minimum(u, self.u_high), self.u_low).reshape(-1, self.m)
+
+    def _noise(self, r: int, obs: torch.Tensor, active: torch.Tensor, dtype: Any) -> Any:
+        """Row ``r``'s exploration noise for its env copies ``obs (copies, n+1)``."""
+        gen = self.generators[r]
+        if self.ou is not None:  # an episode starts where t = 0
+            return self.noise_factor[r] * self.ou.step(r, gen, active, obs[:, -1] == 0, dtype)
+        eps = torch.randn((obs.shape[0], self.m), generator=gen, dtype=dtype)
+        return eps * (self.noise_std[r] * self.noise_factor[r])
 
     def observe(self, batch: TensorDictBase) -> dict[str, float]:
         """Store the batch's transitions (every row's), then run the planned updates.
@@ -435,6 +452,11 @@ class RowActorCritic:
             batch = {k: v[ok] for k, v in batch.items()}
             if index.numel() == 0:
                 return {"loss_value": loss_value.detach()[ok]}
+        joint = None
+        if self.config.loss_order == "joint":  # the actor's gradient before the critic steps
+            due_now = (self.critic_updates.index_select(0, index) + 1) % self.config.policy_delay
+            if bool((due_now == 0).any()):
+                joint = (due_now == 0, self._actor_grads(index, due_now == 0, batch, due))
         lr = (self.critic_lr0 * self.lr_factor).repeat_interleave(self.A)
         n = len(self.critics[0])
         for c, adam in enumerate(self.critic_adams):
@@ -442,8 +464,11 @@ class RowActorCritic:
         out = {"loss_value": loss_value.detach()[ok]}
         self.counts["updates"].index_add_(0, index, torch.ones_like(index))
         self.critic_updates.index_add_(0, index, torch.ones_like(index))
+        if joint is not None:
+            out["loss_actor"] = self._actor_apply(*joint[1])
+            return out
         delayed = self.critic_updates.index_select(0, index) % self.config.policy_delay == 0
-        if bool(delayed.any()):
+        if self.config.loss_order == "critic_first" and bool(delayed.any()):
             out["loss_actor"] = self._actor_step(index, delayed, batch, due)
         return out
 
@@ -455,6 +480,18 @@ class RowActorCritic:
         due: torch.Tensor | None,
     ) -> torch.Tensor:
         """The actor step and target updates of the learners ``index[delayed]``."""
+        return self._actor_apply(*self._actor_grads(index, delayed, batch, due))
+
+    def _actor_grads(
+        self,
+        index: torch.Tensor,
+        delayed: torch.Tensor,
+        batch: dict[str, torch.Tensor],
+        due: torch.Tensor | None,
+    ) -> tuple[torch.Tensor, torch.Tensor | None, tuple[torch.Tensor, ...], torch.Tensor]:
+        """The actor loss of the learners ``index[delayed]`` on the critic as it is now and
+        its gradients: ``(learners, their index or None for all, grads, losses)``, the
+        learners with a non-finite loss left out (their rows stop)."""
         whole = due is None and bool(delayed.all())
         sub = None if whole else index[delayed]
         idx = index if whole else index[delayed]
@@ -466,13 +503,24 @@ class RowActorCritic:
         if not bool(ok.all()):
             idx, sub = idx[ok], idx[ok]
             grads = tuple(g[ok] for g in grads)
-            if idx.numel() == 0:
-                return loss.detach()[ok]
+        return idx, sub, grads, loss.detach()[ok]
+
+    def _actor_apply(
+        self,
+        idx: torch.Tensor,
+        sub: torch.Tensor | None,
+        grads: tuple[torch.Tensor, ...],
+        loss: torch.Tensor,
+    ) -> torch.Tensor:
+        """The actor's Adam step and every target's soft update for :meth:`_actor_grads`'s
+        learners; their actor losses."""
+        if idx.numel() == 0:
+            return loss
         lr = (self.actor_lr0 * self.lr_factor).repeat_interleave(self.A)
         self.actor_adam.step(list(grads), lr, sub)
         for updater in self.soft_updates:
             updater.step(sub)
-        return loss.detach()[ok]
+        return loss
 
     def take_failures(self) -> dict[int, str]:
         """Rows stopped by a non-finite loss since the last call, with the message."""
@@ -486,51 +534,12 @@ class RowActorCritic:
     # ---- the whole training state (checkpoints) ---------------------------------------
     def state_dict(self) -> dict[str, Any]:
         """Every row's training state as plain tensors, lists and numbers (loadable with
-        ``torch.load(weights_only=True)``): parameters, targets, Adam, replay, counters,
-        schedules, open turns and the rows' generator states."""
-        pending = self.builder._pending
-        return {
-            "actor": [p.clone() for p in self.actor],
-            "critics": [[p.clone() for p in c] for c in self.critics],
-            "actor_target": [p.clone() for p in self.actor_target],
-            "critic_targets": [[p.clone() for p in c] for c in self.critic_targets],
-            "actor_adam": self.actor_adam.state_dict(),
-            "critic_adams": [a.state_dict() for a in self.critic_adams],
-            "replay": self.replay.state_dict(),
-            "counts": {k: v.clone() for k, v in self.counts.items()},
-            "critic_updates": self.critic_updates.clone(),
-            "carry": self.carry.clone(),
-            "live": list(self.live),
-            "frames_seen": int(self.frames_seen),
-            "generators": [g.get_state() for g in self.generators],
-            "pending": None if pending is None else {k: v.clone() for k, v in pending.items()},
-        }
+        ``torch.load(weights_only=True)``; :func:`~.state.training_state`)."""
+        return training_state(self)
 
-    @torch.no_grad()
     def load_state_dict(self, state: dict[str, Any]) -> None:
         """Load :meth:`state_dict`'s ``state`` into this core (built with the same rows)."""
-        pairs = [(self.actor, state["actor"]), (self.actor_target, state["actor_target"])]
-        pairs += list(zip(self.critics, state["critics"], strict=True))
-        pairs += list(zip(self.critic_targets, state["critic_targets"], strict=True))
-        for params, saved in pairs:
-            for p, v in zip(params, saved, strict=True):
-                p.copy_(v)
-        self.actor_adam.load_state_dict(state["actor_adam"])
-        for adam, saved in zip(self.critic_adams, state["critic_adams"], strict=True):
-            adam.load_state_dict(saved)
-        self.replay.load_state_dict(state["replay"])
-        self.counts = {k: v.clone() for k, v in state["counts"].items()}
-        self.critic_updates = state["critic_updates"].clone()
-        self.carry = state["carry"].clone()
-        self.live = list(state["live"])
-        self.frames_seen = int(state["frames_seen"])
-        for g, saved in zip(self.generators, state["generators"], strict=True):
-            g.set_state(saved)
-        pending = state["pending"]
-        self.builder._pending = (
-            None if pending is None else {k: v.clone() for k, v in pending.items()}
-        )
-        self._apply_noise_schedule()
+        load_training_state(self, state)
 
     # ---- per row: what the loop evaluates and saves ----------------------------------
     def row(self, r: int) -> RowView:

@@ -32,7 +32,6 @@ from torch.nn import functional as F
 from torchrl.envs.utils import ExplorationType, exploration_type
 
 from switched_marl.algorithms.base import AlgorithmConfig
-from switched_marl.algorithms.ddpg.transitions import read_steps
 from switched_marl.algorithms.offpolicy.core import RowActorCritic, _detached
 from switched_marl.algorithms.offpolicy.maddpg_config import MADDPGConfig
 from switched_marl.algorithms.offpolicy.stacked import (
@@ -43,6 +42,7 @@ from switched_marl.algorithms.offpolicy.stacked import (
     mlp_forward,
     select,
 )
+from switched_marl.algorithms.offpolicy.transitions import read_steps
 
 __all__ = ["MADDPG"]
 

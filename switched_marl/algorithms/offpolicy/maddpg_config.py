@@ -19,7 +19,8 @@ class MADDPGConfig(ActorCriticConfig):
     Every field is :class:`ActorCriticConfig`'s with DDPG's meaning; ``agents``,
     ``transitions`` and ``bootstrap`` are fixed (per-region actors, one transition per
     step, the target action from the actor of the region ``x'`` lies in) and TD3's tricks
-    stay off (``critics = 1``, ``policy_delay = 1``, ``target_noise = 0``). The widths
+    stay off (``critics = 1``, ``policy_delay = 1``, ``target_noise = 0``), with Gaussian
+    exploration, one-step transitions and TD3's loss order (its own actor step). The widths
     default to Table I's FO SMADDPG nets, as ``SMATD3Config``'s do.
     """
 
@@ -37,6 +38,9 @@ class MADDPGConfig(ActorCriticConfig):
             "critics": 1,
             "policy_delay": 1,
             "target_noise": 0.0,
+            "exploration": "gaussian",
+            "n_steps": 1,
+            "loss_order": "critic_first",
         }
         for name, value in fixed.items():
             if getattr(self, name) != value:
