@@ -6,14 +6,14 @@ same overrides, one process; one JSON line each with the wall milliseconds per e
 per row of both and their ratio. It imports whichever ``switched_marl`` is first on
 ``PYTHONPATH``.
 
-``--row-native`` trains DDPG, SMADDPG and IDDPG as configurations of the row-native core
-(``RowActorCritic`` with TD3's tricks off, the same preset file); ``--compare TREE`` runs
-every measurement twice, alternately, in subprocesses: once with ``TREE`` on the path
-(e.g. an export of an older commit: its own engine) and once with this checkout and
-``--row-native``, so both see the same machine load::
+``--compare TREE`` runs every measurement twice, alternately, in subprocesses: once with
+``TREE`` on the path (e.g. an export of an older commit: its own engine for the same
+names and presets) and once with this checkout, so both see the same machine load. The
+DDPG family's lockstep engine against its row-native core (issue 41; ``2d18187`` is the
+last commit with the lockstep engine)::
 
-    git -C /work/main archive 070e081 | tar -x -C /tmp/old070
-    PYTHONPATH=. python benchmarks/perf/rows_speed.py --compare /tmp/old070 \\
+    git archive 2d18187 | tar -x -C /tmp/old41
+    PYTHONPATH=. python benchmarks/perf/rows_speed.py --compare /tmp/old41 \\
         --algos ddpg smaddpg iddpg --envs FO-v0 MR-v0 --episodes 3 --rows 10 --single 2
 
 ``--set`` overrides apply to every algorithm (e.g. the update regime).
@@ -32,13 +32,6 @@ from pathlib import Path
 import tomllib
 
 ROOT = Path(__file__).resolve().parents[2]
-#: the DDPG-family names as configurations of the row-native core (``--row-native``)
-ROW_NATIVE = {
-    "ddpg": {},
-    "smaddpg": {"agents": "per_region"},
-    "iddpg": {"agents": "per_region", "transitions": "own_turn"},
-}
-CORE = "switched_marl.algorithms.offpolicy.core:RowActorCritic"
 
 
 def parse_set(items: list[str]) -> dict[str, object]:
@@ -54,19 +47,13 @@ def parse_set(items: list[str]) -> dict[str, object]:
 
 def measure(env: str, algo: str, args: argparse.Namespace) -> dict[str, object]:
     """Milliseconds per env step per row: single runs and one stacked group."""
+    from switched_marl.algorithms.base import is_row_native
+    from switched_marl.algorithms.registry import get_algorithm
     from switched_marl.training import train, train_lockstep
 
-    overrides = parse_set(args.set)
-    preset: object = "auto"
-    name = algo
-    if args.row_native:
-        if algo not in ROW_NATIVE:
-            raise SystemExit(f"--row-native: {algo!r} is not one of {sorted(ROW_NATIVE)}")
-        overrides = {**ROW_NATIVE[algo], **overrides}
-        preset, name = ROOT / "algorithms" / f"{algo}.toml", CORE
     kw = {
-        "preset": preset,
-        "overrides": overrides,
+        "preset": "auto",
+        "overrides": parse_set(args.set),
         "train_overrides": {"episodes": args.episodes, "eval_every": 0},
     }
     seeds = list(range(args.rows))
@@ -74,16 +61,16 @@ def measure(env: str, algo: str, args: argparse.Namespace) -> dict[str, object]:
     if args.single:
         t0 = time.perf_counter()
         for seed in seeds[: args.single]:
-            train(env, name, seed=seed, logger=None, **kw)
+            train(env, algo, seed=seed, logger=None, **kw)
         single = (time.perf_counter() - t0) / args.single
     t0 = time.perf_counter()
-    results = train_lockstep(env, name, seeds=seeds, **kw)
+    results = train_lockstep(env, algo, seeds=seeds, **kw)
     stacked = (time.perf_counter() - t0) / len(seeds)
     steps = results[0].summary["env_steps"]
     out: dict[str, object] = {
         "env": env,
         "algo": algo,
-        "engine": "row-native" if args.row_native or algo not in ROW_NATIVE else "lockstep",
+        "engine": "row-native" if is_row_native(get_algorithm(algo)) else "lockstep",
         "rows": len(seeds),
         "env_steps_per_row": steps,
         "stacked_ms_per_step_per_row": round(1e3 * stacked / steps, 4),
@@ -103,11 +90,11 @@ def compare(args: argparse.Namespace) -> None:
     for _ in range(args.repeats):
         for env in args.envs:
             for algo in args.algos:
-                for tree, extra in ((args.compare, []), (str(ROOT), ["--row-native"])):
+                for tree in (args.compare, str(ROOT)):
                     cmd = [sys.executable, __file__, "--envs", env, "--algos", algo, *common]
                     environ = {**os.environ, "PYTHONPATH": tree}
                     done = subprocess.run(
-                        cmd + extra, env=environ, capture_output=True, text=True, check=False
+                        cmd, env=environ, capture_output=True, text=True, check=False
                     )
                     lines = [ln for ln in done.stdout.splitlines() if ln.startswith("{")]
                     if done.returncode != 0 or not lines:
@@ -124,7 +111,6 @@ def main() -> None:
     ap.add_argument("--rows", type=int, default=10)
     ap.add_argument("--single", type=int, default=2, help="single runs timed (0: none)")
     ap.add_argument("--set", nargs="*", default=[], help="config overrides key=value")
-    ap.add_argument("--row-native", action="store_true", help="DDPG family on the new core")
     ap.add_argument("--compare", metavar="TREE", help="also measure TREE, alternately")
     ap.add_argument("--repeats", type=int, default=1, help="with --compare: rounds")
     args = ap.parse_args()
