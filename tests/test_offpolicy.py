@@ -85,25 +85,9 @@ def test_rows_must_share_other_fields():
 # ---- the losses are TorchRL's ----------------------------------------------------------
 def _torchrl_networks(core: RowActorCritic, critic: int = 0):
     """TorchRL actor and critic modules (the DDPG networks) holding the core's learner 0."""
-    from switched_marl.algorithms.ddpg.core import input_maps
-    from switched_marl.algorithms.ddpg.networks import make_actor, make_critic
+    from torchrl_reference import torchrl_networks
 
-    system, cfg = core.system, core.config
-    obs_norm, act_norm = input_maps(system)
-    actor = make_actor(
-        core.obs_dim, system.u_low.tolist(), system.u_high.tolist(), cfg.actor_hidden, obs_norm
-    )
-    value = make_critic(
-        core.obs_dim,
-        core.m,
-        cfg.critic_hidden,
-        input_maps(system)[0],
-        act_norm,
-        float(core.value_scale[0]),
-    )
-    _load(actor, core.actor)
-    _load(value, core.critics[critic])
-    return actor, value
+    return torchrl_networks(core, critic)
 
 
 def _linears(module: nn.Module) -> list[nn.Linear]:
