@@ -1,4 +1,4 @@
-"""Resumable training: a lockstep group killed between evaluations resumes from its last
+"""Resumable training: a stacked group killed between evaluations resumes from its last
 checkpoint and ends bitwise as the uninterrupted run; a tuning trial and a benchmark group
 killed by SIGKILL resume from theirs."""
 
@@ -71,9 +71,11 @@ CASES = {
         {"random_x0": True},
         None,
     ),
-    # per-region learners with OU noise (its state rides in the collector's carrier),
+    # per-region learners with OU noise (each row's processes in the algorithm's state),
     # batches that end mid-episode (150 frames, 100 per episode), a row pruned before the kill
     "smaddpg": ([Row(0), Row(1), Row(2)], {"exploration": "ou", "frames_per_batch": 150}, {}, 1),
+    # n-step transitions: the open windows of every env copy carried over
+    "ddpg+n_steps": ([Row(0), Row(1)], {"n_steps": 3, "frames_per_batch": 150}, {}, None),
     # own-turn transitions (turns open across batches)
     "iddpg": ([Row(0), Row(1)], {"frames_per_batch": 150}, {"random_x0": True}, None),
     # the row-native core: rows with their own rates and both schedules, random starts
@@ -93,6 +95,7 @@ CASES = {
 @pytest.mark.parametrize("algo", sorted(CASES))
 def test_a_killed_group_resumes_from_its_checkpoint_bitwise(algo, tmp_path):
     rows, overrides, train, prune = CASES[algo]
+    algo = algo.split("+")[0]
     kw = {"overrides": {**SMALL, **overrides}, "train_overrides": {**TRAIN, **train}}
     plain = train_rows("FO-v0", algo, rows, callbacks=Hooks(prune=prune), **kw)
     ckpt = tmp_path / "group.pt"
@@ -123,13 +126,32 @@ def test_a_damaged_or_foreign_checkpoint(tmp_path):
     _assert_same(train_rows("FO-v0", "ddpg", [Row(0)], **kw), resumed)
 
 
-def test_a_run_that_cannot_be_checkpointed_trains_without_one(tmp_path):
-    kw = {"overrides": {**SMALL, "n_steps": 2}, "train_overrides": {**TRAIN, "episodes": 2}}
-    ckpt = tmp_path / "group.pt"
-    with pytest.warns(UserWarning, match=f"{ckpt}: not written: checkpoints need n_steps = 1"):
-        resumed = train_rows("FO-v0", "ddpg", [Row(0)], checkpoint=ckpt, **kw)
+def test_an_engine_without_checkpoints_trains_without_one(tmp_path):
+    """The plain engine (one run of any algorithm, a plug-in's included) keeps no
+    checkpoint: asked for one, the loop warns and trains the run as without it."""
+    from switched_marl.algorithms.presets import resolve
+    from switched_marl.algorithms.registry import get_algorithm
+    from switched_marl.catalogue import load_system
+    from switched_marl.training.loop import Slot, run_slots
+    from switched_marl.training.plain import PlainEngine
+
+    def run(checkpoint):
+        cls = get_algorithm("ddpg")
+        config, train_cfg = resolve(cls.config_class, "FO-v0", None, SMALL, TRAIN)
+        system = load_system("FO-v0")
+        algo = cls(system, config, seed=0)
+        engine = PlainEngine(system, algo, config, train_cfg, 0, "native")
+        meta = {"name": "ddpg", "cls": cls, "backend": "native", "preset": None}
+        slot = Slot(seed=0, algorithm=algo, config=config)
+        kw = {"system": system, "train_cfg": train_cfg, "meta": meta, "checkpoint": checkpoint}
+        return run_slots(engine, [slot], **kw)[0]
+
+    ckpt = tmp_path / "run.pt"
+    with pytest.warns(UserWarning, match=f"{ckpt}: not written: the PlainEngine has no"):
+        without = run(ckpt)
     assert not ckpt.exists()
-    _assert_same(train_rows("FO-v0", "ddpg", [Row(0)], **kw), resumed)
+    plain = run(None)
+    assert [r["J"] for r in without.curve] == [r["J"] for r in plain.curve]
 
 
 def _kill_when(cmd: list[str], folder: Path, cwd: Path, limit_s: float = 240) -> None:
