@@ -144,9 +144,8 @@ def test_a_leaderboard_loads_without_torch(tmp_path: Path) -> None:
 def test_the_builtin_config_classes_are_their_algorithms() -> None:
     """``get_config_class`` (torch-free) and ``get_algorithm(...).config_class`` agree, and
     the critic activations named in the config are exactly those the networks build."""
-    from switched_marl.algorithms.ddpg.networks import ACTIVATIONS
-
     from switched_marl.algorithms.ddpg.config import CRITIC_ACTIVATIONS
+    from switched_marl.algorithms.offpolicy.stacked import ACTIVATIONS
     from switched_marl.algorithms.registry import get_algorithm, get_config_class
 
     for name in ("ddpg", "SMADDPG", "iddpg", "td3", "SMATD3", "itd3"):

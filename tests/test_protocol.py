@@ -130,8 +130,9 @@ def test_a_card_no_preset_names_gets_the_same_config_for_every_algorithm():
 
 def test_algorithms_beyond_the_paper_share_ddpgs_configuration():
     """On every card, a TD3-family config equals its DDPG counterpart's on every field
-    DDPG has (the deviations included); its own fields are the TD3 paper's values."""
-    ddpg_fields = {f.name for f in dataclasses.fields(DDPGConfig)}
+    but TD3's own (the deviations included); its own fields are the TD3 paper's values."""
+    own = {"critics", "policy_delay", "target_noise", "target_noise_clip", "loss_order"}
+    ddpg_fields = {f.name for f in dataclasses.fields(DDPGConfig)} - own
     for algo, cls in BEYOND.items():
         for env_id in ("FO-v0", "MR-v0", "EX1-v0"):
             ours, _ = resolve(cls, env_id, default_preset_path(algo))
@@ -144,6 +145,7 @@ def test_algorithms_beyond_the_paper_share_ddpgs_configuration():
             }, (algo, env_id)
             assert (ours.critics, ours.policy_delay) == (2, 2)
             assert (ours.target_noise, ours.target_noise_clip) == (0.2, 0.5)
+            assert (ours.loss_order, theirs.loss_order) == ("critic_first", "joint")
 
 
 def test_paper_track_trains_from_the_cards_x0_for_every_algorithm():

@@ -1,7 +1,7 @@
 """Stacked rows are single runs: every row of a group trained side by side by the
-row-native core (:func:`~switched_marl.training.train_lockstep`, :func:`train_rows`) is,
-bitwise, the run :func:`~switched_marl.training.train` gives for its seed and config alone
-(float64): early stops, random starts from each seed's own stream, start boxes, per-region
+row-native core (:func:`~switched_marl.training.train_lockstep`, :func:`train_rows`) is
+the run :func:`~switched_marl.training.train` gives for its seed and config alone (float64,
+to the rounding of stacked matrix products): early stops, random starts from each seed's own stream, start boxes, per-region
 learners with either bootstrap, own-turn transitions, OU noise, n-step transitions, env
 copies, schedules and rows with their own hyperparameters. And the glibc heap setting
 training runs under.
@@ -33,6 +33,16 @@ _PINNED: dict[str, Any] = {"value_scale": 0.0}
 _PINNED_TRAIN: dict[str, Any] = {"episodes": 4, "eval_every": 2, "random_x0": False}
 
 
+# Tolerance: in float64 a row and its single run differ only by the rounding of stacked
+# (L learners) against single (L = 1) matrix products, which BLAS may block differently
+# for 256-wide layers, amplified by the closed loop (tiny nets come out bitwise:
+# tests/test_offpolicy.py, tests/test_ddpg_family.py). A mismatch of any random stream
+# (init, noise, replay indices, x0) or of the update rule moves parameters by about one
+# Adam step (lr = 1e-4) or more within a few updates, so 1e-7 separates the two by orders
+# of magnitude either way.
+_ATOL = 1e-7
+
+
 def _compare(lock: Any, plain: Any) -> None:
     """The row and the single run are the same run: counts, curves and every parameter."""
     a, b = lock.summary, plain.summary
@@ -42,13 +52,18 @@ def _compare(lock: Any, plain: Any) -> None:
     assert [r["episode"] for r in lock.curve] == [r["episode"] for r in plain.curve]
     for ra, rb in zip(lock.curve, plain.curve, strict=True):
         assert ra.keys() == rb.keys()
-        for key in ("J", "modes", "train_return"):
-            assert ra[key] == rb[key], key
+        assert ra["J"] == pytest.approx(rb["J"], rel=_ATOL, abs=_ATOL)
+        assert ra["modes"] == rb["modes"]
+        if rb["train_return"] is None:
+            assert ra["train_return"] is None
+        else:
+            assert ra["train_return"] == pytest.approx(rb["train_return"], rel=_ATOL)
     sa, sb = lock.algorithm.state_dicts(), plain.algorithm.state_dicts()
     assert sa.keys() == sb.keys()
     for name in sb:
         for key, value in sb[name].items():
-            assert torch.equal(sa[name][key], value), f"{name} {key}"
+            diff = float((sa[name][key] - value).abs().max()) if value.numel() else 0.0
+            assert diff <= _ATOL, f"{name} {key}: {diff}"
 
 
 @pytest.mark.parametrize("extra", [{}, {"n_steps": 3}])
