@@ -18,8 +18,9 @@ overrides, ``smaddpg+bootstrap=next_region`` (a variant, reported on its own row
 upper bound); the report says so. All of it is recorded in the report.
 ``--lockstep N`` trains the seeds of each env x algorithm in groups of at most N in one
 process (``train_lockstep``: the same runs per seed to floating-point tolerance, faster).
-For an algorithm that evaluates an averaged policy (``actor_average``), the report also
-gives the gap of its last iterate, evaluated alongside in the same run.
+For an algorithm that evaluates an averaged policy (one with the optional
+``last_iterate()`` method), the report also gives the gap of its last iterate, evaluated
+alongside in the same run.
 """
 
 from __future__ import annotations
@@ -244,9 +245,9 @@ def write_report(
     cfg_keys = (
         "actor_hidden", "critic_hidden", "batch_size", "actor_lr", "critic_lr", "noise",
         "tau", "gamma", "bootstrap", "transitions", "frames_per_batch", "updates_per_step",
-        "warmup", "normalize_inputs", "value_scale", "value_max", "critic_advantage",
+        "warmup", "normalize_inputs", "value_scale", "value_max", "exploration", "n_steps",
         "lr_schedule", "lr_final", "noise_schedule", "noise_final", "critic_activation",
-        "actor_average",
+        "critics", "policy_delay", "target_noise", "loss_order",
     )  # fmt: skip
     lines += ["", "Configs (from the presets plus the command's overrides):", ""]
     seen: set[tuple[str, str]] = set()
