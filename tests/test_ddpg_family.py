@@ -10,29 +10,17 @@ import math
 import pytest
 import torch
 from tensordict import TensorDict
+from training_helpers import KillAt, Killed
+from training_helpers import params as run_params
 
 from switched_marl.algorithms.base import is_row_native
 from switched_marl.algorithms.ddpg import DDPG, IDDPG, SMADDPG, DDPGConfig
 from switched_marl.algorithms.offpolicy import RowActorCritic, TD3Config
 from switched_marl.algorithms.offpolicy.maddpg_config import MADDPGConfig
 from switched_marl.catalogue import load_system
-from switched_marl.training import Callbacks, Row, train, train_lockstep, train_rows
+from switched_marl.training import Row, train, train_lockstep, train_rows
 
 TINY = {"actor_hidden": [16, 16], "critic_hidden": [16, 16], "batch_size": 16}
-
-
-@pytest.fixture
-def float64():
-    old = torch.get_default_dtype()
-    torch.set_default_dtype(torch.float64)
-    yield
-    torch.set_default_dtype(old)
-
-
-def _params(result) -> dict[str, torch.Tensor]:
-    return {
-        f"{net}/{k}": v for net, sd in result.algorithm.state_dicts().items() for k, v in sd.items()
-    }
 
 
 def test_the_family_is_the_row_native_core():
@@ -189,23 +177,10 @@ def test_rows_equal_single_runs(float64, algo, extra):
         alone = train("MR-v0", algo, seed=seed, logger=None, **kw)
         assert [c["J"] for c in stacked.curve] == [c["J"] for c in alone.curve]
         assert stacked.algorithm.agent_stats() == alone.algorithm.agent_stats()
-        a, b = _params(stacked), _params(alone)
+        a, b = run_params(stacked), run_params(alone)
         assert a.keys() == b.keys()
         for key in a:
             assert torch.equal(a[key], b[key]), key
-
-
-class Killed(BaseException):
-    """Stands for the process being killed (not caught by the loop)."""
-
-
-class KillAt(Callbacks):
-    def __init__(self, episode: int | None) -> None:
-        self.episode = episode
-
-    def on_evaluated(self, slot: int, row: dict) -> None:
-        if self.episode is not None and row["episode"] >= self.episode:
-            raise Killed
 
 
 @pytest.mark.parametrize(
@@ -230,7 +205,7 @@ def test_a_killed_group_resumes_bitwise(tmp_path, algo, extra):
     for a, b in zip(plain, resumed, strict=True):
         assert [c["J"] for c in a.curve] == [c["J"] for c in b.curve]
         assert a.algorithm.agent_stats() == b.algorithm.agent_stats()
-        pa, pb = _params(a), _params(b)
+        pa, pb = run_params(a), run_params(b)
         for key in pa:
             assert torch.equal(pa[key], pb[key]), key
 

@@ -20,14 +20,6 @@ from switched_marl.training.api import Row, train, train_lockstep, train_rows
 pytestmark = pytest.mark.slow
 
 
-@pytest.fixture
-def float64() -> Any:
-    old = torch.get_default_dtype()
-    torch.set_default_dtype(torch.float64)
-    yield
-    torch.set_default_dtype(old)
-
-
 # The settings the stops below were measured with, pinned against preset changes.
 _PINNED: dict[str, Any] = {"value_scale": 0.0}
 _PINNED_TRAIN: dict[str, Any] = {"episodes": 4, "eval_every": 2, "random_x0": False}
