@@ -57,6 +57,7 @@ __all__ = [
     "TrainingStopped",
     "algorithm_kind",
     "is_row_native",
+    "row_mismatch",
 ]
 
 #: ``kind`` of an algorithm that learns from collected experience (the default)
@@ -369,3 +370,22 @@ def is_row_native(cls: Any) -> bool:
         callable(getattr(cls, name, None))
         for name in ("from_rows", "take_failures", "stop_row", "row")
     )
+
+
+def row_mismatch(configs: Sequence[Any], row_fields: Sequence[str]) -> str | None:
+    """Why ``configs`` cannot be the rows of one stacked group (they may differ only in
+    ``row_fields`` and must be of one class), or None if they can."""
+    first = configs[0]
+    for config in configs[1:]:
+        if type(config) is not type(first):
+            return f"rows mix {type(first).__name__} and {type(config).__name__} configs"
+    for f in dataclasses.fields(first):
+        if f.name in row_fields:
+            continue
+        values = {repr(getattr(c, f.name)) for c in configs}
+        if len(values) > 1:
+            return (
+                f"rows differ in {f.name!r} ({', '.join(sorted(values))}); rows of one "
+                f"stacked group may differ only in {', '.join(row_fields)}"
+            )
+    return None

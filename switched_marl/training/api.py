@@ -15,7 +15,13 @@ from typing import Any
 
 import torch
 
-from switched_marl.algorithms.base import MODEL_BASED, Algorithm, algorithm_kind, is_row_native
+from switched_marl.algorithms.base import (
+    MODEL_BASED,
+    Algorithm,
+    algorithm_kind,
+    is_row_native,
+    row_mismatch,
+)
 from switched_marl.algorithms.presets import default_preset_path, resolve
 from switched_marl.algorithms.registry import get_algorithm
 from switched_marl.catalogue import load_system
@@ -259,8 +265,6 @@ def _row_configs(
 ) -> tuple[list[Any], Any]:
     """Each row's resolved config and the group's train config; ``ValueError`` naming the
     field when the rows cannot share a group."""
-    from switched_marl.algorithms.offpolicy.rows import row_mismatch
-
     reason = _rows_unsupported(cls, backend)
     if reason is not None:
         raise ValueError(f"lockstep training does not support this run: {reason}")

@@ -40,14 +40,14 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torchrl.envs.utils import ExplorationType, exploration_type
 
-from switched_marl.algorithms.base import AlgorithmConfig, EnvLayout, TrainingStopped
+from switched_marl.algorithms.base import AlgorithmConfig, EnvLayout, TrainingStopped, row_mismatch
 from switched_marl.algorithms.offpolicy.config import (
     ROW_FIELDS,
     ActorCriticConfig,
     schedule_factor,
 )
 from switched_marl.algorithms.offpolicy.exploration import OUNoise
-from switched_marl.algorithms.offpolicy.rows import RowPolicy, RowView, row_mismatch
+from switched_marl.algorithms.offpolicy.rows import RowPolicy, RowView
 from switched_marl.algorithms.offpolicy.stacked import (
     RowAdam,
     RowReplay,

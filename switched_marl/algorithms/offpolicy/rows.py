@@ -1,42 +1,21 @@
-"""A row-native core's rows as the training loop sees runs (:class:`RowView`), its
-collection policy over every row's env copies (:class:`RowPolicy`), and which configs may
-share a group (:func:`row_mismatch`)."""
+"""A row-native core's rows as the training loop sees runs (:class:`RowView`) and its
+collection policy over every row's env copies (:class:`RowPolicy`); which configs may share
+a group is :func:`~switched_marl.algorithms.base.row_mismatch` (re-exported here)."""
 
 from __future__ import annotations
 
-import dataclasses
-from collections.abc import Sequence
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
-from switched_marl.algorithms.offpolicy.config import ROW_FIELDS
+from switched_marl.algorithms.base import row_mismatch
 
 if TYPE_CHECKING:
     from switched_marl.algorithms.offpolicy.core import RowActorCritic
 
 __all__ = ["RowPolicy", "RowView", "row_mismatch"]
-
-
-def row_mismatch(configs: Sequence[Any], row_fields: Sequence[str] = ROW_FIELDS) -> str | None:
-    """Why ``configs`` cannot be the rows of one stacked group (they may differ only in
-    ``row_fields`` and must be of one class), or None if they can."""
-    first = configs[0]
-    for config in configs[1:]:
-        if type(config) is not type(first):
-            return f"rows mix {type(first).__name__} and {type(config).__name__} configs"
-    for f in dataclasses.fields(first):
-        if f.name in row_fields:
-            continue
-        values = {repr(getattr(c, f.name)) for c in configs}
-        if len(values) > 1:
-            return (
-                f"rows differ in {f.name!r} ({', '.join(sorted(values))}); rows of one "
-                f"stacked group may differ only in {', '.join(row_fields)}"
-            )
-    return None
 
 
 class RowView:
