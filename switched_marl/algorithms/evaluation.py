@@ -9,7 +9,7 @@ reference J* (status ``optimal`` or ``upper_bound``), the mode sequence with
 switching times, and the visits per region.
 
 An algorithm that evaluates a policy other than its last iterate (an average of the
-iterates, ``DDPGConfig.actor_average``) offers the last iterate through the optional
+iterates, as a plug-in may) offers the last iterate through the optional
 ``last_iterate()`` method; :func:`evaluate_last_iterate` evaluates it by the same protocol,
 and the runners report it next to the main evaluation (``J_last``, ``gap_last``).
 """
