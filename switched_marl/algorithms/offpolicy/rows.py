@@ -23,7 +23,8 @@ class RowView:
 
     def __init__(self, core: RowActorCritic, r: int) -> None:
         self.core, self.r = core, r
-        self.config = core.configs[r]
+        #: the row's config and the system it trains on (as a single run's algorithm has)
+        self.config, self.system = core.configs[r], core.system
 
     def act(self, observation: torch.Tensor, region: torch.Tensor) -> torch.Tensor:
         """Deterministic controls of this row."""
