@@ -159,7 +159,7 @@ def test_ou_noise_is_torchrls_process(float64):
 @pytest.mark.parametrize(
     ("algo", "extra"),
     [
-        ("ddpg", {"n_steps": 3}),
+        ("ddpg", {"n_steps": 3, "exploration": "ou"}),
         ("smaddpg", {"exploration": "ou", "noise": 0.1}),
         pytest.param("iddpg", {}, marks=pytest.mark.slow),
         pytest.param("smaddpg", {"bootstrap": "next_region"}, marks=pytest.mark.slow),

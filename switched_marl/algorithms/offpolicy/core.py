@@ -272,7 +272,8 @@ class RowActorCritic:
         """Row ``r``'s exploration noise for its env copies ``obs (copies, n+1)``."""
         gen = self.generators[r]
         if self.ou is not None:  # an episode starts where t = 0
-            return self.noise_factor[r] * self.ou.step(r, gen, active, obs[:, -1] == 0, dtype)
+            agent = self.builder.agent_of(active)  # the learner acting in each copy
+            return self.noise_factor[r] * self.ou.step(r, gen, agent, obs[:, -1] == 0, dtype)
         eps = torch.randn((obs.shape[0], self.m), generator=gen, dtype=dtype)
         return eps * (self.noise_std[r] * self.noise_factor[r])
 
