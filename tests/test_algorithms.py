@@ -376,6 +376,30 @@ def test_evaluation_is_exact_float64():
     assert len(ev.switching_times) == len(ev.modes) - 1
 
 
+def test_last_iterate_is_evaluated_when_an_algorithm_offers_one():
+    """An algorithm evaluating another policy than its last iterate (a plug-in's averaged
+    actor) offers the last one through ``last_iterate()``; others get None."""
+    from switched_marl.algorithms.evaluation import evaluate_last_iterate
+
+    system = load_system("FO-v0")
+
+    class Constant:
+        def __init__(self, u):
+            self.u = u
+
+        def act(self, obs, region):
+            return torch.full((obs.shape[0], system.control_dim), self.u)
+
+    class Averaged(Constant):
+        def last_iterate(self):
+            return Constant(-1.0)
+
+    last = evaluate_last_iterate(system, Averaged(0.0))
+    assert last is not None and last.J == evaluate(system, Constant(-1.0)).J
+    assert last.J != evaluate(system, Averaged(0.0)).J
+    assert evaluate_last_iterate(system, Constant(0.0)) is None
+
+
 # ---- command line -------------------------------------------------------------------------
 @pytest.mark.slow
 def test_cli_train_writes_curve_policy_and_summary(tmp_path, capsys):
