@@ -90,25 +90,15 @@ def train(
             :func:`~switched_marl.training.numerics.training_numerics`).
         callbacks: hooks of the loop (:class:`~switched_marl.training.loop.Callbacks`).
 
-    A model-based algorithm (kind ``"model-based"``: zero control, LQR, MPC) does not
-    train: it runs its one evaluation episode
-    (:func:`~switched_marl.algorithms.baselines.run_model_based`), which the result holds
-    as both its final evaluation and its one-row curve.
+    A model-based algorithm (kind ``"model-based"``) does not train: it runs its one
+    evaluation episode (:func:`~switched_marl.algorithms.baselines.run_model_based`).
     """
     cls, name, preset = resolve_algorithm(algo, preset)
     if algorithm is None and algorithm_kind(cls) == MODEL_BASED:
         from switched_marl.algorithms.baselines import run_model_based
 
-        return run_model_based(
-            env_id,
-            algo,
-            seed=seed,
-            preset=preset,
-            overrides=overrides,
-            train_overrides=train_overrides,
-            out=out,
-            backend=backend,
-        )
+        kw = {"preset": preset, "overrides": overrides, "train_overrides": train_overrides}
+        return run_model_based(env_id, algo, seed=seed, out=out, backend=backend, **kw)
     config, train_cfg = resolve(cls.config_class, env_id, preset, overrides, train_overrides)
     system = train_cfg.training_system(load_system(env_id))
     with training_numerics(threads, flush_denormal):
