@@ -6,7 +6,7 @@ from __future__ import annotations
 import pytest
 
 from switched_marl.training import train
-from switched_marl.tune.trainer import TrialConfig, _groups, train_trials
+from switched_marl.tune.trainer import TrialConfig, _groups, row_fields, train_trials
 
 # the fast subset (`pytest -m "not slow"`) leaves this module out: it trains the tuner's trials
 pytestmark = pytest.mark.slow
@@ -19,7 +19,11 @@ CONFIGS = [
 
 
 def test_configs_group_by_what_is_not_a_row_field() -> None:
-    assert sorted(_groups(CONFIGS).values()) == [[0, 1], [2]]
+    """By the algorithm class's ``row_fields``: none for one that is not row-native."""
+    assert {"actor_lr", "tau"} <= set(row_fields("ddpg")) and "batch_size" not in row_fields("td3")
+    assert sorted(_groups(CONFIGS, row_fields("ddpg")).values()) == [[0, 1], [2]]
+    assert row_fields("zero") == ()
+    assert sorted(_groups(CONFIGS, row_fields("zero")).values()) == [[0], [1], [2]]
 
 
 @pytest.mark.parametrize("algo", ["ddpg", "smaddpg"])
