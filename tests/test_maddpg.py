@@ -255,8 +255,11 @@ def test_paper_preset_is_smaddpgs_column_on_ddpgs_knobs():
     for env_id in ("FO-v0", "MR-v0", "EX1-v0"):
         ours, our_train = resolve(MADDPGConfig, env_id, default_preset_path("maddpg"))
         theirs, their_train = resolve(SMADDPGConfig, env_id, default_preset_path("smaddpg"))
-        # agents, transitions and bootstrap make the algorithm what it is (fixed by MADDPG)
+        # agents, transitions and bootstrap make the algorithm what it is (fixed by MADDPG);
+        # MADDPG keeps TD3's loss order (its results), DDPG takes DDPGLoss's
+        assert (ours.loss_order, theirs.loss_order) == ("critic_first", "joint")
         shared = {f.name for f in dataclasses.fields(ours)} & ddpg_fields - IDENTITY
+        shared -= {"loss_order"}
         assert shared >= {"actor_hidden", "critic_hidden", "batch_size", "actor_lr", "noise"}
         assert {n: getattr(ours, n) for n in shared} == {n: getattr(theirs, n) for n in shared}
         assert dataclasses.asdict(our_train) == dataclasses.asdict(their_train), env_id
