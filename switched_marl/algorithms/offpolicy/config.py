@@ -82,8 +82,8 @@ class ActorCriticConfig(AlgorithmConfig):
             ``"next_region"`` (the targets of the region x' lies in).
         actor_hidden: actor hidden layer widths (ReLU; tanh output scaled to the bounds).
         critic_hidden: critic hidden layer widths (linear output, as DDPG's).
-        actor_lr: actor Adam learning rate.
-        critic_lr: critic Adam learning rate.
+        actor_lr: actor Adam learning rate (0 freezes the actor).
+        critic_lr: critic Adam learning rate (0 freezes the critics).
         batch_size: minibatch size of an update.
         buffer_size: capacity of each learner's replay buffer.
         gamma: discount factor; 1 = the undiscounted finite-horizon objective J.
@@ -205,13 +205,12 @@ class ActorCriticConfig(AlgorithmConfig):
         for name in ("lr_final", "noise_final"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"{name} must be in [0, 1], got {getattr(self, name)!r}")
-        for name in ("noise", "updates_per_step", "warmup", "target_noise", "target_noise_clip"):
+        # a learning rate of 0 freezes the network (a control run: the tests' "without learning")
+        nonnegative = ("noise", "updates_per_step", "warmup", "target_noise", "target_noise_clip")
+        for name in (*nonnegative, "actor_lr", "critic_lr"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0):
                 raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
-        for name in ("actor_lr", "critic_lr"):
-            if not (math.isfinite(getattr(self, name)) and getattr(self, name) > 0):
-                raise ValueError(f"{name} must be a finite number > 0, got {getattr(self, name)!r}")
         if self.value_scale < 0:
             raise ValueError(f"value_scale must be >= 0 (0 = automatic), got {self.value_scale!r}")
         for name in ("actor_hidden", "critic_hidden"):
