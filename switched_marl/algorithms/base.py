@@ -1,7 +1,7 @@
 """The plug-in interface: the :class:`Algorithm` protocol the training loop drives.
 
-Built-in algorithms (DDPG, SMADDPG, IDDPG) implement this protocol exactly as a third-party
-algorithm would; nothing in the training loop, the evaluation or the CLI knows more about them.
+Built-in algorithms (DDPG, SMADDPG, IDDPG, TD3, ...) implement this protocol exactly as a
+third-party algorithm would; nothing in the training loop, the evaluation or the CLI knows more about them.
 
 How the training loop drives an algorithm (``switched_marl.training``, plain engine)::
 
@@ -27,8 +27,7 @@ use_mask=True, categorical_actions=False, group_map=...)``. With the default gro
 reward ``-L dt``, and root ``("next", "done")`` at the horizon. With
 ``group_map = "all_in_one_group"`` (TorchRL's ``MarlGroupMapType.ALL_IN_ONE_GROUP``, which
 the built-in algorithms ask for) the same entries live in one group with an agent
-dimension, agent i = region i (``switched_marl.algorithms.ddpg.transitions.EnvLayout`` reads
-either).
+dimension, agent i = region i (:class:`EnvLayout` reads either).
 """
 
 from __future__ import annotations
@@ -58,6 +57,7 @@ __all__ = [
     "TrainingStopped",
     "algorithm_kind",
     "is_row_native",
+    "row_mismatch",
 ]
 
 #: ``kind`` of an algorithm that learns from collected experience (the default)
@@ -370,3 +370,22 @@ def is_row_native(cls: Any) -> bool:
         callable(getattr(cls, name, None))
         for name in ("from_rows", "take_failures", "stop_row", "row")
     )
+
+
+def row_mismatch(configs: Sequence[Any], row_fields: Sequence[str]) -> str | None:
+    """Why ``configs`` cannot be the rows of one stacked group (they may differ only in
+    ``row_fields`` and must be of one class), or None if they can."""
+    first = configs[0]
+    for config in configs[1:]:
+        if type(config) is not type(first):
+            return f"rows mix {type(first).__name__} and {type(config).__name__} configs"
+    for f in dataclasses.fields(first):
+        if f.name in row_fields:
+            continue
+        values = {repr(getattr(c, f.name)) for c in configs}
+        if len(values) > 1:
+            return (
+                f"rows differ in {f.name!r} ({', '.join(sorted(values))}); rows of one "
+                f"stacked group may differ only in {', '.join(row_fields)}"
+            )
+    return None
