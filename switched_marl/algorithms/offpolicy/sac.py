@@ -41,7 +41,6 @@ from collections.abc import Sequence
 from typing import Any, ClassVar
 
 import torch
-from torch.nn import functional as F
 from torchrl.envs.utils import ExplorationType, exploration_type
 
 from switched_marl.algorithms.base import AlgorithmConfig
@@ -117,7 +116,7 @@ class SAC(RowActorCritic):
         """``(loc, scale)`` of each learner's pre-tanh Gaussian for ``obs (k, B, n+1)``."""
         out = mlp_forward(params, (obs - self.obs_loc) / self.obs_scale)
         loc, raw = out.chunk(2, -1)
-        scale = F.softplus(raw + self.scale_bias) + _SOFTPLUS_FLOOR
+        scale = _softplus(raw + self.scale_bias) + _SOFTPLUS_FLOOR
         return loc, scale.clamp_min(self.scale_min)
 
     def actor_forward(self, params: list[torch.Tensor], obs: torch.Tensor) -> torch.Tensor:
@@ -132,7 +131,7 @@ class SAC(RowActorCritic):
         ``(k, B, 1)`` (TorchRL's ``TanhNormal.rsample_and_log_prob``)."""
         z = loc + scale * eps
         gauss = -0.5 * eps.pow(2) - scale.log() - _LOG_SQRT_2PI
-        tanh_jacobian = 2.0 * (math.log(2.0) - z - F.softplus(-2.0 * z))
+        tanh_jacobian = 2.0 * (math.log(2.0) - z - _softplus(-2.0 * z))
         log_prob = (gauss - tanh_jacobian - self.u_half.log()).sum(-1, keepdim=True)
         return self.u_center + self.u_half * torch.tanh(z), log_prob
 
@@ -287,6 +286,13 @@ class SAC(RowActorCritic):
     def alpha_row(self, r: int) -> list[float]:
         """The entropy temperature of each learner of row ``r``."""
         return self.log_alpha[r * self.A : (r + 1) * self.A, 0].exp().tolist()
+
+
+def _softplus(x: torch.Tensor) -> torch.Tensor:
+    """``log(1 + exp(x))``, written out: torch's vectorised ``softplus`` rounds differently
+    from its scalar tail, so its value for one learner would depend on how many learners
+    share the tensor (and a stacked row would drift from its run alone)."""
+    return torch.log1p(torch.exp(-x.abs())) + x.clamp_min(0)
 
 
 def _min(qs: list[torch.Tensor]) -> torch.Tensor:

@@ -1,0 +1,321 @@
+"""SAC, SMASAC and ISAC on the row-native core: each loss is TorchRL's ``SACLoss`` (v2), R
+stacked rows are R single runs, a killed group resumes bitwise, a NaN row stops alone."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import pytest
+import torch
+from tensordict import TensorDict
+from tensordict.nn import NormalParamExtractor, TensorDictModule
+from torch import nn
+
+from switched_marl.algorithms import registry
+from switched_marl.algorithms.offpolicy.sac import ISAC, SAC, SMASAC
+from switched_marl.algorithms.offpolicy.sac_config import SACConfig
+from switched_marl.catalogue import load_system
+from switched_marl.training import Callbacks, Row, train, train_rows
+
+TINY = {"actor_hidden": [16, 16], "critic_hidden": [16, 16], "batch_size": 16}
+
+
+@pytest.fixture
+def float64():
+    old = torch.get_default_dtype()
+    torch.set_default_dtype(torch.float64)
+    yield
+    torch.set_default_dtype(old)
+
+
+def _params(result) -> dict[str, torch.Tensor]:
+    return {
+        f"{net}/{k}": v for net, sd in result.algorithm.state_dicts().items() for k, v in sd.items()
+    }
+
+
+# ---- the losses are TorchRL's SACLoss --------------------------------------------------
+class Normalise(nn.Module):
+    """``(x - loc) / scale``: the core's fixed input map."""
+
+    def __init__(self, loc: torch.Tensor, scale: torch.Tensor) -> None:
+        super().__init__()
+        self.register_buffer("loc", loc.clone())
+        self.register_buffer("scale", scale.clone())
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return (x - self.loc) / self.scale
+
+
+class Critic(nn.Module):
+    """``Q(x, u)``: an MLP on the normalised ``[x, u]``, linear output times the scale."""
+
+    def __init__(self, core: SAC) -> None:
+        super().__init__()
+        self.obs = Normalise(core.obs_loc, core.obs_scale)
+        self.act = Normalise(core.act_loc, core.act_scale)
+        self.net = _mlp([core.obs_dim + core.m, *core.config.critic_hidden, 1])
+        self.scale = float(core.value_scale[0])
+
+    def forward(self, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        return self.scale * self.net(torch.cat([self.obs(observation), self.act(action)], -1))
+
+
+def _mlp(sizes: list[int]) -> nn.Sequential:
+    layers: list[nn.Module] = []
+    for i in range(len(sizes) - 1):
+        layers.append(nn.Linear(sizes[i], sizes[i + 1]))
+        if i < len(sizes) - 2:
+            layers.append(nn.ReLU())
+    return nn.Sequential(*layers)
+
+
+def _torchrl_loss(core: SAC, gamma: float):
+    """TorchRL's SAC v2 (``SACLoss`` without a value net) on TorchRL's sota actor: a
+    TanhNormal on the control box, the scale from ``biased_softplus`` and ``scale_lb``."""
+    from torchrl.data import Bounded
+    from torchrl.modules import ProbabilisticActor, TanhNormal
+    from torchrl.objectives import SACLoss, ValueEstimators
+
+    cfg, system = core.config, core.system
+    net = nn.Sequential(
+        Normalise(core.obs_loc, core.obs_scale),
+        _mlp([core.obs_dim, *cfg.actor_hidden, 2 * core.m]),
+        NormalParamExtractor(
+            scale_mapping=f"biased_softplus_{cfg.policy_scale_init}",
+            scale_lb=cfg.policy_scale_min,
+        ),
+    )
+    low, high = system.u_low.tolist(), system.u_high.tolist()
+    spec = Bounded(low=low, high=high, shape=(core.m,))
+    actor = ProbabilisticActor(
+        TensorDictModule(net, in_keys=["observation"], out_keys=["loc", "scale"]),
+        in_keys=["loc", "scale"],
+        spec=spec,
+        distribution_class=TanhNormal,
+        distribution_kwargs={"low": spec.space.low, "high": spec.space.high},
+    )
+    critic = TensorDictModule(
+        Critic(core), in_keys=["observation", "action"], out_keys=["state_action_value"]
+    )
+    loss = SACLoss(
+        actor,
+        critic,
+        num_qvalue_nets=cfg.critics,
+        loss_function="l2",
+        delay_actor=False,
+        delay_qvalue=True,
+        alpha_init=cfg.alpha_init,
+        fixed_alpha=cfg.fixed_alpha,
+        target_entropy=cfg.target_entropy * core.m,
+        action_spec=spec,
+    )
+    loss.make_value_estimator(ValueEstimators.TD0, gamma=gamma)
+    return loss
+
+
+@torch.no_grad()
+def _load_td(td, params: list[torch.Tensor]) -> None:
+    keys = [k for k in td.keys(True, True) if k[-1] in ("weight", "bias")]
+    assert len(keys) == len(params)
+    for key, p in zip(keys, params, strict=True):
+        td.get(key).data.copy_(p if p.shape == td.get(key).shape else p[0])
+
+
+def _stack(critics: list[list[torch.Tensor]]) -> list[torch.Tensor]:
+    return [torch.cat([c[k] for c in critics]) for k in range(len(critics[0]))]
+
+
+def _batch(core: SAC, gamma: float, n: int = 32):
+    g = torch.Generator().manual_seed(7)
+    lo, hi = torch.as_tensor(core.system.u_low), torch.as_tensor(core.system.u_high)
+    obs = 2 * torch.randn(n, core.obs_dim, generator=g)
+    nxt = 2 * torch.randn(n, core.obs_dim, generator=g)
+    act = lo + (hi - lo) * torch.rand(n, core.m, generator=g)
+    rew = -torch.rand(n, 1, generator=g)
+    term = torch.rand(n, 1, generator=g) < 0.25
+    mine = {
+        "obs": obs[None],
+        "action": act[None].to(obs.dtype),
+        "reward": rew[None],
+        "next_obs": nxt[None],
+        "live": (gamma * (~term).to(obs.dtype))[None],
+        "region": torch.zeros(1, n, 1),
+    }
+    theirs = TensorDict(
+        {
+            "observation": obs,
+            "action": act.to(obs.dtype),
+            "next": {"observation": nxt, "reward": rew, "done": term, "terminated": term},
+        },
+        batch_size=[n],
+    )
+    return mine, theirs
+
+
+@pytest.mark.parametrize(
+    ("gamma", "extra"),
+    [
+        (1.0, {}),
+        (0.9, {"alpha_init": 0.3}),
+        (1.0, {"fixed_alpha": True, "alpha_init": 2.0, "critics": 1}),
+    ],
+)
+def test_losses_equal_torchrl_sac_loss(float64, gamma, extra):
+    """On the same batch, parameters (targets distinct from the critics) and
+    reparameterisation draws, the actor, critic and temperature losses are TorchRL's
+    ``SACLoss`` (v2), to 1e-6."""
+    system = load_system("MR-v0")
+    config = SACConfig(**TINY, gamma=gamma, value_max=math.inf, **extra)
+    core = SAC(system, config, seed=0)
+    g = torch.Generator().manual_seed(3)
+    with torch.no_grad():  # targets apart from the online critics, a wider policy
+        for p in (p for c in core.critic_targets for p in c):
+            p.add_(0.05 * torch.randn(p.shape, generator=g))
+        core.actor[-1].add_(0.5 * torch.randn(core.actor[-1].shape, generator=g))
+    loss = _torchrl_loss(core, gamma)
+    _load_td(loss.actor_network_params, core.actor)
+    _load_td(loss.qvalue_network_params, _stack(core.critics))
+    _load_td(loss.target_qvalue_network_params, _stack(core.critic_targets))
+    assert float(loss.log_alpha.detach()) == pytest.approx(float(core.log_alpha[0, 0]), abs=1e-12)
+    mine, theirs = _batch(core, gamma)
+    torch.manual_seed(11)  # TorchRL draws from the global generator: target, then actor
+    out = loss(theirs)
+    core.generators[0].manual_seed(11)  # the core from the row's, in the same order
+    index = torch.zeros(1, dtype=torch.int64)
+    ours = core.losses(index, mine, core.actor, core.critics, core.log_alpha)
+    for key in ("loss_actor", "loss_qvalue", "loss_alpha"):
+        assert float(ours[key][0]) == pytest.approx(float(out[key]), abs=1e-6, rel=1e-6), key
+    # log alpha = 0 at the default alpha_init = 1, which zeroes the temperature loss
+    assert (float(out["loss_alpha"]) != 0.0) == ("alpha_init" in extra)
+
+
+def test_the_temperature_moves_towards_the_target_entropy():
+    """One update lowers ``alpha`` when the policy's entropy is above the target and keeps
+    it with ``fixed_alpha``; evaluation acts with the squashed mean."""
+    system = load_system("FO-v0")
+    for fixed in (False, True):
+        # a very low target: the initial policy's entropy is above it
+        core = SAC(system, SACConfig(**TINY, target_entropy=-50.0, fixed_alpha=fixed))
+        n = 64
+        obs = torch.randn(n, core.obs_dim)
+        fields = {
+            "obs": obs,
+            "action": torch.zeros(n, core.m),
+            "reward": -torch.ones(n, 1),
+            "next_obs": obs,
+            "live": torch.ones(n, 1),
+            "region": torch.zeros(n, 1),
+        }
+        core.replay.extend(torch.zeros(n, dtype=torch.int64), fields)
+        core.update(None)
+        alpha = core.alpha_row(0)[0]
+        assert alpha == 1.0 if fixed else alpha < 1.0
+    loc, _ = core.policy(core.actor, obs[None])
+    mean = core.u_center + core.u_half * torch.tanh(loc[0])
+    assert torch.equal(core.act(obs, torch.zeros(n, dtype=torch.int64)), mean)
+
+
+@pytest.mark.parametrize("field", ["noise", "target_noise", "policy_delay", "alpha_init"])
+def test_fields_sac_fixes_or_bounds_are_refused(field):
+    value = {"noise": 0.1, "target_noise": 0.2, "policy_delay": 2, "alpha_init": 0.0}[field]
+    with pytest.raises(ValueError, match=field):
+        SACConfig(**{field: value})
+
+
+def test_registered_with_their_config_classes():
+    for name, cls in {"sac": SAC, "smasac": SMASAC, "isac": ISAC}.items():
+        assert registry.get_algorithm(name) is cls
+        assert registry.get_config_class(name) is cls.config_class
+
+
+# ---- R rows are R single runs ----------------------------------------------------------
+@pytest.mark.parametrize("algo", ["sac", "smasac", "isac"])
+def test_rows_equal_single_runs(float64, algo):
+    """Each row of a stacked group (one with its own temperature and rates) is bitwise the
+    run of its seed alone (float64): curves, counts and every parameter."""
+    rows = [Row(0), Row(1, {"alpha_init": 0.2, "alpha_lr": 1e-3, "actor_lr": 3e-4}), Row(2)]
+    kw = {
+        "preset": None,
+        "overrides": {**TINY, "frames_per_batch": 10},
+        "train_overrides": {"episodes": 2, "eval_every": 1},
+    }
+    stacked = train_rows("MR-v0", algo, rows, **kw)
+    for row, result in zip(rows, stacked, strict=True):
+        own = {**kw, "overrides": {**kw["overrides"], **row.overrides}}
+        alone = train("MR-v0", algo, seed=row.seed, logger=None, **own)
+        assert [c["J"] for c in result.curve] == [c["J"] for c in alone.curve]
+        assert result.algorithm.agent_stats() == alone.algorithm.agent_stats()
+        a, b = _params(result), _params(alone)
+        assert a.keys() == b.keys()
+        for key in a:
+            assert torch.equal(a[key], b[key]), key
+    core = stacked[0].algorithm.core
+    assert int(core.counts["updates"].sum()) > 0
+    assert core.alpha_row(0) != core.alpha_row(1)
+    key = "all/actor/0.weight" if algo == "sac" else "R1/actor/0.weight"
+    assert not torch.equal(_params(stacked[0])[key], _params(stacked[2])[key])
+
+
+def test_nan_loss_stops_only_its_row():
+    """A row whose loss is not finite stops as ``nan_loss``; the other rows train on."""
+    rows = train_rows(
+        "FO-v0",
+        "sac",
+        [Row(0, {"critic_lr": 1e-4}), Row(1, {"critic_lr": 1e30})],
+        preset=None,
+        overrides={**TINY, "frames_per_batch": 10},
+        train_overrides={"episodes": 3, "eval_every": 0},
+    )
+    assert rows[0].summary["status"] == "completed"
+    assert rows[1].summary["status"] == "nan_loss"
+    assert "non-finite" in rows[1].summary["message"]
+
+
+# ---- resume ----------------------------------------------------------------------------
+class Killed(BaseException):
+    """Stands for the process being killed (not caught by the loop)."""
+
+
+class KillAt(Callbacks):
+    def __init__(self, episode: int | None) -> None:
+        self.episode = episode
+
+    def on_evaluated(self, slot: int, row: dict) -> None:
+        if self.episode is not None and row["episode"] >= self.episode:
+            raise Killed
+
+
+@pytest.mark.parametrize("algo", ["sac", "isac"])
+def test_a_killed_group_resumes_bitwise(tmp_path, algo):
+    """Rows with their own temperatures, batches ending mid-episode: killed after a
+    checkpoint, resumed, the same curves, counts, parameters and temperatures."""
+    rows = [Row(0, {"alpha_init": 1.0}), Row(1, {"alpha_init": 0.1})]
+    kw = {
+        "overrides": {**TINY, "frames_per_batch": 150},
+        "train_overrides": {"episodes": 6, "eval_every": 2},
+    }
+    plain = train_rows("FO-v0", algo, rows, callbacks=KillAt(None), **kw)
+    ckpt = tmp_path / "group.pt"
+    with pytest.raises(Killed):
+        train_rows("FO-v0", algo, rows, checkpoint=ckpt, callbacks=KillAt(4), **kw)
+    assert ckpt.is_file()
+    torch.load(ckpt, weights_only=True)
+    resumed = train_rows("FO-v0", algo, rows, checkpoint=ckpt, callbacks=KillAt(None), **kw)
+    for r, (a, b) in enumerate(zip(plain, resumed, strict=True)):
+        assert [c["J"] for c in a.curve] == [c["J"] for c in b.curve]
+        assert a.algorithm.agent_stats() == b.algorithm.agent_stats()
+        assert a.algorithm.core.alpha_row(r) == b.algorithm.core.alpha_row(r)
+        pa, pb = _params(a), _params(b)
+        for key in pa:
+            assert torch.equal(pa[key], pb[key]), key
+
+
+def test_config_fields_are_documented():
+    doc = SACConfig.__doc__ or ""
+    own = {f.name for f in dataclasses.fields(SACConfig)} - {
+        f.name for f in dataclasses.fields(SACConfig.__mro__[1])
+    }
+    for name in own:
+        assert f"{name}:" in doc, name
