@@ -3,6 +3,7 @@
 The format (every error names the file, the field and the value)::
 
     extends = "common"             # optional: start from another space file's params
+    drop = ["noise"]               # optional: of those, the knobs this algorithm lacks
     [params.actor_lr]              # a config field of the algorithm
     kind = "float"                 # float | int | categorical | layers
     low = 1e-5
@@ -197,8 +198,8 @@ def _read(path: Path, seen: tuple[Path, ...]) -> dict[str, Param]:
     except tomllib.TOMLDecodeError as exc:
         raise SearchSpaceError(f"{path}: invalid TOML: {exc}") from None
     for key, value in data.items():
-        if key not in ("extends", "params"):
-            raise _err(path, key, value, "unknown key (allowed: extends, [params.NAME])")
+        if key not in ("extends", "drop", "params"):
+            raise _err(path, key, value, "unknown key (allowed: extends, drop, [params.NAME])")
     params: dict[str, Param] = {}
     base = data.get("extends")
     if base is not None:
@@ -212,6 +213,13 @@ def _read(path: Path, seen: tuple[Path, ...]) -> dict[str, Param]:
         if not target.is_file():
             raise _err(path, "extends", base, f"no such space (looked at {local} and {target})")
         params.update(_read(target, (*seen, target)))
+    drop = data.get("drop", [])
+    if not isinstance(drop, list) or not all(isinstance(n, str) for n in drop):
+        raise _err(path, "drop", drop, "must be a list of parameter names")
+    for name in drop:
+        if name not in params:
+            raise _err(path, "drop", name, "is not a parameter of the space it extends")
+        del params[name]
     table = data.get("params", {})
     if not isinstance(table, dict):
         raise _err(path, "params", table, "must be a table of [params.NAME] tables")
