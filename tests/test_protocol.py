@@ -11,6 +11,7 @@ import pytest
 from switched_marl.algorithms.base import TrainConfig
 from switched_marl.algorithms.ddpg import DDPGConfig, IDDPGConfig, SMADDPGConfig
 from switched_marl.algorithms.offpolicy import ITD3Config, SMATD3Config, TD3Config
+from switched_marl.algorithms.offpolicy.sac_config import ISACConfig, SACConfig, SMASACConfig
 from switched_marl.algorithms.presets import default_preset_path, resolve
 from switched_marl.catalogue import data_dir
 
@@ -37,6 +38,9 @@ TABLE_I.update({("iddpg", env): TABLE_I[("smaddpg", env)] for env in ("FO-v0", "
 # counterpart for DDPG's knobs; their own knobs are dataclass defaults from their paper.
 COUNTERPART = {"td3": "ddpg", "smatd3": "smaddpg", "itd3": "iddpg"}
 BEYOND = {"td3": TD3Config, "smatd3": SMATD3Config, "itd3": ITD3Config}
+#: The SAC family: the same rule, without DDPG's exploration noise (SAC has none).
+SAC_FAMILY = {"sac": SACConfig, "smasac": SMASACConfig, "isac": ISACConfig}
+COUNTERPART.update({"sac": "ddpg", "smasac": "smaddpg", "isac": "iddpg"})
 TABLE_I.update(
     {(a, env): TABLE_I[(c, env)] for a, c in COUNTERPART.items() for env in ("FO-v0", "MR-v0")}
 )
@@ -80,7 +84,7 @@ def preset_violations(path: Path, algo: str) -> list[str]:
     return bad
 
 
-@pytest.mark.parametrize("algo", sorted(CLASSES) + sorted(BEYOND))
+@pytest.mark.parametrize("algo", sorted(CLASSES) + sorted(BEYOND) + sorted(SAC_FAMILY))
 def test_paper_presets_set_only_table_i_values(algo):
     assert preset_violations(default_preset_path(algo), algo) == []
 
@@ -144,6 +148,28 @@ def test_algorithms_beyond_the_paper_share_ddpgs_configuration():
             }, (algo, env_id)
             assert (ours.critics, ours.policy_delay) == (2, 2)
             assert (ours.target_noise, ours.target_noise_clip) == (0.2, 0.5)
+
+
+def test_the_sac_family_shares_ddpgs_configuration_but_the_noise():
+    """On every card, a SAC-family config equals its DDPG counterpart's on every field
+    DDPG has but the exploration noise (0: SAC's policy explores); its own fields are SAC
+    v2's values as TorchRL's sota-implementations set them."""
+    ddpg_fields = {f.name for f in dataclasses.fields(DDPGConfig)}
+    noise = {"noise", "noise_schedule", "noise_final"}
+    for algo, cls in SAC_FAMILY.items():
+        for env_id in ("FO-v0", "MR-v0", "EX1-v0"):
+            ours, our_train = resolve(cls, env_id, default_preset_path(algo))
+            theirs, their_train = resolve(
+                CLASSES[COUNTERPART[algo]], env_id, default_preset_path(COUNTERPART[algo])
+            )
+            shared = {f.name for f in dataclasses.fields(ours)} & ddpg_fields - noise
+            assert {n: getattr(ours, n) for n in shared} == {
+                n: getattr(theirs, n) for n in shared
+            }, (algo, env_id)
+            assert dataclasses.asdict(our_train) == dataclasses.asdict(their_train)
+            assert (ours.noise, ours.critics, ours.policy_delay) == (0.0, 2, 1)
+            assert (ours.alpha_init, ours.alpha_lr, ours.fixed_alpha) == (1.0, 3e-4, False)
+            assert (ours.target_entropy, ours.policy_scale_min) == (-1.0, 0.1)
 
 
 def test_paper_track_trains_from_the_cards_x0_for_every_algorithm():

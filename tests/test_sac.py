@@ -6,6 +6,11 @@ from __future__ import annotations
 import dataclasses
 import math
 
+try:
+    import tomllib
+except ModuleNotFoundError:  # Python 3.10
+    import tomli as tomllib
+
 import pytest
 import torch
 from tensordict import TensorDict
@@ -319,3 +324,51 @@ def test_config_fields_are_documented():
     }
     for name in own:
         assert f"{name}:" in doc, name
+
+
+# ---- presets and search spaces ----------------------------------------------------------
+@pytest.mark.parametrize("algo", ["sac", "smasac", "isac"])
+def test_catalogue_preset_is_sacs_paper_configuration_for_every_card(algo):
+    """One configuration for every card: SAC v2's nets, batch and learning rates, its
+    temperature defaults, and the project-wide deviations (the dataclass defaults)."""
+    from switched_marl.algorithms.presets import resolve
+    from switched_marl.bench.protocol import preset_track
+    from switched_marl.catalogue import data_dir, env_ids
+
+    path = data_dir("algorithms") / "catalogue" / f"{algo}.toml"
+    data = tomllib.loads(path.read_text())
+    assert data["track"] == "catalogue" and "envs" not in data
+    assert preset_track(path)[0] == "catalogue"
+    cls = registry.get_config_class(algo)
+    configs = {env: resolve(cls, env, path)[0] for env in env_ids()}
+    first = configs["FO-v0"]
+    assert all(c == first for c in configs.values())
+    assert (first.actor_hidden, first.critic_hidden) == ((256, 256), (256, 256))
+    assert (first.batch_size, first.actor_lr, first.critic_lr, first.alpha_lr) == (
+        256,
+        3e-4,
+        3e-4,
+        3e-4,
+    )
+    assert (first.tau, first.gamma, first.updates_per_step) == (0.05, 1.0, 1.0)
+
+
+@pytest.mark.parametrize("algo", ["sac", "smasac", "isac"])
+def test_search_space_is_the_common_one_without_the_noise(algo):
+    from switched_marl.algorithms.base import TrainConfig
+    from switched_marl.tune.space import load_search_space, search_space_path
+
+    space = load_search_space(search_space_path(algo))
+    common = load_search_space(search_space_path(algo).with_name("common.toml"))
+    own = {"alpha_init"} | ({"bootstrap"} if algo == "smasac" else set())
+    assert set(space.names()) == set(common.names()) - {"noise", "noise_schedule"} | own
+    space.check_fields(registry.get_config_class(algo), TrainConfig)
+
+
+def test_a_space_cannot_drop_what_it_does_not_extend(tmp_path):
+    from switched_marl.tune.space import SearchSpaceError, load_search_space
+
+    bad = tmp_path / "bad.toml"
+    bad.write_text('extends = "common"\ndrop = ["alpha_init"]\n')
+    with pytest.raises(SearchSpaceError, match="drop = 'alpha_init'"):
+        load_search_space(bad)
