@@ -87,6 +87,17 @@ CASES = {
     "smatd3": ([Row(0), Row(1), Row(2)], {"frames_per_batch": 150}, {}, 1),
     # own-turn TD3 learners (turns open across batches)
     "itd3": ([Row(0), Row(1)], {"frames_per_batch": 150}, {"random_x0": True}, None),
+    # SAC: rows with their own temperatures (log alpha and its Adam state ride along)
+    "sac": (
+        [Row(0, {"alpha_init": 1.0}), Row(1, {"alpha_init": 0.1, "alpha_lr": 1e-3})],
+        {"lr_schedule": "linear", "frames_per_batch": 150},
+        {"random_x0": True},
+        None,
+    ),
+    # per-region SAC learners, a row pruned before the kill
+    "smasac": ([Row(0), Row(1), Row(2)], {"frames_per_batch": 150}, {}, 1),
+    # own-turn SAC learners (turns open across batches)
+    "isac": ([Row(0), Row(1)], {"frames_per_batch": 150}, {"random_x0": True}, None),
 }
 
 

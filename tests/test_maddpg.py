@@ -19,7 +19,7 @@ from switched_marl.algorithms.offpolicy.maddpg import MADDPG
 from switched_marl.algorithms.offpolicy.maddpg_config import MADDPGConfig
 from switched_marl.algorithms.presets import default_preset_path, resolve
 from switched_marl.catalogue import load_system
-from switched_marl.training import Callbacks, Row, train, train_rows
+from switched_marl.training import Callbacks, Row, train_rows
 
 #: Fields that make the algorithm what it is (MADDPG fixes them), not hyperparameters.
 IDENTITY = {"agents", "transitions", "bootstrap"}
@@ -41,7 +41,7 @@ def _params(result) -> dict[str, torch.Tensor]:
 
 
 # ---- R rows are R single runs ----------------------------------------------------------
-def test_rows_equal_single_runs(float64):
+def test_rows_equal_single_runs(float64, rows_are_single_runs):
     """Each row of a stacked group (one with its own learning rates) is bitwise the run of
     its seed alone (float64): curves, counts and every parameter."""
     rows = [Row(0), Row(1, {"actor_lr": 3e-4, "tau": 0.1}), Row(2)]
@@ -50,16 +50,7 @@ def test_rows_equal_single_runs(float64):
         "overrides": {**TINY, "frames_per_batch": 10},
         "train_overrides": {"episodes": 2, "eval_every": 1},
     }
-    stacked = train_rows("MR-v0", "maddpg", rows, **kw)
-    for row, result in zip(rows, stacked, strict=True):
-        own = {**kw, "overrides": {**kw["overrides"], **row.overrides}}
-        alone = train("MR-v0", "maddpg", seed=row.seed, logger=None, **own)
-        assert [c["J"] for c in result.curve] == [c["J"] for c in alone.curve]
-        assert result.algorithm.agent_stats() == alone.algorithm.agent_stats()
-        a, b = _params(result), _params(alone)
-        assert a.keys() == b.keys()
-        for key in a:
-            assert torch.equal(a[key], b[key]), key
+    stacked = rows_are_single_runs("MR-v0", "maddpg", rows, kw)
     stats = stacked[0].algorithm.agent_stats()
     assert stats["critic"]["updates"] > 0
     # the critic learns from every step; each step is one region's actor's turn

@@ -289,11 +289,12 @@ def test_row_adam_takes_autograd_gradients_of_the_stacked_mlp(float64):
             torch.testing.assert_close(p[j], r.detach(), rtol=1e-12, atol=1e-12)
 
 
-def test_nan_loss_stops_only_its_row():
+@pytest.mark.parametrize("algo", ["td3", "sac"])
+def test_nan_loss_stops_only_its_row(algo):
     """A row whose loss is not finite stops as ``nan_loss``; the other rows train on."""
     rows = train_rows(
         "FO-v0",
-        "td3",
+        algo,
         [Row(0, {"critic_lr": 1e-4}), Row(1, {"critic_lr": 1e30})],
         preset=None,
         overrides={**TINY, "frames_per_batch": 10},

@@ -1,5 +1,6 @@
 """SAC, SMASAC and ISAC on the row-native core: each loss is TorchRL's ``SACLoss`` (v2), R
-stacked rows are R single runs, a killed group resumes bitwise, a NaN row stops alone."""
+stacked rows are R single runs (resume: ``tests/test_checkpoint.py``; a NaN row stops alone:
+``tests/test_offpolicy.py``)."""
 
 from __future__ import annotations
 
@@ -21,17 +22,9 @@ from switched_marl.algorithms import registry
 from switched_marl.algorithms.offpolicy.sac import ISAC, SAC, SMASAC
 from switched_marl.algorithms.offpolicy.sac_config import SACConfig
 from switched_marl.catalogue import load_system
-from switched_marl.training import Callbacks, Row, train, train_rows
+from switched_marl.training import Row
 
 TINY = {"actor_hidden": [16, 16], "critic_hidden": [16, 16], "batch_size": 16}
-
-
-@pytest.fixture
-def float64():
-    old = torch.get_default_dtype()
-    torch.set_default_dtype(torch.float64)
-    yield
-    torch.set_default_dtype(old)
 
 
 def _params(result) -> dict[str, torch.Tensor]:
@@ -67,13 +60,16 @@ class Critic(nn.Module):
         return self.scale * self.net(torch.cat([self.obs(observation), self.act(action)], -1))
 
 
-def _mlp(sizes: list[int]) -> nn.Sequential:
-    layers: list[nn.Module] = []
-    for i in range(len(sizes) - 1):
-        layers.append(nn.Linear(sizes[i], sizes[i + 1]))
-        if i < len(sizes) - 2:
-            layers.append(nn.ReLU())
-    return nn.Sequential(*layers)
+def _mlp(sizes: list[int]) -> nn.Module:
+    """TorchRL's MLP (ReLU hidden layers, linear output) of these widths."""
+    from torchrl.modules import MLP
+
+    return MLP(
+        in_features=sizes[0],
+        out_features=sizes[-1],
+        num_cells=sizes[1:-1],
+        activation_class=nn.ReLU,
+    )
 
 
 def _torchrl_loss(core: SAC, gamma: float):
@@ -133,26 +129,28 @@ def _stack(critics: list[list[torch.Tensor]]) -> list[torch.Tensor]:
 
 
 def _batch(core: SAC, gamma: float, n: int = 32):
+    """A minibatch drawn from the core's own replay, filled with random transitions (a
+    quarter terminal), in the core's layout and in TorchRL's."""
     g = torch.Generator().manual_seed(7)
     lo, hi = torch.as_tensor(core.system.u_low), torch.as_tensor(core.system.u_high)
-    obs = 2 * torch.randn(n, core.obs_dim, generator=g)
-    nxt = 2 * torch.randn(n, core.obs_dim, generator=g)
-    act = lo + (hi - lo) * torch.rand(n, core.m, generator=g)
-    rew = -torch.rand(n, 1, generator=g)
-    term = torch.rand(n, 1, generator=g) < 0.25
-    mine = {
-        "obs": obs[None],
-        "action": act[None].to(obs.dtype),
-        "reward": rew[None],
-        "next_obs": nxt[None],
-        "live": (gamma * (~term).to(obs.dtype))[None],
-        "region": torch.zeros(1, n, 1),
+    terminal = torch.rand(4 * n, 1, generator=g) < 0.25
+    fields = {
+        "obs": 2 * torch.randn(4 * n, core.obs_dim, generator=g),
+        "action": lo + (hi - lo) * torch.rand(4 * n, core.m, generator=g),
+        "reward": -torch.rand(4 * n, 1, generator=g),
+        "next_obs": 2 * torch.randn(4 * n, core.obs_dim, generator=g),
+        "live": gamma * (~terminal).double(),
+        "region": torch.zeros(4 * n, 1),
     }
+    core.replay.extend(torch.zeros(4 * n, dtype=torch.int64), fields)
+    mine = core.replay.sample(torch.zeros(1, dtype=torch.int64), n, [g])
+    done = mine["live"][0] == 0
+    nxt = {"observation": mine["next_obs"][0], "reward": mine["reward"][0]}
     theirs = TensorDict(
         {
-            "observation": obs,
-            "action": act.to(obs.dtype),
-            "next": {"observation": nxt, "reward": rew, "done": term, "terminated": term},
+            "observation": mine["obs"][0],
+            "action": mine["action"][0],
+            "next": {**nxt, "done": done, "terminated": done},
         },
         batch_size=[n],
     )
@@ -203,23 +201,13 @@ def test_the_temperature_moves_towards_the_target_entropy():
     for fixed in (False, True):
         # a very low target: the initial policy's entropy is above it
         core = SAC(system, SACConfig(**TINY, target_entropy=-50.0, fixed_alpha=fixed))
-        n = 64
-        obs = torch.randn(n, core.obs_dim)
-        fields = {
-            "obs": obs,
-            "action": torch.zeros(n, core.m),
-            "reward": -torch.ones(n, 1),
-            "next_obs": obs,
-            "live": torch.ones(n, 1),
-            "region": torch.zeros(n, 1),
-        }
-        core.replay.extend(torch.zeros(n, dtype=torch.int64), fields)
+        obs = _batch(core, 1.0)[0]["obs"][0]  # fills the replay
         core.update(None)
         alpha = core.alpha_row(0)[0]
         assert alpha == 1.0 if fixed else alpha < 1.0
     loc, _ = core.policy(core.actor, obs[None])
     mean = core.u_center + core.u_half * torch.tanh(loc[0])
-    assert torch.equal(core.act(obs, torch.zeros(n, dtype=torch.int64)), mean)
+    assert torch.equal(core.act(obs, torch.zeros(len(obs), dtype=torch.int64)), mean)
 
 
 @pytest.mark.parametrize("field", ["noise", "target_noise", "policy_delay", "alpha_init"])
@@ -237,7 +225,7 @@ def test_registered_with_their_config_classes():
 
 # ---- R rows are R single runs ----------------------------------------------------------
 @pytest.mark.parametrize("algo", ["sac", "smasac", "isac"])
-def test_rows_equal_single_runs(float64, algo):
+def test_rows_equal_single_runs(float64, rows_are_single_runs, algo):
     """Each row of a stacked group (one with its own temperature and rates) is bitwise the
     run of its seed alone (float64): curves, counts and every parameter."""
     rows = [Row(0), Row(1, {"alpha_init": 0.2, "alpha_lr": 1e-3, "actor_lr": 3e-4}), Row(2)]
@@ -246,75 +234,12 @@ def test_rows_equal_single_runs(float64, algo):
         "overrides": {**TINY, "frames_per_batch": 10},
         "train_overrides": {"episodes": 2, "eval_every": 1},
     }
-    stacked = train_rows("MR-v0", algo, rows, **kw)
-    for row, result in zip(rows, stacked, strict=True):
-        own = {**kw, "overrides": {**kw["overrides"], **row.overrides}}
-        alone = train("MR-v0", algo, seed=row.seed, logger=None, **own)
-        assert [c["J"] for c in result.curve] == [c["J"] for c in alone.curve]
-        assert result.algorithm.agent_stats() == alone.algorithm.agent_stats()
-        a, b = _params(result), _params(alone)
-        assert a.keys() == b.keys()
-        for key in a:
-            assert torch.equal(a[key], b[key]), key
+    stacked = rows_are_single_runs("MR-v0", algo, rows, kw)
     core = stacked[0].algorithm.core
     assert int(core.counts["updates"].sum()) > 0
     assert core.alpha_row(0) != core.alpha_row(1)
     key = "all/actor/0.weight" if algo == "sac" else "R1/actor/0.weight"
     assert not torch.equal(_params(stacked[0])[key], _params(stacked[2])[key])
-
-
-def test_nan_loss_stops_only_its_row():
-    """A row whose loss is not finite stops as ``nan_loss``; the other rows train on."""
-    rows = train_rows(
-        "FO-v0",
-        "sac",
-        [Row(0, {"critic_lr": 1e-4}), Row(1, {"critic_lr": 1e30})],
-        preset=None,
-        overrides={**TINY, "frames_per_batch": 10},
-        train_overrides={"episodes": 3, "eval_every": 0},
-    )
-    assert rows[0].summary["status"] == "completed"
-    assert rows[1].summary["status"] == "nan_loss"
-    assert "non-finite" in rows[1].summary["message"]
-
-
-# ---- resume ----------------------------------------------------------------------------
-class Killed(BaseException):
-    """Stands for the process being killed (not caught by the loop)."""
-
-
-class KillAt(Callbacks):
-    def __init__(self, episode: int | None) -> None:
-        self.episode = episode
-
-    def on_evaluated(self, slot: int, row: dict) -> None:
-        if self.episode is not None and row["episode"] >= self.episode:
-            raise Killed
-
-
-@pytest.mark.parametrize("algo", ["sac", "isac"])
-def test_a_killed_group_resumes_bitwise(tmp_path, algo):
-    """Rows with their own temperatures, batches ending mid-episode: killed after a
-    checkpoint, resumed, the same curves, counts, parameters and temperatures."""
-    rows = [Row(0, {"alpha_init": 1.0}), Row(1, {"alpha_init": 0.1})]
-    kw = {
-        "overrides": {**TINY, "frames_per_batch": 150},
-        "train_overrides": {"episodes": 6, "eval_every": 2},
-    }
-    plain = train_rows("FO-v0", algo, rows, callbacks=KillAt(None), **kw)
-    ckpt = tmp_path / "group.pt"
-    with pytest.raises(Killed):
-        train_rows("FO-v0", algo, rows, checkpoint=ckpt, callbacks=KillAt(4), **kw)
-    assert ckpt.is_file()
-    torch.load(ckpt, weights_only=True)
-    resumed = train_rows("FO-v0", algo, rows, checkpoint=ckpt, callbacks=KillAt(None), **kw)
-    for r, (a, b) in enumerate(zip(plain, resumed, strict=True)):
-        assert [c["J"] for c in a.curve] == [c["J"] for c in b.curve]
-        assert a.algorithm.agent_stats() == b.algorithm.agent_stats()
-        assert a.algorithm.core.alpha_row(r) == b.algorithm.core.alpha_row(r)
-        pa, pb = _params(a), _params(b)
-        for key in pa:
-            assert torch.equal(pa[key], pb[key]), key
 
 
 def test_config_fields_are_documented():
