@@ -50,6 +50,8 @@ _BUILTINS = {
     "smatd3": "switched_marl.algorithms.offpolicy:SMATD3",
     "itd3": "switched_marl.algorithms.offpolicy:ITD3",
     "maddpg": "switched_marl.algorithms.offpolicy.maddpg:MADDPG",
+    "ppo": "switched_marl.algorithms.onpolicy:PPO",
+    "smappo": "switched_marl.algorithms.onpolicy:SMAPPO",
     # model-based references (kind "model-based", issue 42)
     "zero": "switched_marl.algorithms.baselines:Zero",
     "lqr": "switched_marl.algorithms.baselines:LQR",
@@ -65,6 +67,8 @@ _BUILTIN_CONFIGS = {
     "smatd3": "switched_marl.algorithms.offpolicy.config:SMATD3Config",
     "itd3": "switched_marl.algorithms.offpolicy.config:ITD3Config",
     "maddpg": "switched_marl.algorithms.offpolicy.maddpg_config:MADDPGConfig",
+    "ppo": "switched_marl.algorithms.onpolicy.config:PPOConfig",
+    "smappo": "switched_marl.algorithms.onpolicy.config:SMAPPOConfig",
     "zero": "switched_marl.algorithms.baselines.config:ZeroConfig",
     "lqr": "switched_marl.algorithms.baselines.config:LQRConfig",
     "mpc": "switched_marl.algorithms.baselines.config:MPCConfig",
