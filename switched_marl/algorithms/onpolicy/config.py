@@ -129,7 +129,9 @@ class PPOConfig(AlgorithmConfig):
             if (
                 not isinstance(widths, list | tuple)
                 or not widths
-                or not all(isinstance(w, int) and not isinstance(w, bool) and w >= 1 for w in widths)
+                or not all(
+                    isinstance(w, int) and not isinstance(w, bool) and w >= 1 for w in widths
+                )
             ):
                 raise ValueError(f"{name} must be a list of integers >= 1, got {widths!r}")
             setattr(self, name, tuple(widths))

@@ -14,7 +14,9 @@ __all__ = ["clip_ppo_losses", "gae_rows", "normal_log_prob"]
 _LOG_SQRT_2PI = 0.5 * math.log(2 * math.pi)
 
 
-def normal_log_prob(mean: torch.Tensor, log_std: torch.Tensor, sample: torch.Tensor) -> torch.Tensor:
+def normal_log_prob(
+    mean: torch.Tensor, log_std: torch.Tensor, sample: torch.Tensor
+) -> torch.Tensor:
     """``log N(sample; mean, exp(log_std))`` summed over the last (action) dimension: the
     log-probability of TorchRL's ``IndependentNormal`` (``torch.distributions.Normal``)."""
     z = (sample - mean) * torch.exp(-log_std)
