@@ -18,7 +18,7 @@ from switched_marl.algorithms.onpolicy import PPO, SMAPPO, PPOConfig, SMAPPOConf
 from switched_marl.algorithms.onpolicy.policy import SAMPLE_KEY
 from switched_marl.algorithms.presets import default_preset_path, resolve
 from switched_marl.catalogue import load_system
-from switched_marl.training import Callbacks, Row, train, train_lockstep, train_rows
+from switched_marl.training import Callbacks, Row, train, train_rows
 
 TINY = {"actor_hidden": [16, 16], "critic_hidden": [16, 16], "batch_size": 16}
 
@@ -220,7 +220,7 @@ def test_rows_equal_single_runs(float64, algo):
         "train_overrides": {"episodes": 3, "eval_every": 1},
     }
     own = [{}, {"actor_lr": 1e-3, "clip_epsilon": 0.1}, {"critic_lr": 1e-3, "gae_lambda": 0.8}]
-    rows = train_rows("MR-v0", algo, [Row(s, o) for s, o in zip([0, 1, 2], own)], **kw)
+    rows = train_rows("MR-v0", algo, [Row(s, o) for s, o in zip([0, 1, 2], own, strict=True)], **kw)
     for seed, extra, stacked in zip([0, 1, 2], own, rows, strict=True):
         alone_kw = {**kw, "overrides": {**kw["overrides"], **extra}}
         alone = train("MR-v0", algo, seed=seed, logger=None, **alone_kw)
