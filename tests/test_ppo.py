@@ -307,6 +307,58 @@ def test_presets_share_the_ddpg_counterparts_configuration():
             assert (ours.gae_lambda, ours.activation, ours.init_log_std) == (0.95, "tanh", 0.0)
 
 
+@pytest.mark.parametrize(("algo", "cls"), [("ppo", PPOConfig), ("smappo", SMAPPOConfig)])
+def test_search_space_has_the_common_knobs_ppo_has_and_its_own(algo, cls):
+    """The common space minus the knobs PPO lacks, plus PPO's own; every range holds the
+    preset's value."""
+    from switched_marl.algorithms.base import TrainConfig
+    from switched_marl.catalogue import data_dir
+    from switched_marl.tune.space import load_search_space
+
+    search = data_dir("algorithms") / "search"
+    space = load_search_space(search / f"{algo}.toml")
+    space.check_fields(cls, TrainConfig)
+    common = {p.name for p in load_search_space(search / "common.toml").params}
+    names = {p.name for p in space.params}
+    assert names & common == common - {"noise", "noise_schedule", "tau"}
+    assert names - common == {
+        "clip_epsilon",
+        "gae_lambda",
+        "epochs",
+        "init_log_std",
+        "normalize_advantage",
+    }
+    preset, _ = resolve(cls, "FO-v0", default_preset_path(algo))
+    for p in space.params:
+        if p.kind in ("float", "int") and p.target != "train" and p.unit is None:
+            assert p.spec["low"] <= getattr(preset, p.name) <= p.spec["high"], p.name
+
+
+def test_search_space_without_names_a_missing_parameter(tmp_path):
+    from switched_marl.tune.space import SearchSpaceError, load_search_space
+
+    path = tmp_path / "space.toml"
+    path.write_text('extends = "common"\nwithout = ["nosie"]\n')
+    with pytest.raises(SearchSpaceError, match="without = 'nosie'"):
+        load_search_space(path)
+
+
+@pytest.mark.parametrize(("algo", "cls"), [("ppo", PPOConfig), ("smappo", SMAPPOConfig)])
+def test_a_catalogue_preset_is_one_configuration_for_every_card(algo, cls):
+    import tomllib
+
+    from switched_marl.bench.protocol import preset_track
+    from switched_marl.catalogue import data_dir, env_ids
+
+    path = data_dir("algorithms") / "catalogue" / f"{algo}.toml"
+    data = tomllib.loads(path.read_text())
+    assert data["track"] == "catalogue" and "envs" not in data
+    assert preset_track(path)[0] == "catalogue"
+    configs = {env: resolve(cls, env, path)[0] for env in env_ids()}
+    assert all(c == cls() for c in configs.values())  # the dataclass: the paper's values
+    assert configs["FO-v0"].actor_hidden == (256, 256) == configs["FO-v0"].critic_hidden
+
+
 # ---- learning ---------------------------------------------------------------------------
 @pytest.mark.slow
 @pytest.mark.parametrize("algo", ["ppo", "smappo"])

@@ -3,6 +3,7 @@
 The format (every error names the file, the field and the value)::
 
     extends = "common"             # optional: start from another space file's params
+    without = ["noise", "tau"]     # optional: the extended params this algorithm lacks
     [params.actor_lr]              # a config field of the algorithm
     kind = "float"                 # float | int | categorical | layers
     low = 1e-5
@@ -197,8 +198,8 @@ def _read(path: Path, seen: tuple[Path, ...]) -> dict[str, Param]:
     except tomllib.TOMLDecodeError as exc:
         raise SearchSpaceError(f"{path}: invalid TOML: {exc}") from None
     for key, value in data.items():
-        if key not in ("extends", "params"):
-            raise _err(path, key, value, "unknown key (allowed: extends, [params.NAME])")
+        if key not in ("extends", "without", "params"):
+            raise _err(path, key, value, "unknown key (allowed: extends, without, [params.NAME])")
     params: dict[str, Param] = {}
     base = data.get("extends")
     if base is not None:
@@ -212,6 +213,13 @@ def _read(path: Path, seen: tuple[Path, ...]) -> dict[str, Param]:
         if not target.is_file():
             raise _err(path, "extends", base, f"no such space (looked at {local} and {target})")
         params.update(_read(target, (*seen, target)))
+    without = data.get("without", [])
+    if not isinstance(without, list) or not all(isinstance(n, str) for n in without):
+        raise _err(path, "without", without, "must be a list of parameter names")
+    for name in without:
+        if name not in params:
+            raise _err(path, "without", name, "names no parameter of the extended space")
+        del params[name]
     table = data.get("params", {})
     if not isinstance(table, dict):
         raise _err(path, "params", table, "must be a table of [params.NAME] tables")
