@@ -407,13 +407,11 @@ class RowPPO:
 
     def stats_row(self, r: int) -> dict[str, dict[str, int]]:
         """Per actor of row ``r``: turns, transitions (samples it trained on) and updates
-        (minibatch steps), and the shared critic's updates."""
-        out = {
+        (its minibatch steps; the row's critic steps once per minibatch)."""
+        return {
             name: {k: int(v[r * self.A + a]) for k, v in self.counts.items()}
             for a, name in enumerate(self.agent_names)
         }
-        out["critic"] = {"updates": int(self.critic_updates[r])}
-        return out
 
     def state_dicts_row(self, r: int) -> dict[str, dict[str, torch.Tensor]]:
         """Row ``r``'s actors (``<agent>/actor``, with their ``log_std``) and its critic
