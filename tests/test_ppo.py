@@ -14,8 +14,9 @@ from tensordict.nn import TensorDictModule
 from torch import nn
 
 from switched_marl.algorithms.ddpg.config import DDPGConfig, SMADDPGConfig
-from switched_marl.algorithms.onpolicy import PPO, SMAPPO, PPOConfig, SMAPPOConfig
+from switched_marl.algorithms.onpolicy import PPOConfig, SMAPPOConfig
 from switched_marl.algorithms.onpolicy.policy import SAMPLE_KEY
+from switched_marl.algorithms.onpolicy.variants import PPO, SMAPPO
 from switched_marl.algorithms.presets import default_preset_path, resolve
 from switched_marl.catalogue import load_system
 from switched_marl.training import Callbacks, Row, train, train_rows

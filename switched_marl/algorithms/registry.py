@@ -50,8 +50,8 @@ _BUILTINS = {
     "smatd3": "switched_marl.algorithms.offpolicy:SMATD3",
     "itd3": "switched_marl.algorithms.offpolicy:ITD3",
     "maddpg": "switched_marl.algorithms.offpolicy.maddpg:MADDPG",
-    "ppo": "switched_marl.algorithms.onpolicy:PPO",
-    "smappo": "switched_marl.algorithms.onpolicy:SMAPPO",
+    "ppo": "switched_marl.algorithms.onpolicy.variants:PPO",
+    "smappo": "switched_marl.algorithms.onpolicy.variants:SMAPPO",
     # model-based references (kind "model-based", issue 42)
     "zero": "switched_marl.algorithms.baselines:Zero",
     "lqr": "switched_marl.algorithms.baselines:LQR",

@@ -14,13 +14,10 @@ import math
 from dataclasses import dataclass
 
 from switched_marl.algorithms.base import AlgorithmConfig
+from switched_marl.algorithms.offpolicy.config import ACTIVATIONS, SCHEDULES
 
-__all__ = ["ACTIVATIONS", "ROW_FIELDS", "SCHEDULES", "PPOConfig", "SMAPPOConfig"]
+__all__ = ["ROW_FIELDS", "PPOConfig", "SMAPPOConfig"]
 
-#: Values of ``lr_schedule`` (DDPG's shapes).
-SCHEDULES = ("constant", "linear", "cosine")
-#: Hidden activations of the actor and the critic (``offpolicy.stacked.ACTIVATIONS``).
-ACTIVATIONS = ("relu", "elu", "silu", "tanh", "softplus")
 #: Fields in which the rows of one stacked group may differ (besides the seed): each is a
 #: per-row number of the core, so rows differing in them still train in one process.
 ROW_FIELDS = (

@@ -109,6 +109,8 @@ class RowPPO:
         self.total_frames: int | None = None
         self.layout: EnvLayout | None = None
         self.lr_factor = torch.ones(self.R, dtype=torch.float64)
+        #: the samples behind the controls of the last :meth:`collect`
+        self.last_sample = torch.zeros(0, self.m)
 
     def _build_maps(self, system: Any, configs: list[Any]) -> None:
         dtype = torch.get_default_dtype()
@@ -199,10 +201,11 @@ class RowPPO:
         return torch.tensor(out, dtype=torch.float64)
 
     @torch.no_grad()
-    def collect(self, obs: torch.Tensor, active: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Samples and controls ``(N, m)`` for ``N = R * copies`` env copies (row-major):
+    def collect(self, obs: torch.Tensor, active: torch.Tensor) -> torch.Tensor:
+        """Controls ``(N, m)`` for ``N = R * copies`` env copies (row-major): a sample of
         each copy's active actor's Gaussian (its mean under a deterministic exploration
-        type), the control the sample clipped to the box; 0 for a stopped row."""
+        type; 0 for a stopped row) clipped to the box. The samples are kept in
+        ``last_sample`` for the policy to write beside the controls."""
         copies = obs.shape[0] // self.R
         x = obs.to(self.u_low.dtype).reshape(self.R, copies, -1)
         mean, log_std = self.active_policy(
@@ -216,8 +219,8 @@ class RowPPO:
             elif explore:
                 eps = torch.randn((copies, self.m), generator=self.generators[r], dtype=mean.dtype)
                 sample[r] = mean[r] + eps * log_std[r].exp()
-        sample = sample.reshape(-1, self.m)
-        return sample, self.to_control(sample)
+        self.last_sample = sample.reshape(-1, self.m)
+        return self.to_control(self.last_sample)
 
     def observe(self, batch: TensorDictBase) -> dict[str, float]:
         """One PPO update of every live row from its rollout (module docstring).

@@ -1,12 +1,14 @@
-"""The collection policy of the row-native PPO core on the stacked env layout."""
+"""The collection policy of the row-native PPO core on the stacked env layout: the
+off-policy core's :class:`~switched_marl.algorithms.offpolicy.rows.RowPolicy`, which also
+writes the Gaussian sample behind each control."""
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
-import torch
 from tensordict import TensorDictBase
-from tensordict.nn import TensorDictModuleBase
+
+from switched_marl.algorithms.offpolicy.rows import RowPolicy
 
 if TYPE_CHECKING:
     from switched_marl.algorithms.onpolicy.core import RowPPO
@@ -19,29 +21,19 @@ __all__ = ["SAMPLE_KEY", "PPOPolicy"]
 SAMPLE_KEY = "ppo_sample"
 
 
-class PPOPolicy(TensorDictModuleBase):
+class PPOPolicy(RowPolicy):
     """Reads ``(group, "observation")`` and ``(group, "mask")``; writes
     ``(group, "action")`` (the active agent's column; the others 0, which the env
     ignores) and :data:`SAMPLE_KEY` (the unclipped sample, shape ``(*batch, m)``)."""
 
     def __init__(self, core: RowPPO, group: str) -> None:
-        super().__init__()
-        self.core, self.group = core, group
-        self.in_keys = [(group, "observation"), (group, "mask")]
+        super().__init__(core, group)  # type: ignore[arg-type]
         self.out_keys = [(group, "action"), SAMPLE_KEY]
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        """Write the controls and samples of every env copy."""
-        obs = tensordict.get((self.group, "observation"))
-        n_agents, dim = obs.shape[-2], obs.shape[-1]
-        flat = obs.reshape(-1, n_agents, dim)[:, 0]
-        mask = tensordict.get((self.group, "mask")).reshape(-1, n_agents)
-        active = mask.to(torch.int64).argmax(-1)
-        sample, u = self.core.collect(flat, active)
-        m = u.shape[-1]
-        action = u.new_zeros(flat.shape[0], n_agents, m)
-        action[torch.arange(flat.shape[0]), active] = u
-        batch = obs.shape[:-2]
-        tensordict.set((self.group, "action"), action.reshape(*batch, n_agents, m))
-        tensordict.set(SAMPLE_KEY, sample.to(obs.dtype).reshape(*batch, m))
+        """Write the controls (``core.collect``) and the samples behind them."""
+        tensordict = super().forward(tensordict)
+        core: Any = self.core
+        batch = tensordict.get((self.group, "observation")).shape[:-2]
+        tensordict.set(SAMPLE_KEY, core.last_sample.reshape(*batch, -1))
         return tensordict
