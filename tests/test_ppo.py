@@ -11,6 +11,7 @@ import pytest
 import torch
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
+from test_offpolicy import _params
 from torch import nn
 
 from switched_marl.algorithms.ddpg.config import DDPGConfig, SMADDPGConfig
@@ -22,20 +23,6 @@ from switched_marl.catalogue import load_system
 from switched_marl.training import Callbacks, Row, train, train_rows
 
 TINY = {"actor_hidden": [16, 16], "critic_hidden": [16, 16], "batch_size": 16}
-
-
-@pytest.fixture
-def float64():
-    old = torch.get_default_dtype()
-    torch.set_default_dtype(torch.float64)
-    yield
-    torch.set_default_dtype(old)
-
-
-def _params(result) -> dict[str, torch.Tensor]:
-    return {
-        f"{net}/{k}": v for net, sd in result.algorithm.state_dicts().items() for k, v in sd.items()
-    }
 
 
 # ---- the loss and the advantages against TorchRL ----------------------------------------
