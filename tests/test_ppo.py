@@ -347,6 +347,23 @@ def test_a_catalogue_preset_is_one_configuration_for_every_card(algo, cls):
     assert configs["FO-v0"].actor_hidden == (256, 256) == configs["FO-v0"].critic_hidden
 
 
+def test_registered_and_the_configs_load_without_torch():
+    import subprocess
+    import sys
+
+    from switched_marl.algorithms.registry import get_algorithm, get_config_class
+
+    for name in ("ppo", "smappo"):
+        assert get_config_class(name) is get_algorithm(name).config_class
+    code = (
+        "import sys\n"
+        "from switched_marl.algorithms.registry import get_config_class\n"
+        "print(get_config_class('smappo')().agents, 'torch' in sys.modules)\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.split() == ["per_region", "False"], out.stdout + out.stderr
+
+
 # ---- learning ---------------------------------------------------------------------------
 @pytest.mark.slow
 @pytest.mark.parametrize("algo", ["ppo", "smappo"])
