@@ -53,6 +53,8 @@ _BUILTINS = {
     "smasac": "switched_marl.algorithms.offpolicy.sac:SMASAC",
     "isac": "switched_marl.algorithms.offpolicy.sac:ISAC",
     "maddpg": "switched_marl.algorithms.offpolicy.maddpg:MADDPG",
+    "ppo": "switched_marl.algorithms.onpolicy.variants:PPO",
+    "smappo": "switched_marl.algorithms.onpolicy.variants:SMAPPO",
     # model-based references (kind "model-based", issue 42)
     "zero": "switched_marl.algorithms.baselines:Zero",
     "lqr": "switched_marl.algorithms.baselines:LQR",
@@ -71,6 +73,8 @@ _BUILTIN_CONFIGS = {
     "smasac": "switched_marl.algorithms.offpolicy.sac_config:SMASACConfig",
     "isac": "switched_marl.algorithms.offpolicy.sac_config:ISACConfig",
     "maddpg": "switched_marl.algorithms.offpolicy.maddpg_config:MADDPGConfig",
+    "ppo": "switched_marl.algorithms.onpolicy.config:PPOConfig",
+    "smappo": "switched_marl.algorithms.onpolicy.config:SMAPPOConfig",
     "zero": "switched_marl.algorithms.baselines.config:ZeroConfig",
     "lqr": "switched_marl.algorithms.baselines.config:LQRConfig",
     "mpc": "switched_marl.algorithms.baselines.config:MPCConfig",
