@@ -164,12 +164,14 @@ def test_the_sac_family_shares_ddpgs_configuration_but_the_noise():
             theirs, their_train = resolve(
                 CLASSES[COUNTERPART[algo]], env_id, default_preset_path(COUNTERPART[algo])
             )
-            shared = {f.name for f in dataclasses.fields(ours)} & ddpg_fields - noise
+            own = {"critics", "loss_order"}  # SAC v2's twin critics; its losses on one state
+            shared = {f.name for f in dataclasses.fields(ours)} & ddpg_fields - noise - own
             assert {n: getattr(ours, n) for n in shared} == {
                 n: getattr(theirs, n) for n in shared
             }, (algo, env_id)
             assert dataclasses.asdict(our_train) == dataclasses.asdict(their_train)
             assert (ours.noise, ours.critics, ours.policy_delay) == (0.0, 2, 1)
+            assert ours.loss_order == theirs.loss_order == "joint"
             assert (ours.alpha_init, ours.alpha_lr, ours.fixed_alpha) == (1.0, 3e-4, False)
             assert (ours.target_entropy, ours.policy_scale_min) == (-1.0, 0.1)
 

@@ -28,7 +28,9 @@ class SACConfig(ActorCriticConfig):
 
     Every field of :class:`ActorCriticConfig` keeps its meaning, except that SAC explores
     with its own stochastic policy: ``noise`` must be 0, TD3's ``target_noise`` and
-    ``policy_delay`` stay off, and there is no target actor (the target samples the online
+    ``policy_delay`` stay off, ``loss_order`` is ``"joint"`` (the three losses are taken on
+    the same parameters, then each is stepped, as TorchRL's sota ``sac.py``), and there is
+    no target actor (the target samples the online
     actor at ``x'``, as TorchRL's ``SACLoss``). ``value_max`` caps the soft value
     ``min_c Q'_c(x', a') - alpha log pi(a'|x')`` that the target bootstraps.
 
@@ -46,6 +48,7 @@ class SACConfig(ActorCriticConfig):
 
     critics: int = 2
     noise: float = 0.0
+    loss_order: str = "joint"
     alpha_init: float = 1.0
     alpha_lr: float = 3e-4
     fixed_alpha: bool = False
@@ -55,12 +58,13 @@ class SACConfig(ActorCriticConfig):
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        fixed = {"noise": 0.0, "target_noise": 0.0, "policy_delay": 1}
+        fixed = {"noise": 0.0, "target_noise": 0.0, "policy_delay": 1, "loss_order": "joint"}
         for name, value in fixed.items():
             if getattr(self, name) != value:
                 raise ValueError(
                     f"SAC: {name} must be {value!r} (SAC explores with its stochastic policy "
-                    f"and updates every step), got {getattr(self, name)!r}"
+                    f"and steps every loss, taken on the same parameters, at every update), "
+                    f"got {getattr(self, name)!r}"
                 )
         for name in ("alpha_init", "alpha_lr", "policy_scale_init"):
             value = getattr(self, name)
