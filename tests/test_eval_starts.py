@@ -201,6 +201,51 @@ def test_the_leaderboard_reads_the_start_set_column_and_the_cpu_record(tmp_path)
     assert "FO-v0 ddpg" in line and "FO-v0 iddpg" in line
 
 
+def test_every_rendering_shows_the_start_set_column(tmp_path):
+    """Terminal, md, csv, LaTeX and the HTML report carry the start-set gap: the IQM and
+    CI with the count of upper-bound start states, ``-`` for runs without a score."""
+    import csv
+    import io
+
+    from switched_marl.bench.leaderboard import build_leaderboard
+    from switched_marl.bench.render import START_COL, render
+    from switched_marl.bench.report import write_report
+    from switched_marl.bench.runner import run_specs
+    from switched_marl.bench.spec import RunSpec
+    from switched_marl.bench.store import ResultsStore
+
+    specs = [
+        RunSpec("t", "FO-v0", a, s, episodes=2, eval_every=1)
+        for a in ("ddpg", "iddpg")
+        for s in range(4)
+    ]
+    with ResultsStore(tmp_path / "s.sqlite") as store:
+        run_specs(specs, store, executor=start_set_execute, workers=1, progress=False,
+                  fresh_process_per_run=False)  # fmt: skip
+        board = build_leaderboard(store, reps=50)
+        page = write_report(store, None, tmp_path / "site", reps=50, curve_reps=20)
+        html = page.read_text("utf-8")
+    ddpg = next(r for r in board.sections[0].rows if r.label == "ddpg")
+    low, high = (f"{100 * x:.2f}%" for x in ddpg.start_gap_ci)
+    cell = f"25.00% [{low}, {high}] (2 UB)"
+    for fmt, point in (("table", "25.00%"), ("md", "25.00%"), ("latex", "25.00\\%")):
+        text = render(board, fmt)
+        assert START_COL.split(" [")[0] in text and point in text and "(2 UB)" in text, fmt
+    md = render(board, "md")
+    assert START_COL in md and cell in md
+    iddpg_line = next(line for line in md.splitlines() if line.startswith("| iddpg |"))
+    header = next(line for line in md.splitlines() if START_COL in line)
+    cols = [c.strip() for c in header.split("|")]
+    assert iddpg_line.split("|")[cols.index(START_COL)].strip() == "-"
+    table = csv.DictReader(io.StringIO(render(board, "csv")))
+    rows = {r["row"]: r for r in table if r["section"] == "env"}
+    assert float(rows["ddpg"]["start_gap"]) == pytest.approx(0.25)
+    assert float(rows["ddpg"]["start_gap_ci_low"]) == pytest.approx(ddpg.start_gap_ci[0])
+    assert rows["ddpg"]["start_upper_bounds"] == "2" and rows["iddpg"]["start_gap"] == ""
+    assert f'<th scope="col">{START_COL}</th>' in html and cell in html
+    assert 'data-sort="0.25"' in html  # the column sorts by the gap itself
+
+
 def test_rows_reproduce_only_within_cis_on_another_cpu_or_without_a_record():
     from types import SimpleNamespace
 

@@ -12,9 +12,20 @@ from typing import Any
 from switched_marl.bench.leaderboard import BELOW_MARK, MODEL_BASED, Leaderboard, Row
 from switched_marl.escape import md_text, rich_text, tex_text
 
-__all__ = ["CSV_COLUMNS", "FORMATS", "ci_text", "md_table", "pct_ci_text", "render"]
+__all__ = [
+    "CSV_COLUMNS",
+    "FORMATS",
+    "START_COL",
+    "ci_text",
+    "md_table",
+    "pct_ci_text",
+    "render",
+    "start_set_text",
+]
 
 FORMATS = ("table", "md", "csv", "latex")
+#: issue 43: the IQM over seeds of each run's mean gap over the card's evaluation start states
+START_COL = "start-set gap IQM [95% CI]"
 _ENV_COLS = [
     "",
     "runs",
@@ -23,6 +34,7 @@ _ENV_COLS = [
     "J IQM [95% CI]",
     "gap mean [95% CI]",
     "gap IQM [95% CI]",
+    START_COL,
     "score",
     "P(improve over ddpg) [95% CI]",
     "episodes to 5%",
@@ -36,6 +48,7 @@ _MB_COLS = [
     "failed",
     "J mean ± std",
     "gap mean",
+    START_COL,
     "score",
     "compute s/episode",
     "compute s/step",
@@ -71,10 +84,19 @@ def pct_ci_text(point: float | None, ci: tuple[float, float] | None, mark: str =
     return _pct(point) + mark + ("" if ci is None else f" [{_pct(ci[0])}, {_pct(ci[1])}]")
 
 
+def start_set_text(row: Row) -> str:
+    """The start-set gap cell: ``IQM [CI]``, with how many of the start states' J* are
+    upper bounds (their gaps are to the best known), ``-`` where the runs have none."""
+    text = pct_ci_text(row.start_gap, row.start_gap_ci)
+    if row.start_gap is not None and row.start_upper_bounds:
+        text += f" ({row.start_upper_bounds} UB)"
+    return text
+
+
 def _env_cells(row: Row) -> list[str]:
     if row.kind != "algo":
         gap = _pct(row.gap)
-        return [row.label, "", "", _g(row.J_mean), "", gap, gap, _g(row.score, 4), "", "", ""]
+        return [row.label, "", "", _g(row.J_mean), "", gap, gap, "", _g(row.score, 4), "", "", ""]
     mean = "-" if row.J_mean is None else f"{_g(row.J_mean)} ± {_g(row.J_std, 3)}"
     total = row.n_ok + row.n_failed
     reach = "-" if row.n_ok == 0 else f"{_g(row.episodes_to_5pct, 4)} ({row.n_reached}/{row.n_ok})"
@@ -87,6 +109,7 @@ def _env_cells(row: Row) -> list[str]:
         pct_ci_text(row.gap_mean, row.gap_mean_ci),
         # issue 21: the mark of a run below the reference J* (see the notes)
         pct_ci_text(row.gap, row.gap_ci, BELOW_MARK if row.below_reference else ""),
+        start_set_text(row),
         _g(row.score, 4),
         "-" if row.poi is None else ci_text(row.poi, row.poi_ci, 3),
         reach,
@@ -104,6 +127,7 @@ def _mb_cells(row: Row) -> list[str]:
         str(row.n_failed),
         mean,
         pct_ci_text(row.gap_mean, None, mark),
+        start_set_text(row),
         _g(row.score, 4),
         _g(row.compute_s_per_episode, 3),
         _g(row.compute_s_per_step, 3),
@@ -194,7 +218,10 @@ def _render_md(board: Leaderboard) -> str:
         "(J_zero - J*); gap mean / gap IQM: the gap of the mean / the IQM of J; P(improve "
         "over ddpg): the probability that a run of the row's algorithm has a lower J than a "
         "ddpg run (rliable), on that env, or averaged over the envs in the aggregate; "
-        "episodes to 5%: median first evaluation within 5% of J* (runs that got there / runs)."
+        "episodes to 5%: median first evaluation within 5% of J* (runs that got there / runs); "
+        "start-set gap: the IQM over seeds of each run's mean gap over the card's evaluation "
+        "start states, each against the optimum from that state (n UB: n of them are upper "
+        "bounds, so those gaps are to the best known; - : no start-set score)."
     ]
     return "\n".join(lines) + "\n"
 
@@ -219,6 +246,10 @@ CSV_COLUMNS = [
     "gap_mean",
     "gap_mean_ci_low",
     "gap_mean_ci_high",
+    "start_gap",
+    "start_gap_ci_low",
+    "start_gap_ci_high",
+    "start_upper_bounds",
     "score",
     "score_ci_low",
     "score_ci_high",
@@ -259,6 +290,9 @@ def _csv_env_row(env_id: str, r: Row) -> dict[str, Any]:
         **_ci_fields("gap", r.gap_ci),
         "gap_mean": r.gap_mean,
         **_ci_fields("gap_mean", r.gap_mean_ci),
+        "start_gap": r.start_gap,
+        **_ci_fields("start_gap", r.start_gap_ci),
+        "start_upper_bounds": r.start_upper_bounds if r.start_gap is not None else None,
         "score": r.score,
         "episodes_to_5pct": r.episodes_to_5pct,
         "n_reached": r.n_reached,

@@ -49,10 +49,12 @@ from switched_marl.bench.plots import (
 from switched_marl.bench.render import (
     _AGG_COLS,
     _ENV_COLS,
+    _MB_COLS,
     _agg_cells,
     _env_cells,
     _env_title,
     _header,
+    _mb_cells,
     render,
 )
 from switched_marl.bench.stats import bootstrap_seed
@@ -63,7 +65,7 @@ from switched_marl.escape import html_text
 __all__ = ["REFERENCE_KINDS", "curve_bands", "write_report"]
 
 #: Row kinds of a leaderboard that are references (shown in the learners' table, dimmed);
-#: any other non-learner kind (the model-based baselines) gets a table of its own.
+#: the model-based baselines (``EnvSection.model_based``) get a table of their own.
 REFERENCE_KINDS = ("zero", "optimum")
 _TEMPLATE = Path(__file__).with_name("report_template.html")
 
@@ -263,6 +265,7 @@ def _sort_keys(row: Any) -> list[float | None]:
         row.J_iqm,
         row.gap_mean,
         row.gap,
+        row.start_gap,
         row.score,
         row.poi,
         row.episodes_to_5pct,
@@ -286,7 +289,6 @@ def _sections(
             if r.env_id == s.env_id and r.status == "ok" and r.final_J is not None
         ]
         kinds = [r for r in s.rows if r.kind == "algo" or r.kind in REFERENCE_KINDS]
-        other = [r for r in s.rows if r not in kinds]
         figure = (
             _curve_figure(f"curves-{i}", s.env_id, runs, refs[s.env_id], colors, reps)
             if runs
@@ -303,7 +305,8 @@ def _sections(
                 "rows": [
                     {"cells": _env_cells(r), "keys": _sort_keys(r), "kind": r.kind} for r in kinds
                 ],
-                "model_based": [{"cells": _env_cells(r), "kind": r.kind} for r in other],
+                # issue 42: the model-based references' own block, with their compute
+                "model_based": [{"cells": _mb_cells(r), "kind": r.kind} for r in s.model_based],
                 "curves": None if figure is None else figure["id"],
                 "images": [
                     {"src": f"img/{quote(f'{stem}_{label}.png')}", "alt": f"{stem} of {s.env_id}"}
@@ -411,6 +414,7 @@ def write_report(
         header=[*_header(board), _cpu_hours(records)],
         sections=sections,
         env_cols=_ENV_COLS,
+        mb_cols=_MB_COLS,
         agg_cols=_AGG_COLS,
         aggregate=_agg_cells(board),
         profile=None if profile is None else profile["id"],
