@@ -145,9 +145,7 @@ def _report_dir(store: Path, suite: str | None, given: Path | None) -> Path:
 
 def _run_bench(args: argparse.Namespace) -> int:
     from switched_marl.bench.leaderboard import build_leaderboard
-    from switched_marl.bench.protocol import tuning_problems
     from switched_marl.bench.render import render
-    from switched_marl.bench.runner import run_specs
     from switched_marl.bench.suite import SuiteError, load_suite
 
     if not _allow_plugins(args.plugins):
@@ -169,6 +167,40 @@ def _run_bench(args: argparse.Namespace) -> int:
     except (SuiteError, ImportError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    if not _tuning_finished_or_allowed(args, suite, specs):
+        return 2
+    timeout_s = args.timeout if args.timeout is not None else suite.timeout_s
+    if args.dry_run:  # reads the store if there is one; creates and writes nothing
+        done = set()
+        if Path(args.store).is_file():
+            with _open_store(args.store, must_exist=True) as store:
+                done = store.finished_keys(include_failed=not args.retry_failed)
+        _print_todo(suite.name, specs, done, args.store, listed=True)
+        return 0
+    with _open_store(args.store, must_exist=False) as store:
+        done = store.finished_keys(include_failed=not args.retry_failed)
+        _print_todo(suite.name, specs, done, args.store, listed=False)
+        try:
+            report = _execute_specs(args, specs, store, executor, options, timeout_s)
+        except (ValueError, ConnectionError) as exc:
+            if options is None:
+                raise
+            print(f"error: {exc}", file=sys.stderr)  # Ray: bad resources, no cluster there
+            return 2
+        _print_report(report)
+        if report.interrupted:
+            print("interrupted: rerun the same command to finish the suite", file=sys.stderr)
+            return 130
+        print(render(build_leaderboard(store, suite), "table"), end="")
+        _plots_and_report(args, store, suite)
+    return 0
+
+
+def _tuning_finished_or_allowed(args: argparse.Namespace, suite: Any, specs: list[Any]) -> bool:
+    """Whether the suite may run: its tuning studies are finished, or the user allowed
+    unfinished ones (``--allow-unfinished-tuning``); otherwise the reasons are printed."""
+    from switched_marl.bench.protocol import tuning_problems
+
     problems = tuning_problems(
         suite,
         sorted({s.env_id for s in specs}),
@@ -183,63 +215,61 @@ def _run_bench(args: argparse.Namespace) -> int:
             "studies (switched-marl tune, docs/protocol.md) or pass --allow-unfinished-tuning",
             file=sys.stderr,
         )
-        return 2
-    timeout_s = args.timeout if args.timeout is not None else suite.timeout_s
-    if args.dry_run:  # reads the store if there is one; creates and writes nothing
-        done = set()
-        if Path(args.store).is_file():
-            with _open_store(args.store, must_exist=True) as store:
-                done = store.finished_keys(include_failed=not args.retry_failed)
-        _print_todo(suite.name, specs, done, args.store, listed=True)
-        return 0
-    with _open_store(args.store, must_exist=False) as store:
-        done = store.finished_keys(include_failed=not args.retry_failed)
-        _print_todo(suite.name, specs, done, args.store, listed=False)
-        if options is not None:
-            from switched_marl.bench.ray_backend import run_specs_ray
+        return False
+    return True
 
-            try:
-                report = run_specs_ray(
-                    specs,
-                    store,
-                    executor=executor,
-                    options=options,
-                    retry_failed=args.retry_failed,
-                    progress=not args.no_progress,
-                    timeout_s=timeout_s,
-                )
-            except (ValueError, ConnectionError) as exc:  # bad resources, no cluster there
-                print(f"error: {exc}", file=sys.stderr)
-                return 2
-        else:
-            report = run_specs(
-                specs,
-                store,
-                executor=executor,
-                workers=args.workers,
-                retry_failed=args.retry_failed,
-                fresh_process_per_run=not args.reuse_workers,
-                progress=not args.no_progress,
-                lockstep=args.lockstep,
-                timeout_s=timeout_s,
-            )
-        for label, why in report.failures:
-            print(f"failed: {label}: {why}", file=sys.stderr)
-        print(
-            f"done: {report.ok} ok, {report.failed} failed, {report.skipped} skipped, "
-            f"{report.wall_time_s:.1f} s"
+
+def _execute_specs(
+    args: argparse.Namespace,
+    specs: list[Any],
+    store: Any,
+    executor: Any,
+    options: Any,
+    timeout_s: float | None,
+) -> Any:
+    """Run the pending specs on Ray (``options`` given) or the local process pool; the
+    runner's report. Ray raises ValueError / ConnectionError for bad resources or no
+    cluster."""
+    if options is not None:
+        from switched_marl.bench.ray_backend import run_specs_ray
+
+        return run_specs_ray(
+            specs,
+            store,
+            executor=executor,
+            options=options,
+            retry_failed=args.retry_failed,
+            progress=not args.no_progress,
+            timeout_s=timeout_s,
         )
-        if report.claimed_elsewhere:
-            print(
-                f"{report.claimed_elsewhere} runs left to another bench process on this store "
-                "(rerun when it is done to get the leaderboard of the whole suite)"
-            )
-        if report.interrupted:
-            print("interrupted: rerun the same command to finish the suite", file=sys.stderr)
-            return 130
-        print(render(build_leaderboard(store, suite), "table"), end="")
-        _plots_and_report(args, store, suite)
-    return 0
+    from switched_marl.bench.runner import run_specs
+
+    return run_specs(
+        specs,
+        store,
+        executor=executor,
+        workers=args.workers,
+        retry_failed=args.retry_failed,
+        fresh_process_per_run=not args.reuse_workers,
+        progress=not args.no_progress,
+        lockstep=args.lockstep,
+        timeout_s=timeout_s,
+    )
+
+
+def _print_report(report: Any) -> None:
+    """The failures and the counts of what a bench invocation did."""
+    for label, why in report.failures:
+        print(f"failed: {label}: {why}", file=sys.stderr)
+    print(
+        f"done: {report.ok} ok, {report.failed} failed, {report.skipped} skipped, "
+        f"{report.wall_time_s:.1f} s"
+    )
+    if report.claimed_elsewhere:
+        print(
+            f"{report.claimed_elsewhere} runs left to another bench process on this store "
+            "(rerun when it is done to get the leaderboard of the whole suite)"
+        )
 
 
 def _plots_and_report(args: argparse.Namespace, store: Any, suite: Any) -> None:

@@ -51,11 +51,28 @@ def _store_arg(p: argparse.ArgumentParser) -> None:
 
 
 def add_bench_parsers(subparsers: Any) -> None:
-    """Add ``bench``, ``leaderboard``, ``export``, ``prune``, ``store`` and ``plot`` to
-    ``subparsers``."""
-    from switched_marl.bench.render import FORMATS
-
+    """Add ``bench``, ``leaderboard``, ``compare``, ``export``, ``prune``, ``store``,
+    ``plot`` and ``report`` to ``subparsers``."""
     b = subparsers.add_parser("bench", help="run a benchmark suite, then print its leaderboard")
+    _add_bench_selection(b)
+    _add_bench_outputs(b)
+    _add_bench_execution(b)
+    _add_ray_options(b)
+    _add_leaderboard_parser(subparsers)
+    _add_compare_parser(subparsers)
+    _add_export_and_prune_parsers(subparsers)
+    from switched_marl.bench.store_cli import add_store_parser
+
+    add_store_parser(subparsers, _store_arg)
+    pl = subparsers.add_parser("plot", help="learning curves, u(t), trajectories, profiles")
+    pl.add_argument("--suite", default=None)
+    _store_arg(pl)
+    pl.add_argument("--out", type=Path, default=None, help="folder (default: plots/<suite>)")
+    _add_report_parser(subparsers)
+
+
+def _add_bench_selection(b: argparse.ArgumentParser) -> None:
+    """``bench``: the suite, the store and which of its runs to do."""
     b.add_argument("--suite", required=True, help="suite name (quick, paper, standard) or path")
     _store_arg(b)
     b.add_argument(
@@ -86,6 +103,10 @@ def add_bench_parsers(subparsers: Any) -> None:
         help="run a tuned-track suite although a study is unfinished or the algorithms' "
         "tuning budgets differ (its leaderboard then says so); default: refuse",
     )
+
+
+def _add_bench_outputs(b: argparse.ArgumentParser) -> None:
+    """``bench``: the plots, the report and the progress display after and during a run."""
     b.add_argument(
         "--no-plots", action="store_true", help="skip the plots and the report after the run"
     )
@@ -103,6 +124,10 @@ def add_bench_parsers(subparsers: Any) -> None:
         help="report folder (default: next to the store, report/<suite>)",
     )
     b.add_argument("--no-progress", action="store_true", help="no progress display")
+
+
+def _add_bench_execution(b: argparse.ArgumentParser) -> None:
+    """``bench``: how the runs execute (worker processes, lockstep, plug-ins, backend)."""
     b.add_argument(
         "--reuse-workers",
         action="store_true",
@@ -135,6 +160,10 @@ def add_bench_parsers(subparsers: Any) -> None:
         default=None,
         help="where the runs execute: a local process pool (default) or Ray tasks",
     )
+
+
+def _add_ray_options(b: argparse.ArgumentParser) -> None:
+    """``bench``: the options of the Ray backend, in a group of their own."""
     r = b.add_argument_group("Ray backend (--backend ray)")
     r.add_argument(
         "--address",
@@ -178,12 +207,18 @@ def add_bench_parsers(subparsers: Any) -> None:
         help="retries of a run whose worker died (default 2); exceptions are not retried",
     )
 
+
+def _add_leaderboard_parser(subparsers: Any) -> None:
+    from switched_marl.bench.render import FORMATS
+
     lb = subparsers.add_parser("leaderboard", help="leaderboard from the results store")
     lb.add_argument("--suite", default=None, help="suite name (default: every run)")
     _store_arg(lb)
     lb.add_argument("--format", choices=FORMATS, default="table")
     lb.add_argument("--output", type=Path, default=None, help="write to a file, not stdout")
 
+
+def _add_compare_parser(subparsers: Any) -> None:
     from switched_marl.bench.compare import COMPARE_FORMATS
 
     cp = subparsers.add_parser(
@@ -206,6 +241,8 @@ def add_bench_parsers(subparsers: Any) -> None:
     cp.add_argument("--format", choices=COMPARE_FORMATS, default="table")
     cp.add_argument("--output", type=Path, default=None, help="write to a file, not stdout")
 
+
+def _add_export_and_prune_parsers(subparsers: Any) -> None:
     ex = subparsers.add_parser("export", help="export the results store (csv, marl-eval json)")
     ex.add_argument("--suite", default=None)
     _store_arg(ex)
@@ -225,17 +262,6 @@ def add_bench_parsers(subparsers: Any) -> None:
     pr.add_argument("--suite", required=True, help="suite name (quick, paper, standard) or path")
     _store_arg(pr)
     pr.add_argument("--write", action="store_true", help="delete (default: only list)")
-
-    from switched_marl.bench.store_cli import add_store_parser
-
-    add_store_parser(subparsers, _store_arg)
-
-    pl = subparsers.add_parser("plot", help="learning curves, u(t), trajectories, profiles")
-    pl.add_argument("--suite", default=None)
-    _store_arg(pl)
-    pl.add_argument("--out", type=Path, default=None, help="folder (default: plots/<suite>)")
-
-    _add_report_parser(subparsers)
 
 
 def _add_report_parser(subparsers: Any) -> None:

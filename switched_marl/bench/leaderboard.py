@@ -37,18 +37,15 @@ import math
 import warnings
 from collections.abc import Mapping
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from switched_marl.bench.protocol import protocol_block  # issue 19
 from switched_marl.bench.row_columns import fill_compute, fill_start_gap
+from switched_marl.bench.run_selection import SuiteArg, one_run_per_seed, resolve_suite, suite_runs
 from switched_marl.bench.stats import bootstrap_seed, iqm_ci, poi_ci
 from switched_marl.bench.store import ResultsStore, RunRecord
-from switched_marl.bench.suite import Suite
-
-SuiteArg = str | Path | Suite | None
 
 __all__ = [
     "BELOW_MARK",
@@ -326,93 +323,6 @@ def build_leaderboard(
         return _build(store, suite, references, reps)
 
 
-def resolve_suite(suite: SuiteArg) -> Suite | None:
-    """``suite`` loaded from its file (a name or a path; a :class:`Suite` as it is), or None.
-
-    Raises :class:`~switched_marl.bench.suite.SuiteError` when it cannot be loaded.
-    """
-    if suite is None or isinstance(suite, Suite):
-        return suite
-    from switched_marl.bench.suite import load_suite
-
-    return load_suite(suite, algorithms=lambda name: None)
-
-
-def suite_runs(
-    store: ResultsStore, suite: SuiteArg, notes: list[str] | None = None
-) -> list[RunRecord]:
-    """The stored runs of ``suite`` (every run when None), one per seed
-    (:func:`one_run_per_seed`); what the leaderboard, plots and exports read."""
-    loaded = resolve_suite(suite)
-    return one_run_per_seed(store.runs(None if loaded is None else loaded.name), loaded, notes)
-
-
-def one_run_per_seed(
-    runs: list[RunRecord], suite: SuiteArg, notes: list[str] | None = None
-) -> list[RunRecord]:
-    """One run per (suite, env, algorithm, seed), so a store that holds runs of an older
-    configuration next to the current ones never counts a seed twice.
-
-    With a suite (reloaded from its file, :func:`resolve_suite`), runs of an env, an
-    algorithm or a seed that it does not have are left out; the run whose key is the
-    current suite file's wins; without one, the latest stored run of that seed stands.
-    ``notes`` (when given) says how many runs each rule left out or let stand.
-    """
-    loaded = resolve_suite(suite)
-    keys = None if loaded is None else {spec.key for spec in loaded.runs()}
-    cells: dict[tuple[str, str, str, int], list[RunRecord]] = {}
-    outside = 0
-    if keys is not None:
-        in_suite = {key[:4] for key in keys}
-    for r in runs:
-        cell = (r.suite, r.env_id, r.algo, r.seed)
-        if keys is not None and cell not in in_suite:
-            outside += 1
-            continue
-        cells.setdefault(cell, []).append(r)
-    chosen: list[RunRecord] = []
-    older = dropped = 0
-    for cell_runs in cells.values():
-        current = [
-            r
-            for r in cell_runs
-            if keys is not None and (r.suite, r.env_id, r.algo, r.seed, r.config_hash) in keys
-        ]
-        pick = max(current or cell_runs, key=lambda r: (r.finished_at, r.id))
-        older += keys is not None and not current
-        dropped += len(cell_runs) - 1
-        chosen.append(pick)
-    name = None if loaded is None else loaded.name
-    if notes is not None and outside:
-        notes.append(
-            f"{outside} stored runs of suite {name!r} left out: their env, algorithm or seed "
-            "is not in the current suite file."
-        )
-    if notes is not None and older:
-        notes.append(
-            f"{older} of {len(chosen)} runs are from an older configuration of suite "
-            f"{name!r} (their run key is not the current suite file's); rerun the suite to "
-            "replace them."
-        )
-    if notes is not None and keys is None:
-        configs: dict[tuple[str, str, str], set[str]] = {}
-        for r in chosen:
-            configs.setdefault((r.suite, r.env_id, r.algo), set()).add(r.config_hash)
-        mixed = [f"{env}/{algo}" for (_, env, algo), hashes in configs.items() if len(hashes) > 1]
-        if mixed:
-            notes.append(
-                f"{', '.join(mixed)}: the seeds' runs come from more than one configuration "
-                "(no suite given to tell the current one); pass --suite to count only its runs."
-            )
-    if notes is not None and dropped:
-        notes.append(
-            f"{dropped} stored runs left out: another run of the same (env, algorithm, seed) "
-            "stands for it (the current configuration's, else the latest)."
-        )
-    chosen.sort(key=lambda r: r.id)
-    return chosen
-
-
 def _ordered(found: Mapping[str, None], preferred: list[str]) -> list[str]:
     """``found`` (in first-seen order) with the names of ``preferred`` first, in its order."""
     return [n for n in preferred if n in found] + [n for n in found if n not in preferred]
@@ -463,53 +373,14 @@ def _build(
         )
         refs[env_id] = ref
         env_runs = [r for r in runs if r.env_id == env_id]
-        j_star = usable_j_star(ref)
-        j_stars[env_id] = j_star
-        j_zero = float(ref["J_zero"])
+        j_stars[env_id] = usable_j_star(ref)
         # --- issue 21 hook: a run below J* flags its row and is polished and explained
-        below = _below_reference(env_id, env_runs, j_star, references, str(store.path), notes)
-        # --- end of the issue 21 hook
-        rows = [
-            _algo_row(a, [r for r in env_runs if r.algo == a], j_star, j_zero, scores, reps)
-            for a in algo_order
-            if any(r.algo == a for r in env_runs)
-        ]
-        mb_rows = _model_based_rows(mb_order, env_runs, j_star, j_zero, scores, reps, below)
-        neg_j = _neg_j([r for r in env_runs if r.algo not in model_based])
-        for row in rows:
-            row.below_reference = row.label in below
-            if row.label != BASELINE and any(r.algo == BASELINE for r in env_runs):
-                row.poi, row.poi_ci = _poi(neg_j, row.label, [env_id], reps) or (None, None)
-        zero = Row(label="zero control", kind="zero", J_mean=j_zero, J_iqm=j_zero)
-        if j_star is not None and scores is not None:
-            zero.gap = float(scores.optimality_gap(j_zero, j_star))
-            zero.score = float(scores.normalized_score(j_zero, j_zero, j_star))
-        rows.append(zero)
-        if ref.get("J_star") is not None:
-            opt = Row(
-                label=_reference_row_label(ref),
-                kind="optimum",
-                J_mean=float(ref["J_star"]),
-                J_iqm=float(ref["J_star"]),
-            )
-            if j_star is not None and scores is not None:
-                opt.gap = float(scores.optimality_gap(j_star, j_star))
-                opt.score = float(scores.normalized_score(j_star, j_zero, j_star))
-            rows.append(opt)
-        else:
-            rows.append(Row(label=_reference_row_label(ref), kind="optimum"))
-        sections.append(
-            EnvSection(
-                env_id=env_id,
-                env_versions=sorted({r.env_version for r in env_runs if r.env_version is not None}),
-                card_hashes=sorted({r.env_card_hash for r in env_runs}),
-                J_zero=j_zero,
-                J_star=None if ref.get("J_star") is None else float(ref["J_star"]),
-                reference_status=str(ref["status"]),
-                rows=rows,
-                model_based=mb_rows,
-            )
+        below = _below_reference(
+            env_id, env_runs, j_stars[env_id], references, str(store.path), notes
         )
+        # --- end of the issue 21 hook
+        orders = (algo_order, mb_order)
+        sections.append(_env_section(env_id, env_runs, ref, orders, below, scores, reps))
         if len(sections[-1].card_hashes) > 1:
             notes.append(
                 f"{env_id}: runs used {len(sections[-1].card_hashes)} different card files."
@@ -531,6 +402,65 @@ def _build(
         notes=notes,
         protocol=protocol_block(runs, loaded),  # issue 19: the protocol block
     )
+
+
+def _env_section(
+    env_id: str,
+    env_runs: list[RunRecord],
+    ref: Mapping[str, Any],
+    orders: tuple[list[str], list[str]],
+    below: set[str],
+    scores: Any,
+    reps: int,
+) -> EnvSection:
+    """One env's section: the learners' rows (with P(improve over ddpg) on this env), the
+    reference rows and the model-based rows (``orders``: learners, model-based)."""
+    algo_order, mb_order = orders
+    j_star, j_zero = usable_j_star(ref), float(ref["J_zero"])
+    rows = [
+        _algo_row(a, [r for r in env_runs if r.algo == a], j_star, j_zero, scores, reps)
+        for a in algo_order
+        if any(r.algo == a for r in env_runs)
+    ]
+    mb_rows = _model_based_rows(mb_order, env_runs, j_star, j_zero, scores, reps, below)
+    neg_j = _neg_j([r for r in env_runs if r.algo not in mb_order])
+    for row in rows:
+        row.below_reference = row.label in below
+        if row.label != BASELINE and any(r.algo == BASELINE for r in env_runs):
+            row.poi, row.poi_ci = _poi(neg_j, row.label, [env_id], reps) or (None, None)
+    rows += _reference_rows(ref, j_star, j_zero, scores)
+    return EnvSection(
+        env_id=env_id,
+        env_versions=sorted({r.env_version for r in env_runs if r.env_version is not None}),
+        card_hashes=sorted({r.env_card_hash for r in env_runs}),
+        J_zero=j_zero,
+        J_star=None if ref.get("J_star") is None else float(ref["J_star"]),
+        reference_status=str(ref["status"]),
+        rows=rows,
+        model_based=mb_rows,
+    )
+
+
+def _reference_rows(
+    ref: Mapping[str, Any], j_star: float | None, j_zero: float, scores: Any
+) -> list[Row]:
+    """The zero-control row and the optimum's (or best known J's) row of an env."""
+    zero = Row(label="zero control", kind="zero", J_mean=j_zero, J_iqm=j_zero)
+    if j_star is not None and scores is not None:
+        zero.gap = float(scores.optimality_gap(j_zero, j_star))
+        zero.score = float(scores.normalized_score(j_zero, j_zero, j_star))
+    if ref.get("J_star") is None:
+        return [zero, Row(label=_reference_row_label(dict(ref)), kind="optimum")]
+    opt = Row(
+        label=_reference_row_label(dict(ref)),
+        kind="optimum",
+        J_mean=float(ref["J_star"]),
+        J_iqm=float(ref["J_star"]),
+    )
+    if j_star is not None and scores is not None:
+        opt.gap = float(scores.optimality_gap(j_star, j_star))
+        opt.score = float(scores.normalized_score(j_star, j_zero, j_star))
+    return [zero, opt]
 
 
 def _below_reference(

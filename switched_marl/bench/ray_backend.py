@@ -229,14 +229,7 @@ def run_specs_ray(
     if not pending:
         return report
     started_ray = init_ray(options)
-    task = ray.remote(
-        num_cpus=options.cpus_per_run,
-        num_gpus=options.gpus_per_run,
-        resources=dict(options.resources) or None,
-        max_retries=options.max_retries,
-        retry_exceptions=False,
-        max_calls=1 if options.fresh_process_per_run else 0,
-    )(_ray_task)
+    task = _remote_task(ray, options)
     shown = Progress(progress, total=len(specs), skipped=report.skipped)
     record = Recorder(store, pending, report, shown, retry_failed=retry_failed)
     start = time.perf_counter()
@@ -259,26 +252,8 @@ def run_specs_ray(
             deadlines = [d for _, d in in_flight.values() if d is not None]
             wait_s = max(0.0, min(deadlines) - time.monotonic()) if deadlines else None
             finished, _ = ray.wait(list(in_flight), num_returns=1, timeout=wait_s)
-            for ref in finished:
-                spec, _ = in_flight.pop(ref)
-                machine = None
-                try:
-                    outcome, machine = ray.get(ref)
-                except ray.exceptions.RayError as exc:
-                    if _cluster_lost(exc):
-                        in_flight[ref] = (spec, None)
-                        raise _ClusterLost(exc) from exc
-                    outcome = _failure_from(exc, options.max_retries)
-                record(spec, outcome, machine)
-            now = time.monotonic()
-            for ref, (spec, deadline) in list(in_flight.items()):
-                if deadline is not None and now >= deadline:
-                    with contextlib.suppress(Exception):  # finished or gone meanwhile
-                        ray.cancel(ref, force=True)
-                    del in_flight[ref]
-                    record(
-                        spec, lost_outcomes("timeout", task_timeout([spec], timeout_s), [spec])[0]
-                    )
+            _record_finished(ray, finished, in_flight, record, options.max_retries)
+            _cancel_overdue(ray, in_flight, record, timeout_s)
     except KeyboardInterrupt:
         report.interrupted = True
         for ref in in_flight:
@@ -302,6 +277,56 @@ def run_specs_ray(
             with contextlib.suppress(Exception):
                 ray.shutdown()
     return report
+
+
+def _remote_task(ray: Any, options: RayOptions) -> Any:
+    """The Ray remote function that runs one spec, with the resources of ``options``."""
+    return ray.remote(
+        num_cpus=options.cpus_per_run,
+        num_gpus=options.gpus_per_run,
+        resources=dict(options.resources) or None,
+        max_retries=options.max_retries,
+        retry_exceptions=False,
+        max_calls=1 if options.fresh_process_per_run else 0,
+    )(_ray_task)
+
+
+def _record_finished(
+    ray: Any,
+    finished: list[Any],
+    in_flight: dict[Any, tuple[RunSpec, float | None]],
+    record: Recorder,
+    max_retries: int,
+) -> None:
+    """Store the outcome of each finished task (a failure for one whose task raised);
+    a lost cluster raises :class:`_ClusterLost` with that task left in flight."""
+    for ref in finished:
+        spec, _ = in_flight.pop(ref)
+        machine = None
+        try:
+            outcome, machine = ray.get(ref)
+        except ray.exceptions.RayError as exc:
+            if _cluster_lost(exc):
+                in_flight[ref] = (spec, None)
+                raise _ClusterLost(exc) from exc
+            outcome = _failure_from(exc, max_retries)
+        record(spec, outcome, machine)
+
+
+def _cancel_overdue(
+    ray: Any,
+    in_flight: dict[Any, tuple[RunSpec, float | None]],
+    record: Recorder,
+    timeout_s: float | None,
+) -> None:
+    """Cancel the tasks past their deadline, each recorded failed (reason ``timeout``)."""
+    now = time.monotonic()
+    for ref, (spec, deadline) in list(in_flight.items()):
+        if deadline is not None and now >= deadline:
+            with contextlib.suppress(Exception):  # finished or gone meanwhile
+                ray.cancel(ref, force=True)
+            del in_flight[ref]
+            record(spec, lost_outcomes("timeout", task_timeout([spec], timeout_s), [spec])[0])
 
 
 class _ClusterLost(Exception):

@@ -45,7 +45,7 @@ from switched_marl.bench.claims import RunClaims
 from switched_marl.bench.progress import Progress
 from switched_marl.bench.spec import RunOutcome, RunSpec
 from switched_marl.bench.store import DuplicateRunError, ResultsStore, RunProvenance
-from switched_marl.bench.workers import WorkerPool
+from switched_marl.bench.workers import TaskEvent, WorkerPool
 from switched_marl.machine import machine_summary
 
 __all__ = [
@@ -389,6 +389,50 @@ def lost_outcomes(kind: str, value: Any, task: list[RunSpec]) -> list[RunOutcome
     return [RunOutcome.failed("exception", str(value)) for _ in task]
 
 
+def _executor_and_grouping(
+    executor: Executor | None, lockstep: bool | int
+) -> tuple[Executor, Callable[[RunSpec], Any] | None, int | None]:
+    """The executor to run (the built-in training by default), the lockstep grouping key
+    (built-in training with lockstep only) and the most seeds per group (None: no cap)."""
+    group_key = None
+    if executor is None:
+        from switched_marl.bench.execute import execute_run, lockstep_group_key
+
+        executor = execute_run
+        if lockstep:
+            group_key = lockstep_group_key
+    if not isinstance(lockstep, bool) and int(lockstep) < 1:
+        raise ValueError(f"lockstep must be a bool or a group size >= 1, got {lockstep!r}")
+    max_group = None if isinstance(lockstep, bool) else int(lockstep)
+    return executor, group_key, max_group
+
+
+def _task_ended(
+    event: TaskEvent,
+    task: list[RunSpec],
+    queue: list[list[RunSpec]],
+    record: Recorder,
+    shown: Progress,
+) -> None:
+    """Store the outcomes of an ended task (failed ones for a task that returned none); a
+    lockstep group whose process died goes back on ``queue`` as one task per seed."""
+    if event.kind == "died" and len(task) > 1:
+        # a lockstep group's process died: each seed again alone (one process per run)
+        for spec in task:
+            shown.retracted(spec)
+            queue.append([spec])
+        return
+    outcomes = event.value if event.kind == "done" else None
+    if not (
+        isinstance(outcomes, list)
+        and len(outcomes) == len(task)
+        and all(isinstance(o, RunOutcome) for o in outcomes)
+    ):
+        outcomes = lost_outcomes(event.kind, event.value, task)
+    for spec, outcome in zip(task, outcomes, strict=True):
+        record(spec, outcome)
+
+
 def run_specs(
     specs: list[RunSpec],
     store: ResultsStore,
@@ -420,16 +464,7 @@ def run_specs(
         timeout_s: wall-clock limit per run in seconds (``None``: :func:`default_timeout`
             from its budget; 0: none). A run past it is recorded failed (``timeout``).
     """
-    group_key = None
-    if executor is None:
-        from switched_marl.bench.execute import execute_run, lockstep_group_key
-
-        executor = execute_run
-        if lockstep:
-            group_key = lockstep_group_key
-    if not isinstance(lockstep, bool) and int(lockstep) < 1:
-        raise ValueError(f"lockstep must be a bool or a group size >= 1, got {lockstep!r}")
-    max_group = None if isinstance(lockstep, bool) else int(lockstep)
+    executor, group_key, max_group = _executor_and_grouping(executor, lockstep)
     workers = max(1, workers or os.cpu_count() or 1)
     # a lockstep group's training state, so a killed benchmark resumes it mid-run
     checkpoints = checkpoint_dir(store.path)
@@ -457,22 +492,7 @@ def run_specs(
                 for spec in task:
                     shown.started(spec)
             for event in pool.wait():
-                task = tasks.pop(event.task_id)
-                if event.kind == "died" and len(task) > 1:
-                    # a lockstep group's process died: each seed again alone (one process per run)
-                    for spec in task:
-                        shown.retracted(spec)
-                        queue.append([spec])
-                    continue
-                outcomes = event.value if event.kind == "done" else None
-                if not (
-                    isinstance(outcomes, list)
-                    and len(outcomes) == len(task)
-                    and all(isinstance(o, RunOutcome) for o in outcomes)
-                ):
-                    outcomes = lost_outcomes(event.kind, event.value, task)
-                for spec, outcome in zip(task, outcomes, strict=True):
-                    record(spec, outcome)
+                _task_ended(event, tasks.pop(event.task_id), queue, record, shown)
     except KeyboardInterrupt:
         report.interrupted = True
     finally:

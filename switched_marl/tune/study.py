@@ -317,161 +317,45 @@ def run_study(
     import optuna
     from optuna.trial import TrialState
 
-    from switched_marl.algorithms.base import TrainConfig
-    from switched_marl.algorithms.registry import get_algorithm
-    from switched_marl.bench.store import file_identity
     from switched_marl.catalogue import load_system
-    from switched_marl.machine import machine_summary
 
-    if objective not in OBJECTIVES:
-        raise TuneError(f"objective must be one of {OBJECTIVES}, got {objective!r}")
-    if max_trials is not None and max_trials < 0:
-        raise TuneError(
-            f"max_trials must be >= 0 (0: only resume and write the preset), got {max_trials}"
-        )
-    if max_hours is not None and not (max_hours >= 0 and math.isfinite(max_hours)):
-        raise TuneError(f"max_hours must be a finite number >= 0, got {max_hours}")
+    _check_study_arguments(objective, max_trials, max_hours)
     space_path = Path(space) if space is not None else search_space_path(algo)
-    search = load_search_space(space_path)
-    cls = get_algorithm(algo)
-    search.check_fields(cls.config_class, TrainConfig)
+    search, config_class = _checked_search(space_path, algo)
     seeds = tuning_seeds(budget, seed_base)
     check_seeds_disjoint(seeds)
     j_zero = float(load_system(env_id).zero_control_cost())
-    storage = Path(storage)
-    if storage.exists() and (not storage.is_file() or storage.stat().st_size > 0):
-        try:
-            check_storage(storage)
-        except ValueError as exc:
-            raise TuneError(f"{exc}; give the study its own file") from None
-    storage.parent.mkdir(parents=True, exist_ok=True)
+    storage = _prepared_storage(Path(storage))
     name = study_name(algo, env_id, budget)
     episodes = budget.episodes_per_trial
-    eval_every = max(1, episodes // evaluations)
     warmup = math.ceil(episodes * PRUNE_WARMUP)
-    attrs = {
-        "env": env_id,
-        "algorithm": algo,
-        "budget": asdict(budget),
-        "tuning_seeds": seeds,
-        "objective": objective,
-        "score": TUNING_SCORE,
-        "evaluations": evaluations,
-        "prune": prune,
-        "pruner": f"MedianPruner(n_startup_trials=5, n_warmup_steps={warmup}) on the "
-        f"{objective} of the trial's seeds at each evaluation"
-        if prune
-        else "none",
-        "search_space": space_path.name,
-        "search_space_sha256": _sha256(search.path),
-    }
+    attrs = {"env": env_id, "algorithm": algo, "budget": asdict(budget), "tuning_seeds": seeds}
+    attrs |= _method_attrs(objective, evaluations, prune, warmup, space_path, search.path)
     finished_states = (TrialState.COMPLETE, TrialState.PRUNED)
     start = time.perf_counter()
     with _one_process(storage), warnings.catch_warnings():
         warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
         rdb = optuna.storages.RDBStorage(f"sqlite:///{storage.resolve()}")
         optuna.logging.set_verbosity(optuna.logging.WARNING)
-        study = optuna.create_study(
-            study_name=name, storage=rdb, load_if_exists=True, direction="maximize"
-        )
-        if study.direction != optuna.study.StudyDirection.MAXIMIZE:
-            raise TuneError(
-                f"{storage}: study {name!r} minimises its objective (made by an older "
-                "switched-marl); a score is maximised: remove the study or use another storage"
-            )
-        stored = study.user_attrs
-        if not stored:
-            for key, value in attrs.items():
-                study.set_user_attr(key, value)
-        elif {k: stored.get(k) for k in attrs} != _jsonable(attrs):
-            diff = sorted(k for k in attrs if stored.get(k) != _jsonable(attrs)[k])
-            raise TuneError(f"{storage}: study {name!r} was created with other {', '.join(diff)}")
-        seal_key = _seal_key(rdb, name)
-        n_stored = len(study.get_trials(deepcopy=False))
-        study = optuna.load_study(
-            study_name=name,
-            storage=rdb,
-            # reseeded by the number of stored trials, so a resumed piece draws new points
-            sampler=optuna.samplers.TPESampler(seed=sampler_seed + n_stored, multivariate=True),
-            pruner=optuna.pruners.MedianPruner(n_startup_trials=5, n_warmup_steps=warmup)
-            if prune
-            else optuna.pruners.NopPruner(),
-        )
+        study, seal_key = _open_study(rdb, name, storage, attrs, sampler_seed, prune, warmup)
         _requeue_stale(study, rdb)
-        if n_stored == 0:
-            first = paper_start(algo, env_id, search, cls.config_class)
-            if first is not None:
-                study.enqueue_trial(first, user_attrs={"start": "paper preset"})
-
-        def run_trial(trial: Any) -> float:
-            overrides, train = search.sample(trial, j_zero)
-            config = TrialConfig(overrides, train)
-            trial.set_user_attr("overrides", _jsonable(overrides))
-            trial.set_user_attr("machine", machine_summary())
-            trial.set_user_attr("train", _jsonable(train))
-            reporter = _CheckpointReporter(trial, objective, prune, j_zero)
-            runs = train_trials(
-                env_id,
-                algo,
-                [config],
-                seeds,
-                episodes,
-                eval_every=eval_every,
-                callbacks=reporter.callbacks,
-                checkpoint=trial_checkpoint(Path(storage), name, overrides, train),
-                seal_key=seal_key,
-            )[0]
-            trial.set_user_attr("scores", [r.score for r in runs])
-            trial.set_user_attr("J", [r.J for r in runs])
-            trial.set_user_attr("status", [r.status for r in runs])
-            trial.set_user_attr("wall_s", round(sum(r.wall_s for r in runs), 1))
-            if any(r.status == "pruned" for r in runs):
-                raise optuna.TrialPruned()
-            return aggregate([r.score for r in runs], objective)
-
+        if not study.get_trials(deepcopy=False):  # a new study starts at the paper preset
+            _enqueue_paper_start(study, algo, env_id, search, config_class)
+        trial = _TrialRun(
+            env_id, algo, search, j_zero, objective, prune, seeds, episodes,
+            max(1, episodes // evaluations), storage, name, seal_key,
+        )  # fmt: skip
         done = len(study.get_trials(deepcopy=False, states=finished_states))
         todo = max(0, budget.trials - done)
-        if max_trials is not None:
-            todo = min(todo, max_trials)
+        todo = todo if max_trials is None else min(todo, max_trials)
         if todo:
-            timeout = None if max_hours is None else max_hours * 3600.0
-            opened = file_identity(storage)
-            try:
-                study.optimize(run_trial, n_trials=todo, timeout=timeout)
-            except Exception as exc:
-                if file_identity(storage) != opened:
-                    raise TuneError(_replaced_message(storage)) from exc
-                raise
+            _optimize(study, trial, todo, max_hours, storage)
         trials_run = len(study.get_trials(deepcopy=False, states=finished_states))
-        complete = study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,))
-        best = max(complete, key=lambda t: t.value) if complete else None
+        best = _best_complete(study)
         written = None
         if best is not None and preset_out is not None:
-            from switched_marl.tune.preset import write_tuned_preset
-
-            provenance = {
-                "study": name,
-                "storage": storage.name,
-                "trials_run": trials_run,
-                "complete": trials_run >= budget.trials,
-                "best_trial": best.number,
-                "best_value": float(best.value),
-                "objective": f"{objective} of {TUNING_SCORE} of the final deterministic policy",
-                "budget": asdict(budget),
-                "tuning_seeds": seeds,
-                "search_space": space_path.name,
-                "search_space_sha256": attrs["search_space_sha256"],
-                "sampler": f"optuna TPESampler(multivariate, seed {sampler_seed} + trials stored)",
-                "pruner": attrs["pruner"],
-                "optuna": optuna.__version__,
-            }
-            written = write_tuned_preset(
-                preset_out,
-                algo,
-                env_id,
-                best.user_attrs["overrides"],
-                best.user_attrs["train"],
-                provenance,
+            written = _write_best_preset(
+                preset_out, best, algo, env_id, budget, attrs, trials_run, sampler_seed, storage
             )
     return StudyReport(
         study=name,
@@ -483,4 +367,220 @@ def run_study(
         best_trial=None if best is None else best.number,
         preset=written,
         wall_s=round(time.perf_counter() - start, 1),
+    )
+
+
+def _checked_search(space_path: Path, algo: str) -> tuple[Any, type]:
+    """The search space in ``space_path``, checked against ``algo``'s config fields, and
+    that config class."""
+    from switched_marl.algorithms.base import TrainConfig
+    from switched_marl.algorithms.registry import get_algorithm
+
+    search = load_search_space(space_path)
+    cls = get_algorithm(algo)
+    search.check_fields(cls.config_class, TrainConfig)
+    return search, cls.config_class
+
+
+def _enqueue_paper_start(
+    study: Any, algo: str, env_id: str, search: Any, config_class: type
+) -> None:
+    """Queue the paper preset's point as the first trial (where the space holds it)."""
+    first = paper_start(algo, env_id, search, config_class)
+    if first is not None:
+        study.enqueue_trial(first, user_attrs={"start": "paper preset"})
+
+
+def _best_complete(study: Any) -> Any | None:
+    """The complete trial with the highest value so far (None before any)."""
+    from optuna.trial import TrialState
+
+    complete = study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,))
+    return max(complete, key=lambda t: t.value) if complete else None
+
+
+def _prepared_storage(storage: Path) -> Path:
+    """``storage``, checked to be an Optuna storage of its own (or new), its folder made."""
+    if storage.exists() and (not storage.is_file() or storage.stat().st_size > 0):
+        try:
+            check_storage(storage)
+        except ValueError as exc:
+            raise TuneError(f"{exc}; give the study its own file") from None
+    storage.parent.mkdir(parents=True, exist_ok=True)
+    return storage
+
+
+def _method_attrs(
+    objective: str, evaluations: int, prune: bool, warmup: int, space: Path, space_file: Path
+) -> dict[str, Any]:
+    """The study's attributes that say how it scores, prunes and searches."""
+    pruner = (
+        f"MedianPruner(n_startup_trials=5, n_warmup_steps={warmup}) on the "
+        f"{objective} of the trial's seeds at each evaluation"
+    )
+    return {
+        "objective": objective,
+        "score": TUNING_SCORE,
+        "evaluations": evaluations,
+        "prune": prune,
+        "pruner": pruner if prune else "none",
+        "search_space": space.name,
+        "search_space_sha256": _sha256(space_file),
+    }
+
+
+def _check_study_arguments(objective: str, max_trials: int | None, max_hours: float | None) -> None:
+    """Raise :class:`TuneError` for an unknown objective or a negative or infinite limit."""
+    if objective not in OBJECTIVES:
+        raise TuneError(f"objective must be one of {OBJECTIVES}, got {objective!r}")
+    if max_trials is not None and max_trials < 0:
+        raise TuneError(
+            f"max_trials must be >= 0 (0: only resume and write the preset), got {max_trials}"
+        )
+    if max_hours is not None and not (max_hours >= 0 and math.isfinite(max_hours)):
+        raise TuneError(f"max_hours must be a finite number >= 0, got {max_hours}")
+
+
+def _open_study(
+    rdb: Any,
+    name: str,
+    storage: Path,
+    attrs: dict[str, Any],
+    sampler_seed: int,
+    prune: bool,
+    warmup: int,
+) -> tuple[Any, Any]:
+    """The study ``name`` in ``rdb`` (created with ``attrs``, or checked against them)
+    with its sampler and pruner, and the key that seals its trials' checkpoints."""
+    import optuna
+
+    study = optuna.create_study(
+        study_name=name, storage=rdb, load_if_exists=True, direction="maximize"
+    )
+    if study.direction != optuna.study.StudyDirection.MAXIMIZE:
+        raise TuneError(
+            f"{storage}: study {name!r} minimises its objective (made by an older "
+            "switched-marl); a score is maximised: remove the study or use another storage"
+        )
+    stored = study.user_attrs
+    if not stored:
+        for key, value in attrs.items():
+            study.set_user_attr(key, value)
+    elif {k: stored.get(k) for k in attrs} != _jsonable(attrs):
+        diff = sorted(k for k in attrs if stored.get(k) != _jsonable(attrs)[k])
+        raise TuneError(f"{storage}: study {name!r} was created with other {', '.join(diff)}")
+    seal_key = _seal_key(rdb, name)
+    n_stored = len(study.get_trials(deepcopy=False))
+    study = optuna.load_study(
+        study_name=name,
+        storage=rdb,
+        # reseeded by the number of stored trials, so a resumed piece draws new points
+        sampler=optuna.samplers.TPESampler(seed=sampler_seed + n_stored, multivariate=True),
+        pruner=optuna.pruners.MedianPruner(n_startup_trials=5, n_warmup_steps=warmup)
+        if prune
+        else optuna.pruners.NopPruner(),
+    )
+    return study, seal_key
+
+
+@dataclass(frozen=True)
+class _TrialRun:
+    """The objective of one trial: train its sampled configuration on the tuning seeds,
+    record what it did on the trial, and return the aggregate of the seeds' scores."""
+
+    env_id: str
+    algo: str
+    search: Any
+    j_zero: float
+    objective: str
+    prune: bool
+    seeds: list[int]
+    episodes: int
+    eval_every: int
+    storage: Path
+    name: str
+    seal_key: Any
+
+    def __call__(self, trial: Any) -> float:
+        import optuna
+
+        from switched_marl.machine import machine_summary
+
+        overrides, train = self.search.sample(trial, self.j_zero)
+        config = TrialConfig(overrides, train)
+        trial.set_user_attr("overrides", _jsonable(overrides))
+        trial.set_user_attr("machine", machine_summary())
+        trial.set_user_attr("train", _jsonable(train))
+        reporter = _CheckpointReporter(trial, self.objective, self.prune, self.j_zero)
+        runs = train_trials(
+            self.env_id,
+            self.algo,
+            [config],
+            self.seeds,
+            self.episodes,
+            eval_every=self.eval_every,
+            callbacks=reporter.callbacks,
+            checkpoint=trial_checkpoint(self.storage, self.name, overrides, train),
+            seal_key=self.seal_key,
+        )[0]
+        trial.set_user_attr("scores", [r.score for r in runs])
+        trial.set_user_attr("J", [r.J for r in runs])
+        trial.set_user_attr("status", [r.status for r in runs])
+        trial.set_user_attr("wall_s", round(sum(r.wall_s for r in runs), 1))
+        if any(r.status == "pruned" for r in runs):
+            raise optuna.TrialPruned()
+        return aggregate([r.score for r in runs], self.objective)
+
+
+def _optimize(
+    study: Any, trial: _TrialRun, todo: int, max_hours: float | None, storage: Path
+) -> None:
+    """Run ``todo`` more trials (no new one after ``max_hours``); a storage file replaced
+    under the study is a :class:`TuneError` that says so."""
+    from switched_marl.bench.store import file_identity
+
+    timeout = None if max_hours is None else max_hours * 3600.0
+    opened = file_identity(storage)
+    try:
+        study.optimize(trial, n_trials=todo, timeout=timeout)
+    except Exception as exc:
+        if file_identity(storage) != opened:
+            raise TuneError(_replaced_message(storage)) from exc
+        raise
+
+
+def _write_best_preset(
+    preset_out: str | Path,
+    best: Any,
+    algo: str,
+    env_id: str,
+    budget: Budget,
+    attrs: dict[str, Any],
+    trials_run: int,
+    sampler_seed: int,
+    storage: Path,
+) -> Path:
+    """The tuned preset of the best complete trial so far, with the study's provenance."""
+    import optuna
+
+    from switched_marl.tune.preset import write_tuned_preset
+
+    provenance = {
+        "study": study_name(algo, env_id, budget),
+        "storage": storage.name,
+        "trials_run": trials_run,
+        "complete": trials_run >= budget.trials,
+        "best_trial": best.number,
+        "best_value": float(best.value),
+        "objective": f"{attrs['objective']} of {TUNING_SCORE} of the final deterministic policy",
+        "budget": asdict(budget),
+        "tuning_seeds": attrs["tuning_seeds"],
+        "search_space": attrs["search_space"],
+        "search_space_sha256": attrs["search_space_sha256"],
+        "sampler": f"optuna TPESampler(multivariate, seed {sampler_seed} + trials stored)",
+        "pruner": attrs["pruner"],
+        "optuna": optuna.__version__,
+    }
+    return write_tuned_preset(
+        preset_out, algo, env_id, best.user_attrs["overrides"], best.user_attrs["train"], provenance
     )
