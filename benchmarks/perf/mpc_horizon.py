@@ -20,6 +20,7 @@ import argparse
 import json
 import os
 import platform
+import re
 import sys
 from pathlib import Path
 
@@ -106,6 +107,12 @@ def _terminal(row: dict) -> str | None:
     return row.get("terminal_cost", "card") if row["algo"] == "mpc" else None
 
 
+def _time_limit(row: dict) -> str:
+    """The MPC cell's wall-clock limit per window solve, read from its solver line."""
+    match = re.search(r"time limit ([0-9.]+) s", row.get("solver") or "")
+    return match.group(1) if match and row["algo"] == "mpc" else "-"
+
+
 def _fmt(x: float | None, spec: str) -> str:
     return "-" if x is None else format(x, spec)
 
@@ -119,9 +126,9 @@ def report(args: argparse.Namespace) -> None:
 
     has_terminal = {env: load_system(env).terminal_P is not None for env in envs}
     lines = [
-        "| env | controller | H | window-end cost (cards with one) | J | gap to J* | CPU s/step | wall s/episode | solves "
-        "(uncertified) |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| env | controller | H | window-end cost (cards with one) | J | gap to J* | CPU s/step | "
+        "CPU s/episode | wall s/episode | solves (uncertified) | time limit s/window |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for env in envs:
         cell = [r for r in rows if r["env"] == env]
@@ -134,8 +141,8 @@ def report(args: argparse.Namespace) -> None:
             lines.append(
                 f"| {env} | {r['algo']} | {H} | {end if has_terminal[env] else '-'} | "
                 f"{r['J']:.6g} | {gap} | "
-                f"{_fmt(r['cpu_s_per_step'], '.3g')} | {_fmt(r['wall_s_per_episode'], '.3g')} | "
-                f"{solves} |"
+                f"{_fmt(r['cpu_s_per_step'], '.3g')} | {_fmt(r['cpu_s_per_episode'], '.3g')} | "
+                f"{_fmt(r['wall_s_per_episode'], '.3g')} | {solves} | {_time_limit(r)} |"
             )
     machines = sorted({r["cpu"] for r in rows})
     lines += ["", f"CPU: {', '.join(machines)}; load average at each cell's end: "
