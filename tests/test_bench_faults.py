@@ -133,6 +133,33 @@ def test_the_suite_timeout_field_and_the_cli_flag(tmp_path: Path) -> None:
     assert _bench("bench", "--suite", str(suite_file), "--timeout", "-3").returncode == 2
 
 
+def record_pid(spec: RunSpec) -> RunOutcome:
+    """The test executor's outcome with this worker's pid in ``extra``."""
+    outcome = fixture_execute(spec)
+    outcome.extra["pid"] = os.getpid()
+    return outcome
+
+
+@pytest.mark.slow
+def test_bench_keeps_its_worker_processes_across_runs_unless_told(tmp_path: Path) -> None:
+    """By default one worker process serves every run in turn (its imports paid once);
+    ``--fresh-workers`` starts one per run."""
+    body = 'envs = ["FO-v0"]\nalgorithms = ["alpha", "ddpg"]\nseeds = 2\nepisodes = 4\n'
+    suite_file = write_suite(tmp_path, "pids", body + "eval_every = 2\n")
+    pids = {}
+    for mode, flags in (("kept", []), ("fresh", ["--fresh-workers"])):
+        store = tmp_path / f"{mode}.sqlite"
+        args = ["bench", "--suite", str(suite_file), "--store", str(store), "--workers", "1"]
+        args += ["--no-plots", "--no-progress", "--executor", "test_bench_faults:record_pid"]
+        done = _bench(*args, *flags)
+        assert done.returncode == 0, done.stderr
+        with ResultsStore(store) as s:
+            runs = s.runs()
+        assert len(runs) == 4
+        pids[mode] = {r.extra["pid"] for r in runs}
+    assert len(pids["kept"]) == 1 and len(pids["fresh"]) == 4
+
+
 # -- the store ------------------------------------------------------------------------------
 def _filled(tmp: Path) -> tuple[Path, Path]:
     body = 'envs = ["FO-v0", "MR-v0"]\nalgorithms = ["alpha", "ddpg"]\nseeds = 3\nepisodes = 20\n'

@@ -128,10 +128,21 @@ def _add_bench_outputs(b: argparse.ArgumentParser) -> None:
 
 def _add_bench_execution(b: argparse.ArgumentParser) -> None:
     """``bench``: how the runs execute (worker processes, lockstep, plug-ins, backend)."""
-    b.add_argument(
+    workers = b.add_mutually_exclusive_group()
+    workers.add_argument(
         "--reuse-workers",
+        dest="reuse_workers",
         action="store_true",
-        help="run several runs per worker process (faster start, less isolation)",
+        default=True,
+        help="keep each worker process for the next run (the default: a run's imports "
+        "are paid once per worker; results are the same, docs/performance.md)",
+    )
+    workers.add_argument(
+        "--fresh-workers",
+        dest="reuse_workers",
+        action="store_false",
+        help="a new worker process for every run (isolation; an interpreter start and "
+        "the imports per run)",
     )
     b.add_argument(
         "--lockstep",
