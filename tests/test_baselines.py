@@ -197,6 +197,7 @@ def test_bench_stores_references_with_their_compute_and_boards_show_them_apart(
     from switched_marl.bench.export import export_csv, marl_eval_data
     from switched_marl.bench.leaderboard import build_leaderboard
     from switched_marl.bench.render import MB_TITLE, render
+    from switched_marl.bench.report import write_report
     from switched_marl.bench.runner import run_specs
     from switched_marl.bench.store import ResultsStore
     from switched_marl.bench.suite import load_suite
@@ -213,6 +214,7 @@ def test_bench_stores_references_with_their_compute_and_boards_show_them_apart(
                   fresh_process_per_run=False)  # fmt: skip
         runs = store.runs()
         board = build_leaderboard(store, suite_path, reps=200)
+        html = write_report(store, suite_path, tmp_path / "site", reps=50, curve_reps=20)
         exported = list(csv.DictReader(io.StringIO(export_csv(store))))
         marl_eval = marl_eval_data(store, str(suite_path))["switched_marl"]["FO-v0"]
     kinds = {row["algo"]: row["kind"] for row in exported}
@@ -244,6 +246,10 @@ def test_bench_stores_references_with_their_compute_and_boards_show_them_apart(
     assert lqr[header.index("kind")] == MODEL_BASED
     assert float(lqr[header.index("compute_s_per_step")]) > 0
     assert all(len(r) == len(header) for r in csv_rows)
+    # the HTML report: the references in their own table, with their compute columns
+    page = html.read_text("utf-8").split('<table class="model-based">')
+    assert len(page) == 2 and '<th scope="col">compute s/step</th>' in page[1].split("</table>")[0]
+    assert '<td class="name">lqr</td>' in page[1] and '<td class="name">lqr</td>' not in page[0]
 
 
 def test_both_window_solvers_give_the_same_closed_loop() -> None:
