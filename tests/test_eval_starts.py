@@ -201,6 +201,7 @@ def test_the_leaderboard_reads_the_start_set_column_and_the_cpu_record(tmp_path)
     assert "FO-v0 ddpg" in line and "FO-v0 iddpg" in line
 
 
+@pytest.mark.slow  # it writes an HTML report, plots included
 def test_every_rendering_shows_the_start_set_column(tmp_path):
     """Terminal, md, csv, LaTeX and the HTML report carry the start-set gap: the IQM and
     CI with the count of upper-bound start states, ``-`` for runs without a score."""
