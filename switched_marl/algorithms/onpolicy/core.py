@@ -37,10 +37,10 @@ from tensordict.nn import TensorDictModuleBase
 from torchrl.envs.utils import ExplorationType, exploration_type
 
 from switched_marl.algorithms.base import AlgorithmConfig, EnvLayout, TrainingStopped
-from switched_marl.algorithms.offpolicy.transitions import read_steps
 from switched_marl.algorithms.offpolicy.config import schedule_factor
 from switched_marl.algorithms.offpolicy.rows import RowView, row_mismatch
 from switched_marl.algorithms.offpolicy.stacked import RowAdam, init_mlp, input_maps, mlp_forward
+from switched_marl.algorithms.offpolicy.transitions import read_steps
 from switched_marl.algorithms.onpolicy.config import ROW_FIELDS, PPOConfig
 from switched_marl.algorithms.onpolicy.losses import clip_ppo_losses, gae_rows, normal_log_prob
 from switched_marl.algorithms.onpolicy.policy import SAMPLE_KEY, PPOPolicy
