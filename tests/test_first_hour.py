@@ -140,7 +140,7 @@ def test_train_help_lists_the_set_fields_with_their_docs(
     from switched_marl.cli import main
 
     docs = field_docs(DDPGConfig)
-    assert docs["actor_lr"] == "actor Adam learning rate"
+    assert docs["actor_lr"] == "actor Adam learning rate (0 freezes the actor)"
     assert docs["frames_per_batch"] == "env steps per collected batch (1 = update after every step)"
     from switched_marl.algorithms.base import AlgorithmConfig
 

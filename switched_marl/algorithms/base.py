@@ -56,6 +56,7 @@ __all__ = [
     "TrainConfig",
     "TrainingStopped",
     "algorithm_kind",
+    "check_rows",
     "is_row_native",
     "row_mismatch",
 ]
@@ -389,3 +390,22 @@ def row_mismatch(configs: Sequence[Any], row_fields: Sequence[str]) -> str | Non
                 f"stacked group may differ only in {', '.join(row_fields)}"
             )
     return None
+
+
+def check_rows(
+    system: Any,
+    configs: Sequence[Any],
+    seeds: Sequence[int],
+    config_class: type,
+    row_fields: Sequence[str],
+) -> None:
+    """Raise unless ``configs`` and ``seeds`` can be one stacked group of a row-native
+    class: one ``config_class`` instance per seed, differing only in ``row_fields``."""
+    if not configs or len(configs) != len(seeds):
+        raise ValueError(f"need one config per seed, got {len(configs)} and {len(seeds)}")
+    for config in configs:
+        if not isinstance(config, config_class):
+            raise TypeError(f"expected a {config_class.__name__}, got {type(config).__name__}")
+    reason = row_mismatch(configs, row_fields)
+    if reason is not None:
+        raise ValueError(f"{system.id}: {reason}")

@@ -40,7 +40,12 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torchrl.envs.utils import ExplorationType, exploration_type
 
-from switched_marl.algorithms.base import AlgorithmConfig, EnvLayout, TrainingStopped, row_mismatch
+from switched_marl.algorithms.base import (
+    AlgorithmConfig,
+    EnvLayout,
+    TrainingStopped,
+    check_rows,
+)
 from switched_marl.algorithms.offpolicy.config import (
     ROW_FIELDS,
     ActorCriticConfig,
@@ -90,14 +95,7 @@ class RowActorCritic:
         return core
 
     def _build(self, system: Any, configs: list[Any], seeds: list[int]) -> None:
-        if not configs or len(configs) != len(seeds):
-            raise ValueError(f"need one config per seed, got {len(configs)} and {len(seeds)}")
-        for config in configs:
-            if not isinstance(config, ActorCriticConfig):
-                raise TypeError(f"expected an ActorCriticConfig, got {type(config).__name__}")
-        reason = row_mismatch(configs, self.row_fields)
-        if reason is not None:
-            raise ValueError(f"{system.id}: {reason}")
+        check_rows(system, configs, seeds, ActorCriticConfig, self.row_fields)
         self.system, self.configs, self.seeds = system, configs, seeds
         self.config = config = configs[0]
         self.seed = seeds[0]

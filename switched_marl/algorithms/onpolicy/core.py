@@ -36,9 +36,9 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torchrl.envs.utils import ExplorationType, exploration_type
 
-from switched_marl.algorithms.base import AlgorithmConfig, EnvLayout, TrainingStopped
+from switched_marl.algorithms.base import AlgorithmConfig, EnvLayout, TrainingStopped, check_rows
 from switched_marl.algorithms.offpolicy.config import schedule_factor
-from switched_marl.algorithms.offpolicy.rows import RowView, row_mismatch
+from switched_marl.algorithms.offpolicy.rows import RowView
 from switched_marl.algorithms.offpolicy.stacked import RowAdam, init_mlp, input_maps, mlp_forward
 from switched_marl.algorithms.offpolicy.transitions import read_steps
 from switched_marl.algorithms.onpolicy.config import ROW_FIELDS, PPOConfig
@@ -73,14 +73,7 @@ class RowPPO:
         return core
 
     def _build(self, system: Any, configs: list[Any], seeds: list[int]) -> None:
-        if not configs or len(configs) != len(seeds):
-            raise ValueError(f"need one config per seed, got {len(configs)} and {len(seeds)}")
-        for config in configs:
-            if not isinstance(config, PPOConfig):
-                raise TypeError(f"expected a PPOConfig, got {type(config).__name__}")
-        reason = row_mismatch(configs, self.row_fields)
-        if reason is not None:
-            raise ValueError(f"{system.id}: {reason}")
+        check_rows(system, configs, seeds, PPOConfig, self.row_fields)
         self.system, self.configs, self.seeds = system, configs, seeds
         self.config = config = configs[0]
         self.groups = list(system.region_names)
