@@ -28,7 +28,28 @@ def test_the_catalogue_suite_covers_every_card_with_ten_untuned_seeds():
     assert {r.seed for r in runs} == set(range(10))  # tuning seeds are >= 1000
     assert {r.episodes for r in runs} == {1000}
     assert all(not r.overrides and not r.train for r in runs)  # the paper's regime
-    assert len(runs) == len(env_ids()) * 3 * 10
+    algos = {r.algo for r in runs}
+    assert algos == set(CATALOGUE_ALGOS) | {"zero", "lqr"}  # every learner, and mpc apart
+    assert len(runs) == len(env_ids()) * len(algos) * 10
+
+
+#: every learner of the catalogue board, each with its catalogue preset
+CATALOGUE_ALGOS = (
+    *("ddpg", "smaddpg", "iddpg", "td3", "smatd3", "itd3", "sac", "smasac", "isac"),
+    *("maddpg", "ppo", "smappo"),
+)
+
+
+@pytest.mark.parametrize("algo", CATALOGUE_ALGOS)
+def test_every_learner_has_one_catalogue_configuration_for_every_card(algo):
+    """Each learner's catalogue preset resolves to the same config on every card."""
+    from switched_marl.algorithms.registry import get_config_class
+
+    path = data_dir("algorithms") / "catalogue" / f"{algo}.toml"
+    data = tomllib.loads(path.read_text())
+    assert data["track"] == "catalogue" and "envs" not in data  # no per-card value
+    configs = {env: resolve(get_config_class(algo), env, path)[0] for env in env_ids()}
+    assert all(c == configs["FO-v0"] for c in configs.values())
 
 
 @pytest.mark.parametrize("algo", ["ddpg", "smaddpg", "iddpg"])
