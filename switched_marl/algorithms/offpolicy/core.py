@@ -52,7 +52,7 @@ from switched_marl.algorithms.offpolicy.config import (
     schedule_factor,
 )
 from switched_marl.algorithms.offpolicy.exploration import OUNoise
-from switched_marl.algorithms.offpolicy.rows import RowPolicy, RowView
+from switched_marl.algorithms.offpolicy.rows import RowPolicy, RowRuns, RowView, linear_state
 from switched_marl.algorithms.offpolicy.stacked import (
     RowAdam,
     RowReplay,
@@ -68,7 +68,7 @@ from switched_marl.algorithms.offpolicy.transitions import TransitionBuilder, re
 __all__ = ["RowActorCritic"]
 
 
-class RowActorCritic:
+class RowActorCritic(RowRuns):
     """The off-policy actor-critic over R stacked rows (module docstring).
 
     ``RowActorCritic(system, config, seed=s)`` is one run (R = 1) implementing the
@@ -84,15 +84,6 @@ class RowActorCritic:
 
     def __init__(self, system: Any, config: ActorCriticConfig, *, seed: int = 0) -> None:
         self._build(system, [config], [int(seed)])
-
-    @classmethod
-    def from_rows(
-        cls, system: Any, configs: Sequence[ActorCriticConfig], seeds: Sequence[int]
-    ) -> RowActorCritic:
-        """R rows: row ``r`` is the run of ``configs[r]`` with ``seeds[r]``."""
-        core = cls.__new__(cls)
-        core._build(system, list(configs), [int(s) for s in seeds])
-        return core
 
     def _build(self, system: Any, configs: list[Any], seeds: list[int]) -> None:
         check_rows(system, configs, seeds, ActorCriticConfig, self.row_fields)
@@ -556,13 +547,6 @@ class RowActorCritic:
         pick = region.reshape(1, -1, 1).expand(1, x.shape[0], self.m)
         return u.gather(0, pick)[0]
 
-    def stats_row(self, r: int) -> dict[str, dict[str, int]]:
-        """Per learner of row ``r``: turns, transitions, updates, skipped updates."""
-        return {
-            name: {k: int(v[r * self.A + a]) for k, v in self.counts.items()}
-            for a, name in enumerate(self.agent_names)
-        }
-
     def state_dicts_row(self, r: int) -> dict[str, dict[str, torch.Tensor]]:
         """Per learner of row ``r``: its actor and critics (plain tensors, ``nn.Linear``
         names: ``0.weight``, ``0.bias``, ``1.weight``, ...)."""
@@ -571,23 +555,8 @@ class RowActorCritic:
             j = r * self.A + a
             nets = {"actor": self.actor, **{f"critic{c}": p for c, p in enumerate(self.critics)}}
             for net, params in nets.items():
-                out[f"{name}/{net}"] = {
-                    f"{i // 2}.{'weight' if i % 2 == 0 else 'bias'}": p[j].detach().clone()
-                    for i, p in enumerate(params)
-                }
+                out[f"{name}/{net}"] = linear_state(params, j)
         return out
-
-    def act(self, observation: torch.Tensor, region: torch.Tensor) -> torch.Tensor:
-        """Deterministic controls (row 0)."""
-        return self.act_row(0, observation, region)
-
-    def agent_stats(self) -> dict[str, dict[str, int]]:
-        """Per learner counts (row 0)."""
-        return self.stats_row(0)
-
-    def state_dicts(self) -> dict[str, dict[str, torch.Tensor]]:
-        """The policy and critics of row 0 (loadable with ``weights_only=True``)."""
-        return self.state_dicts_row(0)
 
 
 def _detached(params: list[torch.Tensor], index: torch.Tensor | None) -> list[torch.Tensor]:

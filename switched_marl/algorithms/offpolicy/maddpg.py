@@ -34,6 +34,7 @@ from torchrl.envs.utils import ExplorationType, exploration_type
 from switched_marl.algorithms.base import AlgorithmConfig
 from switched_marl.algorithms.offpolicy.core import RowActorCritic, _detached
 from switched_marl.algorithms.offpolicy.maddpg_config import MADDPGConfig
+from switched_marl.algorithms.offpolicy.rows import linear_state
 from switched_marl.algorithms.offpolicy.stacked import (
     RowAdam,
     RowReplay,
@@ -276,13 +277,10 @@ class MADDPG(RowActorCritic):
         """Row ``r``: each region's actor (``<region>/actor``) and the centralised critic
         (``critic/critic0``), plain tensors with ``nn.Linear`` names."""
 
-        def linear(params: list[torch.Tensor], j: int) -> dict[str, torch.Tensor]:
-            return {
-                f"{i // 2}.{'weight' if i % 2 == 0 else 'bias'}": p[j].detach().clone()
-                for i, p in enumerate(params)
-            }
-
         n = self.n_actors
-        out = {f"{name}/actor": linear(self.actor, r * n + a) for a, name in enumerate(self.groups)}
-        out["critic/critic0"] = linear(self.critics[0], r)
+        out = {
+            f"{name}/actor": linear_state(self.actor, r * n + a)
+            for a, name in enumerate(self.groups)
+        }
+        out["critic/critic0"] = linear_state(self.critics[0], r)
         return out

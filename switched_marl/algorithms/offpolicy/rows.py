@@ -4,7 +4,8 @@ a group is :func:`~switched_marl.algorithms.base.row_mismatch` (re-exported here
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
+from collections.abc import Sequence
+from typing import TYPE_CHECKING, Any
 
 import torch
 from tensordict import TensorDictBase
@@ -15,7 +16,49 @@ from switched_marl.algorithms.base import row_mismatch
 if TYPE_CHECKING:
     from switched_marl.algorithms.offpolicy.core import RowActorCritic
 
-__all__ = ["RowPolicy", "RowView", "row_mismatch"]
+__all__ = ["RowPolicy", "RowRuns", "RowView", "linear_state", "row_mismatch"]
+
+
+def linear_state(params: list[torch.Tensor], j: int) -> dict[str, torch.Tensor]:
+    """Learner ``j`` of the stacked layers ``params`` (weight, bias, weight, ...) as plain
+    tensors with ``nn.Sequential`` names (``0.weight``, ``0.bias``, ``1.weight``, ...)."""
+    return {
+        f"{i // 2}.{'weight' if i % 2 == 0 else 'bias'}": p[j].detach().clone()
+        for i, p in enumerate(params)
+    }
+
+
+class RowRuns:
+    """What every row-native core shares: ``from_rows`` builds R rows through the class's
+    ``_build(system, configs, seeds)``, and a single run (the :class:`Algorithm` protocol)
+    is row 0 of its ``*_row`` methods. Subclasses set ``counts`` (per learner, rows x
+    ``A`` learners in ``agent_names``)."""
+
+    @classmethod
+    def from_rows(cls, system: Any, configs: Sequence[Any], seeds: Sequence[int]) -> Any:
+        """R rows: row ``r`` is the run of ``configs[r]`` with ``seeds[r]``."""
+        core = cls.__new__(cls)
+        core._build(system, list(configs), [int(s) for s in seeds])
+        return core
+
+    def stats_row(self, r: int) -> dict[str, dict[str, int]]:
+        """Per learner of row ``r``: its counts (``self.counts``)."""
+        return {
+            name: {k: int(v[r * self.A + a]) for k, v in self.counts.items()}
+            for a, name in enumerate(self.agent_names)
+        }
+
+    def act(self, observation: torch.Tensor, region: torch.Tensor) -> torch.Tensor:
+        """Deterministic controls (row 0)."""
+        return self.act_row(0, observation, region)
+
+    def agent_stats(self) -> dict[str, dict[str, int]]:
+        """Per learner counts (row 0)."""
+        return self.stats_row(0)
+
+    def state_dicts(self) -> dict[str, dict[str, torch.Tensor]]:
+        """The networks of row 0 (plain tensors, loadable with ``weights_only=True``)."""
+        return self.state_dicts_row(0)
 
 
 class RowView:

@@ -28,7 +28,6 @@ a row (docs/algorithms.md says why).
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
 from typing import Any, ClassVar
 
 import torch
@@ -38,7 +37,7 @@ from torchrl.envs.utils import ExplorationType, exploration_type
 
 from switched_marl.algorithms.base import AlgorithmConfig, EnvLayout, TrainingStopped, check_rows
 from switched_marl.algorithms.offpolicy.config import schedule_factor
-from switched_marl.algorithms.offpolicy.rows import RowView
+from switched_marl.algorithms.offpolicy.rows import RowRuns, RowView, linear_state
 from switched_marl.algorithms.offpolicy.stacked import RowAdam, init_mlp, input_maps, mlp_forward
 from switched_marl.algorithms.offpolicy.transitions import read_steps
 from switched_marl.algorithms.onpolicy.config import ROW_FIELDS, PPOConfig
@@ -48,7 +47,7 @@ from switched_marl.algorithms.onpolicy.policy import SAMPLE_KEY, PPOPolicy
 __all__ = ["RowPPO"]
 
 
-class RowPPO:
+class RowPPO(RowRuns):
     """PPO over R stacked rows (module docstring).
 
     ``RowPPO(system, config, seed=s)`` is one run (R = 1) implementing the
@@ -64,13 +63,6 @@ class RowPPO:
 
     def __init__(self, system: Any, config: PPOConfig, *, seed: int = 0) -> None:
         self._build(system, [config], [int(seed)])
-
-    @classmethod
-    def from_rows(cls, system: Any, configs: Sequence[PPOConfig], seeds: Sequence[int]) -> RowPPO:
-        """R rows: row ``r`` is the run of ``configs[r]`` with ``seeds[r]``."""
-        core = cls.__new__(cls)
-        core._build(system, list(configs), [int(s) for s in seeds])
-        return core
 
     def _build(self, system: Any, configs: list[Any], seeds: list[int]) -> None:
         check_rows(system, configs, seeds, PPOConfig, self.row_fields)
@@ -90,6 +82,8 @@ class RowPPO:
         self.critic = init_mlp([self.obs_dim, *config.critic_hidden, 1], gens, 1)
         self.actor_adam = RowAdam([*self.actor, self.log_std])
         self.critic_adam = RowAdam(self.critic)
+        # per actor: turns, transitions (samples it trained on), updates (its minibatch
+        # steps; the row's critic steps once per minibatch)
         self.counts = {
             k: torch.zeros(self.R * self.A, dtype=torch.int64)
             for k in ("turns", "transitions", "updates")
@@ -401,42 +395,19 @@ class RowPPO:
             mean = mean.gather(0, pick)
         return self.to_control(mean[0])
 
-    def stats_row(self, r: int) -> dict[str, dict[str, int]]:
-        """Per actor of row ``r``: turns, transitions (samples it trained on) and updates
-        (its minibatch steps; the row's critic steps once per minibatch)."""
-        return {
-            name: {k: int(v[r * self.A + a]) for k, v in self.counts.items()}
-            for a, name in enumerate(self.agent_names)
-        }
-
     def state_dicts_row(self, r: int) -> dict[str, dict[str, torch.Tensor]]:
         """Row ``r``'s actors (``<agent>/actor``, with their ``log_std``) and its critic
         (``critic``), plain tensors with ``nn.Linear`` names (``0.weight``, ...)."""
 
-        def linear(params: list[torch.Tensor], j: int) -> dict[str, torch.Tensor]:
-            return {
-                f"{i // 2}.{'weight' if i % 2 == 0 else 'bias'}": p[j].detach().clone()
-                for i, p in enumerate(params)
-            }
-
         out = {}
         for a, name in enumerate(self.agent_names):
             j = r * self.A + a
-            out[f"{name}/actor"] = {**linear(self.actor, j), "log_std": self.log_std[j].clone()}
-        out["critic"] = linear(self.critic, r)
+            out[f"{name}/actor"] = {
+                **linear_state(self.actor, j),
+                "log_std": self.log_std[j].clone(),
+            }
+        out["critic"] = linear_state(self.critic, r)
         return out
-
-    def act(self, observation: torch.Tensor, region: torch.Tensor) -> torch.Tensor:
-        """Deterministic controls (row 0)."""
-        return self.act_row(0, observation, region)
-
-    def agent_stats(self) -> dict[str, dict[str, int]]:
-        """Per actor counts (row 0)."""
-        return self.stats_row(0)
-
-    def state_dicts(self) -> dict[str, dict[str, torch.Tensor]]:
-        """The actors and critic of row 0 (loadable with ``weights_only=True``)."""
-        return self.state_dicts_row(0)
 
 
 def _rows_take(values: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
