@@ -445,6 +445,9 @@ def test_lockstep_group_runs_store_one_row_per_seed_and_resume(tmp_path: Path) -
     assert sorted(rows) == [0, 1, 2] and all(r.status == "ok" for r in rows.values())
     assert rows[0].extra["lockstep"]["seeds"] == [0, 1]
     assert rows[2].extra["lockstep"] is None  # a group of one runs on the plain path
+    # the training process's CPU seconds: a group's shared equally by its seeds
+    cpu = {seed: r.extra["cpu_time_s"] for seed, r in rows.items()}
+    assert cpu[0] == cpu[1] > 0 and cpu[2] > 0
     # same run as the plain path (float32: to rounding, amplified a little by 37 updates)
     plain = execute_run(specs[1])
     assert rows[1].final_J == pytest.approx(plain.final_J, rel=1e-3)

@@ -27,17 +27,24 @@ def test_the_catalogue_suite_covers_every_card_with_ten_untuned_seeds():
     assert {r.env_id for r in runs} == set(env_ids())
     assert {r.seed for r in runs} == set(range(10))  # tuning seeds are >= 1000
     assert {r.episodes for r in runs} == {1000}
-    assert all(not r.overrides and not r.train for r in runs)  # the paper's regime
+    # one batched update regime for every off-policy learner, the same on every card;
+    # PPO, SMAPPO and the model-based rows keep their own (no override)
+    batched = {"frames_per_batch": 100, "updates_per_step": 0.1}
+    for r in runs:
+        if r.algo in OFF_POLICY:
+            assert (r.overrides, r.train) == (batched, {"num_envs": 10}), r
+        else:
+            assert not r.overrides and not r.train, r
     algos = {r.algo for r in runs}
     assert algos == set(CATALOGUE_ALGOS) | {"zero", "lqr"}  # every learner, and mpc apart
     assert len(runs) == len(env_ids()) * len(algos) * 10
 
 
+#: the off-policy learners of the catalogue board (one batched update regime)
+OFF_POLICY = ("ddpg", "smaddpg", "iddpg", "td3", "smatd3", "itd3", "sac", "smasac", "isac")
+OFF_POLICY += ("maddpg",)
 #: every learner of the catalogue board, each with its catalogue preset
-CATALOGUE_ALGOS = (
-    *("ddpg", "smaddpg", "iddpg", "td3", "smatd3", "itd3", "sac", "smasac", "isac"),
-    *("maddpg", "ppo", "smappo"),
-)
+CATALOGUE_ALGOS = (*OFF_POLICY, "ppo", "smappo")
 
 
 @pytest.mark.parametrize("algo", CATALOGUE_ALGOS)

@@ -99,6 +99,8 @@ def test_accounting_of_the_committed_paper_store(
     # MR-v0 processes as the replaced script counted them, the FO-v0 paper-track rerun
     assert "Serial sum of the processes' wall times: **38241 s (10.62 h)**" in text
     assert "2 workers, longest first: **19458 s (5.40 h)**" in text
-    assert "| paper | FO-v0 | ddpg | lockstep S=5 | 0-4 | 6086 | 1217 | 0 |" in text
-    assert "| paper | MR-v0 | smaddpg | lockstep S=10 | 0-9 | 6858 | 686 | 0 |" in text
+    # (their runs predate the recorded CPU time: "-")
+    assert "| paper | FO-v0 | ddpg | lockstep S=5 | 0-4 | 6086 | 1217 | - | - | 0 |" in text
+    assert "| paper | MR-v0 | smaddpg | lockstep S=10 | 0-9 | 6858 | 686 | - | - | 0 |" in text
+    assert "over the 0 of" in text
     assert cli_main(["store", "accounting", "--store", str(tmp_path / "none.sqlite")]) == 1

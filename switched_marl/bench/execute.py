@@ -228,7 +228,11 @@ def execute_runs(
     # the group's wall time, with the part before a checkpoint it resumed from
     wall = max(float(r.summary.get("wall_time_s", 0.0)) for r in results)
     share = max(time.perf_counter() - start, wall) / len(specs)
-    return [_outcome(spec, res, share) for spec, res in zip(specs, results, strict=True)]
+    outcomes = [_outcome(spec, res, share) for spec, res in zip(specs, results, strict=True)]
+    cpu = max(float(r.summary.get("cpu_time_s", 0.0)) for r in results)
+    for outcome in outcomes:  # the run's share of the group process's CPU seconds
+        outcome.extra["cpu_time_s"] = round(cpu / len(specs), 3)
+    return outcomes
 
 
 def _outcome(spec: RunSpec, result: Any, wall_time_s: float) -> RunOutcome:
@@ -253,6 +257,7 @@ def _outcome(spec: RunSpec, result: Any, wall_time_s: float) -> RunOutcome:
             "preset",
             "versions",
             "lockstep",
+            "cpu_time_s",
         )
     }
     # a model-based reference's kind and compute per episode and per step (issue 42)

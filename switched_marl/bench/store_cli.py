@@ -239,7 +239,7 @@ def processes(records: list[RunRecord]) -> list[dict[str, Any]]:
     from each run's ``extra["lockstep"]``) or a plain run; its wall time is the sum of
     its runs' shares."""
     groups: dict[tuple[Any, ...], dict[str, Any]] = defaultdict(
-        lambda: {"seeds": [], "wall_s": 0.0, "failed": 0}
+        lambda: {"seeds": [], "wall_s": 0.0, "cpu_s": 0.0, "cpu_known": True, "failed": 0}
     )
     for r in sorted(records, key=lambda r: r.finished_at):
         lock = r.extra.get("lockstep") if isinstance(r.extra, dict) else None
@@ -258,12 +258,16 @@ def processes(records: list[RunRecord]) -> list[dict[str, Any]]:
         )
         g["seeds"].append(r.seed)
         g["wall_s"] += float(r.wall_time_s)
+        cpu = r.extra.get("cpu_time_s") if isinstance(r.extra, dict) else None
+        g["cpu_s"] += float(cpu or 0.0)
+        g["cpu_known"] &= cpu is not None  # runs stored before CPU time was recorded
+        g["cpu_model"] = (r.machine or {}).get("cpu")
         g["failed"] += r.status != "ok"
     return sorted(groups.values(), key=lambda g: g["finished"])
 
 
 def accounting_markdown(store: ResultsStore, suite: str | None = None, workers: int = 2) -> str:
-    """The measured wall times of the store's training processes as markdown."""
+    """The measured wall and CPU times of the store's training processes as markdown."""
     from switched_marl.bench.runner import makespan
 
     records = store.runs(suite, with_curves=False)
@@ -277,20 +281,26 @@ def accounting_markdown(store: ResultsStore, suite: str | None = None, workers: 
         "from this store; do not edit by hand.",
         f"Store: `{store.path.name}`, {len(records)} runs.",
         "",
-        "| suite | env | algorithm | process | seeds | wall s | wall s per seed | failed | git "
-        "| load average at start |",
-        "|---|---|---|---|---|---:|---:|---:|---|---|",
+        "| suite | env | algorithm | process | seeds | wall s | wall s per seed | CPU s "
+        "| CPU s per seed | failed | git | load average at start |",
+        "|---|---|---|---|---|---:|---:|---:|---:|---:|---|---|",
     ]
     for p in procs:
         seeds = sorted(p["seeds"])
         span = f"{seeds[0]}-{seeds[-1]}" if len(seeds) > 1 else str(seeds[0])
         kind = f"lockstep S={len(seeds)}" if p["lockstep"] else "plain"
         load = "/".join(f"{v:.2f}" for v in p["load"]) if p["load"] else "-"
+        cpu, cpu_per = (
+            (f"{p['cpu_s']:.0f}", f"{p['cpu_s'] / len(seeds):.0f}") if p["cpu_known"] else ("-", "-")
+        )
         lines.append(
             f"| {p['suite']} | {p['env']} | {p['algo']} | {kind} | {span} | {p['wall_s']:.0f} | "
-            f"{p['wall_s'] / len(seeds):.0f} | {p['failed']} | {p['commit']} | {load} |"
+            f"{p['wall_s'] / len(seeds):.0f} | {cpu} | {cpu_per} | {p['failed']} | "
+            f"{p['commit']} | {load} |"
         )
     times = [p["wall_s"] for p in procs]
+    known = [p for p in procs if p["cpu_known"]]
+    models = sorted({str(p.get("cpu_model")) for p in procs})
     span_s = makespan(times, workers)
     lines += [
         "",
@@ -298,5 +308,10 @@ def accounting_markdown(store: ResultsStore, suite: str | None = None, workers: 
         f"({sum(times) / 3600:.2f} h)**.",
         f"- The same processes on {workers} workers, longest first: **{span_s:.0f} s "
         f"({span_s / 3600:.2f} h)**. Each time was measured under the load it shows.",
+        f"- CPU seconds of the training processes (one thread each; the cost on a shared "
+        f"machine): **{sum(p['cpu_s'] for p in known):.0f} s "
+        f"({sum(p['cpu_s'] for p in known) / 3600:.2f} CPU-h)** over the {len(known)} of "
+        f"{len(procs)} processes that recorded it (`-`: stored before CPU time was recorded).",
+        f"- CPU model{'s' if len(models) > 1 else ''}: {'; '.join(models)}.",
     ]
     return "\n".join(lines) + "\n"

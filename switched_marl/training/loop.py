@@ -178,6 +178,7 @@ class _Loop:
         self.episodes = self.steps = 0
         self.eval_time = 0.0
         self.start = time.perf_counter()
+        self.cpu_start = time.process_time()  # this process's CPU seconds (one thread)
         self.checkpoint: Path | None = None
 
     def running(self) -> list[int]:
@@ -216,6 +217,7 @@ class _Loop:
         slot.status, slot.message = status, message
         self.engine.release(i)
         wall = time.perf_counter() - self.start
+        cpu = time.process_time() - self.cpu_start
         final = self.record(i, final=True)
         summary = run_summary(
             system=self.system,
@@ -233,6 +235,7 @@ class _Loop:
             final_last=slot.last,
             **self.meta,
         )
+        summary["cpu_time_s"] = round(cpu, 3)  # the process's, all its slots together
         summary.update(self.engine.summary_extra(i))
         slot.result = TrainResult(summary=summary, curve=slot.curve, algorithm=slot.algorithm)
         if slot.out is not None:
@@ -266,6 +269,7 @@ class _Loop:
                 "next_eval": next_eval,
                 "eval_time": self.eval_time,
                 "elapsed": time.perf_counter() - self.start,
+                "cpu_elapsed": time.process_time() - self.cpu_start,
                 "running": running.clone(),
                 "slots": slots,
             },
@@ -295,6 +299,7 @@ class _Loop:
         self.episodes, self.steps = loop["episodes"], loop["steps"]
         self.eval_time = loop["eval_time"]
         self.start = time.perf_counter() - loop["elapsed"]
+        self.cpu_start = time.process_time() - loop.get("cpu_elapsed", 0.0)
         self.engine.restore_state(state["engine"])
         for i, (slot, saved) in enumerate(zip(self.slots, loop["slots"], strict=True)):
             slot.status, slot.message = saved["status"], saved["message"]
@@ -337,7 +342,7 @@ class _Loop:
     def start_or_resume(self, collector: Any, copies: int) -> tuple[torch.Tensor, int]:
         """Resume from the checkpoint, or evaluate the initial policies (the baseline every
         curve starts from): the running returns per env copy and the next evaluation."""
-        self.start = time.perf_counter()
+        self.start, self.cpu_start = time.perf_counter(), time.process_time()
         resumed = self.restore(collector)
         if resumed is not None:
             return resumed
