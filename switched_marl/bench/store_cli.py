@@ -291,7 +291,9 @@ def accounting_markdown(store: ResultsStore, suite: str | None = None, workers: 
         kind = f"lockstep S={len(seeds)}" if p["lockstep"] else "plain"
         load = "/".join(f"{v:.2f}" for v in p["load"]) if p["load"] else "-"
         cpu, cpu_per = (
-            (f"{p['cpu_s']:.0f}", f"{p['cpu_s'] / len(seeds):.0f}") if p["cpu_known"] else ("-", "-")
+            (f"{p['cpu_s']:.0f}", f"{p['cpu_s'] / len(seeds):.0f}")
+            if p["cpu_known"]
+            else ("-", "-")
         )
         lines.append(
             f"| {p['suite']} | {p['env']} | {p['algo']} | {kind} | {span} | {p['wall_s']:.0f} | "
