@@ -240,7 +240,7 @@ def test_protocol_block_names_track_seeds_budget_cpu_and_j_star():
     lines = protocol_block(_records("paper"), "paper")
     text = "\n".join(lines)
     assert "track paper" in text and "evaluation seeds: 0-9" in text
-    assert "ddpg on FO-v0: paper preset" in text and "1000 episodes" in text
+    assert "ddpg on every env (2): paper preset" in text and "1000 episodes" in text
     assert "J* source: FO-v0: J* = 6.59" in text and "CPU: cpu A (60 runs)" in text
     assert "torch 2.13.0+cpu" in text and "WARNING" not in text
     two = "\n".join(protocol_block(_records("paper", cpus=("cpu A", "cpu B")), "paper"))
@@ -248,6 +248,21 @@ def test_protocol_block_names_track_seeds_budget_cpu_and_j_star():
     stale = "\n".join(protocol_block(_records("paper", stale=True), "paper"))
     assert "WARNING: 60 of 60 runs were made under another configuration" in stale
     assert "not paper-track runs" in stale
+
+
+def test_protocol_block_of_the_catalogue_names_each_preset_once_and_the_model_based_apart():
+    from switched_marl.bench.protocol import protocol_block
+
+    lines = protocol_block(_records("catalogue"), "catalogue")
+    presets = [line for line in lines if line.startswith("preset: ")]
+    assert "protocol: track catalogue (docs/protocol.md)" in lines  # model-based: no track
+    assert len(presets) == 14  # one line per algorithm: the same preset on all 14 cards
+    assert (
+        "preset: sac on every env (14): catalogue preset (one for every card, no tuning)" in lines
+    )
+    assert "preset: lqr on every env (14): model-based reference (knows the dynamics" in (
+        "\n".join(lines)
+    )
 
 
 def _tuned_suite(tmp_path, files):
@@ -278,7 +293,7 @@ def test_protocol_block_of_the_tuned_track_prints_each_budget(tmp_path, monkeypa
     suite = _tuned_suite(tmp_path, files)
     text = "\n".join(protocol_block(_records(str(suite)), str(suite)))
     assert "track tuned" in text
-    assert "smaddpg on FO-v0: study s40, 40 of 40 trials run" in text
+    assert "smaddpg on every env (2): study s40, 40 of 40 trials run" in text
     assert "40 trials x 3 seeds x 300 episodes, tuning seeds" in text
     assert "WARNING: the algorithms' tuning budgets differ on FO-v0, MR-v0" in text
 

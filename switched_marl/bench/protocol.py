@@ -75,25 +75,40 @@ def _preset_of(loaded: Any, algo: str, env_id: str) -> Path | None:
     return Path(value) if value else default_preset_path(algo)
 
 
-def _provenance_line(algo: str, env_id: str, track: str, prov: dict[str, Any]) -> str:
+def _provenance_text(track: str, prov: dict[str, Any]) -> str:
+    """What a leaderboard says of one (algorithm, env) preset of ``track``."""
+    if track == "model-based":  # issue 42: no preset, nothing trained
+        return "model-based reference (knows the dynamics, never the optimum), no training"
     if track == "paper":
-        return f"{algo} on {env_id}: paper preset (Table I + project-wide deviations), no tuning"
+        return "paper preset (Table I + project-wide deviations), no tuning"
     if track == "catalogue":  # issue 43
-        return f"{algo} on {env_id}: catalogue preset (one for every card, no tuning)"
+        return "catalogue preset (one for every card, no tuning)"
     if track != "tuned":
-        return f"{algo} on {env_id}: a custom preset (not a track of the protocol)"
+        return "a custom preset (not a track of the protocol)"
     if not prov:
-        return f"{algo} on {env_id}: NO tuned configuration (no study has written one)"
+        return "NO tuned configuration (no study has written one)"
     b = prov.get("budget", {})
     complete = "" if prov.get("complete", True) else " (INCOMPLETE study)"
     return (
-        f"{algo} on {env_id}: study {prov.get('study')}, {prov.get('trials_run')} of "
+        f"study {prov.get('study')}, {prov.get('trials_run')} of "
         f"{b.get('trials')} trials run{complete}, best value {prov.get('best_value'):.4g}, "
         f"budget {b.get('trials')} trials x {b.get('seeds_per_trial')} seeds x "
         f"{b.get('episodes_per_trial')} episodes, tuning seeds "
         f"{seed_ranges(prov.get('tuning_seeds', []))}, switched-marl "
         f"{prov.get('package_version')}, {prov.get('date')}"
     )
+
+
+def _provenance_lines(algo: str, texts: dict[str, str], all_envs: Sequence[str]) -> list[str]:
+    """One line per distinct provenance of ``algo``, naming its envs (or "every env")."""
+    by_text: dict[str, list[str]] = {}
+    for env_id, text in texts.items():
+        by_text.setdefault(text, []).append(env_id)
+    lines = []
+    for text, envs in by_text.items():
+        where = f"every env ({len(envs)})" if len(envs) == len(all_envs) > 1 else ", ".join(envs)
+        lines.append(f"{algo} on {where}: {text}")
+    return lines
 
 
 def tuning_problems(
@@ -159,15 +174,21 @@ def protocol_block(runs: Sequence[Any], suite: Any) -> list[str]:
     tracks: dict[str, str] = {}
     prov_lines: list[str] = []
     budgets: dict[str, set[str]] = {}
+    from switched_marl.algorithms.baselines.run import is_model_based
+
     for algo in algos if loaded is not None else []:  # no suite: no presets to name
+        texts = {}
         for env_id in envs:
             track, provs = preset_track(_preset_of(loaded, algo, env_id))
+            # a plug-in (module:Class) is never imported here: named as a learner
+            track = "model-based" if ":" not in algo and is_model_based(algo) else track
             tracks[f"{algo}/{env_id}"] = track
             prov = provs.get(env_id, {})
-            prov_lines.append(_provenance_line(algo, env_id, track, prov))
+            texts[env_id] = _provenance_text(track, prov)
             if track == "tuned" and prov:
                 budgets.setdefault(env_id, set()).add(repr(sorted(prov["budget"].items())))
-    kinds = sorted(set(tracks.values()))
+        prov_lines += _provenance_lines(algo, texts, envs)
+    kinds = sorted(set(tracks.values()) - {"model-based"}) or sorted(set(tracks.values()))
     track_text = ", ".join(kinds) or "unknown (no suite: runs of any configuration)"
     lines.append(f"protocol: track {track_text} (docs/protocol.md)")
     lines.append(f"evaluation seeds: {seed_ranges([r.seed for r in runs])}")
