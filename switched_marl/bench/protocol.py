@@ -99,6 +99,19 @@ def _provenance_text(track: str, prov: dict[str, Any]) -> str:
     )
 
 
+def _model_based(algo: str) -> bool:
+    """Whether ``algo`` is a built-in model-based reference; a plug-in (``module:Class``)
+    is never imported here, and a name the registry does not know counts as a learner."""
+    from switched_marl.algorithms.baselines.run import is_model_based
+
+    if ":" in algo:
+        return False
+    try:
+        return is_model_based(algo)
+    except KeyError:
+        return False
+
+
 def _provenance_lines(algo: str, texts: dict[str, str], all_envs: Sequence[str]) -> list[str]:
     """One line per distinct provenance of ``algo``, naming its envs (or "every env")."""
     by_text: dict[str, list[str]] = {}
@@ -174,14 +187,11 @@ def protocol_block(runs: Sequence[Any], suite: Any) -> list[str]:
     tracks: dict[str, str] = {}
     prov_lines: list[str] = []
     budgets: dict[str, set[str]] = {}
-    from switched_marl.algorithms.baselines.run import is_model_based
-
     for algo in algos if loaded is not None else []:  # no suite: no presets to name
         texts = {}
         for env_id in envs:
             track, provs = preset_track(_preset_of(loaded, algo, env_id))
-            # a plug-in (module:Class) is never imported here: named as a learner
-            track = "model-based" if ":" not in algo and is_model_based(algo) else track
+            track = "model-based" if _model_based(algo) else track
             tracks[f"{algo}/{env_id}"] = track
             prov = provs.get(env_id, {})
             texts[env_id] = _provenance_text(track, prov)
