@@ -44,13 +44,20 @@ def _load(out: Path) -> list[dict]:
     return json.loads(out.read_text()) if out.exists() else []
 
 
-def _cell(env: str, algo: str, horizon: int, time_limit: float, terminal: str) -> dict:
+def _cell(
+    env: str, algo: str, horizon: int, time_limit: float, terminal: str, tighten: str = "auto"
+) -> dict:
     from switched_marl.algorithms.baselines import run_model_based
     from switched_marl.catalogue import load_system
 
     N = load_system(env).horizon
     overrides = (
-        {"horizon": horizon or N, "time_limit": time_limit, "terminal_cost": terminal}
+        {
+            "horizon": horizon or N,
+            "time_limit": time_limit,
+            "terminal_cost": terminal,
+            "tighten": tighten,
+        }
         if algo == "mpc"
         else {}
     )
@@ -62,6 +69,7 @@ def _cell(env: str, algo: str, horizon: int, time_limit: float, terminal: str) -
         "H": (horizon or N) if algo == "mpc" else None,
         "full": algo == "mpc" and (horizon == 0 or horizon >= N),
         "terminal_cost": terminal if algo == "mpc" else None,
+        "tighten": tighten if algo == "mpc" else None,
         "N": N,
         "status": s["status"],
         "J": final["J"],
@@ -75,6 +83,8 @@ def _cell(env: str, algo: str, horizon: int, time_limit: float, terminal: str) -
         "max_step_s": c["max_step_seconds"],
         "solves": stats.get("solves", 0),
         "uncertified_solves": stats.get("uncertified_solves", 0),
+        "plain_tree_solves": stats.get("plain_tree_solves", 0),
+        "plain_tree_failures": stats.get("plain_tree_failures", 0),
         "solver": c.get("solver"),
         "cpu": _cpu_model(),
         "load_average": os.getloadavg()[0],
@@ -84,15 +94,16 @@ def _cell(env: str, algo: str, horizon: int, time_limit: float, terminal: str) -
 def run(args: argparse.Namespace) -> None:
     """Evaluate the missing cells, writing ``args.out`` after each."""
     rows = _load(args.out)
-    done = {(r["env"], r["algo"], r["H_asked"], _terminal(r)) for r in rows}
+    done = {(r["env"], r["algo"], r["H_asked"], _terminal(r), _tighten(r)) for r in rows}
     cells = [(e, a, 0) for e in args.envs for a in args.algos if a != "mpc"]
     if "mpc" in args.algos:
         cells += [(e, "mpc", h) for h in args.horizons for e in args.envs]
     for env, algo, horizon in cells:
         terminal = args.terminal_cost if algo == "mpc" else None
-        if (env, algo, horizon, terminal) in done:
+        tighten = args.tighten if algo == "mpc" else None
+        if (env, algo, horizon, terminal, tighten) in done:
             continue
-        row = _cell(env, algo, horizon, args.time_limit, args.terminal_cost)
+        row = _cell(env, algo, horizon, args.time_limit, args.terminal_cost, args.tighten)
         row["H_asked"] = horizon
         rows.append(row)
         args.out.parent.mkdir(parents=True, exist_ok=True)
@@ -107,45 +118,94 @@ def _terminal(row: dict) -> str | None:
     return row.get("terminal_cost", "card") if row["algo"] == "mpc" else None
 
 
+def _tighten(row: dict) -> str | None:
+    """An MPC row's ``MPCConfig.tighten`` (rows written before the field existed ran
+    every window on the tightened relaxation: ``"always"``)."""
+    return row.get("tighten", "always") if row["algo"] == "mpc" else None
+
+
 def _time_limit(row: dict) -> str:
     """The MPC cell's wall-clock limit per window solve, read from its solver line."""
     match = re.search(r"time limit ([0-9.]+) s", row.get("solver") or "")
     return match.group(1) if match and row["algo"] == "mpc" else "-"
 
 
+#: the table's name of an MPC row's window tree (MPCConfig.tighten)
+_TREE = {"always": "tightened", "never": "plain", "auto": "plain, else tightened", None: "-"}
+
+
 def _fmt(x: float | None, spec: str) -> str:
     return "-" if x is None else format(x, spec)
 
 
+def rescore(rows: list[dict]) -> dict[str, dict]:
+    """Set each row's ``gap`` and ``score`` from its card's current ``[reference]`` (the J*
+    at run time stays in ``J_star``); returns ``{env: reference}``."""
+    from switched_marl.catalogue import load_system
+    from switched_marl.optimal.scores import normalized_score, optimality_gap
+
+    refs = {env: load_system(env).reference for env in dict.fromkeys(r["env"] for r in rows)}
+    for r in rows:
+        ref = refs[r["env"]]
+        J_star, J_zero = ref.get("J_star"), ref.get("J_zero")
+        r["J_star_now"] = J_star
+        r["gap"] = None if J_star is None else optimality_gap(r["J"], J_star)
+        r["score"] = (
+            None if J_star is None or J_zero is None else normalized_score(r["J"], J_zero, J_star)
+        )
+    return refs
+
+
+def _reference_note(env: str, ref: dict) -> str:
+    """``J* (certified)`` or ``J* (upper bound)`` of a card's current reference."""
+    if ref.get("J_star") is None:
+        return "-"
+    kind = "certified" if ref.get("status") == "optimal" else "upper bound"
+    return f"{ref['J_star']:.7g} ({kind})"
+
+
 def report(args: argparse.Namespace) -> None:
-    """The markdown table and the plot of the cells in ``args.out``."""
-    cells = {(r["env"], r["algo"], r["H"], _terminal(r)): r for out in args.out for r in _load(out)}
+    """The markdown table and the plot of the cells in ``args.out``; gaps and scores are
+    computed against each card's ``[reference]`` now, not the J* of the run's day."""
+    cells = {
+        (r["env"], r["algo"], r["H"], _terminal(r), _tighten(r)): r
+        for out in args.out
+        for r in _load(out)
+    }
     rows = [r for r in cells.values() if not args.envs or r["env"] in args.envs]
     envs = list(dict.fromkeys(r["env"] for r in rows))
     from switched_marl.catalogue import load_system
 
+    refs = rescore(rows)
     has_terminal = {env: load_system(env).terminal_P is not None for env in envs}
     lines = [
-        "| env | controller | H | window-end cost (cards with one) | J | gap to J* | CPU s/step | "
-        "CPU s/episode | wall s/episode | solves (uncertified) | time limit s/window |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "| env (J* now) | controller | H | window-end cost (cards with one) | J | gap to J* | "
+        "CPU s/step | CPU s/episode | wall s/episode | solves (uncertified) | "
+        "time limit s/window | window tree |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for env in envs:
         cell = [r for r in rows if r["env"] == env]
-        cell.sort(key=lambda r: (r["algo"] == "mpc", r["H"] or 0, _terminal(r) or ""))
-        for r in cell:
+        cell.sort(
+            key=lambda r: (r["algo"] == "mpc", r["H"] or 0, _terminal(r) or "", _tighten(r) or "")
+        )
+        for i, r in enumerate(cell):
             H = "-" if r["H"] is None else f"{r['H']}{' (full)' if r['full'] else ''}"
             gap = "-" if r["gap"] is None else f"{100 * r['gap']:.3f} %"
             solves = f"{r['solves']} ({r['uncertified_solves']})" if r["algo"] == "mpc" else "-"
             end = "tf" if r["full"] else (_terminal(r) or "-")
+            name = f"{env} ({_reference_note(env, refs[env])})" if i == 0 else env
             lines.append(
-                f"| {env} | {r['algo']} | {H} | {end if has_terminal[env] else '-'} | "
+                f"| {name} | {r['algo']} | {H} | {end if has_terminal[env] else '-'} | "
                 f"{r['J']:.6g} | {gap} | "
                 f"{_fmt(r['cpu_s_per_step'], '.3g')} | {_fmt(r['cpu_s_per_episode'], '.3g')} | "
-                f"{_fmt(r['wall_s_per_episode'], '.3g')} | {solves} | {_time_limit(r)} |"
+                f"{_fmt(r['wall_s_per_episode'], '.3g')} | {solves} | {_time_limit(r)} | "
+                f"{_TREE[_tighten(r)]} |"
             )
     machines = sorted({r["cpu"] for r in rows})
-    lines += ["", f"CPU: {', '.join(machines)}; load average at each cell's end: "
+    lines += ["", "Gaps are to each card's `[reference]` J* when this table was generated "
+              "(`mpc_horizon.py report`), not the J* of the run's day.",
+              "", f"CPU: {', '.join(machines)}; load average at each cell's end: "
               f"{min(r['load_average'] for r in rows):.1f} to "
               f"{max(r['load_average'] for r in rows):.1f}."]  # fmt: skip
     args.md.parent.mkdir(parents=True, exist_ok=True)
@@ -197,6 +257,7 @@ def main(argv: list[str] | None = None) -> int:
     r.add_argument("--algos", nargs="+", default=["zero", "lqr", "mpc"])
     r.add_argument("--time-limit", type=float, default=60.0)
     r.add_argument("--terminal-cost", default="none", choices=["card", "none"])
+    r.add_argument("--tighten", default="auto", choices=["auto", "always", "never"])
     r.add_argument("--out", type=Path, default=OUT)
     r.set_defaults(func=run)
     q = sub.add_parser("report")

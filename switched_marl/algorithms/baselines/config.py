@@ -11,7 +11,14 @@ from dataclasses import dataclass
 
 from switched_marl.algorithms.base import AlgorithmConfig
 
-__all__ = ["MPC_SOLVERS", "MPC_TERMINAL_COSTS", "LQRConfig", "MPCConfig", "ZeroConfig"]
+__all__ = [
+    "MPC_SOLVERS",
+    "MPC_TERMINAL_COSTS",
+    "MPC_TIGHTEN",
+    "LQRConfig",
+    "MPCConfig",
+    "ZeroConfig",
+]
 
 #: ``MPCConfig.solver`` values: the branch and bound over mode sequences with Clarabel QPs
 #: (:func:`switched_marl.optimal.search.solve_discrete`), or SCIP on the convex-hull MIQP
@@ -19,6 +26,8 @@ __all__ = ["MPC_SOLVERS", "MPC_TERMINAL_COSTS", "LQRConfig", "MPCConfig", "ZeroC
 MPC_SOLVERS = ("bnb", "miqp")
 #: ``MPCConfig.terminal_cost`` values
 MPC_TERMINAL_COSTS = ("card", "none")
+#: ``MPCConfig.tighten`` values
+MPC_TIGHTEN = ("auto", "always", "never")
 
 
 @dataclass
@@ -57,6 +66,15 @@ class MPCConfig(AlgorithmConfig):
             the tail of an optimal plan is optimal for the remaining problem.
         snap_tol: an observed state within this relative distance of the planned one is
             taken to be it (the observation is float32; the plan is float64).
+        tighten: ``"bnb"`` on states of 2-D and up: the relaxation of each window's tree.
+            ``"always"``: tightened by reachable sets and facet cuts; ``"never"``: the
+            plain convex hull; ``"auto"``: first the plain hull tree with a budget of
+            ``plain_nodes`` nodes, and the tightened tree (seeded with its incumbent, in
+            the time left) only if that does not certify; after such a failure the next
+            ``plain_skip`` windows go straight to the tightened tree. Every choice
+            certifies the same window optimum (to ``rel_tol``); they differ in cost.
+        plain_nodes: the plain tree's node budget under ``tighten = "auto"``.
+        plain_skip: windows solved tightened after a failed plain tree (``"auto"``).
     """
 
     horizon: int = 25
@@ -66,8 +84,19 @@ class MPCConfig(AlgorithmConfig):
     terminal_cost: str = "none"
     reuse_tail: bool = True
     snap_tol: float = 1e-5
+    tighten: str = "auto"
+    plain_nodes: int = 10
+    plain_skip: int = 10
 
     def __post_init__(self) -> None:
+        if not isinstance(self.reuse_tail, bool):
+            raise ValueError(f"reuse_tail must be true or false, got {self.reuse_tail!r}")
+        if self.tighten not in MPC_TIGHTEN:
+            raise ValueError(f"tighten must be one of {MPC_TIGHTEN}, got {self.tighten!r}")
+        for name in ("plain_nodes", "plain_skip"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+                raise ValueError(f"{name} must be an integer >= 0, got {value!r}")
         if isinstance(self.horizon, bool) or not isinstance(self.horizon, int) or self.horizon < 1:
             raise ValueError(f"horizon must be an integer >= 1, got {self.horizon!r}")
         if self.solver not in MPC_SOLVERS:

@@ -23,7 +23,9 @@ is therefore the reference optimum computed online from x0, which a test checks.
 from __future__ import annotations
 
 import dataclasses
+import time
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -43,7 +45,9 @@ def solver_name(config: MPCConfig) -> str:
     else:
         from switched_marl.optimal.qp import solver_version
 
-        name = f"branch and bound over mode sequences, {solver_version()}"
+        tree = {"auto": f"plain tree of {config.plain_nodes} nodes, else tightened",
+                "always": "tightened", "never": "plain"}[config.tighten]  # fmt: skip
+        name = f"branch and bound over mode sequences ({tree}), {solver_version()}"
     return f"{name}; time limit {config.time_limit:g} s per window, rel_tol {config.rel_tol:g}"
 
 
@@ -69,6 +73,8 @@ class MPC(ModelBasedController):
         super().__init__(system, config, seed=seed)
         self.plan: _Plan | None = None
         self.solves = self.uncertified = self.reused = self.snapped = 0
+        self.plain_solved = self.plain_failed = 0
+        self._skip_plain = 0  # windows left to solve tightened after a failed plain tree
         self.solver = solver_name(config)
 
     def _window(self, x: np.ndarray, k: int) -> SwitchedSystem:
@@ -88,9 +94,7 @@ class MPC(ModelBasedController):
             if res.sequence is None or res.u is None:
                 raise RuntimeError(f"{window.id}: SCIP found no plan at step {k}")
         else:
-            from switched_marl.optimal.search import solve_discrete
-
-            res = solve_discrete(window, rel_tol=cfg.rel_tol, time_limit=cfg.time_limit)
+            res = self._solve_bnb(window)
         self.solves += 1
         self.uncertified += res.status != "optimal"
         try:
@@ -99,6 +103,29 @@ class MPC(ModelBasedController):
         except RuntimeError:  # no interior plan: the closed-cell one
             u, xs = np.asarray(res.u), np.asarray(res.x)
         return _Plan(k, np.asarray(xs, float), np.asarray(u, float))
+
+    def _solve_bnb(self, window: SwitchedSystem) -> Any:
+        """The branch and bound on ``window`` with the relaxation ``config.tighten`` picks."""
+        from switched_marl.optimal.search import solve_discrete
+
+        cfg, start = self.config, time.perf_counter()
+        tighten, seeds = cfg.tighten != "never", None
+        if cfg.tighten == "auto" and window.state_dim >= 2 and self._skip_plain == 0:
+            plain = solve_discrete(window, rel_tol=cfg.rel_tol, time_limit=cfg.time_limit,
+                                   tighten=False, relaxation="hull",
+                                   node_limit=cfg.plain_nodes)  # fmt: skip
+            if plain.status == "optimal":
+                self.plain_solved += 1
+                return plain
+            self.plain_failed += 1
+            self._skip_plain = cfg.plain_skip
+            seeds = [(plain.u, "plain tree")]
+        elif self._skip_plain > 0:
+            self._skip_plain -= 1
+        rest = max(1.0, cfg.time_limit - (time.perf_counter() - start))
+        return solve_discrete(
+            window, rel_tol=cfg.rel_tol, time_limit=rest, tighten=tighten, seeds=seeds
+        )
 
     def control(self, x: np.ndarray, k: int, region: int) -> np.ndarray:
         """The first control of the window's optimal plan from ``x`` at step ``k``."""
@@ -127,5 +154,7 @@ class MPC(ModelBasedController):
             uncertified_solves=self.uncertified,
             reused_plan_steps=self.reused,
             snapped_states=self.snapped,
+            plain_tree_solves=self.plain_solved,
+            plain_tree_failures=self.plain_failed,
         )
         return stats
