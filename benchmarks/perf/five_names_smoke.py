@@ -29,12 +29,19 @@ RESULTS = Path(__file__).resolve().parents[1] / "results" / "baselines"
 ALGOS = ["zero", "lqr", "mpc", "ppo", "smappo"]
 #: training episodes of a learner (the references run their one evaluation episode)
 EPISODES = 1
-#: per algorithm: a short MPC horizon on the plain tree (one window solve per step, each a
-#: fraction of a second on the 128-region card) and small PPO networks and batches
+#: per algorithm: a two-step MPC window on the plain tree (one window solve per step) and
+#: small PPO networks, rollouts and one epoch
+_PPO = {
+    "actor_hidden": [8, 8],
+    "critic_hidden": [8, 8],
+    "frames_per_batch": 64,
+    "batch_size": 32,
+    "epochs": 1,
+}
 OVERRIDES: dict[str, dict[str, Any]] = {
-    "mpc": {"horizon": 2, "tighten": False, "time_limit": 10.0},
-    "ppo": {"actor_hidden": [8, 8], "critic_hidden": [8, 8]},
-    "smappo": {"actor_hidden": [8, 8], "critic_hidden": [8, 8]},
+    "mpc": {"horizon": 2, "tighten": "never", "time_limit": 10.0},
+    "ppo": _PPO,
+    "smappo": _PPO,
 }
 
 

@@ -87,6 +87,9 @@ class MPC(ModelBasedController):
         from switched_marl.optimal.incumbent import interior_solution
 
         cfg, window = self.config, self._window(x, k)
+        if window.horizon == 1:  # the mode is x's: one box-constrained QP in u
+            self.solves += 1
+            return self._one_step(x, k)
         if cfg.solver == "miqp":
             from switched_marl.optimal.miqp import solve_miqp
 
@@ -103,6 +106,23 @@ class MPC(ModelBasedController):
         except RuntimeError:  # no interior plan: the closed-cell one
             u, xs = np.asarray(res.u), np.asarray(res.x)
         return _Plan(k, np.asarray(xs, float), np.asarray(u, float))
+
+    def _one_step(self, x: np.ndarray, k: int) -> _Plan:
+        """A one-step window: its mode is fixed by ``x``, so its optimum is the least
+        ``dt/2 u'Ru + psi(x_1)`` over the control box, a least-squares problem with bounds
+        (``scipy.optimize.lsq_linear``; the sequence QP needs two steps or more)."""
+        from scipy.optimize import lsq_linear
+
+        s, window = self.system, self._window(x, k)
+        reg = s.regions[int(s.region_of(x[None])[0])]
+        F, Bd = np.eye(s.state_dim) + s.dt * reg.A, s.dt * np.asarray(reg.B, float)
+        drift = F @ x + s.dt * np.asarray(reg.c, float)
+        P = np.zeros((s.state_dim,) * 2) if window.terminal_P is None else window.terminal_P
+        hess = s.dt * np.asarray(reg.R, float) + Bd.T @ P @ Bd
+        upper = np.linalg.cholesky(0.5 * (hess + hess.T)).T  # hess = upper' upper
+        rhs = -np.linalg.solve(upper.T, Bd.T @ P @ drift)
+        u = lsq_linear(upper, rhs, bounds=(s.u_low, s.u_high), method="bvls").x
+        return _Plan(k, np.vstack([x, drift + Bd @ u]), u[None])
 
     def _solve_bnb(self, window: SwitchedSystem) -> Any:
         """The branch and bound on ``window`` with the relaxation ``config.tighten`` picks."""
