@@ -54,6 +54,10 @@ def test_registered_with_their_kind_and_torch_free_configs() -> None:
         ("solver", "cplex"),
         ("time_limit", -1.0),
         ("terminal_cost", "x"),
+        ("tighten", "sometimes"),
+        ("plain_nodes", -1),
+        ("plain_skip", 1.5),
+        ("reuse_tail", "yes"),
     ],
 )
 def test_mpc_config_errors_name_field_and_value(field: str, value: object) -> None:
@@ -283,3 +287,31 @@ def test_reference_lqr_seed_is_the_lqr_baselines_closed_loop() -> None:
         u = lqr_controls(s)
         assert np.allclose(u, np.array(final["controls"]).reshape(u.shape), atol=1e-4)
         assert float(s.rollout(u)["J"]) == pytest.approx(final["J"], rel=1e-4)
+
+
+def _closed_loop(env: str, config: MPCConfig, steps: int) -> tuple[np.ndarray, MPC]:
+    """The first ``steps`` controls of the MPC closed loop (float64 simulator)."""
+    s = load_system(env)
+    mpc, sim = MPC(s, config), s.simulator("numpy")
+    x, out = np.array(s.x0, float)[None], []
+    for k in range(steps):
+        u = sim.clip(mpc.control(x[0], k, int(sim.region(x)[0]))[None])
+        x, _, _ = sim.step(x, u)
+        out.append(u[0])
+    return np.array(out), mpc
+
+
+def test_every_window_relaxation_gives_the_same_closed_loop() -> None:
+    """tighten = auto, always and never certify the same window optima, so the closed
+    loops coincide; auto's plain trees are counted (here they certify every window)."""
+    loops = {
+        mode: _closed_loop("YOYO-v0", MPCConfig(horizon=10, tighten=mode), 8)
+        for mode in ("always", "never", "auto")
+    }
+    for mode in ("never", "auto"):
+        assert np.allclose(loops[mode][0], loops["always"][0], rtol=0, atol=1e-9)
+    stats = loops["auto"][1].agent_stats()["all"]
+    assert stats["plain_tree_solves"] + stats["plain_tree_failures"] >= 1
+    assert stats["plain_tree_solves"] + stats["plain_tree_failures"] <= stats["solves"]
+    assert loops["always"][1].agent_stats()["all"]["plain_tree_solves"] == 0
+    assert "plain tree of 10 nodes" in loops["auto"][1].solver
