@@ -87,7 +87,7 @@ def test_suite_text_carries_the_smoke_settings() -> None:
     text = SMOKE.suite_text(["FO-v0"], SMOKE.ALGOS)
     data = tomllib.loads(text)
     assert data["algorithms"] == SMOKE.ALGOS and data["episodes"] == SMOKE.EPISODES
-    assert data["algorithm"]["mpc"]["overrides"]["horizon"] == 2
+    assert data["algorithm"]["mpc"]["overrides"]["horizon"] == 1  # the bench path's
     assert "zero" not in data.get("algorithm", {})  # nothing to override
 
 

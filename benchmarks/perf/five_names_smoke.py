@@ -4,8 +4,8 @@ every catalogue card, at a smoke budget: one training episode, mpc with a short 
     python benchmarks/perf/five_names_smoke.py [--envs ID ...] [--algos NAME ...]
         [--out FILE] [--md FILE]
 
-For each (card, algorithm): one ``train`` run (``run_model_based`` for the references, as
-``switched-marl train`` does; ``switched_marl.training.train`` for the learners) and one
+For each (card, algorithm): one ``switched_marl.training.train`` run (the references run
+their one evaluation episode there, as ``switched-marl train`` does) and one
 ``bench`` run (a one-seed suite of every card and algorithm through the runner and a
 results store), each with its status, J and seconds. ``tests/test_five_names.py`` runs the
 same settings (:data:`OVERRIDES`, :data:`EPISODES`) on a subset in CI; this script is the
@@ -43,33 +43,31 @@ OVERRIDES: dict[str, dict[str, Any]] = {
     "ppo": _PPO,
     "smappo": _PPO,
 }
+#: the bench path's changes: a bench run also scores the card's 8 start states (9 MPC
+#: episodes), so its MPC plans one step (the bounded least-squares window, no tree); the
+#: train path runs the two-step windows through the branch and bound on every card
+BENCH_OVERRIDES: dict[str, dict[str, Any]] = {"mpc": {"horizon": 1}}
 
 
-def overrides(algo: str) -> dict[str, Any]:
-    """The smoke settings of ``algo`` that its config has (:data:`OVERRIDES`)."""
+def overrides(algo: str, bench: bool = False) -> dict[str, Any]:
+    """The smoke settings of ``algo`` that its config has (:data:`OVERRIDES`, with
+    :data:`BENCH_OVERRIDES` on the bench path)."""
     from switched_marl.algorithms import registry
 
     fields = set(registry.get_config_class(algo).__dataclass_fields__)
-    return {k: v for k, v in OVERRIDES.get(algo, {}).items() if k in fields}
+    wanted = {**OVERRIDES.get(algo, {}), **(BENCH_OVERRIDES.get(algo, {}) if bench else {})}
+    return {k: v for k, v in wanted.items() if k in fields}
 
 
 def train_one(env_id: str, algo: str) -> dict[str, Any]:
-    """One ``train`` run of ``algo`` on ``env_id``: status, J and wall seconds."""
-    from switched_marl.algorithms.baselines.run import is_model_based, run_model_based
+    """One ``switched_marl.training.train`` run of ``algo`` on ``env_id`` (a reference
+    runs its one evaluation episode there): status, J and wall seconds."""
     from switched_marl.training import train
 
     start = time.perf_counter()
-    if is_model_based(algo):
-        result = run_model_based(env_id, algo, seed=0, overrides=overrides(algo))
-    else:
-        result = train(
-            env_id,
-            algo,
-            seed=0,
-            overrides=overrides(algo),
-            train_overrides={"episodes": EPISODES, "eval_every": 0},
-            logger=None,
-        )
+    train_overrides = {"episodes": EPISODES, "eval_every": 0}
+    result = train(env_id, algo, overrides=overrides(algo), train_overrides=train_overrides,
+                   logger=None)  # fmt: skip
     s = result.summary
     return {
         "env": env_id,
@@ -82,7 +80,7 @@ def train_one(env_id: str, algo: str) -> dict[str, Any]:
 
 
 def suite_text(envs: list[str], algos: list[str], name: str = "five_names") -> str:
-    """A one-seed suite of ``envs`` x ``algos`` with the smoke settings."""
+    """A one-seed suite of ``envs`` x ``algos`` with the bench path's smoke settings."""
     lines = [
         f'name = "{name}"',
         'description = "the five names on the catalogue, smoke budget"',
@@ -93,7 +91,7 @@ def suite_text(envs: list[str], algos: list[str], name: str = "five_names") -> s
         "eval_every = 0",
     ]
     for algo in algos:
-        inline = ", ".join(f"{k} = {json.dumps(v)}" for k, v in overrides(algo).items())
+        inline = ", ".join(f"{k} = {json.dumps(v)}" for k, v in overrides(algo, True).items())
         if inline:
             lines += [f'[algorithm."{algo}"]', f"overrides = {{ {inline} }}"]
     return "\n".join(lines) + "\n"
@@ -176,6 +174,7 @@ def main(argv: list[str] | None = None) -> int:
         "load_average_end": os.getloadavg()[0],
         "total_seconds": round(total, 1),
         "overrides": {a: overrides(a) for a in args.algos},
+        "bench_overrides": {a: overrides(a, True) for a in args.algos},
         "episodes": EPISODES,
         "runs": rows,
     }

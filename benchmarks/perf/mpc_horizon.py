@@ -161,12 +161,13 @@ def _reference_note(env: str, ref: dict) -> str:
     if ref.get("J_star") is None:
         return "-"
     kind = "certified" if ref.get("status") == "optimal" else "upper bound"
-    return f"{ref['J_star']:.7g} ({kind})"
+    return f"{ref['J_star']:.7g}, {kind}"
 
 
 def report(args: argparse.Namespace) -> None:
-    """The markdown table and the plot of the cells in ``args.out``; gaps and scores are
-    computed against each card's ``[reference]`` now, not the J* of the run's day."""
+    """The markdown table and the plot of the cells in ``args.out`` (and, with ``--doc``,
+    the summary block of that doc); gaps and scores are computed against each card's
+    ``[reference]`` now, not the J* of the run's day."""
     cells = {
         (r["env"], r["algo"], r["H"], _terminal(r), _tighten(r)): r
         for out in args.out
@@ -178,6 +179,16 @@ def report(args: argparse.Namespace) -> None:
 
     refs = rescore(rows)
     has_terminal = {env: load_system(env).terminal_P is not None for env in envs}
+    args.md.parent.mkdir(parents=True, exist_ok=True)
+    args.md.write_text(_table(rows, envs, refs, has_terminal))
+    if args.doc is not None:
+        _write_doc_block(args.doc, _summary(rows, envs, refs, has_terminal))
+    _plot(rows, envs, has_terminal, args.png)
+    print(f"wrote {args.md} and {args.png}" + (f" and {args.doc}" if args.doc else ""))
+
+
+def _table(rows: list[dict], envs: list[str], refs: dict, has_terminal: dict) -> str:
+    """Every cell, one line each (the catalogue table)."""
     lines = [
         "| env (J* now) | controller | H | window-end cost (cards with one) | J | gap to J* | "
         "CPU s/step | CPU s/episode | wall s/episode | solves (uncertified) | "
@@ -208,8 +219,75 @@ def report(args: argparse.Namespace) -> None:
               "", f"CPU: {', '.join(machines)}; load average at each cell's end: "
               f"{min(r['load_average'] for r in rows):.1f} to "
               f"{max(r['load_average'] for r in rows):.1f}."]  # fmt: skip
-    args.md.parent.mkdir(parents=True, exist_ok=True)
-    args.md.write_text("\n".join(lines) + "\n")
+    return "\n".join(lines) + "\n"
+
+
+#: the MPC horizons of the summary's columns
+SUMMARY_HORIZONS = (10, 25, 50)
+#: the markers of the generated block in a doc (``report --doc``)
+DOC_BEGIN = "<!-- mpc_horizon.py report: begin -->"
+DOC_END = "<!-- mpc_horizon.py report: end -->"
+
+
+def _summary_cell(r: dict | None) -> str:
+    """``J, gap, CPU s/episode`` of one cell, with its stopped windows and limit."""
+    if r is None:
+        return "not run"
+    gap = "" if r["gap"] is None else f", {100 * r['gap']:.2f} %"
+    text = f"{r['J']:.5g}{gap}, {_fmt(r['cpu_s_per_episode'], '.3g')} s"
+    if r["algo"] == "mpc":
+        text += f" ({r['uncertified_solves']} of {r['solves']} at the {_time_limit(r)} s limit)"
+    return text
+
+
+def _pick(mine: list[dict], algo: str, H: int | None, has_terminal: bool) -> dict | None:
+    """A card's cell of ``algo`` (at horizon H, window-end cost ``none`` on a card with a
+    terminal cost); the cheapest when several ran."""
+    found = [
+        r
+        for r in mine
+        if r["algo"] == algo
+        and (H is None or (r["H"] == H and not r["full"]))
+        and (algo != "mpc" or _terminal(r) == "none" or not has_terminal)
+    ]
+    return min(found, key=lambda r: r["cpu_s_per_episode"], default=None)
+
+
+def _summary(rows: list[dict], envs: list[str], refs: dict, has_terminal: dict) -> str:
+    """Per card: zero, lqr and the default MPC (window-end cost ``none``) at
+    :data:`SUMMARY_HORIZONS`: J, gap to the current J*, CPU seconds per episode."""
+    heads = ["zero", "lqr", *(f"mpc H = {h}" for h in SUMMARY_HORIZONS)]
+    lines = [
+        "| card (J* now) | " + " | ".join(heads) + " |",
+        "|---|" + "---|" * len(heads),
+    ]
+    for env in envs:
+        mine, end = [r for r in rows if r["env"] == env], has_terminal[env]
+        cells = [
+            _pick(mine, "zero", None, end),
+            _pick(mine, "lqr", None, end),
+            *(_pick(mine, "mpc", h, end) for h in SUMMARY_HORIZONS),
+        ]
+        lines.append(
+            f"| {env} ({_reference_note(env, refs[env])}) | "
+            + " | ".join(_summary_cell(c) for c in cells)
+            + " |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def _write_doc_block(doc: Path, block: str) -> None:
+    """Replace the text between :data:`DOC_BEGIN` and :data:`DOC_END` in ``doc``."""
+    text = doc.read_text(encoding="utf-8")
+    head, sep, rest = text.partition(DOC_BEGIN)
+    _, sep2, tail = rest.partition(DOC_END)
+    if not (sep and sep2):
+        raise SystemExit(f"{doc}: no {DOC_BEGIN} ... {DOC_END} block to write")
+    doc.write_text(f"{head}{DOC_BEGIN}\n{block}{DOC_END}{tail}", encoding="utf-8")
+
+
+def _plot(rows: list[dict], envs: list[str], has_terminal: dict, png: Path) -> None:
+    """J's gap and CPU seconds per step of the default MPC against H, lqr dotted."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -241,8 +319,7 @@ def report(args: argparse.Namespace) -> None:
                ylabel="CPU seconds per step", title="compute")  # fmt: skip
     ax_gap.legend(fontsize=8)
     fig.tight_layout()
-    fig.savefig(args.png, dpi=110)
-    print(f"wrote {args.md} and {args.png}")
+    fig.savefig(png, dpi=110)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -265,6 +342,7 @@ def main(argv: list[str] | None = None) -> int:
     q.add_argument("--envs", nargs="+", default=None, help="only these envs (default: all)")
     q.add_argument("--md", type=Path, default=RESULTS / "mpc_horizon.md")
     q.add_argument("--png", type=Path, default=RESULTS / "mpc_horizon.png")
+    q.add_argument("--doc", type=Path, default=None, help="a doc whose summary block to write")
     q.set_defaults(func=report)
     args = p.parse_args(argv)
     args.func(args)
