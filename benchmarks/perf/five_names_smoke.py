@@ -18,7 +18,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import sys
 import tempfile
 import time
@@ -149,6 +148,7 @@ def markdown(rows: list[dict[str, Any]]) -> str:
 def main(argv: list[str] | None = None) -> int:
     """Command line (module docstring)."""
     from switched_marl.catalogue import env_ids
+    from switched_marl.machine import machine_summary
 
     p = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -170,7 +170,7 @@ def main(argv: list[str] | None = None) -> int:
     rows += bench_all(envs, args.algos)
     total = time.perf_counter() - start
     record = {
-        "cpu": platform.processor() or platform.machine(),
+        "machine": machine_summary(),
         "load_average_end": os.getloadavg()[0],
         "total_seconds": round(total, 1),
         "overrides": {a: overrides(a) for a in args.algos},
