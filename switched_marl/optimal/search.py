@@ -4,7 +4,9 @@ Every node of the tree fixes some entries of the mode indicators ``lambda_{k,i}`
 at step k: forced on, or excluded); its bound is the sharp convex-hull relaxation
 (:class:`~switched_marl.optimal.hull.HullRelaxation`), a certified lower bound on J over
 every mode sequence compatible with the fixings. Nodes are explored best-bound first and
-branched on the most fractional step. Upper bounds come from rounding relaxations into
+branched on the first step whose weights are fractional (the sequence is settled from the
+start, where a mode decides every later state; ``branching="fractional"`` takes the most
+fractional step instead). Upper bounds come from rounding relaxations into
 mode sequences, solving their QP (:class:`~switched_marl.optimal.qp.SequenceQP`), and a
 local search that moves each switch and changes single steps near switches. The search
 ends when the best bound is within ``rel_tol`` of the incumbent or when the node or time
@@ -54,6 +56,7 @@ from switched_marl.optimal.transition import TransitionRelaxation
 from switched_marl.systems import SwitchedSystem
 
 __all__ = [
+    "BRANCHING",
     "RELAXATIONS",
     "DiscreteOptimum",
     "interior_solution",
@@ -103,6 +106,7 @@ def solve_discrete(
     plain_share: float = 0.25,
     relaxation: str = "auto",
     hull_share: float = 0.5,
+    branching: str = "earliest",
 ) -> DiscreteOptimum:
     """Branch and bound for the global discrete-time optimum of ``system`` (closed cells).
 
@@ -121,6 +125,11 @@ def solve_discrete(
     tightening and, if it does not certify, a transition tree (tighter, dearer nodes) for
     the rest; both bounds hold, the larger is kept. 1-D cards run the hull tree only.
 
+    ``branching`` picks a node's branching step: ``"earliest"`` (the first step whose
+    mode weights are fractional: the prefix of the mode sequence is settled first, which
+    fixes the states that every later step depends on) or ``"fractional"`` (the step
+    whose largest weight is least).
+
     In three or more dimensions the template tightening costs many linear programs and
     does not always pay: the tree first runs on the plain relaxation for ``plain_share`` of
     the budget, and only a card it leaves uncertified gets the tightened tree (seeded with
@@ -128,8 +137,18 @@ def solve_discrete(
     """
     if relaxation not in RELAXATIONS:
         raise ValueError(f"relaxation {relaxation!r}: expected one of {', '.join(RELAXATIONS)}")
+    if branching not in BRANCHING:
+        raise ValueError(f"branching {branching!r}: expected one of {', '.join(BRANCHING)}")
     opts = _TreeOptions(
-        rel_tol, node_limit, verbose, tighten, sweeps, sweep_share, relaxation, hull_share
+        rel_tol,
+        node_limit,
+        verbose,
+        tighten,
+        sweeps,
+        sweep_share,
+        relaxation,
+        hull_share,
+        branching,
     )
     if not (tighten and system.state_dim >= 3 and plain_share > 0.0):
         return _solve_tree(system, time_limit, opts, seeds)
@@ -157,6 +176,8 @@ def solve_discrete(
 
 #: the node relaxations :func:`solve_discrete` offers
 RELAXATIONS = ("auto", "hull", "transition")
+#: the branching rules :func:`solve_discrete` offers
+BRANCHING = ("earliest", "fractional")
 
 
 @dataclass(frozen=True)
@@ -171,6 +192,15 @@ class _TreeOptions:
     sweep_share: float
     relaxation: str = "auto"
     hull_share: float = 0.5
+    branching: str = "earliest"
+
+
+def _branch_step(frac: np.ndarray, top: np.ndarray, rule: str) -> int:
+    """The step a node branches on: the most fractional (``"fractional"``: least top
+    weight) or the first fractional one (``"earliest"``)."""
+    if rule == "earliest":
+        return int(np.flatnonzero(frac)[0])
+    return int(np.argmin(np.where(frac, top, np.inf)))
 
 
 def _initial_bounds(s: SwitchedSystem, hull: HullRelaxation, seq0: int) -> tuple:
@@ -310,8 +340,8 @@ def _branch(
     deadline: float,
     name: str,
 ) -> None:
-    """Best-bound node loop: branch on the most fractional step until the gap closes or
-    the node or time budget is spent (the open nodes stay in ``tree.heap``)."""
+    """Best-bound node loop: branch on a fractional step (``opts.branching``) until the
+    gap closes or the node or time budget is spent (the open nodes stay in ``tree.heap``)."""
     heap = tree.heap
 
     def gap_closed(bound: float) -> bool:
@@ -342,7 +372,7 @@ def _branch(
         if tree.nodes % 25 == 1 and res.u is not None:
             inc.from_controls(res.u, rounds=2)
             inc.evaluate(lam.argmax(axis=1))
-        k = int(np.argmin(np.where(frac, top, np.inf)))
+        k = _branch_step(frac, top, opts.branching)
         i = int(np.argmax(lam[k]))
         for fix in (True, False):
             l2, u2 = lb.copy(), ub.copy()

@@ -310,7 +310,7 @@ class TransitionRelaxation:
                     self.eq.add(r, e * w + n + m, -1.0)
                 self.b_eq.append(0.0)
         xN = len(self.edges) * w
-        last = [e for e, (k, _, _) in enumerate(self.edges) if k == N - 1]
+        last = self._last
         for a in range(n):
             r = self.eq.new_row()
             self.eq.add(r, xN + a, 1.0)
@@ -342,7 +342,9 @@ class TransitionRelaxation:
 
         n, m, s = self.n, self.m, self.system
         self.w = w = n + m + 2  # x, u, mu, t per transition
-        self.nv = nv = len(self.edges) * w + n
+        self._last = [e for e, (k, _, _) in enumerate(self.edges) if k == self.N - 1]
+        n_tau = len(self._last) if s.terminal_P is not None else 0
+        self.nv = nv = len(self.edges) * w + n + n_tau
         self.eq, self.ineq, self.soc = _Triplets(), _Triplets(), _Triplets()
         self.b_eq: list[float] = []
         self.h_in: list[float] = []
@@ -362,13 +364,9 @@ class TransitionRelaxation:
             self._copy_rows(e)
         self._coupling_rows()
         self._node_rows()
-        P = sp.csc_matrix((nv, nv))
-        if s.terminal_P is not None:
-            xN = len(self.edges) * w
-            Pt = sp.lil_matrix((nv, nv))
-            Pt[xN : xN + n, xN : xN + n] = np.asarray(s.terminal_P, float)
-            P = sp.triu(sp.csc_matrix(Pt), format="csc")
-        self.P = P
+        if n_tau:
+            self._terminal_rows()
+        self.P = sp.csc_matrix((nv, nv))
         self.A = sp.vstack(
             [self.eq.matrix(nv), self.ineq.matrix(nv), self.soc.matrix(nv)], format="csc"
         )
@@ -376,8 +374,42 @@ class TransitionRelaxation:
         self.cones = [
             clarabel.ZeroConeT(self.eq.rows),
             clarabel.NonnegativeConeT(self.ineq.rows),
-            *[clarabel.SecondOrderConeT(w)] * len(self.edges),
+            *[clarabel.SecondOrderConeT(w)] * (len(self.edges) + n_tau),
         ]
+
+    def _terminal_rows(self) -> None:
+        """The terminal cost per last transition, in perspective: ``tau_e >= 1/2 y' P y /
+        mu_e`` for its image ``y`` (a cone of the copies' width, zero-padded). Their sum is
+        at least ``1/2 x_N' P x_N`` (Cauchy-Schwarz) and equal to it with integral weights:
+        a split final state pays the terminal cost per part, not of the average."""
+        n, m, w = self.n, self.m, self.w
+        Pt = np.asarray(self.system.terminal_P, float)
+        ev, V = np.linalg.eigh(0.5 * (Pt + Pt.T))
+        L = np.sqrt(np.clip(ev, 0.0, None))[:, None] * V.T
+        tau0 = len(self.edges) * w + n
+        c2 = 1.0 / np.sqrt(2.0)
+        for idx, e in enumerate(self._last):
+            _, i, _ = self.edges[e]
+            tcol, mu = tau0 + idx, e * w + n + m
+            self.q[tcol] = 1.0
+            ilo, ihi = self._image_box(*self.edges[e][:2])
+            amp = np.maximum(np.abs(ilo), np.abs(ihi))
+            self.col_hi[tcol] = 0.5 * float(np.linalg.norm(L, axis=0) @ amp) ** 2
+            for sign in (-1.0, 1.0):
+                r = self.soc.new_row()
+                self.soc.add(r, tcol, -c2)
+                self.soc.add(r, mu, sign * c2)
+            for a in range(n):
+                r = self.soc.new_row()
+                for bb in range(n):
+                    coef = -L[a, bb]
+                    for c in range(n):
+                        self.soc.add(r, e * w + c, coef * self.F[i][bb, c])
+                    for c in range(m):
+                        self.soc.add(r, e * w + n + c, coef * self.Bd[i][bb, c])
+                    self.soc.add(r, mu, coef * self.c[i][bb])
+            for _ in range(w - 2 - n):
+                self.soc.new_row()
         self._solver: Any = None
         self._mu_cols = np.arange(len(self.edges)) * w + n + m
         self._edge_k = np.array([k for k, _, _ in self.edges], dtype=np.int64)
@@ -436,7 +468,7 @@ class TransitionRelaxation:
         """The Lagrangian bound of Clarabel's dual iterate (valid whatever its accuracy)."""
         hi = self.col_hi.copy()
         hi[self._mu_cols] = np.minimum(1.0, lam_ub[self._edge_k, self._edge_i])
-        cones = (self.eq.rows, self.ineq.rows, len(self.edges), self.w)
+        cones = (self.eq.rows, self.ineq.rows, len(self.cones) - 2, self.w)
         value = lagrangian_lower_bound(res.z, self.P, self.q, self.A, b, self.col_lo, hi, cones)
         return value - _gap_slack(value) if np.isfinite(value) else -np.inf
 

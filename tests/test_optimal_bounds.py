@@ -1,0 +1,123 @@
+"""Node bounds of the branch and bound (issue 46): the terminal cost in perspective, the
+branching rules; every bound checked against the enumerated optimum of tiny instances."""
+
+from __future__ import annotations
+
+import itertools
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+try:
+    import tomllib
+except ModuleNotFoundError:  # Python 3.10
+    import tomli as tomllib
+
+from switched_marl.catalogue import card_path
+from switched_marl.optimal.hull import HullRelaxation
+from switched_marl.optimal.qp import SequenceQP
+from switched_marl.optimal.search import solve_discrete
+from switched_marl.optimal.transition import TransitionRelaxation
+from switched_marl.systems.card import parse_card
+
+pytestmark = pytest.mark.slow  # brute force and trees: seconds each
+
+MR3 = Path(__file__).parent / "cards" / "MR3-v0.toml"
+
+
+def _tiny(source: str | Path, x0: list[float], terminal: float | None = None) -> object:
+    """The card ``source`` (id or path) cut to 6 steps of dt = 0.1 from ``x0``, with a
+    terminal weight ``terminal * I`` when given (brute force: M^5 sequences)."""
+    path = Path(source) if str(source).endswith(".toml") else card_path(str(source))
+    data = tomllib.loads(path.read_text(encoding="utf-8"))
+    data.update(dt=0.1, tf=0.6, x0=x0)
+    if terminal is not None:
+        data["terminal"] = {"P": (terminal * np.eye(len(x0))).tolist()}
+    return parse_card(data, path)
+
+
+def _brute_force(system) -> dict:
+    """Every feasible mode sequence of ``system`` (step 0's mode fixed) and its QP optimum."""
+    qp = SequenceQP(system)
+    q0 = int(system.region_of(np.asarray([system.x0]))[0])
+    out = {}
+    for tail in itertools.product(range(len(system.regions)), repeat=system.horizon - 1):
+        res = qp.solve(np.array((q0, *tail)))
+        if res.ok:
+            out[tail] = res
+    return out
+
+
+CASES = [
+    ("YOYO-v0", [0.05, -0.3], None),  # the card's own terminal weight 10
+    ("YOYO-v0", [-0.02, 0.4], None),
+    (MR3, [-3.3, -1.0, 0.4], 40.0),  # 3-D with a heavy terminal weight added
+]
+
+
+@pytest.mark.parametrize(("source", "x0", "terminal"), CASES)
+def test_terminal_perspective_node_bounds_are_valid(source, x0, terminal) -> None:
+    """At random nodes the transition relaxation (terminal cost per last transition, in
+    perspective) is never above the least cost of the enumerated sequences the node
+    allows, and at the root it is at or above the hull relaxation's bound."""
+    system = _tiny(source, x0, terminal)
+    assert system.terminal_P is not None
+    every = _brute_force(system)
+    N, M = system.horizon, len(system.regions)
+    q0 = int(system.region_of(np.asarray([system.x0]))[0])
+    tr, hull = TransitionRelaxation(system), HullRelaxation(system)
+    lb, ub = np.zeros((N, M)), np.ones((N, M))
+    lb[0, q0], ub[0], ub[0, q0] = 1.0, 0.0, 1.0
+    root, h = tr.solve(lb, ub), hull.solve(lb, ub)
+    best = min(r.J for r in every.values())
+    assert root.ok and h.ok
+    assert h.lower - 1e-7 * (1 + abs(h.lower)) <= root.lower <= best * (1 + 1e-9)
+    rng = np.random.default_rng(5)
+    checked = 0
+    for _ in range(12):
+        lb2, ub2 = lb.copy(), ub.copy()
+        for k in rng.choice(np.arange(1, N), size=2, replace=False):
+            i = int(rng.integers(M))
+            if rng.random() < 0.5:
+                ub2[k], lb2[k, i], ub2[k, i] = 0.0, 1.0, 1.0
+            else:
+                ub2[k, i] = 0.0
+        allowed = [
+            r.J
+            for tail, r in every.items()
+            if all(
+                ub2[k, q] > 0 and lb2[k].sum() in (0.0, lb2[k, q])
+                for k, q in enumerate((q0, *tail))
+            )
+        ]
+        res = tr.solve(lb2, ub2)
+        if allowed:
+            assert res.ok, res.status
+            assert res.lower <= min(allowed) * (1 + 1e-9) + 1e-9
+            checked += 1
+    assert checked >= 6
+
+
+@pytest.mark.parametrize("branching", ["earliest", "fractional"])
+@pytest.mark.parametrize(("source", "x0", "terminal"), CASES)
+def test_branching_rules_certify_the_enumerated_optimum(source, x0, terminal, branching) -> None:
+    """Either branching rule, on either node relaxation, certifies the enumerated optimum
+    (1e-6), its bound never above it."""
+    system = _tiny(source, x0, terminal)
+    best = min(r.J for r in _brute_force(system).values())
+    for relaxation in ("hull", "transition"):
+        opt = solve_discrete(
+            system, time_limit=60.0, plain_share=0.0, relaxation=relaxation, branching=branching
+        )
+        assert opt.status == "optimal", opt.log
+        assert abs(opt.J_upper - best) <= 1e-6 * best
+        assert opt.J_lower <= best * (1 + 1e-9)
+
+
+def test_unknown_branching_rule_is_one_line() -> None:
+    """A branching rule that does not exist is refused with a one-line error naming it."""
+    system = _tiny("YOYO-v0", [0.05, -0.3])
+    with pytest.raises(ValueError, match="branching 'deepest'") as err:
+        solve_discrete(system, time_limit=5.0, branching="deepest")
+    assert "\n" not in str(err.value)
