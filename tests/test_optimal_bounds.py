@@ -102,15 +102,16 @@ def test_terminal_perspective_node_bounds_are_valid(source, x0, terminal) -> Non
 @pytest.mark.parametrize("branching", ["earliest", "fractional"])
 @pytest.mark.parametrize(("source", "x0", "terminal"), CASES)
 def test_branching_rules_certify_the_enumerated_optimum(source, x0, terminal, branching) -> None:
-    """Either branching rule, on either node relaxation, certifies the enumerated optimum
-    (1e-6), its bound never above it."""
+    """Either branching rule, on every node relaxation (the layered tree included),
+    certifies the enumerated optimum (1e-6), its bound never above it."""
     system = _tiny(source, x0, terminal)
     best = min(r.J for r in _brute_force(system).values())
-    for relaxation in ("hull", "transition"):
+    for relaxation in ("hull", "transition", "layered"):
         opt = solve_discrete(
             system, time_limit=60.0, plain_share=0.0, relaxation=relaxation, branching=branching
         )
         assert opt.status == "optimal", opt.log
+        assert relaxation != "layered" or any("layered tree" in line for line in opt.log)
         assert abs(opt.J_upper - best) <= 1e-6 * best
         assert opt.J_lower <= best * (1 + 1e-9)
 

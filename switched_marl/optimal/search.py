@@ -175,7 +175,7 @@ def solve_discrete(
 
 
 #: the node relaxations :func:`solve_discrete` offers
-RELAXATIONS = ("auto", "hull", "transition")
+RELAXATIONS = ("auto", "hull", "transition", "layered")
 #: the branching rules :func:`solve_discrete` offers
 BRANCHING = ("earliest", "fractional")
 
@@ -297,7 +297,7 @@ def _transition_root(
     """The transition relaxation (with the same reachable sets) and its root, when
     ``opts.relaxation`` asks for it and its root solves; else None."""
     if opts.relaxation == "hull" or (opts.relaxation == "auto" and s.state_dim < 2):
-        return None
+        return None  # (a layered tree whose transition root fails runs on the hull)
     t0 = time.perf_counter()
     try:
         tr = TransitionRelaxation(s, reach=reach, deadline=deadline)
@@ -324,6 +324,8 @@ def _transition_root(
 class _Tree:
     """The state of one branch and bound's node loop."""
 
+    #: open nodes ``(bound, counter, lb, ub, relaxation result, final)`` (``final``: the
+    #: bound is the tree's last word; else the layered tree re-bounds the node first)
     heap: list
     nodes: int = 0
     counter: int = 1
@@ -339,17 +341,18 @@ def _branch(
     opts: _TreeOptions,
     deadline: float,
     name: str,
+    upgrade: TransitionRelaxation | None = None,
 ) -> None:
     """Best-bound node loop: branch on a fractional step (``opts.branching``) until the
-    gap closes or the node or time budget is spent (the open nodes stay in ``tree.heap``)."""
+    gap closes or the node or time budget is spent (the open nodes stay in ``tree.heap``).
+
+    Children are bounded by ``relax``; with ``upgrade`` (the layered tree), a child that
+    reaches the top of the heap is first re-bounded by ``upgrade`` (tighter, dearer) and
+    goes back into the heap, so only nodes that the cheap bound cannot prune pay for it."""
     heap = tree.heap
-
-    def gap_closed(bound: float) -> bool:
-        return bound >= inc.J - opts.rel_tol * max(1.0, abs(inc.J))
-
     while heap:
-        bound, _, lb, ub, res = heap[0]
-        if gap_closed(bound):
+        bound, _, lb, ub, res, final = heap[0]
+        if _closed(bound, inc, opts):
             tree.pruned_min = min(tree.pruned_min, bound)
             heap.clear()
             break
@@ -357,6 +360,9 @@ def _branch(
             break
         heapq.heappop(heap)
         tree.nodes += 1
+        if upgrade is not None and not final:
+            _rebound(tree, upgrade, inc, opts, (bound, lb, ub, res))
+            continue
         lam = res.lam
         top = lam.max(axis=1)
         frac = top < 1.0 - 1e-6
@@ -373,31 +379,66 @@ def _branch(
             inc.from_controls(res.u, rounds=2)
             inc.evaluate(lam.argmax(axis=1))
         k = _branch_step(frac, top, opts.branching)
-        i = int(np.argmax(lam[k]))
-        for fix in (True, False):
-            l2, u2 = lb.copy(), ub.copy()
-            if fix:
-                u2[k, :] = 0.0
-                l2[k, i] = u2[k, i] = 1.0
-            else:
-                u2[k, i] = 0.0
-            if u2[k].sum() == 0.0:
-                continue
-            child = relax.solve(l2, u2)
-            if not child.ok:
-                if "Infeasible" not in child.status:
-                    # a solver failure is never counted as pruned: the child's subtree
-                    # keeps its parent's bound in the lower bound
-                    tree.uncertified += 1
-                    tree.failed_min = min(tree.failed_min, bound)
-                continue
-            if gap_closed(child.lower):
-                tree.pruned_min = min(tree.pruned_min, child.lower)
-            else:
-                tree.counter += 1
-                heapq.heappush(heap, (child.lower, tree.counter, l2, u2, child))
+        _children(tree, relax, inc, opts, (bound, lb, ub), k, int(np.argmax(lam[k])), upgrade)
         if opts.verbose and tree.nodes % 100 == 0:
             print(f"{name}: {tree.nodes} nodes, bound {bound:.8g}, incumbent {inc.J:.8g}")
+
+
+def _children(
+    tree: _Tree,
+    relax: HullRelaxation | TransitionRelaxation,
+    inc: Incumbents,
+    opts: _TreeOptions,
+    node: tuple,
+    k: int,
+    i: int,
+    upgrade: TransitionRelaxation | None,
+) -> None:
+    """The two children of ``node = (bound, lb, ub)``: mode i forced at step k, and mode i
+    excluded there. A child's bound is at least its parent's (its set is a subset)."""
+    bound, lb, ub = node
+    for fix in (True, False):
+        l2, u2 = lb.copy(), ub.copy()
+        if fix:
+            u2[k, :] = 0.0
+            l2[k, i] = u2[k, i] = 1.0
+        else:
+            u2[k, i] = 0.0
+        if u2[k].sum() == 0.0:
+            continue
+        child = relax.solve(l2, u2)
+        if not child.ok:
+            if "Infeasible" not in child.status:
+                # a solver failure is never counted as pruned: the child's subtree keeps
+                # its parent's bound in the lower bound
+                tree.uncertified += 1
+                tree.failed_min = min(tree.failed_min, bound)
+            continue
+        value = max(bound, child.lower)
+        if _closed(value, inc, opts):
+            tree.pruned_min = min(tree.pruned_min, value)
+        else:
+            tree.counter += 1
+            heapq.heappush(tree.heap, (value, tree.counter, l2, u2, child, upgrade is None))
+
+
+def _rebound(
+    tree: _Tree, upgrade: TransitionRelaxation, inc: Incumbents, opts: _TreeOptions, node: tuple
+) -> None:
+    """Re-bound ``node = (bound, lb, ub, res)`` by the tighter relaxation and put it back
+    (pruned when that closes the gap, dropped when it shows the node empty; a failed solve
+    keeps the cheap bound and result)."""
+    bound, lb, ub, res = node
+    better = upgrade.solve(lb, ub)
+    if not better.ok and "Infeasible" in better.status:
+        return
+    if better.ok:
+        bound, res = max(bound, better.lower), better
+    if _closed(bound, inc, opts):
+        tree.pruned_min = min(tree.pruned_min, bound)
+        return
+    tree.counter += 1
+    heapq.heappush(tree.heap, (bound, tree.counter, lb, ub, res, True))
 
 
 def _closed(bound: float, inc: Incumbents, opts: _TreeOptions) -> bool:
@@ -444,32 +485,58 @@ def _solve_tree(
             relax, root, ub, tightening = t_hull, t_root, t_ub, t_info
         else:
             reach = None
+    trees = _run_trees(s, relax, reach, lb, ub, root, inc, opts, log, deadline)
+    # the final polish gets a share of the budget (past the deadline: time_limit is honoured
+    # up to this and the solves in flight)
+    improve(inc, max(1.0, 0.05 * time_limit))
+    return _finish(s, inc, trees, opts, log, t0, tightening)
+
+
+def _run_trees(
+    s: SwitchedSystem,
+    relax: HullRelaxation,
+    reach: ReachPolygons | ReachTemplates | None,
+    lb: np.ndarray,
+    ub: np.ndarray,
+    root: QPResult,
+    inc: Incumbents,
+    opts: _TreeOptions,
+    log: list[str],
+    deadline: float,
+) -> list[_Tree]:
+    """The trees ``opts.relaxation`` asks for, from the (tightened) hull ``relax`` and its
+    ``root``: hull, transition, both in turn (auto) or one layered tree."""
     trees: list[_Tree] = []
-    if opts.relaxation != "transition" or s.state_dim < 2:
-        tree = _Tree(heap=[(root.lower, 0, lb, ub, root)])
+    if opts.relaxation == "layered":
+        picked = _transition_root(s, reach, lb, ub, root, opts, inc, log, deadline)
+        if picked is not None:
+            tree = _Tree(heap=[(picked[1].lower, 0, lb, ub, picked[1], True)])
+            _branch(tree, relax, inc, opts, deadline, s.id, upgrade=picked[0])
+            log.append(f"layered tree: {tree.nodes} nodes, bound {_tree_lower(tree, inc):.10g}")
+            return [tree]
+    elif opts.relaxation != "transition" or s.state_dim < 2:
+        tree = _Tree(heap=[(root.lower, 0, lb, ub, root, True)])
         last = opts.relaxation == "hull" or s.state_dim < 2
         now = time.perf_counter()
         end = deadline if last else now + opts.hull_share * max(0.0, deadline - now)
         _branch(tree, relax, inc, opts, end, s.id)
         trees.append(tree)
         log.append(f"hull tree: {tree.nodes} nodes, bound {_tree_lower(tree, inc):.10g}")
-    if not trees or not (
-        _closed(_tree_lower(trees[0], inc), inc, opts) or time.perf_counter() > deadline
+    if opts.relaxation != "layered" and (
+        not trees
+        or not (_closed(_tree_lower(trees[0], inc), inc, opts) or time.perf_counter() > deadline)
     ):
         picked = _transition_root(s, reach, lb, ub, root, opts, inc, log, deadline)
         if picked is not None:
-            tree = _Tree(heap=[(picked[1].lower, 0, lb, ub, picked[1])])
+            tree = _Tree(heap=[(picked[1].lower, 0, lb, ub, picked[1], True)])
             _branch(tree, picked[0], inc, opts, deadline, s.id)
             trees.append(tree)
             log.append(f"transition tree: {tree.nodes} nodes, bound {_tree_lower(tree, inc):.10g}")
     if not trees:  # the transition relaxation failed at its root: the hull tree after all
-        tree = _Tree(heap=[(root.lower, 0, lb, ub, root)])
+        tree = _Tree(heap=[(root.lower, 0, lb, ub, root, True)])
         _branch(tree, relax, inc, opts, deadline, s.id)
         trees.append(tree)
-    # the final polish gets a share of the budget (past the deadline: time_limit is honoured
-    # up to this and the solves in flight)
-    improve(inc, max(1.0, 0.05 * time_limit))
-    return _finish(s, inc, trees, opts, log, t0, tightening)
+    return trees
 
 
 def _finish(
