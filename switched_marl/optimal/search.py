@@ -120,10 +120,12 @@ def solve_discrete(
 
     ``relaxation`` picks the node relaxation: ``"hull"`` (per-step convex hull),
     ``"transition"`` (mode pairs, :class:`~switched_marl.optimal.transition.
-    TransitionRelaxation`, with the same reachable sets) or ``"auto"``: on states of 2-D
-    and up, a hull tree (cheap nodes) for ``hull_share`` of the time left after the
-    tightening and, if it does not certify, a transition tree (tighter, dearer nodes) for
-    the rest; both bounds hold, the larger is kept. 1-D cards run the hull tree only.
+    TransitionRelaxation`, with the same reachable sets), ``"layered"`` (children bounded
+    by the hull, each re-bounded by the transition relaxation when it reaches the top of
+    the heap: only the nodes the cheap bound cannot prune pay for the tight one) or
+    ``"auto"``: layered on states of 2-D and up, the hull tree on 1-D cards.
+    ``hull_share`` is no longer read (the layered tree replaced the timed split of a hull
+    tree then a transition tree); it stays so that callers passing it keep working.
 
     ``branching`` picks a node's branching step: ``"earliest"`` (the first step whose
     mode weights are fractional: the prefix of the mode sequence is settled first, which
@@ -507,22 +509,19 @@ def _run_trees(
     """The trees ``opts.relaxation`` asks for, from the (tightened) hull ``relax`` and its
     ``root``: hull, transition, both in turn (auto) or one layered tree."""
     trees: list[_Tree] = []
-    if opts.relaxation == "layered":
+    if opts.relaxation == "layered" or (opts.relaxation == "auto" and s.state_dim >= 2):
         picked = _transition_root(s, reach, lb, ub, root, opts, inc, log, deadline)
         if picked is not None:
             tree = _Tree(heap=[(picked[1].lower, 0, lb, ub, picked[1], True)])
             _branch(tree, relax, inc, opts, deadline, s.id, upgrade=picked[0])
             log.append(f"layered tree: {tree.nodes} nodes, bound {_tree_lower(tree, inc):.10g}")
             return [tree]
-    elif opts.relaxation != "transition" or s.state_dim < 2:
+    elif opts.relaxation != "transition" or s.state_dim < 2:  # hull (1-D: the only one)
         tree = _Tree(heap=[(root.lower, 0, lb, ub, root, True)])
-        last = opts.relaxation == "hull" or s.state_dim < 2
-        now = time.perf_counter()
-        end = deadline if last else now + opts.hull_share * max(0.0, deadline - now)
-        _branch(tree, relax, inc, opts, end, s.id)
+        _branch(tree, relax, inc, opts, deadline, s.id)
         trees.append(tree)
         log.append(f"hull tree: {tree.nodes} nodes, bound {_tree_lower(tree, inc):.10g}")
-    if opts.relaxation != "layered" and (
+    if opts.relaxation == "transition" and (
         not trees
         or not (_closed(_tree_lower(trees[0], inc), inc, opts) or time.perf_counter() > deadline)
     ):

@@ -376,6 +376,10 @@ class TransitionRelaxation:
             clarabel.NonnegativeConeT(self.ineq.rows),
             *[clarabel.SecondOrderConeT(w)] * (len(self.edges) + n_tau),
         ]
+        self._solver: Any = None
+        self._mu_cols = np.arange(len(self.edges)) * w + n + m
+        self._edge_k = np.array([k for k, _, _ in self.edges], dtype=np.int64)
+        self._edge_i = np.array([i for _, i, _ in self.edges], dtype=np.int64)
 
     def _terminal_rows(self) -> None:
         """The terminal cost per last transition, in perspective: ``tau_e >= 1/2 y' P y /
@@ -410,10 +414,6 @@ class TransitionRelaxation:
                     self.soc.add(r, mu, coef * self.c[i][bb])
             for _ in range(w - 2 - n):
                 self.soc.new_row()
-        self._solver: Any = None
-        self._mu_cols = np.arange(len(self.edges)) * w + n + m
-        self._edge_k = np.array([k for k, _, _ in self.edges], dtype=np.int64)
-        self._edge_i = np.array([i for _, i, _ in self.edges], dtype=np.int64)
 
     def _rhs(self, lam_lb: np.ndarray, lam_ub: np.ndarray) -> np.ndarray:
         h = self._h.copy()
