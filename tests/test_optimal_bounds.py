@@ -74,15 +74,17 @@ def test_terminal_perspective_node_bounds_are_valid(source, x0, terminal) -> Non
     assert root.ok and h.ok
     assert h.lower - 1e-7 * (1 + abs(h.lower)) <= root.lower <= best * (1 + 1e-9)
     rng = np.random.default_rng(5)
+    tails = list(every)
     checked = 0
-    for _ in range(12):
+    for _ in range(12):  # nodes that allow some feasible sequence: force or exclude modes
+        seq = (q0, *tails[int(rng.integers(len(tails)))])
         lb2, ub2 = lb.copy(), ub.copy()
         for k in rng.choice(np.arange(1, N), size=2, replace=False):
-            i = int(rng.integers(M))
-            if rng.random() < 0.5:
-                ub2[k], lb2[k, i], ub2[k, i] = 0.0, 1.0, 1.0
+            others = [q for q in range(M) if q != seq[k]]
+            if rng.random() < 0.5 or not others:
+                ub2[k], lb2[k, seq[k]], ub2[k, seq[k]] = 0.0, 1.0, 1.0
             else:
-                ub2[k, i] = 0.0
+                ub2[k, others[int(rng.integers(len(others)))]] = 0.0
         allowed = [
             r.J
             for tail, r in every.items()
@@ -91,11 +93,11 @@ def test_terminal_perspective_node_bounds_are_valid(source, x0, terminal) -> Non
                 for k, q in enumerate((q0, *tail))
             )
         ]
+        assert allowed  # the node allows seq at least
         res = tr.solve(lb2, ub2)
-        if allowed:
-            assert res.ok, res.status
-            assert res.lower <= min(allowed) * (1 + 1e-9) + 1e-9
-            checked += 1
+        assert res.ok, res.status
+        assert res.lower <= min(allowed) * (1 + 1e-9) + 1e-9
+        checked += 1
     assert checked >= 6
 
 
