@@ -36,8 +36,8 @@ def method_of(system: object, miqp_time_limit: float, ref: dict) -> str:
         system.state_dim, "; if uncertified after 1/4 of the budget, + reachable templates and cuts"
     )
     scip = " then SCIP MIQP" if miqp_time_limit > 0.0 and "SCIP" in ref.get("solver", "") else ""
-    pairs = "" if system.state_dim == 1 else "; uncertified: + a transition (mode-pair) tree"
-    return f"B&B (hull{tight}{pairs}){scip}"
+    tree = "hull" if system.state_dim == 1 else "layered: hull, top nodes re-bounded by transitions"
+    return f"B&B ({tree}{tight}; earliest-step branching){scip}"
 
 
 def before_after(cards: list[str], commit: str) -> None:
@@ -100,6 +100,37 @@ def compare(cards: list[str], tf: float, limit: float) -> None:
             f"{mi.seconds:.1f} | {diff:.1e} |",
             flush=True,
         )
+
+
+def trees(cards: list[str], tf: float | None, limit: float, settings: list[str]) -> None:
+    """Per card (cut to ``tf`` when given) and tree setting ``RELAXATION:BRANCHING[:plain]``
+    (``plain``: no tightening): the branch and bound's J, bound, gap and nodes in ``limit``."""
+    import dataclasses
+
+    from switched_marl.optimal.search import solve_discrete
+
+    print(f"budget {limit:g} s each; {solver_version()}")
+    print("| card | steps | relaxation | branching | tightened | status | J | LB | gap | nodes "
+          "| seconds |")  # fmt: skip
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    for card in cards:
+        system = as_card(card)
+        if tf is not None:
+            system = dataclasses.replace(system, tf=tf, horizon=round(tf / system.dt))
+        for setting in settings:
+            relaxation, branching, *rest = setting.split(":")
+            tighten = rest != ["plain"]
+            o = solve_discrete(
+                system, time_limit=limit, relaxation=relaxation, branching=branching,
+                tighten=tighten,
+            )  # fmt: skip
+            gap = (o.J_upper - o.J_lower) / o.J_upper
+            print(
+                f"| {system.id} | {system.horizon} | {relaxation} | {branching} | "
+                f"{'yes' if tighten else 'no'} | {o.status} | {o.J_upper:.10g} | "
+                f"{o.J_lower:.10g} | {gap:.2e} | {o.nodes} | {o.seconds:.1f} |",
+                flush=True,
+            )
 
 
 def roots(cards: list[str]) -> None:
@@ -170,7 +201,20 @@ def main() -> None:
         action="store_true",
         help="instead: print the hull and the transition relaxations' root bounds per card",
     )
+    parser.add_argument(
+        "--trees",
+        nargs="+",
+        metavar="RELAXATION:BRANCHING[:plain]",
+        default=None,
+        help="instead: run the branch and bound alone per card with each tree setting "
+        "(e.g. hull:fractional:plain layered:earliest), each with --time-limit, on the "
+        "cards cut to --tf if given",
+    )
+    parser.add_argument("--tf", type=float, default=None, help="horizon for --trees")
     args = parser.parse_args()
+    if args.trees is not None:
+        trees(args.env_ids or env_ids(), args.tf, args.time_limit, args.trees)
+        return
     if args.roots:
         roots(args.env_ids or env_ids())
         return
