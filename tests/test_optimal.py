@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from optimal_helpers import brute_force
 
 from switched_marl.catalogue import env_ids, load_system
 from switched_marl.optimal.continuous import continuous_one_switch
@@ -136,22 +137,6 @@ def _tiny_mr(x0: list[float]) -> object:
     return parse_card(data)
 
 
-def _brute_force(system) -> dict:
-    """Every feasible mode sequence of ``system`` (step 0's mode fixed) and its QP optimum."""
-    import itertools
-
-    from switched_marl.optimal.qp import SequenceQP
-
-    qp = SequenceQP(system)
-    q0 = int(system.region_of(np.asarray([system.x0]))[0])
-    out = {}
-    for tail in itertools.product(range(len(system.regions)), repeat=system.horizon - 1):
-        res = qp.solve(np.array((q0, *tail)))
-        if res.ok:
-            out[tail] = res
-    return out
-
-
 @pytest.mark.slow
 @pytest.mark.parametrize("x0", [[-2.1, -2.6], [-5.1, -4.6], [-2.3, -2.1]])
 def test_tiny_system_matches_brute_force(x0: list[float]) -> None:
@@ -161,7 +146,7 @@ def test_tiny_system_matches_brute_force(x0: list[float]) -> None:
     from switched_marl.optimal.search import tightened_relaxation
 
     system = _tiny_mr(x0)
-    every = _brute_force(system)
+    every = brute_force(system)
     best = min(r.J for r in every.values())
     opt = solve_discrete(system, time_limit=30.0)
     assert opt.status == "optimal"
@@ -210,7 +195,7 @@ def test_inexact_relaxation_gives_a_valid_bound(tight: bool, monkeypatch) -> Non
     from switched_marl.optimal.reach import reachable_polygons
 
     system = _tiny_mr([-2.1, -2.6])
-    every = _brute_force(system)
+    every = brute_force(system)
     N, M = system.horizon, len(system.regions)
     reach = reachable_polygons(system, J_max=1.3 * min(r.J for r in every.values()))
     lb, ub = np.zeros((N, M)), np.ones((N, M))
@@ -247,7 +232,7 @@ def test_inexact_transition_relaxation_gives_a_valid_bound(monkeypatch) -> None:
     from switched_marl.optimal.transition import TransitionRelaxation
 
     system = _tiny_mr([-2.1, -2.6])
-    every = _brute_force(system)
+    every = brute_force(system)
     N, M = system.horizon, len(system.regions)
     lb, ub = np.zeros((N, M)), np.ones((N, M))
     q0 = int(system.region_of(np.asarray([system.x0]))[0])

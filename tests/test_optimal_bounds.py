@@ -3,11 +3,11 @@ branching rules; every bound checked against the enumerated optimum of tiny inst
 
 from __future__ import annotations
 
-import itertools
 from pathlib import Path
 
 import numpy as np
 import pytest
+from optimal_helpers import brute_force
 
 try:
     import tomllib
@@ -16,7 +16,6 @@ except ModuleNotFoundError:  # Python 3.10
 
 from switched_marl.catalogue import card_path
 from switched_marl.optimal.hull import HullRelaxation
-from switched_marl.optimal.qp import SequenceQP
 from switched_marl.optimal.search import solve_discrete
 from switched_marl.optimal.transition import TransitionRelaxation
 from switched_marl.systems.card import parse_card
@@ -37,18 +36,6 @@ def _tiny(source: str | Path, x0: list[float], terminal: float | None = None) ->
     return parse_card(data, path)
 
 
-def _brute_force(system) -> dict:
-    """Every feasible mode sequence of ``system`` (step 0's mode fixed) and its QP optimum."""
-    qp = SequenceQP(system)
-    q0 = int(system.region_of(np.asarray([system.x0]))[0])
-    out = {}
-    for tail in itertools.product(range(len(system.regions)), repeat=system.horizon - 1):
-        res = qp.solve(np.array((q0, *tail)))
-        if res.ok:
-            out[tail] = res
-    return out
-
-
 CASES = [
     ("YOYO-v0", [0.05, -0.3], None),  # the card's own terminal weight 10
     ("YOYO-v0", [-0.02, 0.4], None),
@@ -63,7 +50,7 @@ def test_terminal_perspective_node_bounds_are_valid(source, x0, terminal) -> Non
     allows, and at the root it is at or above the hull relaxation's bound."""
     system = _tiny(source, x0, terminal)
     assert system.terminal_P is not None
-    every = _brute_force(system)
+    every = brute_force(system)
     N, M = system.horizon, len(system.regions)
     q0 = int(system.region_of(np.asarray([system.x0]))[0])
     tr, hull = TransitionRelaxation(system), HullRelaxation(system)
@@ -107,7 +94,7 @@ def test_branching_rules_certify_the_enumerated_optimum(source, x0, terminal, br
     """Either branching rule, on every node relaxation (the layered tree included),
     certifies the enumerated optimum (1e-6), its bound never above it."""
     system = _tiny(source, x0, terminal)
-    best = min(r.J for r in _brute_force(system).values())
+    best = min(r.J for r in brute_force(system).values())
     for relaxation in ("hull", "transition", "layered"):
         opt = solve_discrete(
             system, time_limit=60.0, plain_share=0.0, relaxation=relaxation, branching=branching

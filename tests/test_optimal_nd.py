@@ -2,11 +2,11 @@
 
 from __future__ import annotations
 
-import itertools
 from pathlib import Path
 
 import numpy as np
 import pytest
+from optimal_helpers import brute_force
 
 try:
     import tomllib
@@ -15,7 +15,6 @@ except ModuleNotFoundError:  # Python 3.10
 
 from switched_marl.optimal.miqp import solve_miqp
 from switched_marl.optimal.model import modes_of
-from switched_marl.optimal.qp import SequenceQP
 from switched_marl.optimal.search import solve_discrete, tightened_relaxation
 from switched_marl.optimal.template import _certified_max, _PolyLP, reachable_templates
 from switched_marl.optimal.transition import transition_root_bound
@@ -34,18 +33,6 @@ def _short(path: Path, tf: float, **fields: object) -> object:
     data = tomllib.loads(path.read_text(encoding="utf-8"))
     data.update(tf=tf, **fields)
     return parse_card(data, path)
-
-
-def _brute_force(system) -> dict:
-    """Every feasible mode sequence of ``system`` (step 0's mode fixed) and its QP optimum."""
-    qp = SequenceQP(system)
-    q0 = int(system.region_of(np.asarray([system.x0]))[0])
-    out = {}
-    for tail in itertools.product(range(len(system.regions)), repeat=system.horizon - 1):
-        res = qp.solve(np.array((q0, *tail)))
-        if res.ok:
-            out[tail] = res
-    return out
 
 
 def test_certified_support_and_emptiness() -> None:
@@ -106,7 +93,7 @@ def test_tiny_3d_system_matches_brute_force() -> None:
     SCIP's MIQP and the enumeration of all 3^5 sequences give the same optimum, and the
     tightening keeps every sequence whose optimum is below its cap."""
     system = _short(MR3, 0.6, dt=0.1, x0=[-3.3, -1.0, 0.4])
-    every = _brute_force(system)
+    every = brute_force(system)
     best = min(r.J for r in every.values())
     opt = solve_discrete(system, time_limit=30.0, plain_share=0.0)  # the tightened tree only
     assert opt.status == "optimal"
@@ -192,7 +179,7 @@ def test_transition_relaxation_bounds_the_optimum_above_the_hull(path: Path, x0)
     from switched_marl.optimal.hull import HullRelaxation
 
     system = _short(path, 0.6, dt=0.1, x0=x0)
-    best = min(r.J for r in _brute_force(system).values())
+    best = min(r.J for r in brute_force(system).values())
     tr = transition_root_bound(system)
     assert tr.ok, tr.status
     N, M = system.horizon, len(system.regions)
@@ -232,7 +219,7 @@ def test_transition_node_bounds_are_valid(path: Path, x0) -> None:
     from switched_marl.optimal.transition import TransitionRelaxation
 
     system = _short(path, 0.6, dt=0.1, x0=x0)
-    every = _brute_force(system)
+    every = brute_force(system)
     q0 = int(system.region_of(np.asarray([system.x0]))[0])
     hull, tr = HullRelaxation(system), TransitionRelaxation(system)
     checked = 0
@@ -260,7 +247,7 @@ def test_transition_tree_agrees_with_miqp_and_brute_force_in_3d() -> None:
     """3-D, 6 steps: the branch and bound on the transition relaxation alone (with the
     template sets), SCIP's MIQP and the enumeration agree to 1e-6."""
     system = _short(MR3, 0.6, dt=0.1, x0=[-3.3, -1.0, 0.4])
-    best = min(r.J for r in _brute_force(system).values())
+    best = min(r.J for r in brute_force(system).values())
     opt = solve_discrete(system, time_limit=60.0, plain_share=0.0, relaxation="transition")
     assert opt.status == "optimal", opt.log
     assert any("transition tree" in line for line in opt.log)

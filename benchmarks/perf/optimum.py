@@ -79,8 +79,6 @@ def before_after(cards: list[str], commit: str) -> None:
 
 def compare(cards: list[str], tf: float, limit: float) -> None:
     """Branch and bound beside SCIP's MIQP on every card cut to horizon ``tf``."""
-    import dataclasses
-
     from switched_marl.optimal.miqp import solve_miqp
     from switched_marl.optimal.search import solve_discrete
 
@@ -90,7 +88,7 @@ def compare(cards: list[str], tf: float, limit: float) -> None:
     print("|---|---|---|---|---|---|---|---|---|---|")
     for card in cards:
         full = as_card(card)
-        system = dataclasses.replace(full, tf=tf, horizon=round(tf / full.dt))
+        system = _cut(full, tf)
         bnb = solve_discrete(system, time_limit=limit)
         mi = solve_miqp(system, time_limit=limit)
         diff = abs(mi.J_upper - bnb.J_upper) / bnb.J_upper
@@ -102,21 +100,25 @@ def compare(cards: list[str], tf: float, limit: float) -> None:
         )
 
 
+def _cut(system: object, tf: float | None) -> object:
+    """``system`` with its horizon cut to ``tf`` (unchanged for None)."""
+    import dataclasses
+
+    if tf is None:
+        return system
+    return dataclasses.replace(system, tf=tf, horizon=round(tf / system.dt))
+
+
 def trees(cards: list[str], tf: float | None, limit: float, settings: list[str]) -> None:
     """Per card (cut to ``tf`` when given) and tree setting ``RELAXATION:BRANCHING[:plain]``
     (``plain``: no tightening): the branch and bound's J, bound, gap and nodes in ``limit``."""
-    import dataclasses
-
     from switched_marl.optimal.search import solve_discrete
 
-    print(f"budget {limit:g} s each; {solver_version()}")
-    print("| card | steps | relaxation | branching | tightened | status | J | LB | gap | nodes "
-          "| seconds |")  # fmt: skip
-    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    head = "| card | steps | relaxation | branching | tightened | status | J | LB | gap | nodes |"
+    print(f"budget {limit:g} s each; {solver_version()}\n{head} seconds |")
+    print("|---" * 11 + "|")
     for card in cards:
-        system = as_card(card)
-        if tf is not None:
-            system = dataclasses.replace(system, tf=tf, horizon=round(tf / system.dt))
+        system = _cut(as_card(card), tf)
         for setting in settings:
             relaxation, branching, *rest = setting.split(":")
             tighten = rest != ["plain"]
