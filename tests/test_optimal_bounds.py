@@ -100,7 +100,10 @@ def test_branching_rules_certify_the_enumerated_optimum(source, x0, terminal, br
             system, time_limit=60.0, plain_share=0.0, relaxation=relaxation, branching=branching
         )
         assert opt.status == "optimal", opt.log
-        assert relaxation != "layered" or any("layered tree" in line for line in opt.log)
+        if relaxation == "layered":  # the layered tree runs unless the hull root certifies
+            ran = any("layered tree" in line for line in opt.log)
+            assert ran or any("hull tree: 0 nodes" in line for line in opt.log), opt.log
+            assert ran or source != MR3  # the 3-D case needs the tree
         assert abs(opt.J_upper - best) <= 1e-6 * best
         assert opt.J_lower <= best * (1 + 1e-9)
 

@@ -509,7 +509,8 @@ def _run_trees(
     """The trees ``opts.relaxation`` asks for, from the (tightened) hull ``relax`` and its
     ``root``: hull, transition, both in turn (auto) or one layered tree."""
     trees: list[_Tree] = []
-    if opts.relaxation == "layered" or (opts.relaxation == "auto" and s.state_dim >= 2):
+    layered = opts.relaxation == "layered" or (opts.relaxation == "auto" and s.state_dim >= 2)
+    if layered and not _closed(root.lower, inc, opts):  # (else the hull root certifies)
         picked = _transition_root(s, reach, lb, ub, root, opts, inc, log, deadline)
         if picked is not None:
             tree = _Tree(heap=[(picked[1].lower, 0, lb, ub, picked[1], True)])
