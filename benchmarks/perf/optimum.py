@@ -163,7 +163,8 @@ def roots(cards: list[str]) -> None:
         )
 
 
-def main() -> None:
+def _parser() -> argparse.ArgumentParser:
+    """The command line (see the module docstring)."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("env_ids", nargs="*")
     parser.add_argument("--time-limit", type=float, default=100.0)
@@ -213,7 +214,12 @@ def main() -> None:
         "cards cut to --tf if given",
     )
     parser.add_argument("--tf", type=float, default=None, help="horizon for --trees")
-    args = parser.parse_args()
+    return parser
+
+
+def main() -> None:
+    """Run the mode the arguments ask for (see the module docstring)."""
+    args = _parser().parse_args()
     if args.trees is not None:
         trees(args.env_ids or env_ids(), args.tf, args.time_limit, args.trees)
         return
@@ -226,8 +232,15 @@ def main() -> None:
     if args.compare_tf is not None:
         compare(args.env_ids or env_ids(), args.compare_tf, args.time_limit)
         return
-    rows = []
     run_ids = args.env_ids or env_ids()
+    rows = _solve_rows(args, run_ids)
+    _write_table(args, run_ids, rows)
+
+
+def _solve_rows(args: argparse.Namespace, run_ids: list[str]) -> list[str]:
+    """Compute (and with ``--write`` store) each card's reference: one table row each
+    (``run_ids`` entries become the cards' ids)."""
+    rows = []
     records = []
     for store_path in args.seed_store:
         with ResultsStore(store_path) as store:
@@ -260,6 +273,11 @@ def main() -> None:
             f"{ref['nodes']} | {ref['time_limit']:.0f} | {seconds:.1f} | {dp} |"
         )
         print(rows[-1], flush=True)
+    return rows
+
+
+def _write_table(args: argparse.Namespace, run_ids: list[str], rows: list[str]) -> None:
+    """The markdown table of ``rows`` under its header (``--merge``: beside the kept rows)."""
     head = [
         "# Reference optimum: time per system",
         "",

@@ -141,17 +141,8 @@ def solve_discrete(
         raise ValueError(f"relaxation {relaxation!r}: expected one of {', '.join(RELAXATIONS)}")
     if branching not in BRANCHING:
         raise ValueError(f"branching {branching!r}: expected one of {', '.join(BRANCHING)}")
-    opts = _TreeOptions(
-        rel_tol,
-        node_limit,
-        verbose,
-        tighten,
-        sweeps,
-        sweep_share,
-        relaxation,
-        hull_share,
-        branching,
-    )
+    args = (rel_tol, node_limit, verbose, tighten, sweeps, sweep_share, relaxation)
+    opts = _TreeOptions(*args, hull_share, branching)
     if not (tighten and system.state_dim >= 3 and plain_share > 0.0):
         return _solve_tree(system, time_limit, opts, seeds)
     plain = dataclasses.replace(opts, tighten=False, sweeps=0, sweep_share=0.0)
