@@ -30,14 +30,14 @@ from switched_marl.optimal.store import as_card, compute_reference, write_refere
 OUT = Path(__file__).resolve().parents[1] / "results" / "perf" / "optimum.md"
 
 
-def method_of(system: object, miqp_time_limit: float, ref: dict) -> str:
+def method_of(system: object, miqp_time_limit: float, ref: dict, branching: str) -> str:
     """The short name of what ran on ``system``: the tree's relaxation, then SCIP if used."""
     tight = {1: "", 2: " + reachable polygons and cuts"}.get(
         system.state_dim, "; if uncertified after 1/4 of the budget, + reachable templates and cuts"
     )
     scip = " then SCIP MIQP" if miqp_time_limit > 0.0 and "SCIP" in ref.get("solver", "") else ""
     tree = "hull" if system.state_dim == 1 else "layered: hull, top nodes re-bounded by transitions"
-    return f"B&B ({tree}{tight}; earliest-step branching){scip}"
+    return f"B&B ({tree}{tight}; {branching}-step branching){scip}"
 
 
 def before_after(cards: list[str], commit: str) -> None:
@@ -214,6 +214,10 @@ def _parser() -> argparse.ArgumentParser:
         "cards cut to --tf if given",
     )
     parser.add_argument("--tf", type=float, default=None, help="horizon for --trees")
+    parser.add_argument(
+        "--branching", choices=("fractional", "earliest"), default="fractional",
+        help="the tree's branching rule for the per-card solves",
+    )  # fmt: skip
     return parser
 
 
@@ -252,7 +256,11 @@ def _solve_rows(args: argparse.Namespace, run_ids: list[str]) -> list[str]:
         t0 = time.perf_counter()
         seeds = run_seeds(records, env_id)
         ref, arrays = compute_reference(
-            system, time_limit=limit, miqp_time_limit=args.miqp_time_limit, seeds=seeds
+            system,
+            time_limit=limit,
+            miqp_time_limit=args.miqp_time_limit,
+            seeds=seeds,
+            branching=args.branching,
         )
         seconds = time.perf_counter() - t0
         if args.write:
@@ -268,7 +276,7 @@ def _solve_rows(args: argparse.Namespace, run_ids: list[str]) -> list[str]:
             f"| {env_id} | {ref['J_star']:.10g} | {ref['lower_bound']:.10g} | {gap:.2e} | "
             f"{ref['lower_bound_in_box']:.10g} | {ref['box_exit_bound']:.6g} | "
             f"{'' if cont is None else f'{cont:.6f}'} | {ref['J_zero']:.8g} | "
-            f"{ref['status']} | {method_of(system, args.miqp_time_limit, ref)} | "
+            f"{ref['status']} | {method_of(system, args.miqp_time_limit, ref, args.branching)} | "
             f"{ref['certified_by']} | {ref['incumbent_source']} | "
             f"{ref['nodes']} | {ref['time_limit']:.0f} | {seconds:.1f} | {dp} |"
         )

@@ -57,6 +57,13 @@ def add_optimal_parser(subparsers: argparse._SubParsersAction) -> argparse.Argum
         help="results store (bench.sqlite) whose runs of this card seed the incumbent "
         "(each run's evaluation controls, polished by the QP); repeatable",
     )
+    p.add_argument(
+        "--branching",
+        choices=("fractional", "earliest"),
+        default="fractional",
+        help="the tree's branching step: the most fractional, or the first fractional one "
+        "(settles the sequence from the start; see docs/optimum.md for which cards it helps)",
+    )
     p.add_argument("--out", type=Path, default=Path("."), help="folder for the plot")
     p.set_defaults(func=run_optimal)
     return p
@@ -160,6 +167,7 @@ def run_optimal(args: argparse.Namespace) -> int:
             time_limit=args.time_limit,
             miqp_time_limit=args.miqp_time_limit,
             seeds=seeds,
+            branching=args.branching,
         )
         if ref.get("J_star") is not None:
             rel = abs(new["J_star"] - ref["J_star"]) / abs(ref["J_star"])

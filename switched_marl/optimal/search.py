@@ -4,9 +4,9 @@ Every node of the tree fixes some entries of the mode indicators ``lambda_{k,i}`
 at step k: forced on, or excluded); its bound is the sharp convex-hull relaxation
 (:class:`~switched_marl.optimal.hull.HullRelaxation`), a certified lower bound on J over
 every mode sequence compatible with the fixings. Nodes are explored best-bound first and
-branched on the first step whose weights are fractional (the sequence is settled from the
-start, where a mode decides every later state; ``branching="fractional"`` takes the most
-fractional step instead). Upper bounds come from rounding relaxations into
+branched on the most fractional step (or, with ``branching="earliest"``, on the first
+fractional one: the sequence is settled from the start, where a mode decides every later
+state). Upper bounds come from rounding relaxations into
 mode sequences, solving their QP (:class:`~switched_marl.optimal.qp.SequenceQP`), and a
 local search that moves each switch and changes single steps near switches. The search
 ends when the best bound is within ``rel_tol`` of the incumbent or when the node or time
@@ -106,7 +106,7 @@ def solve_discrete(
     plain_share: float = 0.25,
     relaxation: str = "auto",
     hull_share: float = 0.5,
-    branching: str = "earliest",
+    branching: str = "fractional",
 ) -> DiscreteOptimum:
     """Branch and bound for the global discrete-time optimum of ``system`` (closed cells).
 
@@ -127,10 +127,11 @@ def solve_discrete(
     ``hull_share`` is no longer read (the layered tree replaced the timed split of a hull
     tree then a transition tree); it stays so that callers passing it keep working.
 
-    ``branching`` picks a node's branching step: ``"earliest"`` (the first step whose
-    mode weights are fractional: the prefix of the mode sequence is settled first, which
-    fixes the states that every later step depends on) or ``"fractional"`` (the step
-    whose largest weight is least).
+    ``branching`` picks a node's branching step: ``"fractional"`` (the step whose largest
+    weight is least) or ``"earliest"`` (the first step whose weights are fractional: the
+    prefix of the mode sequence is settled first, which fixes the states every later step
+    depends on; far better where the relaxation splits over a long tail, as on SEA-v0 and
+    YOYO-v0, worse on EX1-v0 and MR-v0, see docs/optimum.md).
 
     In three or more dimensions the template tightening costs many linear programs and
     does not always pay: the tree first runs on the plain relaxation for ``plain_share`` of
@@ -185,7 +186,7 @@ class _TreeOptions:
     sweep_share: float
     relaxation: str = "auto"
     hull_share: float = 0.5
-    branching: str = "earliest"
+    branching: str = "fractional"
 
 
 def _branch_step(frac: np.ndarray, top: np.ndarray, rule: str) -> int:

@@ -54,8 +54,7 @@ METHOD = (
     "each re-bounded by the transition (mode-pair) relaxation with the same sets when it "
     "reaches the top of the heap (switched_marl.optimal.transition; the terminal cost in "
     "perspective per last transition; inexact solves bounded by their dual iterate), a "
-    "child's bound at least its parent's, best bound first, branching on the earliest "
-    "fractional step; "
+    "child's bound at least its parent's, best bound first, branching on the BRANCHING; "
     "incumbents seeded by the stored reference, stored runs' evaluation controls and the "
     "switching LQR's closed loop (switched_marl.optimal.lqr), "
     "improved by switch shifts (single and joint random ones), single-step changes and "
@@ -198,8 +197,12 @@ def compute_reference(
     rel_tol: float = 1e-6,
     miqp_time_limit: float = 0.0,
     seeds: list[tuple[np.ndarray, str]] | None = None,
+    branching: str = "fractional",
 ) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
     """Solve the card ``env`` (id, path or system); return (reference table, trajectory).
+
+    ``branching``: the tree's branching rule (:func:`~switched_marl.optimal.search.
+    solve_discrete`); the method text names the one used.
 
     The branch and bound runs first (``time_limit`` s, incumbent seeded by ``seeds``); if it
     does not certify and ``miqp_time_limit`` > 0, SCIP's MIQP
@@ -215,10 +218,13 @@ def compute_reference(
     except (KeyError, FileNotFoundError, ValueError):
         pass
     t0 = time.perf_counter()
-    opt = solve_discrete(system, rel_tol=rel_tol, time_limit=time_limit, seeds=seeds)
+    opt = solve_discrete(
+        system, rel_tol=rel_tol, time_limit=time_limit, seeds=seeds, branching=branching
+    )
     certified_by = "branch and bound" if opt.status == "optimal" else "none"
     solver = solver_version()
-    budget, method = float(time_limit), METHOD
+    rule = "earliest fractional step" if branching == "earliest" else "most fractional step"
+    budget, method = float(time_limit), METHOD.replace("BRANCHING", rule)
     if opt.status != "optimal" and miqp_time_limit > 0.0:
         budget += float(miqp_time_limit)
         method += MIQP_METHOD
