@@ -30,14 +30,14 @@ from switched_marl.optimal.store import as_card, compute_reference, write_refere
 OUT = Path(__file__).resolve().parents[1] / "results" / "perf" / "optimum.md"
 
 
-def method_of(system: object, miqp_time_limit: float, ref: dict) -> str:
+def method_of(system: object, miqp_time_limit: float, ref: dict, branching: str) -> str:
     """The short name of what ran on ``system``: the tree's relaxation, then SCIP if used."""
     tight = {1: "", 2: " + reachable polygons and cuts"}.get(
         system.state_dim, "; if uncertified after 1/4 of the budget, + reachable templates and cuts"
     )
     scip = " then SCIP MIQP" if miqp_time_limit > 0.0 and "SCIP" in ref.get("solver", "") else ""
-    pairs = "" if system.state_dim == 1 else "; uncertified: + a transition (mode-pair) tree"
-    return f"B&B (hull{tight}{pairs}){scip}"
+    tree = "hull" if system.state_dim == 1 else "layered: hull, top nodes re-bounded by transitions"
+    return f"B&B ({tree}{tight}; {branching}-step branching){scip}"
 
 
 def before_after(cards: list[str], commit: str) -> None:
@@ -79,8 +79,6 @@ def before_after(cards: list[str], commit: str) -> None:
 
 def compare(cards: list[str], tf: float, limit: float) -> None:
     """Branch and bound beside SCIP's MIQP on every card cut to horizon ``tf``."""
-    import dataclasses
-
     from switched_marl.optimal.miqp import solve_miqp
     from switched_marl.optimal.search import solve_discrete
 
@@ -90,7 +88,7 @@ def compare(cards: list[str], tf: float, limit: float) -> None:
     print("|---|---|---|---|---|---|---|---|---|---|")
     for card in cards:
         full = as_card(card)
-        system = dataclasses.replace(full, tf=tf, horizon=round(tf / full.dt))
+        system = _cut(full, tf)
         bnb = solve_discrete(system, time_limit=limit)
         mi = solve_miqp(system, time_limit=limit)
         diff = abs(mi.J_upper - bnb.J_upper) / bnb.J_upper
@@ -100,6 +98,41 @@ def compare(cards: list[str], tf: float, limit: float) -> None:
             f"{mi.seconds:.1f} | {diff:.1e} |",
             flush=True,
         )
+
+
+def _cut(system: object, tf: float | None) -> object:
+    """``system`` with its horizon cut to ``tf`` (unchanged for None)."""
+    import dataclasses
+
+    if tf is None:
+        return system
+    return dataclasses.replace(system, tf=tf, horizon=round(tf / system.dt))
+
+
+def trees(cards: list[str], tf: float | None, limit: float, settings: list[str]) -> None:
+    """Per card (cut to ``tf`` when given) and tree setting ``RELAXATION:BRANCHING[:plain]``
+    (``plain``: no tightening): the branch and bound's J, bound, gap and nodes in ``limit``."""
+    from switched_marl.optimal.search import solve_discrete
+
+    head = "| card | steps | relaxation | branching | tightened | status | J | LB | gap | nodes |"
+    print(f"budget {limit:g} s each; {solver_version()}\n{head} seconds |")
+    print("|---" * 11 + "|")
+    for card in cards:
+        system = _cut(as_card(card), tf)
+        for setting in settings:
+            relaxation, branching, *rest = setting.split(":")
+            tighten = rest != ["plain"]
+            o = solve_discrete(
+                system, time_limit=limit, relaxation=relaxation, branching=branching,
+                tighten=tighten,
+            )  # fmt: skip
+            gap = (o.J_upper - o.J_lower) / o.J_upper
+            print(
+                f"| {system.id} | {system.horizon} | {relaxation} | {branching} | "
+                f"{'yes' if tighten else 'no'} | {o.status} | {o.J_upper:.10g} | "
+                f"{o.J_lower:.10g} | {gap:.2e} | {o.nodes} | {o.seconds:.1f} |",
+                flush=True,
+            )
 
 
 def roots(cards: list[str]) -> None:
@@ -130,7 +163,8 @@ def roots(cards: list[str]) -> None:
         )
 
 
-def main() -> None:
+def _parser() -> argparse.ArgumentParser:
+    """The command line (see the module docstring)."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("env_ids", nargs="*")
     parser.add_argument("--time-limit", type=float, default=100.0)
@@ -170,7 +204,29 @@ def main() -> None:
         action="store_true",
         help="instead: print the hull and the transition relaxations' root bounds per card",
     )
-    args = parser.parse_args()
+    parser.add_argument(
+        "--trees",
+        nargs="+",
+        metavar="RELAXATION:BRANCHING[:plain]",
+        default=None,
+        help="instead: run the branch and bound alone per card with each tree setting "
+        "(e.g. hull:fractional:plain layered:earliest), each with --time-limit, on the "
+        "cards cut to --tf if given",
+    )
+    parser.add_argument("--tf", type=float, default=None, help="horizon for --trees")
+    parser.add_argument(
+        "--branching", choices=("fractional", "earliest"), default="fractional",
+        help="the tree's branching rule for the per-card solves",
+    )  # fmt: skip
+    return parser
+
+
+def main() -> None:
+    """Run the mode the arguments ask for (see the module docstring)."""
+    args = _parser().parse_args()
+    if args.trees is not None:
+        trees(args.env_ids or env_ids(), args.tf, args.time_limit, args.trees)
+        return
     if args.roots:
         roots(args.env_ids or env_ids())
         return
@@ -180,8 +236,15 @@ def main() -> None:
     if args.compare_tf is not None:
         compare(args.env_ids or env_ids(), args.compare_tf, args.time_limit)
         return
-    rows = []
     run_ids = args.env_ids or env_ids()
+    rows = _solve_rows(args, run_ids)
+    _write_table(args, run_ids, rows)
+
+
+def _solve_rows(args: argparse.Namespace, run_ids: list[str]) -> list[str]:
+    """Compute (and with ``--write`` store) each card's reference: one table row each
+    (``run_ids`` entries become the cards' ids)."""
+    rows = []
     records = []
     for store_path in args.seed_store:
         with ResultsStore(store_path) as store:
@@ -193,7 +256,11 @@ def main() -> None:
         t0 = time.perf_counter()
         seeds = run_seeds(records, env_id)
         ref, arrays = compute_reference(
-            system, time_limit=limit, miqp_time_limit=args.miqp_time_limit, seeds=seeds
+            system,
+            time_limit=limit,
+            miqp_time_limit=args.miqp_time_limit,
+            seeds=seeds,
+            branching=args.branching,
         )
         seconds = time.perf_counter() - t0
         if args.write:
@@ -209,11 +276,16 @@ def main() -> None:
             f"| {env_id} | {ref['J_star']:.10g} | {ref['lower_bound']:.10g} | {gap:.2e} | "
             f"{ref['lower_bound_in_box']:.10g} | {ref['box_exit_bound']:.6g} | "
             f"{'' if cont is None else f'{cont:.6f}'} | {ref['J_zero']:.8g} | "
-            f"{ref['status']} | {method_of(system, args.miqp_time_limit, ref)} | "
+            f"{ref['status']} | {method_of(system, args.miqp_time_limit, ref, args.branching)} | "
             f"{ref['certified_by']} | {ref['incumbent_source']} | "
             f"{ref['nodes']} | {ref['time_limit']:.0f} | {seconds:.1f} | {dp} |"
         )
         print(rows[-1], flush=True)
+    return rows
+
+
+def _write_table(args: argparse.Namespace, run_ids: list[str], rows: list[str]) -> None:
+    """The markdown table of ``rows`` under its header (``--merge``: beside the kept rows)."""
     head = [
         "# Reference optimum: time per system",
         "",

@@ -4,7 +4,9 @@ Every node of the tree fixes some entries of the mode indicators ``lambda_{k,i}`
 at step k: forced on, or excluded); its bound is the sharp convex-hull relaxation
 (:class:`~switched_marl.optimal.hull.HullRelaxation`), a certified lower bound on J over
 every mode sequence compatible with the fixings. Nodes are explored best-bound first and
-branched on the most fractional step. Upper bounds come from rounding relaxations into
+branched on the most fractional step (or, with ``branching="earliest"``, on the first
+fractional one: the sequence is settled from the start, where a mode decides every later
+state). Upper bounds come from rounding relaxations into
 mode sequences, solving their QP (:class:`~switched_marl.optimal.qp.SequenceQP`), and a
 local search that moves each switch and changes single steps near switches. The search
 ends when the best bound is within ``rel_tol`` of the incumbent or when the node or time
@@ -54,6 +56,7 @@ from switched_marl.optimal.transition import TransitionRelaxation
 from switched_marl.systems import SwitchedSystem
 
 __all__ = [
+    "BRANCHING",
     "RELAXATIONS",
     "DiscreteOptimum",
     "interior_solution",
@@ -103,6 +106,7 @@ def solve_discrete(
     plain_share: float = 0.25,
     relaxation: str = "auto",
     hull_share: float = 0.5,
+    branching: str = "fractional",
 ) -> DiscreteOptimum:
     """Branch and bound for the global discrete-time optimum of ``system`` (closed cells).
 
@@ -116,10 +120,18 @@ def solve_discrete(
 
     ``relaxation`` picks the node relaxation: ``"hull"`` (per-step convex hull),
     ``"transition"`` (mode pairs, :class:`~switched_marl.optimal.transition.
-    TransitionRelaxation`, with the same reachable sets) or ``"auto"``: on states of 2-D
-    and up, a hull tree (cheap nodes) for ``hull_share`` of the time left after the
-    tightening and, if it does not certify, a transition tree (tighter, dearer nodes) for
-    the rest; both bounds hold, the larger is kept. 1-D cards run the hull tree only.
+    TransitionRelaxation`, with the same reachable sets), ``"layered"`` (children bounded
+    by the hull, each re-bounded by the transition relaxation when it reaches the top of
+    the heap: only the nodes the cheap bound cannot prune pay for the tight one) or
+    ``"auto"``: layered on states of 2-D and up, the hull tree on 1-D cards.
+    ``hull_share`` is no longer read (the layered tree replaced the timed split of a hull
+    tree then a transition tree); it stays so that callers passing it keep working.
+
+    ``branching`` picks a node's branching step: ``"fractional"`` (the step whose largest
+    weight is least) or ``"earliest"`` (the first step whose weights are fractional: the
+    prefix of the mode sequence is settled first, which fixes the states every later step
+    depends on; far better where the relaxation splits over a long tail, as on SEA-v0 and
+    YOYO-v0, worse on EX1-v0 and MR-v0, see docs/optimum.md).
 
     In three or more dimensions the template tightening costs many linear programs and
     does not always pay: the tree first runs on the plain relaxation for ``plain_share`` of
@@ -128,9 +140,10 @@ def solve_discrete(
     """
     if relaxation not in RELAXATIONS:
         raise ValueError(f"relaxation {relaxation!r}: expected one of {', '.join(RELAXATIONS)}")
-    opts = _TreeOptions(
-        rel_tol, node_limit, verbose, tighten, sweeps, sweep_share, relaxation, hull_share
-    )
+    if branching not in BRANCHING:
+        raise ValueError(f"branching {branching!r}: expected one of {', '.join(BRANCHING)}")
+    args = (rel_tol, node_limit, verbose, tighten, sweeps, sweep_share, relaxation)
+    opts = _TreeOptions(*args, hull_share, branching)
     if not (tighten and system.state_dim >= 3 and plain_share > 0.0):
         return _solve_tree(system, time_limit, opts, seeds)
     plain = dataclasses.replace(opts, tighten=False, sweeps=0, sweep_share=0.0)
@@ -156,7 +169,9 @@ def solve_discrete(
 
 
 #: the node relaxations :func:`solve_discrete` offers
-RELAXATIONS = ("auto", "hull", "transition")
+RELAXATIONS = ("auto", "hull", "transition", "layered")
+#: the branching rules :func:`solve_discrete` offers
+BRANCHING = ("earliest", "fractional")
 
 
 @dataclass(frozen=True)
@@ -171,6 +186,15 @@ class _TreeOptions:
     sweep_share: float
     relaxation: str = "auto"
     hull_share: float = 0.5
+    branching: str = "fractional"
+
+
+def _branch_step(frac: np.ndarray, top: np.ndarray, rule: str) -> int:
+    """The step a node branches on: the most fractional (``"fractional"``: least top
+    weight) or the first fractional one (``"earliest"``)."""
+    if rule == "earliest":
+        return int(np.flatnonzero(frac)[0])
+    return int(np.argmin(np.where(frac, top, np.inf)))
 
 
 def _initial_bounds(s: SwitchedSystem, hull: HullRelaxation, seq0: int) -> tuple:
@@ -267,7 +291,7 @@ def _transition_root(
     """The transition relaxation (with the same reachable sets) and its root, when
     ``opts.relaxation`` asks for it and its root solves; else None."""
     if opts.relaxation == "hull" or (opts.relaxation == "auto" and s.state_dim < 2):
-        return None
+        return None  # (a layered tree whose transition root fails runs on the hull)
     t0 = time.perf_counter()
     try:
         tr = TransitionRelaxation(s, reach=reach, deadline=deadline)
@@ -294,6 +318,8 @@ def _transition_root(
 class _Tree:
     """The state of one branch and bound's node loop."""
 
+    #: open nodes ``(bound, counter, lb, ub, relaxation result, final)`` (``final``: the
+    #: bound is the tree's last word; else the layered tree re-bounds the node first)
     heap: list
     nodes: int = 0
     counter: int = 1
@@ -309,17 +335,18 @@ def _branch(
     opts: _TreeOptions,
     deadline: float,
     name: str,
+    upgrade: TransitionRelaxation | None = None,
 ) -> None:
-    """Best-bound node loop: branch on the most fractional step until the gap closes or
-    the node or time budget is spent (the open nodes stay in ``tree.heap``)."""
+    """Best-bound node loop: branch on a fractional step (``opts.branching``) until the
+    gap closes or the node or time budget is spent (the open nodes stay in ``tree.heap``).
+
+    Children are bounded by ``relax``; with ``upgrade`` (the layered tree), a child that
+    reaches the top of the heap is first re-bounded by ``upgrade`` (tighter, dearer) and
+    goes back into the heap, so only nodes that the cheap bound cannot prune pay for it."""
     heap = tree.heap
-
-    def gap_closed(bound: float) -> bool:
-        return bound >= inc.J - opts.rel_tol * max(1.0, abs(inc.J))
-
     while heap:
-        bound, _, lb, ub, res = heap[0]
-        if gap_closed(bound):
+        bound, _, lb, ub, res, final = heap[0]
+        if _closed(bound, inc, opts):
             tree.pruned_min = min(tree.pruned_min, bound)
             heap.clear()
             break
@@ -327,6 +354,9 @@ def _branch(
             break
         heapq.heappop(heap)
         tree.nodes += 1
+        if upgrade is not None and not final:
+            _rebound(tree, upgrade, inc, opts, (bound, lb, ub, res))
+            continue
         lam = res.lam
         top = lam.max(axis=1)
         frac = top < 1.0 - 1e-6
@@ -342,32 +372,67 @@ def _branch(
         if tree.nodes % 25 == 1 and res.u is not None:
             inc.from_controls(res.u, rounds=2)
             inc.evaluate(lam.argmax(axis=1))
-        k = int(np.argmin(np.where(frac, top, np.inf)))
-        i = int(np.argmax(lam[k]))
-        for fix in (True, False):
-            l2, u2 = lb.copy(), ub.copy()
-            if fix:
-                u2[k, :] = 0.0
-                l2[k, i] = u2[k, i] = 1.0
-            else:
-                u2[k, i] = 0.0
-            if u2[k].sum() == 0.0:
-                continue
-            child = relax.solve(l2, u2)
-            if not child.ok:
-                if "Infeasible" not in child.status:
-                    # a solver failure is never counted as pruned: the child's subtree
-                    # keeps its parent's bound in the lower bound
-                    tree.uncertified += 1
-                    tree.failed_min = min(tree.failed_min, bound)
-                continue
-            if gap_closed(child.lower):
-                tree.pruned_min = min(tree.pruned_min, child.lower)
-            else:
-                tree.counter += 1
-                heapq.heappush(heap, (child.lower, tree.counter, l2, u2, child))
+        k = _branch_step(frac, top, opts.branching)
+        _children(tree, relax, inc, opts, (bound, lb, ub), k, int(np.argmax(lam[k])), upgrade)
         if opts.verbose and tree.nodes % 100 == 0:
             print(f"{name}: {tree.nodes} nodes, bound {bound:.8g}, incumbent {inc.J:.8g}")
+
+
+def _children(
+    tree: _Tree,
+    relax: HullRelaxation | TransitionRelaxation,
+    inc: Incumbents,
+    opts: _TreeOptions,
+    node: tuple,
+    k: int,
+    i: int,
+    upgrade: TransitionRelaxation | None,
+) -> None:
+    """The two children of ``node = (bound, lb, ub)``: mode i forced at step k, and mode i
+    excluded there. A child's bound is at least its parent's (its set is a subset)."""
+    bound, lb, ub = node
+    for fix in (True, False):
+        l2, u2 = lb.copy(), ub.copy()
+        if fix:
+            u2[k, :] = 0.0
+            l2[k, i] = u2[k, i] = 1.0
+        else:
+            u2[k, i] = 0.0
+        if u2[k].sum() == 0.0:
+            continue
+        child = relax.solve(l2, u2)
+        if not child.ok:
+            if "Infeasible" not in child.status:
+                # a solver failure is never counted as pruned: the child's subtree keeps
+                # its parent's bound in the lower bound
+                tree.uncertified += 1
+                tree.failed_min = min(tree.failed_min, bound)
+            continue
+        value = max(bound, child.lower)
+        if _closed(value, inc, opts):
+            tree.pruned_min = min(tree.pruned_min, value)
+        else:
+            tree.counter += 1
+            heapq.heappush(tree.heap, (value, tree.counter, l2, u2, child, upgrade is None))
+
+
+def _rebound(
+    tree: _Tree, upgrade: TransitionRelaxation, inc: Incumbents, opts: _TreeOptions, node: tuple
+) -> None:
+    """Re-bound ``node = (bound, lb, ub, res)`` by the tighter relaxation and put it back
+    (pruned when that closes the gap, dropped when it shows the node empty; a failed solve
+    keeps the cheap bound and result)."""
+    bound, lb, ub, res = node
+    better = upgrade.solve(lb, ub)
+    if not better.ok and "Infeasible" in better.status:
+        return
+    if better.ok:
+        bound, res = max(bound, better.lower), better
+    if _closed(bound, inc, opts):
+        tree.pruned_min = min(tree.pruned_min, bound)
+        return
+    tree.counter += 1
+    heapq.heappush(tree.heap, (bound, tree.counter, lb, ub, res, True))
 
 
 def _closed(bound: float, inc: Incumbents, opts: _TreeOptions) -> bool:
@@ -414,32 +479,56 @@ def _solve_tree(
             relax, root, ub, tightening = t_hull, t_root, t_ub, t_info
         else:
             reach = None
-    trees: list[_Tree] = []
-    if opts.relaxation != "transition" or s.state_dim < 2:
-        tree = _Tree(heap=[(root.lower, 0, lb, ub, root)])
-        last = opts.relaxation == "hull" or s.state_dim < 2
-        now = time.perf_counter()
-        end = deadline if last else now + opts.hull_share * max(0.0, deadline - now)
-        _branch(tree, relax, inc, opts, end, s.id)
-        trees.append(tree)
-        log.append(f"hull tree: {tree.nodes} nodes, bound {_tree_lower(tree, inc):.10g}")
-    if not trees or not (
-        _closed(_tree_lower(trees[0], inc), inc, opts) or time.perf_counter() > deadline
-    ):
-        picked = _transition_root(s, reach, lb, ub, root, opts, inc, log, deadline)
-        if picked is not None:
-            tree = _Tree(heap=[(picked[1].lower, 0, lb, ub, picked[1])])
-            _branch(tree, picked[0], inc, opts, deadline, s.id)
-            trees.append(tree)
-            log.append(f"transition tree: {tree.nodes} nodes, bound {_tree_lower(tree, inc):.10g}")
-    if not trees:  # the transition relaxation failed at its root: the hull tree after all
-        tree = _Tree(heap=[(root.lower, 0, lb, ub, root)])
-        _branch(tree, relax, inc, opts, deadline, s.id)
-        trees.append(tree)
+    trees = _run_trees(s, relax, reach, lb, ub, root, inc, opts, log, deadline)
     # the final polish gets a share of the budget (past the deadline: time_limit is honoured
     # up to this and the solves in flight)
     improve(inc, max(1.0, 0.05 * time_limit))
     return _finish(s, inc, trees, opts, log, t0, tightening)
+
+
+def _run_trees(
+    s: SwitchedSystem,
+    relax: HullRelaxation,
+    reach: ReachPolygons | ReachTemplates | None,
+    lb: np.ndarray,
+    ub: np.ndarray,
+    root: QPResult,
+    inc: Incumbents,
+    opts: _TreeOptions,
+    log: list[str],
+    deadline: float,
+) -> list[_Tree]:
+    """The trees ``opts.relaxation`` asks for, from the (tightened) hull ``relax`` and its
+    ``root``: hull, transition, both in turn (auto) or one layered tree."""
+    trees: list[_Tree] = []
+    layered = opts.relaxation == "layered" or (opts.relaxation == "auto" and s.state_dim >= 2)
+    if layered and not _closed(root.lower, inc, opts):  # (else the hull root certifies)
+        picked = _transition_root(s, reach, lb, ub, root, opts, inc, log, deadline)
+        if picked is not None:
+            tree = _Tree(heap=[(picked[1].lower, 0, lb, ub, picked[1], True)])
+            _branch(tree, relax, inc, opts, deadline, s.id, upgrade=picked[0])
+            log.append(f"layered tree: {tree.nodes} nodes, bound {_tree_lower(tree, inc):.10g}")
+            return [tree]
+    elif opts.relaxation != "transition" or s.state_dim < 2:  # hull (1-D: the only one)
+        tree = _Tree(heap=[(root.lower, 0, lb, ub, root, True)])
+        _branch(tree, relax, inc, opts, deadline, s.id)
+        trees.append(tree)
+        log.append(f"hull tree: {tree.nodes} nodes, bound {_tree_lower(tree, inc):.10g}")
+    if opts.relaxation == "transition" and (
+        not trees
+        or not (_closed(_tree_lower(trees[0], inc), inc, opts) or time.perf_counter() > deadline)
+    ):
+        picked = _transition_root(s, reach, lb, ub, root, opts, inc, log, deadline)
+        if picked is not None:
+            tree = _Tree(heap=[(picked[1].lower, 0, lb, ub, picked[1], True)])
+            _branch(tree, picked[0], inc, opts, deadline, s.id)
+            trees.append(tree)
+            log.append(f"transition tree: {tree.nodes} nodes, bound {_tree_lower(tree, inc):.10g}")
+    if not trees:  # the transition relaxation failed at its root: the hull tree after all
+        tree = _Tree(heap=[(root.lower, 0, lb, ub, root, True)])
+        _branch(tree, relax, inc, opts, deadline, s.id)
+        trees.append(tree)
+    return trees
 
 
 def _finish(
