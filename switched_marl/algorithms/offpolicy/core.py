@@ -61,6 +61,7 @@ from switched_marl.algorithms.offpolicy.stacked import (
     input_maps,
     mlp_forward,
     select,
+    take,
 )
 from switched_marl.algorithms.offpolicy.state import load_training_state, training_state
 from switched_marl.algorithms.offpolicy.transitions import TransitionBuilder, read_steps
@@ -564,4 +565,4 @@ def _detached(params: list[torch.Tensor], index: torch.Tensor | None) -> list[to
     storage, so the optimiser's in-place step is seen by ``params``)."""
     if index is None:
         return [p.detach() for p in params]
-    return [p.index_select(0, index) for p in params]
+    return [take(p, index) for p in params]

@@ -21,9 +21,12 @@ __all__ = ["RowPolicy", "RowRuns", "RowView", "linear_state", "row_mismatch"]
 
 def linear_state(params: list[torch.Tensor], j: int) -> dict[str, torch.Tensor]:
     """Learner ``j`` of the stacked layers ``params`` (weight, bias, weight, ...) as plain
-    tensors with ``nn.Sequential`` names (``0.weight``, ``0.bias``, ``1.weight``, ...)."""
+    tensors in ``nn.Linear``'s layout with ``nn.Sequential`` names (``0.weight``,
+    ``0.bias``, ``1.weight``, ...)."""
     return {
-        f"{i // 2}.{'weight' if i % 2 == 0 else 'bias'}": p[j].detach().clone()
+        f"{i // 2}.{'weight' if i % 2 == 0 else 'bias'}": p[j].detach().clone(
+            memory_format=torch.contiguous_format
+        )
         for i, p in enumerate(params)
     }
 

@@ -22,8 +22,10 @@ __all__ = [
     "RowAdam",
     "RowReplay",
     "SoftUpdate",
+    "bmm_layout",
     "input_maps",
     "mlp_forward",
+    "take",
 ]
 
 #: The hidden activations by name (``config.ACTIVATIONS``).
@@ -36,7 +38,8 @@ ACTIVATIONS: dict[str, Callable[[torch.Tensor], torch.Tensor]] = {
 }
 
 #: One MLP over stacked learners: ``[W1, b1, W2, b2, ...]`` with ``W (L, out, in)`` and
-#: ``b (L, out)``, the layout of ``torch.nn.Linear`` per learner.
+#: ``b (L, out)``, the shapes of ``torch.nn.Linear`` per learner. A weight is stored in
+#: the ``bmm`` layout (:func:`bmm_layout`).
 MLP = list[torch.Tensor]
 
 
@@ -74,8 +77,27 @@ def init_mlp(
             for _ in range(per_generator):
                 weights.append(torch.empty(fan_out, fan_in).uniform_(-bound, bound, generator=gen))
                 biases.append(torch.empty(fan_out).uniform_(-bound, bound, generator=gen))
-        out += [torch.stack(weights), torch.stack(biases)]
+        out += [bmm_layout(torch.stack(weights)), torch.stack(biases)]
     return out
+
+
+def bmm_layout(weight: torch.Tensor) -> torch.Tensor:
+    """``weight (L, out, in)``, the same values held in memory as ``(L, in, out)``.
+
+    The forward pass multiplies by ``weight.transpose(-1, -2)``, which is then contiguous
+    (``bmm``'s fast operand), and autograd returns the weight's gradient in this same
+    layout, so Adam reads it as it is (in ``torch.nn.Linear``'s layout every step would
+    first copy each gradient through a transpose).
+    """
+    return weight.transpose(-1, -2).contiguous().transpose(-1, -2)
+
+
+def take(param: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+    """The learners ``index`` of a stacked parameter, a new tensor in ``param``'s layout
+    (so a subset computes as the whole does)."""
+    if param.dim() == 3 and param.transpose(-1, -2).is_contiguous():
+        return param.transpose(-1, -2).index_select(0, index).transpose(-1, -2)
+    return param.index_select(0, index)
 
 
 def mlp_forward(params: MLP, x: torch.Tensor, activation: str = "relu") -> torch.Tensor:
@@ -95,7 +117,7 @@ def select(params: MLP, index: torch.Tensor | None) -> MLP:
     """The learners ``index`` of ``params`` (all of them, as views, for None)."""
     if index is None:
         return list(params)
-    return [p.index_select(0, index) for p in params]
+    return [take(p, index) for p in params]
 
 
 def _by_value(values: torch.Tensor, index: torch.Tensor | None) -> dict[float, list[int]]:
@@ -164,11 +186,12 @@ class RowAdam:
         """One step of the learners ``index`` (None: all) with gradients ``grads`` (of
         those learners, in ``index`` order) and learning rates ``lr`` (of every learner,
         shape ``(L,)``). Gradients of any memory layout are accepted: a weight's gradient
-        from ``baddbmm`` is transposed in memory, and the fused kernel reads a gradient in
-        its parameter's layout, so each is made contiguous (as the parameters are) first."""
+        from ``baddbmm`` comes in the weight's layout (:func:`bmm_layout`); the fused kernel
+        reads a gradient as flat memory in
+        its parameter's layout, so a gradient in another layout is copied into it first."""
         from torch.optim.adam import adam
 
-        grads = [g.contiguous() for g in grads]
+        grads = [_in_layout(g, p) for g, p in zip(grads, self.params, strict=True)]
         position = {j: k for k, j in enumerate(range(len(lr)) if index is None else index.tolist())}
         beta1, beta2 = self.betas
         for rate, learners in _by_value(lr, index).items():
@@ -219,6 +242,18 @@ class RowAdam:
         for dst, src in zip(self.exp_avg_sq, state["exp_avg_sq"], strict=True):
             dst.copy_(src)
         self.steps.copy_(state["steps"])  # type: ignore[arg-type]
+
+
+def _in_layout(grad: torch.Tensor, param: torch.Tensor) -> torch.Tensor:
+    """``grad`` (a few learners of ``param``) laid out per learner as ``param`` is (itself
+    when it already is)."""
+    same = all(
+        n == 1 or a == b
+        for n, a, b in zip(grad.shape[1:], grad.stride()[1:], param.stride()[1:], strict=True)
+    )
+    if same:
+        return grad
+    return torch.empty_like(param[: grad.shape[0]]).copy_(grad)
 
 
 class RowReplay:
