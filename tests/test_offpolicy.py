@@ -245,6 +245,35 @@ def test_row_adam_equals_torch_adam(float64):
             assert torch.equal(p[j], r.detach())
 
 
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_row_adam_steps_whole_tensors_as_each_learner_alone(dtype):
+    """At one rate and one step count RowAdam steps the tensors whose rows fill whole
+    vector registers in one call over every learner; each learner's numbers are still
+    bitwise its own fused torch Adam's, also once a subset's steps part the counts."""
+    from switched_marl.algorithms.offpolicy.stacked import RowAdam
+
+    g = torch.Generator().manual_seed(0)
+    shapes = [(4, 8, 16), (4, 8), (4, 1, 64), (4, 1), (4, 3, 7)]
+    params = [torch.randn(s, generator=g, dtype=dtype) for s in shapes]
+    lrs = torch.full((4,), 1e-3, dtype=torch.float64)
+    refs = [[p[j].clone().requires_grad_() for p in params] for j in range(4)]
+    opts = [torch.optim.Adam(r, lr=1e-3, fused=True) for r in refs]
+    adam = RowAdam(params)
+    assert adam._whole(None, 1) == [0, 2]  # the path this test is about
+    for step in range(6):
+        grads = [torch.randn(p.shape, generator=g, dtype=dtype) for p in params]
+        index = torch.tensor([1, 3]) if step == 2 else None
+        adam.step(grads if index is None else [gr[index] for gr in grads], lrs, index)
+        for j in range(4) if index is None else index.tolist():
+            for r, gr in zip(refs[j], grads, strict=True):
+                r.grad = gr[j].clone()
+            opts[j].step()
+    assert adam._whole(None, 1) == []  # the subset's step parted the counts
+    for j in range(4):
+        for p, r in zip(params, refs[j], strict=True):
+            assert torch.equal(p[j], r.detach())
+
+
 def test_row_adam_takes_autograd_gradients_of_the_stacked_mlp(float64):
     """The gradients the core passes to RowAdam come from autograd through ``baddbmm``,
     so a weight's gradient is transposed in memory; each learner's step must still be

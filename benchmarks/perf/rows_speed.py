@@ -16,12 +16,17 @@ last commit with the lockstep engine)::
     PYTHONPATH=. python benchmarks/perf/rows_speed.py --compare /tmp/old41 \\
         --algos ddpg smaddpg iddpg --envs FO-v0 MR-v0 --episodes 3 --rows 10 --single 2
 
-``--set`` overrides apply to every algorithm (e.g. the update regime).
+``--set`` overrides apply to every algorithm (e.g. the update regime). ``--regime board``
+measures the board's batched regime instead of the paper's (one update per env step):
+``num_envs = 10`` env copies per row, and for an off-policy learner ``frames_per_batch =
+100`` and ``updates_per_step = 0.1`` (an on-policy learner keeps its own rollout length).
+Every line records the load average before and after it (the machine may be shared).
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import subprocess
@@ -32,6 +37,10 @@ from pathlib import Path
 import tomllib
 
 ROOT = Path(__file__).resolve().parents[2]
+
+#: ``--regime board``: the train and the algorithm overrides (the latter where the
+#: algorithm's config has the field)
+BOARD = {"num_envs": 10}, {"frames_per_batch": 100, "updates_per_step": 0.1}
 
 
 def parse_set(items: list[str]) -> dict[str, object]:
@@ -51,11 +60,14 @@ def measure(env: str, algo: str, args: argparse.Namespace) -> dict[str, object]:
     from switched_marl.algorithms.registry import get_algorithm
     from switched_marl.training import train, train_lockstep
 
-    kw = {
-        "preset": "auto",
-        "overrides": parse_set(args.set),
-        "train_overrides": {"episodes": args.episodes, "eval_every": 0},
-    }
+    overrides = parse_set(args.set)
+    train_overrides: dict[str, object] = {"episodes": args.episodes, "eval_every": 0}
+    if args.regime == "board":
+        fields = {f.name for f in dataclasses.fields(get_algorithm(algo).config_class)}
+        train_overrides |= BOARD[0]
+        overrides = {k: v for k, v in BOARD[1].items() if k in fields} | overrides
+    kw = {"preset": "auto", "overrides": overrides, "train_overrides": train_overrides}
+    load = [round(os.getloadavg()[0], 2)]
     seeds = list(range(args.rows))
     single = None
     if args.single:
@@ -71,6 +83,7 @@ def measure(env: str, algo: str, args: argparse.Namespace) -> dict[str, object]:
         "env": env,
         "algo": algo,
         "engine": "row-native" if is_row_native(get_algorithm(algo)) else "lockstep",
+        "regime": args.regime,
         "rows": len(seeds),
         "env_steps_per_row": steps,
         "stacked_ms_per_step_per_row": round(1e3 * stacked / steps, 4),
@@ -78,6 +91,7 @@ def measure(env: str, algo: str, args: argparse.Namespace) -> dict[str, object]:
     if single is not None:
         out["single_ms_per_step"] = round(1e3 * single / steps, 4)
         out["speedup_per_row"] = round(single / stacked, 2)
+    out["load_average"] = [*load, round(os.getloadavg()[0], 2)]
     return out
 
 
@@ -85,7 +99,7 @@ def compare(args: argparse.Namespace) -> None:
     """Each measurement in ``args.compare``'s tree and in this one, alternately."""
     common = [
         "--episodes", str(args.episodes), "--rows", str(args.rows),
-        "--single", str(args.single), "--set", *args.set,
+        "--single", str(args.single), "--regime", args.regime, "--set", *args.set,
     ]  # fmt: skip
     for _ in range(args.repeats):
         for env in args.envs:
@@ -111,6 +125,7 @@ def main() -> None:
     ap.add_argument("--rows", type=int, default=10)
     ap.add_argument("--single", type=int, default=2, help="single runs timed (0: none)")
     ap.add_argument("--set", nargs="*", default=[], help="config overrides key=value")
+    ap.add_argument("--regime", choices=("paper", "board"), default="paper", help="see above")
     ap.add_argument("--compare", metavar="TREE", help="also measure TREE, alternately")
     ap.add_argument("--repeats", type=int, default=1, help="with --compare: rounds")
     args = ap.parse_args()

@@ -60,6 +60,7 @@ from switched_marl.algorithms.offpolicy.stacked import (
     init_mlp,
     input_maps,
     mlp_forward,
+    row_randn,
     select,
     take,
 )
@@ -145,6 +146,7 @@ class RowActorCritic(RowRuns):
         self.value_scale = rows.repeat_interleave(self.A).view(-1, 1, 1)
         span = self.u_high - self.u_low
         self.noise_std = torch.stack([c.noise * span for c in configs])  # (R, m)
+        self.has_noise = (self.noise_std > 0).any(1).tolist()
         self.ou = None
         if configs[0].exploration == "ou":
             self.ou = OUNoise(self.noise_std, configs[0].ou_theta, system.dt, self.A)
@@ -250,22 +252,30 @@ class RowActorCritic(RowRuns):
             every = every.reshape(self.R, self.A, copies, self.m)
             pick = active.reshape(self.R, 1, copies, 1).expand(self.R, 1, copies, self.m)
             u = every.gather(1, pick)[:, 0]
-        explore = exploration_type() in (ExplorationType.RANDOM, None)
-        for r in range(self.R):
-            if not self.live[r]:
-                u[r] = 0.0
-            elif explore and bool((self.noise_std[r] > 0).any()):
+        noisy = self._noisy_rows()
+        if self.ou is not None:
+            for r in noisy:
                 u[r] = u[r] + self._noise(r, x[r], active.reshape(self.R, copies)[r], u.dtype)
+        elif noisy:
+            eps = row_randn(self.generators, noisy, (copies, self.m), u.dtype)
+            scale = self.noise_std[noisy] * self.noise_factor[noisy, None]
+            u[noisy] = u[noisy] + eps * scale[:, None]
+        u[[r for r in range(self.R) if not self.live[r]]] = 0.0
         return torch.maximum(torch.minimum(u, self.u_high), self.u_low).reshape(-1, self.m)
 
+    def _noisy_rows(self) -> list[int]:
+        """The live rows with exploration noise (none under a deterministic exploration
+        type), in row order."""
+        if exploration_type() not in (ExplorationType.RANDOM, None):
+            return []
+        return [r for r in range(self.R) if self.live[r] and self.has_noise[r]]
+
     def _noise(self, r: int, obs: torch.Tensor, active: torch.Tensor, dtype: Any) -> Any:
-        """Row ``r``'s exploration noise for its env copies ``obs (copies, n+1)``."""
+        """Row ``r``'s OU exploration noise for its env copies ``obs (copies, n+1)`` (an
+        episode starts where t = 0)."""
+        agent = self.builder.agent_of(active)  # the learner acting in each copy
         gen = self.generators[r]
-        if self.ou is not None:  # an episode starts where t = 0
-            agent = self.builder.agent_of(active)  # the learner acting in each copy
-            return self.noise_factor[r] * self.ou.step(r, gen, agent, obs[:, -1] == 0, dtype)
-        eps = torch.randn((obs.shape[0], self.m), generator=gen, dtype=dtype)
-        return eps * (self.noise_std[r] * self.noise_factor[r])
+        return self.noise_factor[r] * self.ou.step(r, gen, agent, obs[:, -1] == 0, dtype)
 
     def observe(self, batch: TensorDictBase) -> dict[str, float]:
         """Store the batch's transitions (every row's), then run the planned updates.

@@ -29,7 +29,6 @@ from typing import Any, ClassVar
 import torch
 from tensordict import TensorDictBase
 from torch.nn import functional as F
-from torchrl.envs.utils import ExplorationType, exploration_type
 
 from switched_marl.algorithms.base import AlgorithmConfig
 from switched_marl.algorithms.offpolicy.core import RowActorCritic, _detached
@@ -41,6 +40,7 @@ from switched_marl.algorithms.offpolicy.stacked import (
     SoftUpdate,
     init_mlp,
     mlp_forward,
+    row_randn,
     select,
 )
 from switched_marl.algorithms.offpolicy.transitions import read_steps
@@ -127,13 +127,12 @@ class MADDPG(RowActorCritic):
         copies = obs.shape[0] // self.R
         x = obs.to(self.u_low.dtype).reshape(self.R, copies, -1)
         u = self.composite(self.actor, x, active.reshape(self.R, copies, 1))
-        explore = exploration_type() in (ExplorationType.RANDOM, None)
-        for r in range(self.R):
-            if not self.live[r]:
-                u[r] = 0.0
-            elif explore and bool((self.noise_std[r] > 0).any()):
-                eps = torch.randn((copies, self.m), generator=self.generators[r], dtype=u.dtype)
-                u[r] = u[r] + eps * (self.noise_std[r] * self.noise_factor[r])
+        noisy = self._noisy_rows()
+        if noisy:
+            eps = row_randn(self.generators, noisy, (copies, self.m), u.dtype)
+            scale = self.noise_std[noisy] * self.noise_factor[noisy, None]
+            u[noisy] = u[noisy] + eps * scale[:, None]
+        u[[r for r in range(self.R) if not self.live[r]]] = 0.0
         return torch.maximum(torch.minimum(u, self.u_high), self.u_low).reshape(-1, self.m)
 
     def store(self, batch: TensorDictBase) -> torch.Tensor:

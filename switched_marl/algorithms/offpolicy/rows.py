@@ -23,12 +23,11 @@ def linear_state(params: list[torch.Tensor], j: int) -> dict[str, torch.Tensor]:
     """Learner ``j`` of the stacked layers ``params`` (weight, bias, weight, ...) as plain
     tensors in ``nn.Linear``'s layout with ``nn.Sequential`` names (``0.weight``,
     ``0.bias``, ``1.weight``, ...)."""
-    return {
-        f"{i // 2}.{'weight' if i % 2 == 0 else 'bias'}": p[j].detach().clone(
-            memory_format=torch.contiguous_format
-        )
-        for i, p in enumerate(params)
-    }
+    out = {}
+    for i, p in enumerate(params):
+        name = f"{i // 2}.{'weight' if i % 2 == 0 else 'bias'}"
+        out[name] = p[j].detach().clone(memory_format=torch.contiguous_format)
+    return out
 
 
 class RowRuns:

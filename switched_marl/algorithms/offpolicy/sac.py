@@ -57,6 +57,7 @@ from switched_marl.algorithms.offpolicy.stacked import (
     SoftUpdate,
     init_mlp,
     mlp_forward,
+    row_randn,
     select,
 )
 
@@ -158,13 +159,12 @@ class SAC(RowActorCritic):
             loc = loc.reshape(self.R, self.A, copies, self.m).gather(1, pick)[:, 0]
             scale = scale.reshape(self.R, self.A, copies, self.m).gather(1, pick)[:, 0]
         u = self.u_center + self.u_half * torch.tanh(loc)
-        explore = exploration_type() in (ExplorationType.RANDOM, None)
-        for r in range(self.R):
-            if not self.live[r]:
-                u[r] = 0.0
-            elif explore:
-                eps = torch.randn((copies, self.m), generator=self.generators[r], dtype=u.dtype)
-                u[r] = self.squash(loc[r], scale[r], eps)[0]
+        if exploration_type() in (ExplorationType.RANDOM, None):
+            live = [r for r in range(self.R) if self.live[r]]
+            if live:
+                eps = row_randn(self.generators, live, (copies, self.m), u.dtype)
+                u[live] = self.squash(loc[live], scale[live], eps)[0]
+        u[[r for r in range(self.R) if not self.live[r]]] = 0.0
         return torch.maximum(torch.minimum(u, self.u_high), self.u_low).reshape(-1, self.m)
 
     # ---- losses ---------------------------------------------------------------------------

@@ -25,6 +25,7 @@ __all__ = [
     "bmm_layout",
     "input_maps",
     "mlp_forward",
+    "row_randn",
     "take",
 ]
 
@@ -113,6 +114,14 @@ def mlp_forward(params: MLP, x: torch.Tensor, activation: str = "relu") -> torch
     return x
 
 
+def row_randn(
+    generators: Sequence[torch.Generator], rows: Sequence[int], shape: Sequence[int], dtype: Any
+) -> torch.Tensor:
+    """Standard normal draws ``(len(rows), *shape)``: row ``rows[k]``'s from its own
+    generator, in that order (so each row draws as it would alone)."""
+    return torch.stack([torch.randn(shape, generator=generators[r], dtype=dtype) for r in rows])
+
+
 def select(params: MLP, index: torch.Tensor | None) -> MLP:
     """The learners ``index`` of ``params`` (all of them, as views, for None)."""
     if index is None:
@@ -151,13 +160,22 @@ class SoftUpdate:
             torch._foreach_lerp_(targets, sources, weight)
 
 
+#: a learner's row of a tensor holding a multiple of this many numbers fills whole vector
+#: registers of any width up to 64 numbers (RowAdam steps such tensors whole)
+WHOLE_ROWS = 64
+
+
 class RowAdam:
     """Adam over stacked learners, each with its own learning rate and step counts.
 
     torch's functional Adam (``torch.optim.adam.adam``, fused) on each learner's rows of
     the stacked tensors (views, stepped in place), one call per distinct learning rate:
     for every learner the arithmetic of its own ``torch.optim.Adam(fused=True)``, which
-    takes one scalar rate (``tests`` check it against torch's optimiser).
+    takes one scalar rate (``tests`` check it against torch's optimiser). When every
+    learner steps at one rate and one step count, a tensor whose rows hold a multiple of
+    :data:`WHOLE_ROWS` numbers is stepped whole: the kernel's vector body is the same
+    arithmetic per number, and only its scalar tail (a row's last few numbers when
+    stepped alone) differs, which such rows never reach.
     """
 
     def __init__(
@@ -180,6 +198,8 @@ class RowAdam:
             )
             for j in range(params[0].shape[0])
         ]
+        #: the tensors that can be stepped whole (rows of a multiple of WHOLE_ROWS numbers)
+        self.whole = [p[0].numel() % WHOLE_ROWS == 0 for p in params]
 
     @torch.no_grad()
     def step(self, grads: MLP, lr: torch.Tensor, index: torch.Tensor | None) -> None:
@@ -187,44 +207,59 @@ class RowAdam:
         those learners, in ``index`` order) and learning rates ``lr`` (of every learner,
         shape ``(L,)``). Gradients of any memory layout are accepted: a weight's gradient
         from ``baddbmm`` comes in the weight's layout (:func:`bmm_layout`); the fused kernel
-        reads a gradient as flat memory in
-        its parameter's layout, so a gradient in another layout is copied into it first."""
-        from torch.optim.adam import adam
-
+        reads a gradient as flat memory in its parameter's layout, so a gradient in another
+        layout is copied into it first."""
         grads = [_in_layout(g, p) for g, p in zip(grads, self.params, strict=True)]
         position = {j: k for k, j in enumerate(range(len(lr)) if index is None else index.tolist())}
-        beta1, beta2 = self.betas
-        for rate, learners in _by_value(lr, index).items():
+        groups = _by_value(lr, index)
+        whole = self._whole(index, len(groups))
+        for rate, learners in groups.items():
             lists: dict[str, list[torch.Tensor]] = {
-                "params": [],
-                "grads": [],
-                "avg": [],
-                "sq": [],
-                "steps": [],
+                "params": [self.params[k] for k in whole],
+                "grads": [grads[k] for k in whole],
+                "avg": [self.exp_avg[k] for k in whole],
+                "sq": [self.exp_avg_sq[k] for k in whole],
+                "steps": [self.rows[0][3][k] for k in whole],
             }
+            rest = [k for k in range(len(self.params)) if k not in whole]
             for j in learners:
                 params, avg, sq, steps = self.rows[j]
-                lists["params"] += params
-                lists["grads"] += [g[position[j]] for g in grads]
-                lists["avg"] += avg
-                lists["sq"] += sq
-                lists["steps"] += steps
-            adam(
-                lists["params"],
-                lists["grads"],
-                lists["avg"],
-                lists["sq"],
-                [],
-                lists["steps"],
-                fused=True,
-                amsgrad=False,
-                beta1=beta1,
-                beta2=beta2,
-                lr=rate,
-                weight_decay=0.0,
-                eps=self.eps,
-                maximize=False,
-            )
+                lists["params"] += [params[k] for k in rest]
+                lists["grads"] += [grads[k][position[j]] for k in rest]
+                lists["avg"] += [avg[k] for k in rest]
+                lists["sq"] += [sq[k] for k in rest]
+                lists["steps"] += [steps[k] for k in rest]
+            self._adam(lists, rate)
+        if whole:  # the call counted row 0's steps of the whole tensors: every row's
+            self.steps[1:, whole] = self.steps[0, whole]
+
+    def _whole(self, index: torch.Tensor | None, n_rates: int) -> list[int]:
+        """The tensors :meth:`step` steps whole: all learners, one rate, one step count."""
+        if index is not None or n_rates != 1 or not any(self.whole):
+            return []
+        same = (self.steps == self.steps[:1]).all(0).tolist()
+        return [k for k, ok in enumerate(self.whole) if ok and same[k]]
+
+    def _adam(self, lists: dict[str, list[torch.Tensor]], rate: float) -> None:
+        from torch.optim.adam import adam
+
+        beta1, beta2 = self.betas
+        adam(
+            lists["params"],
+            lists["grads"],
+            lists["avg"],
+            lists["sq"],
+            [],
+            lists["steps"],
+            fused=True,
+            amsgrad=False,
+            beta1=beta1,
+            beta2=beta2,
+            lr=rate,
+            weight_decay=0.0,
+            eps=self.eps,
+            maximize=False,
+        )
 
     def state_dict(self) -> dict[str, list[torch.Tensor] | torch.Tensor]:
         """Moments and step counts (plain tensors)."""
@@ -245,11 +280,10 @@ class RowAdam:
 
 
 def _in_layout(grad: torch.Tensor, param: torch.Tensor) -> torch.Tensor:
-    """``grad`` (a few learners of ``param``) laid out per learner as ``param`` is (itself
-    when it already is)."""
+    """``grad`` (a few learners of ``param``) laid out as ``param`` is (itself when it
+    already is)."""
     same = all(
-        n == 1 or a == b
-        for n, a, b in zip(grad.shape[1:], grad.stride()[1:], param.stride()[1:], strict=True)
+        n == 1 or a == b for n, a, b in zip(grad.shape, grad.stride(), param.stride(), strict=True)
     )
     if same:
         return grad

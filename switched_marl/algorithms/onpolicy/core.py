@@ -38,7 +38,13 @@ from torchrl.envs.utils import ExplorationType, exploration_type
 from switched_marl.algorithms.base import AlgorithmConfig, EnvLayout, TrainingStopped, check_rows
 from switched_marl.algorithms.offpolicy.config import schedule_factor
 from switched_marl.algorithms.offpolicy.rows import RowRuns, RowView, linear_state
-from switched_marl.algorithms.offpolicy.stacked import RowAdam, init_mlp, input_maps, mlp_forward
+from switched_marl.algorithms.offpolicy.stacked import (
+    RowAdam,
+    init_mlp,
+    input_maps,
+    mlp_forward,
+    row_randn,
+)
 from switched_marl.algorithms.offpolicy.transitions import read_steps
 from switched_marl.algorithms.onpolicy.config import ROW_FIELDS, PPOConfig
 from switched_marl.algorithms.onpolicy.losses import clip_ppo_losses, gae_rows, normal_log_prob
@@ -199,13 +205,12 @@ class RowPPO(RowRuns):
             self.actor, self.log_std, x, active.reshape(self.R, copies)
         )
         sample = mean.clone()
-        explore = exploration_type() in (ExplorationType.RANDOM, None)
-        for r in range(self.R):
-            if not self.live[r]:
-                sample[r] = 0.0
-            elif explore:
-                eps = torch.randn((copies, self.m), generator=self.generators[r], dtype=mean.dtype)
-                sample[r] = mean[r] + eps * log_std[r].exp()
+        if exploration_type() in (ExplorationType.RANDOM, None):
+            live = [r for r in range(self.R) if self.live[r]]
+            if live:
+                eps = row_randn(self.generators, live, (copies, self.m), mean.dtype)
+                sample[live] = mean[live] + eps * log_std[live].exp()
+        sample[[r for r in range(self.R) if not self.live[r]]] = 0.0
         self.last_sample = sample.reshape(-1, self.m)
         return self.to_control(self.last_sample)
 
