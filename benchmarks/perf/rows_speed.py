@@ -20,7 +20,9 @@ last commit with the lockstep engine)::
 measures the board's batched regime instead of the paper's (one update per env step):
 ``num_envs = 10`` env copies per row, and for an off-policy learner ``frames_per_batch =
 100`` and ``updates_per_step = 0.1`` (an on-policy learner keeps its own rollout length).
-Every line records the load average before and after it (the machine may be shared).
+Every line records the load average before and after it and, beside the wall times, the
+process's CPU times (``time.process_time``: on a shared machine a waiting process's idle
+share does not count; every run uses one thread).
 """
 
 from __future__ import annotations
@@ -69,15 +71,17 @@ def measure(env: str, algo: str, args: argparse.Namespace) -> dict[str, object]:
     kw = {"preset": "auto", "overrides": overrides, "train_overrides": train_overrides}
     load = [round(os.getloadavg()[0], 2)]
     seeds = list(range(args.rows))
-    single = None
+    single = single_cpu = None
     if args.single:
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         for seed in seeds[: args.single]:
             train(env, algo, seed=seed, logger=None, **kw)
         single = (time.perf_counter() - t0) / args.single
-    t0 = time.perf_counter()
+        single_cpu = (time.process_time() - c0) / args.single
+    t0, c0 = time.perf_counter(), time.process_time()
     results = train_lockstep(env, algo, seeds=seeds, **kw)
     stacked = (time.perf_counter() - t0) / len(seeds)
+    stacked_cpu = (time.process_time() - c0) / len(seeds)
     steps = results[0].summary["env_steps"]
     out: dict[str, object] = {
         "env": env,
@@ -87,10 +91,13 @@ def measure(env: str, algo: str, args: argparse.Namespace) -> dict[str, object]:
         "rows": len(seeds),
         "env_steps_per_row": steps,
         "stacked_ms_per_step_per_row": round(1e3 * stacked / steps, 4),
+        "stacked_cpu_ms_per_step_per_row": round(1e3 * stacked_cpu / steps, 4),
     }
-    if single is not None:
+    if single is not None and single_cpu is not None:
         out["single_ms_per_step"] = round(1e3 * single / steps, 4)
         out["speedup_per_row"] = round(single / stacked, 2)
+        out["single_cpu_ms_per_step"] = round(1e3 * single_cpu / steps, 4)
+        out["cpu_speedup_per_row"] = round(single_cpu / stacked_cpu, 2)
     out["load_average"] = [*load, round(os.getloadavg()[0], 2)]
     return out
 
