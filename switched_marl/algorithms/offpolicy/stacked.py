@@ -160,6 +160,9 @@ class SoftUpdate:
             torch._foreach_lerp_(targets, sources, weight)
 
 
+#: torch's fused Adam as ``torch.optim.Adam(fused=True)`` without weight decay calls it
+_FUSED = {"fused": True, "amsgrad": False, "weight_decay": 0.0, "maximize": False}
+
 #: a learner's row of a tensor holding a multiple of this many numbers fills whole vector
 #: registers of any width up to 64 numbers (RowAdam steps such tensors whole)
 WHOLE_ROWS = 64
@@ -243,22 +246,10 @@ class RowAdam:
     def _adam(self, lists: dict[str, list[torch.Tensor]], rate: float) -> None:
         from torch.optim.adam import adam
 
+        tensors = [lists[k] for k in ("params", "grads", "avg", "sq")]
         beta1, beta2 = self.betas
         adam(
-            lists["params"],
-            lists["grads"],
-            lists["avg"],
-            lists["sq"],
-            [],
-            lists["steps"],
-            fused=True,
-            amsgrad=False,
-            beta1=beta1,
-            beta2=beta2,
-            lr=rate,
-            weight_decay=0.0,
-            eps=self.eps,
-            maximize=False,
+            *tensors, [], lists["steps"], lr=rate, beta1=beta1, beta2=beta2, eps=self.eps, **_FUSED
         )
 
     def state_dict(self) -> dict[str, list[torch.Tensor] | torch.Tensor]:
