@@ -123,8 +123,10 @@ def row_randn(
 
 
 def select(params: MLP, index: torch.Tensor | None) -> MLP:
-    """The learners ``index`` of ``params`` (all of them, as views, for None)."""
-    if index is None:
+    """The learners ``index`` of ``params`` (all of them, as views, for None or an
+    ``index`` naming every learner in order: a read never copies the whole stack)."""
+    n = params[0].shape[0]
+    if index is None or (index.numel() == n and bool((index == torch.arange(n)).all())):
         return list(params)
     return [take(p, index) for p in params]
 
