@@ -45,7 +45,10 @@ class Hooks(Callbacks):
 
 def _steady(summary: dict) -> dict:
     """A summary without its timings (which differ between any two runs)."""
-    steady = {k: v for k, v in summary.items() if "wall" not in k and not k.endswith("_per_s")}
+    timing = ("wall", "cpu_time")
+    steady = {
+        k: v for k, v in summary.items() if not any(t in k for t in timing) and "_per_s" not in k
+    }
     steady["lockstep"] = steady["lockstep"]["seeds"]
     return steady
 

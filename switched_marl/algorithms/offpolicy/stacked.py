@@ -22,7 +22,6 @@ __all__ = [
     "RowAdam",
     "RowReplay",
     "SoftUpdate",
-    "bmm_layout",
     "input_maps",
     "mlp_forward",
     "row_randn",
@@ -39,8 +38,7 @@ ACTIVATIONS: dict[str, Callable[[torch.Tensor], torch.Tensor]] = {
 }
 
 #: One MLP over stacked learners: ``[W1, b1, W2, b2, ...]`` with ``W (L, out, in)`` and
-#: ``b (L, out)``, the shapes of ``torch.nn.Linear`` per learner. A weight is stored in
-#: the ``bmm`` layout (:func:`bmm_layout`).
+#: ``b (L, out)``, the shapes and memory layout of ``torch.nn.Linear`` per learner.
 MLP = list[torch.Tensor]
 
 
@@ -78,19 +76,8 @@ def init_mlp(
             for _ in range(per_generator):
                 weights.append(torch.empty(fan_out, fan_in).uniform_(-bound, bound, generator=gen))
                 biases.append(torch.empty(fan_out).uniform_(-bound, bound, generator=gen))
-        out += [bmm_layout(torch.stack(weights)), torch.stack(biases)]
+        out += [torch.stack(weights), torch.stack(biases)]
     return out
-
-
-def bmm_layout(weight: torch.Tensor) -> torch.Tensor:
-    """``weight (L, out, in)``, the same values held in memory as ``(L, in, out)``.
-
-    The forward pass multiplies by ``weight.transpose(-1, -2)``, which is then contiguous
-    (``bmm``'s fast operand), and autograd returns the weight's gradient in this same
-    layout, so Adam reads it as it is (in ``torch.nn.Linear``'s layout every step would
-    first copy each gradient through a transpose).
-    """
-    return weight.transpose(-1, -2).contiguous().transpose(-1, -2)
 
 
 def take(param: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
@@ -210,10 +197,9 @@ class RowAdam:
     def step(self, grads: MLP, lr: torch.Tensor, index: torch.Tensor | None) -> None:
         """One step of the learners ``index`` (None: all) with gradients ``grads`` (of
         those learners, in ``index`` order) and learning rates ``lr`` (of every learner,
-        shape ``(L,)``). Gradients of any memory layout are accepted: a weight's gradient
-        from ``baddbmm`` comes in the weight's layout (:func:`bmm_layout`); the fused kernel
+        shape ``(L,)``). Gradients of any memory layout are accepted: the fused kernel
         reads a gradient as flat memory in its parameter's layout, so a gradient in another
-        layout is copied into it first."""
+        layout (a weight's from ``baddbmm`` is transposed) is copied into it first."""
         grads = [_in_layout(g, p) for g, p in zip(grads, self.params, strict=True)]
         position = {j: k for k, j in enumerate(range(len(lr)) if index is None else index.tolist())}
         groups = _by_value(lr, index)
