@@ -229,6 +229,7 @@ def _records(suite_name, *, cpus=("cpu A",), stale=False):
             config_hash="old" if stale else s.config_hash,
             config=s.config(),
             machine={**machine, "cpu": cpus[i % len(cpus)]},
+            extra={"kind": "model-based"} if s.algo in ("zero", "lqr", "mpc") else {},
         )
         for i, s in enumerate(specs)
     ]
@@ -251,7 +252,12 @@ def test_protocol_block_names_track_seeds_budget_cpu_and_j_star():
 
 
 def test_protocol_block_of_the_catalogue_names_each_preset_once_and_the_model_based_apart():
-    from switched_marl.bench.protocol import protocol_block
+    """Model-based rows are recognised by their runs' stored kind, as the leaderboard's
+    block is (no algorithm is imported)."""
+    from switched_marl.algorithms.base import MODEL_BASED
+    from switched_marl.bench.protocol import MB, protocol_block
+
+    assert MB == MODEL_BASED
 
     lines = protocol_block(_records("catalogue"), "catalogue")
     presets = [line for line in lines if line.startswith("preset: ")]

@@ -24,6 +24,8 @@ else:  # pragma: no cover
 __all__ = ["preset_track", "protocol_block", "seed_ranges", "tuning_problems"]
 
 _LIBRARIES = ("python", "torch", "torchrl", "tensordict", "numpy")
+#: the kind a model-based reference's runs are stored with (``algorithms.base.MODEL_BASED``)
+MB = "model-based"
 
 
 def seed_ranges(seeds: Sequence[int]) -> str:
@@ -77,7 +79,7 @@ def _preset_of(loaded: Any, algo: str, env_id: str) -> Path | None:
 
 def _provenance_text(track: str, prov: dict[str, Any]) -> str:
     """What a leaderboard says of one (algorithm, env) preset of ``track``."""
-    if track == "model-based":  # issue 42: no preset, nothing trained
+    if track == MB:  # issue 42: no preset, nothing trained
         return "model-based reference (knows the dynamics, never the optimum), no training"
     if track == "paper":
         return "paper preset (Table I + project-wide deviations), no tuning"
@@ -97,19 +99,6 @@ def _provenance_text(track: str, prov: dict[str, Any]) -> str:
         f"{seed_ranges(prov.get('tuning_seeds', []))}, switched-marl "
         f"{prov.get('package_version')}, {prov.get('date')}"
     )
-
-
-def _model_based(algo: str) -> bool:
-    """Whether ``algo`` is a built-in model-based reference; a plug-in (``module:Class``)
-    is never imported here, and a name the registry does not know counts as a learner."""
-    from switched_marl.algorithms.baselines.run import is_model_based
-
-    if ":" in algo:
-        return False
-    try:
-        return is_model_based(algo)
-    except KeyError:
-        return False
 
 
 def _provenance_lines(algo: str, texts: dict[str, str], all_envs: Sequence[str]) -> list[str]:
@@ -187,18 +176,20 @@ def protocol_block(runs: Sequence[Any], suite: Any) -> list[str]:
     tracks: dict[str, str] = {}
     prov_lines: list[str] = []
     budgets: dict[str, set[str]] = {}
+    # the runs' stored kind, as the leaderboard's model-based block reads it (torch-free)
+    model_based = {r.algo for r in runs if (getattr(r, "extra", None) or {}).get("kind") == MB}
     for algo in algos if loaded is not None else []:  # no suite: no presets to name
         texts = {}
         for env_id in envs:
             track, provs = preset_track(_preset_of(loaded, algo, env_id))
-            track = "model-based" if _model_based(algo) else track
+            track = MB if algo in model_based else track
             tracks[f"{algo}/{env_id}"] = track
             prov = provs.get(env_id, {})
             texts[env_id] = _provenance_text(track, prov)
             if track == "tuned" and prov:
                 budgets.setdefault(env_id, set()).add(repr(sorted(prov["budget"].items())))
         prov_lines += _provenance_lines(algo, texts, envs)
-    kinds = sorted(set(tracks.values()) - {"model-based"}) or sorted(set(tracks.values()))
+    kinds = sorted(set(tracks.values()) - {MB}) or sorted(set(tracks.values()))
     track_text = ", ".join(kinds) or "unknown (no suite: runs of any configuration)"
     lines.append(f"protocol: track {track_text} (docs/protocol.md)")
     lines.append(f"evaluation seeds: {seed_ranges([r.seed for r in runs])}")
