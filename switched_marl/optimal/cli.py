@@ -40,13 +40,13 @@ def add_optimal_parser(subparsers: argparse._SubParsersAction) -> argparse.Argum
         "--write", action="store_true", help="recompute and store the reference in the card"
     )
     p.add_argument(
-        "--time-limit", type=_positive, default=60.0, help="branch-and-bound budget in seconds"
+        "--time-limit", type=_positive, default=60.0, help="branch-and-bound budget in CPU seconds"
     )
     p.add_argument(
         "--miqp-time-limit",
         type=_nonnegative,
         default=0.0,
-        help="SCIP MIQP budget in seconds when the branch and bound does not certify (0: off)",
+        help="SCIP MIQP budget in CPU seconds when the branch and bound does not certify (0: off)",
     )
     p.add_argument(
         "--seed-store",
@@ -81,8 +81,9 @@ def _show(ref: dict) -> None:
     if ref.get("incumbent_source"):
         print(f"  best trajectory from: {ref['incumbent_source']}")
     if "seconds" in ref:
-        budget = f" of a {ref['time_limit']:g} s budget" if "time_limit" in ref else ""
-        print(f"  computed in {ref['seconds']:g} s{budget} on {ref.get('date', '?')}")
+        unit = "CPU s" if ref.get("clock") == "cpu" else "s"
+        budget = f" of a {ref['time_limit']:g} {unit} budget" if "time_limit" in ref else ""
+        print(f"  computed in {ref['seconds']:g} {unit}{budget} on {ref.get('date', '?')}")
 
 
 def _same_card(stored: str, card: str) -> bool:

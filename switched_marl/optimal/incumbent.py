@@ -116,7 +116,7 @@ class Incumbents:
         """Move every switch of the incumbent by 8, 4, 2, 1 steps while J improves."""
         for step in (8, 4, 2, 1):
             improved = True
-            while improved and self.seq is not None and time.perf_counter() < deadline:
+            while improved and self.seq is not None and time.process_time() < deadline:
                 improved = False
                 seq = self.seq
                 switches = np.nonzero(seq[1:] != seq[:-1])[0] + 1
@@ -136,7 +136,7 @@ class Incumbents:
         """Change single steps (the last ``tail`` ones and those within ``around`` of a
         switch) to each mode the incumbent uses, while J improves."""
         improved = True
-        while improved and self.seq is not None and time.perf_counter() < deadline:
+        while improved and self.seq is not None and time.process_time() < deadline:
             improved = False
             seq = self.seq
             N = len(seq)
@@ -154,7 +154,7 @@ class Incumbents:
                     cand[k] = j
                     if self.evaluate(cand, "single-step change") < base - 1e-12:
                         improved = True
-                if improved or time.perf_counter() > deadline:
+                if improved or time.process_time() > deadline:
                     break
 
     def insert_delete_search(self, deadline: float, spacing: int = 8) -> None:
@@ -164,7 +164,7 @@ class Incumbents:
         of ``spacing`` steps starts every ``spacing`` steps (a new switch pair).
         """
         improved = True
-        while improved and self.seq is not None and time.perf_counter() < deadline:
+        while improved and self.seq is not None and time.process_time() < deadline:
             improved = False
             seq, base = self.seq, self.J
             N = len(seq)
@@ -183,7 +183,7 @@ class Incumbents:
                     c[k : k + spacing] = j
                     cands.append(c)
             for c in cands:
-                if time.perf_counter() > deadline:
+                if time.process_time() > deadline:
                     break
                 if self.evaluate(c, "switch move") < base - 1e-12:
                     improved = True
@@ -196,7 +196,7 @@ class Incumbents:
         drawn up to 1, 2, 4 and 10 steps in turn.
         """
         for t in range(tries):
-            if self.seq is None or time.perf_counter() > deadline:
+            if self.seq is None or time.process_time() > deadline:
                 return
             seq = self.seq
             switches = np.nonzero(seq[1:] != seq[:-1])[0] + 1
@@ -214,10 +214,10 @@ class Incumbents:
 def improve(inc: Incumbents, time_limit: float, seed: int = 0) -> None:
     """Local search from ``inc``'s best: switch shifts, single steps, inserts and deletes,
     random perturbations, until nothing improves or ``time_limit`` seconds are spent."""
-    deadline = time.perf_counter() + time_limit
+    deadline = time.process_time() + time_limit
     rng = np.random.default_rng(seed)
     last = np.inf
-    while last - 1e-12 > inc.J and time.perf_counter() < deadline:
+    while last - 1e-12 > inc.J and time.process_time() < deadline:
         last = inc.J
         inc.local_search(deadline)
         inc.insert_delete_search(deadline)

@@ -130,6 +130,7 @@ def _new_model(s: SwitchedSystem, time_limit: float, rel_tol: float, verbose: bo
     model = Model(f"{s.id}-miqp")
     if not verbose:
         model.hideOutput()
+    model.setParam("timing/clocktype", 1)  # CPU seconds, as every budget of the suite
     model.setParam("limits/time", max(1.0, float(time_limit)))
     model.setParam("limits/gap", 0.5 * rel_tol)
     model.setParam("limits/absgap", 0.0)
@@ -286,7 +287,7 @@ def solve_miqp(
     first solution. The lower bound is certified up to SCIP's tolerances (1e-8).
     """
     _require_scip()
-    t0 = time.perf_counter()
+    t0 = time.process_time()
     s = system
     modes = modes_of(s)
     N = s.horizon
@@ -295,7 +296,7 @@ def solve_miqp(
     if not active.any(axis=1).all():
         return MIQPResult(
             "upper_bound", np.inf, min(J_max, exit_cost), None, None, None, 0,
-            time.perf_counter() - t0, "infeasible (no active mode at some step)", np.inf,
+            time.process_time() - t0, "infeasible (no active mode at some step)", np.inf,
             exit_cost,
         )  # fmt: skip
     model = _new_model(s, time_limit, rel_tol, verbose)
@@ -313,7 +314,7 @@ def solve_miqp(
         consider(np.asarray(start, dtype=np.int64))
     if best is not None and best_seq is not None:
         _add_start(model, delta, X, U, best_seq, best)
-    model.setParam("limits/time", max(1.0, float(time_limit) - (time.perf_counter() - t0)))
+    model.setParam("limits/time", max(1.0, float(time_limit) - (time.process_time() - t0)))
     model.optimize()
     scip_status = str(model.getStatus())
     dual = float(model.getDualbound())
@@ -336,7 +337,7 @@ def solve_miqp(
         u=None if best is None else best.u,
         x=None if best is None else best.x,
         nodes=int(model.getNNodes()),
-        seconds=time.perf_counter() - t0,
+        seconds=time.process_time() - t0,
         scip_status=scip_status,
         dual_bound=dual,
         exit_cost=float(exit_cost),

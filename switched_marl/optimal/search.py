@@ -110,6 +110,9 @@ def solve_discrete(
 ) -> DiscreteOptimum:
     """Branch and bound for the global discrete-time optimum of ``system`` (closed cells).
 
+    ``time_limit`` is in CPU seconds of this process (``time.process_time``), so a loaded
+    machine gives a solve the same work, only later.
+
     With ``tighten`` (states of 2-D and up), the tree runs on the relaxation tightened by
     :func:`tightened_relaxation` for trajectories with J at most the first incumbent's:
     reachable sets and ``sweeps`` rounds of cell-facet cuts, which stop at
@@ -235,7 +238,7 @@ def _seed_incumbents(
     for u_seed, source in seeds or []:
         inc.from_controls(np.asarray(u_seed, float).reshape(N, s.control_dim), 5, source)
     inc.local_search(deadline)
-    improve(inc, min(0.05 * time_limit, max(0.0, deadline - time.perf_counter())))
+    improve(inc, min(0.05 * time_limit, max(0.0, deadline - time.process_time())))
 
 
 def _tighten(
@@ -292,18 +295,18 @@ def _transition_root(
     ``opts.relaxation`` asks for it and its root solves; else None."""
     if opts.relaxation == "hull" or (opts.relaxation == "auto" and s.state_dim < 2):
         return None  # (a layered tree whose transition root fails runs on the hull)
-    t0 = time.perf_counter()
+    t0 = time.process_time()
     try:
         tr = TransitionRelaxation(s, reach=reach, deadline=deadline)
     except TimeoutError:
         log.append(
-            f"transition relaxation not built by the deadline ({time.perf_counter() - t0:.1f} s)"
+            f"transition relaxation not built by the deadline ({time.process_time() - t0:.1f} s)"
         )
         return None
     t_root = tr.solve(lb, ub)
     log.append(
         f"transition root bound {t_root.lower:.10g} ({t_root.status}, {len(tr.edges)} "
-        f"transitions, {time.perf_counter() - t0:.1f} s) against the hull's {root.lower:.10g}"
+        f"transitions, {time.process_time() - t0:.1f} s) against the hull's {root.lower:.10g}"
     )
     if not t_root.ok:
         return None
@@ -350,7 +353,7 @@ def _branch(
             tree.pruned_min = min(tree.pruned_min, bound)
             heap.clear()
             break
-        if tree.nodes >= opts.node_limit or time.perf_counter() > deadline:
+        if tree.nodes >= opts.node_limit or time.process_time() > deadline:
             break
         heapq.heappop(heap)
         tree.nodes += 1
@@ -454,7 +457,7 @@ def _solve_tree(
     seeds: list[tuple[np.ndarray, str]] | None,
 ) -> DiscreteOptimum:
     """One branch and bound (see :func:`solve_discrete`), tightened or not."""
-    t0 = time.perf_counter()
+    t0 = time.process_time()
     deadline = t0 + time_limit
     s = system
     hull = HullRelaxation(s)
@@ -516,7 +519,7 @@ def _run_trees(
         log.append(f"hull tree: {tree.nodes} nodes, bound {_tree_lower(tree, inc):.10g}")
     if opts.relaxation == "transition" and (
         not trees
-        or not (_closed(_tree_lower(trees[0], inc), inc, opts) or time.perf_counter() > deadline)
+        or not (_closed(_tree_lower(trees[0], inc), inc, opts) or time.process_time() > deadline)
     ):
         picked = _transition_root(s, reach, lb, ub, root, opts, inc, log, deadline)
         if picked is not None:
@@ -571,7 +574,7 @@ def _finish(
         u=inc.best.u,
         x=inc.best.x,
         nodes=nodes,
-        seconds=time.perf_counter() - t0,
+        seconds=time.process_time() - t0,
         rel_tol=opts.rel_tol,
         log=log,
         J_lower_box=box_lower,

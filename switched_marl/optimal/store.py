@@ -217,7 +217,7 @@ def compute_reference(
         seeds.append((stored, f"stored reference of {system.reference.get('date', '?')}"))
     except (KeyError, FileNotFoundError, ValueError):
         pass
-    t0 = time.perf_counter()
+    t0 = time.process_time()
     opt = solve_discrete(
         system, rel_tol=rel_tol, time_limit=time_limit, seeds=seeds, branching=branching
     )
@@ -232,7 +232,7 @@ def compute_reference(
         if opt.status == "optimal":
             certified_by = opt.log[-1].removeprefix("certified by ")
     roll, margin = interior_solution(system, opt.sequence)
-    seconds = time.perf_counter() - t0
+    seconds = time.process_time() - t0
     names = [system.region_names[q] for q in roll["region"]]
     seq_runs = runs(names)
     switch_steps = np.cumsum([n for _, n in seq_runs])[:-1]
@@ -259,6 +259,7 @@ def compute_reference(
         "time_limit": budget,
         "nodes": opt.nodes,
         "seconds": round(seconds, 2),
+        "clock": "cpu",  # time_limit and seconds are CPU seconds of the solving process
         "date": datetime.date.today().isoformat(),
         "trajectory": f"reference/{env_id}.npz",
     }

@@ -65,7 +65,7 @@ def _sweep_cuts(
     solves = cuts = excluded = 0
     cap = reach.J_max
     for k in range(1, N):
-        if time.perf_counter() > deadline:
+        if time.process_time() > deadline:
             break
         open_modes = [i for i in range(M) if reach.active(k, i) and ub[k, i] > 0.0]
         if len(open_modes) <= 1:
@@ -126,7 +126,7 @@ def tightened_relaxation(
     later one that fails numerically is dropped), or ``None, None`` if the first failed.
     """
     s = system
-    t0 = time.perf_counter()
+    t0 = time.process_time()
     N = s.horizon
     reach = reachable_sets(s, J_max)
     M = len(reach.modes)
@@ -157,11 +157,11 @@ def tightened_relaxation(
         best = (hull, root, ub_r)
         log.append(
             f"tightened root bound {root.lower:.10g} ({int(hull.active.sum())} of "
-            f"{hull.active.size} step-mode pairs reachable, {time.perf_counter() - t0:.1f} s)"
+            f"{hull.active.size} step-mode pairs reachable, {time.process_time() - t0:.1f} s)"
         )
         if on_root is not None:
             on_root(root)
-        if rnd == sweeps or time.perf_counter() > deadline:
+        if rnd == sweeps or time.process_time() > deadline:
             break
         solves, n_cuts, n_excl = _sweep_cuts(s, reach, hull, root, lb, ub_r, used, deadline)
         reach.propagate()

@@ -88,7 +88,7 @@ class TransitionRelaxation:
     ) -> None:
         """Build the transitions, their rows and the (kept) Clarabel data.
 
-        ``deadline`` (a ``time.perf_counter()`` value): the build raises ``TimeoutError``
+        ``deadline`` (a ``time.process_time()`` value): the build raises ``TimeoutError``
         once past it (a card with many modes can take minutes to assemble), and each solve
         gets the time left as Clarabel's limit (its bound then comes from the dual iterate).
         """
@@ -155,7 +155,7 @@ class TransitionRelaxation:
 
     def _check_time(self) -> None:
         """``TimeoutError`` once past the build's deadline."""
-        if time.perf_counter() > self.deadline:
+        if time.process_time() > self.deadline:
             raise TimeoutError(f"{self.system.id}: transition relaxation not built in time")
 
     def _image_box(self, k: int, i: int) -> tuple[np.ndarray, np.ndarray]:
@@ -444,7 +444,7 @@ class TransitionRelaxation:
             if self._solver is None or not self._solver.is_data_update_allowed():
                 settings = _settings()
                 if np.isfinite(self.deadline):
-                    settings.time_limit = max(1.0, self.deadline - time.perf_counter())
+                    settings.time_limit = max(1.0, self.deadline - time.process_time())
                 self._solver = clarabel.DefaultSolver(
                     self.P, self.q, self.A, b, self.cones, settings
                 )

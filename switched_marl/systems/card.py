@@ -92,6 +92,7 @@ _REF_STRINGS = (
     "trajectory",
     "continuous_method",
     "note",
+    "clock",
 )
 _REF_LISTS = ("search_box", "mode_sequence", "switching_times")
 _REF_INTS = ("nodes",)

@@ -54,7 +54,8 @@ class MPCConfig(AlgorithmConfig):
         horizon: prediction horizon H in steps; ``H >= N`` plans to tf from the start.
         solver: ``"bnb"`` (branch and bound over mode sequences, Clarabel QPs) or
             ``"miqp"`` (SCIP on the convex-hull mixed-integer QP).
-        time_limit: seconds per window solve; a solve stopped by it applies its best
+        time_limit: CPU seconds per window solve (the process's, so that a loaded machine
+            leaves a window the same work); a solve stopped by it applies its best
             feasible plan and is counted as uncertified in the agent stats.
         rel_tol: relative optimality tolerance of each window solve.
         terminal_cost: at a window end before tf, ``"none"`` charges nothing (the window's

@@ -128,7 +128,7 @@ class MPC(ModelBasedController):
         """The branch and bound on ``window`` with the relaxation ``config.tighten`` picks."""
         from switched_marl.optimal.search import solve_discrete
 
-        cfg, start = self.config, time.perf_counter()
+        cfg, start = self.config, time.process_time()
         tighten, seeds = cfg.tighten != "never", None
         if cfg.tighten == "auto" and window.state_dim >= 2 and self._skip_plain == 0:
             plain = solve_discrete(window, rel_tol=cfg.rel_tol, time_limit=cfg.time_limit,
@@ -142,7 +142,7 @@ class MPC(ModelBasedController):
             seeds = [(plain.u, "plain tree")]
         elif self._skip_plain > 0:
             self._skip_plain -= 1
-        rest = max(1.0, cfg.time_limit - (time.perf_counter() - start))
+        rest = max(1.0, cfg.time_limit - (time.process_time() - start))
         return solve_discrete(
             window, rel_tol=cfg.rel_tol, time_limit=rest, tighten=tighten, seeds=seeds
         )
