@@ -158,10 +158,12 @@ def test_a_finished_run_records_its_start_set_score():
 
 
 def start_set_execute(spec):
-    """A test executor: a fixed J and a start-set mean gap of 0.1 * (seed + 1)."""
+    """A test executor: a fixed J and a start-set pooled gap of 0.1 * (seed + 1) (the mean of
+    per-state gaps set apart, 10 times larger, so a column reading it would fail)."""
     from switched_marl.bench.spec import RunOutcome
 
-    extra = {"start_set": {"mean_gap": 0.1 * (spec.seed + 1), "upper_bounds": 2, "n": 8}}
+    g = 0.1 * (spec.seed + 1)
+    extra = {"start_set": {"pooled_gap": g, "mean_gap": 10 * g, "upper_bounds": 2, "n": 8}}
     if spec.algo == "iddpg":  # a run of an older store: no start-set score
         extra = {}
     return RunOutcome(
@@ -231,7 +233,7 @@ def test_every_rendering_shows_the_start_set_column(tmp_path):
     cell = f"25.00% [{low}, {high}] (2 UB)"
     for fmt, point in (("table", "25.00%"), ("md", "25.00%"), ("latex", "25.00\\%")):
         text = render(board, fmt)
-        assert START_COL.split(" [")[0] in text and point in text and "(2 UB)" in text, fmt
+        assert START_COL.split(" IQM")[0] in text and point in text and "(2 UB)" in text, fmt
     md = render(board, "md")
     assert START_COL in md and cell in md
     iddpg_line = next(line for line in md.splitlines() if line.startswith("| iddpg |"))

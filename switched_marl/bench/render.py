@@ -25,7 +25,7 @@ __all__ = [
 
 FORMATS = ("table", "md", "csv", "latex")
 #: issue 43: the IQM over seeds of each run's mean gap over the card's evaluation start states
-START_COL = "start-set gap IQM [95% CI]"
+START_COL = "start-set pooled gap IQM [95% CI]"
 _ENV_COLS = [
     "",
     "runs",
@@ -219,9 +219,10 @@ def _render_md(board: Leaderboard) -> str:
         "over ddpg): the probability that a run of the row's algorithm has a lower J than a "
         "ddpg run (rliable), on that env, or averaged over the envs in the aggregate; "
         "episodes to 5%: median first evaluation within 5% of J* (runs that got there / runs); "
-        "start-set gap: the IQM over seeds of each run's mean gap over the card's evaluation "
-        "start states, each against the optimum from that state (n UB: n of them are upper "
-        "bounds, so those gaps are to the best known; - : no start-set score)."
+        "start-set pooled gap: the IQM over seeds of each run's sum of J over the card's "
+        "evaluation start states divided by the sum of the optima from those states, minus 1 "
+        "(n UB: n of them are upper bounds, so the gap is to the best known; - : no "
+        "start-set score)."
     ]
     return "\n".join(lines) + "\n"
 

@@ -18,11 +18,15 @@ __all__ = ["fill_compute", "fill_start_gap"]
 
 
 def fill_start_gap(row: Row, ok: list[RunRecord], reps: int) -> None:
-    """Fill the row's start-set columns when every ok run has a start-set score."""
+    """Fill the row's start-set columns when every ok run has a pooled start-set gap.
+
+    The column is each run's pooled gap ``sum_s J_s / sum_s J*_s - 1`` (states weighed by
+    their cost), not the mean of per-state relative gaps: a state whose J* is tiny would
+    dominate that mean and rank nothing (FO-v0's state with J* = 0.0152)."""
     sets = [r.extra.get("start_set") for r in ok]
-    if not sets or not all(isinstance(s, dict) and "mean_gap" in s for s in sets):
+    if not sets or not all(isinstance(s, dict) and "pooled_gap" in s for s in sets):
         return
-    gaps = np.array([s["mean_gap"] for s in sets], dtype=np.float64)
+    gaps = np.array([s["pooled_gap"] for s in sets], dtype=np.float64)
     row.start_upper_bounds = max(int(s.get("upper_bounds", 0)) for s in sets)
     if np.isfinite(gaps).all():
         row.start_gap, row.start_gap_ci = iqm_ci(gaps, reps, seed=0)
