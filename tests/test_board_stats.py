@@ -118,3 +118,27 @@ def test_the_budget_check_reads_the_best_learners_curves():
     assert out["learners"]["smaddpg"]["change"] == pytest.approx(0.25)
     assert out["pass"] is False
     assert flattening([run("ddpg", 0, flat)])["A"]["pass"] is True
+
+
+def test_the_budget_check_prints_per_card_and_learner():
+    from types import SimpleNamespace
+
+    from switched_marl.bench.board_stats import flattening, flattening_markdown
+
+    eps = (800, 850, 900, 950, 1000)
+    runs = [
+        SimpleNamespace(
+            env_id="A", algo=a, seed=s, status="ok", final_J=j, curve=[(e, j) for e in eps]
+        )
+        for a, j in (("ddpg", 10.0), ("td3", 12.0))
+        for s in range(3)
+    ]
+    runs += [SimpleNamespace(env_id="A", algo="sac", seed=0, status="ok", final_J=11.0,
+                             curve=[(e, 11.0 + (1000 - e) / 50) for e in eps])]  # fmt: skip
+    text = flattening_markdown(flattening(runs))
+    rows = [line for line in text.splitlines() if line.startswith("| A |")]
+    # the two best by final IQM: ddpg (flat) and sac (mean 13.5 against 11: 22.73 %): fails
+    assert [r.split("|")[2].strip() for r in rows] == ["ddpg", "sac"]
+    assert rows[0].rstrip().endswith("| 0.00 % | no |")
+    assert "| 22.73 % | no |" in rows[1]
+    assert flattening_markdown({}) == ""

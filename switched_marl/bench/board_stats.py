@@ -304,6 +304,31 @@ def flattening(
     return out
 
 
+def flattening_markdown(result: dict[str, dict[str, Any]]) -> str:
+    """The budget check of :func:`flattening` as a markdown table: per card and learner the
+    IQM over seeds of J at each checkpoint, the last one's change against the mean of the
+    others, and whether the card passes."""
+    if not result:
+        return ""
+    cps = next(iter(result.values()))["checkpoints"]
+    head = " | ".join(f"J IQM @ {c}" for c in cps)
+    lines = [
+        "Budget check (docs/protocol.md: the two learners with the lowest final IQM per card; "
+        "the card passes when each one's IQM at the last checkpoint is within 1 % of the "
+        "mean of the earlier ones):",
+        "",
+        f"| card | learner | {head} | change | card passes |",
+        "|---|---|" + "---:|" * len(cps) + "---:|---|",
+    ]
+    for card, res in result.items():
+        for algo, v in res["learners"].items():
+            js = " | ".join("-" if math.isnan(j) else f"{j:.4g}" for j in v["iqm"])
+            change = "-" if math.isnan(v["change"]) else f"{100 * v['change']:.2f} %"
+            verdict = "yes" if res["pass"] else "no"
+            lines.append(f"| {card} | {algo} | {js} | {change} | {verdict} |")
+    return "\n".join(lines) + "\n"
+
+
 def main(argv: list[str] | None = None) -> int:
     """``python -m switched_marl.bench.board_stats --store S [--suite X] [--out F]``: the
     statistics of a store's runs (one per seed, ``leaderboard.suite_runs``) as markdown."""
@@ -332,6 +357,7 @@ def main(argv: list[str] | None = None) -> int:
             refs[card] = ref
     kept = [r for r in records if r[0] in refs]
     text = stats_markdown(board_stats(kept, refs, reps=args.reps))
+    text += "\n" + flattening_markdown(flattening(runs))
     if len(kept) < len(records):
         text += f"- {len(records) - len(kept)} runs left out: their card has no J* yet\n"
     if args.out is None:
