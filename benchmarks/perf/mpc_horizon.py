@@ -94,14 +94,16 @@ def _cell(
 def run(args: argparse.Namespace) -> None:
     """Evaluate the missing cells, writing ``args.out`` after each."""
     rows = _load(args.out)
-    done = {(r["env"], r["algo"], r["H_asked"], _terminal(r), _tighten(r)) for r in rows}
+    done = {(r["env"], r["algo"], r["H_asked"], _terminal(r), _tighten(r), _limit_key(r))
+            for r in rows}  # fmt: skip
     cells = [(e, a, 0) for e in args.envs for a in args.algos if a != "mpc"]
     if "mpc" in args.algos:
         cells += [(e, "mpc", h) for h in args.horizons for e in args.envs]
     for env, algo, horizon in cells:
         terminal = args.terminal_cost if algo == "mpc" else None
         tighten = args.tighten if algo == "mpc" else None
-        if (env, algo, horizon, terminal, tighten) in done:
+        limit = (f"{args.time_limit:g}", "CPU") if algo == "mpc" else ("-", "-")
+        if (env, algo, horizon, terminal, tighten, limit) in done:
             continue
         row = _cell(env, algo, horizon, args.time_limit, args.terminal_cost, args.tighten)
         row["H_asked"] = horizon
@@ -125,9 +127,23 @@ def _tighten(row: dict) -> str | None:
 
 
 def _time_limit(row: dict) -> str:
-    """The MPC cell's wall-clock limit per window solve, read from its solver line."""
-    match = re.search(r"time limit ([0-9.]+) s", row.get("solver") or "")
+    """The MPC cell's time limit per window solve, read from its solver line."""
+    match = re.search(r"time limit ([0-9.]+) (CPU )?s", row.get("solver") or "")
     return match.group(1) if match and row["algo"] == "mpc" else "-"
+
+
+def _clock(row: dict) -> str:
+    """The clock of an MPC cell's window limit: ``CPU`` (the process's CPU seconds, every
+    cell run since the solvers' budgets moved to CPU time; their solver line says "CPU s")
+    or ``wall`` (the cells run before)."""
+    if row["algo"] != "mpc":
+        return "-"
+    return "CPU" if "CPU s per window" in (row.get("solver") or "") else "wall"
+
+
+def _limit_key(row: dict) -> tuple[str, str]:
+    """An MPC cell's window limit and its clock (part of what makes a cell)."""
+    return _time_limit(row), _clock(row)
 
 
 #: the table's name of an MPC row's window tree (MPCConfig.tighten)
@@ -169,7 +185,7 @@ def report(args: argparse.Namespace) -> None:
     the summary block of that doc); gaps and scores are computed against each card's
     ``[reference]`` now, not the J* of the run's day."""
     cells = {
-        (r["env"], r["algo"], r["H"], _terminal(r), _tighten(r)): r
+        (r["env"], r["algo"], r["H"], _terminal(r), _tighten(r), _limit_key(r)): r
         for out in args.out
         for r in _load(out)
     }
@@ -192,7 +208,7 @@ def _table(rows: list[dict], envs: list[str], refs: dict, has_terminal: dict) ->
     lines = [
         "| env (J* now) | controller | H | window-end cost (cards with one) | J | gap to J* | "
         "CPU s/step | CPU s/episode | wall s/episode | solves (uncertified) | "
-        "time limit s/window | window tree |",
+        "time limit per window | window tree |",
         "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for env in envs:
@@ -210,16 +226,25 @@ def _table(rows: list[dict], envs: list[str], refs: dict, has_terminal: dict) ->
                 f"| {name} | {r['algo']} | {H} | {end if has_terminal[env] else '-'} | "
                 f"{r['J']:.6g} | {gap} | "
                 f"{_fmt(r['cpu_s_per_step'], '.3g')} | {_fmt(r['cpu_s_per_episode'], '.3g')} | "
-                f"{_fmt(r['wall_s_per_episode'], '.3g')} | {solves} | {_time_limit(r)} | "
+                f"{_fmt(r['wall_s_per_episode'], '.3g')} | {solves} | {_limit_text(r)} | "
                 f"{_TREE[_tighten(r)]} |"
             )
     machines = sorted({r["cpu"] for r in rows})
     lines += ["", "Gaps are to each card's `[reference]` J* when this table was generated "
-              "(`mpc_horizon.py report`), not the J* of the run's day.",
+              "(`mpc_horizon.py report`), not the J* of the run's day. A window's time "
+              "limit is on the clock its cell names: `wall` (the cells run before the "
+              "solvers' budgets moved to CPU time; on a loaded machine such a limit leaves "
+              "a window less work) or `CPU` (the process's CPU seconds). A window stopped "
+              "by it applies its best plan and counts as uncertified.",
               "", f"CPU: {', '.join(machines)}; load average at each cell's end: "
               f"{min(r['load_average'] for r in rows):.1f} to "
               f"{max(r['load_average'] for r in rows):.1f}."]  # fmt: skip
     return "\n".join(lines) + "\n"
+
+
+def _limit_text(row: dict) -> str:
+    """``60 s wall`` or ``1 s CPU``: an MPC cell's window limit with its clock."""
+    return "-" if row["algo"] != "mpc" else f"{_time_limit(row)} s {_clock(row)}"
 
 
 #: the MPC horizons of the summary's columns
@@ -236,7 +261,7 @@ def _summary_cell(r: dict | None) -> str:
     gap = "" if r["gap"] is None else f", {100 * r['gap']:.2f} %"
     text = f"{r['J']:.5g}{gap}, {_fmt(r['cpu_s_per_episode'], '.3g')} s"
     if r["algo"] == "mpc":
-        text += f" ({r['uncertified_solves']} of {r['solves']} at the {_time_limit(r)} s limit)"
+        text += f" ({r['uncertified_solves']} of {r['solves']} at the {_limit_text(r)} limit)"
     return text
 
 

@@ -3,10 +3,13 @@
 plan shifted by one step (a warm start), on one card and horizon.
 
     python benchmarks/perf/mpc_window_relaxation.py ENV H K [--modes always never auto shifted]
+        [--time-limit S]
 
 Prints, per mode, the CPU seconds of the K control steps, the slowest step, the solver
 counts and the largest difference of its controls from the first mode's (0 when every
-window is certified: each mode certifies the same window optimum).
+window is certified: each mode certifies the same window optimum). ``--time-limit`` is
+``MPCConfig.time_limit`` (CPU seconds per window): a short K with a short limit measures
+what a catalogue cell costs per window before the whole episode is run.
 """
 
 from __future__ import annotations
@@ -43,11 +46,14 @@ class ShiftedStart(MPC):
         return super().control(x, k, region)
 
 
-def closed_loop(env: str, H: int, K: int, mode: str) -> tuple[np.ndarray, float, float, MPC]:
+def closed_loop(
+    env: str, H: int, K: int, mode: str, time_limit: float = 60.0
+) -> tuple[np.ndarray, float, float, MPC]:
     """The first K controls of the closed loop, their CPU seconds and the slowest step."""
     s = load_system(env)
     cls = ShiftedStart if mode == "shifted" else MPC
-    mpc = cls(s, MPCConfig(horizon=H, tighten="always" if mode == "shifted" else mode))
+    tighten = "always" if mode == "shifted" else mode
+    mpc = cls(s, MPCConfig(horizon=H, tighten=tighten, time_limit=time_limit))
     sim, x, us, slowest = s.simulator("numpy"), np.array(s.x0, float)[None], [], 0.0
     start = time.process_time()
     for k in range(K):
@@ -66,14 +72,16 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("H", type=int)
     p.add_argument("K", type=int)
     p.add_argument("--modes", nargs="+", default=["always", "never", "auto", "shifted"])
+    p.add_argument("--time-limit", type=float, default=60.0, help="CPU s per window")
     args = p.parse_args(argv)
     first = None
     for mode in args.modes:
-        us, cpu, slowest, mpc = closed_loop(args.env, args.H, args.K, mode)
+        us, cpu, slowest, mpc = closed_loop(args.env, args.H, args.K, mode, args.time_limit)
         first = us if first is None else first
         st = mpc.agent_stats()["all"]
         print(
-            f"{args.env} H={args.H} K={args.K} {mode:8s} CPU {cpu:7.2f} s, slowest step "
+            f"{args.env} H={args.H} K={args.K} limit {args.time_limit:g} s {mode:8s} "
+            f"CPU {cpu:7.2f} s, slowest step "
             f"{slowest:6.2f} s, solves {st['solves']} (uncertified {st['uncertified_solves']}"
             f", plain trees certified {st['plain_tree_solves']}, failed "
             f"{st['plain_tree_failures']}), max|u - u_{args.modes[0]}| "

@@ -48,7 +48,8 @@ def solver_name(config: MPCConfig) -> str:
         tree = {"auto": f"plain tree of {config.plain_nodes} nodes, else tightened",
                 "always": "tightened", "never": "plain"}[config.tighten]  # fmt: skip
         name = f"branch and bound over mode sequences ({tree}), {solver_version()}"
-    return f"{name}; time limit {config.time_limit:g} s per window, rel_tol {config.rel_tol:g}"
+    limit = f"time limit {config.time_limit:g} CPU s per window"
+    return f"{name}; {limit}, rel_tol {config.rel_tol:g}"
 
 
 @dataclass
@@ -140,9 +141,12 @@ class MPC(ModelBasedController):
             self.plain_failed += 1
             self._skip_plain = cfg.plain_skip
             seeds = [(plain.u, "plain tree")]
+            rest = cfg.time_limit - (time.process_time() - start)
+            if rest <= 0.0:  # the window's budget is spent: apply the plain tree's incumbent
+                return plain
         elif self._skip_plain > 0:
             self._skip_plain -= 1
-        rest = max(1.0, cfg.time_limit - (time.process_time() - start))
+        rest = cfg.time_limit - (time.process_time() - start)
         return solve_discrete(
             window, rel_tol=cfg.rel_tol, time_limit=rest, tighten=tighten, seeds=seeds
         )
