@@ -168,7 +168,7 @@ def test_mpc_over_the_whole_horizon_reaches_fo_j_star_through_the_cli(tmp_path: 
 
 def test_mpc_over_the_whole_horizon_reaches_mr_j_star() -> None:
     """The closed loop's J is the card's certified J* (the solver's own certificate needs
-    more than its wall-clock time limit on a loaded machine, so it is not asserted)."""
+    more than its time limit, so it is not asserted)."""
     result = run_model_based("MR-v0", "mpc", overrides={"horizon": 200})
     J_star = load_system("MR-v0").reference["J_star"]
     assert abs(result.summary["final"]["J"] - J_star) <= 1e-6 * J_star

@@ -6,12 +6,12 @@ of 8 regions and through ``bench`` on the 1-D card (the whole product is minutes
 
 from __future__ import annotations
 
-import importlib.util
 import json
 from pathlib import Path
 
 import numpy as np
 import pytest
+from perf_scripts import load_perf_script
 
 from switched_marl.catalogue import env_ids, load_system
 
@@ -23,17 +23,7 @@ CATALOGUE = env_ids()
 SUBSET = ["FO-v0", "GRID-2-v0"]
 
 
-def _smoke():
-    spec = importlib.util.spec_from_file_location(
-        "five_names_smoke", ROOT / "benchmarks" / "perf" / "five_names_smoke.py"
-    )
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
-SMOKE = _smoke()
+SMOKE = load_perf_script("five_names_smoke")
 
 
 def test_the_catalogue_has_the_fourteen_cards() -> None:
