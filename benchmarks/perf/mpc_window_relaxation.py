@@ -3,18 +3,21 @@
 plan shifted by one step (a warm start), on one card and horizon.
 
     python benchmarks/perf/mpc_window_relaxation.py ENV H K [--modes always never auto shifted]
-        [--time-limit S]
+        [--time-limit S] [--profile N]
 
 Prints, per mode, the CPU seconds of the K control steps, the slowest step, the solver
 counts and the largest difference of its controls from the first mode's (0 when every
 window is certified: each mode certifies the same window optimum). ``--time-limit`` is
 ``MPCConfig.time_limit`` (CPU seconds per window): a short K with a short limit measures
-what a catalogue cell costs per window before the whole episode is run.
+what a catalogue cell costs per window before the whole episode is run; ``--profile N``
+prints the N costliest calls (cProfile, cumulative) of each mode's K steps.
 """
 
 from __future__ import annotations
 
 import argparse
+import cProfile
+import pstats
 import sys
 import time
 from typing import Any
@@ -73,10 +76,17 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("K", type=int)
     p.add_argument("--modes", nargs="+", default=["always", "never", "auto", "shifted"])
     p.add_argument("--time-limit", type=float, default=60.0, help="CPU s per window")
+    p.add_argument("--profile", type=int, default=0, help="print the N costliest calls")
     args = p.parse_args(argv)
     first = None
     for mode in args.modes:
+        profile = cProfile.Profile() if args.profile else None
+        if profile is not None:
+            profile.enable()
         us, cpu, slowest, mpc = closed_loop(args.env, args.H, args.K, mode, args.time_limit)
+        if profile is not None:
+            profile.disable()
+            pstats.Stats(profile).sort_stats("cumulative").print_stats(args.profile)
         first = us if first is None else first
         st = mpc.agent_stats()["all"]
         print(
