@@ -318,8 +318,9 @@ def _plot(rows: list[dict], envs: list[str], has_terminal: dict, png: Path) -> N
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, (ax_gap, ax_cpu) = plt.subplots(1, 2, figsize=(11, 4))
-    for env in envs:
+    fig, (ax_gap, ax_cpu) = plt.subplots(1, 2, figsize=(12, 4.5))
+    colors = plt.get_cmap("tab20").colors
+    for i, env in enumerate(envs):
         # the default controller (window-end cost "none"; on a card without a terminal
         # cost "card" is the same controller, and so is any cost over the whole horizon)
         mpc = [
@@ -332,17 +333,23 @@ def _plot(rows: list[dict], envs: list[str], has_terminal: dict, png: Path) -> N
         mpc.sort(key=lambda r: r["H"])
         if not mpc or mpc[0]["gap"] is None:
             continue
-        hs = [r["H"] for r in mpc]
-        (line,) = ax_gap.plot(hs, [max(r["gap"], 1e-9) for r in mpc], "o-", label=env)
-        ax_cpu.plot(hs, [r["cpu_s_per_step"] for r in mpc], "o-", color=line.get_color(), label=env)
+        hs, color = [r["H"] for r in mpc], colors[(2 * i) % 20 + (2 * i) // 20]
+        for ax, ys in ((ax_gap, [max(r["gap"], 1e-9) for r in mpc]),
+                       (ax_cpu, [r["cpu_s_per_step"] for r in mpc])):  # fmt: skip
+            ax.plot(hs, ys, "-", color=color, label=env)
+            # open markers: cells with windows stopped by their time limit
+            stopped = [r["uncertified_solves"] > 0 and not r["full"] for r in mpc]
+            ax.scatter(hs, ys, s=22, color=color, zorder=3,
+                       facecolors=["none" if st else color for st in stopped])  # fmt: skip
         lqr = [r for r in rows if r["env"] == env and r["algo"] == "lqr"]
         if lqr and lqr[0]["gap"] is not None:
-            ax_gap.axhline(max(lqr[0]["gap"], 1e-9), color=line.get_color(), ls=":", lw=1)
+            ax_gap.axhline(max(lqr[0]["gap"], 1e-9), color=color, ls=":", lw=1)
     ax_gap.set(xscale="log", yscale="log", xlabel="MPC horizon H (steps)",
-               ylabel="gap J / J* - 1 (dotted: lqr; < 1e-9 drawn at 1e-9)", title="cost")  # fmt: skip
+               ylabel="gap J / J* - 1 (dotted: lqr; < 1e-9 drawn at 1e-9)",
+               title="cost (open: some windows stopped by the time limit)")  # fmt: skip
     ax_cpu.set(xscale="log", yscale="log", xlabel="MPC horizon H (steps)",
                ylabel="CPU seconds per step", title="compute")  # fmt: skip
-    ax_gap.legend(fontsize=8)
+    ax_gap.legend(fontsize=7, ncol=2)
     fig.tight_layout()
     fig.savefig(png, dpi=110)
 
