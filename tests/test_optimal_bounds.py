@@ -114,3 +114,22 @@ def test_unknown_branching_rule_is_one_line() -> None:
     with pytest.raises(ValueError, match="branching 'deepest'") as err:
         solve_discrete(system, time_limit=5.0, branching="deepest")
     assert "\n" not in str(err.value)
+
+
+def test_search_trace_records_the_bound_as_the_tree_runs() -> None:
+    """A stopped search keeps the tree's bound at 1, 2, 4, ... nodes and at its end (the
+    end equal to its certified bound in the box), and an upper bound's note reports it."""
+    from switched_marl.optimal.store import _upper_bound_note
+
+    system = _tiny(MR3, [-3.3, -1.0, 0.4], 40.0)
+    opt = solve_discrete(system, time_limit=60.0, plain_share=0.0, relaxation="hull", node_limit=5)
+    nodes = [n for n, _, _ in opt.history]
+    assert nodes == [1, 2, 4, opt.nodes] and opt.nodes == 5, opt.log
+    times = [t for _, t, _ in opt.history]
+    assert times == sorted(times) and times[-1] <= opt.seconds
+    assert all(b <= opt.J_upper * (1 + 1e-12) for _, _, b in opt.history)
+    assert opt.history[-1][2] == pytest.approx(opt.J_lower_box, rel=1e-12)
+    assert opt.roots[0][0] == "hull root" and opt.roots[0][1] <= opt.history[0][2] + 1e-9
+    note = _upper_bound_note(opt, 1e-6, 60.0)
+    assert "after 5 nodes, budget 60 CPU s" in note and "at node 5" in note
+    assert "nodes per CPU s" in note and f"{opt.J_upper:.10g} at the end" in note

@@ -77,6 +77,38 @@ def before_after(cards: list[str], commit: str) -> None:
         )
 
 
+def tree_of(method: str) -> str:
+    """The short name of the tree a stored ``method`` text describes."""
+    rule = "earliest" if "earliest fractional step" in method else "most fractional"
+    if "layered tree" in method:
+        tree = "layered"
+    elif "hull tree for half the time" in method:
+        tree = "hull, then transition"
+    else:
+        tree = "hull"
+    scip = " + SCIP" if "SCIP" in method else ""
+    return f"B&B ({tree} tree, {rule} step){scip}"
+
+
+def catalogue_table(cards: list[str]) -> None:
+    """One row per card from its stored ``[reference]`` (no solving): J*, certified lower
+    bound, gap, status, method, budget, clock, nodes and date."""
+    print(
+        "| card | J* (or upper bound) | certified lower bound | gap | status | method "
+        "| budget s | clock | nodes | date |"
+    )
+    print("|---" * 10 + "|")
+    for card in cards:
+        system = as_card(card)
+        a = system.reference
+        gap = (a["J_star"] - a["lower_bound"]) / a["J_star"]
+        print(
+            f"| {system.id} | {a['J_star']:.10g} | {a['lower_bound']:.10g} | {gap:.2e} | "
+            f"{a['status']} | {tree_of(a.get('method', ''))} | {a.get('time_limit', 0):g} | "
+            f"{a.get('clock', 'wall')} | {a.get('nodes', '-')} | {a.get('date', '-')} |"
+        )
+
+
 def compare(cards: list[str], tf: float, limit: float) -> None:
     """Branch and bound beside SCIP's MIQP on every card cut to horizon ``tf``."""
     from switched_marl.optimal.miqp import solve_miqp
@@ -109,23 +141,31 @@ def _cut(system: object, tf: float | None) -> object:
     return dataclasses.replace(system, tf=tf, horizon=round(tf / system.dt))
 
 
-def trees(cards: list[str], tf: float | None, limit: float, settings: list[str]) -> None:
+def trees(
+    cards: list[str], tf: float | None, limit: float, settings: list[str], seeded: bool = False
+) -> None:
     """Per card (cut to ``tf`` when given) and tree setting ``RELAXATION:BRANCHING[:plain]``
-    (``plain``: no tightening): the branch and bound's J, bound, gap and nodes in ``limit``."""
+    (``plain``: no tightening): the branch and bound's J, bound, gap and nodes in ``limit``.
+    ``seeded``: the card's stored reference seeds the incumbent, as ``optimal --write``."""
     from switched_marl.optimal.search import solve_discrete
+    from switched_marl.optimal.store import load_trajectory
 
     head = "| card | steps | relaxation | branching | tightened | status | J | LB | gap | nodes |"
     print(f"budget {limit:g} s each; {solver_version()}\n{head} seconds |")
     print("|---" * 11 + "|")
     for card in cards:
         system = _cut(as_card(card), tf)
+        seeds = []
+        if seeded and tf is None:
+            seeds = [(load_trajectory(system)["u"], "stored reference")]
         for setting in settings:
             relaxation, branching, *rest = setting.split(":")
             tighten = rest != ["plain"]
             o = solve_discrete(
                 system, time_limit=limit, relaxation=relaxation, branching=branching,
-                tighten=tighten,
+                tighten=tighten, seeds=seeds,
             )  # fmt: skip
+            print("  " + "; ".join(o.log), flush=True)
             gap = (o.J_upper - o.J_lower) / o.J_upper
             print(
                 f"| {system.id} | {system.horizon} | {relaxation} | {branching} | "
@@ -213,7 +253,15 @@ def _parser() -> argparse.ArgumentParser:
         "(e.g. hull:fractional:plain layered:earliest), each with --time-limit, on the "
         "cards cut to --tf if given",
     )
+    parser.add_argument(
+        "--table", action="store_true",
+        help="instead: print every card's stored reference (J*, bound, gap, method, clock)",
+    )  # fmt: skip
     parser.add_argument("--tf", type=float, default=None, help="horizon for --trees")
+    parser.add_argument(
+        "--seeded", action="store_true",
+        help="--trees: the stored reference seeds the incumbent (full horizon only)",
+    )  # fmt: skip
     parser.add_argument(
         "--branching", choices=("fractional", "earliest"), default="fractional",
         help="the tree's branching rule for the per-card solves",
@@ -225,7 +273,10 @@ def main() -> None:
     """Run the mode the arguments ask for (see the module docstring)."""
     args = _parser().parse_args()
     if args.trees is not None:
-        trees(args.env_ids or env_ids(), args.tf, args.time_limit, args.trees)
+        trees(args.env_ids or env_ids(), args.tf, args.time_limit, args.trees, args.seeded)
+        return
+    if args.table:
+        catalogue_table(args.env_ids or env_ids())
         return
     if args.roots:
         roots(args.env_ids or env_ids())

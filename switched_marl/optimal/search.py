@@ -19,11 +19,10 @@ optimisation-based cell-facet cuts (``tighten._sweep_cuts``: minimise ``g' x_k``
 relaxation with the cost capped at the incumbent; the bound is a cut ``g' x_k >= v`` valid
 for every such trajectory, and it excludes mode i at step k when ``v`` exceeds the facet's
 offset). The trajectories it removes all cost more than the incumbent, so the final lower
-bound ``min(tree bound, incumbent)`` still holds for every trajectory in the box. A card the
-hull tree does not certify in its share of the time then gets a second tree on the
-transition relaxation (:class:`~switched_marl.optimal.transition.TransitionRelaxation`:
-mode pairs of consecutive steps, the same reachable sets), whose nodes are dearer and whose
-bounds are tighter; both trees' bounds hold, and the larger is kept.
+bound ``min(tree bound, incumbent)`` still holds for every trajectory in the box. There the
+tree is layered: the hull bounds the children, the transition relaxation
+(:class:`~switched_marl.optimal.transition.TransitionRelaxation`: mode pairs of consecutive
+steps, the same reachable sets) re-bounds each node that reaches the top of the heap.
 
 States are searched in :func:`~switched_marl.optimal.qp.search_box`; the bound found there
 holds for the env's (unrestricted) problem only together with
@@ -86,11 +85,16 @@ class DiscreteOptimum:
     J_lower_box: float = np.nan
     #: where the best sequence came from (:attr:`Incumbents.source`)
     source: str = ""
-    #: (polygons, excluded step-mode pairs, J_max) of the tightened relaxation, if any:
-    #: valid for the trajectories with J <= J_max (for the MIQP's tightened model)
+    #: (polygons, excluded step-mode pairs, J_max) of the tightened relaxation, if any
     tightening: tuple | None = None
     #: lower bound on J of every trajectory leaving the search box (:func:`box_exit_cost`)
     exit_cost: float = np.nan
+    #: the certified bounds before the tree: ``(name, value)`` (hull root, tightened root)
+    roots: list = field(default_factory=list)
+    #: the tree's ``(nodes, CPU s since the start, bound)`` at 1, 2, 4, ... nodes and the end
+    history: list = field(default_factory=list)
+    #: the incumbent's J before the tree (after the seeds and the tightening)
+    first_J: float = np.nan
 
 
 def solve_discrete(
@@ -127,8 +131,7 @@ def solve_discrete(
     by the hull, each re-bounded by the transition relaxation when it reaches the top of
     the heap: only the nodes the cheap bound cannot prune pay for the tight one) or
     ``"auto"``: layered on states of 2-D and up, the hull tree on 1-D cards.
-    ``hull_share`` is no longer read (the layered tree replaced the timed split of a hull
-    tree then a transition tree); it stays so that callers passing it keep working.
+    ``hull_share`` is no longer read; it stays so that callers passing it keep working.
 
     ``branching`` picks a node's branching step: ``"fractional"`` (the step whose largest
     weight is least) or ``"earliest"`` (the first step whose weights are fractional: the
@@ -329,6 +332,7 @@ class _Tree:
     pruned_min: float = np.inf  # smallest bound of a node discarded by the bound test
     uncertified: int = 0
     failed_min: float = np.inf  # parent bound of children whose relaxation failed
+    history: list = field(default_factory=list)  # (nodes, CPU time, bound) at 1, 2, 4, ...
 
 
 def _branch(
@@ -357,6 +361,9 @@ def _branch(
             break
         heapq.heappop(heap)
         tree.nodes += 1
+        if tree.nodes & (tree.nodes - 1) == 0:
+            low = min(bound, tree.pruned_min, tree.failed_min, inc.J)
+            tree.history.append((tree.nodes, time.process_time(), low))
         if upgrade is not None and not final:
             _rebound(tree, upgrade, inc, opts, (bound, lb, ub, res))
             continue
@@ -470,6 +477,7 @@ def _solve_tree(
         raise RuntimeError(f"{s.id}: the root relaxation failed ({root.status})")
     _seed_incumbents(inc, root, seq0, seeds, time_limit, deadline)
     log.append(f"root bound {root.lower:.10g}, first incumbent {inc.J:.10g}")
+    roots = [("hull root", float(root.lower))]
     tightening, reach = None, None
     relax: HullRelaxation | TransitionRelaxation = hull
     if s.state_dim >= 2 and opts.tighten:
@@ -480,13 +488,16 @@ def _solve_tree(
         reach, t_hull, t_root, t_ub, t_info = _tighten(s, inc, lb, ub, opts, sweep_end, log)
         if t_hull is not None and t_root is not None:
             relax, root, ub, tightening = t_hull, t_root, t_ub, t_info
+            roots.append(("tightened hull root", float(root.lower)))
         else:
             reach = None
+    first_J = float(inc.J)
     trees = _run_trees(s, relax, reach, lb, ub, root, inc, opts, log, deadline)
-    # the final polish gets a share of the budget (past the deadline: time_limit is honoured
-    # up to this and the solves in flight)
+    # the final polish gets a share of the budget (past the deadline, as solves in flight)
     improve(inc, max(1.0, 0.05 * time_limit))
-    return _finish(s, inc, trees, opts, log, t0, tightening)
+    opt = _finish(s, inc, trees, opts, log, t0, tightening)
+    opt.roots, opt.first_J = roots, first_J
+    return opt
 
 
 def _run_trees(
@@ -546,6 +557,10 @@ def _finish(
     """The certified bounds of a finished tree (box and box exit) and its result."""
     # every tree's bound holds for the same trajectories: the larger is kept
     global_lower = max(_tree_lower(tree, inc) for tree in trees)
+    last = max(trees, key=lambda tree: tree.nodes)
+    now = time.process_time()
+    history = [(n, t - t0, b) for n, t, b in last.history]
+    history.append((last.nodes, now - t0, _tree_lower(last, inc)))
     nodes = sum(tree.nodes for tree in trees)
     uncertified = sum(tree.uncertified for tree in trees)
     failed_min = min(tree.failed_min for tree in trees)
@@ -581,4 +596,5 @@ def _finish(
         exit_cost=float(exit_cost),
         source=inc.source,
         tightening=tightening,
+        history=history,
     )

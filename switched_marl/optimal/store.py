@@ -178,16 +178,42 @@ def _continuous(system: SwitchedSystem) -> dict[str, Any]:
     }
 
 
-def _upper_bound_note(opt: Any, rel_tol: float) -> str:
-    """Why an uncertified reference stops, for its ``note`` field."""
+def _upper_bound_note(opt: Any, rel_tol: float, time_limit: float) -> str:
+    """Why an uncertified reference stops, for its ``note`` field: the gap, budget and
+    nodes, and how the bound and the incumbent moved as the search ran (measured)."""
     if opt.J_lower_box < opt.J_upper * (1 - rel_tol) or opt.exit_cost > opt.J_upper:
         why = "the search budget ran out before the gap closed"
     else:
         why = "the gap closed only inside the search box, which is not justified"
-    return (
-        f"UPPER BOUND: {why}; J_star is the best trajectory found (feasible in the env), "
+    gap = (opt.J_upper - opt.J_lower) / opt.J_upper
+    text = (
+        f"UPPER BOUND: {why} (gap {100 * gap:.3g} % after {opt.nodes} nodes, budget "
+        f"{time_limit:g} CPU s); J_star is the best trajectory found (feasible in the env), "
         "lower_bound the certified bound of the unrestricted problem "
         "(min of lower_bound_in_box and box_exit_bound)."
+    )
+    return text + _search_trace(opt)
+
+
+def _search_trace(opt: Any) -> str:
+    """The measured course of a search: root bounds, the tree's bound at 1, 2, 4, ...
+    nodes, the share of the gap its last half of the nodes closed, the incumbent's move."""
+    hist = list(getattr(opt, "history", []))
+    if not hist:
+        return ""
+    roots = ", ".join(f"{name} {value:.6g}" for name, value in getattr(opt, "roots", []))
+    steps = ", ".join(f"{b:.6g} at node {n} ({t:.0f} s)" for n, t, b in hist)
+    n_end, t_end, b_end = hist[-1]
+    rate = (n_end - hist[0][0]) / (t_end - hist[0][1]) if t_end > hist[0][1] else 0.0
+    half = [h for h in hist if h[0] <= max(1, n_end // 2)][-1]
+    left = opt.J_upper - half[2]
+    closed = (b_end - half[2]) / left if left > 0 else 1.0
+    first = getattr(opt, "first_J", np.nan)
+    return (
+        f" Measured (CPU s since the solve began): {roots}; tree bound {steps}; "
+        f"{rate:.3g} nodes per CPU s in the tree; from node {half[0]} to node {n_end} the "
+        f"bound closed {100 * closed:.3g} % of the gap left; the incumbent was "
+        f"{first:.10g} before the tree and is {opt.J_upper:.10g} at the end."
     )
 
 
@@ -265,7 +291,7 @@ def compute_reference(
     }
     ref.update(_continuous(system))
     if opt.status != "optimal":
-        ref["note"] = _upper_bound_note(opt, rel_tol)
+        ref["note"] = _upper_bound_note(opt, rel_tol, budget)
     arrays = {"u": roll["u"], "x": roll["x"], "region": roll["region"]}
     return ref, arrays
 
