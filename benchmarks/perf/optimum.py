@@ -50,10 +50,10 @@ def before_after(cards: list[str], commit: str) -> None:
         import tomli as tomllib
 
     print(
-        "| card | J before | LB before | status before | J after | LB after | gap after "
-        "| status after | certified by | best incumbent from | nodes | seconds (budget) |"
+        "| card | J before | LB before | gap before | status before | J after | LB after | gap after "
+        "| status after | certified by | best incumbent from | nodes | seconds (budget, clock) |"
     )
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+    print("|---" * 13 + "|")
     for card in cards:
         system = as_card(card)
         a = system.reference
@@ -64,16 +64,17 @@ def before_after(cards: list[str], commit: str) -> None:
         )
         b = tomllib.loads(old.stdout).get("reference", {}) if old.returncode == 0 else {}
         gap = (a["J_star"] - a["lower_bound"]) / a["J_star"]
+        gap_b = (b["J_star"] - b["lower_bound"]) / b["J_star"] if "J_star" in b else None
 
         def g(ref: dict, key: str) -> str:
             return f"{ref[key]:.10g}" if key in ref else "-"
 
         print(
             f"| {system.id} | {g(b, 'J_star')} | {g(b, 'lower_bound')} | "
-            f"{b.get('status', '-')} | {a['J_star']:.10g} | {a['lower_bound']:.10g} | "
+            f"{'-' if gap_b is None else f'{gap_b:.2e}'} | {b.get('status', '-')} | {a['J_star']:.10g} | {a['lower_bound']:.10g} | "
             f"{gap:.2e} | {a['status']} | {a.get('certified_by', '-')} | "
             f"{a.get('incumbent_source', '-')} | {a.get('nodes', '-')} | "
-            f"{a['seconds']:g} ({a.get('time_limit', 0):g}) |"
+            f"{a['seconds']:g} ({a.get('time_limit', 0):g}, {a.get('clock', 'wall')}) |"
         )
 
 
