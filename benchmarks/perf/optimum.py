@@ -17,6 +17,7 @@ import os
 import platform
 import sys
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 from switched_marl.bench.store import ResultsStore
@@ -40,6 +41,20 @@ def method_of(system: object, miqp_time_limit: float, ref: dict, branching: str)
     return f"B&B ({tree}{tight}; {branching}-step branching){scip}"
 
 
+def _header(columns: str) -> None:
+    """Print a markdown table's header for the ``columns`` separated by ``; ``."""
+    names = columns.split("; ")
+    print("| " + " | ".join(names) + " |\n" + "|---" * len(names) + "|")
+
+
+def _stored(cards: list[str]) -> Iterator[tuple[object, dict, float]]:
+    """Per card: its system, its stored ``[reference]`` and that reference's gap."""
+    for card in cards:
+        system = as_card(card)
+        a = system.reference
+        yield system, a, (a["J_star"] - a["lower_bound"]) / a["J_star"]
+
+
 def before_after(cards: list[str], commit: str) -> None:
     """One row per card: its ``[reference]`` at git ``commit`` and now (no solving)."""
     import subprocess
@@ -49,21 +64,17 @@ def before_after(cards: list[str], commit: str) -> None:
     except ModuleNotFoundError:  # Python 3.10
         import tomli as tomllib
 
-    print(
-        "| card | J before | LB before | gap before | status before | J after | LB after | gap after "
-        "| status after | certified by | best incumbent from | nodes | seconds (budget, clock) |"
+    _header(
+        "card; J before; LB before; gap before; status before; J after; LB after; gap after; "
+        "status after; certified by; best incumbent from; nodes; seconds (budget, clock)"
     )
-    print("|---" * 13 + "|")
-    for card in cards:
-        system = as_card(card)
-        a = system.reference
+    for system, a, gap in _stored(cards):
         path = Path(system.card_path).resolve()
         rel = path.relative_to(Path(__file__).resolve().parents[2])
         old = subprocess.run(
             ["git", "show", f"{commit}:{rel.as_posix()}"], capture_output=True, text=True
         )
         b = tomllib.loads(old.stdout).get("reference", {}) if old.returncode == 0 else {}
-        gap = (a["J_star"] - a["lower_bound"]) / a["J_star"]
         gap_b = (b["J_star"] - b["lower_bound"]) / b["J_star"] if "J_star" in b else None
 
         def g(ref: dict, key: str) -> str:
@@ -94,15 +105,11 @@ def tree_of(method: str) -> str:
 def catalogue_table(cards: list[str]) -> None:
     """One row per card from its stored ``[reference]`` (no solving): J*, certified lower
     bound, gap, status, method, budget, clock, nodes and date."""
-    print(
-        "| card | J* (or upper bound) | certified lower bound | gap | status | method "
-        "| budget s | clock | nodes | date |"
+    _header(
+        "card; J* (or upper bound); certified lower bound; gap; status; method; budget s; "
+        "clock; nodes; date"
     )
-    print("|---" * 10 + "|")
-    for card in cards:
-        system = as_card(card)
-        a = system.reference
-        gap = (a["J_star"] - a["lower_bound"]) / a["J_star"]
+    for system, a, gap in _stored(cards):
         print(
             f"| {system.id} | {a['J_star']:.10g} | {a['lower_bound']:.10g} | {gap:.2e} | "
             f"{a['status']} | {tree_of(a.get('method', ''))} | {a.get('time_limit', 0):g} | "
