@@ -133,3 +133,26 @@ def test_search_trace_records_the_bound_as_the_tree_runs() -> None:
     note = _upper_bound_note(opt, 1e-6, 60.0)
     assert "after 5 nodes, budget 60 CPU s" in note and "at node 5" in note
     assert "nodes per CPU s" in note and f"{opt.J_upper:.10g} at the end" in note
+
+
+def test_a_weak_transition_root_never_lowers_the_hull_root(monkeypatch) -> None:
+    """A transition root solve stopped short (e.g. at the deadline, ``MaxTime``) may give a
+    certified but far lower bound than the hull root: the tree keeps the larger, so a
+    search that stops at its root still reports the hull's bound."""
+    import dataclasses
+
+    from switched_marl.optimal import search
+
+    solve = search.TransitionRelaxation.solve
+
+    def weak(self, lb, ub):  # the root's bound 1000 below what the solve proved
+        res = solve(self, lb, ub)
+        return dataclasses.replace(res, lower=res.lower - 1000.0, status="MaxTime")
+
+    monkeypatch.setattr(search.TransitionRelaxation, "solve", weak)
+    system = _tiny(MR3, [-3.3, -1.0, 0.4], 40.0)
+    opt = solve_discrete(
+        system, time_limit=60.0, plain_share=0.0, relaxation="layered", node_limit=0
+    )
+    assert any("transition root bound" in line and "MaxTime" in line for line in opt.log), opt.log
+    assert opt.J_lower_box >= opt.roots[-1][1] - 1e-12 > -1.0, (opt.J_lower_box, opt.roots)

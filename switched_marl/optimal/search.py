@@ -13,14 +13,10 @@ ends when the best bound is within ``rel_tol`` of the incumbent or when the node
 budget is spent.
 
 For states of two or more dimensions the tree runs on a tightened relaxation
-(:func:`~switched_marl.optimal.tighten.tightened_relaxation`): reachable sets of the trajectories with J <= the first
-incumbent (exact polygons in 2-D, template polyhedra in higher dimensions), sharpened by
-optimisation-based cell-facet cuts (``tighten._sweep_cuts``: minimise ``g' x_k`` over the
-relaxation with the cost capped at the incumbent; the bound is a cut ``g' x_k >= v`` valid
-for every such trajectory, and it excludes mode i at step k when ``v`` exceeds the facet's
-offset). The trajectories it removes all cost more than the incumbent, so the final lower
-bound ``min(tree bound, incumbent)`` still holds for every trajectory in the box. There the
-tree is layered: the hull bounds the children, the transition relaxation
+(:func:`~switched_marl.optimal.tighten.tightened_relaxation`: reachable sets of the
+trajectories with J <= the first incumbent, and cell-facet cuts). The trajectories it
+removes all cost more than the incumbent, so the final lower bound ``min(tree bound,
+incumbent)`` still holds for every trajectory in the box. There the tree is layered: the hull bounds the children, the transition relaxation
 (:class:`~switched_marl.optimal.transition.TransitionRelaxation`: mode pairs of consecutive
 steps, the same reachable sets) re-bounds each node that reaches the top of the heap.
 
@@ -134,10 +130,9 @@ def solve_discrete(
     ``hull_share`` is no longer read; it stays so that callers passing it keep working.
 
     ``branching`` picks a node's branching step: ``"fractional"`` (the step whose largest
-    weight is least) or ``"earliest"`` (the first step whose weights are fractional: the
-    prefix of the mode sequence is settled first, which fixes the states every later step
-    depends on; far better where the relaxation splits over a long tail, as on SEA-v0 and
-    YOYO-v0, worse on EX1-v0 and MR-v0, see docs/optimum.md).
+    weight is least) or ``"earliest"`` (the first fractional step: the prefix of the mode
+    sequence is settled first; better where the relaxation splits over a long tail, worse
+    on EX1-v0 and MR-v0, see docs/optimum.md).
 
     In three or more dimensions the template tightening costs many linear programs and
     does not always pay: the tree first runs on the plain relaxation for ``plain_share`` of
@@ -174,10 +169,8 @@ def solve_discrete(
     return opt
 
 
-#: the node relaxations :func:`solve_discrete` offers
-RELAXATIONS = ("auto", "hull", "transition", "layered")
-#: the branching rules :func:`solve_discrete` offers
-BRANCHING = ("earliest", "fractional")
+RELAXATIONS = ("auto", "hull", "transition", "layered")  # solve_discrete's node relaxations
+BRANCHING = ("earliest", "fractional")  # and its branching rules
 
 
 @dataclass(frozen=True)
@@ -519,7 +512,7 @@ def _run_trees(
     if layered and not _closed(root.lower, inc, opts):  # (else the hull root certifies)
         picked = _transition_root(s, reach, lb, ub, root, opts, inc, log, deadline)
         if picked is not None:
-            tree = _Tree(heap=[(picked[1].lower, 0, lb, ub, picked[1], True)])
+            tree = _Tree(heap=[_root_node(root, picked[1], lb, ub)])
             _branch(tree, relax, inc, opts, deadline, s.id, upgrade=picked[0])
             log.append(f"layered tree: {tree.nodes} nodes, bound {_tree_lower(tree, inc):.10g}")
             return [tree]
@@ -534,7 +527,7 @@ def _run_trees(
     ):
         picked = _transition_root(s, reach, lb, ub, root, opts, inc, log, deadline)
         if picked is not None:
-            tree = _Tree(heap=[(picked[1].lower, 0, lb, ub, picked[1], True)])
+            tree = _Tree(heap=[_root_node(root, picked[1], lb, ub)])
             _branch(tree, picked[0], inc, opts, deadline, s.id)
             trees.append(tree)
             log.append(f"transition tree: {tree.nodes} nodes, bound {_tree_lower(tree, inc):.10g}")
@@ -543,6 +536,13 @@ def _run_trees(
         _branch(tree, relax, inc, opts, deadline, s.id)
         trees.append(tree)
     return trees
+
+
+def _root_node(hull_root: QPResult, t_root: QPResult, lb: np.ndarray, ub: np.ndarray) -> tuple:
+    """The root node: the larger certified root bound (a transition solve stopped at the
+    deadline can bound far below the hull), branched on its solution."""
+    best = t_root if t_root.lower >= hull_root.lower else hull_root
+    return (best.lower, 0, lb, ub, best, True)
 
 
 def _finish(
