@@ -17,6 +17,7 @@ import os
 import platform
 import sys
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 from switched_marl.bench.store import ResultsStore
@@ -40,6 +41,20 @@ def method_of(system: object, miqp_time_limit: float, ref: dict, branching: str)
     return f"B&B ({tree}{tight}; {branching}-step branching){scip}"
 
 
+def _header(columns: str) -> None:
+    """Print a markdown table's header for the ``columns`` separated by ``; ``."""
+    names = columns.split("; ")
+    print("| " + " | ".join(names) + " |\n" + "|---" * len(names) + "|")
+
+
+def _stored(cards: list[str]) -> Iterator[tuple[object, dict, float]]:
+    """Per card: its system, its stored ``[reference]`` and that reference's gap."""
+    for card in cards:
+        system = as_card(card)
+        a = system.reference
+        yield system, a, (a["J_star"] - a["lower_bound"]) / a["J_star"]
+
+
 def before_after(cards: list[str], commit: str) -> None:
     """One row per card: its ``[reference]`` at git ``commit`` and now (no solving)."""
     import subprocess
@@ -49,31 +64,56 @@ def before_after(cards: list[str], commit: str) -> None:
     except ModuleNotFoundError:  # Python 3.10
         import tomli as tomllib
 
-    print(
-        "| card | J before | LB before | status before | J after | LB after | gap after "
-        "| status after | certified by | best incumbent from | nodes | seconds (budget) |"
+    _header(
+        "card; J before; LB before; gap before; status before; J after; LB after; gap after; "
+        "status after; certified by; best incumbent from; nodes; seconds (budget, clock)"
     )
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
-    for card in cards:
-        system = as_card(card)
-        a = system.reference
+    for system, a, gap in _stored(cards):
         path = Path(system.card_path).resolve()
         rel = path.relative_to(Path(__file__).resolve().parents[2])
         old = subprocess.run(
             ["git", "show", f"{commit}:{rel.as_posix()}"], capture_output=True, text=True
         )
         b = tomllib.loads(old.stdout).get("reference", {}) if old.returncode == 0 else {}
-        gap = (a["J_star"] - a["lower_bound"]) / a["J_star"]
+        gap_b = (b["J_star"] - b["lower_bound"]) / b["J_star"] if "J_star" in b else None
 
         def g(ref: dict, key: str) -> str:
             return f"{ref[key]:.10g}" if key in ref else "-"
 
         print(
             f"| {system.id} | {g(b, 'J_star')} | {g(b, 'lower_bound')} | "
-            f"{b.get('status', '-')} | {a['J_star']:.10g} | {a['lower_bound']:.10g} | "
+            f"{'-' if gap_b is None else f'{gap_b:.2e}'} | {b.get('status', '-')} | {a['J_star']:.10g} | {a['lower_bound']:.10g} | "
             f"{gap:.2e} | {a['status']} | {a.get('certified_by', '-')} | "
             f"{a.get('incumbent_source', '-')} | {a.get('nodes', '-')} | "
-            f"{a['seconds']:g} ({a.get('time_limit', 0):g}) |"
+            f"{a['seconds']:g} ({a.get('time_limit', 0):g}, {a.get('clock', 'wall')}) |"
+        )
+
+
+def tree_of(method: str) -> str:
+    """The short name of the tree a stored ``method`` text describes."""
+    rule = "earliest" if "earliest fractional step" in method else "most fractional"
+    if "layered tree" in method:
+        tree = "layered"
+    elif "hull tree for half the time" in method:
+        tree = "hull, then transition"
+    else:
+        tree = "hull"
+    scip = " + SCIP" if "SCIP" in method else ""
+    return f"B&B ({tree} tree, {rule} step){scip}"
+
+
+def catalogue_table(cards: list[str]) -> None:
+    """One row per card from its stored ``[reference]`` (no solving): J*, certified lower
+    bound, gap, status, method, budget, clock, nodes and date."""
+    _header(
+        "card; J* (or upper bound); certified lower bound; gap; status; method; budget s; "
+        "clock; nodes; date"
+    )
+    for system, a, gap in _stored(cards):
+        print(
+            f"| {system.id} | {a['J_star']:.10g} | {a['lower_bound']:.10g} | {gap:.2e} | "
+            f"{a['status']} | {tree_of(a.get('method', ''))} | {a.get('time_limit', 0):g} | "
+            f"{a.get('clock', 'wall')} | {a.get('nodes', '-')} | {a.get('date', '-')} |"
         )
 
 
@@ -109,23 +149,31 @@ def _cut(system: object, tf: float | None) -> object:
     return dataclasses.replace(system, tf=tf, horizon=round(tf / system.dt))
 
 
-def trees(cards: list[str], tf: float | None, limit: float, settings: list[str]) -> None:
+def trees(
+    cards: list[str], tf: float | None, limit: float, settings: list[str], seeded: bool = False
+) -> None:
     """Per card (cut to ``tf`` when given) and tree setting ``RELAXATION:BRANCHING[:plain]``
-    (``plain``: no tightening): the branch and bound's J, bound, gap and nodes in ``limit``."""
+    (``plain``: no tightening): the branch and bound's J, bound, gap and nodes in ``limit``.
+    ``seeded``: the card's stored reference seeds the incumbent, as ``optimal --write``."""
     from switched_marl.optimal.search import solve_discrete
+    from switched_marl.optimal.store import load_trajectory
 
     head = "| card | steps | relaxation | branching | tightened | status | J | LB | gap | nodes |"
     print(f"budget {limit:g} s each; {solver_version()}\n{head} seconds |")
     print("|---" * 11 + "|")
     for card in cards:
         system = _cut(as_card(card), tf)
+        seeds = []
+        if seeded and tf is None:
+            seeds = [(load_trajectory(system)["u"], "stored reference")]
         for setting in settings:
             relaxation, branching, *rest = setting.split(":")
             tighten = rest != ["plain"]
             o = solve_discrete(
                 system, time_limit=limit, relaxation=relaxation, branching=branching,
-                tighten=tighten,
+                tighten=tighten, seeds=seeds,
             )  # fmt: skip
+            print("  " + "; ".join(o.log), flush=True)
             gap = (o.J_upper - o.J_lower) / o.J_upper
             print(
                 f"| {system.id} | {system.horizon} | {relaxation} | {branching} | "
@@ -213,7 +261,15 @@ def _parser() -> argparse.ArgumentParser:
         "(e.g. hull:fractional:plain layered:earliest), each with --time-limit, on the "
         "cards cut to --tf if given",
     )
+    parser.add_argument(
+        "--table", action="store_true",
+        help="instead: print every card's stored reference (J*, bound, gap, method, clock)",
+    )  # fmt: skip
     parser.add_argument("--tf", type=float, default=None, help="horizon for --trees")
+    parser.add_argument(
+        "--seeded", action="store_true",
+        help="--trees: the stored reference seeds the incumbent (full horizon only)",
+    )  # fmt: skip
     parser.add_argument(
         "--branching", choices=("fractional", "earliest"), default="fractional",
         help="the tree's branching rule for the per-card solves",
@@ -225,7 +281,10 @@ def main() -> None:
     """Run the mode the arguments ask for (see the module docstring)."""
     args = _parser().parse_args()
     if args.trees is not None:
-        trees(args.env_ids or env_ids(), args.tf, args.time_limit, args.trees)
+        trees(args.env_ids or env_ids(), args.tf, args.time_limit, args.trees, args.seeded)
+        return
+    if args.table:
+        catalogue_table(args.env_ids or env_ids())
         return
     if args.roots:
         roots(args.env_ids or env_ids())
