@@ -266,7 +266,19 @@ def _in_layout(grad: torch.Tensor, param: torch.Tensor) -> torch.Tensor:
     )
     if same:
         return grad
-    return torch.empty_like(param[: grad.shape[0]]).copy_(grad)
+    out = torch.empty_like(param[: grad.shape[0]])
+    if grad.dim() == 3 and grad[0].numel() >= _BLOCKED_COPY and grad[0].t().is_contiguous():
+        # a weight's gradient from ``baddbmm`` is each learner's matrix transposed: torch
+        # copies a 2-D transpose block by block, a batch of them element by element
+        for dst, src in zip(out, grad, strict=True):
+            dst.copy_(src)
+        return out
+    return out.copy_(grad)
+
+
+#: the size from which torch copies a transposed 2-D matrix block by block
+#: (``copy_transpose_valid`` in ATen's ``Copy.cpp``: 60 x 60 numbers)
+_BLOCKED_COPY = 60 * 60
 
 
 class RowReplay:
