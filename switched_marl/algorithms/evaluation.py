@@ -17,6 +17,7 @@ and the runners report it next to the main evaluation (``J_last``, ``gap_last``)
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
@@ -25,7 +26,14 @@ import torch
 
 from switched_marl.systems import SwitchedSystem
 
-__all__ = ["Evaluation", "evaluate", "evaluate_last_iterate", "reference_scores"]
+__all__ = [
+    "BatchPolicy",
+    "Evaluation",
+    "evaluate",
+    "evaluate_batch",
+    "evaluate_last_iterate",
+    "reference_scores",
+]
 
 
 @dataclass
@@ -87,48 +95,88 @@ def reference_scores(system: SwitchedSystem, J: float) -> tuple[float, float | N
 
 def evaluate(system: SwitchedSystem, algorithm: Any, max_abs_state: float = 1e6) -> Evaluation:
     """Run ``algorithm.act`` from the card's x0 (see the module docstring)."""
+    act = lambda rows, obs, region: algorithm.act(obs, region)  # noqa: E731
+    return evaluate_batch(system, act, 1, max_abs_state)[0]
+
+
+#: ``act(rows, observation, region)``: the controls ``(k, m)`` of the policies ``rows``
+#: (``k`` of them) for their float32 observations ``(k, n+1)`` and regions ``(k,)``
+BatchPolicy = Callable[[list[int], torch.Tensor, torch.Tensor], Any]
+
+
+def evaluate_batch(
+    system: SwitchedSystem, act: BatchPolicy, n: int, max_abs_state: float = 1e6
+) -> list[Evaluation]:
+    """:func:`evaluate` of ``n`` policies side by side, one ``act`` call per step for the
+    rollouts still running (so a stacked group's rows act in one forward pass); each
+    rollout steps the simulator on its own (B = 1), so each J is its lone rollout's."""
     sim = system.simulator("numpy")
     names = system.region_names
-    x = np.asarray(system.x0, dtype=np.float64).reshape(1, -1)
-    obs = np.empty((1, system.state_dim + 1), dtype=np.float32)
-    costs = np.zeros(system.horizon)
-    modes: list[str] = []
-    switching: list[float] = []
-    visits = dict.fromkeys(names, 0)
-    controls: list[list[float]] = []
-    diverged = False
+    xs = [np.asarray(system.x0, dtype=np.float64).reshape(1, -1) for _ in range(n)]
+    obs = np.empty((n, system.state_dim + 1), dtype=np.float32)
+    costs = np.zeros((n, system.horizon))
+    tracks = [_Track(dict.fromkeys(names, 0)) for _ in range(n)]
+    running = list(range(n))
     for k in range(system.horizon):
-        q = sim.region(x)
-        name = names[int(q[0])]
-        visits[name] += 1
-        if not modes or modes[-1] != name:
-            if modes:
-                switching.append(k * system.dt)
-            modes.append(name)
-        obs[0, :-1] = x[0]
-        obs[0, -1] = k * system.dt
-        u = algorithm.act(torch.from_numpy(obs.copy()), torch.as_tensor(q, dtype=torch.int64))
-        u64 = sim.clip(np.asarray(u.detach().cpu(), dtype=np.float64).reshape(1, -1))
-        controls.append(u64[0].tolist())
-        x, cost, _ = sim.step(x, u64, q)
-        costs[k] = cost[0]
-        if not np.all(np.isfinite(x)) or np.abs(x).max() > max_abs_state:
-            diverged = True
+        if not running:
             break
-    J = math.inf if diverged else float(costs.sum() + sim.terminal_cost(x)[0])
-    J_zero, gap, score = reference_scores(system, J)
-    return Evaluation(
-        J=J,
-        J_zero=J_zero,
-        J_star=_j_star(system),
-        gap=gap,
-        normalized_score=score,
-        modes=modes,
-        switching_times=[round(t, 10) for t in switching],
-        visits=visits,
-        diverged=diverged,
-        controls=controls,
-    )
+        qs = [sim.region(xs[i]) for i in running]
+        for i, q in zip(running, qs, strict=True):
+            tracks[i].visit(names[int(q[0])], k * system.dt)
+            obs[i, :-1] = xs[i][0]
+            obs[i, -1] = k * system.dt
+        u = act(
+            list(running),
+            torch.from_numpy(obs[running]),
+            torch.as_tensor(np.concatenate(qs), dtype=torch.int64),
+        )
+        u = np.asarray(u.detach().cpu(), dtype=np.float64).reshape(len(running), -1)
+        for j, (i, q) in enumerate(zip(running, qs, strict=True)):
+            u64 = sim.clip(u[j : j + 1])
+            tracks[i].controls.append(u64[0].tolist())
+            xs[i], cost, _ = sim.step(xs[i], u64, q)
+            costs[i, k] = cost[0]
+            if not np.all(np.isfinite(xs[i])) or np.abs(xs[i]).max() > max_abs_state:
+                tracks[i].diverged = True
+        running = [i for i in running if not tracks[i].diverged]
+    out = []
+    for i, track in enumerate(tracks):
+        J = math.inf if track.diverged else float(costs[i].sum() + sim.terminal_cost(xs[i])[0])
+        J_zero, gap, score = reference_scores(system, J)
+        out.append(
+            Evaluation(
+                J=J,
+                J_zero=J_zero,
+                J_star=_j_star(system),
+                gap=gap,
+                normalized_score=score,
+                modes=track.modes,
+                switching_times=[round(t, 10) for t in track.switching],
+                visits=track.visits,
+                diverged=track.diverged,
+                controls=track.controls,
+            )
+        )
+    return out
+
+
+@dataclass
+class _Track:
+    """One rollout's mode sequence, switching times, visits and controls so far."""
+
+    visits: dict[str, int]
+    modes: list[str] = field(default_factory=list)
+    switching: list[float] = field(default_factory=list)
+    controls: list[list[float]] = field(default_factory=list)
+    diverged: bool = False
+
+    def visit(self, name: str, t: float) -> None:
+        """The rollout is in region ``name`` at time ``t``."""
+        self.visits[name] += 1
+        if not self.modes or self.modes[-1] != name:
+            if self.modes:
+                self.switching.append(t)
+            self.modes.append(name)
 
 
 def evaluate_last_iterate(

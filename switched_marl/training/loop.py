@@ -33,7 +33,12 @@ import torch
 from tensordict import TensorDictBase
 
 from switched_marl.algorithms.base import EnvLayout, TrainingStopped
-from switched_marl.algorithms.evaluation import Evaluation, evaluate, evaluate_last_iterate
+from switched_marl.algorithms.evaluation import (
+    Evaluation,
+    evaluate,
+    evaluate_batch,
+    evaluate_last_iterate,
+)
 from switched_marl.training.env import next_observations
 from switched_marl.training.outputs import (
     ProgressBar,
@@ -184,13 +189,32 @@ class _Loop:
     def running(self) -> list[int]:
         return [i for i, s in enumerate(self.slots) if s.status == "running"]
 
-    def record(self, i: int, final: bool = False) -> Evaluation:
-        """Evaluate slot ``i``, append its curve row, write and log it."""
-        slot, system = self.slots[i], self.system
+    def evaluations(self, indices: list[int]) -> list[Evaluation]:
+        """Evaluate slots ``indices``: in one batched rollout when the engine acts for
+        several slots at once (``act_rows``), else slot by slot; also each slot's last
+        iterate (:attr:`Slot.last`)."""
+        system, max_abs = self.system, self.cfg.max_abs_state
         t0 = time.perf_counter()
-        ev = evaluate(system, slot.algorithm, self.cfg.max_abs_state)
-        slot.last = evaluate_last_iterate(system, slot.algorithm, self.cfg.max_abs_state)
+        act_rows = getattr(self.engine, "act_rows", None)
+        if act_rows is None:
+            evs = [evaluate(system, self.slots[i].algorithm, max_abs) for i in indices]
+        else:
+            act = lambda rows, obs, region: act_rows([indices[k] for k in rows], obs, region)  # noqa: E731
+            evs = evaluate_batch(system, act, len(indices), max_abs)
+        for i in indices:
+            self.slots[i].last = evaluate_last_iterate(system, self.slots[i].algorithm, max_abs)
         self.eval_time += time.perf_counter() - t0
+        return evs
+
+    def record(self, indices: list[int], final: bool = False) -> list[Evaluation]:
+        """Evaluate slots ``indices``, append their curve rows, write and log them."""
+        evs = self.evaluations(indices)
+        for i, ev in zip(indices, evs, strict=True):
+            self._record_row(i, ev, final)
+        return evs
+
+    def _record_row(self, i: int, ev: Evaluation, final: bool) -> None:
+        slot = self.slots[i]
         stats = slot.algorithm.agent_stats()
         wall_s = time.perf_counter() - self.start
         row = curve_row(ev, stats, self.episodes, self.steps, wall_s, slot.returns, slot.last)
@@ -209,16 +233,23 @@ class _Loop:
             self.bar.show(self.episodes, ev)
         slot.returns.clear()
         self.callbacks.on_evaluated(i, row)
-        return ev
 
     def finish(self, i: int, status: str, message: str) -> None:
         """End slot ``i`` with ``status``: final evaluation, summary, outputs."""
-        slot = self.slots[i]
-        slot.status, slot.message = status, message
-        self.engine.release(i)
+        self.finish_all([i], status, message)
+
+    def finish_all(self, indices: list[int], status: str, message: str) -> None:
+        """End slots ``indices`` with ``status`` (their final evaluations batched)."""
+        for i in indices:
+            self.slots[i].status, self.slots[i].message = status, message
+            self.engine.release(i)
         wall = time.perf_counter() - self.start
         cpu = time.process_time() - self.cpu_start
-        final = self.record(i, final=True)
+        for i, final in zip(indices, self.record(indices, final=True), strict=True):
+            self._summarise(i, final, wall, cpu)
+
+    def _summarise(self, i: int, final: Evaluation, wall: float, cpu: float) -> None:
+        slot, status, message = self.slots[i], self.slots[i].status, self.slots[i].message
         summary = run_summary(
             system=self.system,
             seed=slot.seed,
@@ -346,8 +377,7 @@ class _Loop:
         resumed = self.restore(collector)
         if resumed is not None:
             return resumed
-        for i in range(len(self.slots)):
-            self.record(i)
+        self.record(list(range(len(self.slots))))
         return torch.zeros(len(self.slots), copies, dtype=torch.float64), (
             self.cfg.eval_every or self.cfg.episodes
         )
@@ -398,8 +428,7 @@ class _Loop:
                 if self.episodes >= next_eval:
                     # every slot is evaluated before any is asked about, so a callback can
                     # decide for a whole group (a tuner pruning a trial on its seeds' mean)
-                    for i in self.running():
-                        self.record(i)
+                    self.record(self.running())
                     for i in self.running():
                         if self.callbacks.stop_slot(i, self.slots[i].curve[-1]):
                             message = f"stopped by a callback after {self.episodes} episodes"
@@ -410,18 +439,14 @@ class _Loop:
                     if self.checkpoint is not None:
                         self.save(collector, running, next_eval)
         except TrainingStopped as exc:
-            for i in self.running():
-                self.finish(i, exc.reason, str(exc))
+            self.finish_all(self.running(), exc.reason, str(exc))
         except _AlgorithmFailed as exc:
-            for i in self.running():
-                self.finish(i, "algorithm_error", str(exc))
+            self.finish_all(self.running(), "algorithm_error", str(exc))
         except (ValueError, RuntimeError) as exc:
-            for i in self.running():
-                self.finish(i, "env_error", f"{type(exc).__name__}: {exc}")
+            self.finish_all(self.running(), "env_error", f"{type(exc).__name__}: {exc}")
         finally:
             collector.shutdown()
-        for i in self.running():
-            self.finish(i, "completed", "")
+        self.finish_all(self.running(), "completed", "")
         if self.checkpoint is not None:
             self.checkpoint.unlink(missing_ok=True)
         if self.bar is not None:

@@ -13,6 +13,7 @@ import time
 from collections.abc import Sequence
 from typing import Any
 
+import torch
 from tensordict import TensorDictBase
 
 from switched_marl.algorithms.base import EnvLayout
@@ -83,6 +84,13 @@ class RowEngine:
         for row, message in self.algorithm.take_failures().items():
             stop(row, "nan_loss", message)
         return metrics
+
+    def act_rows(
+        self, rows: Sequence[int], observation: torch.Tensor, region: torch.Tensor
+    ) -> torch.Tensor:
+        """Deterministic controls of the slots ``rows`` for one state each, in one call
+        (the loop's batched evaluation of a group's rows)."""
+        return self.algorithm.act_rows(rows, observation, region)
 
     def fingerprint(self) -> str:
         """What determines this group's training, to match a checkpoint to it."""

@@ -24,6 +24,7 @@ minibatch positions, so a row of a stacked group is the run of its seed alone.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import Any, ClassVar
 
 import torch
@@ -261,6 +262,15 @@ class MADDPG(RowActorCritic):
         n = self.n_actors
         params = [p[r * n : (r + 1) * n] for p in self.actor]
         return self.composite(params, x[None], region.reshape(1, -1, 1))[0]
+
+    @torch.no_grad()
+    def act_rows(
+        self, rows: Sequence[int], observation: torch.Tensor, region: torch.Tensor
+    ) -> torch.Tensor:
+        """:meth:`act_row` of rows ``rows`` for one state each, in one stacked pass."""
+        x = observation.to(self.u_low.dtype)[:, None]
+        params = select(self.actor, self.actor_index(torch.tensor(list(rows))))
+        return self.composite(params, x, region.reshape(-1, 1, 1))[:, 0]
 
     def stats_row(self, r: int) -> dict[str, dict[str, int]]:
         """Row ``r``: each region's actor's turns, and the critic's turns (steps),

@@ -50,6 +50,20 @@ class RowRuns:
             for a, name in enumerate(self.agent_names)
         }
 
+    @torch.no_grad()
+    def act_rows(
+        self, rows: Sequence[int], observation: torch.Tensor, region: torch.Tensor
+    ) -> torch.Tensor:
+        """Deterministic controls ``(k, m)`` of rows ``rows``, ``observation[k]`` and
+        ``region[k]`` being row ``rows[k]``'s (one state each), as :meth:`act_row` gives
+        them (a core overrides this with one stacked forward pass)."""
+        return torch.cat(
+            [
+                self.act_row(r, observation[k : k + 1], region[k : k + 1]).reshape(1, -1)
+                for k, r in enumerate(rows)
+            ]
+        )
+
     def act(self, observation: torch.Tensor, region: torch.Tensor) -> torch.Tensor:
         """Deterministic controls (row 0)."""
         return self.act_row(0, observation, region)

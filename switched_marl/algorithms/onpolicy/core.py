@@ -28,6 +28,7 @@ a row (docs/algorithms.md says why).
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from typing import Any, ClassVar
 
 import torch
@@ -44,6 +45,7 @@ from switched_marl.algorithms.offpolicy.stacked import (
     input_maps,
     mlp_forward,
     row_randn,
+    select,
 )
 from switched_marl.algorithms.offpolicy.transitions import read_steps
 from switched_marl.algorithms.onpolicy.config import ROW_FIELDS, PPOConfig
@@ -399,6 +401,20 @@ class RowPPO(RowRuns):
             pick = region.reshape(1, -1, 1).expand(1, x.shape[0], self.m)
             mean = mean.gather(0, pick)
         return self.to_control(mean[0])
+
+    @torch.no_grad()
+    def act_rows(
+        self, rows: Sequence[int], observation: torch.Tensor, region: torch.Tensor
+    ) -> torch.Tensor:
+        """:meth:`act_row` of rows ``rows`` for one state each (``observation (k, n+1)``,
+        ``region (k,)``), in one stacked forward pass of their actors."""
+        x = observation.to(self.u_low.dtype)[:, None]
+        learners = torch.tensor([r * self.A + a for r in rows for a in range(self.A)])
+        mean = self.actor_mean(select(self.actor, learners), x.repeat_interleave(self.A, 0))
+        if self.A > 1:
+            pick = region.reshape(-1, 1, 1).expand(len(rows), 1, self.m)
+            return self.to_control(mean.reshape(len(rows), self.A, self.m).gather(1, pick)[:, 0])
+        return self.to_control(mean[:, 0])
 
     def state_dicts_row(self, r: int) -> dict[str, dict[str, torch.Tensor]]:
         """Row ``r``'s actors (``<agent>/actor``, with their ``log_std``) and its critic
