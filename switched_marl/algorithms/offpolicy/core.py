@@ -564,13 +564,7 @@ class RowActorCritic(RowRuns):
     ) -> torch.Tensor:
         """:meth:`act_row` of rows ``rows`` for one state each (``observation (k, n+1)``,
         ``region (k,)``), in one stacked forward pass of their learners."""
-        x = observation.to(self.u_low.dtype)[:, None]
-        learners = torch.tensor([r * self.A + a for r in rows for a in range(self.A)])
-        u = self.actor_forward(select(self.actor, learners), x.repeat_interleave(self.A, 0))
-        if self.A == 1:
-            return u[:, 0]
-        pick = region.reshape(-1, 1, 1).expand(len(rows), 1, self.m)
-        return u.reshape(len(rows), self.A, self.m).gather(1, pick)[:, 0]
+        return self.rows_forward(self.actor_forward, self.actor, rows, observation, region)
 
     def state_dicts_row(self, r: int) -> dict[str, dict[str, torch.Tensor]]:
         """Per learner of row ``r``: its actor and critics (plain tensors, ``nn.Linear``

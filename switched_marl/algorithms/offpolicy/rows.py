@@ -4,7 +4,7 @@ a group is :func:`~switched_marl.algorithms.base.row_mismatch` (re-exported here
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import TYPE_CHECKING, Any
 
 import torch
@@ -12,6 +12,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
 from switched_marl.algorithms.base import row_mismatch
+from switched_marl.algorithms.offpolicy.stacked import select
 
 if TYPE_CHECKING:
     from switched_marl.algorithms.offpolicy.core import RowActorCritic
@@ -63,6 +64,25 @@ class RowRuns:
                 for k, r in enumerate(rows)
             ]
         )
+
+    def rows_forward(
+        self,
+        forward: Callable[[list[torch.Tensor], torch.Tensor], torch.Tensor],
+        params: list[torch.Tensor],
+        rows: Sequence[int],
+        observation: torch.Tensor,
+        region: torch.Tensor,
+    ) -> torch.Tensor:
+        """``forward`` of the learners of rows ``rows`` (of the stacked ``params``, ``A``
+        per row) on one state each (``observation (k, n+1)``): each state's region's
+        learner's output, ``(k, out)``."""
+        x = observation.to(self.u_low.dtype)[:, None]
+        learners = torch.tensor([r * self.A + a for r in rows for a in range(self.A)])
+        out = forward(select(params, learners), x.repeat_interleave(self.A, 0))
+        if self.A == 1:
+            return out[:, 0]
+        pick = region.reshape(-1, 1, 1).expand(len(rows), 1, out.shape[-1])
+        return out.reshape(len(rows), self.A, -1).gather(1, pick)[:, 0]
 
     def act(self, observation: torch.Tensor, region: torch.Tensor) -> torch.Tensor:
         """Deterministic controls (row 0)."""

@@ -45,7 +45,6 @@ from switched_marl.algorithms.offpolicy.stacked import (
     input_maps,
     mlp_forward,
     row_randn,
-    select,
 )
 from switched_marl.algorithms.offpolicy.transitions import read_steps
 from switched_marl.algorithms.onpolicy.config import ROW_FIELDS, PPOConfig
@@ -408,13 +407,8 @@ class RowPPO(RowRuns):
     ) -> torch.Tensor:
         """:meth:`act_row` of rows ``rows`` for one state each (``observation (k, n+1)``,
         ``region (k,)``), in one stacked forward pass of their actors."""
-        x = observation.to(self.u_low.dtype)[:, None]
-        learners = torch.tensor([r * self.A + a for r in rows for a in range(self.A)])
-        mean = self.actor_mean(select(self.actor, learners), x.repeat_interleave(self.A, 0))
-        if self.A > 1:
-            pick = region.reshape(-1, 1, 1).expand(len(rows), 1, self.m)
-            return self.to_control(mean.reshape(len(rows), self.A, self.m).gather(1, pick)[:, 0])
-        return self.to_control(mean[:, 0])
+        mean = self.rows_forward(self.actor_mean, self.actor, rows, observation, region)
+        return self.to_control(mean)
 
     def state_dicts_row(self, r: int) -> dict[str, dict[str, torch.Tensor]]:
         """Row ``r``'s actors (``<agent>/actor``, with their ``log_std``) and its critic
