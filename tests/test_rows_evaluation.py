@@ -10,7 +10,8 @@ from switched_marl.algorithms.presets import resolve
 from switched_marl.catalogue import load_system
 from switched_marl.training.api import resolve_algorithm
 
-ALGOS = ["ddpg", "smaddpg", "iddpg", "td3", "sac", "smasac", "maddpg", "ppo", "smappo"]
+#: one per act_rows path: off-policy core (one learner, per region), SAC, MADDPG, PPO
+ALGOS = ["ddpg", "smaddpg", "sac", "smasac", "maddpg", "ppo", "smappo"]
 
 
 def _core(env: str, algo: str, seeds: list[int]):
@@ -19,9 +20,8 @@ def _core(env: str, algo: str, seeds: list[int]):
     return cls.from_rows(load_system(env), [config] * len(seeds), seeds)
 
 
-@pytest.mark.parametrize("env", ["FO-v0", "MR-v0"])
 @pytest.mark.parametrize("algo", ALGOS)
-def test_batched_rows_evaluate_as_each_row_alone(env, algo):
+def test_batched_rows_evaluate_as_each_row_alone(algo, env="MR-v0"):  # four regions
     system = load_system(env)
     core = _core(env, algo, [0, 1, 2])
     for rows in ([0, 1, 2], [2, 0]):  # every row in order (views), and a subset (copies)
