@@ -558,6 +558,14 @@ class RowActorCritic(RowRuns):
         pick = region.reshape(1, -1, 1).expand(1, x.shape[0], self.m)
         return u.gather(0, pick)[0]
 
+    @torch.no_grad()
+    def act_rows(
+        self, rows: Sequence[int], observation: torch.Tensor, region: torch.Tensor
+    ) -> torch.Tensor:
+        """:meth:`act_row` of rows ``rows`` for one state each (``observation (k, n+1)``,
+        ``region (k,)``), in one stacked forward pass of their learners."""
+        return self.rows_forward(self.actor_forward, self.actor, rows, observation, region)
+
     def state_dicts_row(self, r: int) -> dict[str, dict[str, torch.Tensor]]:
         """Per learner of row ``r``: its actor and critics (plain tensors, ``nn.Linear``
         names: ``0.weight``, ``0.bias``, ``1.weight``, ...)."""

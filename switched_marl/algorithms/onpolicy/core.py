@@ -28,6 +28,7 @@ a row (docs/algorithms.md says why).
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from typing import Any, ClassVar
 
 import torch
@@ -399,6 +400,15 @@ class RowPPO(RowRuns):
             pick = region.reshape(1, -1, 1).expand(1, x.shape[0], self.m)
             mean = mean.gather(0, pick)
         return self.to_control(mean[0])
+
+    @torch.no_grad()
+    def act_rows(
+        self, rows: Sequence[int], observation: torch.Tensor, region: torch.Tensor
+    ) -> torch.Tensor:
+        """:meth:`act_row` of rows ``rows`` for one state each (``observation (k, n+1)``,
+        ``region (k,)``), in one stacked forward pass of their actors."""
+        mean = self.rows_forward(self.actor_mean, self.actor, rows, observation, region)
+        return self.to_control(mean)
 
     def state_dicts_row(self, r: int) -> dict[str, dict[str, torch.Tensor]]:
         """Row ``r``'s actors (``<agent>/actor``, with their ``log_std``) and its critic
